@@ -1,0 +1,36 @@
+# Two commands for a fresh machine: `make run` and `make test` (both create .venv when missing).
+PYTHON ?= python3
+VENV ?= .venv
+# torch must come from this pin first: on these machines it is a local CPU build, while an unpinned
+# torch (pulled in by a dependency) would download a multi-GB CUDA build. Override on other machines.
+TORCH_SPEC ?= torch==2.13.0
+EXTRAS ?= test,bench
+PY := $(VENV)/bin/python
+comma := ,
+STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
+
+.PHONY: run test install bench lint clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
+	touch $@
+
+install: $(STAMP)
+
+run: $(STAMP)
+	$(PY) cli.py simulate
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_sim.py
+
+lint: $(STAMP)
+	$(PY) -m pip install --quiet ruff
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info

@@ -1,0 +1,1 @@
+"""safelane.predictor: k-step state predictors (see DESIGN.md section 6)."""

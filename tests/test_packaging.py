@@ -1,0 +1,28 @@
+"""The wheel carries every sub-package under the safelane import root (DESIGN.md section 1)."""
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_wheel_contains_every_package(tmp_path):
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
+                    "--no-build-isolation", "-q", "-w", str(tmp_path)], check=True, timeout=300)
+    wheel = next(tmp_path.glob("safelane-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for module in ("cli.py", "rl/__init__.py", "rl/kernel.py", "rl/env.py", "datasets/__init__.py",
+                   "predictor/__init__.py", "training/__init__.py", "training/simulate.py"):
+        assert f"safelane/{module}" in names
+    assert not any(n.startswith(("safelane/tests", "tests/", "safelane/benchmarks")) for n in names)
+    on_disk = {p.parent.name for p in ROOT.glob("*/__init__.py") if p.parent.name != "tests"}
+    in_wheel = {n.split("/")[1] for n in names if n.startswith("safelane/") and n.count("/") == 2}
+    assert on_disk <= in_wheel
+
+
+def test_console_script_and_cli_are_the_same_program():
+    out = subprocess.run([sys.executable, "-c", "import safelane.cli as c; print(c.main.__module__)"],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "safelane.cli"

@@ -1,0 +1,110 @@
+"""``simulate``: roll a scripted policy out on the batched highway and summarise it per density."""
+
+from __future__ import annotations
+
+import platform
+from dataclasses import dataclass, replace
+
+from tqdm.auto import tqdm
+
+from safelane.rl.config import HighwayConfig
+from safelane.rl.errors import ConfigError
+from safelane.rl.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
+from safelane.rl.policies import make_policy
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """Arguments of ``cli.py simulate``."""
+
+    episodes: int = 1000
+    """Episodes to run in total (split evenly over the environments)."""
+    policy: str = "rule"
+    """Scripted ego policy: ``random`` (uniform actions) or ``rule`` (keep lane, brake on the rule)."""
+    traffic_min: int = 5
+    """Fewest traffic vehicles per episode."""
+    traffic_max: int = 25
+    """Most traffic vehicles per episode."""
+    num_envs: int = 256
+    """Environments stepped together in one batch."""
+    seed: int = 0
+    """Environment b is seeded seed + b; the random policy is seeded with seed."""
+    bin_width: int = 5
+    """Width of the traffic-density bins of the summary [vehicles]."""
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0:
+            raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
+        if self.num_envs < 1:
+            raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
+        if self.bin_width < 1:
+            raise ConfigError(f"--bin-width must be >= 1, got {self.bin_width}")
+
+
+@dataclass(frozen=True)
+class SimulateReport:
+    """What ``simulate`` prints: per-density rows, the overall row and throughput."""
+
+    config: SimulateConfig
+    """The resolved arguments."""
+    densities: list[DensityStats]
+    """One row per traffic-density bin."""
+    overall: DensityStats
+    """All episodes together."""
+    env_steps: int
+    """Environment steps simulated."""
+    wall_s: float
+    """Wall time [s]."""
+
+    def to_dict(self) -> dict:
+        """JSON-friendly form."""
+        return {
+            "config": self.config.__dict__, "densities": [d.to_dict() for d in self.densities],
+            "overall": self.overall.to_dict(), "env_steps": self.env_steps, "wall_s": self.wall_s,
+            "env_steps_per_s": self.env_steps / max(self.wall_s, 1e-9),
+            "machine": platform.machine(),
+        }
+
+
+def run_simulate(cfg: SimulateConfig, highway: HighwayConfig | None = None,
+                 progress: bool = True) -> SimulateReport:
+    """Run the rollout; ``highway`` defaults to DESIGN.md's highway with cfg's traffic range."""
+    base = highway if highway is not None else HighwayConfig()
+    traffic = replace(base.traffic, count_min=cfg.traffic_min, count_max=cfg.traffic_max)
+    highway = replace(base, traffic=traffic)
+    policy = make_policy(cfg.policy, highway, seed=cfg.seed)
+    with tqdm(total=cfg.episodes, desc=f"simulate {cfg.policy}", unit="ep", disable=not progress,
+              leave=False) as bar:
+        collisions = 0
+
+        def on_episode(record) -> None:
+            nonlocal collisions
+            collisions += record.collided
+            bar.update(1)
+            bar.set_postfix(collisions=collisions, refresh=False)
+
+        result = run_episodes(policy, cfg.episodes, highway, cfg.num_envs, cfg.seed, on_episode)
+    bins = density_bins(cfg.traffic_min, cfg.traffic_max, cfg.bin_width)
+    return SimulateReport(cfg, summarise(result.episodes, bins), overall(result.episodes),
+                          result.env_steps, result.wall_s)
+
+
+def format_table(report: SimulateReport) -> str:
+    """The per-density summary as an aligned text table."""
+    head = (f"{'traffic':>8} {'episodes':>8} {'collisions':>10} {'rate':>6} {'95% CI':>15} "
+            f"{'speed m/s':>9} {'lane chg/ep':>11} {'viol/100 st':>11} {'return':>8}")
+    rows = [head, "-" * len(head)]
+    for d in [*report.densities, report.overall]:
+        lo, hi = d.collision_ci95
+        rows.append(
+            f"{d.label:>8} {d.episodes:>8d} {d.collisions:>10d} {d.collision_rate:>6.3f} "
+            f"{f'[{lo:.3f}, {hi:.3f}]':>15} {d.mean_speed_mps:>9.2f} "
+            f"{d.lane_changes_per_episode:>11.2f} {d.rule_violations_per_100_steps:>11.2f} "
+            f"{d.mean_return:>8.1f}"
+        )
+    rate = report.env_steps / max(report.wall_s, 1e-9)
+    c = report.config
+    rows.append(f"policy={c.policy} episodes={c.episodes} traffic={c.traffic_min}:{c.traffic_max} "
+                f"num_envs={c.num_envs} seed={c.seed}  {report.env_steps} env-steps in "
+                f"{report.wall_s:.2f} s ({rate:,.0f}/s)")
+    return "\n".join(rows)
