@@ -20,24 +20,10 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from .config import HighwayConfig
-from .definitions import N_ACTIONS, STATE_DIM
+from .definitions import N_ACTIONS
 from .errors import ConfigError
+from .observation import observation_bounds
 from .sim import HighwaySim, StepResult
-
-
-def observation_bounds(cfg: HighwayConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of every normalized observation component."""
-    span = max(cfg.ego_speed_max_mps - cfg.ego_speed_min_mps, 1e-9)
-    v_lo = min(cfg.traffic.speed_min_mps, *cfg.traffic.speed_choices_mps, cfg.ego_speed_min_mps)
-    v_hi = max(*cfg.traffic.speed_choices_mps, cfg.ego_speed_max_mps)
-    low = np.empty(STATE_DIM, dtype=np.float32)
-    high = np.empty(STATE_DIM, dtype=np.float32)
-    low[0], high[0] = 0.0, cfg.n_lanes - 1
-    low[1], high[1] = 0.0, 1.0
-    low[2::3], high[2::3] = -1.0, 1.0
-    low[3::3], high[3::3] = (v_lo - cfg.ego_speed_max_mps) / span, (v_hi - cfg.ego_speed_min_mps) / span
-    low[4::3], high[4::3] = -2.0, 2.0
-    return low, high
 
 
 def _resolve_config(config: HighwayConfig | dict | None) -> HighwayConfig:

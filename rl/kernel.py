@@ -13,7 +13,8 @@ Traffic lives on a ring of length ``2 * wrap`` centred on the ego; the sensing r
 of ``wrap``, so a vehicle is never seen jumping across the seam. Per step the kernel (1) decides every
 traffic vehicle's acceleration and lane change from the current state, (2) advances positions with the
 current speeds and then speeds with the accelerations (seed eqs. 5-7), (3) checks collisions, builds the
-20 affordance indicators and the reward terms, and (4) autoresets finished environments.
+20 affordance indicators and the reward terms, and (4) autoresets finished environments. The agent's
+normalized observation is the affine map of :func:`safelane.rl.observation.observation_affine`.
 """
 
 from __future__ import annotations
@@ -177,8 +178,8 @@ def _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells):
 
 # --- observation ------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _observe(b, ego, veh, n_traffic, p, state, obs):
-    """Write the 20 physical indicators into ``state[b]`` and the normalized copy into ``obs[b]``."""
+def _observe(b, ego, veh, n_traffic, p, state):
+    """Write the 20 physical affordance indicators of environment ``b`` into ``state[b]``."""
     lane_w, n_lanes, sense = p[P_LANE_W], int(p[P_LANES]), p[P_SENSE]
     y_e, v_e = ego[b, 0], ego[b, 1]
     ego_lane = _lane_of(y_e, lane_w, n_lanes)
@@ -207,14 +208,13 @@ def _observe(b, ego, veh, n_traffic, p, state, obs):
             state[b, base] = dx
             state[b, base + 1] = veh[b, i, V_V] - v_e
             state[b, base + 2] = veh[b, i, V_Y] - y_e
-    span = max(p[P_VMAX] - p[P_VMIN], 1e-9)
-    obs[b, 0] = y_e / lane_w
-    obs[b, 1] = (v_e - p[P_VMIN]) / span
-    for s in range(6):
-        base = 2 + 3 * s
-        obs[b, base] = state[b, base] / sense
-        obs[b, base + 1] = state[b, base + 1] / span
-        obs[b, base + 2] = state[b, base + 2] / lane_w
+
+
+@nb.njit(inline="always", cache=True)
+def _normalize(b, state, affine, obs):
+    """``obs[b] = state[b] * scale + offset`` with ``affine = (scale, offset)`` of rl.observation."""
+    for k in range(state.shape[1]):
+        obs[b, k] = state[b, k] * affine[0, k] + affine[1, k]
 
 
 # --- traffic decisions ------------------------------------------------------------------------
@@ -365,7 +365,7 @@ def _reward(b, state, collided, p, out):
 
 # --- step -------------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, obs,
+def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
               final_state, final_obs, scalars, flags, autoreset):
     n = n_traffic[b]
     ring = 2.0 * p[P_WRAP]
@@ -394,7 +394,8 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, 
     for i in range(n):
         if abs(veh[b, i, V_DX]) < p[P_COL_L] and abs(veh[b, i, V_Y] - ego[b, 0]) < width:
             collided = True
-    _observe(b, ego, veh, n_traffic, p, state, obs)
+    _observe(b, ego, veh, n_traffic, p, state)
+    _normalize(b, state, affine, obs)
     _reward(b, state, collided, p, scalars)
     t[b] += 1
     fc_dx, fc_dv = state[b, 5], state[b, 6]
@@ -408,39 +409,41 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, 
         final_state[b, :] = state[b, :]
         final_obs[b, :] = obs[b, :]
         _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells)
-        _observe(b, ego, veh, n_traffic, p, state, obs)
+        _observe(b, ego, veh, n_traffic, p, state)
+        _normalize(b, state, affine, obs)
 
 
 # Two module-level loops rather than one function jitted twice: numba's cache keys on the function,
 # not on the parallel flag, so one source function would share (and clobber) a cache entry.
 @nb.njit(cache=True)
-def step_serial(ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, obs,
+def step_serial(ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
                 final_state, final_obs, scalars, flags, autoreset):
     """Step every environment on one thread (lowest call overhead; used for small batches)."""
     for b in range(ego.shape[0]):
-        _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, obs,
+        _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
                   final_state, final_obs, scalars, flags, autoreset)
 
 
 @nb.njit(cache=True, parallel=True)
-def step_parallel(ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, obs,
+def step_parallel(ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
                   final_state, final_obs, scalars, flags, autoreset):
     """Step every environment, spreading them over numba's threads."""
     for b in nb.prange(ego.shape[0]):
-        _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, state, obs,
+        _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
                   final_state, final_obs, scalars, flags, autoreset)
 
 
 @nb.njit(cache=True)
-def reset_serial(mask, ego, veh, n_traffic, t, rng, p, speeds, cells, state, obs):
+def reset_serial(mask, ego, veh, n_traffic, t, rng, p, speeds, cells, affine, state, obs):
     """Reset the environments selected by ``mask``."""
     for b in range(ego.shape[0]):
         if mask[b]:
             _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells)
-            _observe(b, ego, veh, n_traffic, p, state, obs)
+            _observe(b, ego, veh, n_traffic, p, state)
+            _normalize(b, state, affine, obs)
 
 
 observe = _observe
-"""Rebuild the observation of one environment from its arrays (after loading a scene)."""
+"""Rebuild the state of one environment from its arrays (after loading a scene)."""
 
 assert STATE_DIM == 20

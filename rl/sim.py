@@ -22,6 +22,7 @@ from . import kernel as K
 from .config import HighwayConfig
 from .definitions import N_ACTIONS, STATE_DIM
 from .errors import ActionError, ConfigError, EnvStateError
+from .observation import normalize_states, observation_affine
 
 PARALLEL_MIN_ENVS = 64
 """Batches at least this large are stepped on all of numba's threads; smaller ones on one thread."""
@@ -140,6 +141,7 @@ class HighwaySim:
         self._obs = np.zeros((B, STATE_DIM), dtype=np.float32)
         self._final_state = np.zeros((B, STATE_DIM))
         self._final_obs = np.zeros((B, STATE_DIM), dtype=np.float32)
+        self._affine = np.stack(observation_affine(self.config))
         self._scalars = np.zeros((B, K.N_SCALARS))
         self._flags = np.zeros((B, K.N_FLAGS), dtype=np.bool_)
         self._needs_reset = np.ones(B, dtype=np.bool_)
@@ -169,7 +171,8 @@ class HighwaySim:
         elif not np.any(self._rng[mask]) and np.any(mask):
             raise EnvStateError("the first reset needs seeds")
         K.reset_serial(mask, self._ego, self._veh, self._n_traffic, self._t, self._rng,
-                       self._params, self._speeds, self._cells, self._state, self._obs)
+                       self._params, self._speeds, self._cells, self._affine, self._state,
+                       self._obs)
         self._needs_reset[mask] = False
         return self._obs.copy(), self._state.copy()
 
@@ -209,8 +212,8 @@ class HighwaySim:
         if self._needs_reset.any():
             raise EnvStateError("step() called on an environment whose episode ended; call reset()")
         self._step_kernel(self._ego, self._veh, self._n_traffic, self._t, self._rng, actions,
-                          self._params, self._speeds, self._cells, self._state, self._obs,
-                          self._final_state, self._final_obs, self._scalars, self._flags,
+                          self._params, self._speeds, self._cells, self._affine, self._state,
+                          self._obs, self._final_state, self._final_obs, self._scalars, self._flags,
                           self.autoreset)
         if not self.autoreset:
             self._needs_reset |= self._flags[:, K.F_TERMINATED] | self._flags[:, K.F_TRUNCATED]
@@ -229,7 +232,8 @@ class HighwaySim:
         self._t[b] = scene.step
         self._rng[b] = K.seed_state(seed)
         self._needs_reset[b] = False
-        K.observe(b, self._ego, self._veh, self._n_traffic, self._params, self._state, self._obs)
+        K.observe(b, self._ego, self._veh, self._n_traffic, self._params, self._state)
+        self._obs[b] = normalize_states(self._state[b], self.config)
         return self._obs[b].copy(), self._state[b].copy()
 
     @property

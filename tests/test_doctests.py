@@ -6,7 +6,8 @@ import importlib
 import pytest
 
 MODULES = ["safelane.rl.definitions", "safelane.rl.reward", "safelane.rl.safety_rule",
-           "safelane.rl.sim", "safelane.rl.evaluation"]
+           "safelane.rl.sim", "safelane.rl.evaluation", "safelane.rl.observation",
+           "safelane.rl.qnet"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -59,3 +59,13 @@ def test_normalized_observation(quiet_config):
     fl = slot_index("FL", "dx")
     assert obs[fl:fl + 3] == pytest.approx([50 / 120, 0.3, 1.0])
     assert len(FEATURE_NAMES) == 20 and FEATURE_NAMES[fl] == "FL_dx"
+
+
+def test_kernel_observation_is_the_affine_map_of_the_state():
+    from safelane.rl.observation import normalize_states
+
+    sim = HighwaySim(32)
+    obs, states = sim.reset(seeds=range(32))
+    np.testing.assert_allclose(obs, normalize_states(states, sim.config), rtol=1e-6, atol=1e-6)
+    r = sim.step(np.random.default_rng(0).integers(0, 8, 32))
+    np.testing.assert_allclose(r.obs, normalize_states(r.states, sim.config), rtol=1e-6, atol=1e-6)

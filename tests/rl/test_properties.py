@@ -5,7 +5,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from safelane.rl.config import HighwayConfig, TrafficConfig
-from safelane.rl.env import observation_bounds
+from safelane.rl.observation import observation_bounds
 from safelane.rl.sim import HighwaySim
 
 
