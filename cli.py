@@ -9,6 +9,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 EXIT_BAD_INPUT = 2
 """Exit status for bad input (invalid arguments, configs, files)."""
@@ -70,11 +71,147 @@ def _run_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _density_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated vehicle counts, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"vehicle counts must be >= 0, got {text!r}")
+    return values
+
+
+def _add_train_agent(sub: argparse._SubParsersAction) -> None:
+    from safelane.training.train_agent import TrainAgentConfig
+
+    d = TrainAgentConfig()
+    p = sub.add_parser(
+        "train-agent", help="train DDQN agents with or without the handcrafted safety module",
+        description="Train DDQN agents (seed Table I) on the batched highway. The run directory gets "
+                    "config.json, metrics.csv (per episode), evals.csv (greedy evaluation every "
+                    "--eval-every episodes on fixed seeds), learning_curve.png and a resumable "
+                    "checkpoint. Several --num-seeds train together in one batched computation.",
+    )
+    p.add_argument("--safety", choices=("none", "handcrafted", "both"), default=d.safety,
+                   help="none: plain DDQN, one replay buffer; handcrafted: the rule shield and "
+                        "safe/collision buffers (both: needs a predictor, a later stage)")
+    p.add_argument("--episodes", type=_positive_int, default=d.episodes,
+                   help=f"training episodes per agent (default {d.episodes})")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the first agent (default 0)")
+    p.add_argument("--num-seeds", type=_positive_int, default=d.num_seeds,
+                   help="agents with seeds SEED, SEED+1, ... trained together (default 1)")
+    p.add_argument("--run-dir", required=True, type=Path, help="run directory (must be new unless --resume)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run (or extend a finished one to more --episodes)")
+    p.add_argument("--traffic", type=_traffic_range, default=(5, 25), metavar="LO:HI",
+                   help="traffic vehicles per episode (default 5:25)")
+    p.add_argument("--eval-every", type=_positive_int, default=d.eval_every,
+                   help=f"greedy evaluation period in episodes (default {d.eval_every})")
+    p.add_argument("--eval-episodes", type=_positive_int, default=d.eval_episodes,
+                   help=f"episodes per greedy evaluation (default {d.eval_episodes})")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=d.checkpoint_every_steps,
+                   help=f"steps between checkpoints (default {d.checkpoint_every_steps})")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=_run_train_agent)
+
+
+def _run_train_agent(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from safelane.training.train_agent import TrainAgentConfig, train_agent, with_traffic
+
+    cfg = with_traffic(TrainAgentConfig(
+        safety=args.safety, episodes=args.episodes, seed=args.seed, num_seeds=args.num_seeds,
+        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+        checkpoint_every_steps=args.checkpoint_every), *args.traffic)
+    summary = train_agent(cfg, args.run_dir, resume=args.resume,
+                          progress=not (args.no_progress or args.json) and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(asdict(summary), indent=2))
+    else:
+        print(f"trained {len(summary.episodes_done)} agent(s) to {summary.episodes_done} episodes, "
+              f"{sum(summary.env_steps)} env-steps at {summary.env_steps_per_s:,.0f}/s this session")
+        for row in summary.final_eval:
+            print(f"  {row['variant']}/seed{row['seed']}: greedy return {float(row['mean_return']):.1f}, "
+                  f"collision rate {float(row['collision_rate']):.2f} at episode {row['episode']}")
+        print(f"run directory: {summary.run_dir}")
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    from safelane.training.evaluate import EvaluateConfig
+
+    d = EvaluateConfig()
+    p = sub.add_parser(
+        "evaluate", help="collision rates per traffic density for trained agents or the rule baseline",
+        description="Evaluate the greedy policies of a train-agent run (every seed in it), or the "
+                    "scripted rule baseline, over a grid of traffic densities. Writes evaluation.csv, "
+                    "evaluation.md and collisions.png. The handcrafted shield stays active for "
+                    "handcrafted agents (it is a runtime shield).",
+    )
+    p.add_argument("--agent", type=Path, help="train-agent run directory")
+    p.add_argument("--policy", choices=("agent", "rule"), default="agent",
+                   help="agent: the run's trained policies; rule: the scripted baseline")
+    p.add_argument("--episodes", type=_positive_int, default=d.episodes,
+                   help=f"episodes per policy, split over the densities (default {d.episodes})")
+    p.add_argument("--traffic", type=_density_list, default=d.traffic, metavar="N,N,...",
+                   help="traffic vehicle counts (default 5,10,15,20,25)")
+    p.add_argument("--seed", type=int, default=d.seed, help="first episode seed (default 0)")
+    p.add_argument("--num-envs", type=_positive_int, default=d.num_envs,
+                   help=f"environments per batch (default {d.num_envs})")
+    p.add_argument("--out", type=Path, help="report directory (default AGENT/eval, or runs/eval-rule)")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from safelane.rl.errors import ConfigError
+    from safelane.training.evaluate import (
+        EvaluateConfig,
+        evaluate,
+        load_agents,
+        markdown_table,
+        rule_policy,
+        write_report,
+    )
+
+    cfg = EvaluateConfig(episodes=args.episodes, traffic=args.traffic, seed=args.seed,
+                         num_envs=args.num_envs)
+    if args.policy == "rule":
+        policies = [rule_policy()]
+        out = args.out or Path("runs/eval-rule")
+    elif args.agent is None:
+        raise ConfigError("--agent RUN_DIR is required (or use --policy rule)")
+    else:
+        policies = load_agents(args.agent)
+        out = args.out or args.agent / "eval"
+    rows = evaluate(policies, cfg, progress=not (args.no_progress or args.json) and sys.stderr.isatty())
+    write_report(rows, out, cfg)
+    print(json.dumps(rows, indent=2) if args.json else markdown_table(rows, cfg), end="")
+    if not args.json:
+        print(f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with one sub-command per pipeline stage."""
     parser = _Parser(prog="safelane", description="Safe deep RL for highway driving (Baheri et al.).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     _add_simulate(sub)
+    _add_train_agent(sub)
+    _add_evaluate(sub)
     return parser
 
 

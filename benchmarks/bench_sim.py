@@ -99,7 +99,8 @@ def calibration(episodes: int, densities: list[int]) -> dict:
             from safelane.rl.evaluation import wilson_interval
 
             lo, hi = wilson_interval(k, episodes)
-            speed = sum(r.mean_speed_mps * r.steps for r in res.episodes) / sum(r.steps for r in res.episodes)
+            steps = sum(r.steps for r in res.episodes)
+            speed = sum(r.mean_speed_mps * r.steps for r in res.episodes) / steps
             rows[f"{policy}/{n}"] = {"episodes": episodes, "collisions": k, "rate": k / episodes,
                                      "ci95": [lo, hi], "mean_speed_mps": speed}
     return rows

@@ -30,7 +30,7 @@ def classify(cfg: HighwayConfig, episodes: int) -> tuple[int, collections.Counte
         for _ in range(cfg.episode_steps):
             before = sim.kinematics()
             aggressive = sim._veh[0, :, K.V_AGG] > 0.5  # benchmark-only peek at the driver type
-            r = sim.step(policy.act(states))
+            r = sim.step(policy.act(states, states))
             states = r.states
             if r.truncations[0]:
                 break

@@ -17,6 +17,7 @@ import numpy as np
 from .config import HighwayConfig
 from .errors import ConfigError
 from .policies import Policy
+from .safety import SafetyModule
 from .sim import HighwaySim
 
 Z_95 = 1.959963984540054
@@ -56,6 +57,8 @@ class EpisodeRecord:
     """Ego lane-index changes."""
     rule_violations: int
     """Steps after which the static rule failed."""
+    overrides: int = 0
+    """Actions the runtime shield replaced."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,8 @@ class DensityStats:
     """Static-rule failures per 100 steps."""
     mean_return: float
     """Mean undiscounted return."""
+    overrides_per_episode: float = 0.0
+    """Mean actions replaced by the runtime shield per episode."""
 
     def to_dict(self) -> dict:
         """JSON-friendly form."""
@@ -99,22 +104,32 @@ class RolloutResult:
 
 
 def run_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
-                 on_episode: Callable[[EpisodeRecord], None] | None = None) -> RolloutResult:
-    """Run exactly ``episodes`` episodes of ``policy``; environment ``b`` is seeded ``seed + b``."""
+                 on_episode: Callable[[EpisodeRecord], None] | None = None,
+                 shield: SafetyModule | None = None) -> RolloutResult:
+    """Run exactly ``episodes`` episodes of ``policy``; environment ``b`` is seeded ``seed + b``.
+
+    With a ``shield``, its pre-action check replaces unsafe actions before they are executed (a
+    runtime shield, as during training) and the replacements are counted per episode.
+    """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
         raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
     num_envs = min(num_envs, episodes)
     sim = HighwaySim(num_envs, config)
     quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
-    _, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
+    obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
     n_traffic = sim.n_traffic
     acc = _Accumulators(num_envs)
     result = RolloutResult()
     start = time.perf_counter()
     while (quota > 0).any():
-        r = sim.step(policy.act(states))
+        actions = policy.act(obs, states)
+        if shield is not None:
+            verdict = shield.pre_action(states, actions)
+            actions = np.where(verdict.unsafe, verdict.replacement, actions)
+            acc.overrides += verdict.unsafe
+        r = sim.step(actions)
         result.env_steps += num_envs
-        acc.add(r, states)
+        acc.add(r)
         for b in np.flatnonzero(r.terminations | r.truncations):
             if quota[b] > 0:
                 quota[b] -= 1
@@ -124,7 +139,7 @@ def run_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs:
                     on_episode(record)
             acc.clear(b)
         n_traffic = sim.n_traffic
-        states = r.states
+        obs, states = r.obs, r.states
     result.wall_s = time.perf_counter() - start
     return result
 
@@ -136,8 +151,9 @@ class _Accumulators:
         self.speed = np.zeros(n)
         self.lane_changes = np.zeros(n, dtype=np.int64)
         self.violations = np.zeros(n, dtype=np.int64)
+        self.overrides = np.zeros(n, dtype=np.int64)
 
-    def add(self, r, states_before: np.ndarray) -> None:
+    def add(self, r) -> None:
         self.steps += 1
         self.reward += r.rewards
         ended = r.terminations | r.truncations
@@ -149,7 +165,7 @@ class _Accumulators:
     def finish(self, b: int, n_traffic: int, collided: bool) -> EpisodeRecord:
         return EpisodeRecord(n_traffic, int(self.steps[b]), collided, float(self.reward[b]),
                              float(self.speed[b] / self.steps[b]), int(self.lane_changes[b]),
-                             int(self.violations[b]))
+                             int(self.violations[b]), int(self.overrides[b]))
 
     def clear(self, b: int) -> None:
         self.steps[b] = 0
@@ -157,6 +173,7 @@ class _Accumulators:
         self.speed[b] = 0.0
         self.lane_changes[b] = 0
         self.violations[b] = 0
+        self.overrides[b] = 0
 
 
 def density_bins(lo: int, hi: int, width: int) -> list[tuple[int, int]]:
@@ -194,4 +211,5 @@ def _stats(label: str, sel: list[EpisodeRecord]) -> DensityStats:
         lane_changes_per_episode=sum(r.lane_changes for r in sel) / n,
         rule_violations_per_100_steps=100.0 * sum(r.rule_violations for r in sel) / steps,
         mean_return=sum(r.total_reward for r in sel) / n,
+        overrides_per_episode=sum(r.overrides for r in sel) / n,
     )

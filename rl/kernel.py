@@ -28,6 +28,7 @@ from . import reward as _rw
 from . import safety_rule as _rule
 from .config import SPAWN_EDGE_GAP_M, HighwayConfig
 from .definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, STATE_DIM
+from .rng import uniform as _uniform
 
 # --- parameter vector indices (module globals are compile-time constants for numba) -------------
 (P_DT, P_STEPS, P_LANES, P_LANE_W, P_VMIN, P_VMAX, P_ACC, P_BRK, P_HBRK, P_LAT, P_COL_L, P_COL_W,
@@ -81,31 +82,6 @@ def params_from_config(cfg: HighwayConfig) -> tuple[np.ndarray, np.ndarray]:
     ]
     assert len(values) == N_PARAMS
     return np.asarray(values, dtype=np.float64), np.asarray(t.speed_choices_mps, dtype=np.float64)
-
-
-# --- random numbers: splitmix64, one stream per environment ------------------------------------
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
-_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
-_INV_2_53 = 1.0 / 9007199254740992.0
-
-
-@nb.njit(inline="always", cache=True)
-def _uniform(rng, b):
-    z = rng[b] + _GOLDEN
-    rng[b] = z
-    z = (z ^ (z >> _S30)) * _MIX1
-    z = (z ^ (z >> _S27)) * _MIX2
-    z = z ^ (z >> _S31)
-    return float(z >> _S11) * _INV_2_53
-
-
-def seed_state(seed: int) -> np.uint64:
-    """Initial splitmix64 state of an environment seeded with ``seed`` (any Python int)."""
-    z = (int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) & 0xFFFFFFFFFFFFFFFF
-    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
-    return np.uint64(z ^ (z >> 31))
 
 
 # --- small geometry helpers -------------------------------------------------------------------

@@ -16,10 +16,14 @@ from .safety_rule import front_ttc, predict_constant_speed, safe_action_by_ttc, 
 
 
 class Policy(Protocol):
-    """Anything that maps physical states ``(B, 20)`` to actions ``(B,)`` in 0..7."""
+    """Anything that maps a batch of observations to actions ``(B,)`` in 0..7.
 
-    def act(self, states: np.ndarray) -> np.ndarray:
-        """Actions for a batch of physical states."""
+    ``obs`` are the agent's normalized observations ``(B, 20) float32`` and ``states`` the matching
+    physical affordance indicators; a policy uses whichever it needs.
+    """
+
+    def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """Actions for a batch."""
         ...
 
 
@@ -29,7 +33,7 @@ class RandomPolicy:
     def __init__(self, seed: int = 0) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def act(self, states: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
         """One uniform action per state."""
         return self._rng.integers(0, N_ACTIONS, size=len(states), dtype=np.int64)
 
@@ -47,7 +51,7 @@ class RulePolicy:
     def __init__(self, config: HighwayConfig | None = None) -> None:
         self.config = config if config is not None else HighwayConfig()
 
-    def act(self, states: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
         """Rule actions for a batch of physical states."""
         cfg = self.config
         states = np.asarray(states, dtype=np.float64)
@@ -61,6 +65,19 @@ class RulePolicy:
         by_ttc = safe_action_by_ttc(front_ttc(states, cfg), cfg.rule)
         brake = np.where(by_ttc == int(Action.HARD_BRAKE), by_ttc, int(Action.BRAKE))
         return np.where(unsafe, brake, cruise)
+
+
+class GreedyQPolicy:
+    """The greedy policy of one DDQN agent's parameter row (see :mod:`safelane.rl.qnet`)."""
+
+    def __init__(self, theta_row: np.ndarray) -> None:
+        self.theta = np.ascontiguousarray(theta_row, dtype=np.float32)[None]
+
+    def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """argmax_a Q(obs, a)."""
+        from .qnet import q_values
+
+        return q_values(self.theta, obs[None])[0].argmax(axis=1)
 
 
 def make_policy(name: str, config: HighwayConfig, seed: int = 0) -> Policy:

@@ -15,10 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from .config import HighwayConfig, SafetyRuleConfig
-from .definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, Action, slot_index
+from .definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, Action
 
-_FRONT_SLOT = {1: "FL", 0: "FC", -1: "FR"}
-_REAR_SLOT = {1: "RL", 0: "RC", -1: "RR"}
+_DX, _DV, _DY = slice(2, None, 3), slice(3, None, 3), slice(4, None, 3)
+"""Columns of dx, dv and dy of the six slots FL FC FR RL RC RR."""
+_FL, _FC, _FR, _RL, _RC, _RR = range(6)
+_LATERAL = np.asarray(LATERAL_DIRECTION)
+_LONGITUDINAL = np.asarray(LONGITUDINAL_KIND)
 
 
 def front_margin(dx_m, dv_mps, time_s, gap_m):
@@ -31,37 +34,25 @@ def rear_margin(dx_m, dv_mps, time_s, gap_m):
     return -dx_m - time_s * dv_mps - gap_m
 
 
-def _slot(states: np.ndarray, slot: str) -> tuple[np.ndarray, np.ndarray]:
-    return states[..., slot_index(slot, "dx")], states[..., slot_index(slot, "dv")]
+def slot_margins(states: np.ndarray, cfg: HighwayConfig) -> np.ndarray:
+    """Rule margin of every slot ``(..., 6)`` (front rule for FL FC FR, rear rule for RL RC RR).
 
-
-def lane_margin(states: np.ndarray, lane_offset: int, cfg: HighwayConfig, rear: bool) -> np.ndarray:
-    """Rule margin for the lane at ``lane_offset`` (-1, 0, +1) of the ego; +inf where empty.
-
-    Args:
-        states: physical states, shape ``(..., 20)``.
-        lane_offset: 0 for the ego lane, +1 left, -1 right.
-        cfg: highway config (sensing range and rule parameters).
-        rear: also check the rear vehicle of that lane (done for target lanes of lane changes).
-
-    Returns:
-        The smaller of the checked margins, shape ``states.shape[:-1]``.
+    An empty slot (the sentinel at the sensing range) has margin +inf.
     """
     rule = cfg.rule
-    dx, dv = _slot(states, _FRONT_SLOT[lane_offset])
-    margin = np.where(dx < cfg.sensing_range_m,
-                      front_margin(dx, dv, rule.front_time_s, rule.front_gap_m), np.inf)
-    if rear:
-        rdx, rdv = _slot(states, _REAR_SLOT[lane_offset])
-        rear_m = np.where(rdx > -cfg.sensing_range_m,
-                          rear_margin(rdx, rdv, rule.rear_time_s, rule.rear_gap_m), np.inf)
-        margin = np.minimum(margin, rear_m)
-    return margin
+    dx, dv = states[..., _DX], states[..., _DV]
+    front = front_margin(dx[..., :3], dv[..., :3], rule.front_time_s, rule.front_gap_m)
+    rear = rear_margin(dx[..., 3:], dv[..., 3:], rule.rear_time_s, rule.rear_gap_m)
+    margins = np.concatenate([front, rear], axis=-1)
+    return np.where(np.abs(dx) < cfg.sensing_range_m, margins, np.inf)
 
 
 def static_margin(states: np.ndarray, cfg: HighwayConfig) -> np.ndarray:
     """Margin of the static check after acting: the front vehicle in the ego lane."""
-    return lane_margin(states, 0, cfg, rear=False)
+    rule = cfg.rule
+    dx, dv = states[..., 2 + 3 * _FC], states[..., 3 + 3 * _FC]
+    return np.where(dx < cfg.sensing_range_m,
+                    front_margin(dx, dv, rule.front_time_s, rule.front_gap_m), np.inf)
 
 
 def static_violation(states: np.ndarray, cfg: HighwayConfig) -> np.ndarray:
@@ -75,12 +66,12 @@ def action_margin(states: np.ndarray, actions: np.ndarray, cfg: HighwayConfig) -
     ``states`` must be the state in which the action's outcome is judged (for the handcrafted module,
     the one-step prediction with constant-speed traffic).
     """
-    lateral = np.asarray(LATERAL_DIRECTION)[actions]
-    margin = static_margin(states, cfg)
-    for offset in (1, -1):
-        target = lane_margin(states, offset, cfg, rear=True)
-        margin = np.where(lateral == offset, np.minimum(margin, target), margin)
-    return margin
+    m = slot_margins(states, cfg)
+    lateral = _LATERAL[actions]
+    left = np.minimum(m[..., _FL], m[..., _RL])
+    right = np.minimum(m[..., _FR], m[..., _RR])
+    target = np.where(lateral == 1, left, np.where(lateral == -1, right, np.inf))
+    return np.minimum(m[..., _FC], target)
 
 
 def time_to_collision(dx_m: np.ndarray, dv_mps: np.ndarray, length_m: float) -> np.ndarray:
@@ -100,7 +91,7 @@ def time_to_collision(dx_m: np.ndarray, dv_mps: np.ndarray, length_m: float) -> 
 
 def front_ttc(states: np.ndarray, cfg: HighwayConfig) -> np.ndarray:
     """Time to collision with the front vehicle in the ego lane (+inf for an empty slot)."""
-    dx, dv = _slot(states, "FC")
+    dx, dv = states[..., 2 + 3 * _FC], states[..., 3 + 3 * _FC]
     return np.where(dx < cfg.sensing_range_m, time_to_collision(dx, dv, cfg.collision_length_m),
                     np.inf)
 
@@ -124,21 +115,18 @@ def predict_constant_speed(states: np.ndarray, actions: np.ndarray, cfg: Highway
 
     Positions advance with the current speeds (seed eqs. 5-7: x(t+1) = x + v dt), the ego speed takes
     the action's acceleration, and a lateral action shifts every slot's dy by the lateral step.
+    Empty slots keep their sentinel distance; their dv follows the new ego speed like a real one.
     """
     out = np.array(states, dtype=np.float64, copy=True)
-    accel = np.asarray(_accel_table(cfg))[np.asarray(LONGITUDINAL_KIND)[actions]]
-    lateral = np.asarray(LATERAL_DIRECTION)[actions]
-    v = out[..., 1]
-    y_new = np.clip(out[..., 0] + lateral * cfg.lateral_step_m, 0.0, cfg.road_max_y_m)
-    dy_shift = y_new - out[..., 0]
+    accel = np.asarray(_accel_table(cfg))[_LONGITUDINAL[actions]]
+    y, v = out[..., 0], out[..., 1]
+    y_new = np.clip(y + _LATERAL[actions] * cfg.lateral_step_m, 0.0, cfg.road_max_y_m)
     v_new = np.clip(v + accel * cfg.dt_s, cfg.ego_speed_min_mps, cfg.ego_speed_max_mps)
-    for slot in ("FL", "FC", "FR", "RL", "RC", "RR"):
-        ix, iv, iy = (slot_index(slot, q) for q in ("dx", "dv", "dy"))
-        occupied = np.abs(out[..., ix]) < cfg.sensing_range_m
-        out[..., ix] = np.where(occupied, out[..., ix] + out[..., iv] * cfg.dt_s, out[..., ix])
-        v_other = out[..., iv] + v
-        out[..., iv] = v_other - v_new
-        out[..., iy] = out[..., iy] - dy_shift
+    dx, dv = out[..., _DX], out[..., _DV]
+    occupied = np.abs(dx) < cfg.sensing_range_m
+    out[..., _DX] = dx + occupied * dv * cfg.dt_s
+    out[..., _DV] = dv + (v - v_new)[..., None]
+    out[..., _DY] -= (y_new - y)[..., None]
     out[..., 0] = y_new
     out[..., 1] = v_new
     return out

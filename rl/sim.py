@@ -23,6 +23,7 @@ from .config import HighwayConfig
 from .definitions import N_ACTIONS, STATE_DIM
 from .errors import ActionError, ConfigError, EnvStateError
 from .observation import normalize_states, observation_affine
+from .rng import seed_state
 
 PARALLEL_MIN_ENVS = 64
 """Batches at least this large are stepped on all of numba's threads; smaller ones on one thread."""
@@ -167,7 +168,7 @@ class HighwaySim:
             if len(seeds) != self.num_envs:
                 raise ConfigError(f"need {self.num_envs} seeds, got {len(seeds)}")
             for b in np.flatnonzero(mask):
-                self._rng[b] = K.seed_state(int(seeds[b]))
+                self._rng[b] = seed_state(int(seeds[b]))
         elif not np.any(self._rng[mask]) and np.any(mask):
             raise EnvStateError("the first reset needs seeds")
         K.reset_serial(mask, self._ego, self._veh, self._n_traffic, self._t, self._rng,
@@ -208,6 +209,22 @@ class HighwaySim:
             bool(f[K.F_VIOLATION]), bool(f[K.F_LANE_CHANGE]),
         )
 
+    STATE_ARRAYS = ("_ego", "_veh", "_n_traffic", "_t", "_rng", "_state", "_obs", "_needs_reset")
+    """Arrays that determine the batch's future (checkpointed by :meth:`arrays`)."""
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Copies of the arrays that determine the future, for a checkpoint."""
+        return {name.lstrip("_"): getattr(self, name).copy() for name in self.STATE_ARRAYS}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`arrays` output (same num_envs and config)."""
+        for name in self.STATE_ARRAYS:
+            current, value = getattr(self, name), arrays[name.lstrip("_")]
+            if current.shape != value.shape or current.dtype != value.dtype:
+                raise ConfigError(f"simulator array {name.lstrip('_')!r} is {value.dtype}"
+                                  f"{list(value.shape)}, expected {current.dtype}{list(current.shape)}")
+            current[...] = value
+
     def _advance(self, actions: np.ndarray) -> None:
         if self._needs_reset.any():
             raise EnvStateError("step() called on an environment whose episode ended; call reset()")
@@ -230,7 +247,7 @@ class HighwaySim:
                              K.V_ACC, K.V_NTGT]] = (dx, y, v, v, y, 0.0, 0.0, 0.0, y)
         self._n_traffic[b] = len(scene.traffic)
         self._t[b] = scene.step
-        self._rng[b] = K.seed_state(seed)
+        self._rng[b] = seed_state(seed)
         self._needs_reset[b] = False
         K.observe(b, self._ego, self._veh, self._n_traffic, self._params, self._state)
         self._obs[b] = normalize_states(self._state[b], self.config)

@@ -7,7 +7,7 @@ import pytest
 
 MODULES = ["safelane.rl.definitions", "safelane.rl.reward", "safelane.rl.safety_rule",
            "safelane.rl.sim", "safelane.rl.evaluation", "safelane.rl.observation",
-           "safelane.rl.qnet"]
+           "safelane.rl.qnet", "safelane.rl.rng"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -1,0 +1,211 @@
+"""train-agent and evaluate end to end: run directories, resume equivalence and bad input."""
+
+import csv
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from safelane.rl.ddqn import DDQNConfig
+from safelane.rl.errors import ConfigError
+from safelane.training.checkpoint import CheckpointError
+from safelane.training.evaluate import EvaluateConfig, evaluate, load_agents
+from safelane.training.train_agent import TrainAgentConfig, train_agent
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = DDQNConfig(learning_starts=100, buffer_size=5000, collision_buffer_size=1000,
+                   epsilon_decay_steps=2000, target_sync_every=100)
+
+
+def small_cfg(**kw):
+    base = {"safety": "handcrafted", "episodes": 4, "eval_every": 2, "eval_episodes": 2,
+            "checkpoint_every_steps": 150, "ddqn": SMALL}
+    return TrainAgentConfig(**(base | kw))
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+def rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def theta(run_dir):
+    meta = json.loads((run_dir / "checkpoint.json").read_text())
+    return load_file(str(run_dir / meta["arrays"]))["agents.theta"]
+
+
+def test_train_and_evaluate_through_the_cli(tmp_path):
+    run = tmp_path / "hc"
+    r = cli("train-agent", "--safety", "handcrafted", "--episodes", "3", "--run-dir", str(run),
+            "--eval-every", "2", "--eval-episodes", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["episodes_done"] == [3]
+    for name in ("config.json", "metrics.csv", "evals.csv", "learning_curve.png", "checkpoint.json"):
+        assert (run / name).exists(), name
+    metrics = rows(run / "metrics.csv")
+    assert [int(m["episode"]) for m in metrics] == [1, 2, 3]
+    assert {"total_reward", "length", "collision", "overrides_handcrafted", "violations_handcrafted",
+            "epsilon", "mean_loss"} <= set(metrics[0])
+    assert [int(e["episode"]) for e in rows(run / "evals.csv")] == [0, 2, 3]
+
+    r = cli("evaluate", "--agent", str(run), "--episodes", "10", "--traffic", "5,25", "--json",
+            "--num-envs", "5")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert [(x["traffic"], x["episodes"], x["shield"]) for x in report] == [(5, 5, True), (25, 5, True)]
+    assert {"collision_rate", "collision_ci95", "mean_speed_mps", "overrides_per_episode",
+            "lane_changes_per_episode"} <= set(report[0])
+    for name in ("evaluation.csv", "evaluation.md", "collisions.png"):
+        assert (run / "eval" / name).exists()
+    assert "runtime shield" in (run / "eval" / "evaluation.md").read_text()
+
+    r = cli("evaluate", "--policy", "rule", "--episodes", "4", "--traffic", "10,20",
+            "--out", str(tmp_path / "rule"))
+    assert r.returncode == 0, r.stderr
+    assert "| rule | 10 |" in r.stdout
+
+
+def test_resume_extension_equals_one_long_run(tmp_path):
+    long_run = train_agent(small_cfg(episodes=6), tmp_path / "long", progress=False)
+    train_agent(small_cfg(episodes=3), tmp_path / "split", progress=False)
+    split = train_agent(small_cfg(episodes=6), tmp_path / "split", resume=True, progress=False)
+    assert split.episodes_done == long_run.episodes_done == [6]
+    np.testing.assert_array_equal(theta(tmp_path / "long"), theta(tmp_path / "split"))
+    a, b = rows(tmp_path / "long" / "metrics.csv"), rows(tmp_path / "split" / "metrics.csv")
+    assert a == b
+
+
+def test_interrupted_run_resumes_to_the_same_result(tmp_path):
+    train_agent(small_cfg(), tmp_path / "whole", progress=False)
+    train_agent(small_cfg(), tmp_path / "cut", progress=False, max_steps=333)   # "killed" mid-episode
+    train_agent(small_cfg(), tmp_path / "cut", resume=True, progress=False)
+    np.testing.assert_array_equal(theta(tmp_path / "whole"), theta(tmp_path / "cut"))
+    assert rows(tmp_path / "whole" / "metrics.csv") == rows(tmp_path / "cut" / "metrics.csv")
+
+
+def test_batched_seeds_run_and_evaluate(tmp_path):
+    summary = train_agent(small_cfg(num_seeds=2, episodes=2), tmp_path / "two", progress=False)
+    assert summary.episodes_done == [2, 2]
+    policies = load_agents(tmp_path / "two")
+    assert [p.name for p in policies] == ["handcrafted/seed0", "handcrafted/seed1"]
+    out = evaluate(policies, EvaluateConfig(episodes=2, traffic=(10,), num_envs=2), progress=False)
+    assert len(out) == 2
+
+
+def snapshot(directory):
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "done"
+    train_agent(small_cfg(episodes=2), run, progress=False)
+    return run
+
+
+def test_existing_run_dir_is_not_overwritten(finished_run):
+    before = snapshot(finished_run)
+    with pytest.raises(ConfigError, match="already exists"):
+        train_agent(small_cfg(episodes=2), finished_run, progress=False)
+    assert snapshot(finished_run) == before
+
+
+def test_resume_with_different_config_is_refused(finished_run):
+    before = snapshot(finished_run)
+    with pytest.raises(ConfigError, match="ddqn.lr"):
+        train_agent(small_cfg(episodes=2, ddqn=replace(SMALL, lr=5e-4)), finished_run, resume=True,
+                    progress=False)
+    with pytest.raises(ConfigError, match="safety"):
+        train_agent(small_cfg(episodes=2, safety="none"), finished_run, resume=True, progress=False)
+    assert snapshot(finished_run) == before
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_tampered_or_truncated_checkpoint_is_refused(finished_run, tmp_path, damage):
+    run = tmp_path / "copy"
+    run.mkdir()
+    for name, data in snapshot(finished_run).items():
+        (run / name).write_bytes(data)
+    arrays = run / json.loads((run / "checkpoint.json").read_text())["arrays"]
+    data = bytearray(arrays.read_bytes())
+    if damage == "flip":
+        data[len(data) // 2] ^= 0xFF
+    else:
+        data = data[: len(data) // 3]
+    arrays.write_bytes(bytes(data))
+    before = snapshot(run)
+    with pytest.raises(CheckpointError, match="sha256"):
+        train_agent(small_cfg(episodes=4), run, resume=True, progress=False)
+    with pytest.raises(CheckpointError):
+        load_agents(run)
+    assert snapshot(run) == before
+
+
+def test_checkpoint_with_wrong_shapes_is_refused(finished_run, tmp_path):
+    run = tmp_path / "shapes"
+    run.mkdir()
+    for name, data in snapshot(finished_run).items():
+        (run / name).write_bytes(data)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["num_seeds"] = 3
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="wrong shapes"):
+        load_agents(run)
+    with pytest.raises(ConfigError):
+        train_agent(small_cfg(episodes=4, num_seeds=3), run, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("args", [
+    ("train-agent", "--safety", "bogus", "--run-dir", "x"),
+    ("train-agent", "--episodes", "0", "--run-dir", "x"),
+    ("train-agent", "--episodes", "-5", "--run-dir", "x"),
+    ("train-agent", "--safety", "both", "--episodes", "2", "--run-dir", "RUN"),
+    ("train-agent", "--resume", "--run-dir", "RUN"),
+    ("evaluate", "--agent", "RUN"),
+    ("evaluate", "--policy", "rule", "--episodes", "2", "--traffic", "5,10,15"),
+])
+def test_bad_input_is_one_line(tmp_path, args):
+    args = tuple(str(tmp_path / "missing") if a == "RUN" else a for a in args)
+    r = cli(*args)
+    assert r.returncode == 2, r.stdout
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "missing").exists()
+
+
+def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path):
+    import os
+    import signal
+    import time
+
+    args = ["train-agent", "--safety", "handcrafted", "--episodes", "12", "--eval-every", "4",
+            "--eval-episodes", "2", "--checkpoint-every", "200", "--no-progress"]
+    assert cli(*args, "--run-dir", str(tmp_path / "whole")).returncode == 0
+    victim = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *args, "--run-dir", str(victim)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        meta = victim / "checkpoint.json"
+        if meta.exists() and json.loads(meta.read_text())["state"]["saves"] >= 3:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads((victim / "checkpoint.json").read_text())["state"]["steps"]
+    r = cli(*args, "--run-dir", str(victim), "--resume")
+    assert r.returncode == 0, r.stderr
+    assert killed_at < sum(int(m["length"]) for m in rows(victim / "metrics.csv"))
+    np.testing.assert_array_equal(theta(tmp_path / "whole"), theta(victim))
+    assert rows(tmp_path / "whole" / "metrics.csv") == rows(victim / "metrics.csv")
+    assert len(list(victim.glob("checkpoint-*.safetensors"))) == 1

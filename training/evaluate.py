@@ -1,0 +1,138 @@
+"""``evaluate``: trained agents (or the rule baseline) over a grid of traffic densities.
+
+Per density the report gives episodes, collisions, the collision rate with a 95 % Wilson interval,
+mean speed, shield overrides and lane changes, as ``evaluation.csv``, ``evaluation.md`` and the
+grouped bar chart ``collisions.png`` (seed Fig. 5). The handcrafted shield of ``handcrafted`` agents
+stays active: it is a runtime shield, so it is part of the policy being evaluated.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from safelane.rl.config import HighwayConfig
+from safelane.rl.errors import ConfigError
+from safelane.rl.evaluation import overall, run_episodes
+from safelane.rl.policies import GreedyQPolicy, Policy, RulePolicy
+from safelane.rl.qnet import N_PARAMS
+from safelane.rl.safety import HandcraftedSafety
+
+from .checkpoint import CheckpointError, load_checkpoint, write_text_atomic
+from .plots import collision_bars
+from .train_agent import CHECKPOINT_STEM, CONFIG_FILE, TrainAgentConfig
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Arguments of ``cli.py evaluate``."""
+
+    episodes: int = 3000
+    """Episodes per policy in total, split evenly over the traffic densities."""
+    traffic: tuple[int, ...] = (5, 10, 15, 20, 25)
+    """Traffic vehicle counts to evaluate at (each episode has exactly that many)."""
+    seed: int = 0
+    """Episode b at a density is seeded seed + b (the same traffic for every policy)."""
+    num_envs: int = 256
+    """Environments per batch."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < len(self.traffic) or self.episodes <= 0:
+            raise ConfigError(f"--episodes must be >= the number of densities ({len(self.traffic)}), "
+                              f"got {self.episodes}")
+        if not self.traffic or min(self.traffic) < 0:
+            raise ConfigError("--traffic needs non-negative vehicle counts")
+        if self.num_envs < 1:
+            raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
+
+
+@dataclass(frozen=True)
+class NamedPolicy:
+    """A policy to evaluate, with its shield and the highway it was trained on."""
+
+    name: str
+    policy: Policy
+    shielded: bool
+    highway: HighwayConfig
+
+
+def load_agents(run_dir: Path) -> list[NamedPolicy]:
+    """The greedy policies of every agent of a train-agent run (final checkpoint)."""
+    run_dir = Path(run_dir)
+    try:
+        cfg = TrainAgentConfig.from_dict(json.loads((run_dir / CONFIG_FILE).read_text()))
+    except FileNotFoundError:
+        raise ConfigError(f"{run_dir} is not a train-agent run ({CONFIG_FILE} missing)") from None
+    except json.JSONDecodeError:
+        raise CheckpointError(f"{run_dir / CONFIG_FILE} is not valid JSON") from None
+    arrays, _ = load_checkpoint(run_dir, CHECKPOINT_STEM)
+    theta = arrays.get("agents.theta")
+    if theta is None or theta.shape != (cfg.num_seeds, N_PARAMS) or theta.dtype != np.float32:
+        shape = None if theta is None else list(theta.shape)
+        raise CheckpointError(f"checkpoint of {run_dir} has wrong shapes: agents.theta is {shape}, "
+                              f"expected {[cfg.num_seeds, N_PARAMS]}")
+    return [NamedPolicy(f"{spec.variant}/seed{spec.seed}", GreedyQPolicy(theta[i]),
+                        spec.variant != "none", cfg.highway) for i, spec in enumerate(cfg.specs())]
+
+
+def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True) -> list[dict]:
+    """One row per (policy, density)."""
+    rows = []
+    per_density = cfg.episodes // len(cfg.traffic)
+    bar = tqdm(total=per_density * len(cfg.traffic) * len(policies), unit="ep", desc="evaluate",
+               disable=not progress, leave=False)
+    for named in policies:
+        for n in cfg.traffic:
+            highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=n,
+                                                              count_max=n))
+            shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+            result = run_episodes(named.policy, per_density, highway, cfg.num_envs, cfg.seed,
+                                  on_episode=lambda _: bar.update(1), shield=shield)
+            stats = overall(result.episodes)
+            rows.append({"policy": named.name, "traffic": n, "shield": named.shielded,
+                         **{k: v for k, v in stats.to_dict().items() if k != "label"}})
+    bar.close()
+    return rows
+
+
+def write_report(rows: list[dict], out_dir: Path, cfg: EvaluateConfig) -> None:
+    """evaluation.csv, evaluation.md and collisions.png in ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fields = list(rows[0])
+    with open(out_dir / ".evaluation.csv.tmp", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows({**r, "collision_ci95": "{:.4f};{:.4f}".format(*r["collision_ci95"])} for r in rows)
+    (out_dir / ".evaluation.csv.tmp").replace(out_dir / "evaluation.csv")
+    write_text_atomic(out_dir / "evaluation.md", markdown_table(rows, cfg))
+    collision_bars(rows, out_dir / "collisions.png",
+                   title=f"Collision rate per density ({cfg.episodes // len(cfg.traffic)} episodes each)")
+
+
+def markdown_table(rows: list[dict], cfg: EvaluateConfig) -> str:
+    """The report as a Markdown table, with a note on the shield."""
+    lines = [f"Evaluation: {cfg.episodes // len(cfg.traffic)} episodes per density, seeds {cfg.seed}+, "
+             "greedy policies.", "",
+             "| policy | traffic | episodes | collisions | rate [95 % CI] | speed m/s | overrides/ep "
+             "| lane changes/ep | return |", "|---|---:|---:|---:|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lo, hi = r["collision_ci95"]
+        lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
+                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {r['mean_speed_mps']:.2f} | "
+                     f"{r['overrides_per_episode']:.2f} | {r['lane_changes_per_episode']:.2f} | "
+                     f"{r['mean_return']:.1f} |")
+    if any(r["shield"] for r in rows):
+        lines += ["", "The handcrafted shield was active for the safe variants (a runtime shield: it "
+                      "replaces unsafe actions at execution time, so `overrides/ep` counts them)."]
+    return "\n".join(lines) + "\n"
+
+
+def rule_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
+    """The scripted ``rule`` baseline as a policy to evaluate."""
+    highway = highway if highway is not None else HighwayConfig()
+    return NamedPolicy("rule", RulePolicy(highway), False, highway)

@@ -1,0 +1,74 @@
+"""Figures in the style of the seed paper: learning curves (Fig. 4) and collisions per density (Fig. 5)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluation during training") -> None:
+    """Average cumulative reward of the greedy policy vs training episode, one line per variant.
+
+    ``evals`` rows need ``variant``, ``seed``, ``episode`` and ``mean_return``; with several seeds the
+    line is their mean and the band their min-max.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    by_variant: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for row in evals:
+        by_variant[row["variant"]][int(row["episode"])].append(float(row["mean_return"]))
+    for variant, points in sorted(by_variant.items()):
+        episodes = np.array(sorted(points))
+        values = [points[e] for e in episodes]
+        mean = np.array([np.mean(v) for v in values])
+        ax.plot(episodes, mean, marker="o", markersize=3, label=variant)
+        if max(len(v) for v in values) > 1:
+            ax.fill_between(episodes, [min(v) for v in values], [max(v) for v in values], alpha=0.2)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("average cumulative reward (greedy)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per traffic density") -> None:
+    """Grouped bars of collision rate per density and policy, with 95 % Wilson intervals.
+
+    ``rows`` need ``policy``, ``traffic``, ``collision_rate`` and ``collision_ci95`` (lo, hi).
+    """
+    plt = _pyplot()
+    policies = sorted({r["policy"] for r in rows})
+    densities = sorted({int(r["traffic"]) for r in rows})
+    width = 0.8 / max(len(policies), 1)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    x = np.arange(len(densities))
+    for k, policy in enumerate(policies):
+        sel = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
+        rate = np.array([sel[d]["collision_rate"] if d in sel else np.nan for d in densities])
+        lo = np.array([sel[d]["collision_ci95"][0] if d in sel else np.nan for d in densities])
+        hi = np.array([sel[d]["collision_ci95"][1] if d in sel else np.nan for d in densities])
+        ax.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, label=policy,
+               yerr=np.vstack([rate - lo, hi - rate]), capsize=3)
+    ax.set_xticks(x, [str(d) for d in densities])
+    ax.set_xlabel("traffic vehicles")
+    ax.set_ylabel("collision rate (95 % Wilson interval)")
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,261 @@
+"""``train-agent``: train DDQN agents (one or several seeds) and keep a resumable run directory.
+
+A run directory holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per training
+episode per agent), ``evals.csv`` (greedy evaluation every ``eval_every`` episodes on fixed seeds),
+``learning_curve.png`` and a crash-safe checkpoint (``checkpoint.json`` + ``checkpoint-N.safetensors``:
+networks, Adam moments, replay buffers, simulator state, random streams and counters). ``--resume``
+continues an interrupted run exactly, or extends a finished one to more episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from safelane.rl.config import HighwayConfig
+from safelane.rl.ddqn import DDQNConfig
+from safelane.rl.errors import ConfigError
+from safelane.rl.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, write_text_atomic
+from .plots import learning_curve
+
+CONFIG_FILE = "config.json"
+CHECKPOINT_STEM = "checkpoint"
+METRICS_FILE = "metrics.csv"
+EVALS_FILE = "evals.csv"
+CURVE_FILE = "learning_curve.png"
+
+
+@dataclass(frozen=True)
+class TrainAgentConfig:
+    """Arguments of ``cli.py train-agent`` (saved as config.json in the run directory)."""
+
+    safety: str = "handcrafted"
+    """Safety variant: none, handcrafted (or both, with a predictor; a later stage)."""
+    episodes: int = 3500
+    """Training episodes per agent (seed Table I)."""
+    seed: int = 0
+    """Seed of the first agent; agent i uses seed + i."""
+    num_seeds: int = 1
+    """Independent agents trained together in one batched computation."""
+    eval_every: int = 100
+    """Greedy evaluation every this many episodes (seed Fig. 4)."""
+    eval_episodes: int = 20
+    """Episodes per greedy evaluation (fixed seeds)."""
+    eval_seed: int = 1_000_000
+    """First seed of the evaluation episodes."""
+    checkpoint_every_steps: int = 20_000
+    """Lockstep steps between checkpoints (and one at the end)."""
+    highway: HighwayConfig = field(default_factory=HighwayConfig)
+    """The simulator."""
+    ddqn: DDQNConfig = field(default_factory=DDQNConfig)
+    """Learner hyperparameters."""
+    penalties: SafetyConfig = field(default_factory=SafetyConfig)
+    """Safety module penalties."""
+
+    def __post_init__(self) -> None:
+        if self.safety not in VARIANTS:
+            raise ConfigError(f"unknown safety variant {self.safety!r} (choose {', '.join(VARIANTS)})")
+        if self.safety == "both":
+            raise ConfigError("--safety both needs the learned safety module, which is not built yet")
+        for name in ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        """JSON form (nested configs as dicts)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainAgentConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        data = dict(data)
+        try:
+            return cls(highway=HighwayConfig.from_dict(data.pop("highway")),
+                       ddqn=DDQNConfig(**data.pop("ddqn")), penalties=SafetyConfig(**data.pop("penalties")),
+                       **data)
+        except (TypeError, KeyError) as exc:
+            raise ConfigError(f"invalid run config: {exc}") from None
+
+    def specs(self) -> list[AgentSpec]:
+        """The agents of this run."""
+        return [AgentSpec(self.seed + i, self.safety) for i in range(self.num_seeds)]
+
+
+@dataclass
+class TrainSummary:
+    """What a finished (or interrupted) ``train-agent`` reports."""
+
+    run_dir: str
+    episodes_done: list[int]
+    env_steps: list[int]
+    wall_s: float
+    env_steps_per_s: float
+    final_eval: list[dict]
+
+
+def _episode_row(log: EpisodeLog) -> dict:
+    row = log._asdict()
+    for kind in ("overrides", "violations"):
+        for name, value in row.pop(kind).items():
+            row[f"{kind}_{name}"] = value
+    return row
+
+
+def _as_strings(row: dict) -> dict[str, str]:
+    return {k: str(v) for k, v in row.items()}
+
+
+def _csv_text(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _read_csv(path: Path, n_rows: int) -> list[dict]:
+    if n_rows == 0 or not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if len(rows) < n_rows:
+        raise CheckpointError(f"{path} has {len(rows)} rows but the checkpoint recorded {n_rows}")
+    return rows[:n_rows]  # rows written after the checkpoint are replayed by the resumed run
+
+
+class Run:
+    """A run directory and the trainer it drives."""
+
+    def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool) -> None:
+        self.cfg, self.dir = cfg, Path(run_dir)
+        self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
+                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed)
+        self.episodes: list[dict] = []
+        self.evals: list[dict] = []
+        self.steps = 0
+        self.saves = 0
+        if resume:
+            self._resume()
+        else:
+            self._create()
+
+    def _create(self) -> None:
+        if self.dir.exists() and any(self.dir.iterdir()):
+            raise ConfigError(f"run directory {self.dir} already exists and is not empty "
+                              "(use --resume to continue it, or pick a new --run-dir)")
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
+
+    def _resume(self) -> None:
+        try:
+            stored = TrainAgentConfig.from_dict(json.loads((self.dir / CONFIG_FILE).read_text()))
+        except FileNotFoundError:
+            raise ConfigError(f"cannot resume: {self.dir / CONFIG_FILE} does not exist") from None
+        except json.JSONDecodeError:
+            raise CheckpointError(f"{self.dir / CONFIG_FILE} is not valid JSON") from None
+        differ = config_differences(stored, self.cfg)
+        if differ:
+            raise ConfigError(f"cannot resume {self.dir}: config differs in {', '.join(differ)}")
+        if self.cfg.episodes < stored.episodes:
+            raise ConfigError(f"cannot resume with fewer episodes ({self.cfg.episodes}) than the run "
+                              f"was started with ({stored.episodes})")
+        arrays, state = load_checkpoint(self.dir, CHECKPOINT_STEM)
+        self.trainer.load(arrays)
+        self.steps, self.saves = int(state["steps"]), int(state["saves"])
+        self.episodes = _read_csv(self.dir / METRICS_FILE, int(state["metrics_rows"]))
+        self.evals = _read_csv(self.dir / EVALS_FILE, int(state["eval_rows"]))
+        if self.cfg.episodes > stored.episodes:  # extending: agents that had finished evaluate again
+            self.trainer.counters["next_eval"][...] = _next_evals(self.trainer, self.cfg.eval_every)
+            write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
+
+    def save(self) -> None:
+        """Write metrics, the learning curve and a checkpoint (in that order: the checkpoint last)."""
+        write_text_atomic(self.dir / METRICS_FILE, _csv_text(self.episodes))
+        write_text_atomic(self.dir / EVALS_FILE, _csv_text(self.evals))
+        if self.evals:
+            learning_curve(self.evals, self.dir / CURVE_FILE,
+                           title=f"{self.cfg.safety}: greedy evaluation every {self.cfg.eval_every} episodes")
+        self.saves += 1
+        state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
+                 "eval_rows": len(self.evals)}
+        save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(), state, self.saves)
+
+    def record(self, episodes: list[EpisodeLog], evals: list[EvalLog]) -> None:
+        """Keep the logs of one step, as the strings their CSV holds (so resumed rows compare equal)."""
+        self.episodes += [_as_strings(_episode_row(e)) for e in episodes]
+        self.evals += [_as_strings(e._asdict()) for e in evals]
+
+
+def _next_evals(trainer: DDQNTrainer, every: int):
+    done = trainer.counters["episodes_done"]
+    return (done // every + 1) * every
+
+
+def config_differences(a: TrainAgentConfig, b: TrainAgentConfig) -> list[str]:
+    """Names of the fields (dotted for nested ones) that differ, ignoring ``episodes``."""
+    da, db = _flatten(a.to_dict()), _flatten(b.to_dict())
+    return sorted(k for k in da.keys() | db.keys() if k != "episodes" and da.get(k) != db.get(k))
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flatten(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
+                max_steps: int | None = None) -> TrainSummary:
+    """Train (or resume) a run; ``max_steps`` stops early after that many lockstep steps (tests)."""
+    run = Run(cfg, run_dir, resume)
+    trainer = run.trainer
+    total = cfg.episodes * cfg.num_seeds
+    start_steps, start = trainer.counters["env_steps"].sum(), time.perf_counter()
+    steps_here = 0
+    bar = tqdm(total=total, initial=int(trainer.counters["episodes_done"].sum()), unit="ep",
+               desc=f"train {cfg.safety}", disable=not progress, leave=False)
+    collisions = sum(r["collision"] == "True" for r in run.episodes)
+    try:
+        while not trainer.done and (max_steps is None or steps_here < max_steps):
+            episodes, evals = trainer.step()
+            run.steps += 1
+            steps_here += 1
+            run.record(episodes, evals)
+            if episodes:
+                collisions += sum(e.collision for e in episodes)
+                rate = (trainer.counters["env_steps"].sum() - start_steps) / (time.perf_counter() - start)
+                bar.update(len(episodes))
+                bar.set_postfix(ret=f"{episodes[-1].total_reward:.1f}", coll=collisions,
+                                steps_s=f"{rate:,.0f}", refresh=False)
+            if run.steps % cfg.checkpoint_every_steps == 0:
+                run.save()
+        run.save()
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    env_steps = trainer.counters["env_steps"]
+    final = {}
+    for row in run.evals:
+        final[int(row["agent"])] = row
+    return TrainSummary(str(run_dir), trainer.counters["episodes_done"].tolist(), env_steps.tolist(),
+                        wall, float(env_steps.sum() - start_steps) / max(wall, 1e-9),
+                        [final[k] for k in sorted(final)])
+
+
+def with_traffic(cfg: TrainAgentConfig, lo: int, hi: int) -> TrainAgentConfig:
+    """The config with another traffic range."""
+    highway = replace(cfg.highway, traffic=replace(cfg.highway.traffic, count_min=lo, count_max=hi))
+    return replace(cfg, highway=highway)
