@@ -160,9 +160,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                     "evaluation.md and collisions.png. The handcrafted shield stays active for "
                     "handcrafted agents (it is a runtime shield).",
     )
-    p.add_argument("--agent", type=Path, help="train-agent run directory")
+    p.add_argument("--agent", type=Path, action="append", default=[],
+                   help="train-agent run directory (repeat to compare several runs in one report)")
     p.add_argument("--policy", choices=("agent", "rule"), default="agent",
-                   help="agent: the run's trained policies; rule: the scripted baseline")
+                   help="rule: add the scripted baseline (alone, or beside the --agent runs)")
     p.add_argument("--episodes", type=_positive_int, default=d.episodes,
                    help=f"episodes per policy, split over the densities (default {d.episodes})")
     p.add_argument("--traffic", type=_density_list, default=d.traffic, metavar="N,N,...",
@@ -189,14 +190,12 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
     cfg = EvaluateConfig(episodes=args.episodes, traffic=args.traffic, seed=args.seed,
                          num_envs=args.num_envs)
+    policies = [p for run in args.agent for p in load_agents(run)]
     if args.policy == "rule":
-        policies = [rule_policy()]
-        out = args.out or Path("runs/eval-rule")
-    elif args.agent is None:
+        policies.append(rule_policy())
+    if not policies:
         raise ConfigError("--agent RUN_DIR is required (or use --policy rule)")
-    else:
-        policies = load_agents(args.agent)
-        out = args.out or args.agent / "eval"
+    out = args.out or (args.agent[0] / "eval" if args.agent else Path("runs/eval-rule"))
     rows = evaluate(policies, cfg, progress=not (args.no_progress or args.json) and sys.stderr.isatty())
     write_report(rows, out, cfg)
     print(json.dumps(rows, indent=2) if args.json else markdown_table(rows, cfg), end="")

@@ -73,7 +73,8 @@ def highway_env_rate(steps: int) -> float | None:
 
 def peak_rss_mb_1024() -> float:
     code = ("import gymnasium as gym, numpy as np, resource, safelane.rl\n"
-            "e = gym.make_vec('safelane/Highway-v0', num_envs=1024, vectorization_mode='vector_entry_point')\n"
+            "e = gym.make_vec('safelane/Highway-v0', num_envs=1024,\n"
+            "                 vectorization_mode='vector_entry_point')\n"
             "e.reset(seed=0)\n"
             "for a in np.random.default_rng(0).integers(0, 8, (300, 1024)): e.step(a)\n"
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
