@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
+import sys
 import time
 
 import numba as nb
@@ -29,6 +31,7 @@ WARMUP_STEPS = 1_200
 
 
 def safelane_rate(n_agents: int, variant: str, steps: int) -> float:
+    """Lockstep steps/s of a trainer with ``n_agents`` agents (= env-steps/s per agent)."""
     ddqn = DDQNConfig(learning_starts=1_000)
     trainer = DDQNTrainer([AgentSpec(s, variant) for s in range(n_agents)], HighwayConfig(), ddqn,
                           SafetyConfig(), episodes=10**9, eval_every=10**9, eval_episodes=1)
@@ -42,6 +45,7 @@ def safelane_rate(n_agents: int, variant: str, steps: int) -> float:
 
 
 def sb3_rate(steps: int) -> float | None:
+    """SB3 DQN env-steps/s with the same network, batch and update ratio (None if not installed)."""
     try:
         import gymnasium as gym
         import torch
@@ -110,23 +114,43 @@ def median_of(fn, repeats, *args):
     return (None if runs[0] is None else statistics.median(runs)), runs
 
 
+CASES = {
+    "safelane_handcrafted_1": (safelane_rate, (1, "handcrafted")),
+    "safelane_none_1": (safelane_rate, (1, "none")),
+    "safelane_handcrafted_9": (safelane_rate, (9, "handcrafted")),
+    "sb3_dqn": (sb3_rate, ()),
+}
+
+
+def run_case(key: str, steps: int) -> float | None:
+    """One measurement in a fresh process, so thread pools of one library never idle-spin beside
+    another's (numba's OpenMP workers next to torch's cut SB3 to a few steps/s in one process)."""
+    out = subprocess.run([sys.executable, __file__, "--case", key, "--steps", str(steps)],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json")
+    parser.add_argument("--case", choices=sorted(CASES), help=argparse.SUPPRESS)
+    parser.add_argument("--steps", type=int, default=4_000)
     args = parser.parse_args()
+    if args.case:
+        fn, fargs = CASES[args.case]
+        print(json.dumps(fn(*fargs, args.steps)))
+        return
     repeats = 1 if args.quick else args.repeats
-    steps = 500 if args.quick else 4_000
+    steps = 500 if args.quick else args.steps
     results = {"update": update_costs(200 if args.quick else 3_000)}
     u = results["update"]
     print(f"one update: {u['update_us_1_agents']:.0f} us (matrix products alone: "
           f"{u['matmul_floor_us']:.0f} us); 9 agents batched: {u['update_us_9_agents']:.0f} us")
-    for key, fn, fargs in [("safelane_handcrafted_1", safelane_rate, (1, "handcrafted", steps)),
-                           ("safelane_none_1", safelane_rate, (1, "none", steps)),
-                           ("safelane_handcrafted_9", safelane_rate, (9, "handcrafted", steps)),
-                           ("sb3_dqn", sb3_rate, (steps,))]:
-        med, runs = median_of(fn, repeats, *fargs)
+    for key in CASES:
+        runs = [run_case(key, steps) for _ in range(repeats)]
+        med = None if runs[0] is None else statistics.median(runs)
         results[key] = {"median": med, "runs": runs}
         print(f"{key:>24}: " + ("not installed" if med is None else f"{med:10,.0f} env-steps/s (per agent)"))
     sb3 = results["sb3_dqn"]["median"]

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from typing import NamedTuple, Protocol
 
+import numba as nb
 import numpy as np
 
+from . import safety_rule as rule
 from .config import HighwayConfig
-from .safety_rule import action_margin, front_ttc, predict_constant_speed, safe_action_by_ttc, static_margin
+from .definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, Action
 
 
 class PreActionVerdict(NamedTuple):
@@ -85,20 +87,85 @@ class HandcraftedSafety:
     def __init__(self, config: HighwayConfig, penalty: float) -> None:
         self.config = config
         self.penalty = float(penalty)
+        r = config.rule
+        self._params = np.array([
+            config.sensing_range_m, r.front_time_s, r.front_gap_m, r.rear_time_s, r.rear_gap_m,
+            config.dt_s, config.lateral_step_m, config.road_max_y_m, config.ego_speed_min_mps,
+            config.ego_speed_max_mps, config.accel_mps2, config.brake_mps2, config.hard_brake_mps2,
+            config.collision_length_m, r.hard_brake_ttc_s, r.brake_ttc_s])
 
     def pre_action(self, states: np.ndarray, actions: np.ndarray) -> PreActionVerdict:
-        """Unsafe where the predicted outcome fails the rule and the TTC action differs."""
-        outcome = predict_constant_speed(states, actions, self.config)
-        margin = action_margin(outcome, actions, self.config)
-        replacement = safe_action_by_ttc(front_ttc(states, self.config), self.config.rule)
-        unsafe = (margin <= 0.0) & (replacement != actions)
+        """Unsafe where the predicted outcome fails the rule and the TTC action differs.
+
+        This is :func:`reference_pre_action` compiled into one loop (it runs every training step);
+        a test keeps the two equal.
+        """
+        states = np.ascontiguousarray(states, dtype=np.float64)
+        actions = np.ascontiguousarray(actions, dtype=np.int64)
+        n = len(actions)
+        unsafe, replacement, margin = np.empty(n, np.bool_), np.empty(n, np.int64), np.empty(n)
+        _pre_action(states, actions, self._params, unsafe, replacement, margin)
         return PreActionVerdict(unsafe, replacement, margin)
 
     def post_action(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray,
                     collisions: np.ndarray) -> PostActionVerdict:
         """A static violation: the rule fails in s' or the ego collided."""
-        margin = np.where(collisions, -np.inf, static_margin(next_states, self.config))
+        margin = np.where(collisions, -np.inf, rule.static_margin(next_states, self.config))
         return PostActionVerdict(margin <= 0.0, margin, None, exclusive=True)
 
     def episode_start(self, mask: np.ndarray) -> None:
         """The handcrafted module keeps no history."""
+
+
+def reference_pre_action(states: np.ndarray, actions: np.ndarray, config: HighwayConfig) -> PreActionVerdict:
+    """The handcrafted pre-action check written with the vectorized rule functions (the reference)."""
+    outcome = rule.predict_constant_speed(states, actions, config)
+    margin = rule.action_margin(outcome, actions, config)
+    replacement = rule.safe_action_by_ttc(rule.front_ttc(states, config), config.rule)
+    return PreActionVerdict((margin <= 0.0) & (replacement != actions), replacement, margin)
+
+
+_LAT = np.asarray(LATERAL_DIRECTION, dtype=np.int64)
+_KIND = np.asarray(LONGITUDINAL_KIND, dtype=np.int64)
+_front = nb.njit(inline="always", cache=True)(rule.front_margin)
+_rear = nb.njit(inline="always", cache=True)(rule.rear_margin)
+
+
+@nb.njit(cache=True)
+def _slot_margin(s, slot, dv_shift, p):
+    """Rule margin of ``slot`` in the constant-speed one-step prediction of state row ``s``."""
+    dx, dv = s[2 + 3 * slot], s[3 + 3 * slot]
+    if abs(dx) >= p[0]:  # empty slot: the sentinel stays where it is
+        return np.inf
+    dx_next, dv_next = dx + dv * p[5], dv + dv_shift
+    if abs(dx_next) >= p[0]:  # the vehicle leaves the sensing range
+        return np.inf
+    if slot < 3:
+        return _front(dx_next, dv_next, p[1], p[2])
+    return _rear(dx_next, dv_next, p[3], p[4])
+
+
+@nb.njit(cache=True)
+def _pre_action(states, actions, p, unsafe, replacement, margin):
+    for b in range(states.shape[0]):
+        s, a = states[b], actions[b]
+        kind, lat = _KIND[a], _LAT[a]
+        acc = 0.0 if kind == 0 else (p[10] if kind == 1 else (-p[11] if kind == 2 else -p[12]))
+        v_new = min(max(s[1] + acc * p[5], p[8]), p[9])
+        shift = s[1] - v_new
+        m = _slot_margin(s, 1, shift, p)
+        if lat == 1:
+            m = min(m, min(_slot_margin(s, 0, shift, p), _slot_margin(s, 3, shift, p)))
+        elif lat == -1:
+            m = min(m, min(_slot_margin(s, 2, shift, p), _slot_margin(s, 5, shift, p)))
+        ttc = np.inf
+        if s[5] < p[0] and -s[6] > 0:
+            ttc = max(s[5] - p[13], 0.0) / -s[6]
+        r = Action.MAINTAIN
+        if ttc <= p[14]:
+            r = Action.HARD_BRAKE
+        elif ttc <= p[15]:
+            r = Action.BRAKE
+        margin[b] = m
+        replacement[b] = r
+        unsafe[b] = m <= 0.0 and r != a

@@ -62,3 +62,19 @@ def test_post_action_static_violation_and_collision():
     verdict = MODULE.post_action(close, a, far, np.array([True]))
     assert verdict.violation[0] and verdict.margin_m[0] == -np.inf and verdict.exclusive
     assert slot_index("FC", "dx") == 5
+
+
+def test_compiled_check_equals_reference_on_random_states():
+    from safelane.rl.safety import reference_pre_action
+
+    sim = HighwaySim(512, CFG)
+    _, states = sim.reset(seeds=range(512))
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        actions = rng.integers(0, 8, 512)
+        fast = MODULE.pre_action(states, actions)
+        ref = reference_pre_action(states, actions, CFG)
+        np.testing.assert_array_equal(fast.unsafe, ref.unsafe)
+        np.testing.assert_array_equal(fast.replacement, ref.replacement)
+        np.testing.assert_allclose(fast.margin_m, ref.margin_m, rtol=1e-12, atol=1e-9)
+        states = sim.step(actions).states
