@@ -71,6 +71,8 @@ def save_checkpoint(directory: Path, stem: str, arrays: dict[str, np.ndarray], s
     for old in directory.glob(f"{stem}-*.safetensors"):
         if old.name != name:
             old.unlink(missing_ok=True)
+    for stale in directory.glob(f".{stem}-*.safetensors.tmp"):  # left by an earlier crash
+        stale.unlink(missing_ok=True)
     return directory / name
 
 

@@ -209,3 +209,14 @@ def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path):
     np.testing.assert_array_equal(theta(tmp_path / "whole"), theta(victim))
     assert rows(tmp_path / "whole" / "metrics.csv") == rows(victim / "metrics.csv")
     assert len(list(victim.glob("checkpoint-*.safetensors"))) == 1
+
+
+def test_checkpoint_write_leaves_one_file_and_cleans_stale_temporaries(tmp_path):
+    from safelane.training.checkpoint import load_checkpoint, save_checkpoint
+
+    (tmp_path / ".ck-7.safetensors.tmp").write_bytes(b"half-written")
+    for k in (1, 2):
+        save_checkpoint(tmp_path, "ck", {"x": np.arange(3) * k}, {"k": k}, k)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck-2.safetensors", "ck.json"]
+    arrays, state = load_checkpoint(tmp_path, "ck")
+    assert state == {"k": 2} and arrays["x"].tolist() == [0, 2, 4]
