@@ -204,6 +204,129 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_store_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--store", help="dataset store root (default $SAFELANE_STORE or ./data)")
+
+
+def _add_collect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect", help="roll a policy out and publish the rollouts as a new dataset version",
+        description="Roll a trained agent (greedy; the handcrafted shield active for safe variants, "
+                    "as in evaluation) or the rule policy out on the batched simulator and publish a "
+                    "new immutable version of a Parquet rollout dataset. Prints its id (NAME@vN).",
+    )
+    p.add_argument("--agent", help="train-agent run directory of the behaviour policy (first seed)")
+    p.add_argument("--policy", choices=("agent", "rule"), default="agent",
+                   help="agent: the --agent run's policy; rule: the scripted baseline")
+    p.add_argument("--episodes", type=_positive_int, required=True, help="episodes to record")
+    p.add_argument("--dataset", required=True, help="dataset name (lowercase letters, digits, _ and -)")
+    p.add_argument("--parent", help="version of the same dataset this one extends (e.g. rollouts@v2)")
+    p.add_argument("--epsilon", type=float, default=0.0, help="random-action probability (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="environment b is seeded SEED+b (default 0)")
+    p.add_argument("--num-envs", type=_positive_int, default=256, help="environments per batch")
+    _add_store_arg(p)
+    p.add_argument("--json", action="store_true", help="print the new version's manifest as JSON")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=_run_collect)
+
+
+def _run_collect(args: argparse.Namespace) -> int:
+    from safelane.datasets.store import DatasetStore
+    from safelane.training.collect import CollectConfig, collect, store_root
+
+    cfg = CollectConfig(dataset=args.dataset, episodes=args.episodes, agent=args.agent,
+                        policy=args.policy, parent=args.parent, epsilon=args.epsilon, seed=args.seed,
+                        num_envs=args.num_envs)
+    store = DatasetStore(store_root(args.store))
+    version = collect(cfg, store, command=" ".join(sys.argv),
+                      progress=not (args.no_progress or args.json) and sys.stderr.isatty())
+    print(store.manifest(version).to_json() if args.json else version)
+    return 0
+
+
+def _add_datasets(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("datasets", help="list, show, validate and diff dataset versions",
+                       description="Inspect the versioned rollout store.")
+    dsub = p.add_subparsers(dest="datasets_command", required=True, metavar="ACTION",
+                            parser_class=_Parser)
+    lst = dsub.add_parser("list", help="one version id per line, with rows and date")
+    _add_store_arg(lst)
+    show = dsub.add_parser("show", help="rows, episodes, size, parents, provenance, statistics")
+    show.add_argument("id", help="NAME or NAME@vN")
+    show.add_argument("--json", action="store_true", help="print the whole manifest as JSON")
+    _add_store_arg(show)
+    val = dsub.add_parser("validate", help="recompute hashes, check schema, rows and episodes")
+    val.add_argument("id", help="NAME or NAME@vN")
+    _add_store_arg(val)
+    dif = dsub.add_parser("diff", help="compare two versions")
+    dif.add_argument("a")
+    dif.add_argument("b")
+    dif.add_argument("--json", action="store_true")
+    _add_store_arg(dif)
+    p.set_defaults(handler=_run_datasets)
+
+
+def _run_datasets(args: argparse.Namespace) -> int:
+    from safelane.datasets.store import DatasetStore
+    from safelane.datasets.validate import diff, validate
+    from safelane.training.collect import store_root
+
+    store = DatasetStore(store_root(args.store))
+    action = args.datasets_command
+    if action == "list":
+        for name in store.names():
+            for v in store.versions(name):
+                m = store.manifest(f"{name}@v{v}")
+                print(f"{m.id}\t{m.rows} rows\t{m.episodes} episodes\t{m.created_at}")
+        return 0
+    if action == "show":
+        m = store.manifest(args.id)
+        if args.json:
+            print(m.to_json())
+            return 0
+        print(f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)")
+        print(f"  created  {m.created_at}; schema {m.schema_version}")
+        print(f"  parents  {', '.join(m.parents) or '-'}  (lineage: {' <- '.join(_lineage(store, m))})")
+        prov = m.provenance
+        print(f"  policy   {prov.get('policy')}  checkpoint sha256 {prov.get('policy_checkpoint_sha256')}")
+        print(f"  command  {prov.get('command')}")
+        print(f"  code     {prov.get('code_version')}; seed {prov.get('seed')}")
+        st = m.statistics
+        print(f"  collisions {st.get('collisions')}, overrides {st.get('overrides')}, "
+              f"truncations {st.get('truncations')}; reward mean {st['reward']['mean']:.3f}")
+        return 0
+    if action == "validate":
+        problems = validate(store, args.id)
+        ident = store.resolve(args.id)
+        if problems:
+            print(f"{ident}: {len(problems)} problem(s)")
+            for line in problems:
+                print(f"  {line}")
+            return 1
+        print(f"{ident}: ok ({store.manifest(ident).rows} rows verified)")
+        return 0
+    out = diff(store, args.a, args.b)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"{out['a']} -> {out['b']}: rows {out['rows'][0]} -> {out['rows'][1]}, episodes "
+          f"{out['episodes'][0]} -> {out['episodes'][1]}, files shared {out['files_shared']}, only in "
+          f"{out['a']} {out['files_only_in_a']}, only in {out['b']} {out['files_only_in_b']}")
+    print(f"  policy {out['policy'][0]} -> {out['policy'][1]}; collisions {out['collisions'][0]} -> "
+          f"{out['collisions'][1]}; overrides {out['overrides'][0]} -> {out['overrides'][1]}")
+    changed = sorted(out["feature_mean_change"].items(), key=lambda kv: -abs(kv[1]))[:5]
+    print("  largest feature mean changes: " + ", ".join(f"{k} {v:+.3f}" for k, v in changed))
+    return 0
+
+
+def _lineage(store, manifest) -> list[str]:
+    chain, current = [manifest.id], manifest
+    while current.parents:
+        current = store.manifest(current.parents[0])
+        chain.append(current.id)
+    return chain
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with one sub-command per pipeline stage."""
     parser = _Parser(prog="safelane", description="Safe deep RL for highway driving (Baheri et al.).")
@@ -211,6 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_train_agent(sub)
     _add_evaluate(sub)
+    _add_collect(sub)
+    _add_datasets(sub)
     return parser
 
 

@@ -1,0 +1,52 @@
+"""Turn recorded episodes into the column arrays of a rollout file, and summarise them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from safelane.rl.definitions import FEATURE_NAMES
+from safelane.rl.rollout import EpisodeData
+
+
+def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
+                        ) -> tuple[dict[str, Any], list[int]]:
+    """Column arrays (ragged columns as ``(values, offsets)``) and the episode start rows + end."""
+    lengths = [len(e.reward) for e in episodes]
+    bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(int).tolist()
+    cat = lambda name: np.concatenate([getattr(e, name) for e in episodes])  # noqa: E731
+    columns: dict[str, Any] = {
+        "episode_id": np.repeat(np.arange(first_episode_id, first_episode_id + len(episodes)), lengths),
+        "step": np.concatenate([np.arange(n) for n in lengths]),
+        "seed": np.repeat([e.seed for e in episodes], lengths),
+        "n_traffic": np.repeat([e.n_traffic for e in episodes], lengths),
+    }
+    for name in ("obs", "next_obs", "policy_action", "action", "reward", "terminated", "truncated",
+                 "collision", "override", "rule_violation", "ego_y", "ego_v"):
+        columns[name] = cat(name)
+    for name in ("traffic_dx", "traffic_y", "traffic_v"):
+        per_row = [row for e in episodes for row in getattr(e, name)]
+        sizes = [len(row) for row in per_row]
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        values = np.concatenate(per_row) if per_row and offsets[-1] else np.zeros(0, np.float32)
+        columns[name] = (values, offsets)
+    return columns, bounds
+
+
+def statistics(columns: dict[str, Any]) -> dict[str, Any]:
+    """Per-feature mean/std/min/max of ``obs`` and reward, action counts and episode outcomes."""
+    obs = np.asarray(columns["obs"], dtype=np.float64)
+    stats: dict[str, Any] = {"features": {}}
+    for k, name in enumerate(FEATURE_NAMES):
+        x = obs[:, k]
+        stats["features"][name] = {"mean": float(x.mean()), "std": float(x.std()),
+                                   "min": float(x.min()), "max": float(x.max())}
+    reward = np.asarray(columns["reward"], dtype=np.float64)
+    stats["reward"] = {"mean": float(reward.mean()), "std": float(reward.std()),
+                       "min": float(reward.min()), "max": float(reward.max())}
+    stats["action_counts"] = np.bincount(np.asarray(columns["action"], int), minlength=8).tolist()
+    stats["overrides"] = int(np.sum(columns["override"]))
+    stats["collisions"] = int(np.sum(columns["collision"]))
+    stats["truncations"] = int(np.sum(columns["truncated"]))
+    return stats

@@ -1,0 +1,38 @@
+"""The rollout schema: one row per transition (DESIGN.md section 5), described without pyarrow.
+
+Physical units throughout (m, m/s). ``obs``/``next_obs`` are the 20 affordance indicators of
+:data:`safelane.rl.definitions.FEATURE_NAMES`; ``policy_action`` is what the policy chose and
+``action`` what was executed (they differ where the shield overrode it). ``ego_*`` and ``traffic_*``
+are the raw kinematics at the time of ``obs`` (traffic lists hold ``n_traffic`` entries).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+SCHEMA_VERSION: Final = "1.0"
+"""Major.minor version of the row schema; readers refuse a newer major version."""
+
+SCALAR_COLUMNS: Final = (
+    ("episode_id", "int64"), ("step", "int32"), ("policy_action", "int8"), ("action", "int8"),
+    ("reward", "float32"), ("terminated", "bool"), ("truncated", "bool"), ("collision", "bool"),
+    ("override", "bool"), ("rule_violation", "bool"), ("n_traffic", "int16"), ("seed", "int64"),
+    ("ego_y", "float32"), ("ego_v", "float32"),
+)
+"""(name, dtype) of every scalar column."""
+
+VECTOR_COLUMNS: Final = ("obs", "next_obs")
+"""Fixed-size float32 lists of length 20."""
+
+RAGGED_COLUMNS: Final = ("traffic_dx", "traffic_y", "traffic_v")
+"""Variable-length float32 lists (n_traffic entries): raw kinematics for replay."""
+
+COLUMN_ORDER: Final = ("episode_id", "step", "obs", "policy_action", "action", "reward", "next_obs",
+                       "terminated", "truncated", "collision", "override", "rule_violation",
+                       "n_traffic", "seed", "ego_y", "ego_v", *RAGGED_COLUMNS)
+"""Column order of the Parquet files."""
+
+
+def major(version: str) -> int:
+    """Major number of a ``major.minor`` version string."""
+    return int(str(version).split(".")[0])

@@ -1,0 +1,99 @@
+"""Sequence windows for k-step prediction: history h, horizon k, never crossing an episode.
+
+A window at step t of an episode holds the states ``s_{t-h+1..t}`` and actions ``a_{t-h+1..t}``
+(the current action included) and the targets ``s_{t+1..t+k}``. An episode of T transitions has
+T + 1 states (its last ``next_obs`` closes it), so it yields ``T - h - k + 2`` windows. Episodes are
+split into train/val/test by a seeded permutation of their ids, so a split never leaks an episode.
+
+>>> import numpy as np
+>>> ep = np.repeat([0, 1], [5, 3]); obs = np.arange(8, dtype=np.float32)[:, None].repeat(20, 1)
+>>> w = SequenceWindows.build(ep, obs, obs + 1, np.zeros(8, np.int64), history=2, horizon=2)
+>>> len(w), w.get(np.array([0]))[2][0, :, 0].tolist()
+(4, [2.0, 3.0])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from safelane.rl.errors import ConfigError
+
+
+class WindowBatch(NamedTuple):
+    """A batch of windows."""
+
+    states: np.ndarray
+    """``(n, h, 20)`` physical states ``s_{t-h+1..t}``."""
+    actions: np.ndarray
+    """``(n, h)`` executed actions ``a_{t-h+1..t}``."""
+    targets: np.ndarray
+    """``(n, k, 20)`` future states ``s_{t+1..t+k}``."""
+
+
+@dataclass
+class SequenceWindows:
+    """Every window of a set of episodes, held in memory and indexed in batches."""
+
+    states: np.ndarray
+    """``(S, 20)`` float32: each episode's T + 1 states, episodes back to back."""
+    actions: np.ndarray
+    """``(S,)`` int64 aligned with ``states`` (the closing state of an episode has action -1)."""
+    starts: np.ndarray
+    """``(W,)`` row in ``states`` of each window's first history state."""
+    window_episode: np.ndarray
+    """``(W,)`` episode id of each window."""
+    history: int
+    horizon: int
+
+    @classmethod
+    def build(cls, episode_id: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray,
+              history: int, horizon: int) -> SequenceWindows:
+        """Windows from transition columns sorted by (episode_id, step)."""
+        if history < 1 or horizon < 1:
+            raise ConfigError(f"history and horizon must be >= 1, got {history} and {horizon}")
+        starts_tr = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
+        lengths = np.diff(np.r_[starts_tr, len(episode_id)])
+        n_ep = len(lengths)
+        ends = starts_tr + lengths  # exclusive
+        # states: per episode obs[a:b] then next_obs[b-1]; insert the closing state after each episode
+        closing_rows = ends + np.arange(n_ep)  # positions of closing states in the packed array
+        total = len(obs) + n_ep
+        states = np.empty((total, obs.shape[1]), dtype=np.float32)
+        actions = np.full(total, -1, dtype=np.int64)
+        is_closing = np.zeros(total, dtype=bool)
+        is_closing[closing_rows] = True
+        states[~is_closing] = obs
+        states[is_closing] = next_obs[ends - 1]
+        actions[~is_closing] = action
+        first_state = starts_tr + np.arange(n_ep)  # packed row of each episode's first state
+        per_ep = np.maximum(lengths - history - horizon + 2, 0)
+        if per_ep.sum() == 0:
+            raise ConfigError(f"no episode is long enough for history {history} + horizon {horizon}")
+        ep_index = np.repeat(np.arange(n_ep), per_ep)
+        offset = np.arange(per_ep.sum()) - np.repeat(np.cumsum(per_ep) - per_ep, per_ep)
+        return cls(states, actions, first_state[ep_index] + offset, episode_id[starts_tr][ep_index],
+                   history, horizon)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def get(self, index: np.ndarray) -> WindowBatch:
+        """The windows at ``index`` (any integer array), gathered in one indexing operation."""
+        start = self.starts[index]
+        hist = start[:, None] + np.arange(self.history)
+        future = start[:, None] + self.history + np.arange(self.horizon)
+        return WindowBatch(self.states[hist], self.actions[hist], self.states[future])
+
+    def split(self, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Window indices of train/val/test, split by a seeded permutation of episode ids."""
+        if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) < 0:
+            raise ConfigError(f"split fractions must be >= 0 and sum to 1, got {fractions}")
+        episodes = np.unique(self.window_episode)
+        order = np.random.default_rng(seed).permutation(episodes)
+        cut = np.round(np.cumsum(fractions)[:2] * len(order)).astype(int)
+        parts = np.split(order, cut)
+        return tuple(np.flatnonzero(np.isin(self.window_episode, p)) for p in parts)  # type: ignore[return-value]

@@ -1,0 +1,120 @@
+"""Record whole episodes of a policy on the batched simulator (the input of rollout datasets).
+
+Like :func:`safelane.rl.evaluation.run_episodes`, each environment runs a fixed quota of episodes, so
+which episodes are kept does not depend on which end first; episodes come back ordered by
+(environment, episode within it), so the same policy and seed give the same data.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import HighwayConfig
+from .errors import ConfigError
+from .policies import Policy
+from .safety import SafetyModule
+from .sim import HighwaySim
+
+
+class EpisodeData(NamedTuple):
+    """One recorded episode, ``T`` steps (physical units; traffic lists have ``n_traffic`` columns)."""
+
+    env: int
+    """Environment index within the batch."""
+    seed: int
+    """Seed of that environment (its later episodes continue the same random stream)."""
+    n_traffic: int
+    obs: np.ndarray
+    """``(T, 20)`` physical states before each action."""
+    next_obs: np.ndarray
+    """``(T, 20)`` states after each action."""
+    policy_action: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    collision: np.ndarray
+    override: np.ndarray
+    rule_violation: np.ndarray
+    ego_y: np.ndarray
+    ego_v: np.ndarray
+    traffic_dx: np.ndarray
+    """``(T, n_traffic)``."""
+    traffic_y: np.ndarray
+    traffic_v: np.ndarray
+
+
+_STEP_FIELDS = ("obs", "next_obs", "policy_action", "action", "reward", "terminated", "truncated",
+                "collision", "override", "rule_violation", "ego_y", "ego_v", "traffic_dx",
+                "traffic_y", "traffic_v")
+
+
+def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
+                    shield: SafetyModule | None = None, epsilon: float = 0.0,
+                    on_episode: Callable[[EpisodeData], None] | None = None) -> list[EpisodeData]:
+    """Roll ``policy`` out for exactly ``episodes`` episodes and return them, ordered.
+
+    Args:
+        policy: the behaviour policy.
+        episodes: episodes to record (> 0).
+        config: the highway.
+        num_envs: environments per batch (environment b is seeded ``seed + b``).
+        seed: base seed; also seeds the epsilon exploration.
+        shield: a runtime shield whose pre-action check replaces unsafe actions (recorded as
+            ``override``; ``policy_action`` keeps the policy's choice).
+        epsilon: probability of a uniformly random policy action at each step.
+        on_episode: called with each episode as it completes (progress bars).
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
+        raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
+    if not 0.0 <= epsilon <= 1.0:
+        raise ConfigError(f"epsilon must be in [0, 1], got {epsilon}")
+    num_envs = min(num_envs, episodes)
+    sim = HighwaySim(num_envs, config)
+    quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
+    obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
+    rng = np.random.default_rng([seed, 0xC011EC7])
+    current: list[list[tuple]] = [[] for _ in range(num_envs)]
+    done: list[list[EpisodeData]] = [[] for _ in range(num_envs)]
+    while (quota > 0).any():
+        kin = sim.kinematics()
+        chosen = policy.act(obs, states)
+        if epsilon > 0:
+            explore = rng.random(num_envs) < epsilon
+            chosen = np.where(explore, rng.integers(0, 8, num_envs), chosen)
+        executed, override = chosen, np.zeros(num_envs, dtype=bool)
+        if shield is not None:
+            verdict = shield.pre_action(states, chosen)
+            override = verdict.unsafe
+            executed = np.where(override, verdict.replacement, chosen)
+        n_traffic = sim.n_traffic
+        r = sim.step(executed)
+        ended = r.terminations | r.truncations
+        next_states = np.where(ended[:, None], r.final_states, r.states)
+        for b in np.flatnonzero(quota > 0):
+            n = int(n_traffic[b])
+            current[b].append((states[b], next_states[b], chosen[b], executed[b], r.rewards[b],
+                               r.terminations[b], r.truncations[b], r.collisions[b], override[b],
+                               r.rule_violations[b], kin.ego_y_m[b], kin.ego_v_mps[b],
+                               kin.dx_m[b, :n], kin.y_m[b, :n], kin.v_mps[b, :n]))
+            if ended[b]:
+                episode = _episode(b, seed + b, n, current[b])
+                done[b].append(episode)
+                current[b] = []
+                quota[b] -= 1
+                if on_episode is not None:
+                    on_episode(episode)
+        obs, states = r.obs, r.states
+    return [e for env_episodes in done for e in env_episodes]
+
+
+def _episode(env: int, seed: int, n_traffic: int, steps: list[tuple]) -> EpisodeData:
+    columns = list(zip(*steps, strict=True))
+    arrays = {}
+    for name, values in zip(_STEP_FIELDS, columns, strict=True):
+        arrays[name] = np.array(values).reshape(len(steps), -1) if name.startswith("traffic_") \
+            else np.array(values)
+    return EpisodeData(env=env, seed=seed, n_traffic=n_traffic, **arrays)

@@ -1,0 +1,124 @@
+"""``collect``: roll a policy out and publish the rollouts as a new immutable dataset version."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from safelane.datasets.ids import check_name, parse_id
+from safelane.datasets.rollouts import episodes_to_columns, statistics
+from safelane.datasets.store import DatasetStore, StoreError
+from safelane.rl.config import HighwayConfig
+from safelane.rl.errors import ConfigError
+from safelane.rl.rollout import record_episodes
+from safelane.rl.safety import HandcraftedSafety
+
+from .evaluate import load_agents, rule_policy
+from .train_agent import CHECKPOINT_STEM
+
+DEFAULT_STORE = "data"
+"""Store root when neither --store nor SAFELANE_STORE is given."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Arguments of ``cli.py collect``."""
+
+    dataset: str
+    """Dataset name to publish a new version of."""
+    episodes: int = 1000
+    """Episodes to record."""
+    agent: str | None = None
+    """train-agent run directory of the behaviour policy (its first seed), or None with policy=rule."""
+    policy: str = "agent"
+    """``agent`` (greedy, shield active for safe variants) or ``rule``."""
+    parent: str | None = None
+    """A version of the same dataset this one extends (its files are referenced, not copied)."""
+    epsilon: float = 0.0
+    """Probability of a random action per step (exploration in the data)."""
+    seed: int = 0
+    """Environment b is seeded seed + b."""
+    num_envs: int = 256
+    """Environments per batch."""
+
+    def __post_init__(self) -> None:
+        check_name(self.dataset)
+        if self.episodes <= 0:
+            raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
+        if self.policy == "agent" and self.agent is None:
+            raise ConfigError("--agent RUN_DIR is required (or use --policy rule)")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ConfigError(f"--epsilon must be in [0, 1], got {self.epsilon}")
+
+
+def store_root(store: str | None) -> str:
+    """--store, else $SAFELANE_STORE, else ./data."""
+    return store or os.environ.get("SAFELANE_STORE") or DEFAULT_STORE
+
+
+def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True) -> str:
+    """Record the episodes and publish them; returns the new version id."""
+    parent_manifest = None
+    if cfg.parent is not None:
+        parent_id = parse_id(cfg.parent)
+        if parent_id.name != cfg.dataset:
+            raise StoreError(f"--parent {cfg.parent} is not a version of {cfg.dataset}")
+        parent_manifest = store.manifest(parent_id)
+    if cfg.policy == "rule":
+        named, checkpoint_sha = rule_policy(), None
+    else:
+        named = load_agents(Path(cfg.agent))[0]
+        meta = json.loads((Path(cfg.agent) / f"{CHECKPOINT_STEM}.json").read_text())
+        checkpoint_sha = meta["sha256"]
+    highway: HighwayConfig = named.highway
+    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    with tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.dataset}", disable=not progress,
+              leave=False) as bar:
+        episodes = record_episodes(named.policy, cfg.episodes, highway, cfg.num_envs, cfg.seed,
+                                   shield=shield, epsilon=cfg.epsilon,
+                                   on_episode=lambda _: bar.update(1))
+    first_id = parent_manifest.episodes if parent_manifest is not None else 0
+    columns, bounds = episodes_to_columns(episodes, first_id)
+    entry = store.write_file(cfg.dataset, columns, bounds)
+    provenance = {
+        "command": command, "config": asdict(cfg), "policy": named.name, "seed": cfg.seed,
+        "policy_checkpoint_sha256": checkpoint_sha, "highway": highway.to_dict(),
+        "code_version": code_version(),
+    }
+    created = datetime.now(UTC).isoformat(timespec="seconds")
+    parents = [cfg.parent] if cfg.parent else []
+    stats_columns = columns
+    if parent_manifest is not None:  # statistics describe the whole version, inherited rows included
+        names = ("obs", "reward", "action", "override", "collision", "truncated")
+        inherited = store.read_arrays(cfg.parent, names)
+        stats_columns = {n: np.concatenate([inherited[n], np.asarray(columns[n])]) for n in names}
+    return store.publish(cfg.dataset, [entry], parents, statistics(stats_columns), provenance, created)
+
+
+def code_version() -> str:
+    """The git commit of the code (with '+dirty' if modified), or the package version."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import version
+
+        return f"safelane {version('safelane')}"
+
+
+def content_hash(store: DatasetStore, dataset_id: str) -> str:
+    """A hash of a version's data files (for reproducibility checks)."""
+    manifest = store.manifest(dataset_id)
+    return hashlib.sha256("".join(f.sha256 for f in manifest.files).encode()).hexdigest()
