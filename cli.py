@@ -258,6 +258,15 @@ def _add_datasets(sub: argparse._SubParsersAction) -> None:
     val = dsub.add_parser("validate", help="recompute hashes, check schema, rows and episodes")
     val.add_argument("id", help="NAME or NAME@vN")
     _add_store_arg(val)
+    exp = dsub.add_parser("export-mcap", help="write episodes as MCAP for Foxglove (steps + 3D scene)")
+    exp.add_argument("id", help="NAME or NAME@vN")
+    exp.add_argument("--episodes", type=_density_list, help="episode ids, e.g. 0,3 (default: all)")
+    exp.add_argument("--out", type=Path, required=True, help="output .mcap file")
+    _add_store_arg(exp)
+    imp = dsub.add_parser("import-mcap", help="read an MCAP step channel back into a new version")
+    imp.add_argument("path", type=Path, help="an .mcap written by export-mcap")
+    imp.add_argument("--dataset", required=True, help="dataset name of the new version")
+    _add_store_arg(imp)
     dif = dsub.add_parser("diff", help="compare two versions")
     dif.add_argument("a")
     dif.add_argument("b")
@@ -267,7 +276,7 @@ def _add_datasets(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_datasets(args: argparse.Namespace) -> int:
-    from safelane.datasets.store import DatasetStore
+    from safelane.datasets.store import DatasetStore, StoreError
     from safelane.datasets.validate import diff, validate
     from safelane.training.collect import store_root
 
@@ -304,6 +313,40 @@ def _run_datasets(args: argparse.Namespace) -> int:
                 print(f"  {line}")
             return 1
         print(f"{ident}: ok ({store.manifest(ident).rows} rows verified)")
+        return 0
+    if action == "export-mcap":
+        from safelane.datasets.mcap import export_mcap
+
+        ident = store.resolve(args.id)
+        frame = store.read_pandas(ident)
+        if args.episodes is not None:
+            missing = sorted(set(args.episodes) - set(frame["episode_id"].tolist()))
+            if missing:
+                raise StoreError(f"{ident} has no episode {missing[0]}")
+            frame = frame[frame["episode_id"].isin(args.episodes)].reset_index(drop=True)
+        highway = store.manifest(ident).provenance.get("highway", {})
+        n = export_mcap(frame, args.out, str(ident), lane_width_m=highway.get("lane_width_m", 3.6),
+                        n_lanes=highway.get("n_lanes", 3))
+        print(f"wrote {n} steps of {ident} to {args.out}")
+        return 0
+    if action == "import-mcap":
+        from datetime import UTC, datetime
+
+        from safelane.datasets.ids import check_name
+        from safelane.datasets.mcap import import_mcap
+        from safelane.datasets.rollouts import frame_to_columns, statistics
+
+        check_name(args.dataset)
+        frame, meta = import_mcap(args.path)
+        if frame.empty:
+            raise StoreError(f"{args.path} holds no steps")
+        columns, bounds = frame_to_columns(frame)
+        entry = store.write_file(args.dataset, columns, bounds)
+        provenance = {"command": " ".join(sys.argv), "imported_from": str(args.path),
+                      "source_dataset": meta.get("dataset_id"), "policy": "imported"}
+        version = store.publish(args.dataset, [entry], [], statistics(columns), provenance,
+                                datetime.now(UTC).isoformat(timespec="seconds"))
+        print(version)
         return 0
     out = diff(store, args.a, args.b)
     if args.json:

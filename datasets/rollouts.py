@@ -50,3 +50,21 @@ def statistics(columns: dict[str, Any]) -> dict[str, Any]:
     stats["collisions"] = int(np.sum(columns["collision"]))
     stats["truncations"] = int(np.sum(columns["truncated"]))
     return stats
+
+
+def frame_to_columns(frame) -> tuple[dict[str, Any], list[int]]:
+    """Column arrays and episode bounds of a transitions DataFrame (as read or imported)."""
+    columns: dict[str, Any] = {}
+    for name in frame.columns:
+        if name in ("obs", "next_obs"):
+            columns[name] = np.stack(frame[name].to_numpy()) if len(frame) else np.zeros((0, 20))
+        elif name.startswith("traffic_"):
+            rows = [np.asarray(v, dtype=np.float32) for v in frame[name]]
+            offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+            values = np.concatenate(rows) if rows and offsets[-1] else np.zeros(0, np.float32)
+            columns[name] = (values, offsets)
+        else:
+            columns[name] = frame[name].to_numpy()
+    episode = columns["episode_id"]
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]]) if len(episode) else np.zeros(0)
+    return columns, [*starts.astype(int).tolist(), len(episode)]

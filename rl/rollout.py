@@ -77,7 +77,9 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
     quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
     obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
     rng = np.random.default_rng([seed, 0xC011EC7])
-    current: list[list[tuple]] = [[] for _ in range(num_envs)]
+    buf = _Buffers(num_envs, config.episode_steps, max(1, config.traffic.count_max))
+    t = np.zeros(num_envs, dtype=np.int64)
+    rows = np.arange(num_envs)
     done: list[list[EpisodeData]] = [[] for _ in range(num_envs)]
     while (quota > 0).any():
         kin = sim.kinematics()
@@ -94,27 +96,42 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
         r = sim.step(executed)
         ended = r.terminations | r.truncations
         next_states = np.where(ended[:, None], r.final_states, r.states)
-        for b in np.flatnonzero(quota > 0):
-            n = int(n_traffic[b])
-            current[b].append((states[b], next_states[b], chosen[b], executed[b], r.rewards[b],
-                               r.terminations[b], r.truncations[b], r.collisions[b], override[b],
-                               r.rule_violations[b], kin.ego_y_m[b], kin.ego_v_mps[b],
-                               kin.dx_m[b, :n], kin.y_m[b, :n], kin.v_mps[b, :n]))
-            if ended[b]:
-                episode = _episode(b, seed + b, n, current[b])
-                done[b].append(episode)
-                current[b] = []
-                quota[b] -= 1
-                if on_episode is not None:
-                    on_episode(episode)
+        buf.write(rows, t, obs=states, next_obs=next_states, policy_action=chosen, action=executed,
+                  reward=r.rewards, terminated=r.terminations, truncated=r.truncations,
+                  collision=r.collisions, override=override, rule_violation=r.rule_violations,
+                  ego_y=kin.ego_y_m, ego_v=kin.ego_v_mps, traffic_dx=kin.dx_m, traffic_y=kin.y_m,
+                  traffic_v=kin.v_mps)
+        t += 1
+        for b in np.flatnonzero(ended & (quota > 0)):
+            episode = buf.episode(b, int(t[b]), seed + b, int(n_traffic[b]))
+            done[b].append(episode)
+            quota[b] -= 1
+            if on_episode is not None:
+                on_episode(episode)
+        t[ended] = 0
         obs, states = r.obs, r.states
     return [e for env_episodes in done for e in env_episodes]
 
 
-def _episode(env: int, seed: int, n_traffic: int, steps: list[tuple]) -> EpisodeData:
-    columns = list(zip(*steps, strict=True))
-    arrays = {}
-    for name, values in zip(_STEP_FIELDS, columns, strict=True):
-        arrays[name] = np.array(values).reshape(len(steps), -1) if name.startswith("traffic_") \
-            else np.array(values)
-    return EpisodeData(env=env, seed=seed, n_traffic=n_traffic, **arrays)
+class _Buffers:
+    """Per-environment arrays of the episode in progress, written for all environments at once."""
+
+    def __init__(self, n_envs: int, max_steps: int, max_traffic: int) -> None:
+        shapes = {"obs": (20,), "next_obs": (20,), "traffic_dx": (max_traffic,),
+                  "traffic_y": (max_traffic,), "traffic_v": (max_traffic,)}
+        dtypes = {"policy_action": np.int64, "action": np.int64, "terminated": bool, "truncated": bool,
+                  "collision": bool, "override": bool, "rule_violation": bool}
+        self.arrays = {name: np.zeros((n_envs, max_steps, *shapes.get(name, ())),
+                                      dtype=dtypes.get(name, np.float64)) for name in _STEP_FIELDS}
+
+    def write(self, rows: np.ndarray, t: np.ndarray, **values: np.ndarray) -> None:
+        """Store one step of every environment at its own step index ``t[b]``."""
+        for name, value in values.items():
+            self.arrays[name][rows, t] = value
+
+    def episode(self, b: int, length: int, seed: int, n_traffic: int) -> EpisodeData:
+        """Copy environment ``b``'s finished episode out of the buffers."""
+        out = {name: arr[b, :length].copy() for name, arr in self.arrays.items()}
+        for name in ("traffic_dx", "traffic_y", "traffic_v"):
+            out[name] = out[name][:, :n_traffic]
+        return EpisodeData(env=b, seed=seed, n_traffic=n_traffic, **out)

@@ -1,0 +1,545 @@
+"""MCAP export and import of rollout datasets, so that Foxglove can play a rollout.
+
+One file holds two channels:
+
+* :data:`STEP_TOPIC`: one JSON message per transition (schema :data:`STEP_SCHEMA_NAME`, described by
+  :data:`STEP_JSON_SCHEMA`) carrying every column of the row. This is the channel that
+  :func:`import_mcap` reads back, exactly: float32 values are written as the shortest decimal of
+  their float64 widening, which parses back to the same float32 bits.
+* :data:`SCENE_TOPIC`: one ``foxglove.SceneUpdate`` (protobuf) per transition drawing the road in
+  the ego frame: lane boundaries, the ego box at ``x = 0`` and one box per traffic vehicle.
+
+Message ``log_time`` is the global step index in seconds (one-second steps), so episodes play one
+after another. A metadata record named ``"safelane"`` names the dataset, the format and the number
+of steps. The heavy packages (``mcap``, ``mcap_protobuf``, ``foxglove_schemas_protobuf``) are
+imported inside the functions that use them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+import struct
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+
+from safelane.rl.errors import ConfigError, SafelaneError
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import pandas as pd
+
+STEP_TOPIC: Final = "/safelane/step"
+"""Topic of the JSON step messages (the rows of the dataset)."""
+
+SCENE_TOPIC: Final = "/safelane/scene"
+"""Topic of the ``foxglove.SceneUpdate`` messages (one 3D scene per step)."""
+
+STEP_SCHEMA_NAME: Final = "safelane.Step"
+"""Schema name of the step channel."""
+
+FORMAT: Final = "safelane.mcap/1"
+"""Value of the ``format`` key of the ``safelane`` metadata record."""
+
+METADATA_NAME: Final = "safelane"
+"""Name of the MCAP metadata record written by :func:`export_mcap`."""
+
+STATE_LEN: Final = 20
+"""Length of ``obs`` and ``next_obs`` (ego_y, ego_v, then (dx, dv, dy) for six slots)."""
+
+N_ACTIONS: Final = 8
+"""Actions are integers in ``0 .. N_ACTIONS - 1``."""
+
+STEP_NS: Final = 1_000_000_000
+"""Log-time spacing of consecutive steps [ns]."""
+
+ROAD_HALF_LENGTH_M: Final = 120.0
+"""Lane boundaries are drawn from ``x = -ROAD_HALF_LENGTH_M`` to ``x = +ROAD_HALF_LENGTH_M``."""
+
+VEHICLE_SIZE_M: Final = (4.5, 1.8, 1.5)
+"""(length, width, height) of the boxes drawn for vehicles [m]."""
+
+SCENE_FRAME_ID: Final = "ego"
+"""Frame of the scene entities: x along the road relative to the ego, y lateral, z up."""
+
+_INT_FIELDS: Final = {  # name: (dtype, lowest, highest)
+    "episode_id": ("int64", -(2**63), 2**63 - 1),
+    "step": ("int32", 0, 2**31 - 1),
+    "seed": ("int64", -(2**63), 2**63 - 1),
+    "n_traffic": ("int16", 0, 2**15 - 1),
+    "policy_action": ("int8", 0, N_ACTIONS - 1),
+    "action": ("int8", 0, N_ACTIONS - 1),
+}
+_FLOAT_FIELDS: Final = ("reward", "ego_y", "ego_v")
+_BOOL_FIELDS: Final = ("terminated", "truncated", "collision", "override", "rule_violation")
+_VECTOR_FIELDS: Final = ("obs", "next_obs")
+_RAGGED_FIELDS: Final = ("traffic_dx", "traffic_y", "traffic_v")
+
+COLUMNS: Final = ("episode_id", "step", "obs", "policy_action", "action", "reward", "next_obs",
+                  "terminated", "truncated", "collision", "override", "rule_violation",
+                  "n_traffic", "seed", "ego_y", "ego_v", *_RAGGED_FIELDS)
+"""Columns of the frames that :func:`export_mcap` takes and :func:`import_mcap` returns, in order."""
+
+_DTYPES: Final = {**{k: v[0] for k, v in _INT_FIELDS.items()}, **dict.fromkeys(_FLOAT_FIELDS, "float32"),
+                  **dict.fromkeys(_BOOL_FIELDS, "bool"),
+                  **dict.fromkeys(_VECTOR_FIELDS + _RAGGED_FIELDS, "object")}
+
+_FLOAT32_MAX: Final = float(np.finfo(np.float32).max)
+
+
+def _integer_schema(name: str) -> dict[str, Any]:
+    _, low, high = _INT_FIELDS[name]
+    return {"type": "integer", "minimum": low, "maximum": high}
+
+
+def _float_list_schema(description: str, length: int | None = None) -> dict[str, Any]:
+    schema: dict[str, Any] = {"type": "array", "items": {"type": "number"}, "description": description}
+    if length is not None:
+        schema.update(minItems=length, maxItems=length)
+    return schema
+
+
+STEP_JSON_SCHEMA: Final[dict[str, Any]] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": STEP_SCHEMA_NAME,
+    "description": "One transition of a safelane rollout (physical units: m, m/s).",
+    "type": "object",
+    "properties": {
+        "episode_id": {**_integer_schema("episode_id"), "description": "Episode identifier."},
+        "step": {**_integer_schema("step"), "description": "Step index within the episode."},
+        "obs": _float_list_schema("Physical state: ego_y, ego_v, then (dx, dv, dy) for FL, FC, FR, "
+                                  "RL, RC, RR.", STATE_LEN),
+        "policy_action": {**_integer_schema("policy_action"), "description": "Action the policy chose."},
+        "action": {**_integer_schema("action"), "description": "Action executed (after the shield)."},
+        "reward": {"type": "number", "description": "Reward of the transition."},
+        "next_obs": _float_list_schema("Physical state after the step.", STATE_LEN),
+        "terminated": {"type": "boolean"},
+        "truncated": {"type": "boolean"},
+        "collision": {"type": "boolean"},
+        "override": {"type": "boolean", "description": "The shield replaced the policy action."},
+        "rule_violation": {"type": "boolean"},
+        "n_traffic": {**_integer_schema("n_traffic"), "description": "Number of traffic vehicles."},
+        "seed": {**_integer_schema("seed"), "description": "Seed of the episode."},
+        "ego_y": {"type": "number", "description": "Ego lateral position [m]."},
+        "ego_v": {"type": "number", "description": "Ego speed [m/s]."},
+        "traffic_dx": _float_list_schema("Traffic positions along the road relative to the ego [m] "
+                                         "(n_traffic entries)."),
+        "traffic_y": _float_list_schema("Traffic lateral positions [m] (n_traffic entries)."),
+        "traffic_v": _float_list_schema("Traffic speeds [m/s] (n_traffic entries)."),
+    },
+    "required": list(COLUMNS),
+    "additionalProperties": False,
+}
+"""JSON Schema (draft 2020-12) of a step message; every column of a row is a required property."""
+
+
+class McapFormatError(SafelaneError):
+    """An MCAP file (or a frame to export) does not hold a valid safelane rollout."""
+
+
+class _FieldError(Exception):
+    """A bad field of one step record (internal; wrapped into :class:`McapFormatError`)."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"field {field!r} {problem}")
+
+
+# --------------------------------------------------------------------------------------------------
+# Step records: validation shared by export (before writing) and import (after parsing)
+# --------------------------------------------------------------------------------------------------
+
+
+def _is_number(value: Any) -> bool:
+    """Whether ``value`` is a finite JSON number that fits a float32 (``bool`` is not a number)."""
+    # ``abs(x) <= max`` is False for NaN and infinities, and safe for integers of any size.
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) <= _FLOAT32_MAX
+
+
+def _check_float_list(record: dict[str, Any], name: str, length: int, what: str) -> None:
+    value = record[name]
+    if not (isinstance(value, list) and len(value) == length and all(map(_is_number, value))):
+        raise _FieldError(name, f"must be a list of {length} numbers{what}")
+
+
+def _check_record(record: dict[str, Any]) -> None:
+    """Raise :class:`_FieldError` unless ``record`` is a well-typed step record.
+
+    Args:
+        record: a parsed JSON object (or a record built by the exporter).
+    """
+    for name in COLUMNS:
+        if name not in record:
+            raise _FieldError(name, "is missing")
+    for name, (_, low, high) in _INT_FIELDS.items():
+        value = record[name]
+        if not (isinstance(value, int) and not isinstance(value, bool) and low <= value <= high):
+            raise _FieldError(name, f"must be an integer in {low}..{high}")
+    for name in _BOOL_FIELDS:
+        if not isinstance(record[name], bool):
+            raise _FieldError(name, "must be a boolean")
+    for name in _FLOAT_FIELDS:
+        if not _is_number(record[name]):
+            raise _FieldError(name, "must be a finite number")
+    for name in _VECTOR_FIELDS:
+        _check_float_list(record, name, STATE_LEN, "")
+    for name in _RAGGED_FIELDS:
+        _check_float_list(record, name, record["n_traffic"], " (n_traffic)")
+    extra = sorted(set(record) - set(COLUMNS))
+    if extra:
+        raise _FieldError(extra[0], "is not a field of a step message")
+
+
+def _row_record(columns: dict[str, np.ndarray], i: int) -> dict[str, Any]:
+    """The JSON-ready step record of row ``i`` (Python ints, bools and float64-widened float32s)."""
+    record: dict[str, Any] = {}
+    for name in COLUMNS:
+        value = columns[name][i]
+        try:
+            if name in _INT_FIELDS:
+                record[name] = int(value) if float(value).is_integer() else float(value)
+            elif name in _BOOL_FIELDS:
+                record[name] = bool(value) if isinstance(value, (bool, np.bool_)) else value
+            elif name in _FLOAT_FIELDS:
+                record[name] = float(np.float32(value))
+            else:
+                array = np.asarray(value, dtype=np.float32)
+                record[name] = array.astype(np.float64).tolist() if array.ndim == 1 else None
+        except (TypeError, ValueError, OverflowError):
+            record[name] = None  # rejected by _check_record with the field's expected type
+    return record
+
+
+# --------------------------------------------------------------------------------------------------
+# Scene: one foxglove.SceneUpdate per step
+# --------------------------------------------------------------------------------------------------
+
+
+def _cube(pb: Any, x: float, y: float, color: tuple[float, float, float, float]) -> Any:
+    """A vehicle box centred at ``(x, y)`` on the road surface."""
+    length, width, height = VEHICLE_SIZE_M
+    return pb.CubePrimitive(
+        pose=pb.Pose(position=pb.Vector3(x=x, y=y, z=height / 2), orientation=pb.Quaternion(w=1.0)),
+        size=pb.Vector3(x=length, y=width, z=height),
+        color=pb.Color(r=color[0], g=color[1], b=color[2], a=color[3]))
+
+
+def _lane_lines(pb: Any, lane_width_m: float, n_lanes: int) -> list[Any]:
+    """One line per lane boundary: lane ``i`` is centred at ``y = i * lane_width_m``."""
+    lines = []
+    for k in range(n_lanes + 1):
+        y = (k - 0.5) * lane_width_m
+        lines.append(pb.LinePrimitive(
+            type=pb.LinePrimitive.LINE_STRIP, pose=pb.Pose(orientation=pb.Quaternion(w=1.0)),
+            thickness=0.15, scale_invariant=False,
+            points=[pb.Point3(x=-ROAD_HALF_LENGTH_M, y=y), pb.Point3(x=ROAD_HALF_LENGTH_M, y=y)],
+            color=pb.Color(r=0.9, g=0.9, b=0.9, a=1.0)))
+    return lines
+
+
+EGO_COLOR: Final = (0.1, 0.8, 0.2, 1.0)
+"""Colour of the ego box (green); :data:`COLLISION_COLOR` on a colliding step."""
+
+COLLISION_COLOR: Final = (0.9, 0.1, 0.1, 1.0)
+"""Colour of the ego box on a step that ends in a collision (red)."""
+
+TRAFFIC_COLOR: Final = (0.2, 0.45, 1.0, 1.0)
+"""Colour of the traffic boxes (blue)."""
+
+
+def _scene_update(pb: Any, record: dict[str, Any], log_time: int, lanes: list[Any]) -> Any:
+    """The ``foxglove.SceneUpdate`` of one step: one entity with the lanes and the vehicle boxes."""
+    ego_color = COLLISION_COLOR if record["collision"] else EGO_COLOR
+    cubes = [_cube(pb, 0.0, record["ego_y"], ego_color)]
+    cubes += [_cube(pb, dx, y, TRAFFIC_COLOR) for dx, y in
+              zip(record["traffic_dx"], record["traffic_y"], strict=True)]
+    info = {k: record[k] for k in ("episode_id", "step", "policy_action", "action", "reward", "override")}
+    entity = pb.SceneEntity(
+        timestamp=pb.Timestamp(seconds=log_time // STEP_NS, nanos=log_time % STEP_NS),
+        frame_id=SCENE_FRAME_ID, id="road", cubes=cubes, lines=lanes,
+        metadata=[pb.KeyValuePair(key=k, value=str(v)) for k, v in info.items()])
+    return pb.SceneUpdate(entities=[entity])
+
+
+def _protobuf_classes() -> Any:
+    """A namespace with the foxglove protobuf classes used by the scene."""
+    from types import SimpleNamespace
+
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.Pose_pb2 import Pose
+    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    return SimpleNamespace(Color=Color, CubePrimitive=CubePrimitive, KeyValuePair=KeyValuePair,
+                           LinePrimitive=LinePrimitive, Point3=Point3, Pose=Pose, Quaternion=Quaternion,
+                           SceneEntity=SceneEntity, SceneUpdate=SceneUpdate, Timestamp=Timestamp,
+                           Vector3=Vector3)
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------------
+
+
+def _frame_columns(frame: pd.DataFrame) -> dict[str, np.ndarray]:
+    """The columns of ``frame`` as numpy arrays, refusing a frame that lacks one."""
+    missing = [name for name in COLUMNS if name not in frame.columns]
+    if missing:
+        raise McapFormatError(f"cannot export: the frame lacks column(s) {', '.join(missing)}")
+    return {name: frame[name].to_numpy() for name in COLUMNS}
+
+
+def _compression() -> Any:
+    """ZSTD chunk compression where ``zstandard`` is installed, else none."""
+    import importlib.util
+
+    from mcap.writer import CompressionType
+
+    return CompressionType.ZSTD if importlib.util.find_spec("zstandard") else CompressionType.NONE
+
+
+def _temporary_sibling(path: Path) -> tuple[Path, Any]:
+    """A new hidden file next to ``path``, opened for binary writing (mode 0666 less the umask)."""
+    while True:
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:  # pragma: no cover - 48 random bits
+            continue
+        return tmp, os.fdopen(fd, "wb")
+
+
+def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id: str,
+                 lane_width_m: float, n_lanes: int) -> None:
+    """Write the MCAP content (both channels and the metadata record) to an open binary stream."""
+    from mcap.writer import Writer
+    from mcap_protobuf.schema import register_schema
+
+    pb = _protobuf_classes()
+    writer = Writer(stream, compression=_compression())
+    writer.start(profile="", library="safelane")
+    step_schema = writer.register_schema(name=STEP_SCHEMA_NAME, encoding="jsonschema",
+                                         data=json.dumps(STEP_JSON_SCHEMA).encode())
+    step_channel = writer.register_channel(topic=STEP_TOPIC, message_encoding="json",
+                                           schema_id=step_schema)
+    scene_channel = writer.register_channel(topic=SCENE_TOPIC, message_encoding="protobuf",
+                                            schema_id=register_schema(writer, pb.SceneUpdate))
+    lanes = _lane_lines(pb, lane_width_m, n_lanes)
+    for i in range(n):
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported below
+            record = _row_record(columns, i)
+        try:
+            _check_record(record)
+        except _FieldError as err:
+            raise McapFormatError(f"cannot export row {i}: {err}") from None
+        log_time = i * STEP_NS
+        writer.add_message(step_channel, log_time=log_time, publish_time=log_time, sequence=i,
+                           data=json.dumps(record, allow_nan=False, separators=(",", ":")).encode())
+        writer.add_message(scene_channel, log_time=log_time, publish_time=log_time, sequence=i,
+                           data=_scene_update(pb, record, log_time, lanes).SerializeToString())
+    writer.add_metadata(METADATA_NAME, {"dataset_id": dataset_id, "format": FORMAT, "steps": str(n)})
+    writer.finish()
+
+
+def export_mcap(frame: pd.DataFrame, path: str | Path, dataset_id: str, lane_width_m: float = 3.6,
+                n_lanes: int = 3) -> int:
+    """Write a rollout frame to an MCAP file that Foxglove can play.
+
+    The file is written to a temporary sibling and renamed onto ``path`` at the end, so an interrupted
+    export never leaves a partial file at ``path`` (an existing file there is replaced).
+
+    Args:
+        frame: transitions, one row per step, in play order (sorted by episode then step), with the
+            columns of :data:`COLUMNS`.
+        path: the MCAP file to write.
+        dataset_id: identifier of the dataset, stored in the ``safelane`` metadata record.
+        lane_width_m: lane width used to draw the lane boundaries [m].
+        n_lanes: number of lanes drawn (lane 0 is centred at ``y = 0``).
+
+    Returns:
+        The number of steps written.
+
+    Raises:
+        ConfigError: ``lane_width_m`` or ``n_lanes`` is not positive.
+        McapFormatError: the frame lacks a column or a row holds a value the format cannot carry
+            (wrong length, action outside 0..7, NaN or infinity, ...).
+    """
+    if not (math.isfinite(lane_width_m) and lane_width_m > 0):
+        raise ConfigError(f"lane_width_m must be a positive number, got {lane_width_m}")
+    if int(n_lanes) != n_lanes or n_lanes < 1:
+        raise ConfigError(f"n_lanes must be a positive integer, got {n_lanes}")
+    columns = _frame_columns(frame)
+    n = len(frame)
+    path = Path(path)
+    tmp, stream = _temporary_sibling(path)
+    try:
+        with stream:
+            _write_steps(stream, columns, n, str(dataset_id), float(lane_width_m), int(n_lanes))
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return n
+
+
+# --------------------------------------------------------------------------------------------------
+# Import
+# --------------------------------------------------------------------------------------------------
+
+
+def _one_line(exc: BaseException) -> str:
+    """A library exception as one short line."""
+    from mcap.exceptions import EndOfFile, InvalidMagic
+
+    if isinstance(exc, InvalidMagic):
+        return "not an MCAP file (bad magic bytes)"
+    if isinstance(exc, (EndOfFile, struct.error)):  # struct.error: a short read of a fixed-size field
+        return "the file ends early (truncated MCAP file)"
+    text = " ".join(str(exc).split())[:200]
+    return f"corrupt MCAP file ({type(exc).__name__}{': ' + text if text else ''})"
+
+
+def _read_file(path: Path) -> tuple[dict[int, Any], list[tuple[int, bytes]], dict[str, str] | None]:
+    """Read every record of an MCAP file, in file order, validating its structure and CRCs.
+
+    Returns:
+        The step channels by id (with their schema, or ``None``), the step messages as
+        ``(channel_id, data)`` in file order, and the ``safelane`` metadata (``None`` if absent).
+    """
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, Any] = {}
+    channels: dict[int, tuple[Any, Any]] = {}
+    step_channels: dict[int, tuple[Any, Any]] = {}
+    messages: list[tuple[int, bytes]] = []
+    metadata: dict[str, str] | None = None
+    try:
+        with open(path, "rb") as stream:
+            for record in StreamReader(stream, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = (record, schemas.get(record.schema_id))
+                    if record.topic == STEP_TOPIC:
+                        step_channels[record.id] = channels[record.id]
+                elif isinstance(record, Message):
+                    if record.channel_id not in channels:
+                        raise McapFormatError(f"{path}: a message refers to channel {record.channel_id}, "
+                                              "which the file never defines")
+                    if record.channel_id in step_channels:
+                        messages.append((record.channel_id, record.data))
+                elif isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
+                    metadata = dict(record.metadata)
+    except McapFormatError:
+        raise
+    except OSError as exc:
+        raise McapFormatError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    except Exception as exc:  # noqa: BLE001 - any library failure means a corrupt file
+        empty = path.is_file() and path.stat().st_size == 0
+        raise McapFormatError(f"{path}: {'the file is empty' if empty else _one_line(exc)}") from None
+    return step_channels, messages, metadata
+
+
+def _check_step_channels(path: Path, step_channels: dict[int, Any]) -> None:
+    """Refuse a file without a step channel or with a step channel of another schema or encoding."""
+    if not step_channels:
+        raise McapFormatError(f"{path}: no {STEP_TOPIC} channel (not a safelane rollout MCAP file)")
+    for channel, schema in step_channels.values():
+        name = schema.name if schema is not None else "<none>"
+        encoding = schema.encoding if schema is not None else ""
+        if name != STEP_SCHEMA_NAME or encoding != "jsonschema" or channel.message_encoding != "json":
+            raise McapFormatError(
+                f"unknown schema {name!r} (schema encoding {encoding!r}, message encoding "
+                f"{channel.message_encoding!r}) on {STEP_TOPIC}: expected {STEP_SCHEMA_NAME!r} "
+                "(jsonschema/json)")
+
+
+def _check_metadata(path: Path, metadata: dict[str, str], n: int) -> None:
+    """Refuse a ``safelane`` record of another format, or one whose step count disagrees."""
+    fmt = metadata.get("format", FORMAT)
+    if fmt.split("/")[0] != FORMAT.split("/")[0] or fmt.split("/")[-1].split(".")[0] != "1":
+        raise McapFormatError(f"{path}: unsupported format {fmt!r} (this reader reads {FORMAT})")
+    steps = metadata.get("steps")
+    if steps is not None and steps != str(n):
+        raise McapFormatError(f"{path}: the metadata says {steps} steps but the file holds {n} "
+                              f"messages on {STEP_TOPIC}")
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"non-standard JSON constant {name}")
+
+
+def _parse_step(index: int, data: bytes) -> dict[str, Any]:
+    """Parse and validate step message ``index``."""
+    where = f"message {index} on {STEP_TOPIC}"
+    try:
+        record = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise McapFormatError(f"{where}: not valid JSON ({' '.join(str(exc).split())[:120]})") from None
+    if not isinstance(record, dict):
+        raise McapFormatError(f"{where}: must be a JSON object, got {type(record).__name__}")
+    try:
+        _check_record(record)
+    except _FieldError as err:
+        raise McapFormatError(f"{where}: {err}") from None
+    return record
+
+
+def _records_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
+    """The frame of validated step records, with the dtypes of :data:`COLUMNS`."""
+    import pandas as pd
+
+    data: dict[str, np.ndarray] = {}
+    for name in COLUMNS:
+        if _DTYPES[name] == "object":
+            column = np.empty(len(records), dtype=object)
+            for i, record in enumerate(records):
+                column[i] = np.asarray(record[name], dtype=np.float64).astype(np.float32)
+        else:
+            column = np.asarray([record[name] for record in records], dtype=_DTYPES[name])
+        data[name] = column
+    return pd.DataFrame({name: pd.Series(data[name], dtype=_DTYPES[name]) for name in COLUMNS})
+
+
+def import_mcap(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
+    """Read a rollout back from an MCAP file written by :func:`export_mcap`.
+
+    Only the :data:`STEP_TOPIC` channel is read (the scene channel is ignored); every step message is
+    validated. Rows come back in file order.
+
+    Args:
+        path: the MCAP file.
+
+    Returns:
+        ``(frame, metadata)``: the transitions with the columns and dtypes of :data:`COLUMNS`
+        (``obs``, ``next_obs`` and ``traffic_*`` as float32 arrays) and the ``safelane`` metadata
+        record (``{}`` if the file has none).
+
+    Raises:
+        McapFormatError: the file is missing, not MCAP, truncated or corrupt, has no step channel,
+            has a step channel of another schema, or holds a bad step message (the one-line message
+            names the message index, the topic and the field).
+    """
+    path = Path(path)
+    step_channels, messages, metadata = _read_file(path)
+    _check_step_channels(path, step_channels)
+    if metadata is not None:
+        _check_metadata(path, metadata, len(messages))
+    records = [_parse_step(i, data) for i, (_, data) in enumerate(messages)]
+    return _records_frame(records), metadata or {}
+
+
+__all__ = ["COLUMNS", "FORMAT", "SCENE_TOPIC", "STEP_JSON_SCHEMA", "STEP_SCHEMA_NAME", "STEP_TOPIC",
+           "McapFormatError", "export_mcap", "import_mcap"]
