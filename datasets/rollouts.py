@@ -25,12 +25,12 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
     for name in ("obs", "next_obs", "policy_action", "action", "reward", "terminated", "truncated",
                  "collision", "override", "rule_violation", "ego_y", "ego_v"):
         columns[name] = cat(name)
+    # every row of an episode has its n_traffic vehicles, so each episode is one (T, n) block
+    sizes = np.repeat([e.n_traffic for e in episodes], lengths)
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
     for name in ("traffic_dx", "traffic_y", "traffic_v"):
-        per_row = [row for e in episodes for row in getattr(e, name)]
-        sizes = [len(row) for row in per_row]
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        values = np.concatenate(per_row) if per_row and offsets[-1] else np.zeros(0, np.float32)
-        columns[name] = (values, offsets)
+        blocks = [getattr(e, name).astype(np.float32).ravel() for e in episodes]
+        columns[name] = (np.concatenate(blocks) if blocks else np.zeros(0, np.float32), offsets)
     return columns, bounds
 
 

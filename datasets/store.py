@@ -241,8 +241,10 @@ class DatasetStore:
         table = pa.Table.from_pydict(_arrow_columns(columns), schema=arrow_schema())
         tmp = f"{directory}/tmp/{os.getpid()}-{os.urandom(4).hex()}.parquet"
         sink = pa.BufferOutputStream()
+        # No dictionary encoding: float columns do not repeat, and without it files were both
+        # smaller (136 vs 148 bytes per transition) and 1.6x faster to write.
         with pq.ParquetWriter(sink, table.schema, compression="zstd", compression_level=3,
-                              write_statistics=True) as writer:
+                              use_dictionary=False, write_statistics=True) as writer:
             for lo, hi in _row_groups(episode_bounds):
                 writer.write_table(table.slice(lo, hi - lo), row_group_size=hi - lo)
         data = sink.getvalue().to_pybytes()
