@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import subprocess
+import time
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -82,9 +83,17 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
     shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
     with tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.dataset}", disable=not progress,
               leave=False) as bar:
+        start, transitions = time.perf_counter(), 0
+
+        def on_episode(episode) -> None:
+            nonlocal transitions
+            transitions += len(episode.reward)
+            bar.update(1)
+            rate = transitions / max(time.perf_counter() - start, 1e-9)
+            bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
+
         episodes = record_episodes(named.policy, cfg.episodes, highway, cfg.num_envs, cfg.seed,
-                                   shield=shield, epsilon=cfg.epsilon,
-                                   on_episode=lambda _: bar.update(1))
+                                   shield=shield, epsilon=cfg.epsilon, on_episode=on_episode)
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
     columns, bounds = episodes_to_columns(episodes, first_id)
     entry = store.write_file(cfg.dataset, columns, bounds)

@@ -198,3 +198,17 @@ def test_cli_bad_ids_are_one_line(tmp_path, args):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not any(tmp_path.iterdir()) or not (tmp_path / "x").exists()
+
+
+def test_readme_duckdb_and_polars_snippet_runs(tmp_path):
+    duckdb = pytest.importorskip("duckdb")
+    pl = pytest.importorskip("polars")
+    store = DatasetStore(tmp_path)
+    v1 = rule_collect(store, episodes=4)
+    files = store.local_files(v1)
+    df = store.read_pandas(v1)
+    mean, crashes = duckdb.sql(f"SELECT avg(reward), sum(collision::INT) FROM read_parquet({files!r})"
+                               ).fetchall()[0]
+    assert mean == pytest.approx(df["reward"].mean(), rel=1e-5) and crashes == df["collision"].sum()
+    per_episode = pl.scan_parquet(files).group_by("episode_id").agg(pl.col("reward").sum()).collect()
+    assert per_episode.height == 4
