@@ -29,6 +29,8 @@ import numpy as np
 
 from safelane.rl.errors import ConfigError, SafelaneError
 
+from .schema import COLUMN_ORDER
+
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas as pd
 
@@ -78,10 +80,9 @@ _BOOL_FIELDS: Final = ("terminated", "truncated", "collision", "override", "rule
 _VECTOR_FIELDS: Final = ("obs", "next_obs")
 _RAGGED_FIELDS: Final = ("traffic_dx", "traffic_y", "traffic_v")
 
-COLUMNS: Final = ("episode_id", "step", "obs", "policy_action", "action", "reward", "next_obs",
-                  "terminated", "truncated", "collision", "override", "rule_violation",
-                  "n_traffic", "seed", "ego_y", "ego_v", *_RAGGED_FIELDS)
-"""Columns of the frames that :func:`export_mcap` takes and :func:`import_mcap` returns, in order."""
+COLUMNS: Final = COLUMN_ORDER
+"""Columns of the frames that :func:`export_mcap` takes and :func:`import_mcap` returns, in order
+(the rollout schema's column order)."""
 
 _DTYPES: Final = {**{k: v[0] for k, v in _INT_FIELDS.items()}, **dict.fromkeys(_FLOAT_FIELDS, "float32"),
                   **dict.fromkeys(_BOOL_FIELDS, "bool"),

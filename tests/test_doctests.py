@@ -7,7 +7,8 @@ import pytest
 
 MODULES = ["safelane.rl.definitions", "safelane.rl.reward", "safelane.rl.safety_rule",
            "safelane.rl.sim", "safelane.rl.evaluation", "safelane.rl.observation",
-           "safelane.rl.qnet", "safelane.rl.rng"]
+           "safelane.rl.qnet", "safelane.rl.rng", "safelane.datasets.ids", "safelane.datasets.windows",
+           "safelane.rl.ddqn"]
 
 
 @pytest.mark.parametrize("name", MODULES)
