@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import subprocess
@@ -125,9 +124,3 @@ def code_version() -> str:
         from importlib.metadata import version
 
         return f"safelane {version('safelane')}"
-
-
-def content_hash(store: DatasetStore, dataset_id: str) -> str:
-    """A hash of a version's data files (for reproducibility checks)."""
-    manifest = store.manifest(dataset_id)
-    return hashlib.sha256("".join(f.sha256 for f in manifest.files).encode()).hexdigest()
