@@ -8,7 +8,8 @@ import pytest
 MODULES = ["safelane.rl.definitions", "safelane.rl.reward", "safelane.rl.safety_rule",
            "safelane.rl.sim", "safelane.rl.evaluation", "safelane.rl.observation",
            "safelane.rl.qnet", "safelane.rl.rng", "safelane.datasets.ids", "safelane.datasets.windows",
-           "safelane.rl.ddqn"]
+           "safelane.rl.ddqn", "safelane.predictor.features", "safelane.predictor.baselines",
+           "safelane.predictor.metrics"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -1,0 +1,112 @@
+"""Horizon metrics of a k-step predictor, in physical units, for the model and the baselines alike.
+
+Per horizon step j = 1..k: RMSE and MAE per feature group (ego_y, ego_v, dx, dv, dy); the gap
+features' displacement error (ADE over all steps, FDE at step k) and the miss rate; and, for the
+safety rule, "violation at step j" and "violation within k" scored by the minimum predicted rule
+margin: precision, recall and F1 at margin <= 0, AUPRC (average precision), and the Brier score of
+``p = sigmoid(-margin / BRIER_SCALE_M)``. A slot's features count only where the slot is occupied both
+in the last history state and in the target (a vehicle entering or leaving the sensing range is not
+a dynamics error).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+
+from safelane.rl.config import HighwayConfig
+from safelane.rl.safety_rule import static_margin
+
+from .features import DX_COLUMNS, FEATURE_GROUPS, feature_mask
+
+MISS_THRESHOLD_M: Final = 2.0
+"""A window misses when some occupied slot's dx is off by more than this at step k [m]."""
+BRIER_SCALE_M: Final = 2.0
+"""Margin scale of the probability used by the Brier score [m]."""
+
+
+def comparable_mask(last_states: np.ndarray, targets: np.ndarray, sensing_range_m: float) -> np.ndarray:
+    """``(n, k, 20)`` features that are real both at time t and at t + j."""
+    now = feature_mask(last_states, sensing_range_m)[:, None, :]
+    return now & feature_mask(targets, sensing_range_m)
+
+
+def group_errors(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, dict[str, list]]:
+    """RMSE and MAE per feature group and horizon step (``nan`` where nothing is comparable).
+
+    >>> p = np.zeros((2, 1, 20)); t = np.zeros((2, 1, 20)); t[:, 0, 1] = [1.0, 3.0]
+    >>> e = group_errors(p, t, np.ones((2, 1, 20), bool))["ego_v"]
+    >>> [round(e["rmse"][0], 4), e["mae"][0]]
+    [2.2361, 2.0]
+    """
+    err = np.asarray(pred, np.float64) - np.asarray(target, np.float64)
+    out = {}
+    for group, cols in FEATURE_GROUPS.items():
+        e, m = err[:, :, list(cols)], mask[:, :, list(cols)]
+        count = m.sum(axis=(0, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rmse = np.sqrt(np.where(m, e * e, 0).sum(axis=(0, 2)) / count)
+            mae = np.where(m, np.abs(e), 0).sum(axis=(0, 2)) / count
+        out[group] = {"rmse": rmse.tolist(), "mae": mae.tolist()}
+    return out
+
+
+def displacement(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, object]:
+    """Per-step mean |dx error| over comparable slots, ADE, FDE and the miss rate at step k."""
+    cols = list(DX_COLUMNS)
+    err = np.abs(np.asarray(pred, np.float64)[:, :, cols] - np.asarray(target, np.float64)[:, :, cols])
+    m = mask[:, :, cols]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_step = np.where(m, err, 0).sum(axis=(0, 2)) / m.sum(axis=(0, 2))
+    worst_final = np.where(m[:, -1], err[:, -1], 0).max(axis=1)
+    return {"per_step": per_step.tolist(), "ade": float(np.nanmean(per_step)), "fde": float(per_step[-1]),
+            "miss_rate": float(np.mean(worst_final > MISS_THRESHOLD_M))}
+
+
+def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
+    """Area under the precision-recall curve as average precision (ties broken by order).
+
+    >>> average_precision(np.array([1, 0, 1, 0]), np.array([0.9, 0.8, 0.7, 0.1]))
+    0.8333333333333333
+    """
+    labels = np.asarray(labels, bool)
+    if not labels.any():
+        return float("nan")
+    order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
+    hits = labels[order]
+    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    return float(precision[hits].mean())
+
+
+def classification(labels: np.ndarray, margins: np.ndarray) -> dict[str, float]:
+    """Precision, recall, F1 (violation = margin <= 0), AUPRC and Brier score of one binary task."""
+    labels = np.asarray(labels, bool)
+    margins = np.asarray(margins, np.float64)
+    predicted = margins <= 0
+    tp = float(np.sum(predicted & labels))
+    precision = tp / predicted.sum() if predicted.any() else float("nan")
+    recall = tp / labels.sum() if labels.any() else float("nan")
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    finite = np.clip(np.where(np.isfinite(margins), margins, 1e6), -1e6, 1e6)
+    prob = 1.0 / (1.0 + np.exp(np.clip(finite / BRIER_SCALE_M, -50, 50)))
+    return {"precision": precision, "recall": recall, "f1": f1,
+            "auprc": average_precision(labels, -finite), "brier": float(np.mean((prob - labels) ** 2)),
+            "positives": int(labels.sum()), "n": int(len(labels))}
+
+
+def rule_metrics(pred: np.ndarray, target: np.ndarray, cfg: HighwayConfig) -> dict[str, object]:
+    """"Violation at step j" (each j) and "violation within k" scored by predicted rule margins."""
+    true_violation = static_margin(target, cfg) <= 0                       # (n, k)
+    margins = static_margin(pred, cfg)                                      # (n, k)
+    at_step = [classification(true_violation[:, j], margins[:, j]) for j in range(target.shape[1])]
+    within = classification(true_violation.any(axis=1), margins.min(axis=1))
+    return {"at_step": at_step, "within_k": within}
+
+
+def evaluate_predictions(pred: np.ndarray, last_states: np.ndarray, target: np.ndarray,
+                         cfg: HighwayConfig) -> dict[str, object]:
+    """All metrics of one predictor on one set of windows."""
+    mask = comparable_mask(last_states, target, cfg.sensing_range_m)
+    return {"groups": group_errors(pred, target, mask), "displacement": displacement(pred, target, mask),
+            "rule": rule_metrics(pred, target, cfg)}

@@ -1,0 +1,62 @@
+"""Metric functions on worked numbers."""
+
+import numpy as np
+import pytest
+
+from safelane.predictor.baselines import constant_velocity
+from safelane.predictor.metrics import (
+    average_precision,
+    classification,
+    displacement,
+    evaluate_predictions,
+    group_errors,
+)
+from safelane.rl.config import HighwayConfig
+
+
+def test_average_precision_worked_by_hand():
+    # ranks: 1 (hit) p=1, 2 miss, 3 (hit) p=2/3 -> AP = (1 + 2/3) / 2
+    assert average_precision(np.array([1, 0, 1, 0]), np.array([0.9, 0.8, 0.7, 0.1])) == pytest.approx(5 / 6)
+    assert average_precision(np.array([1, 1]), np.array([0.2, 0.1])) == 1.0
+    assert np.isnan(average_precision(np.array([0, 0]), np.array([1.0, 2.0])))
+
+
+def test_classification_worked_by_hand():
+    labels = np.array([True, True, False, False, True])
+    margins = np.array([-1.0, 3.0, -2.0, 5.0, 0.0])          # predicted: T, F, T, F, T
+    c = classification(labels, margins)
+    assert c["precision"] == pytest.approx(2 / 3) and c["recall"] == pytest.approx(2 / 3)
+    assert c["f1"] == pytest.approx(2 / 3)
+    p = 1 / (1 + np.exp(margins / 2.0))
+    assert c["brier"] == pytest.approx(np.mean((p - labels) ** 2))
+    assert classification(labels, np.full(5, np.inf))["brier"] == pytest.approx(3 / 5)
+
+
+def test_group_errors_and_displacement_respect_the_mask():
+    pred, target = np.zeros((2, 2, 20)), np.zeros((2, 2, 20))
+    target[:, :, 5] = [[1.0, 2.0], [3.0, 4.0]]                 # FC dx errors
+    target[:, :, 2] = 99.0                                     # FL dx error, masked out below
+    mask = np.ones((2, 2, 20), bool)
+    mask[:, :, 2:5] = False
+    d = displacement(pred, target, mask)
+    # per step: mean |err| over the 5 comparable dx columns of 2 windows
+    assert d["per_step"] == pytest.approx([(1 + 3) / 10, (2 + 4) / 10])
+    assert d["fde"] == pytest.approx(0.6)
+    assert d["miss_rate"] == pytest.approx(0.5)                 # |err| 2.0 is not above 2 m; 4.0 is
+    g = group_errors(pred, target, mask)["dx"]
+    assert g["mae"] == pytest.approx(d["per_step"])
+    assert g["rmse"][0] == pytest.approx(np.sqrt((1 + 9) / 10))
+
+
+def test_perfect_prediction_scores_perfectly():
+    cfg = HighwayConfig()
+    rng = np.random.default_rng(0)
+    last = np.tile(np.r_[3.6, 27.0, [120.0, 5.0, 3.6] + [30.0, -3.0, 0.0] + [120.0, 5.0, -3.6]
+                         + [-120.0, -5.0, 3.6, -120.0, -5.0, 0.0, -120.0, -5.0, -3.6]], (50, 1))
+    last[:, 5] = rng.uniform(15, 60, 50)
+    states = last[:, None, :]
+    target = constant_velocity(states, 3, 1.0)
+    m = evaluate_predictions(target, last, target, cfg)
+    assert m["displacement"]["ade"] == 0.0 and m["displacement"]["miss_rate"] == 0.0
+    within = m["rule"]["within_k"]
+    assert within["positives"] > 0 and within["f1"] == 1.0 and within["auprc"] == 1.0
