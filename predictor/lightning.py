@@ -1,0 +1,108 @@
+"""A thin LightningModule and LightningDataModule around :class:`StatePredictor`.
+
+The data module holds the episode-aware windows of :mod:`safelane.datasets.windows` in memory and
+serves batches by slicing a seeded permutation (no per-sample collate, ``num_workers=0``: the model is
+tiny and per-step overhead would dominate on a 2-core CPU). The loss is the mean squared error of the
+normalized deltas over comparable features only (a slot empty at time t or at t + j is masked out).
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+
+from safelane.datasets.windows import SequenceWindows
+
+from .model import StatePredictor
+
+
+class WindowBatches:
+    """An iterable of ``(states, actions, targets)`` tensors over some windows, reshuffled each pass."""
+
+    def __init__(self, windows: SequenceWindows, index: np.ndarray, batch_size: int, shuffle: bool,
+                 seed: int) -> None:
+        batch = windows.get(index)
+        self.states = torch.from_numpy(batch.states)
+        self.actions = torch.from_numpy(batch.actions)
+        self.targets = torch.from_numpy(batch.targets)
+        self.batch_size, self.shuffle = batch_size, shuffle
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __len__(self) -> int:
+        return (len(self.states) + self.batch_size - 1) // self.batch_size
+
+    def __iter__(self):
+        n = len(self.states)
+        order = torch.randperm(n, generator=self.generator) if self.shuffle else torch.arange(n)
+        for start in range(0, n, self.batch_size):
+            idx = order[start:start + self.batch_size]
+            yield self.states[idx], self.actions[idx], self.targets[idx]
+
+
+class WindowDataModule(L.LightningDataModule):
+    """Train/val/test windows of one dataset version (split by episode)."""
+
+    def __init__(self, windows: SequenceWindows, split: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 batch_size: int = 512, seed: int = 0) -> None:
+        super().__init__()
+        self.windows, self.split, self.batch_size, self.seed = windows, split, batch_size, seed
+
+    def train_dataloader(self):
+        """Shuffled training batches."""
+        return WindowBatches(self.windows, self.split[0], self.batch_size, True, self.seed)
+
+    def val_dataloader(self):
+        """Validation batches in order."""
+        return WindowBatches(self.windows, self.split[1], self.batch_size, False, self.seed)
+
+    def test_dataloader(self):
+        """Test batches in order."""
+        return WindowBatches(self.windows, self.split[2], self.batch_size, False, self.seed)
+
+
+class PredictorModule(L.LightningModule):
+    """Masked delta regression for :class:`StatePredictor`."""
+
+    def __init__(self, model: StatePredictor, lr: float = 1e-3) -> None:
+        super().__init__()
+        self.model, self.lr = model, lr
+
+    def loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Mean squared normalized-delta error over comparable features."""
+        m = self.model
+        pred = m.normalized_deltas(states, actions)
+        want = (targets - states[:, -1:, :]) / m.delta_std
+        mask = comparable(states[:, -1:, :], targets, m.dx_index, m.sensing_range_m)
+        return ((pred - want) ** 2 * mask).sum() / mask.sum().clamp_min(1.0)
+
+    def training_step(self, batch, batch_idx):
+        """Loss of one training batch (logged as train_loss)."""
+        loss = self.loss(*batch)
+        self.log("train_loss", loss, prog_bar=True, batch_size=len(batch[0]))
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        """Log val_loss (ModelCheckpoint and EarlyStopping watch it)."""
+        self.log("val_loss", self.loss(*batch), prog_bar=True, batch_size=len(batch[0]))
+
+    def test_step(self, batch, batch_idx):
+        """Log test_loss."""
+        self.log("test_loss", self.loss(*batch), batch_size=len(batch[0]))
+
+    def configure_optimizers(self):
+        """Adam on the model's parameters."""
+        return torch.optim.Adam(self.model.parameters(), lr=self.lr)
+
+
+def comparable(last: torch.Tensor, targets: torch.Tensor, dx_index: torch.Tensor,
+               sensing_range_m: float) -> torch.Tensor:
+    """Float mask ``(n, k, 20)`` of comparable features (torch twin of ``metrics.comparable_mask``).
+
+    Ego features always count; a slot's features count where it is occupied at t and at t + j.
+    """
+    occupied = (last.index_select(-1, dx_index).abs() < sensing_range_m) & \
+               (targets.index_select(-1, dx_index).abs() < sensing_range_m)          # (n, k, 6)
+    slots = occupied.repeat_interleave(3, dim=-1).to(targets.dtype)                 # (n, k, 18)
+    ego = torch.ones_like(targets[..., :2])
+    return torch.cat([ego, slots], dim=-1)

@@ -1,0 +1,56 @@
+"""The Lightning wrapper: masked loss, fast_dev_run and a short fit that learns."""
+
+import lightning as L
+import numpy as np
+import torch
+
+from safelane.datasets.windows import SequenceWindows
+from safelane.predictor.features import Normalizer
+from safelane.predictor.lightning import PredictorModule, WindowDataModule, comparable
+from safelane.predictor.metrics import comparable_mask
+from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.rl.config import HighwayConfig
+from safelane.rl.policies import RulePolicy
+from safelane.rl.rollout import record_episodes
+
+
+def windows_from_rollouts(episodes=12):
+    cfg = HighwayConfig()
+    eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=0)
+    ep = np.concatenate([np.full(len(e.reward), i) for i, e in enumerate(eps)])
+    cat = lambda f: np.concatenate([getattr(e, f) for e in eps])  # noqa: E731
+    return SequenceWindows.build(ep, cat("obs").astype(np.float32), cat("next_obs").astype(np.float32),
+                                 cat("action"), history=10, horizon=5)
+
+
+def setup(hidden=16):
+    w = windows_from_rollouts()
+    split = w.split(seed=0)
+    train = w.get(split[0])
+    model = StatePredictor(PredictorConfig(hidden=hidden), Normalizer.fit(train.states, train.targets))
+    return w, split, model
+
+
+def test_torch_mask_matches_numpy_mask():
+    w, split, model = setup()
+    b = w.get(split[0][:200])
+    ref = comparable_mask(b.states[:, -1], b.targets, 120.0)
+    got = comparable(torch.from_numpy(b.states[:, -1:]), torch.from_numpy(b.targets), model.dx_index, 120.0)
+    np.testing.assert_array_equal(got.numpy().astype(bool), ref)
+
+
+def test_fast_dev_run_and_a_short_fit_reduces_validation_loss():
+    torch.manual_seed(0)
+    w, split, model = setup()
+    data = WindowDataModule(w, split, batch_size=256)
+    module = PredictorModule(model, lr=3e-3)
+    L.Trainer(fast_dev_run=True, accelerator="cpu", logger=False, enable_progress_bar=False,
+              enable_model_summary=False).fit(module, datamodule=data)
+    val = data.val_dataloader()
+    with torch.no_grad():
+        before = np.mean([module.loss(*b).item() for b in val])
+    L.Trainer(max_epochs=12, accelerator="cpu", logger=False, enable_checkpointing=False,
+              enable_progress_bar=False, enable_model_summary=False).fit(module, datamodule=data)
+    with torch.no_grad():
+        after = np.mean([module.loss(*b).item() for b in val])
+    assert np.isfinite(after) and after < 0.85 * before
