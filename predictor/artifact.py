@@ -1,0 +1,164 @@
+"""The frozen predictor artifact: one ``.safetensors`` file plus its recorded sha256.
+
+The file holds the weights and normalization tensors and, in the safetensors header, a JSON metadata
+string (format version, architecture, feature and action names, h, k, dt, dataset id and manifest
+hash, metrics summary, package versions). ``<file>.sha256`` beside it records the file's hash.
+:meth:`FrozenPredictor.load` verifies that hash, validates the metadata strictly and reads tensors with
+the safetensors parser only: nothing is ever unpickled, so a pickle payload under any name is
+refused before it can run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import torch
+
+from safelane.rl.definitions import ACTION_NAMES, FEATURE_NAMES
+from safelane.rl.errors import SafelaneError
+
+from .features import Normalizer
+from .model import PredictorConfig, StatePredictor
+
+FORMAT_VERSION: Final = 1
+"""Version of the artifact layout; a newer one is refused."""
+METADATA_KEY: Final = "safelane.predictor"
+"""Key of the JSON metadata in the safetensors header."""
+
+
+class ArtifactError(SafelaneError):
+    """A predictor artifact is missing, tampered with, not safetensors, or does not fit the env."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _replace_atomically(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[str, Any]) -> Path:
+    """Freeze ``model`` into ``path`` (write then rename; the sidecar hash is written last)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    cfg = model.config
+    meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
+            "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
+            "feature_names": list(FEATURE_NAMES), "action_names": list(ACTION_NAMES),
+            "sensing_range_m": model.sensing_range_m,
+            "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
+    tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    _replace_atomically(path, lambda tmp: save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(meta)}))
+    digest = _sha256(path)
+    _replace_atomically(Path(f"{path}.sha256"), lambda tmp: Path(tmp).write_text(f"{digest}  {path.name}\n"))
+    return path
+
+
+class FrozenPredictor:
+    """A loaded, validated predictor for batched inference."""
+
+    def __init__(self, model: StatePredictor, metadata: dict[str, Any]) -> None:
+        self.model = model.eval()
+        self.metadata = metadata
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, expect: dict[str, Any] | None = None) -> FrozenPredictor:
+        """Verify, validate and load an artifact.
+
+        Args:
+            path: the ``.safetensors`` file (its ``.sha256`` sidecar must sit beside it).
+            expect: metadata values the caller's environment requires (for example ``history``,
+                ``horizon``, ``dt_s``); any difference is an error naming the field.
+        """
+        path = Path(path)
+        meta, tensors = _read_verified(path)
+        _validate(meta, path, expect or {})
+        cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"])
+        stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
+        model = StatePredictor(cfg, stats, meta["sensing_range_m"])
+        try:
+            model.load_state_dict(tensors, strict=True)
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()[0:2]
+            raise ArtifactError(f"{path}: tensors do not fit the recorded architecture ({' '.join(first)})") \
+                from None
+        return cls(model, meta)
+
+    def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``(n, k, 20)`` predicted physical states for ``states (n, h, 20)`` and ``actions (n, h)``."""
+        with torch.inference_mode():
+            out = self.model(torch.as_tensor(np.asarray(states, dtype=np.float32)),
+                             torch.as_tensor(np.asarray(actions, dtype=np.int64)))
+        return out.numpy()
+
+
+def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    from safetensors import SafetensorError, safe_open
+
+    if not path.is_file():
+        raise ArtifactError(f"predictor artifact {path} does not exist")
+    sidecar = Path(f"{path}.sha256")
+    if not sidecar.is_file():
+        raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
+    recorded = sidecar.read_text().split()[0] if sidecar.read_text().split() else ""
+    if _sha256(path) != recorded:
+        raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            header = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ArtifactError(f"{path} is not a safetensors predictor artifact ({exc})") from None
+    if METADATA_KEY not in header:
+        raise ArtifactError(f"{path} has no safelane predictor metadata")
+    try:
+        meta = json.loads(header[METADATA_KEY])
+    except json.JSONDecodeError:
+        raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
+    return meta, tensors
+
+
+_REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers": int, "history": int,
+                    "horizon": int, "feature_names": list, "action_names": list,
+                    "sensing_range_m": (int, float)}
+
+
+def _validate(meta: Any, path: Path, expect: dict[str, Any]) -> None:
+    if not isinstance(meta, dict):
+        raise ArtifactError(f"{path}: predictor metadata must be a JSON object")
+    for key, kind in _REQUIRED.items():
+        if key not in meta:
+            raise ArtifactError(f"{path}: metadata lacks {key!r}")
+        if not isinstance(meta[key], kind) or isinstance(meta[key], bool):
+            raise ArtifactError(f"{path}: metadata {key!r} has the wrong type")
+    if meta["format_version"] > FORMAT_VERSION:
+        raise ArtifactError(f"{path}: artifact format {meta['format_version']} is newer than this safelane "
+                            f"reads ({FORMAT_VERSION})")
+    if meta["feature_names"] != list(FEATURE_NAMES):
+        raise ArtifactError(f"{path}: feature names do not match the environment's 20 indicators")
+    if meta["action_names"] != list(ACTION_NAMES):
+        raise ArtifactError(f"{path}: action names do not match the environment's action set")
+    for key, value in expect.items():
+        if meta.get(key) != value:
+            raise ArtifactError(f"{path}: {key} is {meta.get(key)!r} in the artifact but the environment "
+                                f"needs {value!r}")

@@ -1,0 +1,92 @@
+"""The frozen artifact: round trip, integrity, no unpickling, and metadata checks."""
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
+from safelane.predictor.features import Normalizer
+from safelane.predictor.model import PredictorConfig, StatePredictor
+
+
+@pytest.fixture
+def artifact(tmp_path):
+    rng = np.random.default_rng(0)
+    states = (rng.standard_normal((64, 10, 20)) * 10).astype(np.float32)
+    torch.manual_seed(0)
+    model = StatePredictor(PredictorConfig(cell="lstm", hidden=12), Normalizer.fit(states, states[:, :5]))
+    path = save_artifact(tmp_path / "predictor.safetensors", model, {"dt_s": 1.0, "dataset": "r@v1"})
+    return path, model, states, rng.integers(0, 8, (64, 10))
+
+
+def test_round_trip_gives_identical_predictions(artifact):
+    path, model, states, actions = artifact
+    frozen = FrozenPredictor.load(path, expect={"history": 10, "horizon": 5, "dt_s": 1.0})
+    with torch.no_grad():
+        ref = model(torch.from_numpy(states), torch.from_numpy(actions)).numpy()
+    np.testing.assert_array_equal(frozen.predict(states, actions), ref)
+    assert frozen.metadata["dataset"] == "r@v1" and frozen.metadata["cell"] == "lstm"
+
+
+def test_flipped_byte_is_refused(artifact):
+    path = artifact[0]
+    data = bytearray(path.read_bytes())
+    data[-10] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(ArtifactError, match="sha256"):
+        FrozenPredictor.load(path)
+
+
+class Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize("name", ["evil.safetensors", "evil.ckpt", "evil.pt"])
+def test_pickle_payload_is_refused_without_running(tmp_path, name):
+    marker = tmp_path / "pwned"
+    path = tmp_path / name
+    path.write_bytes(pickle.dumps(Payload(str(marker))))
+    import hashlib
+
+    (tmp_path / f"{name}.sha256").write_text(hashlib.sha256(path.read_bytes()).hexdigest())
+    with pytest.raises(ArtifactError, match="not a safetensors"):
+        FrozenPredictor.load(path)
+    assert not marker.exists()
+
+
+def test_missing_sidecar_and_mismatched_metadata(artifact, tmp_path):
+    path = artifact[0]
+    with pytest.raises(ArtifactError, match="horizon is 5 in the artifact but the environment needs 3"):
+        FrozenPredictor.load(path, expect={"horizon": 3})
+    with pytest.raises(ArtifactError, match="dt_s"):
+        FrozenPredictor.load(path, expect={"dt_s": 0.5})
+    (tmp_path / "predictor.safetensors.sha256").unlink()
+    with pytest.raises(ArtifactError, match="no recorded sha256"):
+        FrozenPredictor.load(path)
+
+
+def test_wrong_feature_names_are_refused(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    rng = np.random.default_rng(1)
+    states = rng.standard_normal((8, 10, 20)).astype(np.float32)
+    model = StatePredictor(PredictorConfig(hidden=4), Normalizer.fit(states, states[:, :5]))
+    path = save_artifact(tmp_path / "p.safetensors", model, {})
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = json.loads(fh.metadata()["safelane.predictor"])
+    meta["feature_names"][0] = "ego_x"
+    save_file(load_file(str(path)), str(path), metadata={"safelane.predictor": json.dumps(meta)})
+    import hashlib
+
+    (tmp_path / "p.safetensors.sha256").write_text(hashlib.sha256(path.read_bytes()).hexdigest())
+    with pytest.raises(ArtifactError, match="feature names"):
+        FrozenPredictor.load(path)
