@@ -10,10 +10,8 @@ refused before it can run.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Final
 
@@ -22,6 +20,7 @@ import torch
 
 from safelane.rl.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.rl.errors import SafelaneError
+from safelane.rl.fileio import replace_atomically, sha256_file
 
 from .features import Normalizer
 from .model import PredictorConfig, StatePredictor
@@ -36,26 +35,6 @@ class ArtifactError(SafelaneError):
     """A predictor artifact is missing, tampered with, not safetensors, or does not fit the env."""
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _replace_atomically(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[str, Any]) -> Path:
     """Freeze ``model`` into ``path`` (write then rename; the sidecar hash is written last)."""
     from safetensors.torch import save_file
@@ -68,9 +47,9 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
             "sensing_range_m": model.sensing_range_m,
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    _replace_atomically(path, lambda tmp: save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(meta)}))
-    digest = _sha256(path)
-    _replace_atomically(Path(f"{path}.sha256"), lambda tmp: Path(tmp).write_text(f"{digest}  {path.name}\n"))
+    replace_atomically(path, lambda tmp: save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(meta)}))
+    digest = sha256_file(path)
+    replace_atomically(Path(f"{path}.sha256"), lambda tmp: Path(tmp).write_text(f"{digest}  {path.name}\n"))
     return path
 
 
@@ -121,7 +100,7 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]
     if not sidecar.is_file():
         raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
     recorded = sidecar.read_text().split()[0] if sidecar.read_text().split() else ""
-    if _sha256(path) != recorded:
+    if sha256_file(path) != recorded:
         raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
     try:
         with safe_open(str(path), framework="pt") as fh:

@@ -9,10 +9,7 @@ sha256 before reading a byte of the arrays.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +18,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
 from safelane.rl.errors import SafelaneError
+from safelane.rl.fileio import replace_atomically, sha256_file, write_text_atomic
 
 FORMAT_VERSION = 1
 """Version of the checkpoint layout; a newer one is refused."""
@@ -30,48 +28,20 @@ class CheckpointError(SafelaneError):
     """A checkpoint is missing, tampered with, truncated or from an incompatible run."""
 
 
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and an atomic rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(directory: Path, stem: str, arrays: dict[str, np.ndarray], state: dict[str, Any],
                     counter: int) -> Path:
     """Write a new checkpoint and retire the previous one; returns the arrays' path."""
     directory = Path(directory)
     name = f"{stem}-{counter}.safetensors"
-    tmp = directory / f".{name}.tmp"
-    save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp))
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, directory / name)
+    replace_atomically(directory / name,
+                       lambda tmp: save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, tmp))
     meta = {"format_version": FORMAT_VERSION, "arrays": name, "sha256": sha256_file(directory / name),
             "bytes": (directory / name).stat().st_size, "state": state}
     write_text_atomic(directory / f"{stem}.json", json.dumps(meta, indent=1))
     for old in directory.glob(f"{stem}-*.safetensors"):
         if old.name != name:
             old.unlink(missing_ok=True)
-    for stale in directory.glob(f".{stem}-*.safetensors.tmp"):  # left by an earlier crash
+    for stale in directory.glob(f".{stem}-*.safetensors*.tmp"):  # left by an earlier crash
         stale.unlink(missing_ok=True)
     return directory / name
 

@@ -19,11 +19,12 @@ from tqdm.auto import tqdm
 from safelane.rl.config import HighwayConfig
 from safelane.rl.errors import ConfigError
 from safelane.rl.evaluation import overall, run_episodes
+from safelane.rl.fileio import write_text_atomic
 from safelane.rl.policies import GreedyQPolicy, Policy, RulePolicy
 from safelane.rl.qnet import N_PARAMS
 from safelane.rl.safety import HandcraftedSafety
 
-from .checkpoint import CheckpointError, load_checkpoint, write_text_atomic
+from .checkpoint import CheckpointError, load_checkpoint
 from .plots import collision_bars
 from .train_agent import CHECKPOINT_STEM, CONFIG_FILE, TrainAgentConfig
 

@@ -21,9 +21,10 @@ from tqdm.auto import tqdm
 from safelane.rl.config import HighwayConfig
 from safelane.rl.ddqn import DDQNConfig
 from safelane.rl.errors import ConfigError
+from safelane.rl.fileio import write_text_atomic
 from safelane.rl.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, write_text_atomic
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .plots import learning_curve
 
 CONFIG_FILE = "config.json"
