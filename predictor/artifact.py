@@ -28,6 +28,8 @@ from .model import PredictorConfig, StatePredictor
 FORMAT_VERSION: Final = 1
 """Version of the artifact layout; a newer one is refused."""
 METADATA_KEY: Final = "safelane.predictor"
+COMPILED_MAX_BATCH: Final = 8
+"""Largest batch predicted by the compiled small-batch kernels rather than by torch."""
 """Key of the JSON metadata in the safetensors header."""
 
 
@@ -44,7 +46,7 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
     meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
             "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
             "feature_names": list(FEATURE_NAMES), "action_names": list(ACTION_NAMES),
-            "sensing_range_m": model.sensing_range_m,
+            "sensing_range_m": model.sensing_range_m, "dt_s": model.dt_s,
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     replace_atomically(path, lambda tmp: save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(meta)}))
@@ -57,8 +59,11 @@ class FrozenPredictor:
     """A loaded, validated predictor for batched inference."""
 
     def __init__(self, model: StatePredictor, metadata: dict[str, Any]) -> None:
+        from .fast import CompiledPredictor
+
         self.model = model.eval()
         self.metadata = metadata
+        self.compiled = CompiledPredictor(self.model)
 
     @classmethod
     def load(cls, path: str | os.PathLike, expect: dict[str, Any] | None = None) -> FrozenPredictor:
@@ -74,7 +79,7 @@ class FrozenPredictor:
         _validate(meta, path, expect or {})
         cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"])
         stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
-        model = StatePredictor(cfg, stats, meta["sensing_range_m"])
+        model = StatePredictor(cfg, stats, meta["sensing_range_m"], meta["dt_s"])
         try:
             model.load_state_dict(tensors, strict=True)
         except RuntimeError as exc:
@@ -84,7 +89,13 @@ class FrozenPredictor:
         return cls(model, meta)
 
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """``(n, k, 20)`` predicted physical states for ``states (n, h, 20)`` and ``actions (n, h)``."""
+        """``(n, k, 20)`` predicted physical states for ``states (n, h, 20)`` and ``actions (n, h)``.
+
+        Up to :data:`COMPILED_MAX_BATCH` windows run in the compiled kernels of
+        :mod:`safelane.predictor.fast`; larger batches run the torch model under inference mode.
+        """
+        if len(states) <= COMPILED_MAX_BATCH:
+            return self.compiled.predict(states, actions)
         with torch.inference_mode():
             out = self.model(torch.as_tensor(np.asarray(states, dtype=np.float32)),
                              torch.as_tensor(np.asarray(actions, dtype=np.int64)))
@@ -119,7 +130,7 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]
 
 _REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers": int, "history": int,
                     "horizon": int, "feature_names": list, "action_names": list,
-                    "sensing_range_m": (int, float)}
+                    "sensing_range_m": (int, float), "dt_s": (int, float)}
 
 
 def _validate(meta: Any, path: Path, expect: dict[str, Any]) -> None:

@@ -2,8 +2,8 @@
 
 The data module holds the episode-aware windows of :mod:`safelane.datasets.windows` in memory and
 serves batches by slicing a seeded permutation (no per-sample collate, ``num_workers=0``: the model is
-tiny and per-step overhead would dominate on a 2-core CPU). The loss is the mean squared error of the
-normalized deltas over comparable features only (a slot empty at time t or at t + j is masked out).
+tiny and per-step overhead would dominate on a 2-core CPU). The loss is a smooth-L1 (Huber) error of the
+normalized residuals over comparable features only (a slot empty at time t or at t + j is masked out).
 """
 
 from __future__ import annotations
@@ -18,26 +18,27 @@ from .model import StatePredictor
 
 
 class WindowBatches:
-    """An iterable of ``(states, actions, targets)`` tensors over some windows, reshuffled each pass."""
+    """An iterable of ``(states, actions, targets)`` tensors over some windows, reshuffled each pass.
+
+    Windows are gathered from the packed episode arrays one batch at a time (one numpy fancy-index per
+    batch), so memory stays at the size of the dataset rather than h + k copies of it.
+    """
 
     def __init__(self, windows: SequenceWindows, index: np.ndarray, batch_size: int, shuffle: bool,
                  seed: int) -> None:
-        batch = windows.get(index)
-        self.states = torch.from_numpy(batch.states)
-        self.actions = torch.from_numpy(batch.actions)
-        self.targets = torch.from_numpy(batch.targets)
+        self.windows, self.index = windows, np.asarray(index)
         self.batch_size, self.shuffle = batch_size, shuffle
-        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
-        return (len(self.states) + self.batch_size - 1) // self.batch_size
+        return (len(self.index) + self.batch_size - 1) // self.batch_size
 
     def __iter__(self):
-        n = len(self.states)
-        order = torch.randperm(n, generator=self.generator) if self.shuffle else torch.arange(n)
-        for start in range(0, n, self.batch_size):
-            idx = order[start:start + self.batch_size]
-            yield self.states[idx], self.actions[idx], self.targets[idx]
+        order = self.rng.permutation(self.index) if self.shuffle else self.index
+        for start in range(0, len(order), self.batch_size):
+            batch = self.windows.get(order[start:start + self.batch_size])
+            yield torch.from_numpy(batch.states), torch.from_numpy(batch.actions), \
+                torch.from_numpy(batch.targets)
 
 
 class WindowDataModule(L.LightningDataModule):
@@ -62,19 +63,28 @@ class WindowDataModule(L.LightningDataModule):
 
 
 class PredictorModule(L.LightningModule):
-    """Masked delta regression for :class:`StatePredictor`."""
+    """Masked, robust residual regression for :class:`StatePredictor`.
 
-    def __init__(self, model: StatePredictor, lr: float = 1e-3) -> None:
+    Args:
+        model: the predictor.
+        lr: Adam learning rate.
+        huber_beta: where the smooth-L1 loss turns from quadratic to linear, in normalized units. The
+            residuals are heavy-tailed (a slot that changes vehicle jumps by tens of metres), and a
+            squared loss would make the model hedge toward those jumps and lose on typical windows.
+    """
+
+    def __init__(self, model: StatePredictor, lr: float = 1e-3, huber_beta: float = 0.01) -> None:
         super().__init__()
-        self.model, self.lr = model, lr
+        self.model, self.lr, self.huber_beta = model, lr, huber_beta
 
     def loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """Mean squared normalized-delta error over comparable features."""
         m = self.model
         pred = m.normalized_deltas(states, actions)
-        want = (targets - states[:, -1:, :]) / m.delta_std
+        want = (targets - m.extrapolate(states)) / m.delta_std
         mask = comparable(states[:, -1:, :], targets, m.dx_index, m.sensing_range_m)
-        return ((pred - want) ** 2 * mask).sum() / mask.sum().clamp_min(1.0)
+        err = torch.nn.functional.smooth_l1_loss(pred, want, reduction="none", beta=self.huber_beta)
+        return (err * mask).sum() / mask.sum().clamp_min(1.0)
 
     def training_step(self, batch, batch_idx):
         """Loss of one training batch (logged as train_loss)."""

@@ -2,8 +2,12 @@
 
 Input per history step: the normalized state, the six slot presence bits and the one-hot executed
 action (the current action included). The encoder's last hidden state feeds one linear head that
-outputs all k future states at once as normalized deltas from the last history state; ``forward``
-returns physical states. Normalization tensors are buffers, so they travel with the weights.
+outputs all k future states at once as normalized deltas. The deltas are residuals on the
+constant-relative-velocity extrapolation of the last state (occupied slots move by ``j * dt * dv``),
+so a head that outputs zero *is* that physics baseline and training only learns the corrections:
+reactions of traffic and of the behaviour policy, lane changes, slots changing vehicle.
+``forward`` returns physical states. Normalization tensors and the step times are buffers, so they
+travel with the weights.
 """
 
 from __future__ import annotations
@@ -15,7 +19,14 @@ from torch import nn
 
 from safelane.rl.definitions import N_ACTIONS, STATE_DIM
 
-from .features import DX_COLUMNS, INPUT_DIM, N_SLOTS, Normalizer
+from .features import DV_COLUMNS, DX_COLUMNS, INPUT_DIM, N_SLOTS, Normalizer
+
+OUTPUT_DEAD_ZONE = 0.05
+"""Head outputs within this many output units of zero are exactly zero (``softshrink``).
+
+Constant velocity is exact for ~95 % of slot entries at step 1 (the simulator integrates
+``dx`` with the speeds at the start of the step); without a dead zone the network's output noise on
+those entries costs more than it gains on the rest."""
 
 
 @dataclass(frozen=True)
@@ -50,10 +61,11 @@ class StatePredictor(nn.Module):
         config: the architecture.
         normalizer: training-split statistics (mean/std of states and of deltas).
         sensing_range_m: distance beyond which a slot is empty (for the presence bits).
+        dt_s: the environment's step, for the constant-velocity extrapolation.
     """
 
     def __init__(self, config: PredictorConfig, normalizer: Normalizer,
-                 sensing_range_m: float = 120.0) -> None:
+                 sensing_range_m: float = 120.0, dt_s: float = 1.0) -> None:
         super().__init__()
         self.config = config
         rnn = nn.GRU if config.cell == "gru" else nn.LSTM
@@ -63,7 +75,10 @@ class StatePredictor(nn.Module):
         self.register_buffer("state_std", torch.as_tensor(normalizer.state_std))
         self.register_buffer("delta_std", torch.as_tensor(normalizer.delta_std))
         self.register_buffer("dx_index", torch.tensor(DX_COLUMNS))
-        self.sensing_range_m = float(sensing_range_m)
+        self.register_buffer("dv_index", torch.tensor(DV_COLUMNS))
+        steps = torch.arange(1, config.horizon + 1, dtype=torch.float32)[:, None]
+        self.register_buffer("step_s", steps * dt_s)
+        self.sensing_range_m, self.dt_s = float(sensing_range_m), float(dt_s)
 
     def features(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``(n, h, INPUT_DIM)`` encoder inputs."""
@@ -79,11 +94,22 @@ class StatePredictor(nn.Module):
     def normalized_deltas(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The head's raw output ``(n, k, 20)`` (the quantity the loss compares)."""
         out, _ = self.encoder(self.features(states, actions))
-        return self.head(out[:, -1]).view(-1, self.config.horizon, STATE_DIM)
+        raw = self.head(out[:, -1]).view(-1, self.config.horizon, STATE_DIM)
+        return nn.functional.softshrink(raw, OUTPUT_DEAD_ZONE)
+
+    def extrapolate(self, states: torch.Tensor) -> torch.Tensor:
+        """``(n, k, 20)`` constant-relative-velocity extrapolation of the last state (the residual base)."""
+        last = states[:, -1:, :]
+        dx = last.index_select(-1, self.dx_index)
+        present = (dx.abs() < self.sensing_range_m).to(states.dtype)
+        moved = dx + self.step_s * last.index_select(-1, self.dv_index) * present     # (n, k, 6)
+        base = last.expand(-1, self.config.horizon, -1).clone()
+        base[..., self.dx_index] = moved
+        return base
 
     def denormalize(self, states: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
-        """Physical states from normalized deltas relative to the last history state."""
-        return states[:, -1:, :] + deltas * self.delta_std
+        """Physical states from normalized residuals on the extrapolation."""
+        return self.extrapolate(states) + deltas * self.delta_std
 
 
 assert N_SLOTS == len(DX_COLUMNS)

@@ -23,8 +23,8 @@ def windows_from_rollouts(episodes=12):
                                  cat("action"), history=10, horizon=5)
 
 
-def setup(hidden=16):
-    w = windows_from_rollouts()
+def setup(hidden=16, episodes=12):
+    w = windows_from_rollouts(episodes)
     split = w.split(seed=0)
     train = w.get(split[0])
     model = StatePredictor(PredictorConfig(hidden=hidden), Normalizer.fit(train.states, train.targets))
@@ -39,18 +39,26 @@ def test_torch_mask_matches_numpy_mask():
     np.testing.assert_array_equal(got.numpy().astype(bool), ref)
 
 
-def test_fast_dev_run_and_a_short_fit_reduces_validation_loss():
+def test_fast_dev_run_and_a_short_fit_beats_the_physics_start():
     torch.manual_seed(0)
-    w, split, model = setup()
+    w, split, model = setup(episodes=48)
     data = WindowDataModule(w, split, batch_size=256)
     module = PredictorModule(model, lr=3e-3)
     L.Trainer(fast_dev_run=True, accelerator="cpu", logger=False, enable_progress_bar=False,
               enable_model_summary=False).fit(module, datamodule=data)
     val = data.val_dataloader()
-    with torch.no_grad():
-        before = np.mean([module.loss(*b).item() for b in val])
+
+    def val_loss():
+        with torch.no_grad():
+            return np.mean([module.loss(*b).item() for b in val])
+
+    trained_head = {k: v.clone() for k, v in model.head.state_dict().items()}
+    with torch.no_grad():  # a zero head is exactly the constant-velocity baseline
+        model.head.weight.zero_()
+        model.head.bias.zero_()
+    physics = val_loss()
+    model.head.load_state_dict(trained_head)
     L.Trainer(max_epochs=12, accelerator="cpu", logger=False, enable_checkpointing=False,
               enable_progress_bar=False, enable_model_summary=False).fit(module, datamodule=data)
-    with torch.no_grad():
-        after = np.mean([module.loss(*b).item() for b in val])
-    assert np.isfinite(after) and after < 0.85 * before
+    after = val_loss()
+    assert np.isfinite(after) and after < 0.95 * physics, (after, physics)

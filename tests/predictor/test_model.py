@@ -38,7 +38,7 @@ def test_presence_and_masks_follow_the_sentinels():
 
 
 @pytest.mark.parametrize("cell", ["gru", "lstm"])
-def test_model_shapes_and_delta_parameterization(cell):
+def test_model_shapes_and_residual_on_constant_velocity(cell):
     cfg = PredictorConfig(cell=cell, hidden=16, history=10, horizon=5)
     rng = np.random.default_rng(0)
     states = rng.standard_normal((7, 10, 20)).astype(np.float32)
@@ -51,7 +51,9 @@ def test_model_shapes_and_delta_parameterization(cell):
     with torch.no_grad():
         model.head.weight.zero_()
         model.head.bias.zero_()
-        np.testing.assert_allclose(model(x, a).numpy(), np.repeat(states[:, -1:], 5, 1), atol=1e-6)
+        zero_head = model(x, a).numpy()
+    np.testing.assert_allclose(zero_head, constant_velocity(states, 5, dt_s=1.0), atol=1e-5)
+    assert model.delta_std.shape == (5, 20)  # one scale per horizon step and feature
 
 
 def test_config_validation():

@@ -1,0 +1,195 @@
+"""The accuracy report: the model and both physics baselines on the same windows, and who wins.
+
+:func:`build_report` scores every method with :func:`~safelane.predictor.metrics.evaluate_predictions`
+and names the winner at each horizon step (lowest gap displacement error, lowest RMSE per feature
+group, highest AUPRC). :func:`write_report` writes ``report.json`` (machine-readable), ``report.md``
+(tables) and three PNGs: error vs horizon, the precision-recall curve of "violation within k", and
+per-feature errors at the last step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from safelane.rl.config import HighwayConfig
+from safelane.rl.definitions import FEATURE_NAMES
+from safelane.rl.fileio import write_text_atomic
+from safelane.rl.safety_rule import static_margin
+
+from .baselines import constant_velocity, persistence
+from .metrics import comparable_mask, evaluate_predictions
+
+BASELINES: Final = ("persistence", "constant_velocity")
+PR_POINTS: Final = 100
+"""Points kept per precision-recall curve in report.json."""
+
+
+def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig) -> dict[str, np.ndarray]:
+    """Predictions of both baselines for windows ``states (n, h, 20)``."""
+    return {"persistence": persistence(states, horizon),
+            "constant_velocity": constant_velocity(states, horizon, cfg.dt_s, cfg.sensing_range_m)}
+
+
+def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
+                 cfg: HighwayConfig, info: dict[str, Any]) -> dict[str, Any]:
+    """Metrics of every method on the same windows, per-step winners and a summary.
+
+    Args:
+        predictions: method name -> ``(n, k, 20)`` predicted physical states (``model`` first).
+        states: ``(n, h, 20)`` history windows.
+        targets: ``(n, k, 20)`` true future states.
+        cfg: the environment (dt, sensing range, the rule).
+        info: what was evaluated (dataset id, predictor, split), copied into the report.
+    """
+    last = states[:, -1]
+    mask = comparable_mask(last, targets, cfg.sensing_range_m)
+    labels = (static_margin(targets, cfg) <= 0).any(axis=1)
+    methods = {}
+    for name, pred in predictions.items():
+        m = evaluate_predictions(pred, last, targets, cfg)
+        m["feature_rmse_last_step"] = _feature_rmse(pred[:, -1], targets[:, -1], mask[:, -1])
+        m["pr_curve_within_k"] = pr_curve(labels, -static_margin(pred, cfg).min(axis=1))
+        methods[name] = m
+    report = {**info, "windows": int(len(states)), "history": int(states.shape[1]),
+              "horizon": int(targets.shape[1]), "dt_s": cfg.dt_s, "methods": methods,
+              "winners": winners(methods)}
+    report["summary"] = summary(methods)
+    return report
+
+
+def winners(methods: dict[str, dict]) -> dict[str, Any]:
+    """Which method is best at each step: lowest errors, highest AUPRC."""
+    names = list(methods)
+
+    def best(values: list[float], higher: bool) -> str:
+        clean = [(-v if higher else v) if np.isfinite(v) else math.inf for v in values]
+        return names[int(np.argmin(clean))]
+
+    k = len(methods[names[0]]["displacement"]["per_step"])
+    out: dict[str, Any] = {
+        "gap_displacement": [best([methods[n]["displacement"]["per_step"][j] for n in names], False)
+                             for j in range(k)],
+        "violation_at_step_auprc": [best([methods[n]["rule"]["at_step"][j]["auprc"] for n in names], True)
+                                    for j in range(k)],
+        "violation_within_k_auprc": best([methods[n]["rule"]["within_k"]["auprc"] for n in names], True),
+    }
+    for group in methods[names[0]]["groups"]:
+        out[f"{group}_rmse"] = [best([methods[n]["groups"][group]["rmse"][j] for n in names], False)
+                                for j in range(k)]
+    return out
+
+
+def summary(methods: dict[str, dict]) -> dict[str, Any]:
+    """The deployment question: does the model beat constant velocity on ADE at every step and AUPRC?"""
+    model, cv = methods.get("model"), methods["constant_velocity"]
+    out = {f"{n}_ade_m": m["displacement"]["ade"] for n, m in methods.items()}
+    out.update({f"{n}_auprc_within_k": m["rule"]["within_k"]["auprc"] for n, m in methods.items()})
+    if model is not None:
+        steps = zip(model["displacement"]["per_step"], cv["displacement"]["per_step"], strict=True)
+        out["beats_constant_velocity_ade_every_step"] = bool(all(a < b for a, b in steps))
+        out["beats_constant_velocity_auprc_within_k"] = bool(
+            model["rule"]["within_k"]["auprc"] > cv["rule"]["within_k"]["auprc"])
+    return out
+
+
+def pr_curve(labels: np.ndarray, scores: np.ndarray, points: int = PR_POINTS) -> dict[str, list[float]]:
+    """Precision and recall at up to ``points`` thresholds (descending score), for plotting."""
+    labels = np.asarray(labels, bool)
+    if not labels.any():
+        return {"precision": [], "recall": []}
+    finite = np.clip(np.where(np.isfinite(scores), scores, -1e6), -1e6, 1e6)
+    order = np.argsort(-finite, kind="stable")
+    hits = np.cumsum(labels[order])
+    precision = hits / np.arange(1, len(hits) + 1)
+    recall = hits / labels.sum()
+    keep = np.unique(np.linspace(0, len(hits) - 1, min(points, len(hits))).astype(int))
+    return {"precision": precision[keep].round(5).tolist(), "recall": recall[keep].round(5).tolist()}
+
+
+def _feature_rmse(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> list[float]:
+    err = np.where(mask, (np.asarray(pred, np.float64) - target) ** 2, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(err.sum(0) / mask.sum(0)).tolist()
+
+
+def write_report(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """Write report.json, report.md and the PNGs into ``out_dir``; returns the paths written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "report.json", out / "report.md"]
+    write_text_atomic(paths[0], json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
+    write_text_atomic(paths[1], markdown(report))
+    from .plots import plot_error_vs_horizon, plot_feature_errors, plot_pr_curve
+
+    paths += [plot_error_vs_horizon(report, out / "error_vs_horizon.png"),
+              plot_pr_curve(report, out / "pr_curve.png"),
+              plot_feature_errors(report, out / "feature_errors.png")]
+    return paths
+
+
+def _jsonable(value: Any) -> Any:
+    """NaN and infinities become null (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return "-" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """The report as Markdown tables (one row per method, one column per horizon step)."""
+    methods, win = report["methods"], report["winners"]
+    k = report["horizon"]
+    head = "| method | " + " | ".join(f"j={j + 1}" for j in range(k)) + " |\n|---|" + "---|" * k + "\n"
+    lines = [f"# Predictor accuracy on {report.get('dataset', '?')}", "",
+             f"{report['windows']:,} windows ({report.get('split', 'all')}), history {report['history']}, "
+             f"horizon {k}, dt {report['dt_s']} s. Predictor: {report.get('predictor', '?')}.", ""]
+
+    def table(title: str, get, winner_key: str) -> None:
+        lines.extend([f"## {title}", "", head.rstrip("\n")])
+        for name, m in methods.items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(v) for v in get(m)) + " |")
+        lines.append("| **best** | " + " | ".join(win[winner_key]) + " |")
+        lines.append("")
+
+    table("Gap displacement |dx error| [m] (ADE = mean over steps)", lambda m: m["displacement"]["per_step"],
+          "gap_displacement")
+    for group in methods[next(iter(methods))]["groups"]:
+        table(f"RMSE of {group}", lambda m, g=group: m["groups"][g]["rmse"], f"{group}_rmse")
+    table("Rule violation at step j: AUPRC (score = -predicted margin)",
+          lambda m: [s["auprc"] for s in m["rule"]["at_step"]], "violation_at_step_auprc")
+    lines.extend(["## Violation within k", "",
+                  "| method | ADE [m] | FDE [m] | miss rate | precision | recall | F1 | AUPRC | Brier |",
+                  "|---|---|---|---|---|---|---|---|---|"])
+    for name, m in methods.items():
+        d, w = m["displacement"], m["rule"]["within_k"]
+        lines.append(f"| {name} | {_fmt(d['ade'])} | {_fmt(d['fde'])} | {_fmt(d['miss_rate'])} | "
+                     f"{_fmt(w['precision'])} | {_fmt(w['recall'])} | {_fmt(w['f1'])} | {_fmt(w['auprc'])} | "
+                     f"{_fmt(w['brier'], 4)} |")
+    first = methods[next(iter(methods))]["rule"]["within_k"]
+    lines.extend(["", f"{first['positives']:,} of {first['n']:,} windows violate the rule within k; "
+                      f"best AUPRC: {win['violation_within_k_auprc']}.", ""])
+    s = report["summary"]
+    if "beats_constant_velocity_ade_every_step" in s:
+        lines.append(f"Model beats constant velocity on ADE at every step: "
+                     f"**{s['beats_constant_velocity_ade_every_step']}**; on violation-within-k AUPRC: "
+                     f"**{s['beats_constant_velocity_auprc_within_k']}**.")
+    if report.get("lineage"):
+        chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
+        lines.extend(["", f"Lineage: {chain}."])
+    lines.extend(["", "Figures: error_vs_horizon.png, pr_curve.png, feature_errors.png.", ""])
+    return "\n".join(lines)
+
+
+assert len(FEATURE_NAMES) == 20

@@ -1,0 +1,48 @@
+"""The accuracy report: every method on the same windows, winners per step, files on disk."""
+
+import json
+
+import numpy as np
+
+from safelane.predictor.report import baseline_predictions, build_report, pr_curve, write_report
+from safelane.rl.config import HighwayConfig
+
+
+def constant_velocity_windows(n=40, h=4, k=3):
+    """Windows whose single front vehicle closes at a constant speed (some end up too close)."""
+    rng = np.random.default_rng(0)
+    dx0 = rng.uniform(10, 60, n)
+    dv = rng.uniform(-6, 1, n)
+    t = np.arange(h + k)
+    seq = np.tile(np.r_[1.8, 27.0, [0, 0, 0.0] + [120.0, 5.0, 0.0] * 5], (n, h + k, 1)).astype(np.float32)
+    seq[:, :, 5] = dx0[:, None] + dv[:, None] * t                      # FC dx, dt = 1 s
+    seq[:, :, 6] = dv[:, None]
+    seq[:, :, 2] = 120.0                                                 # FL empty
+    return seq[:, :h], seq[:, h:]
+
+
+def test_constant_velocity_wins_on_constant_velocity_data(tmp_path):
+    cfg = HighwayConfig()
+    states, targets = constant_velocity_windows()
+    preds = baseline_predictions(states, 3, cfg)
+    noisy = preds["constant_velocity"] + np.float32(0.5)
+    report = build_report({"model": noisy, **preds}, states, targets, cfg, {"dataset": "x@v1"})
+    cv = report["methods"]["constant_velocity"]
+    assert max(cv["displacement"]["per_step"]) < 1e-4
+    assert report["winners"]["gap_displacement"] == ["constant_velocity"] * 3
+    assert report["summary"]["beats_constant_velocity_ade_every_step"] is False
+    assert np.isclose(report["methods"]["model"]["displacement"]["ade"], 0.5, atol=1e-4)
+    paths = write_report(report, tmp_path)
+    assert [p.name for p in paths] == ["report.json", "report.md", "error_vs_horizon.png", "pr_curve.png",
+                                       "feature_errors.png"]
+    assert all(p.stat().st_size > 0 for p in paths)
+    loaded = json.loads((tmp_path / "report.json").read_text())     # strict JSON: NaN became null
+    assert loaded["methods"]["model"]["groups"]["dx"]["rmse"][0] is not None
+    assert "| **best** | constant_velocity |" in (tmp_path / "report.md").read_text()
+
+
+def test_pr_curve_ends_at_full_recall():
+    labels = np.array([1, 0, 1, 0, 0])
+    curve = pr_curve(labels, np.array([0.9, 0.8, 0.7, 0.2, 0.1]))
+    assert curve["recall"][-1] == 1.0 and curve["precision"][0] == 1.0
+    assert pr_curve(np.zeros(3, bool), np.zeros(3)) == {"precision": [], "recall": []}
