@@ -1,0 +1,161 @@
+"""fit-rnn and predictor-report through the CLI: artifacts, reports, bad input, interrupted fits."""
+
+import json
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cli
+from safelane.datasets.rollouts import episodes_to_columns, statistics
+from safelane.datasets.store import DatasetStore
+from safelane.predictor.artifact import FrozenPredictor
+from safelane.rl.config import HighwayConfig
+from safelane.rl.policies import RulePolicy
+from safelane.rl.rollout import record_episodes
+from safelane.training.fit_rnn import FitConfig, fit_rnn
+
+ROOT = Path(__file__).resolve().parents[2]
+REPORT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png")
+
+
+def publish(store: DatasetStore, name: str, episodes: int, seed: int, mutate=None) -> str:
+    cfg = HighwayConfig()
+    eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=seed)
+    columns, bounds = episodes_to_columns(eps, 0)
+    if mutate is not None:
+        mutate(columns)
+    entry = store.write_file(name, columns, bounds)
+    return store.publish(name, [entry], [], statistics(columns), {"highway": cfg.to_dict()},
+                         "2026-01-01T00:00:00+00:00")
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("store")
+    store = DatasetStore(root)
+    publish(store, "roll", 24, seed=0)
+    publish(store, "other", 12, seed=500)
+    return root
+
+
+def run(capsys, *args):
+    code = cli.main(list(args))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_fast_dev_run_through_the_cli_writes_artifact_and_report(store_dir, tmp_path, capsys):
+    run_dir = tmp_path / "p"
+    code, out, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--cell", "lstm", "--hidden", "8",
+                         "--run-dir", str(run_dir), "--fast-dev-run", "--store", str(store_dir), "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["dataset"] == "roll@v1" and summary["windows"]["train"] > 0
+    for name in (*REPORT_FILES, "config.json", "predictor.safetensors", "predictor.safetensors.sha256"):
+        assert (run_dir / name).is_file(), name
+    frozen = FrozenPredictor.load(run_dir / "predictor.safetensors",
+                                  expect={"history": 10, "horizon": 5, "dt_s": 1.0})
+    meta = frozen.metadata
+    assert meta["cell"] == "lstm" and meta["dataset"] == "roll@v1"
+    assert len(meta["dataset_manifest_sha256"]) == 64 and "model_ade_m" in meta["metrics"]
+    report = json.loads((run_dir / "report.json").read_text())
+    assert set(report["methods"]) == {"model", "persistence", "constant_velocity"}
+    assert len(report["winners"]["gap_displacement"]) == 5
+
+    code, out, err = run(capsys, "predictor-report", "--predictor", str(run_dir / "predictor.safetensors"),
+                         "--dataset", "other", "--store", str(store_dir), "--out", str(tmp_path / "r"))
+    assert code == 0, err
+    assert "constant_velocity" in out and "lineage:" in out
+    assert all((tmp_path / "r" / n).is_file() for n in REPORT_FILES)
+    other = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert other["dataset"] == "other@v1" and other["split"] == "all"
+
+
+def test_short_fit_keeps_the_best_checkpoint_and_fine_tunes(store_dir, tmp_path, capsys):
+    first = tmp_path / "a"
+    summary = fit_rnn(FitConfig("roll", hidden=8, max_epochs=2, batch_size=256), DatasetStore(store_dir),
+                      first, progress=False)
+    assert (first / "checkpoints" / "best.ckpt").is_file() and summary.epochs == 2
+    assert list((first / "logs").glob("version_*/metrics.csv"))
+    again = fit_rnn(FitConfig("roll", hidden=8, max_epochs=2, batch_size=256), DatasetStore(store_dir),
+                    tmp_path / "b", progress=False)
+    assert summary.summary == again.summary  # seeded and deterministic: the same data, the same model
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "other", "--run-dir", str(tmp_path / "c"),
+                       "--init-from", str(first / "predictor.safetensors"), "--max-epochs", "1",
+                       "--store", str(store_dir), "--no-progress")
+    assert code == 0, err
+    child = FrozenPredictor.load(tmp_path / "c" / "predictor.safetensors").metadata
+    assert child["hidden"] == 8 and child["parent_artifact"]["path"] == str(first / "predictor.safetensors")
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "other", "--run-dir", str(tmp_path / "d"),
+                       "--init-from", str(first / "predictor.safetensors"), "--hidden", "16",
+                       "--store", str(store_dir))
+    assert code == 2 and "hidden 8" in err
+
+
+def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, tmp_path, monkeypatch):
+    run_dir = tmp_path / "p"
+    cfg = FitConfig("roll", hidden=8, fast_dev_run=True)
+    fit_rnn(cfg, DatasetStore(store_dir), run_dir, progress=False)
+    before = (run_dir / "predictor.safetensors").read_bytes()
+    import safetensors.torch
+
+    def half_written(tensors, path, metadata=None):
+        Path(path).write_bytes(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(safetensors.torch, "save_file", half_written)
+    with pytest.raises(KeyboardInterrupt):
+        fit_rnn(FitConfig("roll", hidden=8, fast_dev_run=True, seed=1), DatasetStore(store_dir), run_dir,
+                progress=False)
+    assert (run_dir / "predictor.safetensors").read_bytes() == before
+    assert FrozenPredictor.load(run_dir / "predictor.safetensors").metadata["fit"]["seed"] == 0
+    assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--dataset", "nope@v1"), "nope"),
+    (("--dataset", "roll@v7"), "v7"),
+    (("--dataset", "roll", "--history", "190", "--horizon", "20"), "long enough"),
+    (("--dataset", "../../etc"), "name"),
+])
+def test_bad_datasets_are_one_line_errors(store_dir, tmp_path, capsys, args, message):
+    code, out, err = run(capsys, "fit-rnn", *args, "--run-dir", str(tmp_path / "x"), "--fast-dev-run",
+                         "--store", str(store_dir))
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x" / "predictor.safetensors").exists()
+
+
+def test_nan_in_the_data_is_refused(tmp_path, capsys):
+    store = DatasetStore(tmp_path / "s")
+
+    def poison(columns):
+        columns["obs"] = np.array(columns["obs"], copy=True)
+        columns["obs"][7, 3] = np.nan
+
+    publish(store, "bad", 4, seed=0, mutate=poison)
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "bad", "--run-dir", str(tmp_path / "x"),
+                       "--fast-dev-run", "--store", str(tmp_path / "s"))
+    assert code == 2 and "NaN" in err and "row 7" in err
+
+
+def test_a_pickle_given_as_init_from_is_refused_without_running(store_dir, tmp_path):
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "model.ckpt"
+    evil.write_bytes(pickle.dumps(_Payload(str(marker))))
+    args = ["fit-rnn", "--dataset", "roll", "--run-dir", str(tmp_path / "x"), "--init-from", str(evil),
+            "--store", str(store_dir)]
+    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and "sha256" in r.stderr and not marker.exists()
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))

@@ -1,0 +1,335 @@
+"""``fit-rnn`` and ``predictor-report``: train the k-step predictor on a dataset version, report, freeze.
+
+A fit reads one version of the store, builds its episode-aware windows, splits them by episode,
+fits the normalization on the training split, trains with Lightning (ModelCheckpoint and
+EarlyStopping on the validation loss, CSVLogger), reloads the best checkpoint (as weights only),
+scores model and baselines on the test split and writes, in this order, the accuracy report,
+``config.json`` and the frozen artifact ``predictor.safetensors``. Every file is written to a temporary
+sibling and renamed, so an interrupted fit leaves the previous artifact of the run directory intact.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.windows import SequenceWindows
+from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
+from safelane.predictor.features import Normalizer
+from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.report import baseline_predictions, build_report, write_report
+from safelane.rl.config import HighwayConfig
+from safelane.rl.definitions import N_ACTIONS
+from safelane.rl.errors import ConfigError
+from safelane.rl.fileio import write_text_atomic
+
+ARTIFACT_NAME = "predictor.safetensors"
+"""File name of the frozen predictor inside a fit's run directory."""
+PREDICT_CHUNK = 8192
+"""Windows per forward pass when scoring a whole split."""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Arguments of ``cli.py fit-rnn``."""
+
+    dataset: str
+    """Dataset version to train on (``NAME`` means its latest version)."""
+    cell: str = "gru"
+    """Recurrent cell, ``gru`` or ``lstm``."""
+    hidden: int = 64
+    """Hidden units per recurrent layer."""
+    layers: int = 1
+    """Stacked recurrent layers."""
+    history: int = 10
+    """History steps h."""
+    horizon: int = 5
+    """Predicted steps k."""
+    max_epochs: int = 10
+    """Training epochs; the learning rate is annealed to zero over them (EarlyStopping may end sooner)."""
+    patience: int = 3
+    """Epochs without a better validation loss before stopping."""
+    batch_size: int = 512
+    """Windows per optimizer step."""
+    lr: float = 2e-3
+    """Adam learning rate."""
+    seed: int = 0
+    """Seed of the episode split, the weight initialisation and the batch order."""
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    """Train/validation/test fractions of the episodes."""
+    init_from: str | None = None
+    """An artifact to fine-tune from (its architecture and normalization are kept)."""
+    accelerator: str = "cpu"
+    """Lightning accelerator (``cpu``, ``gpu``, ``auto``)."""
+    fast_dev_run: bool = False
+    """One batch of training and validation only (a smoke test of the whole pipeline)."""
+    extra_metadata: dict[str, Any] = field(default_factory=dict)
+    """Written into the artifact's metadata as well (lineage from ``iterate``)."""
+    new_from_episode: int | None = None
+    """Fine-tuning on fresh data: episodes with ids >= this are new; older ones are replayed."""
+    replay_fraction: float = 0.3
+    """With ``new_from_episode``: share of the training windows drawn from the older episodes."""
+
+    def __post_init__(self) -> None:
+        PredictorConfig(self.cell, self.hidden, self.layers, self.history, self.horizon)
+        for name in ("max_epochs", "patience", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ConfigError(f"--lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.replay_fraction < 1.0:
+            raise ConfigError(f"--replay-fraction must be in [0, 1), got {self.replay_fraction}")
+
+
+@dataclass
+class FitSummary:
+    """What a fit produced."""
+
+    artifact: str
+    dataset: str
+    epochs: int
+    windows: dict[str, int]
+    fit_seconds: float
+    summary: dict[str, Any]
+
+
+@dataclass
+class LoadedData:
+    """A dataset version as windows, with what is needed to cite and interpret it."""
+
+    dataset: str
+    manifest_sha256: str
+    windows: SequenceWindows
+    highway: HighwayConfig
+
+
+def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) -> LoadedData:
+    """Read a version and build its windows; bad data ends in one clear error."""
+    ident = store.resolve(dataset)
+    manifest = store.manifest(ident)
+    cols = store.read_arrays(ident, ("episode_id", "obs", "next_obs", "action"))
+    for name in ("obs", "next_obs"):
+        bad = ~np.isfinite(cols[name]).all(axis=1)
+        if bad.any():
+            raise StoreError(f"{ident}: {int(bad.sum())} row(s) with NaN or infinite {name} "
+                             f"(first at row {int(np.flatnonzero(bad)[0])}); re-collect or repair the data")
+    actions = cols["action"]
+    if len(actions) and (actions.min() < 0 or actions.max() >= N_ACTIONS):
+        raise StoreError(f"{ident}: actions outside 0..{N_ACTIONS - 1}")
+    if len(actions) == 0:
+        raise StoreError(f"{ident} holds no transitions")
+    try:
+        windows = SequenceWindows.build(cols["episode_id"], cols["obs"], cols["next_obs"], actions,
+                                        history, horizon)
+    except ConfigError as exc:
+        raise ConfigError(f"{ident}: {exc} (longest episode has "
+                          f"{int(np.bincount(cols['episode_id'] - cols['episode_id'].min()).max())} steps)"
+                          ) from None
+    highway = HighwayConfig.from_dict(manifest.provenance.get("highway", {}))
+    digest = hashlib.sha256(manifest.to_json().encode()).hexdigest()
+    return LoadedData(str(ident), digest, windows, highway)
+
+
+def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True) -> FitSummary:
+    """Train, report and freeze one predictor (see the module docstring)."""
+    import lightning as L
+    import torch
+
+    from safelane.predictor.lightning import PredictorModule, WindowDataModule
+
+    run_dir = Path(run_dir)
+    parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
+        if cfg.init_from else None
+    arch = _architecture(cfg, parent)
+    data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
+    split = data.windows.split(cfg.split, seed=cfg.seed)
+    if cfg.new_from_episode is not None:
+        split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)
+    if min(len(s) for s in split) == 0:
+        raise ConfigError(f"{data.dataset}: too few episodes for a train/val/test split "
+                          f"({len(np.unique(data.windows.window_episode))} with windows)")
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    if parent is not None:
+        model = parent.model.train()
+    else:
+        sample = data.windows.get(split[0][:200_000])
+        stats = Normalizer.fit(sample.states, sample.targets, data.highway.dt_s, data.highway.sensing_range_m)
+        model = StatePredictor(arch, stats, data.highway.sensing_range_m, data.highway.dt_s)
+    module = PredictorModule(model, lr=cfg.lr)
+    datamodule = WindowDataModule(data.windows, split, batch_size=cfg.batch_size, seed=cfg.seed)
+    start = time.perf_counter()
+    with _quiet_lightning():
+        trainer, best = _trainer(cfg, run_dir, progress)
+        trainer.fit(module, datamodule=datamodule)
+    if trainer.interrupted:
+        raise KeyboardInterrupt
+    fit_seconds = time.perf_counter() - start
+    if best is not None and best.best_model_path:
+        state = torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
+        module.load_state_dict(state)
+    model.eval()
+    frozen = FrozenPredictor(model, {})
+    test = data.windows.get(split[2])
+    info = {"dataset": data.dataset, "split": "test", "predictor": str(run_dir / ARTIFACT_NAME)}
+    report = evaluate_windows(frozen, test.states, test.actions, test.targets, data.highway, info)
+    write_report(report, run_dir)
+    meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
+            "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
+            "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
+            "parent_artifact": _parent_ref(cfg.init_from, parent), **cfg.extra_metadata}
+    write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
+                                                       "dataset_manifest_sha256": data.manifest_sha256}))
+    artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
+    return FitSummary(str(artifact), data.dataset, int(trainer.current_epoch),
+                      {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
+                      round(fit_seconds, 2), report["summary"])
+
+
+def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from: int, fraction: float,
+               seed: int) -> tuple[np.ndarray, ...]:
+    """Keep every window of the new episodes and a seeded sample of older ones.
+
+    In each split part the older windows make up ``fraction`` of the result (fewer if there are not
+    enough), so a fine-tune learns the newest policy's data without forgetting the earlier one.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for part in split:
+        new = part[windows.window_episode[part] >= new_from]
+        old = part[windows.window_episode[part] < new_from]
+        want = int(round(len(new) * fraction / (1.0 - fraction)))
+        keep = rng.choice(old, size=min(want, len(old)), replace=False) if len(old) else old
+        out.append(np.sort(np.concatenate([new, keep])))
+    return tuple(out)
+
+
+def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorConfig:
+    own = PredictorConfig(cfg.cell, cfg.hidden, cfg.layers, cfg.history, cfg.horizon)
+    if parent is None:
+        return own
+    theirs = parent.model.config
+    for name in ("cell", "hidden", "layers"):
+        if getattr(own, name) != getattr(theirs, name):
+            raise ArtifactError(f"--init-from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
+                                f"fit asks for {getattr(own, name)!r}")
+    return theirs
+
+
+def _parent_ref(path: str | None, parent: FrozenPredictor | None) -> dict[str, Any] | None:
+    if parent is None:
+        return None
+    from safelane.rl.fileio import sha256_file
+
+    return {"path": str(path), "sha256": sha256_file(path), "dataset": parent.metadata.get("dataset")}
+
+
+def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
+    import lightning as L
+    from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    best = None if cfg.fast_dev_run else ModelCheckpoint(
+        dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_top_k=1,
+        enable_version_counter=False)
+    callbacks = [] if best is None else [best, EarlyStopping(monitor="val_loss", mode="min",
+                                                             patience=cfg.patience)]
+    trainer = L.Trainer(
+        max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=1, deterministic=True,
+        callbacks=callbacks, logger=CSVLogger(run_dir, name="logs"), fast_dev_run=cfg.fast_dev_run,
+        enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
+        log_every_n_steps=50)
+    return trainer, best
+
+
+class _quiet_lightning:
+    """Silence Lightning's banner lines (GPU available, tips) for the duration of a fit."""
+
+    def __enter__(self):
+        self.loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric")]
+        self.levels = [lg.level for lg in self.loggers]
+        for lg in self.loggers:
+            lg.setLevel(logging.WARNING)
+        self.warnings = warnings.catch_warnings()
+        self.warnings.__enter__()
+        warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+        for pattern in ("LitLogger", "exists and is not empty", "LeafSpec", "logging interval"):
+            warnings.filterwarnings("ignore", message=f".*{pattern}.*")
+        return self
+
+    def __exit__(self, *exc):
+        self.warnings.__exit__(*exc)
+        for lg, level in zip(self.loggers, self.levels, strict=True):
+            lg.setLevel(level)
+
+
+def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Predictions for many windows, in chunks of :data:`PREDICT_CHUNK`."""
+    k = predictor.model.config.horizon
+    out = np.empty((len(states), k, states.shape[2]), dtype=np.float32)
+    for start in range(0, len(states), PREDICT_CHUNK):
+        stop = start + PREDICT_CHUNK
+        out[start:stop] = predictor.predict(states[start:stop], actions[start:stop])
+    return out
+
+
+def evaluate_windows(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray,
+                     targets: np.ndarray, highway: HighwayConfig, info: dict[str, Any]) -> dict[str, Any]:
+    """The accuracy report of ``predictor`` and both baselines on the given windows."""
+    predictions = {"model": predict_all(predictor, states, actions),
+                   **baseline_predictions(states, targets.shape[1], highway)}
+    return build_report(predictions, states, targets, highway, info)
+
+
+def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
+                     out_dir: str | Path | None = None) -> tuple[dict[str, Any], Path]:
+    """Score an existing artifact on any dataset version and write the report.
+
+    On the very version it was trained on (same manifest hash) only the recorded test split is used,
+    so the figures stay honest; on any other version every window counts.
+    """
+    predictor = FrozenPredictor.load(artifact)
+    meta = predictor.metadata
+    data = load_windows(store, dataset, meta["history"], meta["horizon"])
+    FrozenPredictor.load(artifact, expect={"dt_s": data.highway.dt_s,
+                                           "sensing_range_m": data.highway.sensing_range_m})
+    index, split_name = np.arange(len(data.windows)), "all"
+    if meta.get("dataset_manifest_sha256") == data.manifest_sha256 and "split_seed" in meta:
+        index = data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
+        split_name = "test (the version it was trained on)"
+    batch = data.windows.get(index)
+    info = {"dataset": data.dataset, "split": split_name, "predictor": str(artifact),
+            "lineage": lineage(artifact)}
+    report = evaluate_windows(predictor, batch.states, batch.actions, batch.targets, data.highway, info)
+    name = data.dataset.replace("@", "-")
+    out = Path(out_dir) if out_dir is not None else Path(artifact).parent / f"report-{name}"
+    write_report(report, out)
+    return report, out
+
+
+def lineage(artifact: str | Path) -> list[dict[str, Any]]:
+    """The chain artifact -> parent artifact -> ..., each with its dataset (stops at a missing file)."""
+    chain, path, seen = [], Path(artifact), set()
+    while path is not None and path.is_file() and str(path.resolve()) not in seen:
+        seen.add(str(path.resolve()))
+        try:
+            meta = FrozenPredictor.load(path).metadata
+        except ArtifactError:
+            break
+        chain.append({"artifact": str(path), "dataset": meta.get("dataset")})
+        parent = meta.get("parent_artifact")
+        path = Path(parent["path"]) if parent else None
+    return chain
+
+
+def _dumps(obj: Any) -> str:
+    import json
+
+    return json.dumps(obj, indent=2, default=str) + "\n"
