@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(PY) cli.py simulate
+	$(PY) cli.py reproduce --scale quick --out runs/repro-quick
 
 test: $(STAMP)
 	$(PY) -m pytest

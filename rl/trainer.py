@@ -36,10 +36,13 @@ class SafetyConfig:
 
     handcraft_penalty: float = 10.0
     """R_handcraft: reward of an unsafe action or a static violation (a collision keeps its -100)."""
+    dynamic_penalty: float = 10.0
+    """R_dynamic: reward of the extra collision-buffer sample of a predicted violation."""
 
     def __post_init__(self) -> None:
-        if not self.handcraft_penalty >= 0:
-            raise ConfigError(f"handcraft_penalty must be >= 0, got {self.handcraft_penalty}")
+        for name in ("handcraft_penalty", "dynamic_penalty"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -271,6 +274,9 @@ class DDQNTrainer:
         out |= {f"counters.{k}": v.copy() for k, v in self.counters.items()}
         out |= {f"sums.{k}": v.copy() for k, v in self.sums.items()}
         out |= {f"modules.{k}": v.copy() for k, v in self.module_counts.items()}
+        for module, _ in self.modules:  # modules with history (the learned one) save it too
+            if hasattr(module, "arrays"):
+                out |= {f"module_state.{module.name}.{k}": v for k, v in module.arrays().items()}
         out |= {"obs": self.obs.copy(), "states": self.states.copy()}
         return out
 
@@ -295,4 +301,7 @@ class DDQNTrainer:
             self.sums[k][...] = v
         for k, v in group("modules.").items():
             self.module_counts[k][...] = v
+        for module, _ in self.modules:
+            if hasattr(module, "load"):
+                module.load(group(f"module_state.{module.name}."))
         self.obs, self.states = arrays["obs"].copy(), arrays["states"].copy()

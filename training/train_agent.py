@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from safelane.rl.config import HighwayConfig
 from safelane.rl.ddqn import DDQNConfig
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import write_text_atomic
+from safelane.rl.fileio import sha256_file, write_text_atomic
 from safelane.rl.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -39,7 +39,7 @@ class TrainAgentConfig:
     """Arguments of ``cli.py train-agent`` (saved as config.json in the run directory)."""
 
     safety: str = "handcrafted"
-    """Safety variant: none, handcrafted (or both, with a predictor; a later stage)."""
+    """Safety variant: none, handcrafted, or both (handcrafted + the learned module; needs predictor)."""
     episodes: int = 3500
     """Training episodes per agent (seed Table I)."""
     seed: int = 0
@@ -60,12 +60,18 @@ class TrainAgentConfig:
     """Learner hyperparameters."""
     penalties: SafetyConfig = field(default_factory=SafetyConfig)
     """Safety module penalties."""
+    predictor: str | None = None
+    """Frozen predictor artifact of the learned module (``both`` only)."""
+    predictor_sha256: str | None = None
+    """Its sha256, recorded when the run starts (a resume with another file is refused)."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
             raise ConfigError(f"unknown safety variant {self.safety!r} (choose {', '.join(VARIANTS)})")
-        if self.safety == "both":
-            raise ConfigError("--safety both needs the learned safety module, which is not built yet")
+        if self.safety == "both" and self.predictor is None:
+            raise ConfigError("--safety both needs --predictor ARTIFACT (a fit-rnn predictor.safetensors)")
+        if self.safety != "both" and self.predictor is not None:
+            raise ConfigError(f"--predictor is only used with --safety both (not {self.safety})")
         for name in ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
@@ -137,10 +143,14 @@ def _read_csv(path: Path, n_rows: int) -> list[dict]:
 class Run:
     """A run directory and the trainer it drives."""
 
-    def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool) -> None:
-        self.cfg, self.dir = cfg, Path(run_dir)
+    def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False
+                 ) -> None:
+        if cfg.predictor is not None and cfg.predictor_sha256 is None:
+            cfg = replace(cfg, predictor_sha256=sha256_of(cfg.predictor))
+        self.cfg, self.dir, self.swap_predictor = cfg, Path(run_dir), swap_predictor
         self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
-                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed)
+                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed,
+                                   extra_modules=learned_modules(cfg))
         self.episodes: list[dict] = []
         self.evals: list[dict] = []
         self.steps = 0
@@ -165,6 +175,8 @@ class Run:
         except json.JSONDecodeError:
             raise CheckpointError(f"{self.dir / CONFIG_FILE} is not valid JSON") from None
         differ = config_differences(stored, self.cfg)
+        if self.swap_predictor:  # iterate: the same agent continues with a retrained predictor
+            differ = [d for d in differ if d not in ("predictor", "predictor_sha256")]
         if differ:
             raise ConfigError(f"cannot resume {self.dir}: config differs in {', '.join(differ)}")
         if self.cfg.episodes < stored.episodes:
@@ -177,6 +189,7 @@ class Run:
         self.evals = _read_csv(self.dir / EVALS_FILE, int(state["eval_rows"]))
         if self.cfg.episodes > stored.episodes:  # extending: agents that had finished evaluate again
             self.trainer.counters["next_eval"][...] = _next_evals(self.trainer, self.cfg.eval_every)
+        if self.cfg != stored:
             write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
 
     def save(self) -> None:
@@ -195,6 +208,26 @@ class Run:
         """Keep the logs of one step, as the strings their CSV holds (so resumed rows compare equal)."""
         self.episodes += [_as_strings(_episode_row(e)) for e in episodes]
         self.evals += [_as_strings(e._asdict()) for e in evals]
+
+
+def sha256_of(path: str) -> str:
+    """The artifact's hash (a clear error if it is missing)."""
+    from safelane.predictor.artifact import ArtifactError
+
+    if not Path(path).is_file():
+        raise ArtifactError(f"predictor artifact {path} does not exist")
+    return sha256_file(path)
+
+
+def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
+    """The learned safety module of ``both`` (its predictor must match the highway), else None."""
+    if cfg.safety != "both":
+        return None
+    from safelane.rl.learned_safety import LearnedSafety
+
+    module = LearnedSafety.from_artifact(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty,
+                                         cfg.num_seeds)
+    return {"both": [module]}
 
 
 def _next_evals(trainer: DDQNTrainer, every: int):
@@ -219,9 +252,18 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 
 def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-                max_steps: int | None = None) -> TrainSummary:
-    """Train (or resume) a run; ``max_steps`` stops early after that many lockstep steps (tests)."""
-    run = Run(cfg, run_dir, resume)
+                max_steps: int | None = None, swap_predictor: bool = False) -> TrainSummary:
+    """Train (or resume) a run.
+
+    Args:
+        cfg: the run's configuration.
+        run_dir: its directory.
+        resume: continue the checkpoint in ``run_dir`` (or extend it to more episodes).
+        progress: show a progress bar.
+        max_steps: stop early after that many lockstep steps (tests).
+        swap_predictor: on resume, accept a different predictor (``iterate``).
+    """
+    run = Run(cfg, run_dir, resume, swap_predictor)
     trainer = run.trainer
     total = cfg.episodes * cfg.num_seeds
     start_steps, start = trainer.counters["env_steps"].sum(), time.perf_counter()

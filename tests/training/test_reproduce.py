@@ -1,0 +1,70 @@
+"""reproduce end to end on a tiny scale, its resumption, and train-agent --safety both's checks."""
+
+import json
+
+import numpy as np
+import pytest
+
+import cli
+from safelane.predictor.artifact import save_artifact
+from safelane.predictor.features import Normalizer
+from safelane.predictor.model import PredictorConfig, StatePredictor
+
+
+def run(capsys, *args):
+    code = cli.main(list(args))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
+    out = tmp_path / "repro"
+    args = ("reproduce", "--episodes", "4", "--collect-episodes", "20", "--eval-episodes", "10",
+            "--out", str(out), "--no-progress")
+    code, stdout, err = run(capsys, *args)
+    assert code == 0, err
+    for name in ("report.md", "fig4_learning_curves.png", "fig5_collisions.png", "claims.json",
+                 "predictor/predictor.safetensors", "eval/evaluation.csv"):
+        assert (out / name).is_file(), name
+    stages = json.loads((out / "stages.json").read_text())
+    assert list(stages["done"]) == ["handcrafted", "collect", "fit", "none", "both", "evaluate", "report"]
+    assert stages["done"]["collect"]["dataset"] == "rollouts@v1"
+    report = (out / "report.md").read_text()
+    assert "rollouts@v1" in report and "both vs handcrafted" in report
+    both_cfg = json.loads((out / "agents" / "both" / "config.json").read_text())
+    assert both_cfg["predictor_sha256"] == stages["done"]["fit"]["sha256"]
+    metrics = (out / "agents" / "both" / "metrics.csv").read_text().splitlines()[0]
+    assert "violations_dynamic" in metrics
+
+    before = (out / "report.md").read_bytes()
+    code, stdout, err = run(capsys, *args)
+    assert code == 0, err
+    assert stdout.count("done before, skipped") == 7
+    assert (out / "report.md").read_bytes() == before
+
+
+def test_reproduce_refuses_another_scale_in_the_same_directory(tmp_path, capsys):
+    (tmp_path / "stages.json").write_text(json.dumps({"scale": {"episodes": 1}, "done": {}}))
+    code, _, err = run(capsys, "reproduce", "--out", str(tmp_path), "--no-progress")
+    assert code == 2 and "another scale" in err
+
+
+def artifact(path, dt_s):
+    states = np.random.default_rng(0).standard_normal((32, 10, 20)).astype(np.float32)
+    model = StatePredictor(PredictorConfig(hidden=4), Normalizer.fit(states, states[:, :5]), dt_s=dt_s)
+    return save_artifact(path, model, {"dataset": "x@v1"})
+
+
+@pytest.mark.parametrize("extra, message", [
+    ((), "needs --predictor"),
+    (("--predictor", "missing.safetensors"), "does not exist"),
+    (("--predictor", "{dt}"), "dt_s is 0.5 in the artifact but the environment needs 1.0"),
+])
+def test_train_agent_both_needs_a_matching_predictor(tmp_path, capsys, extra, message):
+    bad = artifact(tmp_path / "p.safetensors", dt_s=0.5)
+    extra = tuple(str(bad) if e == "{dt}" else str(tmp_path / e) if e.endswith(".safetensors") else e
+                  for e in extra)
+    code, _, err = run(capsys, "train-agent", "--safety", "both", *extra, "--episodes", "1",
+                       "--run-dir", str(tmp_path / "run"), "--no-progress")
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run" / "checkpoint.json").exists()

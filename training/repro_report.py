@@ -1,0 +1,154 @@
+"""The ``reproduce`` report: the paper's two questions answered from the recorded runs.
+
+1. Does ``both`` reach ``handcrafted``'s final return in fewer episodes? (Fig. 4: average training
+   return per block of episodes, mean and min-max band over seeds.)
+2. Does ``both`` collide less than ``handcrafted`` at every density? (Fig. 5: evaluation collision
+   rate per density, seeds pooled, 95 % Wilson intervals.)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safelane.rl.evaluation import wilson_interval
+from safelane.rl.fileio import write_text_atomic
+
+from .plots import collision_bars, learning_curve
+
+VARIANTS = ("none", "handcrafted", "both")
+
+
+def block_returns(metrics_csv: Path, block: int) -> list[dict]:
+    """Mean training return per ``block`` episodes, one row per (seed, block)."""
+    by_seed: dict[int, list[tuple[int, float, bool]]] = defaultdict(list)
+    variant = None
+    with open(metrics_csv, newline="") as fh:
+        for row in csv.DictReader(fh):
+            variant = row["variant"]
+            by_seed[int(row["seed"])].append((int(row["episode"]), float(row["total_reward"]),
+                                              row["collision"] == "True"))
+    rows = []
+    for seed, eps in by_seed.items():
+        eps.sort()
+        for start in range(0, len(eps) - block + 1, block):
+            chunk = eps[start:start + block]
+            rows.append({"variant": variant, "seed": seed, "episode": chunk[-1][0],
+                         "mean_return": float(np.mean([r for _, r, _ in chunk])),
+                         "collisions": int(sum(c for _, _, c in chunk))})
+    return rows
+
+
+def pooled_collisions(rows: list[dict]) -> list[dict]:
+    """Evaluation rows pooled over seeds: one row per (variant, density) with a Wilson interval."""
+    acc: dict[tuple[str, int], list[int]] = defaultdict(lambda: [0, 0, 0.0])
+    for r in rows:
+        key = (r["policy"].split("/")[0], int(r["traffic"]))
+        acc[key][0] += int(r["episodes"])
+        acc[key][1] += int(r["collisions"])
+        acc[key][2] += float(r["mean_return"]) * int(r["episodes"])
+    out = []
+    for (variant, traffic), (n, c, ret) in sorted(acc.items(), key=lambda kv: (VARIANTS.index(kv[0][0])
+                                                                              if kv[0][0] in VARIANTS
+                                                                              else 9, kv[0][1])):
+        out.append({"policy": variant, "traffic": traffic, "episodes": n, "collisions": c,
+                    "collision_rate": c / n, "collision_ci95": wilson_interval(c, n),
+                    "mean_return": ret / n})
+    return out
+
+
+def episodes_to_reach(curve: list[dict], target: float) -> int | None:
+    """First block end where the seed-mean block return reaches ``target`` (None if never)."""
+    by_episode: dict[int, list[float]] = defaultdict(list)
+    for r in curve:
+        by_episode[r["episode"]].append(r["mean_return"])
+    for episode in sorted(by_episode):
+        if np.mean(by_episode[episode]) >= target:
+            return episode
+    return None
+
+
+def compare(pooled: list[dict], a: str, b: str) -> list[dict]:
+    """Per density: is ``a``'s collision rate below ``b``'s, and do the intervals separate?"""
+    rows = {(r["policy"], r["traffic"]): r for r in pooled}
+    out = []
+    for traffic in sorted({r["traffic"] for r in pooled}):
+        ra, rb = rows.get((a, traffic)), rows.get((b, traffic))
+        if ra is None or rb is None:
+            continue
+        less = ra["collision_rate"] < rb["collision_rate"]
+        separated = ra["collision_ci95"][1] < rb["collision_ci95"][0]
+        worse = ra["collision_ci95"][0] > rb["collision_ci95"][1]
+        verdict = "fewer (intervals separate)" if separated else "more (intervals separate)" if worse \
+            else "fewer (intervals overlap)" if less else "not fewer (intervals overlap)"
+        out.append({"traffic": traffic, a: ra["collision_rate"], b: rb["collision_rate"], "verdict": verdict})
+    return out
+
+
+def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
+                           predictor: dict[str, Any]) -> dict[str, Any]:
+    """report.md, fig4_learning_curves.png and fig5_collisions.png; returns what they claim."""
+    block = min(scale.block, scale.episodes)
+    curves = {v: block_returns(out / "agents" / v / "metrics.csv", block) for v in VARIANTS}
+    learning_curve([r for v in VARIANTS for r in curves[v]], out / "fig4_learning_curves.png",
+                   title=f"Average training return per {block} episodes ({scale.seeds} seed(s))")
+    rows = json.loads((out / "eval" / "rows.json").read_text())
+    pooled = pooled_collisions(rows)
+    per_seed = scale.eval_episodes // 5
+    collision_bars(pooled, out / "fig5_collisions.png",
+                   title=f"Collision rate per density ({per_seed * scale.seeds} episodes per bar)")
+    final_hc = _final(curves["handcrafted"])
+    reach = {v: episodes_to_reach(curves[v], final_hc) for v in VARIANTS}
+    claims = {"both_vs_handcrafted": compare(pooled, "both", "handcrafted"),
+              "episodes_to_reach_handcrafted_final_return": reach,
+              "final_block_return": {v: _final(curves[v]) for v in VARIANTS},
+              "training_collisions_per_seed": {v: sum(r["collisions"] for r in curves[v]) / scale.seeds
+                                               for v in VARIANTS}}
+    write_text_atomic(out / "report.md", _markdown(scale, done, dataset, predictor, pooled, claims))
+    write_text_atomic(out / "claims.json", json.dumps(claims, indent=1) + "\n")
+    return {"report": str(out / "report.md"), "figures": ["fig4_learning_curves.png", "fig5_collisions.png"]}
+
+
+def _final(curve: list[dict]) -> float:
+    last = max(r["episode"] for r in curve)
+    return float(np.mean([r["mean_return"] for r in curve if r["episode"] == last]))
+
+
+def _markdown(scale, done, dataset, predictor, pooled, claims) -> str:
+    s = predictor["summary"]
+    lines = ["# Reproduction of Baheri et al., safe DDQN with handcrafted and learned safety", "",
+             f"Scale: {json.dumps(asdict(scale))}.", "",
+             f"Data: `{dataset}` (greedy shielded rollouts of handcrafted/seed0). Predictor: "
+             f"`{predictor['artifact']}` (sha256 `{predictor['sha256'][:16]}…`, {predictor['epochs']} "
+             f"epochs, {predictor['windows']['train']:,} training windows). Test ADE model "
+             f"{s['model_ade_m']:.2f} m vs "
+             f"constant velocity {s['constant_velocity_ade_m']:.2f} m; violation-within-k AUPRC "
+             f"{s['model_auprc_within_k']:.3f} vs {s['constant_velocity_auprc_within_k']:.3f}.", "",
+             "## Learning speed (Fig. 4: fig4_learning_curves.png)", "",
+             "| variant | final block return | episodes to reach handcrafted's final return | "
+             "training collisions per seed |", "|---|---:|---:|---:|"]
+    for v in VARIANTS:
+        reach = claims["episodes_to_reach_handcrafted_final_return"][v]
+        lines.append(f"| {v} | {claims['final_block_return'][v]:.1f} | {reach if reach else 'not reached'} | "
+                     f"{claims['training_collisions_per_seed'][v]:.0f} |")
+    lines += ["", "## Collisions after training (Fig. 5: fig5_collisions.png)", "",
+              "Greedy policies; the handcrafted shield active for handcrafted and both (a runtime shield).",
+              "", "| variant | traffic | episodes | collisions | rate [95 % CI] | return |",
+              "|---|---:|---:|---:|---|---:|"]
+    for r in pooled:
+        lo, hi = r["collision_ci95"]
+        lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
+                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {r['mean_return']:.1f} |")
+    lines += ["", "### both vs handcrafted, per density", "", "| traffic | both | handcrafted | verdict |",
+              "|---:|---:|---:|---|"]
+    for c in claims["both_vs_handcrafted"]:
+        lines.append(f"| {c['traffic']} | {c['both']:.3f} | {c['handcrafted']:.3f} | {c['verdict']} |")
+    lines += ["", "## Stage times", "", "| stage | wall s |", "|---|---:|"]
+    lines += [f"| {name} | {out['wall_s']:.0f} |" for name, out in done.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,185 @@
+"""``reproduce``: the seed paper's experiment end to end, resumable stage by stage.
+
+Stages, in order (each records its outputs in ``OUT/stages.json`` when it finishes; a rerun skips
+the finished ones and resumes an interrupted training run from its checkpoint):
+
+1. ``handcrafted``: train the handcrafted DDQN for every seed. It is both the data-collection
+   baseline of the paper and the ``handcrafted`` variant of the comparison (training it twice would
+   give the same agents, the runs are seeded).
+2. ``collect``: roll the first seed's greedy, shielded policy out into a new dataset version.
+3. ``fit``: fit the k-step predictor on it (``fit-rnn``) and freeze it.
+4. ``none`` and ``both``: train the other two variants for every seed (``both`` with the predictor).
+5. ``evaluate``: every trained policy over the traffic-density grid.
+6. ``report``: ``report.md``, ``fig4_learning_curves.png`` and ``fig5_collisions.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from safelane.datasets.store import DatasetStore
+from safelane.rl.errors import ConfigError
+from safelane.rl.fileio import sha256_file, write_text_atomic
+
+from .collect import CollectConfig, collect
+from .evaluate import EvaluateConfig, evaluate, load_agents
+from .evaluate import write_report as write_evaluation
+from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
+from .train_agent import CHECKPOINT_STEM, TrainAgentConfig, train_agent
+
+STAGES_FILE = "stages.json"
+DATASET_NAME = "rollouts"
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How big a reproduction is."""
+
+    episodes: int
+    """Training episodes per agent."""
+    seeds: int
+    """Agents per variant (seeds 0..seeds-1)."""
+    collect_episodes: int
+    """Episodes of the baseline policy recorded for the predictor."""
+    fit_max_epochs: int
+    """Epoch limit of the predictor fit."""
+    eval_episodes: int
+    """Evaluation episodes per trained policy, split over the densities."""
+    eval_every: int = 100
+    """Greedy evaluation period during training (episodes)."""
+    block: int = 100
+    """Episodes per point of the Fig. 4 learning curve."""
+
+
+SCALES = {
+    "quick": Scale(episodes=300, seeds=1, collect_episodes=300, fit_max_epochs=4, eval_episodes=1000,
+                   eval_every=50, block=50),
+    "paper": Scale(episodes=3500, seeds=3, collect_episodes=2700, fit_max_epochs=12, eval_episodes=3000),
+}
+"""``paper``: seed Table I (3,500 episodes) for 3 seeds, ~500k transitions for the predictor and 3,000
+evaluation episodes per policy; ``quick``: the same pipeline small enough for ``make run``."""
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """Arguments of ``cli.py reproduce``."""
+
+    scale: str = "quick"
+    """A key of :data:`SCALES`."""
+    seeds: int | None = None
+    """Overrides the scale's number of seeds."""
+    episodes: int | None = None
+    """Overrides the scale's training episodes per agent."""
+    collect_episodes: int | None = None
+    """Overrides the scale's recorded episodes."""
+    eval_episodes: int | None = None
+    """Overrides the scale's evaluation episodes per policy."""
+
+    def __post_init__(self) -> None:
+        if self.scale not in SCALES:
+            raise ConfigError(f"unknown scale {self.scale!r} (choose {', '.join(SCALES)})")
+        for name in _OVERRIDES:
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+
+    def resolved(self) -> Scale:
+        """The scale with the overrides applied."""
+        given = {name: getattr(self, name) for name in _OVERRIDES if getattr(self, name) is not None}
+        return replace(SCALES[self.scale], **given)
+
+
+_OVERRIDES = ("seeds", "episodes", "collect_episodes", "eval_episodes")
+
+
+class Stages:
+    """``stages.json``: what has finished, with its outputs and wall time."""
+
+    def __init__(self, out: Path, scale: Scale) -> None:
+        self.path = out / STAGES_FILE
+        self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        recorded = self.data.get("scale")
+        if recorded is not None and recorded != asdict(scale):
+            raise ConfigError(f"{out} was started with another scale ({recorded}); use a new --out")
+        self.data["scale"] = asdict(scale)
+        self.data.setdefault("done", {})
+
+    def run(self, name: str, work: Callable[[], dict[str, Any]], log: Callable[[str], None]
+            ) -> dict[str, Any]:
+        """Run a stage unless it finished before; record its outputs."""
+        if name in self.data["done"]:
+            log(f"[{name}] done before, skipped")
+            return self.data["done"][name]
+        log(f"[{name}] running")
+        start = time.perf_counter()
+        outputs = work()
+        outputs["wall_s"] = round(time.perf_counter() - start, 1)
+        self.data["done"][name] = outputs
+        write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
+        log(f"[{name}] finished in {outputs['wall_s']:.0f} s")
+        return outputs
+
+
+def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
+              log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) every stage; returns the contents of stages.json."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scale = cfg.resolved()
+    stages = Stages(out, scale)
+    store = DatasetStore(out / "store")
+    runs = out / "agents"
+
+    def train(variant: str, predictor: str | None = None) -> dict[str, Any]:
+        run_dir = runs / variant
+        tcfg = TrainAgentConfig(safety=variant, episodes=scale.episodes, num_seeds=scale.seeds,
+                                eval_every=scale.eval_every, predictor=predictor)
+        summary = train_agent(tcfg, run_dir, resume=_prepare(run_dir), progress=progress)
+        return {"run_dir": str(run_dir), "env_steps": sum(summary.env_steps),
+                "env_steps_per_s": round(summary.env_steps_per_s, 1)}
+
+    stages.run("handcrafted", lambda: train("handcrafted"), log)
+    dataset = stages.run("collect", lambda: {"dataset": collect(
+        CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes, agent=str(runs / "handcrafted"),
+                      seed=10_000_000), store, command="reproduce", progress=progress)}, log)["dataset"]
+
+    def fit() -> dict[str, Any]:
+        summary = fit_rnn(FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store,
+                          out / "predictor", progress=progress)
+        return {"artifact": summary.artifact, "sha256": sha256_file(summary.artifact),
+                "epochs": summary.epochs, "windows": summary.windows, "fit_seconds": summary.fit_seconds,
+                "summary": summary.summary}
+
+    predictor = stages.run("fit", fit, log)
+    stages.run("none", lambda: train("none"), log)
+    stages.run("both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
+
+    def run_evaluation() -> dict[str, Any]:
+        ecfg = EvaluateConfig(episodes=scale.eval_episodes)
+        policies = [p for v in ("none", "handcrafted", "both") for p in load_agents(runs / v)]
+        rows = evaluate(policies, ecfg, progress=progress)
+        write_evaluation(rows, out / "eval", ecfg)
+        write_text_atomic(out / "eval" / "rows.json", json.dumps(rows, indent=1))
+        return {"dir": str(out / "eval"), "policies": len(policies)}
+
+    stages.run("evaluate", run_evaluation, log)
+    from .repro_report import write_reproduce_report
+
+    stages.run("report", lambda: write_reproduce_report(out, scale, stages.data["done"], dataset,
+                                                        predictor), log)
+    return stages.data
+
+
+def _prepare(run_dir: Path) -> bool:
+    """True if ``run_dir`` holds a checkpoint to resume; a run that never checkpointed starts over."""
+    if (run_dir / f"{CHECKPOINT_STEM}.json").exists():
+        return True
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # our own stage output, interrupted before its first checkpoint
+    return False
