@@ -104,7 +104,12 @@ def _add_train_agent(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--safety", choices=("none", "handcrafted", "both"), default=d.safety,
                    help="none: plain DDQN, one replay buffer; handcrafted: the rule shield and "
-                        "safe/collision buffers (both: needs a predictor, a later stage)")
+                        "safe/collision buffers; both: handcrafted plus the learned lookahead module "
+                        "(needs --predictor)")
+    p.add_argument("--predictor", help="fit-rnn predictor artifact for --safety both (its features, "
+                                       "actions and dt must match the environment)")
+    p.add_argument("--dynamic-penalty", type=float, default=d.penalties.dynamic_penalty,
+                   help=f"R_dynamic of a predicted violation (default {d.penalties.dynamic_penalty:g})")
     p.add_argument("--episodes", type=_positive_int, default=d.episodes,
                    help=f"training episodes per agent (default {d.episodes})")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the first agent (default 0)")
@@ -129,12 +134,14 @@ def _add_train_agent(sub: argparse._SubParsersAction) -> None:
 def _run_train_agent(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
+    from safelane.rl.trainer import SafetyConfig
     from safelane.training.train_agent import TrainAgentConfig, train_agent, with_traffic
 
     cfg = with_traffic(TrainAgentConfig(
         safety=args.safety, episodes=args.episodes, seed=args.seed, num_seeds=args.num_seeds,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-        checkpoint_every_steps=args.checkpoint_every), *args.traffic)
+        checkpoint_every_steps=args.checkpoint_every, predictor=args.predictor,
+        penalties=SafetyConfig(dynamic_penalty=args.dynamic_penalty)), *args.traffic)
     summary = train_agent(cfg, args.run_dir, resume=args.resume,
                           progress=not (args.no_progress or args.json) and sys.stderr.isatty())
     if args.json:
@@ -241,6 +248,208 @@ def _run_collect(args: argparse.Namespace) -> int:
     version = collect(cfg, store, command=" ".join(sys.argv),
                       progress=not (args.no_progress or args.json) and sys.stderr.isatty())
     print(store.manifest(version).to_json() if args.json else version)
+    return 0
+
+
+def _add_fit_rnn(sub: argparse._SubParsersAction) -> None:
+    from safelane.training.fit_rnn import FitConfig
+
+    d = FitConfig(dataset="x")
+    p = sub.add_parser(
+        "fit-rnn", help="train the LSTM/GRU k-step state predictor on a dataset version and freeze it",
+        description="Train the k-step predictor (history h of states and actions -> the next k states) "
+                    "on a dataset version with Lightning: episode-aware windows split by episode, "
+                    "normalization from the training split, ModelCheckpoint and EarlyStopping on the "
+                    "validation loss, CSVLogger. Writes RUN_DIR/config.json, logs/, checkpoints/, the "
+                    "accuracy report (report.json, report.md, PNGs: model vs persistence and constant "
+                    "velocity on the test split) and the frozen artifact RUN_DIR/predictor.safetensors "
+                    "(replaced only when the fit finishes).",
+    )
+    p.add_argument("--dataset", required=True, help="dataset version, NAME@vN (NAME = its latest)")
+    p.add_argument("--cell", choices=("gru", "lstm"), help="recurrent cell (default gru, or the "
+                                                           "--init-from artifact's)")
+    p.add_argument("--hidden", type=_positive_int, help=f"hidden units (default {d.hidden})")
+    p.add_argument("--layers", type=_positive_int, help=f"recurrent layers (default {d.layers})")
+    p.add_argument("--history", type=_positive_int, default=d.history,
+                   help=f"history steps h (default {d.history})")
+    p.add_argument("--horizon", type=_positive_int, default=d.horizon,
+                   help=f"predicted steps k (default {d.horizon})")
+    p.add_argument("--run-dir", required=True, type=Path, help="run directory (created if needed)")
+    p.add_argument("--max-epochs", type=_positive_int, default=d.max_epochs,
+                   help=f"epoch limit; early stopping usually ends sooner (default {d.max_epochs})")
+    p.add_argument("--patience", type=_positive_int, default=d.patience,
+                   help=f"epochs without improvement before stopping (default {d.patience})")
+    p.add_argument("--batch-size", type=_positive_int, default=d.batch_size, help=f"default {d.batch_size}")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of split, init and batch order (default 0)")
+    p.add_argument("--init-from", help="fine-tune from this predictor artifact (keeps its architecture)")
+    p.add_argument("--accelerator", default=d.accelerator, help="Lightning accelerator: cpu, gpu, auto")
+    p.add_argument("--fast-dev-run", action="store_true", help="one batch of train and val (smoke test)")
+    _add_store_arg(p)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=_run_fit_rnn)
+
+
+def _run_fit_rnn(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from safelane.datasets.store import DatasetStore
+    from safelane.predictor.artifact import FrozenPredictor
+    from safelane.training.collect import store_root
+    from safelane.training.fit_rnn import FitConfig, fit_rnn
+
+    arch = {}
+    if args.init_from:
+        parent = FrozenPredictor.load(args.init_from).model.config
+        arch = {"cell": parent.cell, "hidden": parent.hidden, "layers": parent.layers}
+    arch.update({k: getattr(args, k) for k in ("cell", "hidden", "layers") if getattr(args, k) is not None})
+    cfg = FitConfig(dataset=args.dataset, history=args.history, horizon=args.horizon,
+                    max_epochs=args.max_epochs, patience=args.patience, batch_size=args.batch_size,
+                    lr=args.lr, seed=args.seed, init_from=args.init_from, accelerator=args.accelerator,
+                    fast_dev_run=args.fast_dev_run, **arch)
+    summary = fit_rnn(cfg, DatasetStore(store_root(args.store)), args.run_dir,
+                      progress=not (args.no_progress or args.json) and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(asdict(summary), indent=2))
+        return 0
+    s = summary.summary
+    print(f"fitted {cfg.cell} on {summary.dataset} ({summary.windows['train']:,} training windows) "
+          f"in {summary.epochs} epoch(s), {summary.fit_seconds:.0f} s")
+    print(f"  test ADE: model {s['model_ade_m']:.3f} m, constant velocity "
+          f"{s['constant_velocity_ade_m']:.3f} m, persistence {s['persistence_ade_m']:.3f} m")
+    print(f"  violation-within-k AUPRC: model {s['model_auprc_within_k']:.3f}, constant velocity "
+          f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}")
+    print(f"  beats constant velocity at every step: {s['beats_constant_velocity_ade_every_step']}")
+    print(f"artifact: {summary.artifact}  report: {args.run_dir}/report.md")
+    return 0
+
+
+def _add_predictor_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "predictor-report", help="score a frozen predictor on any dataset version",
+        description="Evaluate an existing predictor artifact (and the persistence and constant-velocity "
+                    "baselines) on a dataset version, e.g. rollouts of a different policy, and write "
+                    "report.json, report.md and the PNGs. On the version it was trained on only its "
+                    "test split is used.",
+    )
+    p.add_argument("--predictor", required=True, help="a predictor .safetensors artifact")
+    p.add_argument("--dataset", required=True, help="dataset version, NAME@vN")
+    p.add_argument("--out", type=Path, help="report directory (default: beside the artifact)")
+    _add_store_arg(p)
+    p.add_argument("--json", action="store_true", help="print report.json on stdout")
+    p.set_defaults(handler=_run_predictor_report)
+
+
+def _run_predictor_report(args: argparse.Namespace) -> int:
+    from safelane.datasets.store import DatasetStore
+    from safelane.training.collect import store_root
+    from safelane.training.fit_rnn import predictor_report
+
+    report, out = predictor_report(args.predictor, DatasetStore(store_root(args.store)), args.dataset,
+                                   args.out)
+    if args.json:
+        print((out / "report.json").read_text(), end="")
+        return 0
+    print((out / "report.md").read_text(), end="")
+    chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
+    print(f"lineage: {chain}\nreport: {out}/report.md, report.json, error_vs_horizon.png, pr_curve.png, "
+          "feature_errors.png")
+    return 0
+
+
+def _add_reproduce(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reproduce", help="the paper end to end: baseline, data, predictor, three variants, evaluation",
+        description="Train the handcrafted DDQN baseline, collect its rollouts, fit the k-step "
+                    "predictor, train the none / handcrafted / both variants for every seed, evaluate "
+                    "every policy over the traffic-density grid and write OUT/report.md, "
+                    "fig4_learning_curves.png and fig5_collisions.png. Resumable: a rerun skips the "
+                    "stages recorded in OUT/stages.json and resumes an interrupted training run.",
+    )
+    p.add_argument("--scale", choices=("quick", "paper"), default="quick",
+                   help="quick: 300 episodes, 1 seed (minutes); paper: 3500 episodes, 3 seeds")
+    p.add_argument("--seeds", type=_positive_int, help="agents per variant (overrides the scale)")
+    p.add_argument("--episodes", type=_positive_int,
+                   help="training episodes per agent (overrides the scale)")
+    p.add_argument("--collect-episodes", type=_positive_int,
+                   help="episodes recorded for the predictor (overrides the scale)")
+    p.add_argument("--eval-episodes", type=_positive_int,
+                   help="evaluation episodes per policy, split over 5 densities (overrides the scale)")
+    p.add_argument("--out", type=Path, default=Path("runs/repro"),
+                   help="output directory (default runs/repro)")
+    p.add_argument("--json", action="store_true", help="print stages.json at the end")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.set_defaults(handler=_run_reproduce)
+
+
+def _run_reproduce(args: argparse.Namespace) -> int:
+    from safelane.training.reproduce import ReproduceConfig, reproduce
+
+    cfg = ReproduceConfig(scale=args.scale, seeds=args.seeds, episodes=args.episodes,
+                          collect_episodes=args.collect_episodes, eval_episodes=args.eval_episodes)
+    progress = not (args.no_progress or args.json) and sys.stderr.isatty()
+    stages = reproduce(cfg, args.out, progress=progress,
+                       log=lambda line: print(line, file=sys.stderr if args.json else sys.stdout, flush=True))
+    if args.json:
+        print(json.dumps(stages, indent=2))
+    else:
+        print((args.out / "report.md").read_text(), end="")
+        print(f"report: {args.out}/report.md, fig4_learning_curves.png, fig5_collisions.png")
+    return 0
+
+
+def _add_iterate(sub: argparse._SubParsersAction) -> None:
+    from safelane.training.iterate import IterateConfig
+
+    d = IterateConfig()
+    p = sub.add_parser(
+        "iterate", help="iterative retraining: the predictor keeps learning as the safe agent does",
+        description="Each iteration trains the safe agent (both) for M more episodes with the current "
+                    "predictor, collects C episodes of the current policy into a new dataset version "
+                    "(parent: the previous one), fine-tunes the predictor from its previous weights on "
+                    "them plus a replayed fraction of older data, and swaps it in. Without "
+                    "--from-predictor a bootstrap (handcrafted agent -> collect -> fit-rnn) comes first. "
+                    "Writes RUN_DIR/iterate.json, iterations.csv, iterations.md and iterations.png; a "
+                    "rerun resumes at the last finished step.",
+    )
+    p.add_argument("--iterations", type=_positive_int, default=d.iterations,
+                   help=f"N (default {d.iterations}; a larger N extends a finished loop)")
+    p.add_argument("--episodes-per-iteration", type=_positive_int, default=d.episodes_per_iteration,
+                   help=f"M training episodes per iteration (default {d.episodes_per_iteration})")
+    p.add_argument("--collect-episodes", type=_positive_int, default=d.collect_episodes,
+                   help=f"C episodes recorded per iteration (default {d.collect_episodes})")
+    p.add_argument("--run-dir", type=Path, required=True, help="loop directory (resumed if it exists)")
+    p.add_argument("--from-predictor", help="starting predictor artifact (default: bootstrap one)")
+    p.add_argument("--replay-fraction", type=float, default=d.replay_fraction,
+                   help=f"share of fine-tune windows from older data (default {d.replay_fraction})")
+    p.add_argument("--fit-epochs", type=_positive_int, default=d.fit_max_epochs,
+                   help=f"epochs per fine-tune (default {d.fit_max_epochs})")
+    p.add_argument("--eval-episodes", type=_positive_int, default=d.eval_episodes,
+                   help=f"agent evaluation episodes per iteration (default {d.eval_episodes})")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the agent and collections (default 0)")
+    p.add_argument("--store", help="dataset store root (default RUN_DIR/store)")
+    p.add_argument("--json", action="store_true", help="print iterate.json at the end")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.set_defaults(handler=_run_iterate)
+
+
+def _run_iterate(args: argparse.Namespace) -> int:
+    from safelane.datasets.store import DatasetStore
+    from safelane.training.iterate import IterateConfig, iterate
+
+    cfg = IterateConfig(iterations=args.iterations, episodes_per_iteration=args.episodes_per_iteration,
+                        collect_episodes=args.collect_episodes, replay_fraction=args.replay_fraction,
+                        from_predictor=args.from_predictor, fit_max_epochs=args.fit_epochs,
+                        eval_episodes=args.eval_episodes, seed=args.seed)
+    store = DatasetStore(args.store or args.run_dir / "store")
+    progress = not (args.no_progress or args.json) and sys.stderr.isatty()
+    state = iterate(cfg, args.run_dir, store, progress=progress,
+                    log=lambda line: print(line, file=sys.stderr if args.json else sys.stdout, flush=True))
+    if args.json:
+        print(json.dumps(state, indent=2))
+    elif (args.run_dir / "iterations.md").exists():
+        print((args.run_dir / "iterations.md").read_text(), end="")
     return 0
 
 
@@ -378,6 +587,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_agent(sub)
     _add_evaluate(sub)
     _add_collect(sub)
+    _add_fit_rnn(sub)
+    _add_predictor_report(sub)
+    _add_reproduce(sub)
+    _add_iterate(sub)
     _add_datasets(sub)
     return parser
 

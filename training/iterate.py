@@ -1,0 +1,210 @@
+"""``iterate``: the iterative retraining loop proposed in the paper's discussion.
+
+Each iteration k = 1..N: train the safe agent (``both``) for M more episodes with the current
+predictor P_{k-1} → collect C episodes of the current policy into a new dataset version whose parent
+is the previous one → fine-tune P_{k-1} on the new episodes plus a replayed fraction of older ones
+(``fit-rnn --init-from``) → P_k, whose metadata names its parent artifact and dataset version → swap
+P_k into the agent's learned module and continue from the same agent state.
+
+Without ``--from-predictor`` a bootstrap comes first: a handcrafted agent (M episodes) → collect →
+fit. A held-out dataset (``NAME-holdout``, recorded once from the starting policy and never trained
+on) gives every predictor a fixed yardstick; "drift" is the previous predictor scored on the newest
+data before it is fine-tuned on it.
+
+Resumable at iteration granularity: ``OUT/iterate.json`` records each finished sub-step (train,
+collect, fit, evaluate) of each iteration with its outputs, a rerun skips them, and an interrupted
+training run resumes from its checkpoint, so the final state is the one an uninterrupted loop reaches.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from safelane.datasets.ids import check_name
+from safelane.datasets.store import DatasetStore
+from safelane.predictor.artifact import FrozenPredictor
+from safelane.rl.config import HighwayConfig
+from safelane.rl.errors import ConfigError
+from safelane.rl.fileio import sha256_file, write_text_atomic
+
+from .collect import CollectConfig, collect
+from .evaluate import EvaluateConfig, evaluate, load_agents
+from .fit_rnn import FitConfig, evaluate_windows, fit_rnn, load_windows
+from .train_agent import CHECKPOINT_STEM, TrainAgentConfig, train_agent
+
+STATE_FILE = "iterate.json"
+
+
+@dataclass(frozen=True)
+class IterateConfig:
+    """Arguments of ``cli.py iterate``."""
+
+    iterations: int = 3
+    """Iterations N (a rerun with a larger N extends a finished loop)."""
+    episodes_per_iteration: int = 500
+    """Training episodes M of the safe agent per iteration (and of the bootstrap agent)."""
+    collect_episodes: int = 300
+    """Episodes C recorded of the current policy per iteration."""
+    replay_fraction: float = 0.3
+    """Share of each fine-tune's training windows drawn from older iterations' data."""
+    from_predictor: str | None = None
+    """Starting predictor; None bootstraps one (handcrafted agent -> collect -> fit)."""
+    dataset: str = "iterate"
+    """Dataset name of the collected versions (the held-out set is NAME-holdout)."""
+    fit_max_epochs: int = 3
+    """Epochs per fine-tune (the bootstrap fit uses the fit-rnn default)."""
+    bootstrap_max_epochs: int = 10
+    """Epochs of the bootstrap fit."""
+    eval_episodes: int = 500
+    """Evaluation episodes of the agent after each iteration (over five densities)."""
+    seed: int = 0
+    """Seed of the agent and of every collection."""
+
+    def __post_init__(self) -> None:
+        check_name(self.dataset)
+        for name in ("iterations", "episodes_per_iteration", "collect_episodes", "fit_max_epochs",
+                     "bootstrap_max_epochs", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.replay_fraction < 1.0:
+            raise ConfigError(f"--replay-fraction must be in [0, 1), got {self.replay_fraction}")
+
+
+class LoopState:
+    """``iterate.json``: the config (less ``iterations``), the bootstrap and each iteration's sub-steps."""
+
+    def __init__(self, run_dir: Path, cfg: IterateConfig) -> None:
+        self.path = run_dir / STATE_FILE
+        self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        fixed = {k: v for k, v in asdict(cfg).items() if k != "iterations"}
+        if "config" in self.data and self.data["config"] != fixed:
+            changed = sorted(k for k in fixed if self.data["config"].get(k) != fixed[k])
+            raise ConfigError(f"{run_dir} was started with other settings ({', '.join(changed)}); "
+                              "only --iterations may change on a rerun")
+        self.data["config"] = fixed
+        self.data.setdefault("bootstrap", {})
+        self.data.setdefault("iterations", [])
+
+    def step(self, section: dict[str, Any], name: str, work: Callable[[], Any], log) -> Any:
+        """Run ``work`` unless ``section`` already holds ``name``; save after it finishes."""
+        if name not in section:
+            log(f"  {name} ...")
+            section[name] = work()
+            write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
+        return section[name]
+
+
+def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progress: bool = True,
+            log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) the loop; returns the contents of iterate.json."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state = LoopState(run_dir, cfg)
+    highway = HighwayConfig()
+    predictor = _starting_predictor(cfg, run_dir, store, state, highway, progress, log)
+    holdout = state.step(state.data["bootstrap"], "holdout", lambda: collect(
+        CollectConfig(dataset=f"{cfg.dataset}-holdout", episodes=cfg.collect_episodes,
+                      agent=state.data["bootstrap"].get("agent"),
+                      policy="agent" if "agent" in state.data["bootstrap"] else "rule",
+                      seed=cfg.seed + 7_000_000), store, command="iterate holdout", progress=progress), log)
+    for k in range(1, cfg.iterations + 1):
+        if k > len(state.data["iterations"]):
+            state.data["iterations"].append({"iteration": k})
+        it = state.data["iterations"][k - 1]
+        if "evaluate" in it:
+            predictor = it["fit"]["artifact"]
+            continue
+        log(f"[iteration {k}/{cfg.iterations}] predictor {predictor}")
+        _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log)
+        predictor = it["fit"]["artifact"]
+    from .iterate_report import write_iterate_report
+
+    write_iterate_report(run_dir, state.data)
+    return state.data
+
+
+def _starting_predictor(cfg, run_dir, store, state, highway, progress, log) -> str:
+    if cfg.from_predictor is not None:
+        FrozenPredictor.load(cfg.from_predictor, expect={"dt_s": highway.dt_s,
+                                                         "sensing_range_m": highway.sensing_range_m})
+        return cfg.from_predictor
+    boot = state.data["bootstrap"]
+    log("[bootstrap] handcrafted agent -> collect -> fit-rnn")
+    agent_dir = run_dir / "bootstrap" / "agent"
+    state.step(boot, "agent", lambda: _train(TrainAgentConfig(
+        safety="handcrafted", episodes=cfg.episodes_per_iteration, seed=cfg.seed), agent_dir, progress), log)
+    dataset = state.step(boot, "dataset", lambda: collect(
+        CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
+                      seed=cfg.seed + 1_000_000), store, command="iterate bootstrap", progress=progress), log)
+    fcfg = FitConfig(dataset=dataset, max_epochs=cfg.bootstrap_max_epochs, seed=cfg.seed)
+    out = run_dir / "bootstrap" / "predictor"
+    fit = state.step(boot, "fit", lambda: _fit(fcfg, store, out, progress), log)
+    return fit["artifact"]
+
+
+def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log) -> None:
+    agent_dir = run_dir / "agent"
+    tcfg = TrainAgentConfig(safety="both", episodes=k * cfg.episodes_per_iteration, seed=cfg.seed,
+                            predictor=str(predictor))
+    state.step(it, "train", lambda: {"run_dir": _train(tcfg, agent_dir, progress, swap=True),
+                                     "predictor": str(predictor)}, log)
+    previous = _previous_dataset(state, k)
+    parent_rows = store.manifest(previous).episodes if previous else 0
+    dataset = state.step(it, "dataset", lambda: collect(
+        CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
+                      parent=previous, seed=cfg.seed + 1_000_000 + 10_000 * k), store,
+        command=f"iterate {k}", progress=progress), log)
+    state.step(it, "drift", lambda: _score(predictor, store, dataset, parent_rows), log)
+    fcfg = FitConfig(dataset=dataset, init_from=str(predictor), max_epochs=cfg.fit_max_epochs, seed=cfg.seed,
+                     new_from_episode=parent_rows, replay_fraction=cfg.replay_fraction,
+                     extra_metadata={"iteration": k, "parent_dataset": previous})
+    fit = state.step(it, "fit", lambda: _fit(fcfg, store, run_dir / f"iter-{k}" / "predictor", progress), log)
+    state.step(it, "holdout_metrics", lambda: _score(fit["artifact"], store, holdout, 0), log)
+
+    def agent_eval() -> dict[str, Any]:
+        ecfg = EvaluateConfig(episodes=cfg.eval_episodes)
+        rows = evaluate(load_agents(agent_dir), ecfg, progress=progress)
+        n = sum(r["episodes"] for r in rows)
+        return {"episodes": n, "collisions": sum(r["collisions"] for r in rows),
+                "collision_rate": sum(r["collisions"] for r in rows) / n,
+                "mean_return": sum(r["mean_return"] * r["episodes"] for r in rows) / n,
+                "per_density": [{"traffic": r["traffic"], "episodes": r["episodes"],
+                                 "collisions": r["collisions"]} for r in rows]}
+
+    state.step(it, "evaluate", agent_eval, log)
+
+
+def _previous_dataset(state: LoopState, k: int) -> str | None:
+    if k > 1:
+        return state.data["iterations"][k - 2]["dataset"]
+    return state.data["bootstrap"].get("dataset")
+
+
+def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False) -> str:
+    resume = (run_dir / f"{CHECKPOINT_STEM}.json").exists()
+    train_agent(tcfg, run_dir, resume=resume, progress=progress, swap_predictor=swap)
+    return str(run_dir)
+
+
+def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool) -> dict[str, Any]:
+    summary = fit_rnn(fcfg, store, out, progress=progress)
+    return {"artifact": summary.artifact, "sha256": sha256_file(summary.artifact),
+            "dataset": summary.dataset, "windows": summary.windows, "summary": summary.summary}
+
+
+def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) -> dict[str, Any]:
+    """Model-vs-baselines summary of ``artifact`` on the episodes >= ``from_episode`` of a version."""
+    predictor = FrozenPredictor.load(artifact)
+    data = load_windows(store, dataset, predictor.metadata["history"], predictor.metadata["horizon"])
+    index = (data.windows.window_episode >= from_episode).nonzero()[0]
+    batch = data.windows.get(index)
+    report = evaluate_windows(predictor, batch.states, batch.actions, batch.targets, data.highway,
+                              {"dataset": data.dataset})
+    model = report["methods"]["model"]
+    return {"dataset": data.dataset, "windows": int(len(index)), **report["summary"],
+            "model_fde_m": model["displacement"]["fde"], "model_brier": model["rule"]["within_k"]["brier"]}
+
