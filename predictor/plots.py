@@ -19,6 +19,15 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_error_vs_horizon(report: dict[str, Any], path: Path) -> Path:
     """Gap displacement error, dv RMSE and violation-at-step AUPRC per horizon step, one line per method."""
     plt = _pyplot()
@@ -36,10 +45,7 @@ def plot_error_vs_horizon(report: dict[str, Any], path: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.suptitle(f"Predictor vs baselines on {report.get('dataset', '?')}")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_pr_curve(report: dict[str, Any], path: Path) -> Path:
@@ -57,10 +63,7 @@ def plot_pr_curve(report: dict[str, Any], path: Path) -> Path:
     ax.set_title("Rule violation within k steps")
     ax.legend(loc="lower left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
@@ -78,7 +81,4 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
     ax.set_yscale("log")
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

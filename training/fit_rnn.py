@@ -150,6 +150,9 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
         if cfg.init_from else None
     arch = _architecture(cfg, parent)
     data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
+    if parent is not None:  # the parent's physics base and presence bits must fit this data
+        FrozenPredictor.load(cfg.init_from, expect={"dt_s": data.highway.dt_s,
+                                                    "sensing_range_m": data.highway.sensing_range_m})
     split = data.windows.split(cfg.split, seed=cfg.seed)
     if cfg.new_from_episode is not None:
         split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)

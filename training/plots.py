@@ -17,7 +17,8 @@ def _pyplot():
     return plt
 
 
-def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluation during training") -> None:
+def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluation during training",
+                   ylabel: str = "average cumulative reward (greedy)") -> None:
     """Average cumulative reward of the greedy policy vs training episode, one line per variant.
 
     ``evals`` rows need ``variant``, ``seed``, ``episode`` and ``mean_return``; with several seeds the
@@ -36,7 +37,7 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
         if max(len(v) for v in values) > 1:
             ax.fill_between(episodes, [min(v) for v in values], [max(v) for v in values], alpha=0.2)
     ax.set_xlabel("training episode")
-    ax.set_ylabel("average cumulative reward (greedy)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()

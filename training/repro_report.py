@@ -47,19 +47,25 @@ def block_returns(metrics_csv: Path, block: int) -> list[dict]:
 
 def pooled_collisions(rows: list[dict]) -> list[dict]:
     """Evaluation rows pooled over seeds: one row per (variant, density) with a Wilson interval."""
-    acc: dict[tuple[str, int], list[int]] = defaultdict(lambda: [0, 0, 0.0])
+    weighted = ("mean_return", "mean_speed_mps", "lane_changes_per_episode")
+    acc: dict[tuple[str, int], dict[str, float]] = defaultdict(lambda: defaultdict(float))
     for r in rows:
-        key = (r["policy"].split("/")[0], int(r["traffic"]))
-        acc[key][0] += int(r["episodes"])
-        acc[key][1] += int(r["collisions"])
-        acc[key][2] += float(r["mean_return"]) * int(r["episodes"])
+        a = acc[(r["policy"].split("/")[0], int(r["traffic"]))]
+        a["episodes"] += int(r["episodes"])
+        a["collisions"] += int(r["collisions"])
+        for name in weighted:
+            a[name] += float(r[name]) * int(r["episodes"])
+
+    def order(key: tuple[str, int]) -> tuple[int, int]:
+        return (VARIANTS.index(key[0]) if key[0] in VARIANTS else len(VARIANTS), key[1])
+
     out = []
-    for (variant, traffic), (n, c, ret) in sorted(acc.items(), key=lambda kv: (VARIANTS.index(kv[0][0])
-                                                                              if kv[0][0] in VARIANTS
-                                                                              else 9, kv[0][1])):
+    for (variant, traffic) in sorted(acc, key=order):
+        a = acc[(variant, traffic)]
+        n, c = int(a["episodes"]), int(a["collisions"])
         out.append({"policy": variant, "traffic": traffic, "episodes": n, "collisions": c,
                     "collision_rate": c / n, "collision_ci95": wilson_interval(c, n),
-                    "mean_return": ret / n})
+                    **{name: a[name] / n for name in weighted}})
     return out
 
 
@@ -97,7 +103,8 @@ def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
     block = min(scale.block, scale.episodes)
     curves = {v: block_returns(out / "agents" / v / "metrics.csv", block) for v in VARIANTS}
     learning_curve([r for v in VARIANTS for r in curves[v]], out / "fig4_learning_curves.png",
-                   title=f"Average training return per {block} episodes ({scale.seeds} seed(s))")
+                   title=f"Average training return per {block} episodes ({scale.seeds} seed(s))",
+                   ylabel=f"average cumulative reward per {block} episodes")
     rows = json.loads((out / "eval" / "rows.json").read_text())
     pooled = pooled_collisions(rows)
     per_seed = scale.eval_episodes // 5
@@ -139,12 +146,13 @@ def _markdown(scale, done, dataset, predictor, pooled, claims) -> str:
                      f"{claims['training_collisions_per_seed'][v]:.0f} |")
     lines += ["", "## Collisions after training (Fig. 5: fig5_collisions.png)", "",
               "Greedy policies; the handcrafted shield active for handcrafted and both (a runtime shield).",
-              "", "| variant | traffic | episodes | collisions | rate [95 % CI] | return |",
-              "|---|---:|---:|---:|---|---:|"]
+              "", "| variant | traffic | episodes | collisions | rate [95 % CI] | return | speed m/s | "
+              "lane changes/ep |", "|---|---:|---:|---:|---|---:|---:|---:|"]
     for r in pooled:
         lo, hi = r["collision_ci95"]
         lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
-                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {r['mean_return']:.1f} |")
+                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {r['mean_return']:.1f} | "
+                     f"{r['mean_speed_mps']:.2f} | {r['lane_changes_per_episode']:.2f} |")
     lines += ["", "### both vs handcrafted, per density", "", "| traffic | both | handcrafted | verdict |",
               "|---:|---:|---:|---|"]
     for c in claims["both_vs_handcrafted"]:
