@@ -96,7 +96,7 @@ def _add_train_agent(sub: argparse._SubParsersAction) -> None:
 
     d = TrainAgentConfig()
     p = sub.add_parser(
-        "train-agent", help="train DDQN agents with or without the handcrafted safety module",
+        "train-agent", help="train DDQN agents: no safety, the handcrafted module, or both modules",
         description="Train DDQN agents (seed Table I) on the batched highway. The run directory gets "
                     "config.json, metrics.csv (per episode), evals.csv (greedy evaluation every "
                     "--eval-every episodes on fixed seeds), learning_curve.png and a resumable "
