@@ -18,6 +18,7 @@ from typing import Any, Final
 import numpy as np
 import torch
 
+from safelane.rl.config import HighwayConfig
 from safelane.rl.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.rl.errors import SafelaneError
 from safelane.rl.fileio import replace_atomically, sha256_file
@@ -35,6 +36,11 @@ COMPILED_MAX_BATCH: Final = 8
 
 class ArtifactError(SafelaneError):
     """A predictor artifact is missing, tampered with, not safetensors, or does not fit the env."""
+
+
+def environment_expectations(config: HighwayConfig) -> dict[str, Any]:
+    """What an environment requires of a predictor's metadata beyond the feature and action names."""
+    return {"dt_s": config.dt_s, "sensing_range_m": config.sensing_range_m}
 
 
 def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[str, Any]) -> Path:
@@ -58,11 +64,16 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
 class FrozenPredictor:
     """A loaded, validated predictor for batched inference."""
 
-    def __init__(self, model: StatePredictor, metadata: dict[str, Any]) -> None:
+    def __init__(self, model: StatePredictor, metadata: dict[str, Any], path: Path | None = None,
+                 sha256: str | None = None) -> None:
         from .fast import CompiledPredictor
 
         self.model = model.eval()
         self.metadata = metadata
+        self.path = path
+        """The file it was loaded from (None for an in-memory model)."""
+        self.sha256 = sha256
+        """The file's verified sha256 (None for an in-memory model)."""
         self.compiled = CompiledPredictor(self.model)
 
     @classmethod
@@ -75,8 +86,9 @@ class FrozenPredictor:
                 ``horizon``, ``dt_s``); any difference is an error naming the field.
         """
         path = Path(path)
-        meta, tensors = _read_verified(path)
-        _validate(meta, path, expect or {})
+        meta, tensors, digest = _read_verified(path)
+        _validate(meta, path)
+        _require(meta, path, expect or {})
         cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"])
         stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
         model = StatePredictor(cfg, stats, meta["sensing_range_m"], meta["dt_s"])
@@ -86,7 +98,11 @@ class FrozenPredictor:
             first = str(exc).strip().splitlines()[0:2]
             raise ArtifactError(f"{path}: tensors do not fit the recorded architecture ({' '.join(first)})") \
                 from None
-        return cls(model, meta)
+        return cls(model, meta, path, digest)
+
+    def require(self, expect: dict[str, Any]) -> None:
+        """Refuse (ArtifactError naming the field) unless the metadata holds every value of ``expect``."""
+        _require(self.metadata, self.path, expect)
 
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k, 20)`` predicted physical states for ``states (n, h, 20)`` and ``actions (n, h)``.
@@ -102,7 +118,7 @@ class FrozenPredictor:
         return out.numpy()
 
 
-def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
     from safetensors import SafetensorError, safe_open
 
     if not path.is_file():
@@ -110,8 +126,9 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]
     sidecar = Path(f"{path}.sha256")
     if not sidecar.is_file():
         raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
-    recorded = sidecar.read_text().split()[0] if sidecar.read_text().split() else ""
-    if sha256_file(path) != recorded:
+    recorded = (sidecar.read_text().split() or [""])[0]
+    digest = sha256_file(path)
+    if digest != recorded:
         raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
     try:
         with safe_open(str(path), framework="pt") as fh:
@@ -125,7 +142,7 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]
         meta = json.loads(header[METADATA_KEY])
     except json.JSONDecodeError:
         raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
-    return meta, tensors
+    return meta, tensors, digest
 
 
 _REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers": int, "history": int,
@@ -133,7 +150,7 @@ _REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers":
                     "sensing_range_m": (int, float), "dt_s": (int, float)}
 
 
-def _validate(meta: Any, path: Path, expect: dict[str, Any]) -> None:
+def _validate(meta: Any, path: Path) -> None:
     if not isinstance(meta, dict):
         raise ArtifactError(f"{path}: predictor metadata must be a JSON object")
     for key, kind in _REQUIRED.items():
@@ -148,6 +165,9 @@ def _validate(meta: Any, path: Path, expect: dict[str, Any]) -> None:
         raise ArtifactError(f"{path}: feature names do not match the environment's 20 indicators")
     if meta["action_names"] != list(ACTION_NAMES):
         raise ArtifactError(f"{path}: action names do not match the environment's action set")
+
+
+def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) -> None:
     for key, value in expect.items():
         if meta.get(key) != value:
             raise ArtifactError(f"{path}: {key} is {meta.get(key)!r} in the artifact but the environment "

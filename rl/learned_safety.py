@@ -66,10 +66,9 @@ class LearnedSafety:
     def from_artifact(cls, path: str | os.PathLike, config: HighwayConfig, penalty: float,
                       num_envs: int) -> LearnedSafety:
         """Load a predictor artifact that must match ``config`` (features, actions, dt, sensing range)."""
-        from safelane.predictor.artifact import FrozenPredictor
+        from safelane.predictor.artifact import FrozenPredictor, environment_expectations
 
-        predictor = FrozenPredictor.load(path, expect={"dt_s": config.dt_s,
-                                                       "sensing_range_m": config.sensing_range_m})
+        predictor = FrozenPredictor.load(path, expect=environment_expectations(config))
         return cls(predictor, config, penalty, num_envs)
 
     def pre_action(self, states: np.ndarray, actions: np.ndarray) -> PreActionVerdict | None:

@@ -22,14 +22,19 @@ import numpy as np
 
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.windows import SequenceWindows
-from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
+from safelane.predictor.artifact import (
+    ArtifactError,
+    FrozenPredictor,
+    environment_expectations,
+    save_artifact,
+)
 from safelane.predictor.features import Normalizer
 from safelane.predictor.model import PredictorConfig, StatePredictor
 from safelane.predictor.report import baseline_predictions, build_report, write_report
 from safelane.rl.config import HighwayConfig
 from safelane.rl.definitions import N_ACTIONS
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import write_text_atomic
+from safelane.rl.fileio import sha256_file, write_text_atomic
 
 ARTIFACT_NAME = "predictor.safetensors"
 """File name of the frozen predictor inside a fit's run directory."""
@@ -94,6 +99,7 @@ class FitSummary:
     """What a fit produced."""
 
     artifact: str
+    sha256: str
     dataset: str
     epochs: int
     windows: dict[str, int]
@@ -151,8 +157,7 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
     arch = _architecture(cfg, parent)
     data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
     if parent is not None:  # the parent's physics base and presence bits must fit this data
-        FrozenPredictor.load(cfg.init_from, expect={"dt_s": data.highway.dt_s,
-                                                    "sensing_range_m": data.highway.sensing_range_m})
+        parent.require(environment_expectations(data.highway))
     split = data.windows.split(cfg.split, seed=cfg.seed)
     if cfg.new_from_episode is not None:
         split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)
@@ -180,18 +185,17 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
         module.load_state_dict(state)
     model.eval()
     frozen = FrozenPredictor(model, {})
-    test = data.windows.get(split[2])
     info = {"dataset": data.dataset, "split": "test", "predictor": str(run_dir / ARTIFACT_NAME)}
-    report = evaluate_windows(frozen, test.states, test.actions, test.targets, data.highway, info)
+    report = evaluate_windows(frozen, data, split[2], info)
     write_report(report, run_dir)
     meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
             "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
-            "parent_artifact": _parent_ref(cfg.init_from, parent), **cfg.extra_metadata}
+            "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
     write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
     artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
-    return FitSummary(str(artifact), data.dataset, int(trainer.current_epoch),
+    return FitSummary(str(artifact), sha256_file(artifact), data.dataset, int(trainer.current_epoch),
                       {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
                       round(fit_seconds, 2), report["summary"])
 
@@ -226,12 +230,10 @@ def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorCo
     return theirs
 
 
-def _parent_ref(path: str | None, parent: FrozenPredictor | None) -> dict[str, Any] | None:
+def _parent_ref(parent: FrozenPredictor | None) -> dict[str, Any] | None:
     if parent is None:
         return None
-    from safelane.rl.fileio import sha256_file
-
-    return {"path": str(path), "sha256": sha256_file(path), "dataset": parent.metadata.get("dataset")}
+    return {"path": str(parent.path), "sha256": parent.sha256, "dataset": parent.metadata.get("dataset")}
 
 
 def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
@@ -283,12 +285,13 @@ def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndar
     return out
 
 
-def evaluate_windows(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray,
-                     targets: np.ndarray, highway: HighwayConfig, info: dict[str, Any]) -> dict[str, Any]:
-    """The accuracy report of ``predictor`` and both baselines on the given windows."""
-    predictions = {"model": predict_all(predictor, states, actions),
-                   **baseline_predictions(states, targets.shape[1], highway)}
-    return build_report(predictions, states, targets, highway, info)
+def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray,
+                     info: dict[str, Any]) -> dict[str, Any]:
+    """The accuracy report of ``predictor`` and both baselines on the windows ``index`` of ``data``."""
+    batch = data.windows.get(index)
+    predictions = {"model": predict_all(predictor, batch.states, batch.actions),
+                   **baseline_predictions(batch.states, batch.targets.shape[1], data.highway)}
+    return build_report(predictions, batch.states, batch.targets, data.highway, info)
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
@@ -301,16 +304,14 @@ def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
     predictor = FrozenPredictor.load(artifact)
     meta = predictor.metadata
     data = load_windows(store, dataset, meta["history"], meta["horizon"])
-    FrozenPredictor.load(artifact, expect={"dt_s": data.highway.dt_s,
-                                           "sensing_range_m": data.highway.sensing_range_m})
+    predictor.require(environment_expectations(data.highway))
     index, split_name = np.arange(len(data.windows)), "all"
     if meta.get("dataset_manifest_sha256") == data.manifest_sha256 and "split_seed" in meta:
         index = data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
         split_name = "test (the version it was trained on)"
-    batch = data.windows.get(index)
     info = {"dataset": data.dataset, "split": split_name, "predictor": str(artifact),
             "lineage": lineage(artifact)}
-    report = evaluate_windows(predictor, batch.states, batch.actions, batch.targets, data.highway, info)
+    report = evaluate_windows(predictor, data, index, info)
     name = data.dataset.replace("@", "-")
     out = Path(out_dir) if out_dir is not None else Path(artifact).parent / f"report-{name}"
     write_report(report, out)

@@ -26,10 +26,10 @@ from typing import Any
 
 from safelane.datasets.ids import check_name
 from safelane.datasets.store import DatasetStore
-from safelane.predictor.artifact import FrozenPredictor
+from safelane.predictor.artifact import FrozenPredictor, environment_expectations
 from safelane.rl.config import HighwayConfig
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import sha256_file, write_text_atomic
+from safelane.rl.fileio import write_text_atomic
 
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
@@ -129,8 +129,7 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
 
 def _starting_predictor(cfg, run_dir, store, state, highway, progress, log) -> str:
     if cfg.from_predictor is not None:
-        FrozenPredictor.load(cfg.from_predictor, expect={"dt_s": highway.dt_s,
-                                                         "sensing_range_m": highway.sensing_range_m})
+        FrozenPredictor.load(cfg.from_predictor, expect=environment_expectations(highway))
         return cfg.from_predictor
     boot = state.data["bootstrap"]
     log("[bootstrap] handcrafted agent -> collect -> fit-rnn")
@@ -191,19 +190,16 @@ def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = F
 
 
 def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool) -> dict[str, Any]:
-    summary = fit_rnn(fcfg, store, out, progress=progress)
-    return {"artifact": summary.artifact, "sha256": sha256_file(summary.artifact),
-            "dataset": summary.dataset, "windows": summary.windows, "summary": summary.summary}
+    return asdict(fit_rnn(fcfg, store, out, progress=progress))
 
 
 def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) -> dict[str, Any]:
     """Model-vs-baselines summary of ``artifact`` on the episodes >= ``from_episode`` of a version."""
     predictor = FrozenPredictor.load(artifact)
     data = load_windows(store, dataset, predictor.metadata["history"], predictor.metadata["horizon"])
+    predictor.require(environment_expectations(data.highway))
     index = (data.windows.window_episode >= from_episode).nonzero()[0]
-    batch = data.windows.get(index)
-    report = evaluate_windows(predictor, batch.states, batch.actions, batch.targets, data.highway,
-                              {"dataset": data.dataset})
+    report = evaluate_windows(predictor, data, index, {"dataset": data.dataset})
     model = report["methods"]["model"]
     return {"dataset": data.dataset, "windows": int(len(index)), **report["summary"],
             "model_fde_m": model["displacement"]["fde"], "model_brier": model["rule"]["within_k"]["brier"]}

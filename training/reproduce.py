@@ -25,7 +25,7 @@ from typing import Any
 
 from safelane.datasets.store import DatasetStore
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import sha256_file, write_text_atomic
+from safelane.rl.fileio import write_text_atomic
 
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
@@ -149,14 +149,9 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes, agent=str(runs / "handcrafted"),
                       seed=10_000_000), store, command="reproduce", progress=progress)}, log)["dataset"]
 
-    def fit() -> dict[str, Any]:
-        summary = fit_rnn(FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store,
-                          out / "predictor", progress=progress)
-        return {"artifact": summary.artifact, "sha256": sha256_file(summary.artifact),
-                "epochs": summary.epochs, "windows": summary.windows, "fit_seconds": summary.fit_seconds,
-                "summary": summary.summary}
-
-    predictor = stages.run("fit", fit, log)
+    predictor = stages.run("fit", lambda: asdict(fit_rnn(
+        FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store, out / "predictor",
+        progress=progress)), log)
     stages.run("none", lambda: train("none"), log)
     stages.run("both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
 

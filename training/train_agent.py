@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from safelane.rl.config import HighwayConfig
 from safelane.rl.ddqn import DDQNConfig
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import sha256_file, write_text_atomic
+from safelane.rl.fileio import write_text_atomic
 from safelane.rl.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -145,12 +145,12 @@ class Run:
 
     def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False
                  ) -> None:
-        if cfg.predictor is not None and cfg.predictor_sha256 is None:
-            cfg = replace(cfg, predictor_sha256=sha256_of(cfg.predictor))
+        modules = learned_modules(cfg)
+        if modules is not None and cfg.predictor_sha256 is None:  # as verified when it was loaded
+            cfg = replace(cfg, predictor_sha256=modules["both"][0].predictor.sha256)
         self.cfg, self.dir, self.swap_predictor = cfg, Path(run_dir), swap_predictor
         self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
-                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed,
-                                   extra_modules=learned_modules(cfg))
+                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules)
         self.episodes: list[dict] = []
         self.evals: list[dict] = []
         self.steps = 0
@@ -208,15 +208,6 @@ class Run:
         """Keep the logs of one step, as the strings their CSV holds (so resumed rows compare equal)."""
         self.episodes += [_as_strings(_episode_row(e)) for e in episodes]
         self.evals += [_as_strings(e._asdict()) for e in evals]
-
-
-def sha256_of(path: str) -> str:
-    """The artifact's hash (a clear error if it is missing)."""
-    from safelane.predictor.artifact import ArtifactError
-
-    if not Path(path).is_file():
-        raise ArtifactError(f"predictor artifact {path} does not exist")
-    return sha256_file(path)
 
 
 def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
