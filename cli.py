@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -52,7 +53,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                                          f"(default {d.traffic_min}:{d.traffic_max})")
     p.add_argument("--num-envs", type=int, default=d.num_envs,
                    help=f"environments per batch (default {d.num_envs})")
-    p.add_argument("--seed", type=int, default=d.seed, help="environment b is seeded SEED+b (default 0)")
+    p.add_argument("--seed", type=_seed, default=d.seed, help="environment b is seeded SEED+b (default 0)")
     p.add_argument("--bin-width", type=int, default=d.bin_width,
                    help="density bin width in vehicles (default 5)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
@@ -69,6 +70,26 @@ def _run_simulate(args: argparse.Namespace) -> int:
     report = run_simulate(cfg, progress=not (args.no_progress or args.json) and sys.stderr.isatty())
     print(json.dumps(report.to_dict(), indent=2) if args.json else format_table(report))
     return 0
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be in 0..2**63-1, got {value}")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -108,11 +129,11 @@ def _add_train_agent(sub: argparse._SubParsersAction) -> None:
                         "(needs --predictor)")
     p.add_argument("--predictor", help="fit-rnn predictor artifact for --safety both (its features, "
                                        "actions and dt must match the environment)")
-    p.add_argument("--dynamic-penalty", type=float, default=d.penalties.dynamic_penalty,
+    p.add_argument("--dynamic-penalty", type=_finite_float, default=d.penalties.dynamic_penalty,
                    help=f"R_dynamic of a predicted violation (default {d.penalties.dynamic_penalty:g})")
     p.add_argument("--episodes", type=_positive_int, default=d.episodes,
                    help=f"training episodes per agent (default {d.episodes})")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the first agent (default 0)")
+    p.add_argument("--seed", type=_seed, default=d.seed, help="seed of the first agent (default 0)")
     p.add_argument("--num-seeds", type=_positive_int, default=d.num_seeds,
                    help="agents with seeds SEED, SEED+1, ... trained together (default 1)")
     p.add_argument("--run-dir", required=True, type=Path, help="run directory (must be new unless --resume)")
@@ -175,7 +196,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                    help=f"episodes per policy, split over the densities (default {d.episodes})")
     p.add_argument("--traffic", type=_density_list, default=d.traffic, metavar="N,N,...",
                    help="traffic vehicle counts (default 5,10,15,20,25)")
-    p.add_argument("--seed", type=int, default=d.seed, help="first episode seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=d.seed, help="first episode seed (default 0)")
     p.add_argument("--num-envs", type=_positive_int, default=d.num_envs,
                    help=f"environments per batch (default {d.num_envs})")
     p.add_argument("--out", type=Path, help="report directory (default AGENT/eval, or runs/eval-rule)")
@@ -186,6 +207,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     from safelane.rl.errors import ConfigError
+    from safelane.rl.fileio import check_directory
     from safelane.training.evaluate import (
         EvaluateConfig,
         evaluate,
@@ -202,7 +224,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         policies.append(rule_policy())
     if not policies:
         raise ConfigError("--agent RUN_DIR is required (or use --policy rule)")
-    out = args.out or (args.agent[0] / "eval" if args.agent else Path("runs/eval-rule"))
+    out = check_directory(args.out or (args.agent[0] / "eval" if args.agent else Path("runs/eval-rule")),
+                          "--out")
     rows = evaluate(policies, cfg, progress=not (args.no_progress or args.json) and sys.stderr.isatty())
     write_report(rows, out, cfg)
     print(json.dumps(rows, indent=2) if args.json else markdown_table(rows, cfg), end="")
@@ -228,8 +251,8 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=_positive_int, required=True, help="episodes to record")
     p.add_argument("--dataset", required=True, help="dataset name (lowercase letters, digits, _ and -)")
     p.add_argument("--parent", help="version of the same dataset this one extends (e.g. rollouts@v2)")
-    p.add_argument("--epsilon", type=float, default=0.0, help="random-action probability (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="environment b is seeded SEED+b (default 0)")
+    p.add_argument("--epsilon", type=_finite_float, default=0.0, help="random-action probability (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="environment b is seeded SEED+b (default 0)")
     p.add_argument("--num-envs", type=_positive_int, default=256, help="environments per batch")
     _add_store_arg(p)
     p.add_argument("--json", action="store_true", help="print the new version's manifest as JSON")
@@ -252,7 +275,7 @@ def _run_collect(args: argparse.Namespace) -> int:
 
 
 def _add_fit_rnn(sub: argparse._SubParsersAction) -> None:
-    from safelane.training.fit_rnn import FitConfig
+    from safelane.training.fit_rnn import ACCELERATORS, FitConfig
 
     d = FitConfig(dataset="x")
     p = sub.add_parser(
@@ -280,11 +303,17 @@ def _add_fit_rnn(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--patience", type=_positive_int, default=d.patience,
                    help=f"epochs without improvement before stopping (default {d.patience})")
     p.add_argument("--batch-size", type=_positive_int, default=d.batch_size, help=f"default {d.batch_size}")
-    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of split, init and batch order (default 0)")
+    p.add_argument("--lr", type=_finite_float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
+    p.add_argument("--seed", type=_seed, default=d.seed,
+                   help="seed of split, init and batch order (default 0)")
+
     p.add_argument("--init-from", help="fine-tune from this predictor artifact (keeps its architecture)")
-    p.add_argument("--accelerator", default=d.accelerator, help="Lightning accelerator: cpu, gpu, auto")
-    p.add_argument("--fast-dev-run", action="store_true", help="one batch of train and val (smoke test)")
+    p.add_argument("--accelerator", choices=ACCELERATORS, default=d.accelerator,
+                   help=f"Lightning accelerator (default {d.accelerator})")
+    p.add_argument("--fast-dev-run", action="store_true",
+                   help="one batch of train and val in a scratch directory: a smoke test that writes nothing")
+    p.add_argument("--replace", action="store_true",
+                   help="replace the fitted predictor RUN_DIR already holds (refused otherwise)")
     _add_store_arg(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -309,11 +338,17 @@ def _run_fit_rnn(args: argparse.Namespace) -> int:
                     lr=args.lr, seed=args.seed, init_from=args.init_from, accelerator=args.accelerator,
                     fast_dev_run=args.fast_dev_run, **arch)
     summary = fit_rnn(cfg, DatasetStore(store_root(args.store)), args.run_dir,
-                      progress=not (args.no_progress or args.json) and sys.stderr.isatty())
+                      progress=not (args.no_progress or args.json) and sys.stderr.isatty(),
+                      replace=args.replace)
     if args.json:
         print(json.dumps(asdict(summary), indent=2))
         return 0
+    if cfg.fast_dev_run:
+        print(f"smoke test passed on {summary.dataset}: one batch of training and validation; "
+              "nothing was written")
+        return 0
     s = summary.summary
+
     print(f"fitted {cfg.cell} on {summary.dataset} ({summary.windows['train']:,} training windows) "
           f"in {summary.epochs} epoch(s), {summary.fit_seconds:.0f} s")
     print(f"  test ADE: model {s['model_ade_m']:.3f} m, constant velocity "
@@ -421,13 +456,13 @@ def _add_iterate(sub: argparse._SubParsersAction) -> None:
                    help=f"C episodes recorded per iteration (default {d.collect_episodes})")
     p.add_argument("--run-dir", type=Path, required=True, help="loop directory (resumed if it exists)")
     p.add_argument("--from-predictor", help="starting predictor artifact (default: bootstrap one)")
-    p.add_argument("--replay-fraction", type=float, default=d.replay_fraction,
+    p.add_argument("--replay-fraction", type=_finite_float, default=d.replay_fraction,
                    help=f"share of fine-tune windows from older data (default {d.replay_fraction})")
     p.add_argument("--fit-epochs", type=_positive_int, default=d.fit_max_epochs,
                    help=f"epochs per fine-tune (default {d.fit_max_epochs})")
     p.add_argument("--eval-episodes", type=_positive_int, default=d.eval_episodes,
                    help=f"agent evaluation episodes per iteration (default {d.eval_episodes})")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the agent and collections (default 0)")
+    p.add_argument("--seed", type=_seed, default=d.seed, help="seed of the agent and collections (default 0)")
     p.add_argument("--store", help="dataset store root (default RUN_DIR/store)")
     p.add_argument("--json", action="store_true", help="print iterate.json at the end")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
@@ -492,11 +527,17 @@ def _run_datasets(args: argparse.Namespace) -> int:
     store = DatasetStore(store_root(args.store))
     action = args.datasets_command
     if action == "list":
+        unreadable = 0
         for name in store.names():
             for v in store.versions(name):
-                m = store.manifest(f"{name}@v{v}")
+                try:
+                    m = store.manifest(f"{name}@v{v}")
+                except StoreError as exc:
+                    unreadable += 1
+                    print(f"safelane datasets list: {exc}", file=sys.stderr)
+                    continue
                 print(f"{m.id}\t{m.rows} rows\t{m.episodes} episodes\t{m.created_at}")
-        return 0
+        return 1 if unreadable else 0
     if action == "show":
         m = store.manifest(args.id)
         if args.json:
@@ -504,14 +545,17 @@ def _run_datasets(args: argparse.Namespace) -> int:
             return 0
         print(f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)")
         print(f"  created  {m.created_at}; schema {m.schema_version}")
-        print(f"  parents  {', '.join(m.parents) or '-'}  (lineage: {' <- '.join(_lineage(store, m))})")
+        print(f"  parents  {', '.join(m.parents) or '-'}  (lineage: {' <- '.join(store.lineage(m.id))})")
         prov = m.provenance
         print(f"  policy   {prov.get('policy')}  checkpoint sha256 {prov.get('policy_checkpoint_sha256')}")
         print(f"  command  {prov.get('command')}")
         print(f"  code     {prov.get('code_version')}; seed {prov.get('seed')}")
         st = m.statistics
+        reward = st.get("reward")
+        mean = f"{reward['mean']:.3f}" if isinstance(reward, dict) and isinstance(reward.get("mean"),
+                                                                                    int | float) else "?"
         print(f"  collisions {st.get('collisions')}, overrides {st.get('overrides')}, "
-              f"truncations {st.get('truncations')}; reward mean {st['reward']['mean']:.3f}")
+              f"truncations {st.get('truncations')}; reward mean {mean}")
         return 0
     if action == "validate":
         problems = validate(store, args.id)
@@ -525,7 +569,10 @@ def _run_datasets(args: argparse.Namespace) -> int:
         return 0
     if action == "export-mcap":
         from safelane.datasets.mcap import export_mcap
+        from safelane.rl.config import HighwayConfig
+        from safelane.rl.fileio import check_file_target
 
+        check_file_target(args.out, "--out")
         ident = store.resolve(args.id)
         frame = store.read_pandas(ident)
         if args.episodes is not None:
@@ -533,29 +580,16 @@ def _run_datasets(args: argparse.Namespace) -> int:
             if missing:
                 raise StoreError(f"{ident} has no episode {missing[0]}")
             frame = frame[frame["episode_id"].isin(args.episodes)].reset_index(drop=True)
-        highway = store.manifest(ident).provenance.get("highway", {})
-        n = export_mcap(frame, args.out, str(ident), lane_width_m=highway.get("lane_width_m", 3.6),
-                        n_lanes=highway.get("n_lanes", 3))
+        highway = HighwayConfig.from_dict(store.manifest(ident).provenance.get("highway", {}),
+                                          f"{ident} provenance highway")
+        n = export_mcap(frame, args.out, str(ident), lane_width_m=highway.lane_width_m,
+                        n_lanes=highway.n_lanes)
         print(f"wrote {n} steps of {ident} to {args.out}")
         return 0
     if action == "import-mcap":
-        from datetime import UTC, datetime
+        from safelane.datasets.publishing import import_mcap_version
 
-        from safelane.datasets.ids import check_name
-        from safelane.datasets.mcap import import_mcap
-        from safelane.datasets.rollouts import frame_to_columns, statistics
-
-        check_name(args.dataset)
-        frame, meta = import_mcap(args.path)
-        if frame.empty:
-            raise StoreError(f"{args.path} holds no steps")
-        columns, bounds = frame_to_columns(frame)
-        entry = store.write_file(args.dataset, columns, bounds)
-        provenance = {"command": " ".join(sys.argv), "imported_from": str(args.path),
-                      "source_dataset": meta.get("dataset_id"), "policy": "imported"}
-        version = store.publish(args.dataset, [entry], [], statistics(columns), provenance,
-                                datetime.now(UTC).isoformat(timespec="seconds"))
-        print(version)
+        print(import_mcap_version(store, args.dataset, args.path, command=" ".join(sys.argv)))
         return 0
     out = diff(store, args.a, args.b)
     if args.json:
@@ -570,13 +604,6 @@ def _run_datasets(args: argparse.Namespace) -> int:
     print("  largest feature mean changes: " + ", ".join(f"{k} {v:+.3f}" for k, v in changed))
     return 0
 
-
-def _lineage(store, manifest) -> list[str]:
-    chain, current = [manifest.id], manifest
-    while current.parents:
-        current = store.manifest(current.parents[0])
-        chain.append(current.id)
-    return chain
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -605,6 +632,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SafelaneError as exc:
         print(f"safelane {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OSError as exc:  # the file system refused (a path that cannot be read or written)
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"safelane {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MemoryError:
+        print(f"safelane {args.command}: error: out of memory (ask for a smaller run)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
     except KeyboardInterrupt:
         print(f"safelane {args.command}: interrupted", file=sys.stderr)
         return 130

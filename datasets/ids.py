@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 from safelane.rl.errors import SafelaneError
 
-NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+NAME_PATTERN = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 """Dataset names: lowercase letters, digits, ``_`` and ``-``; no dots or slashes, so a name is
 always one directory inside the store and can never climb out of it."""
 
@@ -34,7 +34,8 @@ class DatasetId(NamedTuple):
 
 def check_name(name: str) -> str:
     """Return ``name`` if it is a valid dataset name, else raise :class:`DatasetIdError`."""
-    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+
         raise DatasetIdError(f"invalid dataset name {name!r}: use 1-64 lowercase letters, digits, "
                              "'_' or '-', starting with a letter or digit")
     return name

@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,9 @@ import pyarrow.parquet as pq
 
 from safelane.rl.definitions import STATE_DIM
 from safelane.rl.errors import SafelaneError
+from safelane.rl.failpoints import crash_point
+from safelane.rl.fileio import fsync_path, pid_alive
+from safelane.rl.records import MAX_JSON_BYTES, parse_record
 
 from .ids import DatasetId, check_name, parse_id
 from .schema import COLUMN_ORDER, RAGGED_COLUMNS, SCALAR_COLUMNS, SCHEMA_VERSION, VECTOR_COLUMNS, major
@@ -66,6 +70,11 @@ class FileEntry:
     episodes: int
     """Episodes in the file."""
 
+    def __post_init__(self) -> None:
+        for name in ("rows", "bytes", "episodes"):
+            if getattr(self, name) < 0:
+                raise StoreError(f"{name} must be >= 0, got {getattr(self, name)}")
+
 
 @dataclass(frozen=True)
 class Manifest:
@@ -89,23 +98,29 @@ class Manifest:
         data["files"] = [f.__dict__ for f in self.files]
         return json.dumps(data, indent=1, sort_keys=True)
 
+    def __post_init__(self) -> None:
+        for name in ("format_version", "schema_version"):
+            if not re.fullmatch(r"[0-9]+\.[0-9]+", getattr(self, name)):
+                raise StoreError(f"{name} must be MAJOR.MINOR, got {getattr(self, name)!r}")
+        for name in ("rows", "episodes", "bytes"):
+            if getattr(self, name) < 0:
+                raise StoreError(f"{name} must be >= 0, got {getattr(self, name)}")
+
     @classmethod
     def from_json(cls, text: str, where: str) -> Manifest:
-        """Parse and check a manifest; refuses newer major versions."""
+        """Parse and check a manifest strictly; refuses newer major versions."""
         try:
             data = json.loads(text)
-            if major(data["format_version"]) > major(MANIFEST_FORMAT):
-                raise StoreError(f"{where} has manifest format {data['format_version']}; this safelane "
-                                 f"reads up to {MANIFEST_FORMAT} (upgrade safelane)")
-            if major(data["schema_version"]) > major(SCHEMA_VERSION):
-                raise StoreError(f"{where} has row schema {data['schema_version']}; this safelane "
-                                 f"reads up to {SCHEMA_VERSION} (upgrade safelane)")
-            data["files"] = [FileEntry(**f) for f in data["files"]]
-            return cls(**data)
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            if isinstance(exc, StoreError):
-                raise
-            raise StoreError(f"{where} is not a valid manifest ({exc})") from None
+        except (json.JSONDecodeError, RecursionError):
+            raise StoreError(f"{where}: manifest is not valid JSON (truncated or edited)") from None
+        if isinstance(data, dict):
+            for key, newest in (("format_version", MANIFEST_FORMAT), ("schema_version", SCHEMA_VERSION)):
+                value = data.get(key)
+                if isinstance(value, str) and re.fullmatch(r"[0-9]+\.[0-9]+", value) \
+                        and major(value) > major(newest):
+                    raise StoreError(f"{where} has {key.replace('_', ' ')} {value}; this safelane "
+                                     f"reads up to {newest} (upgrade safelane)")
+        return parse_record(cls, data, f"{where}: manifest", StoreError)
 
 
 class DatasetStore:
@@ -113,10 +128,16 @@ class DatasetStore:
 
     def __init__(self, root: str | os.PathLike) -> None:
         root = str(root)
-        if "://" in root:
+        self.local = "://" not in root
+        if not self.local:
             self.fs, self.root = pafs.FileSystem.from_uri(root)
         else:
             self.fs, self.root = pafs.LocalFileSystem(), str(Path(root).resolve())
+            for part in (Path(self.root), *Path(self.root).parents):
+                if part.exists():
+                    if not part.is_dir():
+                        raise StoreError(f"store {root}: {part} is not a directory")
+                    break
 
     # --- paths ---------------------------------------------------------------------------------
     def _dir(self, name: str) -> str:
@@ -159,17 +180,52 @@ class DatasetStore:
         return ident
 
     def manifest(self, text: str | DatasetId) -> Manifest:
-        """The manifest of a version."""
+        """The manifest of a version (parsed and type-checked; :func:`validate` checks the rest)."""
         ident = self.resolve(text)
         path = f"{self._dir(ident.name)}/manifests/v{ident.version}.json"
-        with self.fs.open_input_stream(path) as fh:
-            return Manifest.from_json(fh.read().decode(), str(ident))
+        info = self.fs.get_file_info(path)
+        if info.type != pafs.FileType.File:
+            raise StoreError(f"{ident}: its manifest {path} is not a file")
+        if info.size > MAX_JSON_BYTES:
+            raise StoreError(f"{ident}: manifest is larger than {MAX_JSON_BYTES >> 20} MiB")
+        try:
+
+            with self.fs.open_input_stream(path) as fh:
+                text = fh.read().decode("utf-8")
+        except UnicodeDecodeError:
+            raise StoreError(f"{ident}: manifest is not UTF-8 text (corrupt)") from None
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreError(f"{ident}: cannot read its manifest ({exc})") from None
+        return Manifest.from_json(text, str(ident))
+
+    def lineage(self, text: str | DatasetId) -> list[str]:
+        """The version and its first parents, newest first (stops at a cycle or a missing parent)."""
+        current = self.manifest(text)
+        chain = [current.id]
+        while current.parents and current.parents[0] not in chain:
+            try:
+                current = self.manifest(current.parents[0])
+            except SafelaneError:
+                chain.append(f"{current.parents[0]} (unreadable)")
+                break
+            chain.append(current.id)
+        return chain
+
+    def find_published(self, name: str, key: str) -> str | None:
+        """The id of the newest version of ``name`` published with provenance ``publish_key == key``."""
+        for version in reversed(self.versions(name)):
+            try:
+                manifest = self.manifest(DatasetId(name, version))
+            except SafelaneError:
+                continue
+            if manifest.provenance.get("publish_key") == key:
+                return manifest.id
+        return None
 
     def file_path(self, name: str, entry: FileEntry) -> str:
         """Absolute path of a data file (checked to stay inside the dataset directory)."""
-        rel = Path(entry.path)
-        if rel.is_absolute() or ".." in rel.parts or rel.parts[:1] != ("files",):
-            raise StoreError(f"manifest of {name} names a file outside the dataset: {entry.path!r}")
+        if not re.fullmatch(r"files/[0-9a-f]{64}\.parquet", entry.path):
+            raise StoreError(f"manifest of {name} names a file outside the dataset's files: {entry.path!r}")
         return f"{self._dir(name)}/{entry.path}"
 
     # --- reading -------------------------------------------------------------------------------
@@ -203,11 +259,15 @@ class DatasetStore:
         return out
 
     def parse_file(self, data: bytes, where: str) -> pa.Table:
-        """Decode the bytes of one data file; StoreError if they are not readable Parquet."""
+        """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema."""
         try:
-            return pq.read_table(pa.BufferReader(data))
+            table = pq.read_table(pa.BufferReader(data))
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
+        if not table.schema.equals(arrow_schema(), check_metadata=False):
+            raise StoreError(f"{where}: schema differs from the rollout schema "
+                             f"(columns {', '.join(table.schema.names[:4])}, ...)")
+        return table
 
     def read_pandas(self, text: str | DatasetId):
         """The version as a pandas DataFrame (list columns as numpy arrays)."""
@@ -225,6 +285,8 @@ class DatasetStore:
                 return fh.read()
         except FileNotFoundError:
             raise StoreError(f"data file {path} is missing") from None
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreError(f"cannot read data file {path} ({exc})") from None
 
     # --- publishing ----------------------------------------------------------------------------
     def write_file(self, name: str, columns: dict[str, np.ndarray | list], episode_bounds: list[int]
@@ -238,7 +300,7 @@ class DatasetStore:
         for sub in ("files", "tmp", "manifests"):
             self.fs.create_dir(f"{directory}/{sub}", recursive=True)
         self._clean_stale_tmp(directory)
-        table = pa.Table.from_pydict(_arrow_columns(columns), schema=arrow_schema())
+        table = arrow_table(columns)
         tmp = f"{directory}/tmp/{os.getpid()}-{os.urandom(4).hex()}.parquet"
         sink = pa.BufferOutputStream()
         # No dictionary encoding: float columns do not repeat, and without it files were both
@@ -251,31 +313,46 @@ class DatasetStore:
         digest = hashlib.sha256(data).hexdigest()
         final = f"{directory}/files/{digest}.parquet"
         if not self._exists(final):
+            self._write_durably(tmp, final, data)
+        crash_point("store:file-written")
+        return FileEntry(f"files/{digest}.parquet", digest, table.num_rows, len(data),
+                         len(episode_bounds) - 1)
+
+    def _write_durably(self, tmp: str, final: str, data: bytes) -> None:
+        """Write ``data`` to ``tmp`` and rename it to ``final``; on a local disk fsync both."""
+        if not self.local:
             with self.fs.open_output_stream(tmp) as fh:
                 fh.write(data)
             self.fs.move(tmp, final)
-        return FileEntry(f"files/{digest}.parquet", digest, table.num_rows, len(data),
-                         len(episode_bounds) - 1)
+            return
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+        fsync_path(Path(final).parent)
 
     def publish(self, name: str, files: list[FileEntry], parents: list[str], statistics: dict,
                 provenance: dict, created_at: str) -> str:
         """Write the manifest of a new version (exclusive create); returns its id ``name@vN``."""
         directory = self._dir(name)
+        resolved = [self.resolve(p) for p in parents]
         inherited: list[FileEntry] = []
-        for parent in parents:
-            pm = self.manifest(parent)
-            if parse_id(pm.id).name != name:
+        for parent in resolved:
+            if parent.name != name:
                 raise StoreError(f"parent {parent} belongs to another dataset than {name}")
-            inherited += pm.files
+            inherited += self.manifest(parent).files
         all_files = inherited + files
+        crash_point("store:before-manifest")
         for _ in range(1000):
             version = (self.versions(name) or [0])[-1] + 1
             manifest = Manifest(MANIFEST_FORMAT, f"{name}@v{version}", created_at,
-                                [str(self.resolve(p)) for p in parents], all_files,
+                                [str(p) for p in resolved], all_files,
                                 sum(f.rows for f in all_files), sum(f.episodes for f in all_files),
                                 sum(f.bytes for f in all_files), SCHEMA_VERSION, statistics,
                                 provenance)
             if self._create_exclusive(f"{directory}/manifests/v{version}.json", manifest.to_json()):
+                crash_point("store:after-manifest")
                 return manifest.id
         raise StoreError(f"could not allocate a version of {name} (too much contention)")
 
@@ -284,9 +361,13 @@ class DatasetStore:
         if not isinstance(self.fs, pafs.LocalFileSystem):
             raise StoreError("publishing needs exclusive create, implemented for local stores only")
         tmp = f"{Path(path).parent.parent}/tmp/{os.getpid()}-{os.urandom(4).hex()}.json"
-        Path(tmp).write_text(text)
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
         try:
             os.link(tmp, path)  # atomic, and fails if the version exists
+            fsync_path(Path(path).parent)
             return True
         except FileExistsError:
             return False
@@ -298,18 +379,16 @@ class DatasetStore:
         tmp_dir = f"{directory}/tmp"
         for info in self.fs.get_file_info(pafs.FileSelector(tmp_dir)):
             pid = info.base_name.split("-", 1)[0]
-            if pid.isdigit() and not _pid_alive(int(pid)):
-                self.fs.delete_file(info.path)
+            if pid.isdigit() and not pid_alive(int(pid)):
+                try:
+                    self.fs.delete_file(info.path)
+                except FileNotFoundError:  # another publisher cleaned it first
+                    pass
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def arrow_table(columns: dict[str, np.ndarray | list]) -> pa.Table:
+    """Column arrays (ragged ones as ``(values, offsets)``) as an Arrow table of the rollout schema."""
+    return pa.Table.from_pydict(_arrow_columns(columns), schema=arrow_schema())
 
 
 def _row_groups(bounds: list[int]) -> list[tuple[int, int]]:

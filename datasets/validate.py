@@ -6,22 +6,35 @@ import hashlib
 
 import numpy as np
 
-from .store import DatasetStore, StoreError, arrow_schema
+from safelane.rl.errors import SafelaneError
+
+from .ids import DatasetId, parse_id
+from .store import DatasetStore, Manifest, StoreError, arrow_schema
+
+STATISTICS_KEYS = ("features", "reward", "action_counts", "overrides", "collisions", "truncations")
+"""What every manifest's statistics hold."""
 
 
 def validate(store: DatasetStore, dataset_id: str) -> list[str]:
     """Every problem found in a version (empty when it is sound).
 
-    Recomputes each file's sha256 and size, checks the Arrow schema and row counts against the
-    manifest, and checks that every episode's steps are contiguous from 0, that episodes do not
-    repeat, and that each ends with a termination or a truncation (and only its last step does).
+    Checks the manifest (readable, its id matching its file name, totals equal to the sums over its
+    files, statistics complete), its parents (present, of the same dataset, older, their files
+    inherited), each file (named by its sha256, which is recomputed, with its size, the rollout
+    schema, and the rows and episodes the manifest records) and every episode (steps contiguous from
+    0, not repeated, ending with a termination or a truncation at its last step only).
     """
     ident = store.resolve(dataset_id)
-    manifest = store.manifest(ident)
-    problems: list[str] = []
+    try:
+        manifest = store.manifest(ident)
+    except StoreError as exc:
+        return [str(exc)]
+    problems = _manifest_problems(store, ident, manifest)
     expected_schema = arrow_schema()
     seen: set[int] = set()
     for entry in manifest.files:
+        if entry.path != f"files/{entry.sha256}.parquet":
+            problems.append(f"{entry.path}: file name does not match its recorded sha256")
         try:
             data = store.read_bytes(store.file_path(ident.name, entry))
         except StoreError as exc:
@@ -42,13 +55,50 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
             continue
         if table.num_rows != entry.rows:
             problems.append(f"{entry.path}: {table.num_rows} rows, manifest says {entry.rows}")
-        problems += _episode_problems(entry.path, table, seen)
-    if sum(f.rows for f in manifest.files) != manifest.rows:
-        problems.append(f"manifest total rows {manifest.rows} differ from the sum over files")
+        episodes = len(np.unique(table.column("episode_id").to_numpy()))
+        if episodes != entry.episodes:
+            problems.append(f"{entry.path}: {episodes} episodes, manifest says {entry.episodes}")
+        problems += episode_problems(entry.path, table, seen)
     return problems
 
 
-def _episode_problems(path: str, table, seen: set[int]) -> list[str]:
+def _manifest_problems(store: DatasetStore, ident: DatasetId, manifest: Manifest) -> list[str]:
+    problems = []
+    if manifest.id != str(ident):
+        problems.append(f"manifest id {manifest.id!r} does not match its file name ({ident})")
+    for key in ("rows", "episodes", "bytes"):
+        total = sum(getattr(f, key) for f in manifest.files)
+        if total != getattr(manifest, key):
+            problems.append(f"manifest total {key} {getattr(manifest, key)} differ from the sum over "
+                            f"files ({total})")
+    missing = [k for k in STATISTICS_KEYS if k not in manifest.statistics]
+    if missing:
+        problems.append(f"manifest statistics lack {', '.join(missing)}")
+    for parent in manifest.parents:
+        problems += _parent_problems(store, ident, manifest, parent)
+    return problems
+
+
+def _parent_problems(store: DatasetStore, ident: DatasetId, manifest: Manifest, parent: str) -> list[str]:
+    try:
+        pid = parse_id(parent)
+    except SafelaneError:
+        return [f"parent {parent!r} is not a dataset id"]
+    if pid.name != ident.name:
+        return [f"parent {parent} belongs to another dataset"]
+    if pid.version is None or pid.version >= ident.version:
+        return [f"parent {parent} is not an older version of {ident.name} (a cycle or a forward link)"]
+    try:
+        inherited = store.manifest(pid).files
+    except StoreError as exc:
+        return [f"parent {parent} is missing or unreadable ({exc})"]
+    if manifest.files[:len(inherited)] != inherited:
+        return [f"parent {parent}'s files are not the first files of {ident}"]
+    return []
+
+
+def episode_problems(path: str, table, seen: set[int]) -> list[str]:
+    """Problems of the episodes in one table: steps out of order, repeats, wrong ends."""
     episode = table.column("episode_id").to_numpy()
     step = table.column("step").to_numpy()
     ends = table.column("terminated").to_numpy() | table.column("truncated").to_numpy()

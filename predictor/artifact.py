@@ -10,8 +10,10 @@ refused before it can run.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Final
 
@@ -21,7 +23,8 @@ import torch
 from safelane.rl.config import HighwayConfig
 from safelane.rl.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.rl.errors import SafelaneError
-from safelane.rl.fileio import replace_atomically, sha256_file
+from safelane.rl.fileio import replace_atomically, sha256_file, write_text_atomic
+from safelane.rl.records import require_type
 
 from .features import Normalizer
 from .model import PredictorConfig, StatePredictor
@@ -44,10 +47,16 @@ def environment_expectations(config: HighwayConfig) -> dict[str, Any]:
 
 
 def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[str, Any]) -> Path:
-    """Freeze ``model`` into ``path`` (write then rename; the sidecar hash is written last)."""
-    from safetensors.torch import save_file
+    """Freeze ``model`` into ``path`` so that a kill at any point leaves the old or the new one loadable.
+
+    The sidecar first records both the old and the new digest, then the file is renamed into place,
+    then the sidecar is rewritten with the new digest only. Non-finite weights are refused.
+    """
+    from safetensors.torch import save
 
     path = Path(path)
+    if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
+        raise ArtifactError(f"refusing to freeze {path.name}: the model has NaN or infinite weights")
     cfg = model.config
     meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
             "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
@@ -55,10 +64,24 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
             "sensing_range_m": model.sensing_range_m, "dt_s": model.dt_s,
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    replace_atomically(path, lambda tmp: save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(meta)}))
-    digest = sha256_file(path)
-    replace_atomically(Path(f"{path}.sha256"), lambda tmp: Path(tmp).write_text(f"{digest}  {path.name}\n"))
+    data = save(tensors, metadata={METADATA_KEY: json.dumps(meta)})
+    digest = hashlib.sha256(data).hexdigest()
+    sidecar = Path(f"{path}.sha256")
+    old = _recorded_digests(sidecar) if path.is_file() else []
+    write_text_atomic(sidecar, "".join(f"{d}  {path.name}\n" for d in [digest, *old[:1]]))
+    replace_atomically(path, lambda tmp: Path(tmp).write_bytes(data))
+    write_text_atomic(sidecar, f"{digest}  {path.name}\n")
     return path
+
+
+def _recorded_digests(sidecar: Path) -> list[str]:
+    """The hex digests a sidecar records (one per line, ``sha256sum`` format); [] if unreadable."""
+    try:
+        text = sidecar.read_bytes()[:4096].decode("ascii")
+    except (OSError, UnicodeDecodeError):
+        return []
+    return [w[0] for w in (line.split() for line in text.splitlines())
+            if w and re.fullmatch(r"[0-9a-f]{64}", w[0])]
 
 
 class FrozenPredictor:
@@ -109,7 +132,13 @@ class FrozenPredictor:
 
         Up to :data:`COMPILED_MAX_BATCH` windows run in the compiled kernels of
         :mod:`safelane.predictor.fast`; larger batches run the torch model under inference mode.
+        Windows of another history length than the artifact's are refused.
         """
+        h = self.model.config.history
+        if np.ndim(states) != 3 or np.shape(states)[1:] != (h, len(FEATURE_NAMES)) \
+                or np.shape(actions) != np.shape(states)[:2]:
+            raise ArtifactError(f"predict needs states (n, {h}, {len(FEATURE_NAMES)}) and actions (n, {h}), "
+                                f"got {np.shape(states)} and {np.shape(actions)}")
         if len(states) <= COMPILED_MAX_BATCH:
             return self.compiled.predict(states, actions)
         with torch.inference_mode():
@@ -126,9 +155,8 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
     sidecar = Path(f"{path}.sha256")
     if not sidecar.is_file():
         raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
-    recorded = (sidecar.read_text().split() or [""])[0]
     digest = sha256_file(path)
-    if digest != recorded:
+    if digest not in _recorded_digests(sidecar):
         raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
     try:
         with safe_open(str(path), framework="pt") as fh:
@@ -140,8 +168,13 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
         raise ArtifactError(f"{path} has no safelane predictor metadata")
     try:
         meta = json.loads(header[METADATA_KEY])
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, RecursionError):
         raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
+    for name, tensor in tensors.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ArtifactError(f"{path}: tensor {name!r} has NaN or infinite values (corrupt or diverged "
+                                "fit)")
+
     return meta, tensors, digest
 
 
@@ -165,6 +198,39 @@ def _validate(meta: Any, path: Path) -> None:
         raise ArtifactError(f"{path}: feature names do not match the environment's 20 indicators")
     if meta["action_names"] != list(ACTION_NAMES):
         raise ArtifactError(f"{path}: action names do not match the environment's action set")
+    try:
+        PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"])
+    except SafelaneError as exc:
+        raise ArtifactError(f"{path}: metadata {exc}") from None
+    for key in ("dt_s", "sensing_range_m"):
+        if not 0 < meta[key] < float("inf"):
+            raise ArtifactError(f"{path}: metadata {key!r} must be finite and > 0")
+    fit = meta.get("fit")
+    if isinstance(fit, dict) and any(fit.get(k, meta[k]) != meta[k] for k in ("history", "horizon")):
+        raise ArtifactError(f"{path}: metadata history/horizon differ from the fit that made it")
+    _validate_optional(meta, path)
+
+
+_OPTIONAL: Final = {"dataset": str, "dataset_manifest_sha256": str, "split_seed": int, "split": list,
+                    "metrics": dict, "fit": dict, "parent_artifact": (dict, type(None))}
+
+
+def _validate_optional(meta: dict[str, Any], path: Path) -> None:
+    """Types and ranges of the metadata that reports and lineage read."""
+    for key, kind in _OPTIONAL.items():
+        if key in meta:
+            require_type(meta[key], kind, f"{path}: metadata {key!r}", ArtifactError)
+    if "split_seed" in meta and meta["split_seed"] < 0:
+        raise ArtifactError(f"{path}: metadata 'split_seed' must be >= 0")
+    split = meta.get("split")
+    if split is not None and (len(split) != 3 or not all(
+            isinstance(f, int | float) and not isinstance(f, bool) and 0 <= f <= 1 for f in split)
+            or abs(sum(split) - 1) > 1e-6):
+        raise ArtifactError(f"{path}: metadata 'split' must be three fractions summing to 1")
+    parent = meta.get("parent_artifact")
+    if parent is not None:
+        for key in ("path", "sha256"):
+            require_type(parent.get(key), str, f"{path}: metadata parent_artifact.{key}", ArtifactError)
 
 
 def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) -> None:

@@ -29,6 +29,14 @@ Constant velocity is exact for ~95 % of slot entries at step 1 (the simulator in
 those entries costs more than it gains on the rest."""
 
 
+MAX_HIDDEN = 4096
+"""Most hidden units per layer (a bound checked before anything is allocated)."""
+MAX_LAYERS = 16
+"""Most stacked recurrent layers."""
+MAX_STEPS = 200
+"""Most history or horizon steps: a window never crosses an episode, and episodes are 200 steps."""
+
+
 @dataclass(frozen=True)
 class PredictorConfig:
     """Architecture of the predictor."""
@@ -49,9 +57,10 @@ class PredictorConfig:
 
         if self.cell not in ("gru", "lstm"):
             raise ConfigError(f"cell must be gru or lstm, got {self.cell!r}")
-        for name in ("hidden", "layers", "history", "horizon"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name, most in (("hidden", MAX_HIDDEN), ("layers", MAX_LAYERS), ("history", MAX_STEPS),
+                           ("horizon", MAX_STEPS)):
+            if not 1 <= getattr(self, name) <= most:
+                raise ConfigError(f"{name} must be in 1..{most}, got {getattr(self, name)}")
 
 
 class StatePredictor(nn.Module):

@@ -245,17 +245,9 @@ class HighwayConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> HighwayConfig:
-        """Rebuild a config from :meth:`to_dict` output (unknown keys are an error)."""
-        data = dict(data)
-        try:
-            traffic = TrafficConfig(**_tuples(data.pop("traffic", {})))
-            reward = RewardConfig(**data.pop("reward", {}))
-            rule = SafetyRuleConfig(**data.pop("rule", {}))
-            return cls(traffic=traffic, reward=reward, rule=rule, **data)
-        except TypeError as exc:
-            raise ConfigError(f"invalid highway config: {exc}") from None
+    def from_dict(cls, data: dict, where: str = "highway config") -> HighwayConfig:
+        """Rebuild a config from :meth:`to_dict` output, validated strictly (unknown keys are an error)."""
+        from .records import parse_record
 
+        return parse_record(cls, data, where, ConfigError)
 
-def _tuples(data: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}

@@ -41,8 +41,9 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         for name in ("handcraft_penalty", "dynamic_penalty"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+            if not 0 <= getattr(self, name) < float("inf"):
+                raise ConfigError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,8 @@ sha256 before reading a byte of the arrays.
 from __future__ import annotations
 
 import json
+import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +20,13 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
 from safelane.rl.errors import SafelaneError
-from safelane.rl.fileio import replace_atomically, sha256_file, write_text_atomic
+from safelane.rl.fileio import (
+    remove_stale_temporaries,
+    replace_atomically,
+    sha256_file,
+    write_text_atomic,
+)
+from safelane.rl.records import parse_record, read_json_file
 
 FORMAT_VERSION = 1
 """Version of the checkpoint layout; a newer one is refused."""
@@ -26,6 +34,30 @@ FORMAT_VERSION = 1
 
 class CheckpointError(SafelaneError):
     """A checkpoint is missing, tampered with, truncated or from an incompatible run."""
+
+
+@dataclass(frozen=True)
+class CheckpointPointer:
+    """The JSON pointer ``<stem>.json`` of a checkpoint."""
+
+    format_version: int
+    """Layout version (:data:`FORMAT_VERSION`)."""
+    arrays: str
+    """File name of the arrays, ``<stem>-<n>.safetensors``, in the same directory."""
+    sha256: str
+    """Hex sha256 of the arrays file."""
+    bytes: int
+    """Its size."""
+    state: dict[str, Any]
+    """The caller's JSON state (validated by the caller)."""
+
+    def __post_init__(self) -> None:
+        if self.format_version < 1:
+            raise CheckpointError(f"format_version must be >= 1, got {self.format_version}")
+        if not re.fullmatch(r"[0-9a-f]{64}", self.sha256):
+            raise CheckpointError("sha256 must be 64 lowercase hex digits")
+        if self.bytes < 0:
+            raise CheckpointError(f"bytes must be >= 0, got {self.bytes}")
 
 
 def save_checkpoint(directory: Path, stem: str, arrays: dict[str, np.ndarray], state: dict[str, Any],
@@ -41,37 +73,45 @@ def save_checkpoint(directory: Path, stem: str, arrays: dict[str, np.ndarray], s
     for old in directory.glob(f"{stem}-*.safetensors"):
         if old.name != name:
             old.unlink(missing_ok=True)
-    for stale in directory.glob(f".{stem}-*.safetensors*.tmp"):  # left by an earlier crash
-        stale.unlink(missing_ok=True)
+    remove_stale_temporaries(directory, f".{stem}-")  # left by an earlier crash
     return directory / name
+
+
+def has_checkpoint(directory: Path, stem: str) -> bool:
+    """Whether ``directory`` holds a checkpoint pointer (valid or not)."""
+    return (Path(directory) / f"{stem}.json").exists()
 
 
 def load_checkpoint(directory: Path, stem: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Verify and read a checkpoint written by :func:`save_checkpoint`; returns (arrays, state)."""
     directory = Path(directory)
     meta_path = directory / f"{stem}.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except FileNotFoundError:
-        raise CheckpointError(f"no checkpoint in {directory} ({meta_path.name} is missing)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise CheckpointError(f"{meta_path} is not valid JSON (truncated or edited)") from None
-    if not isinstance(meta, dict) or not {"format_version", "arrays", "sha256", "state"} <= set(meta):
-        raise CheckpointError(f"{meta_path} is not a safelane checkpoint")
-    if meta["format_version"] > FORMAT_VERSION:
-        raise CheckpointError(f"{meta_path} has format version {meta['format_version']}; this safelane "
+    if not meta_path.exists():
+        raise CheckpointError(f"no checkpoint in {directory} ({meta_path.name} is missing)")
+    meta = parse_record(CheckpointPointer, read_json_file(meta_path, CheckpointError, "checkpoint"),
+                        str(meta_path), CheckpointError)
+    if meta.format_version > FORMAT_VERSION:
+        raise CheckpointError(f"{meta_path} has format version {meta.format_version}; this safelane "
                               f"reads up to {FORMAT_VERSION} (upgrade safelane)")
-    name = str(meta["arrays"])
-    if Path(name).name != name:
-        raise CheckpointError(f"{meta_path} names an array file outside its directory")
+    name = meta.arrays
+    if Path(name).name != name or not name.startswith(f"{stem}-") or not name.endswith(".safetensors"):
+        raise CheckpointError(f"{meta_path} names an array file outside its checkpoint: {name!r}")
     path = directory / name
     if not path.is_file():
         raise CheckpointError(f"checkpoint arrays {path} are missing")
-    if sha256_file(path) != meta["sha256"]:
-        raise CheckpointError(f"checkpoint {path} does not match its recorded sha256 "
+    if path.stat().st_size != meta.bytes or sha256_file(path) != meta.sha256:
+        raise CheckpointError(f"checkpoint {path} does not match its recorded size and sha256 "
                               "(tampered with or truncated)")
     try:
         arrays = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from None
-    return arrays, meta["state"]
+    return arrays, meta.state
+
+
+def checkpoint_sha256(directory: Path, stem: str) -> str:
+    """The recorded sha256 of a checkpoint's arrays (the pointer validated, the arrays not re-read)."""
+    meta_path = Path(directory) / f"{stem}.json"
+    meta = parse_record(CheckpointPointer, read_json_file(meta_path, CheckpointError, "checkpoint"),
+                        str(meta_path), CheckpointError)
+    return meta.sha256

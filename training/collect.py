@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import time
@@ -18,9 +17,11 @@ from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.rl.config import HighwayConfig
 from safelane.rl.errors import ConfigError
+from safelane.rl.failpoints import crash_point
 from safelane.rl.rollout import record_episodes
 from safelane.rl.safety import HandcraftedSafety
 
+from .checkpoint import checkpoint_sha256
 from .evaluate import load_agents, rule_policy
 from .train_agent import CHECKPOINT_STEM
 
@@ -48,9 +49,17 @@ class CollectConfig:
     """Environment b is seeded seed + b."""
     num_envs: int = 256
     """Environments per batch."""
+    publish_key: str | None = None
+    """Idempotency key of a pipeline stage: if a version of the dataset was already published with
+    this key, it is returned instead of collecting again (a stage killed after publishing but before
+    recording it does not publish twice)."""
 
     def __post_init__(self) -> None:
         check_name(self.dataset)
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+        if self.num_envs < 1:
+            raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
         if self.episodes <= 0:
             raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
         if self.policy == "agent" and self.agent is None:
@@ -65,19 +74,27 @@ def store_root(store: str | None) -> str:
 
 
 def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True) -> str:
-    """Record the episodes and publish them; returns the new version id."""
-    parent_manifest = None
+    """Record the episodes and publish them; returns the new version id.
+
+    The parent (a bare name means its latest version) is resolved once, at the start: the new
+    version's episode ids, statistics and parent link all refer to that exact version, whatever is
+    published meanwhile.
+    """
+    if cfg.publish_key is not None:
+        done = store.find_published(cfg.dataset, cfg.publish_key)
+        if done is not None:
+            return done
+    parent_id, parent_manifest = None, None
     if cfg.parent is not None:
-        parent_id = parse_id(cfg.parent)
-        if parent_id.name != cfg.dataset:
+        if parse_id(cfg.parent).name != cfg.dataset:
             raise StoreError(f"--parent {cfg.parent} is not a version of {cfg.dataset}")
+        parent_id = store.resolve(cfg.parent)
         parent_manifest = store.manifest(parent_id)
     if cfg.policy == "rule":
         named, checkpoint_sha = rule_policy(), None
     else:
         named = load_agents(Path(cfg.agent))[0]
-        meta = json.loads((Path(cfg.agent) / f"{CHECKPOINT_STEM}.json").read_text())
-        checkpoint_sha = meta["sha256"]
+        checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
     highway: HighwayConfig = named.highway
     shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
     with tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.dataset}", disable=not progress,
@@ -93,6 +110,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
 
         episodes = record_episodes(named.policy, cfg.episodes, highway, cfg.num_envs, cfg.seed,
                                    shield=shield, epsilon=cfg.epsilon, on_episode=on_episode)
+    crash_point("collect:recorded")
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
     columns, bounds = episodes_to_columns(episodes, first_id)
     entry = store.write_file(cfg.dataset, columns, bounds)
@@ -101,12 +119,14 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         "policy_checkpoint_sha256": checkpoint_sha, "highway": highway.to_dict(),
         "code_version": code_version(),
     }
+    if cfg.publish_key is not None:
+        provenance["publish_key"] = cfg.publish_key
     created = datetime.now(UTC).isoformat(timespec="seconds")
-    parents = [cfg.parent] if cfg.parent else []
+    parents = [str(parent_id)] if parent_id is not None else []
     stats_columns = columns
-    if parent_manifest is not None:  # statistics describe the whole version, inherited rows included
+    if parent_id is not None:  # statistics describe the whole version, inherited rows included
         names = ("obs", "reward", "action", "override", "collision", "truncated")
-        inherited = store.read_arrays(cfg.parent, names)
+        inherited = store.read_arrays(parent_id, names)
         stats_columns = {n: np.concatenate([inherited[n], np.asarray(columns[n])]) for n in names}
     return store.publish(cfg.dataset, [entry], parents, statistics(stats_columns), provenance, created)
 

@@ -9,7 +9,7 @@ stays active: it is a runtime shield, so it is part of the policy being evaluate
 from __future__ import annotations
 
 import csv
-import json
+import io
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -26,7 +26,7 @@ from safelane.rl.safety import HandcraftedSafety
 
 from .checkpoint import CheckpointError, load_checkpoint
 from .plots import collision_bars
-from .train_agent import CHECKPOINT_STEM, CONFIG_FILE, TrainAgentConfig
+from .train_agent import CHECKPOINT_STEM, TrainAgentConfig
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,8 @@ class EvaluateConfig:
             raise ConfigError("--traffic needs non-negative vehicle counts")
         if self.num_envs < 1:
             raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -65,13 +67,11 @@ class NamedPolicy:
 def load_agents(run_dir: Path) -> list[NamedPolicy]:
     """The greedy policies of every agent of a train-agent run (final checkpoint)."""
     run_dir = Path(run_dir)
-    try:
-        cfg = TrainAgentConfig.from_dict(json.loads((run_dir / CONFIG_FILE).read_text()))
-    except FileNotFoundError:
-        raise ConfigError(f"{run_dir} is not a train-agent run ({CONFIG_FILE} missing)") from None
-    except json.JSONDecodeError:
-        raise CheckpointError(f"{run_dir / CONFIG_FILE} is not valid JSON") from None
+    if not run_dir.is_dir():
+        raise ConfigError(f"agent run {run_dir} is not a directory")
+    cfg = TrainAgentConfig.read(run_dir)
     arrays, _ = load_checkpoint(run_dir, CHECKPOINT_STEM)
+
     theta = arrays.get("agents.theta")
     if theta is None or theta.shape != (cfg.num_seeds, N_PARAMS) or theta.dtype != np.float32:
         shape = None if theta is None else list(theta.shape)
@@ -104,12 +104,11 @@ def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = 
 def write_report(rows: list[dict], out_dir: Path, cfg: EvaluateConfig) -> None:
     """evaluation.csv, evaluation.md and collisions.png in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    fields = list(rows[0])
-    with open(out_dir / ".evaluation.csv.tmp", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows({**r, "collision_ci95": "{:.4f};{:.4f}".format(*r["collision_ci95"])} for r in rows)
-    (out_dir / ".evaluation.csv.tmp").replace(out_dir / "evaluation.csv")
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows({**r, "collision_ci95": "{:.4f};{:.4f}".format(*r["collision_ci95"])} for r in rows)
+    write_text_atomic(out_dir / "evaluation.csv", buf.getvalue())
     write_text_atomic(out_dir / "evaluation.md", markdown_table(rows, cfg))
     collision_bars(rows, out_dir / "collisions.png",
                    title=f"Collision rate per density ({cfg.episodes // len(cfg.traffic)} episodes each)")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -34,10 +35,13 @@ from safelane.predictor.report import baseline_predictions, build_report, write_
 from safelane.rl.config import HighwayConfig
 from safelane.rl.definitions import N_ACTIONS
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import sha256_file, write_text_atomic
+from safelane.rl.failpoints import crash_point
+from safelane.rl.fileio import check_directory, sha256_file, write_text_atomic
 
 ARTIFACT_NAME = "predictor.safetensors"
 """File name of the frozen predictor inside a fit's run directory."""
+ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
+"""Lightning accelerators a fit accepts."""
 PREDICT_CHUNK = 8192
 """Windows per forward pass when scoring a whole split."""
 
@@ -59,7 +63,7 @@ class FitConfig:
     horizon: int = 5
     """Predicted steps k."""
     max_epochs: int = 10
-    """Training epochs; the learning rate is annealed to zero over them (EarlyStopping may end sooner)."""
+    """Most training epochs at a constant learning rate (EarlyStopping usually ends sooner)."""
     patience: int = 3
     """Epochs without a better validation loss before stopping."""
     batch_size: int = 512
@@ -73,9 +77,9 @@ class FitConfig:
     init_from: str | None = None
     """An artifact to fine-tune from (its architecture and normalization are kept)."""
     accelerator: str = "cpu"
-    """Lightning accelerator (``cpu``, ``gpu``, ``auto``)."""
+    """Lightning accelerator (``cpu``, ``gpu``, ``cuda``, ``mps``, ``auto``)."""
     fast_dev_run: bool = False
-    """One batch of training and validation only (a smoke test of the whole pipeline)."""
+    """One batch of training and validation only: a smoke test that writes nothing to the run dir."""
     extra_metadata: dict[str, Any] = field(default_factory=dict)
     """Written into the artifact's metadata as well (lineage from ``iterate``)."""
     new_from_episode: int | None = None
@@ -88,8 +92,17 @@ class FitConfig:
         for name in ("max_epochs", "patience", "batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ConfigError(f"--lr must be > 0, got {self.lr}")
+        if not 0 < self.lr < float("inf"):
+            raise ConfigError(f"--lr must be finite and > 0, got {self.lr}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+        if self.accelerator not in ACCELERATORS:
+            raise ConfigError(f"--accelerator must be one of {', '.join(ACCELERATORS)}, got "
+                              f"{self.accelerator!r}")
+        if len(self.split) != 3 or not all(0 <= f <= 1 for f in self.split) \
+                or abs(sum(self.split) - 1) > 1e-6:
+
+            raise ConfigError(f"split must be three fractions summing to 1, got {self.split}")
         if not 0.0 <= self.replay_fraction < 1.0:
             raise ConfigError(f"--replay-fraction must be in [0, 1), got {self.replay_fraction}")
 
@@ -144,17 +157,40 @@ def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) 
     return LoadedData(str(ident), digest, windows, highway)
 
 
-def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True) -> FitSummary:
-    """Train, report and freeze one predictor (see the module docstring)."""
+def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
+            replace: bool = False) -> FitSummary:
+    """Train, report and freeze one predictor (see the module docstring).
+
+    Args:
+        cfg: the fit.
+        store: the dataset store.
+        run_dir: the fit's directory.
+        progress: show Lightning's progress bar.
+        replace: replace the finished fit ``run_dir`` already holds (refused otherwise).
+
+    A ``fast_dev_run`` trains one batch in a temporary directory and writes nothing to ``run_dir``.
+    """
+    run_dir = check_directory(run_dir, "run directory")
+    if (run_dir / ARTIFACT_NAME).exists() and not replace and not cfg.fast_dev_run:
+        raise ConfigError(f"{run_dir} already holds a fitted predictor; pick a new --run-dir or pass "
+                          "--replace to overwrite it")
+    if cfg.fast_dev_run:
+        with tempfile.TemporaryDirectory(prefix="safelane-smoke-") as scratch:
+            return _fit(cfg, store, Path(scratch), progress, write=False)
+    return _fit(cfg, store, run_dir, progress, write=True)
+
+
+def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool) -> FitSummary:
     import lightning as L
     import torch
 
     from safelane.predictor.lightning import PredictorModule, WindowDataModule
 
-    run_dir = Path(run_dir)
     parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
         if cfg.init_from else None
     arch = _architecture(cfg, parent)
+    with _quiet_lightning():
+        trainer, best = _trainer(cfg, run_dir, progress)
     data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
     if parent is not None:  # the parent's physics base and presence bits must fit this data
         parent.require(environment_expectations(data.highway))
@@ -175,18 +211,25 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
     datamodule = WindowDataModule(data.windows, split, batch_size=cfg.batch_size, seed=cfg.seed)
     start = time.perf_counter()
     with _quiet_lightning():
-        trainer, best = _trainer(cfg, run_dir, progress)
         trainer.fit(module, datamodule=datamodule)
     if trainer.interrupted:
         raise KeyboardInterrupt
     fit_seconds = time.perf_counter() - start
+    crash_point("fit:trained")
     if best is not None and best.best_model_path:
         state = torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
         module.load_state_dict(state)
+    if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
+        raise ConfigError(f"the fit on {data.dataset} diverged (NaN or infinite weights); nothing was "
+                          "written; lower --lr")
     model.eval()
     frozen = FrozenPredictor(model, {})
     info = {"dataset": data.dataset, "split": "test", "predictor": str(run_dir / ARTIFACT_NAME)}
     report = evaluate_windows(frozen, data, split[2], info)
+    if not write:
+        return FitSummary("", "", data.dataset, int(trainer.current_epoch),
+                          {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
+                          round(fit_seconds, 2), report["summary"])
     write_report(report, run_dir)
     meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
             "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
@@ -246,11 +289,18 @@ def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
         enable_version_counter=False)
     callbacks = [] if best is None else [best, EarlyStopping(monitor="val_loss", mode="min",
                                                              patience=cfg.patience)]
-    trainer = L.Trainer(
-        max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=1, deterministic=True,
-        callbacks=callbacks, logger=CSVLogger(run_dir, name="logs"), fast_dev_run=cfg.fast_dev_run,
-        enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
-        log_every_n_steps=50)
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    try:
+        trainer = L.Trainer(
+            max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=1, deterministic=True,
+            callbacks=callbacks, logger=CSVLogger(run_dir, name="logs"), fast_dev_run=cfg.fast_dev_run,
+            enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
+            log_every_n_steps=50)
+    except MisconfigurationException as exc:
+
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"--accelerator {cfg.accelerator}: {first}") from None
     return trainer, best
 
 

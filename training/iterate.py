@@ -29,12 +29,14 @@ from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
 from safelane.rl.config import HighwayConfig
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import write_text_atomic
+from safelane.rl.failpoints import crash_point
+from safelane.rl.fileio import check_directory, write_text_atomic
+from safelane.rl.records import parse_record, read_json_file
 
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .fit_rnn import FitConfig, evaluate_windows, fit_rnn, load_windows
-from .train_agent import CHECKPOINT_STEM, TrainAgentConfig, train_agent
+from .train_agent import TrainAgentConfig, train_agent
 
 STATE_FILE = "iterate.json"
 
@@ -74,12 +76,27 @@ class IterateConfig:
             raise ConfigError(f"--replay-fraction must be in [0, 1), got {self.replay_fraction}")
 
 
+@dataclass(frozen=True)
+class LoopRecord:
+    """The layout of ``iterate.json``."""
+
+    config: dict[str, Any]
+    """The loop's settings, less ``iterations``."""
+    bootstrap: dict[str, Any]
+    """Outputs of the bootstrap's finished sub-steps."""
+    iterations: list[dict[str, Any]]
+    """Outputs of each iteration's finished sub-steps."""
+
+
 class LoopState:
     """``iterate.json``: the config (less ``iterations``), the bootstrap and each iteration's sub-steps."""
 
     def __init__(self, run_dir: Path, cfg: IterateConfig) -> None:
         self.path = run_dir / STATE_FILE
-        self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.data: dict[str, Any] = {}
+        if self.path.exists():
+            raw = read_json_file(self.path, ConfigError, "loop record")
+            self.data = asdict(parse_record(LoopRecord, raw, str(self.path), ConfigError))
         fixed = {k: v for k, v in asdict(cfg).items() if k != "iterations"}
         if "config" in self.data and self.data["config"] != fixed:
             changed = sorted(k for k in fixed if self.data["config"].get(k) != fixed[k])
@@ -94,6 +111,7 @@ class LoopState:
         if name not in section:
             log(f"  {name} ...")
             section[name] = work()
+            crash_point(f"loop:{name}")
             write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
         return section[name]
 
@@ -101,16 +119,20 @@ class LoopState:
 def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progress: bool = True,
             log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) the loop; returns the contents of iterate.json."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    state = LoopState(run_dir, cfg)
+    run_dir = check_directory(run_dir, "--run-dir")
     highway = HighwayConfig()
+    if cfg.from_predictor is not None:  # before anything is created
+        FrozenPredictor.load(cfg.from_predictor, expect=environment_expectations(highway))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    key = f"iterate:{run_dir.resolve()}"
+    state = LoopState(run_dir, cfg)
     predictor = _starting_predictor(cfg, run_dir, store, state, highway, progress, log)
     holdout = state.step(state.data["bootstrap"], "holdout", lambda: collect(
         CollectConfig(dataset=f"{cfg.dataset}-holdout", episodes=cfg.collect_episodes,
                       agent=state.data["bootstrap"].get("agent"),
                       policy="agent" if "agent" in state.data["bootstrap"] else "rule",
-                      seed=cfg.seed + 7_000_000), store, command="iterate holdout", progress=progress), log)
+                      seed=cfg.seed + 7_000_000, publish_key=f"{key}:holdout"), store,
+        command="iterate holdout", progress=progress), log)
     for k in range(1, cfg.iterations + 1):
         if k > len(state.data["iterations"]):
             state.data["iterations"].append({"iteration": k})
@@ -119,7 +141,7 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
             predictor = it["fit"]["artifact"]
             continue
         log(f"[iteration {k}/{cfg.iterations}] predictor {predictor}")
-        _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log)
+        _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key)
         predictor = it["fit"]["artifact"]
     from .iterate_report import write_iterate_report
 
@@ -129,7 +151,6 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
 
 def _starting_predictor(cfg, run_dir, store, state, highway, progress, log) -> str:
     if cfg.from_predictor is not None:
-        FrozenPredictor.load(cfg.from_predictor, expect=environment_expectations(highway))
         return cfg.from_predictor
     boot = state.data["bootstrap"]
     log("[bootstrap] handcrafted agent -> collect -> fit-rnn")
@@ -138,14 +159,15 @@ def _starting_predictor(cfg, run_dir, store, state, highway, progress, log) -> s
         safety="handcrafted", episodes=cfg.episodes_per_iteration, seed=cfg.seed), agent_dir, progress), log)
     dataset = state.step(boot, "dataset", lambda: collect(
         CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
-                      seed=cfg.seed + 1_000_000), store, command="iterate bootstrap", progress=progress), log)
+                      seed=cfg.seed + 1_000_000, publish_key=f"iterate:{run_dir.resolve()}:bootstrap"),
+        store, command="iterate bootstrap", progress=progress), log)
     fcfg = FitConfig(dataset=dataset, max_epochs=cfg.bootstrap_max_epochs, seed=cfg.seed)
     out = run_dir / "bootstrap" / "predictor"
     fit = state.step(boot, "fit", lambda: _fit(fcfg, store, out, progress), log)
     return fit["artifact"]
 
 
-def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log) -> None:
+def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key) -> None:
     agent_dir = run_dir / "agent"
     tcfg = TrainAgentConfig(safety="both", episodes=k * cfg.episodes_per_iteration, seed=cfg.seed,
                             predictor=str(predictor))
@@ -155,7 +177,8 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
     parent_rows = store.manifest(previous).episodes if previous else 0
     dataset = state.step(it, "dataset", lambda: collect(
         CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
-                      parent=previous, seed=cfg.seed + 1_000_000 + 10_000 * k), store,
+                      parent=previous, seed=cfg.seed + 1_000_000 + 10_000 * k,
+                      publish_key=f"{key}:{k}"), store,
         command=f"iterate {k}", progress=progress), log)
     state.step(it, "drift", lambda: _score(predictor, store, dataset, parent_rows), log)
     fcfg = FitConfig(dataset=dataset, init_from=str(predictor), max_epochs=cfg.fit_max_epochs, seed=cfg.seed,
@@ -184,13 +207,13 @@ def _previous_dataset(state: LoopState, k: int) -> str | None:
 
 
 def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False) -> str:
-    resume = (run_dir / f"{CHECKPOINT_STEM}.json").exists()
-    train_agent(tcfg, run_dir, resume=resume, progress=progress, swap_predictor=swap)
+    """Train or resume (a run interrupted before its first checkpoint starts over)."""
+    train_agent(tcfg, run_dir, resume=True, progress=progress, swap_predictor=swap)
     return str(run_dir)
 
 
 def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool) -> dict[str, Any]:
-    return asdict(fit_rnn(fcfg, store, out, progress=progress))
+    return asdict(fit_rnn(fcfg, store, out, progress=progress, replace=True))
 
 
 def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) -> dict[str, Any]:

@@ -16,7 +16,6 @@ the finished ones and resumes an interrupted training run from its checkpoint):
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -25,13 +24,15 @@ from typing import Any
 
 from safelane.datasets.store import DatasetStore
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import write_text_atomic
+from safelane.rl.failpoints import crash_point
+from safelane.rl.fileio import check_directory, write_text_atomic
+from safelane.rl.records import parse_record, read_json_file
 
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .evaluate import write_report as write_evaluation
 from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
-from .train_agent import CHECKPOINT_STEM, TrainAgentConfig, train_agent
+from .train_agent import TrainAgentConfig, train_agent
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
@@ -98,12 +99,25 @@ class ReproduceConfig:
 _OVERRIDES = ("seeds", "episodes", "collect_episodes", "eval_episodes")
 
 
+@dataclass(frozen=True)
+class StagesRecord:
+    """The layout of ``stages.json``."""
+
+    scale: dict[str, Any]
+    """The resolved :class:`Scale` the reproduction was started with."""
+    done: dict[str, dict[str, Any]]
+    """Outputs of each finished stage, by stage name."""
+
+
 class Stages:
     """``stages.json``: what has finished, with its outputs and wall time."""
 
     def __init__(self, out: Path, scale: Scale) -> None:
         self.path = out / STAGES_FILE
-        self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.data: dict[str, Any] = {}
+        if self.path.exists():
+            raw = read_json_file(self.path, ConfigError, "stage record")
+            self.data = asdict(parse_record(StagesRecord, raw, str(self.path), ConfigError))
         recorded = self.data.get("scale")
         if recorded is not None and recorded != asdict(scale):
             raise ConfigError(f"{out} was started with another scale ({recorded}); use a new --out")
@@ -119,6 +133,7 @@ class Stages:
         log(f"[{name}] running")
         start = time.perf_counter()
         outputs = work()
+        crash_point(f"stage:{name}")
         outputs["wall_s"] = round(time.perf_counter() - start, 1)
         self.data["done"][name] = outputs
         write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
@@ -129,9 +144,9 @@ class Stages:
 def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
               log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) every stage; returns the contents of stages.json."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_directory(out, "--out")
     scale = cfg.resolved()
+    out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out, scale)
     store = DatasetStore(out / "store")
     runs = out / "agents"
@@ -140,18 +155,19 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         run_dir = runs / variant
         tcfg = TrainAgentConfig(safety=variant, episodes=scale.episodes, num_seeds=scale.seeds,
                                 eval_every=scale.eval_every, predictor=predictor)
-        summary = train_agent(tcfg, run_dir, resume=_prepare(run_dir), progress=progress)
+        summary = train_agent(tcfg, run_dir, resume=True, progress=progress)
         return {"run_dir": str(run_dir), "env_steps": sum(summary.env_steps),
                 "env_steps_per_s": round(summary.env_steps_per_s, 1)}
 
     stages.run("handcrafted", lambda: train("handcrafted"), log)
     dataset = stages.run("collect", lambda: {"dataset": collect(
         CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes, agent=str(runs / "handcrafted"),
-                      seed=10_000_000), store, command="reproduce", progress=progress)}, log)["dataset"]
+                      seed=10_000_000, publish_key="reproduce:collect"), store, command="reproduce",
+        progress=progress)}, log)["dataset"]
 
     predictor = stages.run("fit", lambda: asdict(fit_rnn(
         FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store, out / "predictor",
-        progress=progress)), log)
+        progress=progress, replace=True)), log)
     stages.run("none", lambda: train("none"), log)
     stages.run("both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
 
@@ -169,12 +185,3 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     stages.run("report", lambda: write_reproduce_report(out, scale, stages.data["done"], dataset,
                                                         predictor), log)
     return stages.data
-
-
-def _prepare(run_dir: Path) -> bool:
-    """True if ``run_dir`` holds a checkpoint to resume; a run that never checkpointed starts over."""
-    if (run_dir / f"{CHECKPOINT_STEM}.json").exists():
-        return True
-    if run_dir.exists():
-        shutil.rmtree(run_dir)  # our own stage output, interrupted before its first checkpoint
-    return False

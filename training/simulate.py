@@ -39,6 +39,9 @@ class SimulateConfig:
             raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
         if self.bin_width < 1:
             raise ConfigError(f"--bin-width must be >= 1, got {self.bin_width}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+
 
 
 @dataclass(frozen=True)

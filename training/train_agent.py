@@ -12,6 +12,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -21,10 +23,12 @@ from tqdm.auto import tqdm
 from safelane.rl.config import HighwayConfig
 from safelane.rl.ddqn import DDQNConfig
 from safelane.rl.errors import ConfigError
-from safelane.rl.fileio import write_text_atomic
+from safelane.rl.failpoints import crash_point
+from safelane.rl.fileio import check_directory, write_text_atomic
+from safelane.rl.records import parse_record, read_json_file
 from safelane.rl.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, has_checkpoint, load_checkpoint, save_checkpoint
 from .plots import learning_curve
 
 CONFIG_FILE = "config.json"
@@ -32,6 +36,12 @@ CHECKPOINT_STEM = "checkpoint"
 METRICS_FILE = "metrics.csv"
 EVALS_FILE = "evals.csv"
 CURVE_FILE = "learning_curve.png"
+RUN_FILES = (CONFIG_FILE, METRICS_FILE, EVALS_FILE, CURVE_FILE)
+"""What a run writes before its first checkpoint (a directory holding only these starts over)."""
+MAX_SEEDS = 4096
+"""Most agents one run trains together."""
+REPLAY_BYTES_PER_TRANSITION = 2 * 20 * 4 + 8 + 4 + 1
+"""Bytes of one stored transition (obs, next_obs, action, reward, terminal)."""
 
 
 @dataclass(frozen=True)
@@ -75,25 +85,58 @@ class TrainAgentConfig:
         for name in ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.num_seeds > MAX_SEEDS:
+            raise ConfigError(f"num-seeds must be <= {MAX_SEEDS}, got {self.num_seeds}")
+        for name in ("seed", "eval_seed"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         """JSON form (nested configs as dicts)."""
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> TrainAgentConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
-        data = dict(data)
-        try:
-            return cls(highway=HighwayConfig.from_dict(data.pop("highway")),
-                       ddqn=DDQNConfig(**data.pop("ddqn")), penalties=SafetyConfig(**data.pop("penalties")),
-                       **data)
-        except (TypeError, KeyError) as exc:
-            raise ConfigError(f"invalid run config: {exc}") from None
+    def from_dict(cls, data: dict, where: str = "run config") -> TrainAgentConfig:
+        """Inverse of :meth:`to_dict`, validated strictly; unknown keys are an error."""
+        return parse_record(cls, data, where, ConfigError)
+
+    @classmethod
+    def read(cls, run_dir: Path) -> TrainAgentConfig:
+        """The config.json of a run directory."""
+        path = Path(run_dir) / CONFIG_FILE
+        if not path.exists():
+            raise ConfigError(f"{run_dir} is not a train-agent run ({CONFIG_FILE} missing)")
+        return cls.from_dict(read_json_file(path, CheckpointError, "run config"), str(path))
+
+    def replay_bytes(self) -> int:
+        """Memory of the replay buffers of every agent."""
+        capacity = self.ddqn.buffer_size + self.ddqn.collision_buffer_size
+        return self.num_seeds * capacity * REPLAY_BYTES_PER_TRANSITION
 
     def specs(self) -> list[AgentSpec]:
         """The agents of this run."""
         return [AgentSpec(self.seed + i, self.safety) for i in range(self.num_seeds)]
+
+
+@dataclass(frozen=True)
+class RunState:
+    """The train-agent state recorded in each checkpoint."""
+
+    steps: int
+    """Lockstep steps taken."""
+    saves: int
+    """Checkpoints written."""
+    metrics_rows: int
+    """Rows of metrics.csv that belong to this checkpoint."""
+    eval_rows: int
+    """Rows of evals.csv that belong to this checkpoint."""
+    episodes: int | None = None
+    """The episode target the run had when it was saved (None in checkpoints of older versions)."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "saves", "metrics_rows", "eval_rows"):
+            if getattr(self, name) < 0:
+                raise CheckpointError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -130,14 +173,24 @@ def _csv_text(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def _read_csv(path: Path, n_rows: int) -> list[dict]:
-    if n_rows == 0 or not path.exists():
+def _read_csv(path: Path, n_rows: int, fields: set[str]) -> list[dict]:
+    """The first ``n_rows`` rows of a run's CSV, checked to be whole rows of this run's columns."""
+    if n_rows == 0:
         return []
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    if not path.is_file():
+        raise CheckpointError(f"{path} is missing but the checkpoint recorded {n_rows} rows")
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise CheckpointError(f"{path} is not a readable CSV ({type(exc).__name__})") from None
     if len(rows) < n_rows:
         raise CheckpointError(f"{path} has {len(rows)} rows but the checkpoint recorded {n_rows}")
-    return rows[:n_rows]  # rows written after the checkpoint are replayed by the resumed run
+    rows = rows[:n_rows]  # rows written after the checkpoint are replayed by the resumed run
+    if set(rows[0]) != fields or any(None in row or None in row.values() for row in rows):
+        raise CheckpointError(f"{path} has other columns than this run writes, or rows with missing or "
+                              "extra fields (edited or truncated)")
+    return rows
 
 
 class Run:
@@ -145,6 +198,11 @@ class Run:
 
     def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False
                  ) -> None:
+        run_dir = check_directory(run_dir, "run directory")
+        _check_memory(cfg)
+        if not (resume and has_checkpoint(run_dir, CHECKPOINT_STEM)):
+            _check_new(run_dir)
+
         modules = learned_modules(cfg)
         if modules is not None and cfg.predictor_sha256 is None:  # as verified when it was loaded
             cfg = replace(cfg, predictor_sha256=modules["both"][0].predictor.sha256)
@@ -155,25 +213,21 @@ class Run:
         self.evals: list[dict] = []
         self.steps = 0
         self.saves = 0
-        if resume:
+        if resume and has_checkpoint(self.dir, CHECKPOINT_STEM):
             self._resume()
         else:
-            self._create()
+            self._create(resume)
 
-    def _create(self) -> None:
-        if self.dir.exists() and any(self.dir.iterdir()):
-            raise ConfigError(f"run directory {self.dir} already exists and is not empty "
-                              "(use --resume to continue it, or pick a new --run-dir)")
+    def _create(self, resume: bool) -> None:
+        """Start the run from its beginning (a run that never checkpointed has nothing to keep)."""
+        if resume and (self.dir / CONFIG_FILE).exists():
+            self._check_compatible(TrainAgentConfig.read(self.dir))
+        for name in RUN_FILES:
+            (self.dir / name).unlink(missing_ok=True)
         self.dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
 
-    def _resume(self) -> None:
-        try:
-            stored = TrainAgentConfig.from_dict(json.loads((self.dir / CONFIG_FILE).read_text()))
-        except FileNotFoundError:
-            raise ConfigError(f"cannot resume: {self.dir / CONFIG_FILE} does not exist") from None
-        except json.JSONDecodeError:
-            raise CheckpointError(f"{self.dir / CONFIG_FILE} is not valid JSON") from None
+    def _check_compatible(self, stored: TrainAgentConfig) -> None:
         differ = config_differences(stored, self.cfg)
         if self.swap_predictor:  # iterate: the same agent continues with a retrained predictor
             differ = [d for d in differ if d not in ("predictor", "predictor_sha256")]
@@ -182,12 +236,21 @@ class Run:
         if self.cfg.episodes < stored.episodes:
             raise ConfigError(f"cannot resume with fewer episodes ({self.cfg.episodes}) than the run "
                               f"was started with ({stored.episodes})")
-        arrays, state = load_checkpoint(self.dir, CHECKPOINT_STEM)
+
+    def _resume(self) -> None:
+        stored = TrainAgentConfig.read(self.dir)
+        self._check_compatible(stored)
+        arrays, raw_state = load_checkpoint(self.dir, CHECKPOINT_STEM)
+        state = parse_record(RunState, raw_state, str(self.dir / f"{CHECKPOINT_STEM}.json"), CheckpointError)
         self.trainer.load(arrays)
-        self.steps, self.saves = int(state["steps"]), int(state["saves"])
-        self.episodes = _read_csv(self.dir / METRICS_FILE, int(state["metrics_rows"]))
-        self.evals = _read_csv(self.dir / EVALS_FILE, int(state["eval_rows"]))
-        if self.cfg.episodes > stored.episodes:  # extending: agents that had finished evaluate again
+        self.steps, self.saves = state.steps, state.saves
+        episode_fields = set(EpisodeLog._fields) - {"overrides", "violations"}
+        episode_fields |= set(self.trainer.module_counts)
+        self.episodes = _read_csv(self.dir / METRICS_FILE, state.metrics_rows, episode_fields)
+        self.evals = _read_csv(self.dir / EVALS_FILE, state.eval_rows, set(EvalLog._fields))
+
+        saved_target = stored.episodes if state.episodes is None else state.episodes
+        if self.cfg.episodes > saved_target:  # extending: agents that had finished evaluate again
             self.trainer.counters["next_eval"][...] = _next_evals(self.trainer, self.cfg.eval_every)
         if self.cfg != stored:
             write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
@@ -201,13 +264,39 @@ class Run:
                            title=f"{self.cfg.safety}: greedy evaluation every {self.cfg.eval_every} episodes")
         self.saves += 1
         state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
-                 "eval_rows": len(self.evals)}
+                 "eval_rows": len(self.evals), "episodes": self.cfg.episodes}
         save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(), state, self.saves)
 
     def record(self, episodes: list[EpisodeLog], evals: list[EvalLog]) -> None:
         """Keep the logs of one step, as the strings their CSV holds (so resumed rows compare equal)."""
         self.episodes += [_as_strings(_episode_row(e)) for e in episodes]
         self.evals += [_as_strings(e._asdict()) for e in evals]
+
+
+def _check_new(run_dir: Path) -> None:
+    """Refuse a directory that holds anything but the files of a run that never checkpointed."""
+    if not run_dir.exists():
+        return
+    if has_checkpoint(run_dir, CHECKPOINT_STEM):
+        raise ConfigError(f"run directory {run_dir} already holds a run "
+                          "(use --resume to continue it, or pick a new --run-dir)")
+    foreign = [p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith(".")]
+    if foreign:
+        raise ConfigError(f"run directory {run_dir} already exists and holds other files "
+                          f"({', '.join(sorted(foreign)[:3])}); pick a new --run-dir")
+
+
+def _check_memory(cfg: TrainAgentConfig) -> None:
+    """Refuse a run whose replay buffers (and their checkpoint copy) cannot fit in memory."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    need = 2 * cfg.replay_bytes()
+    if need > total:
+        raise ConfigError(f"{cfg.num_seeds} agent(s) with replay buffers of "
+                          f"{cfg.ddqn.buffer_size + cfg.ddqn.collision_buffer_size:,} transitions need about "
+                          f"{math.ceil(need / 2**30):,} GiB; this machine has {total / 2**30:.0f} GiB")
 
 
 def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
@@ -268,6 +357,8 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
             run.steps += 1
             steps_here += 1
             run.record(episodes, evals)
+            crash_point("train:step")
+
             if episodes:
                 collisions += sum(e.collision for e in episodes)
                 rate = (trainer.counters["env_steps"].sum() - start_steps) / (time.perf_counter() - start)

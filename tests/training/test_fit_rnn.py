@@ -48,10 +48,34 @@ def run(capsys, *args):
     return code, out.out, out.err
 
 
-def test_fast_dev_run_through_the_cli_writes_artifact_and_report(store_dir, tmp_path, capsys):
+def test_fast_dev_run_writes_nothing_and_keeps_a_trained_artifact(store_dir, tmp_path, capsys):
+    run_dir = tmp_path / "p"
+    code, out, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir",
+                         str(run_dir), "--fast-dev-run", "--store", str(store_dir))
+    assert code == 0, err
+    assert "nothing was written" in out and not run_dir.exists()
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir", str(run_dir),
+                       "--max-epochs", "1", "--store", str(store_dir))
+    assert code == 0, err
+    before = (run_dir / "predictor.safetensors").read_bytes()
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir", str(run_dir),
+                       "--fast-dev-run", "--store", str(store_dir))
+    assert code == 0, err
+    assert (run_dir / "predictor.safetensors").read_bytes() == before
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir", str(run_dir),
+                       "--max-epochs", "1", "--store", str(store_dir))
+    assert code == 2 and "--replace" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir", str(run_dir),
+                       "--max-epochs", "1", "--store", str(store_dir), "--replace", "--seed", "3")
+    assert code == 0, err
+    assert (run_dir / "predictor.safetensors").read_bytes() != before
+
+
+def test_short_fit_through_the_cli_writes_artifact_and_report(store_dir, tmp_path, capsys):
     run_dir = tmp_path / "p"
     code, out, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--cell", "lstm", "--hidden", "8",
-                         "--run-dir", str(run_dir), "--fast-dev-run", "--store", str(store_dir), "--json")
+                         "--run-dir", str(run_dir), "--max-epochs", "1", "--store", str(store_dir), "--json")
+
     assert code == 0, err
     summary = json.loads(out)
     assert summary["dataset"] == "roll@v1" and summary["windows"]["train"] > 0
@@ -98,22 +122,33 @@ def test_short_fit_keeps_the_best_checkpoint_and_fine_tunes(store_dir, tmp_path,
 
 def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, tmp_path, monkeypatch):
     run_dir = tmp_path / "p"
-    cfg = FitConfig("roll", hidden=8, fast_dev_run=True)
+    cfg = FitConfig("roll", hidden=8, max_epochs=1)
     fit_rnn(cfg, DatasetStore(store_dir), run_dir, progress=False)
     before = (run_dir / "predictor.safetensors").read_bytes()
-    import safetensors.torch
+    import safelane.rl.fileio
 
-    def half_written(tensors, path, metadata=None):
-        Path(path).write_bytes(b"partial")
-        raise KeyboardInterrupt
+    real = safelane.rl.fileio.replace_atomically
 
-    monkeypatch.setattr(safetensors.torch, "save_file", half_written)
+    def half_written(path, write):
+        if Path(path).name == "predictor.safetensors":
+            Path(path).with_name(".predictor.safetensors.99999999-x.tmp").write_bytes(b"partial")
+            raise KeyboardInterrupt
+        real(path, write)
+
+    monkeypatch.setattr("safelane.predictor.artifact.replace_atomically", half_written)
     with pytest.raises(KeyboardInterrupt):
-        fit_rnn(FitConfig("roll", hidden=8, fast_dev_run=True, seed=1), DatasetStore(store_dir), run_dir,
-                progress=False)
+        fit_rnn(FitConfig("roll", hidden=8, max_epochs=1, seed=1), DatasetStore(store_dir), run_dir,
+                progress=False, replace=True)
+    monkeypatch.setattr("safelane.predictor.artifact.replace_atomically", real)
+
     assert (run_dir / "predictor.safetensors").read_bytes() == before
-    assert FrozenPredictor.load(run_dir / "predictor.safetensors").metadata["fit"]["seed"] == 0
+    loaded = FrozenPredictor.load(run_dir / "predictor.safetensors")
+    assert loaded.metadata["fit"]["seed"] == 0
+    from safelane.predictor.artifact import save_artifact
+
+    save_artifact(run_dir / "predictor.safetensors", loaded.model, {})  # cleans the dead writer's temporary
     assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
+
 
 
 @pytest.mark.parametrize("args, message", [

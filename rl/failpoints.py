@@ -1,0 +1,28 @@
+"""Named crash points for the fault suite: real kills at exact places, off unless asked for.
+
+``SAFELANE_CRASH_AT=NAME`` (or ``NAME:N``) sends SIGKILL to the process the first (N-th) time it
+passes ``crash_point(NAME)``. Names are listed where they are passed (``before-replace:FILE``,
+``after-replace:FILE``, ``store:...``, ``train:step``, ``stage:...``); without the variable the call
+costs one dictionary lookup. The tests use it to prove that a run killed at any of these points
+recovers on its rerun to what an uninterrupted run produces.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+_passes: dict[str, int] = {}
+
+
+def crash_point(name: str) -> None:
+    """SIGKILL this process if ``SAFELANE_CRASH_AT`` names ``name`` and this is the chosen pass."""
+    spec = os.environ.get("SAFELANE_CRASH_AT")
+    if not spec:
+        return
+    target, _, nth = spec.rpartition(":") if spec.rpartition(":")[2].isdigit() else (spec, "", "1")
+    if target != name:
+        return
+    _passes[name] = _passes.get(name, 0) + 1
+    if _passes[name] == int(nth):
+        os.kill(os.getpid(), signal.SIGKILL)

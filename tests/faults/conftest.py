@@ -1,0 +1,111 @@
+"""Shared helpers of the fault suite (``pytest -m slow tests/faults``).
+
+Every test here drives the real command line in real subprocesses. Kills are exact: the environment
+variable ``SAFELANE_CRASH_AT`` names a crash point (see ``safelane.rl.failpoints``) at which the
+process SIGKILLs itself. At the end of a session the suite prints how many cases of each matrix it
+tried and how many held (the counts quoted in benchmarks/RESULTS.md).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+MATRICES = ("crash", "tamper", "concurrent", "bad_input")
+_tally: dict[str, Counter] = {m: Counter() for m in MATRICES}
+
+
+def cli(*args, crash: str | None = None, cwd: Path | None = None, timeout: float = 600,
+        env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run ``python cli.py ARGS`` (killed at crash point ``crash`` if given)."""
+    full_env = {**os.environ, **(env or {})}
+    full_env.pop("SAFELANE_CRASH_AT", None)
+    if crash is not None:
+        full_env["SAFELANE_CRASH_AT"] = crash
+    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd, env=full_env)
+
+
+def killed(result: subprocess.CompletedProcess) -> bool:
+    """Whether the process died of SIGKILL."""
+    return result.returncode == -signal.SIGKILL
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, code: int = 2) -> str:
+    """The single stderr line of a refused command (exit ``code``, no traceback)."""
+    assert "Traceback" not in result.stderr, result.stderr
+    assert result.returncode == code, (result.returncode, result.stderr, result.stdout)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert "error" in lines[0], lines[0]
+    return lines[0]
+
+
+def tree(path: Path) -> dict[str, str]:
+    """``relative path -> sha256`` of every file below ``path`` (to prove nothing was written)."""
+    out = {}
+    for p in sorted(Path(path).rglob("*")):
+        if p.is_file():
+            out[str(p.relative_to(path))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def csv_rows(path: Path) -> list[dict]:
+    """The rows of a CSV file."""
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def checkpoint_arrays(run_dir: Path) -> dict:
+    """The verified arrays of a run's final checkpoint."""
+    from safelane.training.checkpoint import load_checkpoint
+
+    return load_checkpoint(run_dir, "checkpoint")[0]
+
+
+def without_timing(obj):
+    """JSON data less wall-clock fields and artifact hashes (an artifact records its fit time)."""
+    timing = {"wall_s", "fit_seconds", "env_steps_per_s", "created_at", "sha256"}
+    if isinstance(obj, dict):
+        return {k: without_timing(v) for k, v in obj.items() if k not in timing}
+    if isinstance(obj, list):
+        return [without_timing(v) for v in obj]
+    return obj
+
+
+def read_json(path: Path):
+    """Parsed JSON of a file."""
+    return json.loads(Path(path).read_text())
+
+
+MODULE_MATRIX = {"test_crash_points": "crash", "test_tampering": "tamper",
+                 "test_concurrency": "concurrent", "test_bad_input": "bad_input"}
+"""Which matrix each test module's cases count toward."""
+
+
+def pytest_runtest_logreport(report):
+    """Count each case of a matrix once: tried, and held if it passed."""
+    module = Path(report.nodeid.split("::")[0]).stem
+    matrix = MODULE_MATRIX.get(module)
+    if matrix is None or (report.when != "call" and not (report.when == "setup" and report.failed)):
+        return
+    _tally[matrix]["tried"] += 1
+    _tally[matrix]["held"] += report.passed
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Print the fault-matrix counts."""
+    if not any(_tally[m]["tried"] for m in MATRICES):
+        return
+    terminalreporter.section("fault suite")
+    for m in MATRICES:
+        if _tally[m]["tried"]:
+            terminalreporter.write_line(f"{m}: {_tally[m]['held']} of {_tally[m]['tried']} cases held")

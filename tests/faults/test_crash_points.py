@@ -1,0 +1,214 @@
+"""Crash-point matrix: kill each command at each named point, rerun it, compare with an unbroken run.
+
+A run "recovers" when the rerun (the same command, or ``--resume`` for train-agent) exits 0 and its
+outputs equal those of an uninterrupted run: metrics, evaluations and final networks of training,
+the data of a dataset version (and no extra version where a stage publishes), the tensors of a
+predictor, and the stage records of ``iterate`` and ``reproduce`` less their wall-clock fields.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .conftest import checkpoint_arrays, cli, csv_rows, killed, read_json, without_timing
+
+pytestmark = pytest.mark.slow
+
+TRAIN = ["train-agent", "--safety", "handcrafted", "--episodes", "6", "--eval-every", "2",
+         "--eval-episodes", "2", "--checkpoint-every", "300", "--no-progress"]
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    assert csv_rows(a / "metrics.csv") == csv_rows(b / "metrics.csv")
+    assert csv_rows(a / "evals.csv") == csv_rows(b / "evals.csv")
+    xa, xb = checkpoint_arrays(a), checkpoint_arrays(b)
+    assert xa.keys() == xb.keys()
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def whole_run(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("train") / "whole"
+    r = cli(*TRAIN, "--run-dir", run)
+    assert r.returncode == 0, r.stderr
+    return run
+
+
+@pytest.mark.parametrize("point", ["train:step:3", "before-replace:config.json",
+                                   "before-replace:checkpoint.json:1", "after-replace:checkpoint.json:1",
+                                   "before-replace:metrics.csv:2", "train:step:700",
+                                   "before-replace:checkpoint-2.safetensors"])
+@pytest.mark.parametrize("rerun", ["--resume", "plain"])
+def test_train_agent_recovers(whole_run, tmp_path, point, rerun):
+    run = tmp_path / "run"
+    assert killed(cli(*TRAIN, "--run-dir", run, crash=point))
+    has_checkpoint = (run / "checkpoint.json").exists()
+    r = cli(*TRAIN, "--run-dir", run, *([rerun] if rerun == "--resume" else []))
+    if rerun == "plain" and has_checkpoint:  # a checkpointed run is continued only when asked to
+        assert r.returncode == 2 and "--resume" in r.stderr
+        r = cli(*TRAIN, "--run-dir", run, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert_same_run(whole_run, run)
+    assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("point", ["train:step:3", "before-replace:config.json",
+                                   "before-replace:checkpoint.json:1", "train:step:400"])
+def test_killed_extension_keeps_every_evaluation(tmp_path, point):
+    short = [*TRAIN[:4], "3", *TRAIN[5:]]
+    for name in ("whole", "run"):
+        assert cli(*short, "--run-dir", tmp_path / name).returncode == 0
+    r = cli(*TRAIN, "--run-dir", tmp_path / "whole", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert killed(cli(*TRAIN, "--run-dir", tmp_path / "run", "--resume", crash=point))
+    r = cli(*TRAIN, "--run-dir", tmp_path / "run", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert_same_run(tmp_path / "whole", tmp_path / "run")
+    assert [int(e["episode"]) for e in csv_rows(tmp_path / "run" / "evals.csv")] == [0, 2, 3, 4, 6]
+
+
+COLLECT = ["collect", "--policy", "rule", "--episodes", "8", "--num-envs", "4", "--dataset", "d",
+           "--no-progress"]
+
+
+@pytest.mark.parametrize("point", ["collect:recorded", "store:file-written", "store:before-manifest",
+                                   "store:after-manifest"])
+def test_collect_leaves_no_half_version(tmp_path, point):
+    store = tmp_path / "store"
+    ref = cli(*COLLECT, "--store", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
+    assert killed(cli(*COLLECT, "--store", store, crash=point))
+    listed = cli("datasets", "list", "--store", store)
+    assert listed.returncode == 0, listed.stderr
+    published = point == "store:after-manifest"
+    assert ("d@v1" in listed.stdout) == published
+    r = cli(*COLLECT, "--store", store)
+    assert r.returncode == 0, r.stderr
+    newest = r.stdout.strip()
+    assert newest == ("d@v2" if published else "d@v1")
+    assert cli("datasets", "validate", newest, "--store", store).returncode == 0
+    from safelane.datasets.store import DatasetStore
+
+    a, b = DatasetStore(tmp_path / "ref").manifest("d@v1"), DatasetStore(store).manifest(newest)
+    assert [f.sha256 for f in a.files] == [f.sha256 for f in b.files]
+    assert not list((store / "d" / "tmp").iterdir()) or point != "store:after-manifest"
+
+
+@pytest.fixture(scope="module")
+def fit_inputs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("fit")
+    assert cli(*COLLECT[:4], "30", *COLLECT[5:], "--store", base / "store").returncode == 0
+    fit = ["fit-rnn", "--dataset", "d", "--store", base / "store", "--history", "4", "--horizon", "2",
+           "--max-epochs", "2", "--hidden", "16", "--no-progress"]
+    r = cli(*fit, "--run-dir", base / "whole")
+    assert r.returncode == 0, r.stderr
+    return fit, base / "whole" / "predictor.safetensors"
+
+
+def tensors(path: Path) -> dict:
+    from safelane.predictor.artifact import FrozenPredictor
+
+    return {k: v.numpy() for k, v in FrozenPredictor.load(path).model.state_dict().items()}
+
+
+SIDECAR = "predictor.safetensors.sha256"
+
+
+@pytest.mark.parametrize("point", ["fit:trained", "before-replace:report.json", "before-replace:config.json",
+                                   f"before-replace:{SIDECAR}:1", "before-replace:predictor.safetensors",
+                                   "after-replace:predictor.safetensors", f"before-replace:{SIDECAR}:2"])
+@pytest.mark.parametrize("existing", [False, True])
+def test_fit_rnn_always_leaves_a_loadable_artifact(fit_inputs, tmp_path, point, existing):
+    fit, reference = fit_inputs
+    run = tmp_path / "run"
+    if existing:  # an earlier fit (of other settings) is being replaced
+        assert cli(*fit, "--run-dir", run, "--seed", "5").returncode == 0
+        old = tensors(run / "predictor.safetensors")
+    assert killed(cli(*fit, "--run-dir", run, "--replace", crash=point))
+    artifact = run / "predictor.safetensors"
+    if existing or artifact.exists():  # old or new loads, never neither
+        now = tensors(artifact)
+        candidates = [tensors(reference), *([old] if existing else [])]
+        assert any(all(np.array_equal(now[k], c[k]) for k in c) for c in candidates)
+    r = cli(*fit, "--run-dir", run, "--replace")
+    assert r.returncode == 0, r.stderr
+    got, want = tensors(artifact), tensors(reference)
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]
+
+
+ITERATE = ["iterate", "--iterations", "2", "--episodes-per-iteration", "3", "--collect-episodes", "6",
+           "--fit-epochs", "1", "--eval-episodes", "5", "--no-progress"]
+
+
+def iterate_outputs(run: Path):
+    state = without_timing(read_json(run / "iterate.json"))
+    text = str(state).replace(str(run), "RUN")
+    return text, csv_rows(run / "agent" / "evals.csv"), checkpoint_arrays(run / "agent")
+
+
+@pytest.fixture(scope="module")
+def whole_loop(tmp_path_factory):
+    run = tmp_path_factory.mktemp("iterate") / "loop"
+    r = cli(*ITERATE, "--run-dir", run, timeout=900)
+    assert r.returncode == 0, r.stderr
+    return iterate_outputs(run)
+
+
+@pytest.mark.parametrize("point", ["train:step:3", "loop:agent", "store:after-manifest:1", "loop:dataset",
+                                   "loop:fit", "loop:holdout", "train:step:700", "loop:train:2",
+                                   "store:after-manifest:3", "loop:drift:2", "loop:evaluate:2"])
+def test_iterate_recovers(whole_loop, tmp_path, point):
+    run = tmp_path / "loop"
+    assert killed(cli(*ITERATE, "--run-dir", run, crash=point, timeout=900))
+    r = cli(*ITERATE, "--run-dir", run, timeout=900)
+    assert r.returncode == 0, r.stderr
+    text, evals, arrays = iterate_outputs(run)
+    assert text == whole_loop[0]
+    assert evals == whole_loop[1]
+    for k in arrays:
+        np.testing.assert_array_equal(arrays[k], whole_loop[2][k], err_msg=k)
+    from safelane.datasets.store import DatasetStore
+
+    assert DatasetStore(run / "store").versions("iterate") == [1, 2, 3]  # published once each
+
+
+REPRODUCE = ["reproduce", "--episodes", "3", "--collect-episodes", "8", "--eval-episodes", "10",
+             "--seeds", "1", "--no-progress"]
+
+
+def reproduce_outputs(out: Path):
+    stages = without_timing(read_json(out / "stages.json"))
+    return str(stages).replace(str(out), "OUT"), checkpoint_arrays(out / "agents" / "both")
+
+
+@pytest.fixture(scope="module")
+def whole_reproduction(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "out"
+    r = cli(*REPRODUCE, "--out", out, timeout=900)
+    assert r.returncode == 0, r.stderr
+    return reproduce_outputs(out)
+
+
+@pytest.mark.parametrize("point", ["train:step:3", "stage:handcrafted", "store:after-manifest",
+                                   "stage:collect", "stage:fit", "train:step:1200", "stage:evaluate"])
+def test_reproduce_recovers(whole_reproduction, tmp_path, point):
+    out = tmp_path / "out"
+    assert killed(cli(*REPRODUCE, "--out", out, crash=point, timeout=900))
+    r = cli(*REPRODUCE, "--out", out, timeout=900)
+    assert r.returncode == 0, r.stderr
+    stages, arrays = reproduce_outputs(out)
+    assert stages == whole_reproduction[0]
+    for k in arrays:
+        np.testing.assert_array_equal(arrays[k], whole_reproduction[1][k], err_msg=k)
+
+    from safelane.datasets.store import DatasetStore
+
+    assert DatasetStore(out / "store").versions("rollouts") == [1]
+    shutil.rmtree(out)
