@@ -9,7 +9,7 @@ PY := $(VENV)/bin/python
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: run test install bench lint clean
+.PHONY: run test test-slow install bench lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,11 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# The fault suite (crash points, tampering, concurrent publishers, bad input) and other long checks.
+test-slow: $(STAMP)
+	$(PY) -m pytest -m slow
+
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sim.py

@@ -358,8 +358,9 @@ class DatasetStore:
 
     def _create_exclusive(self, path: str, text: str) -> bool:
         """Create ``path`` with ``text`` unless it exists; False if another writer got there first."""
-        if not isinstance(self.fs, pafs.LocalFileSystem):
+        if not self.local:
             raise StoreError("publishing needs exclusive create, implemented for local stores only")
+
         tmp = f"{Path(path).parent.parent}/tmp/{os.getpid()}-{os.urandom(4).hex()}.json"
         with open(tmp, "w") as fh:
             fh.write(text)

@@ -36,7 +36,8 @@ from safelane.rl.records import parse_record, read_json_file
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .fit_rnn import FitConfig, evaluate_windows, fit_rnn, load_windows
-from .train_agent import TrainAgentConfig, train_agent
+from .train_agent import TrainAgentConfig, started, train_agent
+
 
 STATE_FILE = "iterate.json"
 
@@ -208,7 +209,7 @@ def _previous_dataset(state: LoopState, k: int) -> str | None:
 
 def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False) -> str:
     """Train or resume (a run interrupted before its first checkpoint starts over)."""
-    train_agent(tcfg, run_dir, resume=True, progress=progress, swap_predictor=swap)
+    train_agent(tcfg, run_dir, resume=started(run_dir), progress=progress, swap_predictor=swap)
     return str(run_dir)
 
 

@@ -32,7 +32,8 @@ from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .evaluate import write_report as write_evaluation
 from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
-from .train_agent import TrainAgentConfig, train_agent
+from .train_agent import TrainAgentConfig, started, train_agent
+
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
@@ -155,7 +156,7 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         run_dir = runs / variant
         tcfg = TrainAgentConfig(safety=variant, episodes=scale.episodes, num_seeds=scale.seeds,
                                 eval_every=scale.eval_every, predictor=predictor)
-        summary = train_agent(tcfg, run_dir, resume=True, progress=progress)
+        summary = train_agent(tcfg, run_dir, resume=started(run_dir), progress=progress)
         return {"run_dir": str(run_dir), "env_steps": sum(summary.env_steps),
                 "env_steps_per_s": round(summary.env_steps_per_s, 1)}
 

@@ -200,6 +200,8 @@ class Run:
                  ) -> None:
         run_dir = check_directory(run_dir, "run directory")
         _check_memory(cfg)
+        if resume and not started(run_dir):
+            raise ConfigError(f"cannot resume {run_dir}: it does not exist (start the run without --resume)")
         if not (resume and has_checkpoint(run_dir, CHECKPOINT_STEM)):
             _check_new(run_dir)
 
@@ -273,12 +275,19 @@ class Run:
         self.evals += [_as_strings(e._asdict()) for e in evals]
 
 
+def started(run_dir: Path) -> bool:
+    """Whether a run was started in ``run_dir`` (checkpointed or not): resume it, else start it."""
+    return Path(run_dir).is_dir()
+
+
+
 def _check_new(run_dir: Path) -> None:
+
     """Refuse a directory that holds anything but the files of a run that never checkpointed."""
     if not run_dir.exists():
         return
     if has_checkpoint(run_dir, CHECKPOINT_STEM):
-        raise ConfigError(f"run directory {run_dir} already holds a run "
+        raise ConfigError(f"run directory {run_dir} already exists and holds a run "
                           "(use --resume to continue it, or pick a new --run-dir)")
     foreign = [p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith(".")]
     if foreign:

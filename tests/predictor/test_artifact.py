@@ -90,3 +90,72 @@ def test_wrong_feature_names_are_refused(tmp_path):
     (tmp_path / "p.safetensors.sha256").write_text(hashlib.sha256(path.read_bytes()).hexdigest())
     with pytest.raises(ArtifactError, match="feature names"):
         FrozenPredictor.load(path)
+
+
+def resign_metadata(path, update):
+    """Rewrite the artifact's metadata and its sidecar hash (a deliberate, consistent tamper)."""
+    import hashlib
+
+    from safetensors import safe_open
+    from safetensors.torch import save
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = json.loads(fh.metadata()["safelane.predictor"])
+        tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    update(meta, tensors)
+    data = save(tensors, metadata={"safelane.predictor": json.dumps(meta)})
+    path.write_bytes(data)
+    path.with_name(path.name + ".sha256").write_text(f"{hashlib.sha256(data).hexdigest()}  {path.name}\n")
+
+
+@pytest.mark.parametrize("update, message", [
+    (lambda m, t: m.update(hidden=10_000_000), "hidden must be in"),
+    (lambda m, t: m.update(history=999), "history must be in"),
+    (lambda m, t: m.update(split="all"), "'split' must be list"),
+    (lambda m, t: m.update(split=[0.5, 0.5, 0.5]), "three fractions"),
+    (lambda m, t: m.update(split_seed=-1), "split_seed"),
+    (lambda m, t: m.update(split_seed="0"), "'split_seed' must be int"),
+    (lambda m, t: m.update(parent_artifact={"path": 3}), "parent_artifact.path"),
+    (lambda m, t: m.update(parent_artifact="x"), "parent_artifact"),
+    (lambda m, t: m.update(dt_s=float("inf")), "dt_s"),
+    (lambda m, t: m.update(fit={"history": 3}), "differ from the fit"),
+    (lambda m, t: t["head.weight"].fill_(float("nan")), "NaN or infinite"),
+])
+def test_tampered_but_resigned_metadata_is_refused_before_allocation(artifact, update, message):
+    path = artifact[0]
+    resign_metadata(path, update)
+    with pytest.raises(ArtifactError, match=message):
+        FrozenPredictor.load(path)
+
+
+def test_saving_non_finite_weights_is_refused(artifact, tmp_path):
+    model = artifact[1]
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("inf"))
+    with pytest.raises(ArtifactError, match="NaN or infinite"):
+        save_artifact(tmp_path / "bad.safetensors", model, {})
+    assert not list(tmp_path.glob("bad*"))
+
+
+def test_predict_refuses_another_history_length(artifact):
+    path, _, states, actions = artifact
+    frozen = FrozenPredictor.load(path)
+    with pytest.raises(ArtifactError, match="predict needs states"):
+        frozen.predict(states[:, :4], actions[:, :4])
+    with pytest.raises(ArtifactError, match="predict needs states"):
+        frozen.predict(states[:2], actions[:3])
+
+
+def test_a_sidecar_naming_old_and_new_accepts_both_and_is_rewritten_to_one(artifact):
+    path, model, _, _ = artifact
+    old = path.read_bytes()
+    save_artifact(path, model, {"dt_s": 1.0, "dataset": "r@v2"})
+    assert len(path.with_name(path.name + ".sha256").read_text().splitlines()) == 1
+    import hashlib
+
+    new = path.read_bytes()
+    sidecar = path.with_name(path.name + ".sha256")
+    sidecar.write_text("".join(f"{hashlib.sha256(b).hexdigest()}  {path.name}\n" for b in (new, old)))
+    FrozenPredictor.load(path)
+    path.write_bytes(old)  # a kill between the two renames leaves the old file with that sidecar
+    assert FrozenPredictor.load(path).metadata["dataset"] == "r@v1"

@@ -220,3 +220,28 @@ def test_checkpoint_write_leaves_one_file_and_cleans_stale_temporaries(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ck-2.safetensors", "ck.json"]
     arrays, state = load_checkpoint(tmp_path, "ck")
     assert state == {"k": 2} and arrays["x"].tolist() == [0, 2, 4]
+
+
+def test_a_run_that_never_checkpointed_starts_over_with_or_without_resume(tmp_path):
+    whole = tmp_path / "whole"
+    train_agent(small_cfg(episodes=2), whole, progress=False)
+    for flag in (False, True):
+        run = tmp_path / f"killed-{flag}"
+        train_agent(small_cfg(episodes=2), run, progress=False, max_steps=5)
+        for p in run.glob("checkpoint*"):  # as if killed before its first checkpoint
+            p.unlink()
+        train_agent(small_cfg(episodes=2), run, resume=flag, progress=False)
+        assert rows(run / "metrics.csv") == rows(whole / "metrics.csv")
+        np.testing.assert_array_equal(theta(run), theta(whole))
+
+
+def test_resume_of_a_directory_that_does_not_exist_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        train_agent(small_cfg(episodes=2), tmp_path / "typo", resume=True, progress=False)
+    assert not (tmp_path / "typo").exists()
+
+
+def test_a_directory_with_other_files_is_not_taken_over(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="holds other files"):
+        train_agent(small_cfg(episodes=2), tmp_path, progress=False)
