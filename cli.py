@@ -9,6 +9,7 @@ import argparse
 import json
 import math
 import sys
+import unicodedata
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,7 +21,8 @@ class _Parser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line on stderr and exit status 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {_one_line(message)} (see --help)\n")
+
 
 
 def _traffic_range(text: str) -> tuple[int, int]:
@@ -534,7 +536,7 @@ def _run_datasets(args: argparse.Namespace) -> int:
                     m = store.manifest(f"{name}@v{v}")
                 except StoreError as exc:
                     unreadable += 1
-                    print(f"safelane datasets list: {exc}", file=sys.stderr)
+                    print(f"safelane datasets list: {_one_line(str(exc))}", file=sys.stderr)
                     continue
                 print(f"{m.id}\t{m.rows} rows\t{m.episodes} episodes\t{m.created_at}")
         return 1 if unreadable else 0
@@ -622,6 +624,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(text: str) -> str:
+    """``text`` with line breaks and other control characters escaped, so it prints as one line."""
+    return "".join(repr(c)[1:-1] if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp") else c
+                   for c in text)
+
+
+def _refuse(command: str, message: str) -> int:
+    print(f"safelane {command}: error: {_one_line(message)}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     args = build_parser().parse_args(argv)
@@ -630,15 +643,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.handler(args)
     except SafelaneError as exc:
-        print(f"safelane {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _refuse(args.command, str(exc))
     except OSError as exc:  # the file system refused (a path that cannot be read or written)
-        where = f": {exc.filename}" if exc.filename else ""
-        print(f"safelane {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _refuse(args.command, f"{exc.strerror or exc}{f': {exc.filename}' if exc.filename else ''}")
     except MemoryError:
-        print(f"safelane {args.command}: error: out of memory (ask for a smaller run)", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _refuse(args.command, "out of memory (ask for a smaller run)")
 
     except KeyboardInterrupt:
         print(f"safelane {args.command}: interrupted", file=sys.stderr)

@@ -56,8 +56,9 @@ class DDQNConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma < 1.0:
             raise ConfigError(f"gamma must be in [0, 1), got {self.gamma}")
-        if not (self.lr > 0 and np.isfinite(self.lr)):
-            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if not 0 < self.lr <= 1:
+            raise ConfigError(f"lr must be in (0, 1], got {self.lr}")
+
         if self.batch_size < 2:
             raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
         if self.loss not in ("mse", "huber"):

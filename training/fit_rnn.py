@@ -92,8 +92,9 @@ class FitConfig:
         for name in ("max_epochs", "patience", "batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not 0 < self.lr < float("inf"):
-            raise ConfigError(f"--lr must be finite and > 0, got {self.lr}")
+        if not 0 < self.lr <= 1:
+            raise ConfigError(f"--lr must be in (0, 1], got {self.lr}")
+
         if self.seed < 0:
             raise ConfigError(f"--seed must be >= 0, got {self.seed}")
         if self.accelerator not in ACCELERATORS:
@@ -219,8 +220,11 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     if best is not None and best.best_model_path:
         state = torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
         module.load_state_dict(state)
-    if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
-        raise ConfigError(f"the fit on {data.dataset} diverged (NaN or infinite weights); nothing was "
+    score = best.best_model_score if best is not None else trainer.callback_metrics.get("val_loss")
+    if score is None or not torch.isfinite(torch.as_tensor(score)) \
+            or not all(torch.isfinite(v).all() for v in model.state_dict().values()):
+
+        raise ConfigError(f"the fit on {data.dataset} diverged (non-finite loss or weights); nothing was "
                           "written; lower --lr")
     model.eval()
     frozen = FrozenPredictor(model, {})

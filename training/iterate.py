@@ -38,7 +38,6 @@ from .evaluate import EvaluateConfig, evaluate, load_agents
 from .fit_rnn import FitConfig, evaluate_windows, fit_rnn, load_windows
 from .train_agent import TrainAgentConfig, started, train_agent
 
-
 STATE_FILE = "iterate.json"
 
 

@@ -34,7 +34,6 @@ from .evaluate import write_report as write_evaluation
 from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
 from .train_agent import TrainAgentConfig, started, train_agent
 
-
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
 

@@ -14,7 +14,9 @@ import io
 import json
 import math
 import os
+import re
 import time
+
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -226,6 +228,8 @@ class Run:
             self._check_compatible(TrainAgentConfig.read(self.dir))
         for name in RUN_FILES:
             (self.dir / name).unlink(missing_ok=True)
+        for orphan in self.dir.glob(f"{CHECKPOINT_STEM}-*.safetensors"):  # arrays without a pointer
+            orphan.unlink()
         self.dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
 
@@ -282,17 +286,22 @@ def started(run_dir: Path) -> bool:
 
 
 def _check_new(run_dir: Path) -> None:
-
     """Refuse a directory that holds anything but the files of a run that never checkpointed."""
     if not run_dir.exists():
         return
     if has_checkpoint(run_dir, CHECKPOINT_STEM):
         raise ConfigError(f"run directory {run_dir} already exists and holds a run "
                           "(use --resume to continue it, or pick a new --run-dir)")
-    foreign = [p.name for p in run_dir.iterdir() if p.name not in RUN_FILES and not p.name.startswith(".")]
+    foreign = [p.name for p in run_dir.iterdir() if not _run_file(p.name)]
     if foreign:
         raise ConfigError(f"run directory {run_dir} already exists and holds other files "
                           f"({', '.join(sorted(foreign)[:3])}); pick a new --run-dir")
+
+
+def _run_file(name: str) -> bool:
+    """Whether a file name is one a run writes (arrays of an unfinished checkpoint and temporaries too)."""
+    return name in RUN_FILES or name.startswith(".") or \
+        re.fullmatch(rf"{CHECKPOINT_STEM}-[0-9]+\.safetensors", name) is not None
 
 
 def _check_memory(cfg: TrainAgentConfig) -> None:

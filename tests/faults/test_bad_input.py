@@ -51,7 +51,8 @@ def cases(ws: Path) -> list[list]:
     fit = ["fit-rnn", "--dataset", "d", "--store", ws / "store", "--no-progress"]
     collect = ["collect", "--policy", "rule", "--episodes", "2", "--dataset", "d", "--no-progress"]
     return [
-        [*train, "--run-dir", f], [*train, "--run-dir", f / "sub"], [*train, "--run-dir", ws / "r", "--seed", "-1"],
+        [*train, "--run-dir", f], [*train, "--run-dir", f / "sub"],
+        [*train, "--run-dir", ws / "r", "--seed", "-1"],
         [*train, "--run-dir", ws / "r", "--num-seeds", "10000000"],
         [*train, "--run-dir", ws / "r", "--dynamic-penalty", "inf"],
         [*train, "--run-dir", ws / "r", "--dynamic-penalty", "nan"],
@@ -65,7 +66,8 @@ def cases(ws: Path) -> list[list]:
         ["evaluate", "--policy", "rule", "--episodes", "5", "--traffic", "5,-1", "--out", ws / "e"],
         [*collect, "--agent", f, "--policy", "agent", "--store", ws / "s"], [*collect, "--store", f],
         [*collect, "--store", f / "deeper"], [*collect, "--seed", "-1", "--store", ws / "s"],
-        [*collect, "--epsilon", "nan", "--store", ws / "s"], [*collect, "--epsilon", "2", "--store", ws / "s"],
+        [*collect, "--epsilon", "nan", "--store", ws / "s"],
+        [*collect, "--epsilon", "2", "--store", ws / "s"],
         ["collect", "--policy", "rule", "--episodes", "2", "--dataset", "d\n", "--store", ws / "s"],
         ["collect", "--policy", "rule", "--episodes", "2", "--dataset", "../x", "--store", ws / "s"],
         ["collect", "--policy", "rule", "--episodes", "2", "--dataset", "d", "--parent", "e@v1",
@@ -73,18 +75,22 @@ def cases(ws: Path) -> list[list]:
         ["collect", "--policy", "rule", "--episodes", "2", "--dataset", "d", "--parent", "d@v9",
          "--store", ws / "s"],
         ["datasets", "list", "--store", f], ["datasets", "show", "d", "--store", f],
-        ["datasets", "show", "d@v0", "--store", ws / "s"], ["datasets", "validate", "x@1", "--store", ws / "s"],
+        ["datasets", "show", "d@v0", "--store", ws / "s"],
+        ["datasets", "validate", "x@1", "--store", ws / "s"],
         ["datasets", "export-mcap", "d", "--out", ws, "--store", ws / "s"],
         ["datasets", "export-mcap", "d", "--out", missing / "x.mcap", "--store", ws / "s"],
         ["datasets", "import-mcap", missing, "--dataset", "d", "--store", ws / "s"],
         ["datasets", "import-mcap", f, "--dataset", "d", "--store", ws / "s"],
         ["datasets", "diff", "a", "b", "--store", ws / "s"],
         [*fit, "--run-dir", f], [*fit, "--run-dir", ws / "p", "--seed", "-1"],
-        [*fit, "--run-dir", ws / "p", "--accelerator", "foo"], [*fit, "--run-dir", ws / "p", "--accelerator", "gpu"],
+        [*fit, "--run-dir", ws / "p", "--accelerator", "foo"],
+        [*fit, "--run-dir", ws / "p", "--accelerator", "gpu"],
         [*fit, "--run-dir", ws / "p", "--lr", "inf"], [*fit, "--run-dir", ws / "p", "--lr", "-1"],
-        [*fit, "--run-dir", ws / "p", "--hidden", "10000000"], [*fit, "--run-dir", ws / "p", "--history", "999"],
+        [*fit, "--run-dir", ws / "p", "--hidden", "10000000"],
+        [*fit, "--run-dir", ws / "p", "--history", "999"],
         [*fit, "--run-dir", ws / "p", "--init-from", f],
-        ["predictor-report", "--predictor", missing, "--dataset", "d", "--store", ws / "s", "--out", ws / "o"],
+        ["predictor-report", "--predictor", missing, "--dataset", "d", "--store", ws / "s", "--out",
+         ws / "o"],
         ["predictor-report", "--predictor", f, "--dataset", "d", "--store", ws / "s", "--out", f],
         ["reproduce", "--out", f], ["reproduce", "--out", f / "x"], ["reproduce", "--episodes", "0"],
         ["iterate", "--run-dir", f], ["iterate", "--run-dir", ws / "it", "--from-predictor", missing],
@@ -94,11 +100,8 @@ def cases(ws: Path) -> list[list]:
     ]
 
 
-N_CASES = 57
+N_CASES = len(cases(Path("/placeholder")))
 
-
-def test_the_matrix_has_every_case(ws):
-    assert len(cases(ws)) == N_CASES
 
 
 @pytest.mark.parametrize("i", range(N_CASES))

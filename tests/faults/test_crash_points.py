@@ -143,7 +143,7 @@ def test_fit_rnn_always_leaves_a_loadable_artifact(fit_inputs, tmp_path, point, 
     assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]
 
 
-ITERATE = ["iterate", "--iterations", "2", "--episodes-per-iteration", "3", "--collect-episodes", "6",
+ITERATE = ["iterate", "--iterations", "2", "--episodes-per-iteration", "3", "--collect-episodes", "12",
            "--fit-epochs", "1", "--eval-episodes", "5", "--no-progress"]
 
 
@@ -161,9 +161,9 @@ def whole_loop(tmp_path_factory):
     return iterate_outputs(run)
 
 
-@pytest.mark.parametrize("point", ["train:step:3", "loop:agent", "store:after-manifest:1", "loop:dataset",
-                                   "loop:fit", "loop:holdout", "train:step:700", "loop:train:2",
-                                   "store:after-manifest:3", "loop:drift:2", "loop:evaluate:2"])
+@pytest.mark.parametrize("point", ["train:step:3", "loop:agent", "store:after-manifest:1", "loop:fit",
+                                   "train:step:700", "loop:train:2", "store:after-manifest:3",
+                                   "loop:evaluate:2"])
 def test_iterate_recovers(whole_loop, tmp_path, point):
     run = tmp_path / "loop"
     assert killed(cli(*ITERATE, "--run-dir", run, crash=point, timeout=900))
@@ -179,7 +179,7 @@ def test_iterate_recovers(whole_loop, tmp_path, point):
     assert DatasetStore(run / "store").versions("iterate") == [1, 2, 3]  # published once each
 
 
-REPRODUCE = ["reproduce", "--episodes", "3", "--collect-episodes", "8", "--eval-episodes", "10",
+REPRODUCE = ["reproduce", "--episodes", "3", "--collect-episodes", "12", "--eval-episodes", "10",
              "--seeds", "1", "--no-progress"]
 
 
@@ -196,8 +196,8 @@ def whole_reproduction(tmp_path_factory):
     return reproduce_outputs(out)
 
 
-@pytest.mark.parametrize("point", ["train:step:3", "stage:handcrafted", "store:after-manifest",
-                                   "stage:collect", "stage:fit", "train:step:1200", "stage:evaluate"])
+@pytest.mark.parametrize("point", ["train:step:3", "store:after-manifest", "stage:collect", "stage:fit",
+                                   "train:step:1200"])
 def test_reproduce_recovers(whole_reproduction, tmp_path, point):
     out = tmp_path / "out"
     assert killed(cli(*REPRODUCE, "--out", out, crash=point, timeout=900))

@@ -23,9 +23,9 @@ pytestmark = pytest.mark.slow
 KINDS = ("flip", "truncate", "wrong_type", "wrong_schema", "absurd_size")
 TRAIN = ["train-agent", "--safety", "handcrafted", "--episodes", "3", "--eval-every", "2",
          "--eval-episodes", "2", "--checkpoint-every", "200", "--no-progress"]
-REPRODUCE = ["reproduce", "--episodes", "3", "--collect-episodes", "6", "--eval-episodes", "10", "--seeds", "1",
-             "--no-progress"]
-ITERATE = ["iterate", "--iterations", "1", "--episodes-per-iteration", "3", "--collect-episodes", "6",
+REPRODUCE = ["reproduce", "--episodes", "3", "--collect-episodes", "12", "--eval-episodes", "10",
+             "--seeds", "1", "--no-progress"]
+ITERATE = ["iterate", "--iterations", "1", "--episodes-per-iteration", "3", "--collect-episodes", "12",
            "--fit-epochs", "1", "--eval-episodes", "5", "--no-progress"]
 FIT = ["--history", "4", "--horizon", "2", "--max-epochs", "1", "--hidden", "8", "--no-progress"]
 
@@ -37,8 +37,8 @@ def world(tmp_path_factory) -> Path:
     steps = [
         ("collect", "--policy", "rule", "--episodes", "20", "--num-envs", "4", "--dataset", "d", "--store",
          w / "store", "--no-progress"),
-        ("collect", "--policy", "rule", "--episodes", "4", "--num-envs", "4", "--dataset", "d", "--parent", "d",
-         "--seed", "100", "--store", w / "store", "--no-progress"),
+        ("collect", "--policy", "rule", "--episodes", "4", "--num-envs", "4", "--dataset", "d", "--parent",
+         "d", "--seed", "100", "--store", w / "store", "--no-progress"),
         (*TRAIN, "--run-dir", w / "run"),
         ("fit-rnn", "--dataset", "d@v1", "--store", w / "store", "--run-dir", w / "pred", *FIT),
         ("datasets", "export-mcap", "d@v1", "--episodes", "0,1", "--out", w / "drive.mcap", "--store",

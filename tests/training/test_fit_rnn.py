@@ -14,6 +14,7 @@ from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
 from safelane.rl.config import HighwayConfig
+from safelane.rl.errors import ConfigError
 from safelane.rl.policies import RulePolicy
 from safelane.rl.rollout import record_episodes
 from safelane.training.fit_rnn import FitConfig, fit_rnn
@@ -43,8 +44,12 @@ def store_dir(tmp_path_factory):
 
 
 def run(capsys, *args):
-    code = cli.main(list(args))
+    try:
+        code = cli.main(list(args))
+    except SystemExit as exc:  # refused by the argument parser
+        code = exc.code
     out = capsys.readouterr()
+
     return code, out.out, out.err
 
 
@@ -194,3 +199,24 @@ class _Payload:
 
     def __reduce__(self):
         return (open, (self.marker, "w"))
+
+
+def test_a_fit_that_diverges_writes_no_artifact(store_dir, tmp_path, monkeypatch):
+    from safelane.predictor.lightning import PredictorModule
+
+    real = PredictorModule.loss
+    monkeypatch.setattr(PredictorModule, "loss", lambda self, *batch: real(self, *batch) * float("nan"))
+    with pytest.raises(ConfigError, match="diverged"):
+        fit_rnn(FitConfig("roll", hidden=8, max_epochs=2), DatasetStore(store_dir), tmp_path / "p",
+                progress=False)
+    assert not (tmp_path / "p" / "predictor.safetensors").exists()
+    assert not (tmp_path / "p" / "report.json").exists()
+
+
+@pytest.mark.parametrize("lr", ["1e38", "2", "inf", "nan", "0"])
+def test_learning_rates_outside_0_1_are_refused(store_dir, tmp_path, capsys, lr):
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll", "--run-dir", str(tmp_path / "p"), "--lr", lr,
+                       "--store", str(store_dir))
+    assert code == 2 and "--lr" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "p").exists()
+
