@@ -411,6 +411,10 @@ def _one_line(exc: BaseException) -> str:
     return f"corrupt MCAP file ({type(exc).__name__}{': ' + text if text else ''})"
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The bytes every MCAP file starts and ends with (MCAP specification, version 0)."""
+
+
 def _read_file(path: Path) -> tuple[dict[int, Any], list[tuple[int, bytes]], dict[str, str] | None]:
     """Read every record of an MCAP file, in file order, validating its structure and CRCs.
 
@@ -450,6 +454,10 @@ def _read_file(path: Path) -> tuple[dict[int, Any], list[tuple[int, bytes]], dic
     except Exception as exc:  # noqa: BLE001 - any library failure means a corrupt file
         empty = path.is_file() and path.stat().st_size == 0
         raise McapFormatError(f"{path}: {'the file is empty' if empty else _one_line(exc)}") from None
+    with open(path, "rb") as stream:
+        stream.seek(max(path.stat().st_size - len(MCAP_MAGIC), 0))
+        if stream.read() != MCAP_MAGIC:
+            raise McapFormatError(f"{path}: data after the MCAP end magic (appended to or corrupt)")
     return step_channels, messages, metadata
 
 

@@ -260,8 +260,15 @@ class DatasetStore:
 
     def parse_file(self, data: bytes, where: str) -> pa.Table:
         """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema."""
+        # pq.ParquetFile, not pq.read_table: read_table runs the Arrow dataset scanner, whose pool
+        # threads can release their last reference to `data` (a Python-owned buffer) after it
+        # returns; when that happens while Python finalizes, the thread's GIL request ends it with
+        # pthread_exit through C++ frames and the process aborts at exit ("terminate called without an
+        # active exception", status 134; see benchmarks/soak_exit.py).
         try:
-            table = pq.read_table(pa.BufferReader(data))
+            with pq.ParquetFile(pa.BufferReader(data)) as parquet:
+                table = parquet.read()
+
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
         if not table.schema.equals(arrow_schema(), check_metadata=False):

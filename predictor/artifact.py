@@ -75,13 +75,19 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
 
 
 def _recorded_digests(sidecar: Path) -> list[str]:
-    """The hex digests a sidecar records (one per line, ``sha256sum`` format); [] if unreadable."""
+    """The hex digests a sidecar records (``sha256sum`` lines); [] unless every line is one."""
     try:
-        text = sidecar.read_bytes()[:4096].decode("ascii")
+        if sidecar.stat().st_size > 1024:
+            return []
+        lines = sidecar.read_bytes().decode("ascii").splitlines()
     except (OSError, UnicodeDecodeError):
         return []
-    return [w[0] for w in (line.split() for line in text.splitlines())
-            if w and re.fullmatch(r"[0-9a-f]{64}", w[0])]
+    records = [re.fullmatch(r"([0-9a-f]{64})(  \S+)?", line) for line in lines]
+
+    if not records or not all(records):
+        return []
+    return [m.group(1) for m in records]
+
 
 
 class FrozenPredictor:

@@ -16,7 +16,6 @@ import math
 import os
 import re
 import time
-
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 

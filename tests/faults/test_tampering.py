@@ -53,7 +53,9 @@ def world(tmp_path_factory) -> Path:
 
 
 def data_file(w: Path) -> Path:
-    return next((w / "store" / "d" / "files").glob("*.parquet"))
+    """The data file of d@v1 (which d@v2 inherits)."""
+    manifest = json.loads((w / "store" / "d" / "manifests" / "v1.json").read_text())
+    return w / "store" / "d" / manifest["files"][0]["path"]
 
 
 def checkpoint_arrays_file(w: Path) -> Path:
@@ -177,7 +179,7 @@ def _wrong_schema(path: Path, fmt: str, data: bytes) -> None:
         pq.write_table(pa.table({"episode_id": [0, 0], "x": [1.0, 2.0]}), sink)
         _resign(path, sink.getvalue().to_pybytes())
     elif fmt == "safetensors":
-        _resign(path, _safetensors_with(path, lambda m, a: (m, {k: v for k, v in list(a.items())[1:]})))
+        _resign(path, _safetensors_with(path, lambda m, a: (m, {k: v.reshape(-1) for k, v in a.items()})))
     elif fmt == "artifact":
         _resign(path, _safetensors_with(path, _artifact_meta(lambda m: m.update(split="all", history=999))))
     elif fmt == "csv":
