@@ -74,34 +74,27 @@ def _run_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _finite_float(text: str) -> float:
+def _checked(text: str, parse, kind: str, ok, requirement: str):
+    """``parse(text)`` if it parses and passes ``ok``, else an argparse error naming what is needed."""
     try:
-        value = float(text)
+        value = parse(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"must be {requirement}, got {text!r}")
     return value
+
+
+def _finite_float(text: str) -> float:
+    return _checked(text, float, "a number", math.isfinite, "a finite number")
 
 
 def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"must be in 0..2**63-1, got {value}")
-    return value
+    return _checked(text, int, "an integer", lambda v: 0 <= v < 2**63, "in 0..2**63-1")
 
 
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
+    return _checked(text, int, "an integer", lambda v: v > 0, "> 0")
 
 
 def _density_list(text: str) -> tuple[int, ...]:

@@ -7,7 +7,6 @@ and paths with hypothesis.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
@@ -132,7 +131,7 @@ def test_any_number_for_lr_is_refused_in_one_line_when_it_cannot_work(tmp_path, 
     _, _, err = run(capsys, ["fit-rnn", "--dataset", "d", "--store", tmp_path / "s", "--run-dir",
                              tmp_path / "p", "--lr", text])
     try:
-        ok = math.isfinite(float(text)) and float(text) > 0
+        ok = 0 < float(text) <= 1  # learning rates are in (0, 1]
     except ValueError:
         ok = False
     assert ("--lr" in err) == (not ok), (text, err)

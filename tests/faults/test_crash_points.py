@@ -153,22 +153,26 @@ def iterate_outputs(run: Path):
     return text, csv_rows(run / "agent" / "evals.csv"), checkpoint_arrays(run / "agent")
 
 
+def kill_then_rerun(args: list, flag: str, path: Path, point: str | None) -> Path:
+    """Run ``args FLAG PATH`` (killed at ``point`` first, if given) to the end; returns PATH."""
+    if point is not None:
+        assert killed(cli(*args, flag, path, crash=point, timeout=900))
+    r = cli(*args, flag, path, timeout=900)
+    assert r.returncode == 0, r.stderr
+    return path
+
+
 @pytest.fixture(scope="module")
 def whole_loop(tmp_path_factory):
-    run = tmp_path_factory.mktemp("iterate") / "loop"
-    r = cli(*ITERATE, "--run-dir", run, timeout=900)
-    assert r.returncode == 0, r.stderr
-    return iterate_outputs(run)
+    run = tmp_path_factory.mktemp("it") / "loop"
+    return iterate_outputs(kill_then_rerun(ITERATE, "--run-dir", run, None))
 
 
 @pytest.mark.parametrize("point", ["train:step:3", "loop:agent", "store:after-manifest:1", "loop:fit",
                                    "train:step:700", "loop:train:2", "store:after-manifest:3",
                                    "loop:evaluate:2"])
 def test_iterate_recovers(whole_loop, tmp_path, point):
-    run = tmp_path / "loop"
-    assert killed(cli(*ITERATE, "--run-dir", run, crash=point, timeout=900))
-    r = cli(*ITERATE, "--run-dir", run, timeout=900)
-    assert r.returncode == 0, r.stderr
+    run = kill_then_rerun(ITERATE, "--run-dir", tmp_path / "loop", point)
     text, evals, arrays = iterate_outputs(run)
     assert text == whole_loop[0]
     assert evals == whole_loop[1]
@@ -190,19 +194,14 @@ def reproduce_outputs(out: Path):
 
 @pytest.fixture(scope="module")
 def whole_reproduction(tmp_path_factory):
-    out = tmp_path_factory.mktemp("reproduce") / "out"
-    r = cli(*REPRODUCE, "--out", out, timeout=900)
-    assert r.returncode == 0, r.stderr
-    return reproduce_outputs(out)
+    out = tmp_path_factory.mktemp("repro") / "out"
+    return reproduce_outputs(kill_then_rerun(REPRODUCE, "--out", out, None))
 
 
 @pytest.mark.parametrize("point", ["train:step:3", "store:after-manifest", "stage:collect", "stage:fit",
                                    "train:step:1200"])
 def test_reproduce_recovers(whole_reproduction, tmp_path, point):
-    out = tmp_path / "out"
-    assert killed(cli(*REPRODUCE, "--out", out, crash=point, timeout=900))
-    r = cli(*REPRODUCE, "--out", out, timeout=900)
-    assert r.returncode == 0, r.stderr
+    out = kill_then_rerun(REPRODUCE, "--out", tmp_path / "out", point)
     stages, arrays = reproduce_outputs(out)
     assert stages == whole_reproduction[0]
     for k in arrays:
