@@ -258,13 +258,16 @@ class DatasetStore:
                 out[name] = col.to_numpy(zero_copy_only=False)
         return out
 
-    def parse_file(self, data: bytes, where: str) -> pa.Table:
+    def parse_file(self, data: pa.Buffer | bytes, where: str) -> pa.Table:
+
         """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema."""
-        # pq.ParquetFile, not pq.read_table: read_table runs the Arrow dataset scanner, whose pool
-        # threads can release their last reference to `data` (a Python-owned buffer) after it
-        # returns; when that happens while Python finalizes, the thread's GIL request ends it with
-        # pthread_exit through C++ frames and the process aborts at exit ("terminate called without an
-        # active exception", status 134; see benchmarks/soak_exit.py).
+        # Arrow's pool threads can release their last reference to the source after the read has
+        # returned. Were it a buffer of Python memory, that release would need the GIL, and during
+        # interpreter shutdown the GIL request ends the thread with pthread_exit through C++ frames:
+        # the process aborts at exit ("terminate called without an active exception", status 134;
+        # see benchmarks/soak_exit.py). So `data` is Arrow-owned (:meth:`read_bytes`) and read with
+        # ParquetFile, which does not run the dataset scanner.
+
         try:
             with pq.ParquetFile(pa.BufferReader(data)) as parquet:
                 table = parquet.read()
@@ -285,11 +288,16 @@ class DatasetStore:
         ident = self.resolve(text)
         return [self.file_path(ident.name, e) for e in self.manifest(ident).files]
 
-    def read_bytes(self, path: str) -> bytes:
-        """The bytes of a store file."""
+    def read_bytes(self, path: str) -> pa.Buffer:
+        """The bytes of a store file, in memory Arrow owns (hashable like ``bytes``: buffer protocol).
+
+        Arrow-owned, not Python ``bytes``: a buffer wrapping Python memory must take the GIL when its
+        last reference goes, and Arrow's pool threads may drop that reference late, even during
+        interpreter shutdown, which aborts the process (see :meth:`parse_file`).
+        """
         try:
             with self.fs.open_input_stream(path) as fh:
-                return fh.read()
+                return fh.read_buffer()
         except FileNotFoundError:
             raise StoreError(f"data file {path} is missing") from None
         except (OSError, pa.ArrowException) as exc:
