@@ -259,7 +259,6 @@ class DatasetStore:
         return out
 
     def parse_file(self, data: pa.Buffer | bytes, where: str) -> pa.Table:
-
         """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema."""
         # Arrow's pool threads can release their last reference to the source after the read has
         # returned. Were it a buffer of Python memory, that release would need the GIL, and during
