@@ -150,7 +150,7 @@ def _add_train_agent(sub: argparse._SubParsersAction) -> None:
 def _run_train_agent(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
-    from safelane.rl.trainer import SafetyConfig
+    from safelane.rl.agent.trainer import SafetyConfig
     from safelane.training.train_agent import TrainAgentConfig, train_agent, with_traffic
 
     cfg = with_traffic(TrainAgentConfig(
@@ -201,8 +201,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from safelane.rl.errors import ConfigError
-    from safelane.rl.fileio import check_directory
+    from safelane.core.errors import ConfigError
+    from safelane.core.fileio import check_directory
     from safelane.training.evaluate import (
         EvaluateConfig,
         evaluate,
@@ -563,9 +563,9 @@ def _run_datasets(args: argparse.Namespace) -> int:
         print(f"{ident}: ok ({store.manifest(ident).rows} rows verified)")
         return 0
     if action == "export-mcap":
+        from safelane.core.fileio import check_file_target
         from safelane.datasets.mcap import export_mcap
-        from safelane.rl.config import HighwayConfig
-        from safelane.rl.fileio import check_file_target
+        from safelane.rl.highway.config import HighwayConfig
 
         check_file_target(args.out, "--out")
         ident = store.resolve(args.id)
@@ -631,7 +631,7 @@ def _refuse(command: str, message: str) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     args = build_parser().parse_args(argv)
-    from safelane.rl.errors import SafelaneError
+    from safelane.core.errors import SafelaneError
 
     try:
         return args.handler(args)

@@ -21,11 +21,11 @@ import time
 import numba as nb
 import numpy as np
 
-from safelane.rl import qnet
-from safelane.rl.config import HighwayConfig
-from safelane.rl.ddqn import AgentBatch, DDQNConfig
-from safelane.rl.replay import RingBuffer
-from safelane.rl.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+from safelane.rl.agent import qnet
+from safelane.rl.agent.ddqn import AgentBatch, DDQNConfig
+from safelane.rl.agent.replay import RingBuffer
+from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+from safelane.rl.highway.config import HighwayConfig
 
 WARMUP_STEPS = 1_200
 
@@ -51,7 +51,7 @@ def sb3_rate(steps: int) -> float | None:
         import torch
         from stable_baselines3 import DQN
 
-        import safelane.rl  # noqa: F401
+        import safelane.rl.highway.env  # noqa: F401
     except ImportError:
         return None
     env = gym.make("safelane/Highway-v0")

@@ -20,11 +20,11 @@ import numpy as np
 from safelane.datasets.rollouts import episodes_to_columns
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.windows import SequenceWindows
-from safelane.rl import qnet
-from safelane.rl.config import HighwayConfig
-from safelane.rl.policies import GreedyQPolicy
-from safelane.rl.rollout import record_episodes
-from safelane.rl.safety import HandcraftedSafety
+from safelane.rl.agent import qnet
+from safelane.rl.agent.rollout import record_episodes
+from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import GreedyQPolicy
 
 
 def main() -> None:

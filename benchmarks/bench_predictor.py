@@ -100,14 +100,14 @@ def floor_ms(cell: str, batch: int = 1024) -> dict[str, float]:
 
 def training_rate(variant: str, steps: int, predictor: str | None) -> float:
     """Lockstep steps/s of one agent (child process)."""
-    from safelane.rl.config import HighwayConfig
-    from safelane.rl.ddqn import DDQNConfig
-    from safelane.rl.learned_safety import LearnedSafety
-    from safelane.rl.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+    from safelane.rl.agent.ddqn import DDQNConfig
+    from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+    from safelane.rl.highway.config import HighwayConfig
+    from safelane.training.learned_safety import load_learned_safety
 
     extra = None
     if predictor:
-        extra = {"both": [LearnedSafety.from_artifact(predictor, HighwayConfig(), 10.0, 1)]}
+        extra = {"both": [load_learned_safety(predictor, HighwayConfig(), 10.0, 1)]}
     trainer = DDQNTrainer([AgentSpec(0, variant)], HighwayConfig(), DDQNConfig(learning_starts=1_000),
                           SafetyConfig(), episodes=10**9, eval_every=10**9, eval_episodes=1,
                           extra_modules=extra)

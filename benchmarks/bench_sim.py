@@ -25,10 +25,10 @@ from dataclasses import replace
 import gymnasium as gym
 import numpy as np
 
-import safelane.rl  # noqa: F401  (registers safelane/Highway-v0)
-from safelane.rl.config import HighwayConfig
-from safelane.rl.evaluation import run_episodes
-from safelane.rl.policies import make_policy
+import safelane.rl.highway.env  # noqa: F401  (registers safelane/Highway-v0)
+from safelane.rl.agent.evaluation import run_episodes
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import make_policy
 
 
 def single_env_rate(steps: int) -> float:
@@ -72,7 +72,7 @@ def highway_env_rate(steps: int) -> float | None:
 
 
 def peak_rss_mb_1024() -> float:
-    code = ("import gymnasium as gym, numpy as np, resource, safelane.rl\n"
+    code = ("import gymnasium as gym, numpy as np, resource, safelane.rl.highway.env\n"
             "e = gym.make_vec('safelane/Highway-v0', num_envs=1024,\n"
             "                 vectorization_mode='vector_entry_point')\n"
             "e.reset(seed=0)\n"
@@ -83,7 +83,7 @@ def peak_rss_mb_1024() -> float:
 
 
 def baseline_rss_mb() -> float:
-    code = ("import gymnasium, numpy, numba, resource, safelane.rl.kernel\n"
+    code = ("import gymnasium, numpy, numba, resource, safelane.rl.highway.kernel\n"
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip())
@@ -97,7 +97,7 @@ def calibration(episodes: int, densities: list[int]) -> dict:
             cfg = replace(cfg, traffic=replace(cfg.traffic, count_min=n, count_max=n))
             res = run_episodes(make_policy(policy, cfg, seed=0), episodes, cfg, num_envs=256, seed=0)
             k = sum(r.collided for r in res.episodes)
-            from safelane.rl.evaluation import wilson_interval
+            from safelane.rl.agent.evaluation import wilson_interval
 
             lo, hi = wilson_interval(k, episodes)
             steps = sum(r.steps for r in res.episodes)

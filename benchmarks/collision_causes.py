@@ -15,10 +15,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from safelane.rl import kernel as K
-from safelane.rl.config import HighwayConfig
-from safelane.rl.policies import RulePolicy
-from safelane.rl.sim import HighwaySim
+from safelane.rl.highway import kernel as K
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import RulePolicy
+from safelane.rl.highway.sim import HighwaySim
 
 
 def classify(cfg: HighwayConfig, episodes: int) -> tuple[int, collections.Counter]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 from typing import NamedTuple
 
-from safelane.rl.errors import SafelaneError
+from safelane.core.errors import SafelaneError
 
 NAME_PATTERN = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 """Dataset names: lowercase letters, digits, ``_`` and ``-``; no dots or slashes, so a name is

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from safelane.rl.errors import ConfigError, SafelaneError
+from safelane.core.errors import ConfigError, SafelaneError
 
 from .schema import COLUMN_ORDER
 

@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from safelane.rl.definitions import FEATURE_NAMES
-from safelane.rl.rollout import EpisodeData
+from safelane.core.definitions import FEATURE_NAMES
+from safelane.core.episode import EpisodeData
 
 
 def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int

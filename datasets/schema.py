@@ -1,7 +1,7 @@
 """The rollout schema: one row per transition (DESIGN.md section 5), described without pyarrow.
 
 Physical units throughout (m, m/s). ``obs``/``next_obs`` are the 20 affordance indicators of
-:data:`safelane.rl.definitions.FEATURE_NAMES`; ``policy_action`` is what the policy chose and
+:data:`safelane.core.definitions.FEATURE_NAMES`; ``policy_action`` is what the policy chose and
 ``action`` what was executed (they differ where the shield overrode it). ``ego_*`` and ``traffic_*``
 are the raw kinematics at the time of ``obs`` (traffic lists hold ``n_traffic`` entries).
 """

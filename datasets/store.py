@@ -27,11 +27,11 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from safelane.rl.definitions import STATE_DIM
-from safelane.rl.errors import SafelaneError
-from safelane.rl.failpoints import crash_point
-from safelane.rl.fileio import fsync_path, pid_alive
-from safelane.rl.records import MAX_JSON_BYTES, parse_record
+from safelane.core.definitions import STATE_DIM
+from safelane.core.errors import SafelaneError
+from safelane.core.failpoints import crash_point
+from safelane.core.fileio import fsync_path, pid_alive
+from safelane.core.records import MAX_JSON_BYTES, parse_record
 
 from .ids import DatasetId, check_name, parse_id
 from .schema import COLUMN_ORDER, RAGGED_COLUMNS, SCALAR_COLUMNS, SCHEMA_VERSION, VECTOR_COLUMNS, major

@@ -6,7 +6,7 @@ import hashlib
 
 import numpy as np
 
-from safelane.rl.errors import SafelaneError
+from safelane.core.errors import SafelaneError
 
 from .ids import DatasetId, parse_id
 from .store import DatasetStore, Manifest, StoreError, arrow_schema

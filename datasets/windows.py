@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from safelane.rl.errors import ConfigError
+from safelane.core.errors import ConfigError
 
 
 class WindowBatch(NamedTuple):

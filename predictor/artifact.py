@@ -20,11 +20,11 @@ from typing import Any, Final
 import numpy as np
 import torch
 
-from safelane.rl.config import HighwayConfig
-from safelane.rl.definitions import ACTION_NAMES, FEATURE_NAMES
-from safelane.rl.errors import SafelaneError
-from safelane.rl.fileio import replace_atomically, sha256_file, write_text_atomic
-from safelane.rl.records import require_type
+from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
+from safelane.core.errors import SafelaneError
+from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
+from safelane.core.records import require_type
+from safelane.rl.highway.config import HighwayConfig
 
 from .features import Normalizer
 from .model import PredictorConfig, StatePredictor

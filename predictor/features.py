@@ -12,7 +12,7 @@ from typing import Final, NamedTuple
 
 import numpy as np
 
-from safelane.rl.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM
+from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM
 
 N_SLOTS: Final = 6
 DX_COLUMNS: Final = tuple(range(2, STATE_DIM, 3))

@@ -15,8 +15,8 @@ from typing import Final
 
 import numpy as np
 
-from safelane.rl.config import HighwayConfig
-from safelane.rl.safety_rule import static_margin
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.safety_rule import static_margin
 
 from .features import DX_COLUMNS, FEATURE_GROUPS, feature_mask
 

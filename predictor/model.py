@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from safelane.rl.definitions import N_ACTIONS, STATE_DIM
+from safelane.core.definitions import N_ACTIONS, STATE_DIM
 
 from .features import DV_COLUMNS, DX_COLUMNS, INPUT_DIM, N_SLOTS, Normalizer
 
@@ -53,7 +53,7 @@ class PredictorConfig:
     """Future steps k predicted."""
 
     def __post_init__(self) -> None:
-        from safelane.rl.errors import ConfigError
+        from safelane.core.errors import ConfigError
 
         if self.cell not in ("gru", "lstm"):
             raise ConfigError(f"cell must be gru or lstm, got {self.cell!r}")

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from safelane.rl.definitions import FEATURE_NAMES
+from safelane.core.definitions import FEATURE_NAMES
 
 
 def _pyplot():

@@ -16,10 +16,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from safelane.rl.config import HighwayConfig
-from safelane.rl.definitions import FEATURE_NAMES
-from safelane.rl.fileio import write_text_atomic
-from safelane.rl.safety_rule import static_margin
+from safelane.core.definitions import FEATURE_NAMES
+from safelane.core.fileio import write_text_atomic
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.safety_rule import static_margin
 
 from .baselines import constant_velocity, persistence
 from .metrics import comparable_mask, evaluate_predictions

@@ -1,30 +1,13 @@
-"""safelane.rl: the highway simulator, its gymnasium envs, the safety rule and policies.
+"""safelane.rl: the highway and the agent that drives it.
 
-Importing this package registers ``safelane/Highway-v0`` with gymnasium.
+- :mod:`safelane.rl.highway` — the batched simulator and its kernels, the gymnasium envs, the
+  observation, reward and safety rule, and the scripted policies.
+- :mod:`safelane.rl.agent` — the DDQN, its Q-network and replay buffers, the trainer, the safety
+  modules, evaluation and episode recording.
+
+Importing this package (or :mod:`safelane.rl.highway`) has no side effects: it imports neither
+gymnasium nor the simulator. The env is registered as ``safelane/Highway-v0`` by
+``import safelane.rl.highway.env``, or with nothing imported by naming the module in the id::
+
+    env = gymnasium.make("safelane.rl.highway.env:safelane/Highway-v0")
 """
-
-from __future__ import annotations
-
-import gymnasium as gym
-
-from .config import HighwayConfig, RewardConfig, SafetyRuleConfig, TrafficConfig
-from .definitions import ACTION_NAMES, FEATURE_NAMES, N_ACTIONS, STATE_DIM, Action
-from .errors import ActionError, ConfigError, EnvStateError, SafelaneError
-from .sim import HighwaySim, StepResult, TrafficKinematics
-
-ENV_ID = "safelane/Highway-v0"
-"""The gymnasium id of the highway (single env and ``vector_entry_point``)."""
-
-if ENV_ID not in gym.registry:
-    gym.register(
-        id=ENV_ID,
-        entry_point="safelane.rl.env:HighwayEnv",
-        vector_entry_point="safelane.rl.env:HighwayVectorEnv",
-        disable_env_checker=False,
-    )
-
-__all__ = [
-    "ACTION_NAMES", "ENV_ID", "FEATURE_NAMES", "N_ACTIONS", "STATE_DIM", "Action", "ActionError",
-    "ConfigError", "EnvStateError", "HighwayConfig", "HighwaySim", "RewardConfig",
-    "SafelaneError", "SafetyRuleConfig", "StepResult", "TrafficConfig", "TrafficKinematics",
-]

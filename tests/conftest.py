@@ -1,6 +1,6 @@
 import pytest
 
-from safelane.rl.config import HighwayConfig, TrafficConfig
+from safelane.rl.highway.config import HighwayConfig, TrafficConfig
 
 QUIET_TRAFFIC = TrafficConfig(lane_change_rate_per_s=0.0, blocked_lane_change_rate_per_s=0.0,
                               hard_brake_rate_per_s=0.0)

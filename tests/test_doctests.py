@@ -5,11 +5,11 @@ import importlib
 
 import pytest
 
-MODULES = ["safelane.rl.definitions", "safelane.rl.reward", "safelane.rl.safety_rule",
-           "safelane.rl.sim", "safelane.rl.evaluation", "safelane.rl.observation",
-           "safelane.rl.qnet", "safelane.rl.rng", "safelane.datasets.ids", "safelane.datasets.windows",
-           "safelane.rl.ddqn", "safelane.predictor.features", "safelane.predictor.baselines",
-           "safelane.predictor.metrics"]
+MODULES = ["safelane.core.definitions", "safelane.rl.highway.reward", "safelane.rl.highway.safety_rule",
+           "safelane.rl.highway.sim", "safelane.rl.agent.evaluation", "safelane.rl.highway.observation",
+           "safelane.rl.agent.qnet", "safelane.rl.highway.rng", "safelane.datasets.ids",
+           "safelane.datasets.windows", "safelane.rl.agent.ddqn", "safelane.predictor.features",
+           "safelane.predictor.baselines", "safelane.predictor.metrics"]
 
 
 @pytest.mark.parametrize("name", MODULES)

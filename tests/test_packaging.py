@@ -13,8 +13,10 @@ def test_wheel_contains_every_package(tmp_path):
                     "--no-build-isolation", "-q", "-w", str(tmp_path)], check=True, timeout=300)
     wheel = next(tmp_path.glob("safelane-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
-    for module in ("cli.py", "rl/__init__.py", "rl/kernel.py", "rl/env.py", "datasets/__init__.py",
-                   "predictor/__init__.py", "training/__init__.py", "training/simulate.py"):
+    modules = ("cli.py", "core/__init__.py", "rl/__init__.py", "rl/highway/kernel.py", "rl/highway/env.py",
+               "rl/agent/trainer.py", "datasets/__init__.py", "predictor/__init__.py", "training/__init__.py",
+               "training/simulate.py")
+    for module in modules:
         assert f"safelane/{module}" in names
     assert not any(n.startswith(("safelane/tests", "tests/", "safelane/benchmarks")) for n in names)
     on_disk = {p.parent.name for p in ROOT.glob("*/__init__.py") if p.parent.name != "tests"}

@@ -19,14 +19,14 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
-from safelane.rl.errors import SafelaneError
-from safelane.rl.fileio import (
+from safelane.core.errors import SafelaneError
+from safelane.core.fileio import (
     remove_stale_temporaries,
     replace_atomically,
     sha256_file,
     write_text_atomic,
 )
-from safelane.rl.records import parse_record, read_json_file
+from safelane.core.records import parse_record, read_json_file
 
 FORMAT_VERSION = 1
 """Version of the checkpoint layout; a newer one is refused."""

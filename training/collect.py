@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from safelane.core.errors import ConfigError
+from safelane.core.failpoints import crash_point
 from safelane.datasets.ids import check_name, parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore, StoreError
-from safelane.rl.config import HighwayConfig
-from safelane.rl.errors import ConfigError
-from safelane.rl.failpoints import crash_point
-from safelane.rl.rollout import record_episodes
-from safelane.rl.safety import HandcraftedSafety
+from safelane.rl.agent.rollout import record_episodes
+from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.rl.highway.config import HighwayConfig
 
 from .checkpoint import checkpoint_sha256
 from .evaluate import load_agents, rule_policy

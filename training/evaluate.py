@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from safelane.rl.config import HighwayConfig
-from safelane.rl.errors import ConfigError
-from safelane.rl.evaluation import overall, run_episodes
-from safelane.rl.fileio import write_text_atomic
-from safelane.rl.policies import GreedyQPolicy, Policy, RulePolicy
-from safelane.rl.qnet import N_PARAMS
-from safelane.rl.safety import HandcraftedSafety
+from safelane.core.errors import ConfigError
+from safelane.core.fileio import write_text_atomic
+from safelane.rl.agent.evaluation import overall, run_episodes
+from safelane.rl.agent.qnet import N_PARAMS
+from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import GreedyQPolicy, Policy, RulePolicy
 
 from .checkpoint import CheckpointError, load_checkpoint
 from .plots import collision_bars

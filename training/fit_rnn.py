@@ -21,6 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from safelane.core.definitions import N_ACTIONS
+from safelane.core.errors import ConfigError
+from safelane.core.failpoints import crash_point
+from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
@@ -32,11 +36,7 @@ from safelane.predictor.artifact import (
 from safelane.predictor.features import Normalizer
 from safelane.predictor.model import PredictorConfig, StatePredictor
 from safelane.predictor.report import baseline_predictions, build_report, write_report
-from safelane.rl.config import HighwayConfig
-from safelane.rl.definitions import N_ACTIONS
-from safelane.rl.errors import ConfigError
-from safelane.rl.failpoints import crash_point
-from safelane.rl.fileio import check_directory, sha256_file, write_text_atomic
+from safelane.rl.highway.config import HighwayConfig
 
 ARTIFACT_NAME = "predictor.safetensors"
 """File name of the frozen predictor inside a fit's run directory."""

@@ -24,14 +24,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from safelane.core.errors import ConfigError
+from safelane.core.failpoints import crash_point
+from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.records import parse_record, read_json_file
 from safelane.datasets.ids import check_name
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
-from safelane.rl.config import HighwayConfig
-from safelane.rl.errors import ConfigError
-from safelane.rl.failpoints import crash_point
-from safelane.rl.fileio import check_directory, write_text_atomic
-from safelane.rl.records import parse_record, read_json_file
+from safelane.rl.highway.config import HighwayConfig
 
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents

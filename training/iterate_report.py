@@ -7,8 +7,8 @@ import io
 from pathlib import Path
 from typing import Any
 
-from safelane.rl.evaluation import wilson_interval
-from safelane.rl.fileio import write_text_atomic
+from safelane.core.fileio import write_text_atomic
+from safelane.rl.agent.evaluation import wilson_interval
 
 COLUMNS = ("iteration", "dataset", "artifact", "holdout_model_ade_m", "holdout_cv_ade_m",
            "holdout_model_auprc", "drift_prev_model_ade_m", "drift_cv_ade_m", "eval_collision_rate",

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from safelane.rl.evaluation import wilson_interval
-from safelane.rl.fileio import write_text_atomic
+from safelane.core.fileio import write_text_atomic
+from safelane.rl.agent.evaluation import wilson_interval
 
 from .plots import collision_bars, learning_curve
 

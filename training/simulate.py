@@ -7,10 +7,10 @@ from dataclasses import dataclass, replace
 
 from tqdm.auto import tqdm
 
-from safelane.rl.config import HighwayConfig
-from safelane.rl.errors import ConfigError
-from safelane.rl.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
-from safelane.rl.policies import make_policy
+from safelane.core.errors import ConfigError
+from safelane.rl.agent.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import make_policy
 
 
 @dataclass(frozen=True)

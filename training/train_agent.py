@@ -21,13 +21,13 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from safelane.rl.config import HighwayConfig
-from safelane.rl.ddqn import DDQNConfig
-from safelane.rl.errors import ConfigError
-from safelane.rl.failpoints import crash_point
-from safelane.rl.fileio import check_directory, write_text_atomic
-from safelane.rl.records import parse_record, read_json_file
-from safelane.rl.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
+from safelane.core.errors import ConfigError
+from safelane.core.failpoints import crash_point
+from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.records import parse_record, read_json_file
+from safelane.rl.agent.ddqn import DDQNConfig
+from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
+from safelane.rl.highway.config import HighwayConfig
 
 from .checkpoint import CheckpointError, has_checkpoint, load_checkpoint, save_checkpoint
 from .plots import learning_curve
@@ -320,10 +320,9 @@ def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
     """The learned safety module of ``both`` (its predictor must match the highway), else None."""
     if cfg.safety != "both":
         return None
-    from safelane.rl.learned_safety import LearnedSafety
+    from safelane.training.learned_safety import load_learned_safety
 
-    module = LearnedSafety.from_artifact(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty,
-                                         cfg.num_seeds)
+    module = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty, cfg.num_seeds)
     return {"both": [module]}
 
 

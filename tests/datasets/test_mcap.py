@@ -8,6 +8,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from safelane.core.errors import SafelaneError
 from safelane.datasets.mcap import (
     COLUMNS,
     SCENE_TOPIC,
@@ -18,7 +19,6 @@ from safelane.datasets.mcap import (
     export_mcap,
     import_mcap,
 )
-from safelane.rl.errors import SafelaneError
 
 N_TRAFFIC = [[0, 2, 3, 1, 0], [4, 4, 0, 1, 2]]
 """Traffic count of every step of the two synthetic episodes (zero included)."""

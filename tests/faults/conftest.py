@@ -1,7 +1,7 @@
 """Shared helpers of the fault suite (``pytest -m slow tests/faults``).
 
 Every test here drives the real command line in real subprocesses. Kills are exact: the environment
-variable ``SAFELANE_CRASH_AT`` names a crash point (see ``safelane.rl.failpoints``) at which the
+variable ``SAFELANE_CRASH_AT`` names a crash point (see ``safelane.core.failpoints``) at which the
 process SIGKILLs itself. At the end of a session the suite prints how many cases of each matrix it
 tried and how many held (the counts quoted in benchmarks/RESULTS.md).
 """

@@ -9,9 +9,9 @@ from safelane.predictor.features import Normalizer
 from safelane.predictor.lightning import PredictorModule, WindowDataModule, comparable
 from safelane.predictor.metrics import comparable_mask
 from safelane.predictor.model import PredictorConfig, StatePredictor
-from safelane.rl.config import HighwayConfig
-from safelane.rl.policies import RulePolicy
-from safelane.rl.rollout import record_episodes
+from safelane.rl.agent.rollout import record_episodes
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import RulePolicy
 
 
 def windows_from_rollouts(episodes=12):

@@ -11,7 +11,7 @@ from safelane.predictor.metrics import (
     evaluate_predictions,
     group_errors,
 )
-from safelane.rl.config import HighwayConfig
+from safelane.rl.highway.config import HighwayConfig
 
 
 def test_average_precision_worked_by_hand():

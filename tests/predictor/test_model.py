@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from safelane.core.errors import ConfigError
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.baselines import constant_velocity, persistence
 from safelane.predictor.features import Normalizer, feature_mask, presence
 from safelane.predictor.model import PredictorConfig, StatePredictor
-from safelane.rl.errors import ConfigError
 
 
 def constant_velocity_episode(T=30, dt=1.0):

@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from safelane.predictor.report import baseline_predictions, build_report, pr_curve, write_report
-from safelane.rl.config import HighwayConfig
+from safelane.rl.highway.config import HighwayConfig
 
 
 def constant_velocity_windows(n=40, h=4, k=3):

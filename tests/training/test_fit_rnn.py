@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 import cli
+from safelane.core.errors import ConfigError
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
-from safelane.rl.config import HighwayConfig
-from safelane.rl.errors import ConfigError
-from safelane.rl.policies import RulePolicy
-from safelane.rl.rollout import record_episodes
+from safelane.rl.agent.rollout import record_episodes
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import RulePolicy
 from safelane.training.fit_rnn import FitConfig, fit_rnn
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -130,9 +130,9 @@ def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, tmp_path, mo
     cfg = FitConfig("roll", hidden=8, max_epochs=1)
     fit_rnn(cfg, DatasetStore(store_dir), run_dir, progress=False)
     before = (run_dir / "predictor.safetensors").read_bytes()
-    import safelane.rl.fileio
+    import safelane.core.fileio
 
-    real = safelane.rl.fileio.replace_atomically
+    real = safelane.core.fileio.replace_atomically
 
     def half_written(path, write):
         if Path(path).name == "predictor.safetensors":

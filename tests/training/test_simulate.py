@@ -2,7 +2,7 @@
 
 import pytest
 
-from safelane.rl.errors import ConfigError
+from safelane.core.errors import ConfigError
 from safelane.training.simulate import SimulateConfig, format_table, run_simulate
 
 

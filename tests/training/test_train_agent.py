@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from safelane.rl.ddqn import DDQNConfig
-from safelane.rl.errors import ConfigError
+from safelane.core.errors import ConfigError
+from safelane.rl.agent.ddqn import DDQNConfig
 from safelane.training.checkpoint import CheckpointError
 from safelane.training.evaluate import EvaluateConfig, evaluate, load_agents
 from safelane.training.train_agent import TrainAgentConfig, train_agent

@@ -1,0 +1,35 @@
+"""The recorded episode: what the agent's recorder hands to the dataset writer."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class EpisodeData(NamedTuple):
+    """One recorded episode, ``T`` steps (physical units; traffic lists have ``n_traffic`` columns)."""
+
+    env: int
+    """Environment index within the batch."""
+    seed: int
+    """Seed of that environment (its later episodes continue the same random stream)."""
+    n_traffic: int
+    obs: np.ndarray
+    """``(T, 20)`` physical states before each action."""
+    next_obs: np.ndarray
+    """``(T, 20)`` states after each action."""
+    policy_action: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    collision: np.ndarray
+    override: np.ndarray
+    rule_violation: np.ndarray
+    ego_y: np.ndarray
+    ego_v: np.ndarray
+    traffic_dx: np.ndarray
+    """``(T, n_traffic)``."""
+    traffic_y: np.ndarray
+    traffic_v: np.ndarray

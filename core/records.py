@@ -1,0 +1,98 @@
+"""Reading the JSON files safelane writes (configs, checkpoints, manifests, stage records) safely.
+
+Every such file is read through :func:`read_json_file` (bounded size, UTF-8, valid JSON) and, where
+it has a typed form, validated with :func:`parse_record` against that dataclass (pydantic in strict
+mode: no type coercion, nested dataclasses checked and built, their ``__post_init__`` checks run;
+unknown keys are refused). Any problem becomes one :class:`~safelane.core.errors.SafelaneError` line
+naming the file and the field, never a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from functools import cache
+from pathlib import Path
+from typing import Any, TypeVar
+
+from safelane.core.errors import SafelaneError
+
+T = TypeVar("T")
+
+MAX_JSON_BYTES = 64 << 20
+"""Largest JSON file read (a bigger one is refused before it is read)."""
+
+
+def read_json_file(path: str | Path, error: type[SafelaneError] = SafelaneError,
+                   what: str = "file") -> Any:
+    """The parsed JSON of ``path``; ``error`` with one line if it is missing, too big or not JSON."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise error(f"{path} is larger than {MAX_JSON_BYTES >> 20} MiB; not a safelane {what}")
+        text = path.read_bytes().decode("utf-8")
+        return json.loads(text)
+    except FileNotFoundError:
+        raise error(f"{path} does not exist") from None
+    except IsADirectoryError:
+        raise error(f"{path} is a directory, not a {what}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise error(f"{path} is not valid JSON ({type(exc).__name__}: truncated, binary or edited)"
+                    ) from None
+    except OSError as exc:
+        raise error(f"cannot read {path}: {exc.strerror or exc}") from None
+
+
+def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError] = SafelaneError) -> T:
+    """``data`` (parsed JSON) as an instance of the dataclass ``cls``, validated strictly."""
+    from pydantic import ValidationError
+
+    unknown = _unknown_keys(cls, data)
+    if unknown:
+        raise error(f"{where}: unknown field {unknown[0]!r}")
+    try:
+        return _adapter(cls).validate_json(json.dumps(data, allow_nan=True), strict=True)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        msg = str(first["msg"]).removeprefix("Value error, ")
+        raise error(f"{where}: {loc}: {msg}") from None
+
+
+def require_type(value: Any, kind: type | tuple[type, ...], where: str,
+                 error: type[SafelaneError] = SafelaneError) -> Any:
+    """``value`` if it is a ``kind`` (bools are not numbers here), else ``error``."""
+    if not isinstance(value, kind) or (isinstance(value, bool) and bool not in _as_tuple(kind)):
+        names = "/".join(k.__name__ for k in _as_tuple(kind))
+        raise error(f"{where} must be {names}, got {type(value).__name__}")
+    return value
+
+
+def _as_tuple(kind: type | tuple[type, ...]) -> tuple[type, ...]:
+    return kind if isinstance(kind, tuple) else (kind,)
+
+
+@cache
+def _adapter(cls: type):
+    from pydantic import TypeAdapter
+
+    return TypeAdapter(cls)
+
+
+def _unknown_keys(cls: Any, data: Any, prefix: str = "") -> list[str]:
+    """Dotted keys of ``data`` that no field of the (nested) dataclass ``cls`` declares."""
+    if not (dataclasses.is_dataclass(cls) and isinstance(data, dict)):
+        return []
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    out = [f"{prefix}{k}" for k in data if k not in names]
+    for name in names:
+        kind = hints[name]
+        if dataclasses.is_dataclass(kind):
+            out += _unknown_keys(kind, data.get(name), f"{prefix}{name}.")
+        elif typing.get_origin(kind) is list and typing.get_args(kind) and \
+                dataclasses.is_dataclass(typing.get_args(kind)[0]) and isinstance(data.get(name), list):
+            for i, item in enumerate(data[name]):
+                out += _unknown_keys(typing.get_args(kind)[0], item, f"{prefix}{name}.{i}.")
+    return out

@@ -1,0 +1,215 @@
+"""Roll a policy out on the batched simulator and summarise it per traffic density.
+
+Episodes are assigned to environments up front (environment ``b`` runs a fixed quota), so the set of
+counted episodes does not depend on which ones happen to end first: stopping "after N episodes" on an
+autoresetting batch would otherwise over-count short, colliding episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safelane.core.errors import ConfigError
+from safelane.rl.agent.safety import SafetyModule
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import Policy
+from safelane.rl.highway.sim import HighwaySim
+
+Z_95 = 1.959963984540054
+"""Standard normal quantile for a two-sided 95 % interval."""
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion.
+
+    >>> [round(x, 4) for x in wilson_interval(5, 100)]
+    [0.0215, 0.1118]
+    """
+    if trials <= 0:
+        return (0.0, 1.0)
+    p = successes / trials
+    denom = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """Summary of one finished episode."""
+
+    n_traffic: int
+    """Traffic vehicles in the episode."""
+    steps: int
+    """Steps taken."""
+    collided: bool
+    """The episode ended in a collision."""
+    total_reward: float
+    """Undiscounted return."""
+    mean_speed_mps: float
+    """Average ego speed over the episode's steps."""
+    lane_changes: int
+    """Ego lane-index changes."""
+    rule_violations: int
+    """Steps after which the static rule failed."""
+    overrides: int = 0
+    """Actions the runtime shield replaced."""
+
+
+@dataclass(frozen=True)
+class DensityStats:
+    """Aggregate of the episodes in one traffic-density bin."""
+
+    label: str
+    """Bin label, e.g. ``"10-14"`` vehicles."""
+    episodes: int
+    """Episodes in the bin."""
+    collisions: int
+    """Episodes that ended in a collision."""
+    collision_rate: float
+    """collisions / episodes."""
+    collision_ci95: tuple[float, float]
+    """Wilson 95 % interval of the collision rate."""
+    mean_speed_mps: float
+    """Step-weighted mean ego speed."""
+    lane_changes_per_episode: float
+    """Mean ego lane changes per episode."""
+    rule_violations_per_100_steps: float
+    """Static-rule failures per 100 steps."""
+    mean_return: float
+    """Mean undiscounted return."""
+    overrides_per_episode: float = 0.0
+    """Mean actions replaced by the runtime shield per episode."""
+
+    def to_dict(self) -> dict:
+        """JSON-friendly form."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class RolloutResult:
+    """Every counted episode of a rollout plus throughput."""
+
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    """Finished episodes, in completion order."""
+    env_steps: int = 0
+    """Environment steps simulated (including uncounted ones past an environment's quota)."""
+    wall_s: float = 0.0
+    """Wall time of the rollout [s]."""
+
+
+def run_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
+                 on_episode: Callable[[EpisodeRecord], None] | None = None,
+                 shield: SafetyModule | None = None) -> RolloutResult:
+    """Run exactly ``episodes`` episodes of ``policy``; environment ``b`` is seeded ``seed + b``.
+
+    With a ``shield``, its pre-action check replaces unsafe actions before they are executed (a
+    runtime shield, as during training) and the replacements are counted per episode.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
+        raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
+    num_envs = min(num_envs, episodes)
+    sim = HighwaySim(num_envs, config)
+    quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
+    obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
+    n_traffic = sim.n_traffic
+    acc = _Accumulators(num_envs)
+    result = RolloutResult()
+    start = time.perf_counter()
+    while (quota > 0).any():
+        actions = policy.act(obs, states)
+        if shield is not None:
+            verdict = shield.pre_action(states, actions)
+            actions = np.where(verdict.unsafe, verdict.replacement, actions)
+            acc.overrides += verdict.unsafe
+        r = sim.step(actions)
+        result.env_steps += num_envs
+        acc.add(r)
+        for b in np.flatnonzero(r.terminations | r.truncations):
+            if quota[b] > 0:
+                quota[b] -= 1
+                record = acc.finish(b, int(n_traffic[b]), bool(r.terminations[b]))
+                result.episodes.append(record)
+                if on_episode is not None:
+                    on_episode(record)
+            acc.clear(b)
+        n_traffic = sim.n_traffic
+        obs, states = r.obs, r.states
+    result.wall_s = time.perf_counter() - start
+    return result
+
+
+class _Accumulators:
+    def __init__(self, n: int) -> None:
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.reward = np.zeros(n)
+        self.speed = np.zeros(n)
+        self.lane_changes = np.zeros(n, dtype=np.int64)
+        self.violations = np.zeros(n, dtype=np.int64)
+        self.overrides = np.zeros(n, dtype=np.int64)
+
+    def add(self, r) -> None:
+        self.steps += 1
+        self.reward += r.rewards
+        ended = r.terminations | r.truncations
+        speed_after = np.where(ended, r.final_states[:, 1], r.states[:, 1])
+        self.speed += speed_after
+        self.lane_changes += r.lane_changes
+        self.violations += r.rule_violations
+
+    def finish(self, b: int, n_traffic: int, collided: bool) -> EpisodeRecord:
+        return EpisodeRecord(n_traffic, int(self.steps[b]), collided, float(self.reward[b]),
+                             float(self.speed[b] / self.steps[b]), int(self.lane_changes[b]),
+                             int(self.violations[b]), int(self.overrides[b]))
+
+    def clear(self, b: int) -> None:
+        self.steps[b] = 0
+        self.reward[b] = 0.0
+        self.speed[b] = 0.0
+        self.lane_changes[b] = 0
+        self.violations[b] = 0
+        self.overrides[b] = 0
+
+
+def density_bins(lo: int, hi: int, width: int) -> list[tuple[int, int]]:
+    """Inclusive bins of ``width`` vehicles covering ``lo..hi``.
+
+    >>> density_bins(5, 25, 5)
+    [(5, 9), (10, 14), (15, 19), (20, 24), (25, 25)]
+    """
+    return [(a, min(a + width - 1, hi)) for a in range(lo, hi + 1, width)]
+
+
+def summarise(records: list[EpisodeRecord], bins: list[tuple[int, int]]) -> list[DensityStats]:
+    """Per-bin statistics; bins without episodes are left out."""
+    out = []
+    for a, b in bins:
+        sel = [r for r in records if a <= r.n_traffic <= b]
+        if sel:
+            out.append(_stats(f"{a}-{b}" if a != b else f"{a}", sel))
+    return out
+
+
+def overall(records: list[EpisodeRecord]) -> DensityStats:
+    """Statistics over all episodes."""
+    return _stats("all", records)
+
+
+def _stats(label: str, sel: list[EpisodeRecord]) -> DensityStats:
+    n = len(sel)
+    collisions = sum(r.collided for r in sel)
+    steps = sum(r.steps for r in sel)
+    return DensityStats(
+        label=label, episodes=n, collisions=collisions, collision_rate=collisions / n,
+        collision_ci95=wilson_interval(collisions, n),
+        mean_speed_mps=sum(r.mean_speed_mps * r.steps for r in sel) / steps,
+        lane_changes_per_episode=sum(r.lane_changes for r in sel) / n,
+        rule_violations_per_100_steps=100.0 * sum(r.rule_violations for r in sel) / steps,
+        mean_return=sum(r.total_reward for r in sel) / n,
+        overrides_per_episode=sum(r.overrides for r in sel) / n,
+    )

@@ -1,0 +1,108 @@
+"""Record whole episodes of a policy on the batched simulator (the input of rollout datasets).
+
+Like :func:`safelane.rl.agent.evaluation.run_episodes`, each environment runs a fixed quota of episodes, so
+which episodes are kept does not depend on which end first; episodes come back ordered by
+(environment, episode within it), so the same policy and seed give the same data.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from safelane.core.episode import EpisodeData
+from safelane.core.errors import ConfigError
+from safelane.rl.agent.safety import SafetyModule
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import Policy
+from safelane.rl.highway.sim import HighwaySim
+
+_STEP_FIELDS = ("obs", "next_obs", "policy_action", "action", "reward", "terminated", "truncated",
+                "collision", "override", "rule_violation", "ego_y", "ego_v", "traffic_dx",
+                "traffic_y", "traffic_v")
+
+
+def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
+                    shield: SafetyModule | None = None, epsilon: float = 0.0,
+                    on_episode: Callable[[EpisodeData], None] | None = None) -> list[EpisodeData]:
+    """Roll ``policy`` out for exactly ``episodes`` episodes and return them, ordered.
+
+    Args:
+        policy: the behaviour policy.
+        episodes: episodes to record (> 0).
+        config: the highway.
+        num_envs: environments per batch (environment b is seeded ``seed + b``).
+        seed: base seed; also seeds the epsilon exploration.
+        shield: a runtime shield whose pre-action check replaces unsafe actions (recorded as
+            ``override``; ``policy_action`` keeps the policy's choice).
+        epsilon: probability of a uniformly random policy action at each step.
+        on_episode: called with each episode as it completes (progress bars).
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
+        raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
+    if not 0.0 <= epsilon <= 1.0:
+        raise ConfigError(f"epsilon must be in [0, 1], got {epsilon}")
+    num_envs = min(num_envs, episodes)
+    sim = HighwaySim(num_envs, config)
+    quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
+    obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
+    rng = np.random.default_rng([seed, 0xC011EC7])
+    buf = _Buffers(num_envs, config.episode_steps, max(1, config.traffic.count_max))
+    t = np.zeros(num_envs, dtype=np.int64)
+    rows = np.arange(num_envs)
+    done: list[list[EpisodeData]] = [[] for _ in range(num_envs)]
+    while (quota > 0).any():
+        kin = sim.kinematics()
+        chosen = policy.act(obs, states)
+        if epsilon > 0:
+            explore = rng.random(num_envs) < epsilon
+            chosen = np.where(explore, rng.integers(0, 8, num_envs), chosen)
+        executed, override = chosen, np.zeros(num_envs, dtype=bool)
+        if shield is not None:
+            verdict = shield.pre_action(states, chosen)
+            override = verdict.unsafe
+            executed = np.where(override, verdict.replacement, chosen)
+        n_traffic = sim.n_traffic
+        r = sim.step(executed)
+        ended = r.terminations | r.truncations
+        next_states = np.where(ended[:, None], r.final_states, r.states)
+        buf.write(rows, t, obs=states, next_obs=next_states, policy_action=chosen, action=executed,
+                  reward=r.rewards, terminated=r.terminations, truncated=r.truncations,
+                  collision=r.collisions, override=override, rule_violation=r.rule_violations,
+                  ego_y=kin.ego_y_m, ego_v=kin.ego_v_mps, traffic_dx=kin.dx_m, traffic_y=kin.y_m,
+                  traffic_v=kin.v_mps)
+        t += 1
+        for b in np.flatnonzero(ended & (quota > 0)):
+            episode = buf.episode(b, int(t[b]), seed + b, int(n_traffic[b]))
+            done[b].append(episode)
+            quota[b] -= 1
+            if on_episode is not None:
+                on_episode(episode)
+        t[ended] = 0
+        obs, states = r.obs, r.states
+    return [e for env_episodes in done for e in env_episodes]
+
+
+class _Buffers:
+    """Per-environment arrays of the episode in progress, written for all environments at once."""
+
+    def __init__(self, n_envs: int, max_steps: int, max_traffic: int) -> None:
+        shapes = {"obs": (20,), "next_obs": (20,), "traffic_dx": (max_traffic,),
+                  "traffic_y": (max_traffic,), "traffic_v": (max_traffic,)}
+        dtypes = {"policy_action": np.int64, "action": np.int64, "terminated": bool, "truncated": bool,
+                  "collision": bool, "override": bool, "rule_violation": bool}
+        self.arrays = {name: np.zeros((n_envs, max_steps, *shapes.get(name, ())),
+                                      dtype=dtypes.get(name, np.float64)) for name in _STEP_FIELDS}
+
+    def write(self, rows: np.ndarray, t: np.ndarray, **values: np.ndarray) -> None:
+        """Store one step of every environment at its own step index ``t[b]``."""
+        for name, value in values.items():
+            self.arrays[name][rows, t] = value
+
+    def episode(self, b: int, length: int, seed: int, n_traffic: int) -> EpisodeData:
+        """Copy environment ``b``'s finished episode out of the buffers."""
+        out = {name: arr[b, :length].copy() for name, arr in self.arrays.items()}
+        for name in ("traffic_dx", "traffic_y", "traffic_v"):
+            out[name] = out[name][:, :n_traffic]
+        return EpisodeData(env=b, seed=seed, n_traffic=n_traffic, **out)
