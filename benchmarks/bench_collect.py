@@ -59,8 +59,8 @@ def main() -> None:
           f"{bare_entry.bytes / rows:.1f} without (zstd)")
 
     start = time.perf_counter()
-    cols = store.read_arrays("bench@v1", ("episode_id", "obs", "next_obs", "action"))
-    windows = SequenceWindows.build(cols["episode_id"], cols["obs"], cols["next_obs"], cols["action"],
+    cols = store.read_arrays("bench@v1", ("episode_id", "state", "next_state", "action"))
+    windows = SequenceWindows.build(cols["episode_id"], cols["state"], cols["next_state"], cols["action"],
                                     history=10, horizon=5)
     load_s = time.perf_counter() - start
     batch = windows.get(np.arange(min(len(windows), 4096)))

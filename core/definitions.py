@@ -1,7 +1,7 @@
 """Action and state definitions shared by every package (the simulator's public vocabulary).
 
 The 8 actions combine four longitudinal choices with lane keeping, and lane changes only while
-maintaining speed or braking (seed section II-B). The 20-dimensional state holds the ego's lateral
+maintaining speed or braking (the paper's section II-B). The 20-dimensional state holds the ego's lateral
 position and speed followed by ``(dx, dv, dy)`` for the nearest vehicle in each of six slots.
 """
 

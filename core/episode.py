@@ -15,9 +15,9 @@ class EpisodeData(NamedTuple):
     seed: int
     """Seed of that environment (its later episodes continue the same random stream)."""
     n_traffic: int
-    obs: np.ndarray
+    state: np.ndarray
     """``(T, 20)`` physical states before each action."""
-    next_obs: np.ndarray
+    next_state: np.ndarray
     """``(T, 20)`` states after each action."""
     policy_action: np.ndarray
     action: np.ndarray

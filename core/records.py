@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import typing
+from collections.abc import Callable
 from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
@@ -44,8 +45,17 @@ def read_json_file(path: str | Path, error: type[SafelaneError] = SafelaneError,
         raise error(f"cannot read {path}: {exc.strerror or exc}") from None
 
 
-def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError] = SafelaneError) -> T:
-    """``data`` (parsed JSON) as an instance of the dataclass ``cls``, validated strictly."""
+def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError] = SafelaneError,
+                 shown_path: Callable[[tuple], str] | None = None) -> T:
+    """``data`` (parsed JSON) as an instance of the dataclass ``cls``, validated strictly.
+
+    Args:
+        cls: the dataclass.
+        data: its parsed JSON.
+        where: what ``data`` came from (starts the error message).
+        error: the exception raised for a problem.
+        shown_path: how a field path is named in the message (default: dotted).
+    """
     from pydantic import ValidationError
 
     unknown = _unknown_keys(cls, data)
@@ -55,9 +65,13 @@ def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError]
         return _adapter(cls).validate_json(json.dumps(data, allow_nan=True), strict=True)
     except ValidationError as exc:
         first = exc.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        loc = (shown_path or _dotted)(tuple(first["loc"]))
         msg = str(first["msg"]).removeprefix("Value error, ")
-        raise error(f"{where}: {loc}: {msg}") from None
+        raise error(f"{where}: {loc}: {msg}" if loc else f"{where}: {msg}") from None
+
+
+def _dotted(path: tuple) -> str:
+    return ".".join(str(p) for p in path) or "(top level)"
 
 
 def require_type(value: Any, kind: type | tuple[type, ...], where: str,

@@ -1,1 +1,1 @@
-"""safelane.datasets: versioned rollout datasets (see DESIGN.md section 5)."""
+"""safelane.datasets: versioned rollout datasets (see docs/datasets.md)."""

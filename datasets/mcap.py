@@ -29,7 +29,7 @@ import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
 
-from .schema import COLUMN_ORDER
+from .schema import COLUMN_ORDER, RENAMED_IN_2
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas as pd
@@ -50,7 +50,7 @@ METADATA_NAME: Final = "safelane"
 """Name of the MCAP metadata record written by :func:`export_mcap`."""
 
 STATE_LEN: Final = 20
-"""Length of ``obs`` and ``next_obs`` (ego_y, ego_v, then (dx, dv, dy) for six slots)."""
+"""Length of ``state`` and ``next_state`` (ego_y, ego_v, then (dx, dv, dy) for six slots)."""
 
 N_ACTIONS: Final = 8
 """Actions are integers in ``0 .. N_ACTIONS - 1``."""
@@ -77,7 +77,7 @@ _INT_FIELDS: Final = {  # name: (dtype, lowest, highest)
 }
 _FLOAT_FIELDS: Final = ("reward", "ego_y", "ego_v")
 _BOOL_FIELDS: Final = ("terminated", "truncated", "collision", "override", "rule_violation")
-_VECTOR_FIELDS: Final = ("obs", "next_obs")
+_VECTOR_FIELDS: Final = ("state", "next_state")
 _RAGGED_FIELDS: Final = ("traffic_dx", "traffic_y", "traffic_v")
 
 COLUMNS: Final = COLUMN_ORDER
@@ -111,12 +111,12 @@ STEP_JSON_SCHEMA: Final[dict[str, Any]] = {
     "properties": {
         "episode_id": {**_integer_schema("episode_id"), "description": "Episode identifier."},
         "step": {**_integer_schema("step"), "description": "Step index within the episode."},
-        "obs": _float_list_schema("Physical state: ego_y, ego_v, then (dx, dv, dy) for FL, FC, FR, "
+        "state": _float_list_schema("Physical state: ego_y, ego_v, then (dx, dv, dy) for FL, FC, FR, "
                                   "RL, RC, RR.", STATE_LEN),
         "policy_action": {**_integer_schema("policy_action"), "description": "Action the policy chose."},
         "action": {**_integer_schema("action"), "description": "Action executed (after the shield)."},
         "reward": {"type": "number", "description": "Reward of the transition."},
-        "next_obs": _float_list_schema("Physical state after the step.", STATE_LEN),
+        "next_state": _float_list_schema("Physical state after the step.", STATE_LEN),
         "terminated": {"type": "boolean"},
         "truncated": {"type": "boolean"},
         "collision": {"type": "boolean"},
@@ -171,6 +171,9 @@ def _check_record(record: dict[str, Any]) -> None:
     Args:
         record: a parsed JSON object (or a record built by the exporter).
     """
+    for old, new in RENAMED_IN_2.items():  # written by a safelane of schema 1.x
+        if old in record and new not in record:
+            record[new] = record.pop(old)
     for name in COLUMNS:
         if name not in record:
             raise _FieldError(name, "is missing")
@@ -533,7 +536,7 @@ def import_mcap(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
 
     Returns:
         ``(frame, metadata)``: the transitions with the columns and dtypes of :data:`COLUMNS`
-        (``obs``, ``next_obs`` and ``traffic_*`` as float32 arrays) and the ``safelane`` metadata
+        (``state``, ``next_state`` and ``traffic_*`` as float32 arrays) and the ``safelane`` metadata
         record (``{}`` if the file has none).
 
     Raises:

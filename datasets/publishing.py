@@ -1,7 +1,8 @@
-"""Publishing rollouts that did not come from ``collect`` (``datasets import-mcap``), checked first.
+"""Versions to and from MCAP: ``datasets import-mcap`` publishes, ``datasets export-mcap`` writes.
 
 A version is only published when its rows would pass ``datasets validate``: every episode's steps
 run 0..T-1 in order, episodes are not interleaved or repeated, and each ends exactly at its last row.
+An export decodes only the episodes it writes.
 """
 
 from __future__ import annotations
@@ -33,3 +34,29 @@ def import_mcap_version(store: DatasetStore, name: str, path: str | Path, comman
                   "policy": "imported"}
     return store.publish(name, [entry], [], statistics(columns), provenance,
                          datetime.now(UTC).isoformat(timespec="seconds"))
+
+
+def export_mcap_version(store: DatasetStore, text: str, path: str | Path,
+                        episodes: list[int] | None = None) -> tuple[str, int]:
+    """Write a version (or some of its episodes) to an MCAP file for Foxglove.
+
+    Args:
+        store: the store.
+        text: the version, NAME or NAME@vN.
+        path: the .mcap file to write (replaced atomically).
+        episodes: episode ids to write (None: all).
+
+    Returns:
+        The resolved version id and the number of steps written.
+    """
+    from safelane.rl.highway.config import HighwayConfig
+
+    from .mcap import export_mcap
+
+    ident = store.resolve(text)
+    table = store.read_table(ident) if episodes is None else store.read_episodes(ident, episodes)
+    highway = HighwayConfig.from_dict(store.manifest(ident).provenance.get("highway", {}),
+                                      f"{ident} provenance highway")
+    n = export_mcap(table.to_pandas(), path, str(ident), lane_width_m=highway.lane_width_m,
+                    n_lanes=highway.n_lanes)
+    return str(ident), n

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from safelane.core.definitions import FEATURE_NAMES
+from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
 
 
@@ -22,7 +22,7 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
         "seed": np.repeat([e.seed for e in episodes], lengths),
         "n_traffic": np.repeat([e.n_traffic for e in episodes], lengths),
     }
-    for name in ("obs", "next_obs", "policy_action", "action", "reward", "terminated", "truncated",
+    for name in ("state", "next_state", "policy_action", "action", "reward", "terminated", "truncated",
                  "collision", "override", "rule_violation", "ego_y", "ego_v"):
         columns[name] = cat(name)
     # every row of an episode has its n_traffic vehicles, so each episode is one (T, n) block
@@ -35,17 +35,17 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
 
 
 def statistics(columns: dict[str, Any]) -> dict[str, Any]:
-    """Per-feature mean/std/min/max of ``obs`` and reward, action counts and episode outcomes."""
-    obs = np.asarray(columns["obs"], dtype=np.float64)
+    """Per-feature mean/std/min/max of ``state`` and reward, action counts and episode outcomes."""
+    state = np.asarray(columns["state"], dtype=np.float64)
     stats: dict[str, Any] = {"features": {}}
     for k, name in enumerate(FEATURE_NAMES):
-        x = obs[:, k]
+        x = state[:, k]
         stats["features"][name] = {"mean": float(x.mean()), "std": float(x.std()),
                                    "min": float(x.min()), "max": float(x.max())}
     reward = np.asarray(columns["reward"], dtype=np.float64)
     stats["reward"] = {"mean": float(reward.mean()), "std": float(reward.std()),
                        "min": float(reward.min()), "max": float(reward.max())}
-    stats["action_counts"] = np.bincount(np.asarray(columns["action"], int), minlength=8).tolist()
+    stats["action_counts"] = np.bincount(np.asarray(columns["action"], int), minlength=N_ACTIONS).tolist()
     stats["overrides"] = int(np.sum(columns["override"]))
     stats["collisions"] = int(np.sum(columns["collision"]))
     stats["truncations"] = int(np.sum(columns["truncated"]))
@@ -56,8 +56,8 @@ def frame_to_columns(frame) -> tuple[dict[str, Any], list[int]]:
     """Column arrays and episode bounds of a transitions DataFrame (as read or imported)."""
     columns: dict[str, Any] = {}
     for name in frame.columns:
-        if name in ("obs", "next_obs"):
-            columns[name] = np.stack(frame[name].to_numpy()) if len(frame) else np.zeros((0, 20))
+        if name in ("state", "next_state"):
+            columns[name] = np.stack(frame[name].to_numpy()) if len(frame) else np.zeros((0, STATE_DIM))
         elif name.startswith("traffic_"):
             rows = [np.asarray(v, dtype=np.float32) for v in frame[name]]
             offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)

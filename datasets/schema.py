@@ -1,17 +1,21 @@
-"""The rollout schema: one row per transition (DESIGN.md section 5), described without pyarrow.
+"""The rollout schema: one row per transition (docs/datasets.md), described without pyarrow.
 
-Physical units throughout (m, m/s). ``obs``/``next_obs`` are the 20 affordance indicators of
+Physical units throughout (m, m/s). ``state``/``next_state`` are the 20 affordance indicators of
 :data:`safelane.core.definitions.FEATURE_NAMES`; ``policy_action`` is what the policy chose and
 ``action`` what was executed (they differ where the shield overrode it). ``ego_*`` and ``traffic_*``
-are the raw kinematics at the time of ``obs`` (traffic lists hold ``n_traffic`` entries).
+are the raw kinematics at the time of ``state`` (traffic lists hold ``n_traffic`` entries).
 """
 
 from __future__ import annotations
 
 from typing import Final
 
-SCHEMA_VERSION: Final = "1.0"
+SCHEMA_VERSION: Final = "2.0"
 """Major.minor version of the row schema; readers refuse a newer major version."""
+
+RENAMED_IN_2: Final = {"obs": "state", "next_obs": "next_state"}
+"""Columns schema 1.x named otherwise (``obs`` held the physical state); readers rename them, so
+versions written before 2.0 read as they are."""
 
 SCALAR_COLUMNS: Final = (
     ("episode_id", "int64"), ("step", "int32"), ("policy_action", "int8"), ("action", "int8"),
@@ -21,13 +25,13 @@ SCALAR_COLUMNS: Final = (
 )
 """(name, dtype) of every scalar column."""
 
-VECTOR_COLUMNS: Final = ("obs", "next_obs")
+VECTOR_COLUMNS: Final = ("state", "next_state")
 """Fixed-size float32 lists of length 20."""
 
 RAGGED_COLUMNS: Final = ("traffic_dx", "traffic_y", "traffic_v")
 """Variable-length float32 lists (n_traffic entries): raw kinematics for replay."""
 
-COLUMN_ORDER: Final = ("episode_id", "step", "obs", "policy_action", "action", "reward", "next_obs",
+COLUMN_ORDER: Final = ("episode_id", "step", "state", "policy_action", "action", "reward", "next_state",
                        "terminated", "truncated", "collision", "override", "rule_violation",
                        "n_traffic", "seed", "ego_y", "ego_v", *RAGGED_COLUMNS)
 """Column order of the Parquet files."""

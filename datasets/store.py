@@ -34,12 +34,28 @@ from safelane.core.fileio import fsync_path, pid_alive
 from safelane.core.records import MAX_JSON_BYTES, parse_record
 
 from .ids import DatasetId, check_name, parse_id
-from .schema import COLUMN_ORDER, RAGGED_COLUMNS, SCALAR_COLUMNS, SCHEMA_VERSION, VECTOR_COLUMNS, major
+from .schema import (
+    COLUMN_ORDER,
+    RAGGED_COLUMNS,
+    RENAMED_IN_2,
+    SCALAR_COLUMNS,
+    SCHEMA_VERSION,
+    VECTOR_COLUMNS,
+    major,
+)
 
 MANIFEST_FORMAT = "1.0"
 """Version of the manifest layout; readers refuse a newer major version."""
 ROW_GROUP_ROWS = 65_536
 """Target rows per Parquet row group (groups end on episode boundaries)."""
+
+DEFAULT_STORE = "data"
+"""Store root when neither --store nor SAFELANE_STORE is given."""
+
+
+def store_root(store: str | None) -> str:
+    """``store``, else $SAFELANE_STORE, else ./data."""
+    return store or os.environ.get("SAFELANE_STORE") or DEFAULT_STORE
 
 
 class StoreError(SafelaneError):
@@ -245,7 +261,7 @@ class DatasetStore:
         return pa.concat_tables(tables)
 
     def read_arrays(self, text: str | DatasetId, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
-        """Chosen columns of a version as numpy arrays (``obs``/``next_obs`` as ``(N, 20)`` float32)."""
+        """Chosen columns of a version as numpy arrays (``state``/``next_state`` as ``(N, 20)`` float32)."""
         table = self.read_table(text).select(list(columns))
         out = {}
         for name in columns:
@@ -258,8 +274,33 @@ class DatasetStore:
                 out[name] = col.to_numpy(zero_copy_only=False)
         return out
 
-    def parse_file(self, data: pa.Buffer | bytes, where: str) -> pa.Table:
-        """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema."""
+    def read_episodes(self, text: str | DatasetId, episode_ids: list[int]) -> pa.Table:
+        """The rows of some episodes of a version, in file order (file hashes verified first).
+
+        Only the row groups whose ``episode_id`` statistics can hold a wanted id are decoded (collect
+        writes whole episodes per row group), then rows are filtered; StoreError names a missing id.
+        """
+        ident = self.resolve(text)
+        wanted = sorted(set(int(e) for e in episode_ids))
+        tables = []
+        for entry in self.manifest(ident).files:
+            data = self.read_bytes(self.file_path(ident.name, entry))
+            if hashlib.sha256(data).hexdigest() != entry.sha256:
+                raise StoreError(f"{ident}: {entry.path} does not match its sha256 (corrupt or "
+                                 "tampered); run `datasets validate`")
+            tables.append(self.parse_file(data, f"{ident}: {entry.path}", wanted))
+        table = pa.concat_tables(tables) if tables else arrow_schema().empty_table()
+        missing = sorted(set(wanted) - set(table.column("episode_id").to_pylist()))
+        if missing:
+            raise StoreError(f"{ident} has no episode {missing[0]}")
+        return table
+
+    def parse_file(self, data: pa.Buffer | bytes, where: str, episodes: list[int] | None = None
+                   ) -> pa.Table:
+        """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema.
+
+        With ``episodes``, only the rows of those episode ids (see :meth:`read_episodes`).
+        """
         # Arrow's pool threads can release their last reference to the source after the read has
         # returned. Were it a buffer of Python memory, that release would need the GIL, and during
         # interpreter shutdown the GIL request ends the thread with pthread_exit through C++ frames:
@@ -269,10 +310,12 @@ class DatasetStore:
 
         try:
             with pq.ParquetFile(pa.BufferReader(data)) as parquet:
-                table = parquet.read()
+                table = parquet.read() if episodes is None else _read_episodes(parquet, episodes)
 
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
+        if any(name in RENAMED_IN_2 for name in table.schema.names):  # written with schema 1.x
+            table = table.rename_columns([RENAMED_IN_2.get(n, n) for n in table.schema.names])
         if not table.schema.equals(arrow_schema(), check_metadata=False):
             raise StoreError(f"{where}: schema differs from the rollout schema "
                              f"(columns {', '.join(table.schema.names[:4])}, ...)")
@@ -399,6 +442,23 @@ class DatasetStore:
                     self.fs.delete_file(info.path)
                 except FileNotFoundError:  # another publisher cleaned it first
                     pass
+
+
+def _read_episodes(parquet: pq.ParquetFile, episodes: list[int]) -> pa.Table:
+    """The rows of ``episodes``, decoding only the row groups whose id range can hold one."""
+    import pyarrow.compute as pc
+
+    column = parquet.schema_arrow.get_field_index("episode_id")
+    groups = []
+    for i in range(parquet.num_row_groups):
+        stats = parquet.metadata.row_group(i).column(column).statistics if column >= 0 else None
+        if stats is None or not stats.has_min_max or \
+                any(stats.min <= e <= stats.max for e in episodes):
+            groups.append(i)
+    table = parquet.read_row_groups(groups) if groups else parquet.schema_arrow.empty_table()
+    if column < 0:
+        return table  # the schema check that follows refuses it
+    return table.filter(pc.is_in(table.column("episode_id"), value_set=pa.array(episodes, pa.int64())))
 
 
 def arrow_table(columns: dict[str, np.ndarray | list]) -> pa.Table:

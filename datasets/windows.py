@@ -2,12 +2,12 @@
 
 A window at step t of an episode holds the states ``s_{t-h+1..t}`` and actions ``a_{t-h+1..t}``
 (the current action included) and the targets ``s_{t+1..t+k}``. An episode of T transitions has
-T + 1 states (its last ``next_obs`` closes it), so it yields ``T - h - k + 2`` windows. Episodes are
+T + 1 states (its last ``next_state`` closes it), so it yields ``T - h - k + 2`` windows. Episodes are
 split into train/val/test by a seeded permutation of their ids, so a split never leaks an episode.
 
 >>> import numpy as np
->>> ep = np.repeat([0, 1], [5, 3]); obs = np.arange(8, dtype=np.float32)[:, None].repeat(20, 1)
->>> w = SequenceWindows.build(ep, obs, obs + 1, np.zeros(8, np.int64), history=2, horizon=2)
+>>> ep = np.repeat([0, 1], [5, 3]); state = np.arange(8, dtype=np.float32)[:, None].repeat(20, 1)
+>>> w = SequenceWindows.build(ep, state, state + 1, np.zeros(8, np.int64), history=2, horizon=2)
 >>> len(w), w.get(np.array([0]))[2][0, :, 0].tolist()
 (4, [2.0, 3.0])
 """
@@ -49,7 +49,7 @@ class SequenceWindows:
     horizon: int
 
     @classmethod
-    def build(cls, episode_id: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray,
+    def build(cls, episode_id: np.ndarray, state: np.ndarray, next_state: np.ndarray, action: np.ndarray,
               history: int, horizon: int) -> SequenceWindows:
         """Windows from transition columns sorted by (episode_id, step)."""
         if history < 1 or horizon < 1:
@@ -58,15 +58,15 @@ class SequenceWindows:
         lengths = np.diff(np.r_[starts_tr, len(episode_id)])
         n_ep = len(lengths)
         ends = starts_tr + lengths  # exclusive
-        # states: per episode obs[a:b] then next_obs[b-1]; insert the closing state after each episode
+        # states: per episode state[a:b] then next_state[b-1]; insert the closing state after each episode
         closing_rows = ends + np.arange(n_ep)  # positions of closing states in the packed array
-        total = len(obs) + n_ep
-        states = np.empty((total, obs.shape[1]), dtype=np.float32)
+        total = len(state) + n_ep
+        states = np.empty((total, state.shape[1]), dtype=np.float32)
         actions = np.full(total, -1, dtype=np.int64)
         is_closing = np.zeros(total, dtype=bool)
         is_closing[closing_rows] = True
-        states[~is_closing] = obs
-        states[is_closing] = next_obs[ends - 1]
+        states[~is_closing] = state
+        states[is_closing] = next_state[ends - 1]
         actions[~is_closing] = action
         first_state = starts_tr + np.arange(n_ep)  # packed row of each episode's first state
         per_ep = np.maximum(lengths - history - horizon + 2, 0)

@@ -1,1 +1,1 @@
-"""safelane.predictor: k-step state predictors (see DESIGN.md section 6)."""
+"""safelane.predictor: k-step state predictors (see docs/predictor.md)."""

@@ -78,7 +78,7 @@ class PredictorModule(L.LightningModule):
         self.model, self.lr, self.huber_beta = model, lr, huber_beta
 
     def loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        """Mean squared normalized-delta error over comparable features."""
+        """Smooth-L1 (Huber) error of the normalized deltas over comparable features."""
         m = self.model
         pred = m.normalized_deltas(states, actions)
         want = (targets - m.extrapolate(states)) / m.delta_std

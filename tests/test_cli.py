@@ -1,18 +1,15 @@
-"""The command line as a user runs it: a subprocess, stdout, stderr and exit codes."""
+"""The command line as a user runs it (in-process through cli.main): stdout, stderr and exit codes."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from .conftest import run_cli as cli
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def cli(*args):
-    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True,
-                          text=True, timeout=300)
 
 
 def test_simulate_json():
@@ -21,7 +18,7 @@ def test_simulate_json():
     report = json.loads(r.stdout)
     assert report["overall"]["episodes"] == 12
     assert [d["label"] for d in report["densities"]][0] == "5-9"
-    assert report["config"]["traffic_max"] == 15
+    assert report["config"]["highway"]["traffic"]["count_max"] == 15
 
 
 def test_simulate_table():

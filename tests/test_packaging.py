@@ -1,13 +1,16 @@
-"""The wheel carries every sub-package under the safelane import root (DESIGN.md section 1)."""
+"""The wheel carries every sub-package under the safelane import root (docs/architecture.md)."""
 
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_wheel_contains_every_package(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
                     "--no-build-isolation", "-q", "-w", str(tmp_path)], check=True, timeout=300)
@@ -25,6 +28,13 @@ def test_wheel_contains_every_package(tmp_path):
 
 
 def test_console_script_and_cli_are_the_same_program():
-    out = subprocess.run([sys.executable, "-c", "import safelane.cli as c; print(c.main.__module__)"],
-                         capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "safelane.cli"
+    from importlib.metadata import entry_points
+
+    import safelane.cli
+
+    (script,) = [e for e in entry_points(group="console_scripts") if e.name == "safelane"]
+    assert script.load() is safelane.cli.main
+    installed = Path(sys.executable).parent / "safelane"
+    for program in ([str(installed)], [sys.executable, str(ROOT / "cli.py")]):
+        r = subprocess.run([*program, "datasets", "--help"], capture_output=True, text=True)
+        assert r.returncode == 0 and "export-mcap" in r.stdout, r.stderr

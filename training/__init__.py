@@ -1,1 +1,1 @@
-"""safelane.training: pipelines that join the stages (see DESIGN.md section 7)."""
+"""safelane.training: pipelines that join the stages (see docs/architecture.md)."""

@@ -2,21 +2,23 @@
 
 from __future__ import annotations
 
-import os
+import json
 import subprocess
 import time
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
+from safelane.core.options import Command, Session, flatten
 from safelane.datasets.ids import check_name, parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.store import DatasetStore, StoreError, store_root
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.rl.highway.config import HighwayConfig
@@ -25,13 +27,10 @@ from .checkpoint import checkpoint_sha256
 from .evaluate import load_agents, rule_policy
 from .train_agent import CHECKPOINT_STEM
 
-DEFAULT_STORE = "data"
-"""Store root when neither --store nor SAFELANE_STORE is given."""
-
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """Arguments of ``cli.py collect``."""
+    """What is recorded, and into which dataset."""
 
     dataset: str
     """Dataset name to publish a new version of."""
@@ -39,7 +38,7 @@ class CollectConfig:
     """Episodes to record."""
     agent: str | None = None
     """train-agent run directory of the behaviour policy (its first seed), or None with policy=rule."""
-    policy: str = "agent"
+    policy: Literal["agent", "rule"] = "agent"
     """``agent`` (greedy, shield active for safe variants) or ``rule``."""
     parent: str | None = None
     """A version of the same dataset this one extends (its files are referenced, not copied)."""
@@ -57,20 +56,15 @@ class CollectConfig:
     def __post_init__(self) -> None:
         check_name(self.dataset)
         if self.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.num_envs < 1:
-            raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
+            raise ConfigError(f"num_envs must be >= 1, got {self.num_envs}")
         if self.episodes <= 0:
-            raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
+            raise ConfigError(f"episodes must be > 0, got {self.episodes}")
         if self.policy == "agent" and self.agent is None:
-            raise ConfigError("--agent RUN_DIR is required (or use --policy rule)")
+            raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
         if not 0.0 <= self.epsilon <= 1.0:
-            raise ConfigError(f"--epsilon must be in [0, 1], got {self.epsilon}")
-
-
-def store_root(store: str | None) -> str:
-    """--store, else $SAFELANE_STORE, else ./data."""
-    return store or os.environ.get("SAFELANE_STORE") or DEFAULT_STORE
+            raise ConfigError(f"epsilon must be in [0, 1], got {self.epsilon}")
 
 
 def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True) -> str:
@@ -125,7 +119,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
     parents = [str(parent_id)] if parent_id is not None else []
     stats_columns = columns
     if parent_id is not None:  # statistics describe the whole version, inherited rows included
-        names = ("obs", "reward", "action", "override", "collision", "truncated")
+        names = ("state", "reward", "action", "override", "collision", "truncated")
         inherited = store.read_arrays(parent_id, names)
         stats_columns = {n: np.concatenate([inherited[n], np.asarray(columns[n])]) for n in names}
     return store.publish(cfg.dataset, [entry], parents, statistics(stats_columns), provenance, created)
@@ -144,3 +138,30 @@ def code_version() -> str:
         from importlib.metadata import version
 
         return f"safelane {version('safelane')}"
+
+
+@dataclass(frozen=True)
+class CollectOptions:
+    """Options of ``safelane collect``."""
+
+    collection: CollectConfig = flatten()
+    """What is recorded, and into which dataset."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def run_command(options: CollectOptions, session: Session):
+    """``safelane collect``: record and publish; returns the new version's manifest."""
+    store = DatasetStore(store_root(options.store))
+    version = collect(options.collection, store, command=session.command_line, progress=session.progress)
+    return store.manifest(version)
+
+
+COMMAND = Command(
+    config=CollectOptions, run=run_command, render=lambda manifest, options: manifest.id,
+    to_json=lambda manifest: json.loads(manifest.to_json()),
+    description="Roll a trained agent (greedy; the handcrafted shield active for safe variants, as in "
+                "evaluation) or the rule policy out on the batched simulator and publish a new "
+                "immutable version of a Parquet rollout dataset. Prints its id (NAME@vN).",
+)
+"""``safelane collect``."""

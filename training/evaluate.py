@@ -2,7 +2,7 @@
 
 Per density the report gives episodes, collisions, the collision rate with a 95 % Wilson interval,
 mean speed, shield overrides and lane changes, as ``evaluation.csv``, ``evaluation.md`` and the
-grouped bar chart ``collisions.png`` (seed Fig. 5). The handcrafted shield of ``handcrafted`` agents
+grouped bar chart ``collisions.png`` (the paper's Fig. 5). The handcrafted shield of ``handcrafted`` agents
 stays active: it is a runtime shield, so it is part of the policy being evaluated.
 """
 
@@ -12,12 +12,14 @@ import csv
 import io
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
-from safelane.core.fileio import write_text_atomic
+from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.rl.agent.evaluation import overall, run_episodes
 from safelane.rl.agent.qnet import N_PARAMS
 from safelane.rl.agent.safety import HandcraftedSafety
@@ -31,7 +33,7 @@ from .train_agent import CHECKPOINT_STEM, TrainAgentConfig
 
 @dataclass(frozen=True)
 class EvaluateConfig:
-    """Arguments of ``cli.py evaluate``."""
+    """How policies are evaluated."""
 
     episodes: int = 3000
     """Episodes per policy in total, split evenly over the traffic densities."""
@@ -44,14 +46,14 @@ class EvaluateConfig:
 
     def __post_init__(self) -> None:
         if self.episodes < len(self.traffic) or self.episodes <= 0:
-            raise ConfigError(f"--episodes must be >= the number of densities ({len(self.traffic)}), "
+            raise ConfigError(f"episodes must be >= the number of densities ({len(self.traffic)}), "
                               f"got {self.episodes}")
         if not self.traffic or min(self.traffic) < 0:
-            raise ConfigError("--traffic needs non-negative vehicle counts")
+            raise ConfigError("traffic needs non-negative vehicle counts")
         if self.num_envs < 1:
-            raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
+            raise ConfigError(f"num_envs must be >= 1, got {self.num_envs}")
         if self.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -136,3 +138,59 @@ def rule_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
     """The scripted ``rule`` baseline as a policy to evaluate."""
     highway = highway if highway is not None else HighwayConfig()
     return NamedPolicy("rule", RulePolicy(highway), False, highway)
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """Options of ``safelane evaluate``."""
+
+    agent: tuple[str, ...] = ()
+    """train-agent run directories (every seed in each is evaluated; repeat to compare runs)."""
+    policy: Literal["agent", "rule"] = "agent"
+    """``rule`` adds the scripted baseline (alone, or beside the agent runs)."""
+    out: str | None = None
+    """Report directory (default AGENT/eval, or runs/eval-rule)."""
+    evaluation: EvaluateConfig = flatten(default_factory=EvaluateConfig)
+    """The density grid and episodes."""
+
+
+@dataclass(frozen=True)
+class EvaluateResult:
+    """The rows of an evaluation and where its report is."""
+
+    rows: list[dict]
+    """One row per policy and density."""
+    out: str
+    """The report directory."""
+
+
+def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
+    """``safelane evaluate``: evaluate, write the report and the effective options."""
+    policies = [p for run in options.agent for p in load_agents(Path(run))]
+    if options.policy == "rule":
+        policies.append(rule_policy())
+    if not policies:
+        raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
+    default_out = Path(options.agent[0]) / "eval" if options.agent else Path("runs/eval-rule")
+    out = check_directory(Path(options.out) if options.out else default_out, "out")
+    rows = evaluate(policies, options.evaluation, progress=session.progress)
+    write_report(rows, out, options.evaluation)
+    write_text_atomic(out / "config.yaml", dump_config(options))
+    return EvaluateResult(rows, str(out))
+
+
+def render(result: EvaluateResult, options: EvaluateOptions) -> str:
+    """The per-density table and where the report is."""
+    out = result.out
+    return (markdown_table(result.rows, options.evaluation)
+            + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png")
+
+
+COMMAND = Command(
+    config=EvaluateOptions, run=run_command, render=render, to_json=lambda result: result.rows,
+    description="Evaluate the greedy policies of a train-agent run (every seed in it), or the scripted "
+                "rule baseline, over a grid of traffic densities. Writes evaluation.csv, evaluation.md, "
+                "collisions.png and config.yaml. The handcrafted shield stays active for handcrafted "
+                "agents (it is a runtime shield).",
+)
+"""``safelane evaluate``."""

@@ -15,9 +15,9 @@ import logging
 import tempfile
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -25,7 +25,8 @@ from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.core.options import Command, Session, dump_config, flatten
+from safelane.datasets.store import DatasetStore, StoreError, store_root
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
     ArtifactError,
@@ -48,16 +49,16 @@ PREDICT_CHUNK = 8192
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Arguments of ``cli.py fit-rnn``."""
+    """A fit: data, architecture and training settings (recorded in the artifact's metadata)."""
 
     dataset: str
     """Dataset version to train on (``NAME`` means its latest version)."""
-    cell: str = "gru"
-    """Recurrent cell, ``gru`` or ``lstm``."""
-    hidden: int = 64
-    """Hidden units per recurrent layer."""
-    layers: int = 1
-    """Stacked recurrent layers."""
+    cell: Literal["gru", "lstm"] | None = None
+    """Recurrent cell; none means gru, or the init-from artifact's."""
+    hidden: int | None = None
+    """Hidden units per recurrent layer; none means 64, or the init-from artifact's."""
+    layers: int | None = None
+    """Stacked recurrent layers; none means 1, or the init-from artifact's."""
     history: int = 10
     """History steps h."""
     horizon: int = 5
@@ -76,7 +77,7 @@ class FitConfig:
     """Train/validation/test fractions of the episodes."""
     init_from: str | None = None
     """An artifact to fine-tune from (its architecture and normalization are kept)."""
-    accelerator: str = "cpu"
+    accelerator: Literal["cpu", "gpu", "cuda", "mps", "auto"] = "cpu"
     """Lightning accelerator (``cpu``, ``gpu``, ``cuda``, ``mps``, ``auto``)."""
     fast_dev_run: bool = False
     """One batch of training and validation only: a smoke test that writes nothing to the run dir."""
@@ -88,24 +89,29 @@ class FitConfig:
     """With ``new_from_episode``: share of the training windows drawn from the older episodes."""
 
     def __post_init__(self) -> None:
-        PredictorConfig(self.cell, self.hidden, self.layers, self.history, self.horizon)
+        PredictorConfig(*self.architecture(), self.history, self.horizon)
         for name in ("max_epochs", "patience", "batch_size"):
             if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.lr <= 1:
-            raise ConfigError(f"--lr must be in (0, 1], got {self.lr}")
-
+            raise ConfigError(f"lr must be in (0, 1], got {self.lr}")
         if self.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.accelerator not in ACCELERATORS:
-            raise ConfigError(f"--accelerator must be one of {', '.join(ACCELERATORS)}, got "
+            raise ConfigError(f"accelerator must be one of {', '.join(ACCELERATORS)}, got "
                               f"{self.accelerator!r}")
         if len(self.split) != 3 or not all(0 <= f <= 1 for f in self.split) \
                 or abs(sum(self.split) - 1) > 1e-6:
 
             raise ConfigError(f"split must be three fractions summing to 1, got {self.split}")
         if not 0.0 <= self.replay_fraction < 1.0:
-            raise ConfigError(f"--replay-fraction must be in [0, 1), got {self.replay_fraction}")
+            raise ConfigError(f"replay_fraction must be in [0, 1), got {self.replay_fraction}")
+
+    def architecture(self, parent: PredictorConfig | None = None) -> tuple[str, int, int]:
+        """(cell, hidden, layers): the given ones, else ``parent``'s, else gru, 64, 1."""
+        base = (parent.cell, parent.hidden, parent.layers) if parent is not None else ("gru", 64, 1)
+        return tuple(b if v is None else v for v, b in zip((self.cell, self.hidden, self.layers), base,
+                                                            strict=True))  # type: ignore[return-value]
 
 
 @dataclass
@@ -115,6 +121,7 @@ class FitSummary:
     artifact: str
     sha256: str
     dataset: str
+    cell: str
     epochs: int
     windows: dict[str, int]
     fit_seconds: float
@@ -135,8 +142,8 @@ def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) 
     """Read a version and build its windows; bad data ends in one clear error."""
     ident = store.resolve(dataset)
     manifest = store.manifest(ident)
-    cols = store.read_arrays(ident, ("episode_id", "obs", "next_obs", "action"))
-    for name in ("obs", "next_obs"):
+    cols = store.read_arrays(ident, ("episode_id", "state", "next_state", "action"))
+    for name in ("state", "next_state"):
         bad = ~np.isfinite(cols[name]).all(axis=1)
         if bad.any():
             raise StoreError(f"{ident}: {int(bad.sum())} row(s) with NaN or infinite {name} "
@@ -147,7 +154,7 @@ def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) 
     if len(actions) == 0:
         raise StoreError(f"{ident} holds no transitions")
     try:
-        windows = SequenceWindows.build(cols["episode_id"], cols["obs"], cols["next_obs"], actions,
+        windows = SequenceWindows.build(cols["episode_id"], cols["state"], cols["next_state"], actions,
                                         history, horizon)
     except ConfigError as exc:
         raise ConfigError(f"{ident}: {exc} (longest episode has "
@@ -173,8 +180,8 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
     """
     run_dir = check_directory(run_dir, "run directory")
     if (run_dir / ARTIFACT_NAME).exists() and not replace and not cfg.fast_dev_run:
-        raise ConfigError(f"{run_dir} already holds a fitted predictor; pick a new --run-dir or pass "
-                          "--replace to overwrite it")
+        raise ConfigError(f"{run_dir} already holds a fitted predictor; pick a new run_dir or pass "
+                          "replace (--replace) to overwrite it")
     if cfg.fast_dev_run:
         with tempfile.TemporaryDirectory(prefix="safelane-smoke-") as scratch:
             return _fit(cfg, store, Path(scratch), progress, write=False)
@@ -190,6 +197,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
         if cfg.init_from else None
     arch = _architecture(cfg, parent)
+    cfg = replace(cfg, cell=arch.cell, hidden=arch.hidden, layers=arch.layers)  # recorded resolved
     with _quiet_lightning():
         trainer, best = _trainer(cfg, run_dir, progress)
     data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
@@ -231,7 +239,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     info = {"dataset": data.dataset, "split": "test", "predictor": str(run_dir / ARTIFACT_NAME)}
     report = evaluate_windows(frozen, data, split[2], info)
     if not write:
-        return FitSummary("", "", data.dataset, int(trainer.current_epoch),
+        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch),
                           {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
                           round(fit_seconds, 2), report["summary"])
     write_report(report, run_dir)
@@ -242,7 +250,8 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
     artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
-    return FitSummary(str(artifact), sha256_file(artifact), data.dataset, int(trainer.current_epoch),
+    return FitSummary(str(artifact), sha256_file(artifact), data.dataset, arch.cell,
+                      int(trainer.current_epoch),
                       {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
                       round(fit_seconds, 2), report["summary"])
 
@@ -266,13 +275,14 @@ def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from
 
 
 def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorConfig:
-    own = PredictorConfig(cfg.cell, cfg.hidden, cfg.layers, cfg.history, cfg.horizon)
+    own = PredictorConfig(*cfg.architecture(parent.model.config if parent else None), cfg.history,
+                          cfg.horizon)
     if parent is None:
         return own
     theirs = parent.model.config
     for name in ("cell", "hidden", "layers"):
         if getattr(own, name) != getattr(theirs, name):
-            raise ArtifactError(f"--init-from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
+            raise ArtifactError(f"init_from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
                                 f"fit asks for {getattr(own, name)!r}")
     return theirs
 
@@ -304,7 +314,7 @@ def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
     except MisconfigurationException as exc:
 
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"--accelerator {cfg.accelerator}: {first}") from None
+        raise ConfigError(f"accelerator {cfg.accelerator}: {first}") from None
     return trainer, best
 
 
@@ -391,3 +401,59 @@ def _dumps(obj: Any) -> str:
     import json
 
     return json.dumps(obj, indent=2, default=str) + "\n"
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of ``safelane fit-rnn``."""
+
+    fit: FitConfig = flatten()
+    """The fit."""
+    run_dir: Path | None = None
+    """Run directory (created if needed); required unless fast-dev-run."""
+    replace: bool = False
+    """Replace the fitted predictor the run directory already holds (refused otherwise)."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def run_command(options: FitOptions, session: Session) -> FitSummary:
+    """``safelane fit-rnn``: fit, and write the effective options as ``config.yaml``."""
+    if options.run_dir is None and not options.fit.fast_dev_run:
+        raise ConfigError("run_dir is required (as --run-dir or in --config)")
+    run_dir = options.run_dir or Path(tempfile.gettempdir())
+    summary = fit_rnn(options.fit, DatasetStore(store_root(options.store)), run_dir,
+                      progress=session.progress, replace=options.replace)
+    if summary.artifact:
+        write_text_atomic(Path(run_dir) / "config.yaml", dump_config(options))
+    return summary
+
+
+def render(summary: FitSummary, options: FitOptions) -> str:
+    """The fit in a few lines: windows, epochs, test ADE and AUPRC against the physics baselines."""
+    if options.fit.fast_dev_run:
+        return (f"smoke test passed on {summary.dataset}: one batch of training and validation; "
+                "nothing was written")
+    s = summary.summary
+    return "\n".join([
+        f"fitted {summary.cell} on {summary.dataset} ({summary.windows['train']:,} training windows) "
+        f"in {summary.epochs} epoch(s), {summary.fit_seconds:.0f} s",
+        f"  test ADE: model {s['model_ade_m']:.3f} m, constant velocity "
+        f"{s['constant_velocity_ade_m']:.3f} m, persistence {s['persistence_ade_m']:.3f} m",
+        f"  violation-within-k AUPRC: model {s['model_auprc_within_k']:.3f}, constant velocity "
+        f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}",
+        f"  beats constant velocity at every step: {s['beats_constant_velocity_ade_every_step']}",
+        f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])
+
+
+COMMAND = Command(
+    config=FitOptions, run=run_command, render=render,
+    description="Train the k-step predictor (history h of states and actions -> the next k states) on a "
+                "dataset version with Lightning: episode-aware windows split by episode, normalization "
+                "from the training split, ModelCheckpoint and EarlyStopping on the validation loss, "
+                "CSVLogger. Writes RUN_DIR/config.json, config.yaml (these options), logs/, checkpoints/, "
+                "the accuracy report (report.json, report.md, PNGs: model vs persistence and constant "
+                "velocity on the test split) and the frozen artifact RUN_DIR/predictor.safetensors "
+                "(replaced only when the fit finishes).",
+)
+"""``safelane fit-rnn``."""

@@ -18,16 +18,14 @@ training run resumes from its checkpoint, so the final state is the one an unint
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from safelane.core.errors import ConfigError
-from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, write_text_atomic
-from safelane.core.records import parse_record, read_json_file
+from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.datasets.ids import check_name
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
@@ -36,14 +34,15 @@ from safelane.rl.highway.config import HighwayConfig
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .fit_rnn import FitConfig, evaluate_windows, fit_rnn, load_windows
-from .train_agent import TrainAgentConfig, started, train_agent
+from .stages import StageRecord, train_stage
+from .train_agent import TrainAgentConfig
 
 STATE_FILE = "iterate.json"
 
 
 @dataclass(frozen=True)
 class IterateConfig:
-    """Arguments of ``cli.py iterate``."""
+    """The loop: iterations, episodes and the fine-tune settings."""
 
     iterations: int = 3
     """Iterations N (a rerun with a larger N extends a finished loop)."""
@@ -71,9 +70,9 @@ class IterateConfig:
         for name in ("iterations", "episodes_per_iteration", "collect_episodes", "fit_max_epochs",
                      "bootstrap_max_epochs", "eval_episodes"):
             if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.replay_fraction < 1.0:
-            raise ConfigError(f"--replay-fraction must be in [0, 1), got {self.replay_fraction}")
+            raise ConfigError(f"replay_fraction must be in [0, 1), got {self.replay_fraction}")
 
 
 @dataclass(frozen=True)
@@ -88,46 +87,26 @@ class LoopRecord:
     """Outputs of each iteration's finished sub-steps."""
 
 
-class LoopState:
-    """``iterate.json``: the config (less ``iterations``), the bootstrap and each iteration's sub-steps."""
-
-    def __init__(self, run_dir: Path, cfg: IterateConfig) -> None:
-        self.path = run_dir / STATE_FILE
-        self.data: dict[str, Any] = {}
-        if self.path.exists():
-            raw = read_json_file(self.path, ConfigError, "loop record")
-            self.data = asdict(parse_record(LoopRecord, raw, str(self.path), ConfigError))
-        fixed = {k: v for k, v in asdict(cfg).items() if k != "iterations"}
-        if "config" in self.data and self.data["config"] != fixed:
-            changed = sorted(k for k in fixed if self.data["config"].get(k) != fixed[k])
-            raise ConfigError(f"{run_dir} was started with other settings ({', '.join(changed)}); "
-                              "only --iterations may change on a rerun")
-        self.data["config"] = fixed
-        self.data.setdefault("bootstrap", {})
-        self.data.setdefault("iterations", [])
-
-    def step(self, section: dict[str, Any], name: str, work: Callable[[], Any], log) -> Any:
-        """Run ``work`` unless ``section`` already holds ``name``; save after it finishes."""
-        if name not in section:
-            log(f"  {name} ...")
-            section[name] = work()
-            crash_point(f"loop:{name}")
-            write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
-        return section[name]
-
-
 def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progress: bool = True,
-            log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run (or resume) the loop; returns the contents of iterate.json."""
+            log: Callable[[str], None] = print, options: str | None = None) -> dict[str, Any]:
+    """Run (or resume) the loop; returns the contents of iterate.json.
+
+    ``options`` (the effective command options, YAML) is written as ``config.yaml`` once the loop
+    record has accepted this invocation's settings.
+    """
     run_dir = check_directory(run_dir, "--run-dir")
     highway = HighwayConfig()
     if cfg.from_predictor is not None:  # before anything is created
         FrozenPredictor.load(cfg.from_predictor, expect=environment_expectations(highway))
     run_dir.mkdir(parents=True, exist_ok=True)
     key = f"iterate:{run_dir.resolve()}"
-    state = LoopState(run_dir, cfg)
+    fixed = {k: v for k, v in asdict(cfg).items() if k != "iterations"}
+    state = StageRecord(run_dir / STATE_FILE, LoopRecord, "config", fixed,
+                        "only --iterations may change on a rerun", {"bootstrap": {}, "iterations": []})
+    if options is not None:
+        write_text_atomic(run_dir / "config.yaml", options)
     predictor = _starting_predictor(cfg, run_dir, store, state, highway, progress, log)
-    holdout = state.step(state.data["bootstrap"], "holdout", lambda: collect(
+    holdout = state.run(state.data["bootstrap"], "holdout", lambda: collect(
         CollectConfig(dataset=f"{cfg.dataset}-holdout", episodes=cfg.collect_episodes,
                       agent=state.data["bootstrap"].get("agent"),
                       policy="agent" if "agent" in state.data["bootstrap"] else "rule",
@@ -155,15 +134,15 @@ def _starting_predictor(cfg, run_dir, store, state, highway, progress, log) -> s
     boot = state.data["bootstrap"]
     log("[bootstrap] handcrafted agent -> collect -> fit-rnn")
     agent_dir = run_dir / "bootstrap" / "agent"
-    state.step(boot, "agent", lambda: _train(TrainAgentConfig(
+    state.run(boot, "agent", lambda: _train(TrainAgentConfig(
         safety="handcrafted", episodes=cfg.episodes_per_iteration, seed=cfg.seed), agent_dir, progress), log)
-    dataset = state.step(boot, "dataset", lambda: collect(
+    dataset = state.run(boot, "dataset", lambda: collect(
         CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
                       seed=cfg.seed + 1_000_000, publish_key=f"iterate:{run_dir.resolve()}:bootstrap"),
         store, command="iterate bootstrap", progress=progress), log)
     fcfg = FitConfig(dataset=dataset, max_epochs=cfg.bootstrap_max_epochs, seed=cfg.seed)
     out = run_dir / "bootstrap" / "predictor"
-    fit = state.step(boot, "fit", lambda: _fit(fcfg, store, out, progress), log)
+    fit = state.run(boot, "fit", lambda: _fit(fcfg, store, out, progress), log)
     return fit["artifact"]
 
 
@@ -171,21 +150,21 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
     agent_dir = run_dir / "agent"
     tcfg = TrainAgentConfig(safety="both", episodes=k * cfg.episodes_per_iteration, seed=cfg.seed,
                             predictor=str(predictor))
-    state.step(it, "train", lambda: {"run_dir": _train(tcfg, agent_dir, progress, swap=True),
+    state.run(it, "train", lambda: {"run_dir": _train(tcfg, agent_dir, progress, swap=True),
                                      "predictor": str(predictor)}, log)
     previous = _previous_dataset(state, k)
     parent_rows = store.manifest(previous).episodes if previous else 0
-    dataset = state.step(it, "dataset", lambda: collect(
+    dataset = state.run(it, "dataset", lambda: collect(
         CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
                       parent=previous, seed=cfg.seed + 1_000_000 + 10_000 * k,
                       publish_key=f"{key}:{k}"), store,
         command=f"iterate {k}", progress=progress), log)
-    state.step(it, "drift", lambda: _score(predictor, store, dataset, parent_rows), log)
+    state.run(it, "drift", lambda: _score(predictor, store, dataset, parent_rows), log)
     fcfg = FitConfig(dataset=dataset, init_from=str(predictor), max_epochs=cfg.fit_max_epochs, seed=cfg.seed,
                      new_from_episode=parent_rows, replay_fraction=cfg.replay_fraction,
                      extra_metadata={"iteration": k, "parent_dataset": previous})
-    fit = state.step(it, "fit", lambda: _fit(fcfg, store, run_dir / f"iter-{k}" / "predictor", progress), log)
-    state.step(it, "holdout_metrics", lambda: _score(fit["artifact"], store, holdout, 0), log)
+    fit = state.run(it, "fit", lambda: _fit(fcfg, store, run_dir / f"iter-{k}" / "predictor", progress), log)
+    state.run(it, "holdout_metrics", lambda: _score(fit["artifact"], store, holdout, 0), log)
 
     def agent_eval() -> dict[str, Any]:
         ecfg = EvaluateConfig(episodes=cfg.eval_episodes)
@@ -197,18 +176,17 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
                 "per_density": [{"traffic": r["traffic"], "episodes": r["episodes"],
                                  "collisions": r["collisions"]} for r in rows]}
 
-    state.step(it, "evaluate", agent_eval, log)
+    state.run(it, "evaluate", agent_eval, log)
 
 
-def _previous_dataset(state: LoopState, k: int) -> str | None:
+def _previous_dataset(state: StageRecord, k: int) -> str | None:
     if k > 1:
         return state.data["iterations"][k - 2]["dataset"]
     return state.data["bootstrap"].get("dataset")
 
 
 def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False) -> str:
-    """Train or resume (a run interrupted before its first checkpoint starts over)."""
-    train_agent(tcfg, run_dir, resume=started(run_dir), progress=progress, swap_predictor=swap)
+    train_stage(tcfg, run_dir, progress, swap_predictor=swap)
     return str(run_dir)
 
 
@@ -227,3 +205,43 @@ def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) 
     return {"dataset": data.dataset, "windows": int(len(index)), **report["summary"],
             "model_fde_m": model["displacement"]["fde"], "model_brier": model["rule"]["within_k"]["brier"]}
 
+
+
+@dataclass(frozen=True)
+class IterateOptions:
+    """Options of ``safelane iterate``."""
+
+    run_dir: Path
+    """Loop directory (resumed if it exists)."""
+    store: str | None = None
+    """Dataset store root (default RUN_DIR/store)."""
+    loop: IterateConfig = flatten(default_factory=IterateConfig)
+    """The loop."""
+
+
+def run_command(options: IterateOptions, session: Session) -> dict[str, Any]:
+    """``safelane iterate``: run or resume the loop; returns iterate.json."""
+    run_dir = check_directory(options.run_dir, "run_dir")
+    store = DatasetStore(options.store or run_dir / "store")
+    return iterate(options.loop, run_dir, store, progress=session.progress, log=session.log,
+                   options=dump_config(options))
+
+
+def render(state: dict[str, Any], options: IterateOptions) -> str:
+    """iterations.md."""
+    report = Path(options.run_dir) / "iterations.md"
+    return report.read_text() if report.exists() else ""
+
+
+COMMAND = Command(
+    config=IterateOptions, run=run_command, render=render, to_json=lambda state: state,
+    aliases={"--fit-epochs": "fit_max_epochs"},
+    description="Each iteration trains the safe agent (both) for M more episodes with the current "
+                "predictor, collects C episodes of the current policy into a new dataset version "
+                "(parent: the previous one), fine-tunes the predictor from its previous weights on them "
+                "plus a replayed fraction of older data, and swaps it in. Without from-predictor a "
+                "bootstrap (handcrafted agent -> collect -> fit-rnn) comes first. Writes "
+                "RUN_DIR/iterate.json, iterations.csv, iterations.md, iterations.png and config.yaml; a "
+                "rerun resumes at the last finished step.",
+)
+"""``safelane iterate``."""

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 from collections import defaultdict
 from dataclasses import asdict
@@ -21,6 +20,7 @@ from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
 from .plots import collision_bars, learning_curve
+from .train_agent import read_metrics
 
 VARIANTS = ("none", "handcrafted", "both")
 
@@ -29,11 +29,9 @@ def block_returns(metrics_csv: Path, block: int) -> list[dict]:
     """Mean training return per ``block`` episodes, one row per (seed, block)."""
     by_seed: dict[int, list[tuple[int, float, bool]]] = defaultdict(list)
     variant = None
-    with open(metrics_csv, newline="") as fh:
-        for row in csv.DictReader(fh):
-            variant = row["variant"]
-            by_seed[int(row["seed"])].append((int(row["episode"]), float(row["total_reward"]),
-                                              row["collision"] == "True"))
+    for row in read_metrics(metrics_csv):
+        variant = row["variant"]
+        by_seed[row["seed"]].append((row["episode"], row["total_reward"], row["collision"]))
     rows = []
     for seed, eps in by_seed.items():
         eps.sort()

@@ -16,23 +16,22 @@ the finished ones and resumes an interrupted training run from its checkpoint):
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from safelane.core.errors import ConfigError
-from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, write_text_atomic
-from safelane.core.records import parse_record, read_json_file
+from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.datasets.store import DatasetStore
 
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .evaluate import write_report as write_evaluation
 from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
-from .train_agent import TrainAgentConfig, started, train_agent
+from .stages import StageRecord, train_stage
+from .train_agent import TrainAgentConfig
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
@@ -63,16 +62,16 @@ SCALES = {
                    eval_every=50, block=50),
     "paper": Scale(episodes=3500, seeds=3, collect_episodes=2700, fit_max_epochs=12, eval_episodes=3000),
 }
-"""``paper``: seed Table I (3,500 episodes) for 3 seeds, ~500k transitions for the predictor and 3,000
+"""``paper``: the paper's Table I (3,500 episodes) for 3 seeds, ~500k transitions for the predictor and 3,000
 evaluation episodes per policy; ``quick``: the same pipeline small enough for ``make run``."""
 
 
 @dataclass(frozen=True)
 class ReproduceConfig:
-    """Arguments of ``cli.py reproduce``."""
+    """How big the reproduction is (a scale and its overrides)."""
 
-    scale: str = "quick"
-    """A key of :data:`SCALES`."""
+    scale: Literal["quick", "paper"] = "quick"
+    """quick: 300 episodes, 1 seed (minutes); paper: 3,500 episodes, 3 seeds (the paper's Table I)."""
     seeds: int | None = None
     """Overrides the scale's number of seeds."""
     episodes: int | None = None
@@ -88,7 +87,7 @@ class ReproduceConfig:
         for name in _OVERRIDES:
             value = getattr(self, name)
             if value is not None and value < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+                raise ConfigError(f"{name} must be >= 1, got {value}")
 
     def resolved(self) -> Scale:
         """The scale with the overrides applied."""
@@ -109,45 +108,21 @@ class StagesRecord:
     """Outputs of each finished stage, by stage name."""
 
 
-class Stages:
-    """``stages.json``: what has finished, with its outputs and wall time."""
-
-    def __init__(self, out: Path, scale: Scale) -> None:
-        self.path = out / STAGES_FILE
-        self.data: dict[str, Any] = {}
-        if self.path.exists():
-            raw = read_json_file(self.path, ConfigError, "stage record")
-            self.data = asdict(parse_record(StagesRecord, raw, str(self.path), ConfigError))
-        recorded = self.data.get("scale")
-        if recorded is not None and recorded != asdict(scale):
-            raise ConfigError(f"{out} was started with another scale ({recorded}); use a new --out")
-        self.data["scale"] = asdict(scale)
-        self.data.setdefault("done", {})
-
-    def run(self, name: str, work: Callable[[], dict[str, Any]], log: Callable[[str], None]
-            ) -> dict[str, Any]:
-        """Run a stage unless it finished before; record its outputs."""
-        if name in self.data["done"]:
-            log(f"[{name}] done before, skipped")
-            return self.data["done"][name]
-        log(f"[{name}] running")
-        start = time.perf_counter()
-        outputs = work()
-        crash_point(f"stage:{name}")
-        outputs["wall_s"] = round(time.perf_counter() - start, 1)
-        self.data["done"][name] = outputs
-        write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
-        log(f"[{name}] finished in {outputs['wall_s']:.0f} s")
-        return outputs
-
-
 def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
-              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run (or resume) every stage; returns the contents of stages.json."""
+              log: Callable[[str], None] = print, options: str | None = None) -> dict[str, Any]:
+    """Run (or resume) every stage; returns the contents of stages.json.
+
+    ``options`` (the effective command options, YAML) is written as ``config.yaml`` once the stage
+    record has accepted this invocation's settings.
+    """
     out = check_directory(out, "--out")
     scale = cfg.resolved()
     out.mkdir(parents=True, exist_ok=True)
-    stages = Stages(out, scale)
+    stages = StageRecord(out / STAGES_FILE, StagesRecord, "scale", asdict(scale),
+                         "use a new --out, or the scale it was started with", {"done": {}})
+    done = stages.data["done"]
+    if options is not None:
+        write_text_atomic(out / "config.yaml", options)
     store = DatasetStore(out / "store")
     runs = out / "agents"
 
@@ -155,21 +130,21 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         run_dir = runs / variant
         tcfg = TrainAgentConfig(safety=variant, episodes=scale.episodes, num_seeds=scale.seeds,
                                 eval_every=scale.eval_every, predictor=predictor)
-        summary = train_agent(tcfg, run_dir, resume=started(run_dir), progress=progress)
+        summary = train_stage(tcfg, run_dir, progress)
         return {"run_dir": str(run_dir), "env_steps": sum(summary.env_steps),
                 "env_steps_per_s": round(summary.env_steps_per_s, 1)}
 
-    stages.run("handcrafted", lambda: train("handcrafted"), log)
-    dataset = stages.run("collect", lambda: {"dataset": collect(
+    stages.run(done, "handcrafted", lambda: train("handcrafted"), log)
+    dataset = stages.run(done, "collect", lambda: {"dataset": collect(
         CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes, agent=str(runs / "handcrafted"),
                       seed=10_000_000, publish_key="reproduce:collect"), store, command="reproduce",
         progress=progress)}, log)["dataset"]
 
-    predictor = stages.run("fit", lambda: asdict(fit_rnn(
+    predictor = stages.run(done, "fit", lambda: asdict(fit_rnn(
         FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store, out / "predictor",
         progress=progress, replace=True)), log)
-    stages.run("none", lambda: train("none"), log)
-    stages.run("both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
+    stages.run(done, "none", lambda: train("none"), log)
+    stages.run(done, "both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
 
     def run_evaluation() -> dict[str, Any]:
         ecfg = EvaluateConfig(episodes=scale.eval_episodes)
@@ -179,9 +154,43 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         write_text_atomic(out / "eval" / "rows.json", json.dumps(rows, indent=1))
         return {"dir": str(out / "eval"), "policies": len(policies)}
 
-    stages.run("evaluate", run_evaluation, log)
+    stages.run(done, "evaluate", run_evaluation, log)
     from .repro_report import write_reproduce_report
 
-    stages.run("report", lambda: write_reproduce_report(out, scale, stages.data["done"], dataset,
+    stages.run(done, "report", lambda: write_reproduce_report(out, scale, done, dataset,
                                                         predictor), log)
     return stages.data
+
+
+@dataclass(frozen=True)
+class ReproduceOptions:
+    """Options of ``safelane reproduce``."""
+
+    out: str = "runs/repro"
+    """Output directory (resumed if it exists)."""
+    reproduction: ReproduceConfig = flatten(default_factory=ReproduceConfig)
+    """The scale."""
+
+
+def run_command(options: ReproduceOptions, session: Session) -> dict[str, Any]:
+    """``safelane reproduce``: run or resume every stage; returns stages.json."""
+    return reproduce(options.reproduction, options.out, progress=session.progress, log=session.log,
+                     options=dump_config(options))
+
+
+def render(stages: dict[str, Any], options: ReproduceOptions) -> str:
+    """report.md and where the figures are."""
+    out = Path(options.out)
+    return (out / "report.md").read_text() + f"report: {out}/report.md, fig4_learning_curves.png, " \
+        "fig5_collisions.png"
+
+
+COMMAND = Command(
+    config=ReproduceOptions, run=run_command, render=render, to_json=lambda stages: stages,
+    description="Train the handcrafted DDQN baseline, collect its rollouts, fit the k-step predictor, "
+                "train the none / handcrafted / both variants for every seed, evaluate every policy over "
+                "the traffic-density grid and write OUT/report.md, fig4_learning_curves.png and "
+                "fig5_collisions.png. Resumable: a rerun skips the stages recorded in OUT/stages.json "
+                "and resumes an interrupted training run.",
+)
+"""``safelane reproduce``."""

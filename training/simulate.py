@@ -3,44 +3,46 @@
 from __future__ import annotations
 
 import platform
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
+from safelane.core.options import Command
 from safelane.rl.agent.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import make_policy
 
+from .shortcuts import traffic_range
+
 
 @dataclass(frozen=True)
 class SimulateConfig:
-    """Arguments of ``cli.py simulate``."""
+    """Options of ``safelane simulate``."""
 
     episodes: int = 1000
     """Episodes to run in total (split evenly over the environments)."""
-    policy: str = "rule"
+    policy: Literal["random", "rule"] = "rule"
     """Scripted ego policy: ``random`` (uniform actions) or ``rule`` (keep lane, brake on the rule)."""
-    traffic_min: int = 5
-    """Fewest traffic vehicles per episode."""
-    traffic_max: int = 25
-    """Most traffic vehicles per episode."""
     num_envs: int = 256
     """Environments stepped together in one batch."""
     seed: int = 0
     """Environment b is seeded seed + b; the random policy is seeded with seed."""
     bin_width: int = 5
     """Width of the traffic-density bins of the summary [vehicles]."""
+    highway: HighwayConfig = field(default_factory=HighwayConfig)
+    """The simulated highway (its traffic count range is the density range of the summary)."""
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
-            raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
+            raise ConfigError(f"episodes must be > 0, got {self.episodes}")
         if self.num_envs < 1:
-            raise ConfigError(f"--num-envs must be >= 1, got {self.num_envs}")
+            raise ConfigError(f"num_envs must be >= 1, got {self.num_envs}")
         if self.bin_width < 1:
-            raise ConfigError(f"--bin-width must be >= 1, got {self.bin_width}")
+            raise ConfigError(f"bin_width must be >= 1, got {self.bin_width}")
         if self.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
 
 
 
@@ -62,19 +64,16 @@ class SimulateReport:
     def to_dict(self) -> dict:
         """JSON-friendly form."""
         return {
-            "config": self.config.__dict__, "densities": [d.to_dict() for d in self.densities],
+            "config": asdict(self.config), "densities": [d.to_dict() for d in self.densities],
             "overall": self.overall.to_dict(), "env_steps": self.env_steps, "wall_s": self.wall_s,
             "env_steps_per_s": self.env_steps / max(self.wall_s, 1e-9),
             "machine": platform.machine(),
         }
 
 
-def run_simulate(cfg: SimulateConfig, highway: HighwayConfig | None = None,
-                 progress: bool = True) -> SimulateReport:
-    """Run the rollout; ``highway`` defaults to DESIGN.md's highway with cfg's traffic range."""
-    base = highway if highway is not None else HighwayConfig()
-    traffic = replace(base.traffic, count_min=cfg.traffic_min, count_max=cfg.traffic_max)
-    highway = replace(base, traffic=traffic)
+def run_simulate(cfg: SimulateConfig, progress: bool = True) -> SimulateReport:
+    """Run the rollout on ``cfg.highway``."""
+    highway = cfg.highway
     policy = make_policy(cfg.policy, highway, seed=cfg.seed)
     with tqdm(total=cfg.episodes, desc=f"simulate {cfg.policy}", unit="ep", disable=not progress,
               leave=False) as bar:
@@ -87,7 +86,7 @@ def run_simulate(cfg: SimulateConfig, highway: HighwayConfig | None = None,
             bar.set_postfix(collisions=collisions, refresh=False)
 
         result = run_episodes(policy, cfg.episodes, highway, cfg.num_envs, cfg.seed, on_episode)
-    bins = density_bins(cfg.traffic_min, cfg.traffic_max, cfg.bin_width)
+    bins = density_bins(highway.traffic.count_min, highway.traffic.count_max, cfg.bin_width)
     return SimulateReport(cfg, summarise(result.episodes, bins), overall(result.episodes),
                           result.env_steps, result.wall_s)
 
@@ -107,7 +106,21 @@ def format_table(report: SimulateReport) -> str:
         )
     rate = report.env_steps / max(report.wall_s, 1e-9)
     c = report.config
-    rows.append(f"policy={c.policy} episodes={c.episodes} traffic={c.traffic_min}:{c.traffic_max} "
+    traffic = c.highway.traffic
+    rows.append(f"policy={c.policy} episodes={c.episodes} traffic={traffic.count_min}:{traffic.count_max} "
                 f"num_envs={c.num_envs} seed={c.seed}  {report.env_steps} env-steps in "
                 f"{report.wall_s:.2f} s ({rate:,.0f}/s)")
     return "\n".join(rows)
+
+
+COMMAND = Command(
+    config=SimulateConfig,
+    run=lambda cfg, session: run_simulate(cfg, progress=session.progress),
+    render=lambda report, cfg: format_table(report),
+    to_json=SimulateReport.to_dict,
+    description="Roll a scripted ego policy out on the batched highway and print, per traffic density, "
+                "the collision rate with a 95% Wilson interval, mean speed, lane changes and "
+                "static-rule violations.",
+    shortcuts={"--traffic": traffic_range("highway.traffic")},
+)
+"""``safelane simulate``."""

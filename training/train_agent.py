@@ -1,6 +1,7 @@
 """``train-agent``: train DDQN agents (one or several seeds) and keep a resumable run directory.
 
-A run directory holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per training
+A run directory holds ``config.json`` (the resolved run config, checked on resume), ``config.yaml``
+(the effective options of the command, which ``--config`` replays), ``metrics.csv`` (one row per training
 episode per agent), ``evals.csv`` (greedy evaluation every ``eval_every`` episodes on fixed seeds),
 ``learning_curve.png`` and a crash-safe checkpoint (``checkpoint.json`` + ``checkpoint-N.safetensors``:
 networks, Adam moments, replay buffers, simulator state, random streams and counters). ``--resume``
@@ -16,14 +17,17 @@ import math
 import os
 import re
 import time
+import typing
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.core.records import parse_record, read_json_file
 from safelane.rl.agent.ddqn import DDQNConfig
 from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
@@ -31,13 +35,16 @@ from safelane.rl.highway.config import HighwayConfig
 
 from .checkpoint import CheckpointError, has_checkpoint, load_checkpoint, save_checkpoint
 from .plots import learning_curve
+from .shortcuts import traffic_range
 
 CONFIG_FILE = "config.json"
+OPTIONS_FILE = "config.yaml"
+"""The effective command options (``--config`` replays them)."""
 CHECKPOINT_STEM = "checkpoint"
 METRICS_FILE = "metrics.csv"
 EVALS_FILE = "evals.csv"
 CURVE_FILE = "learning_curve.png"
-RUN_FILES = (CONFIG_FILE, METRICS_FILE, EVALS_FILE, CURVE_FILE)
+RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE, CURVE_FILE)
 """What a run writes before its first checkpoint (a directory holding only these starts over)."""
 MAX_SEEDS = 4096
 """Most agents one run trains together."""
@@ -47,18 +54,18 @@ REPLAY_BYTES_PER_TRANSITION = 2 * 20 * 4 + 8 + 4 + 1
 
 @dataclass(frozen=True)
 class TrainAgentConfig:
-    """Arguments of ``cli.py train-agent`` (saved as config.json in the run directory)."""
+    """The run: what is trained and how (saved as config.json in the run directory)."""
 
-    safety: str = "handcrafted"
+    safety: Literal["none", "handcrafted", "both"] = "handcrafted"
     """Safety variant: none, handcrafted, or both (handcrafted + the learned module; needs predictor)."""
     episodes: int = 3500
-    """Training episodes per agent (seed Table I)."""
+    """Training episodes per agent (the paper's Table I)."""
     seed: int = 0
     """Seed of the first agent; agent i uses seed + i."""
     num_seeds: int = 1
     """Independent agents trained together in one batched computation."""
     eval_every: int = 100
-    """Greedy evaluation every this many episodes (seed Fig. 4)."""
+    """Greedy evaluation every this many episodes (the paper's Fig. 4)."""
     eval_episodes: int = 20
     """Episodes per greedy evaluation (fixed seeds)."""
     eval_seed: int = 1_000_000
@@ -80,17 +87,17 @@ class TrainAgentConfig:
         if self.safety not in VARIANTS:
             raise ConfigError(f"unknown safety variant {self.safety!r} (choose {', '.join(VARIANTS)})")
         if self.safety == "both" and self.predictor is None:
-            raise ConfigError("--safety both needs --predictor ARTIFACT (a fit-rnn predictor.safetensors)")
+            raise ConfigError("safety 'both' needs predictor (a fit-rnn predictor.safetensors)")
         if self.safety != "both" and self.predictor is not None:
-            raise ConfigError(f"--predictor is only used with --safety both (not {self.safety})")
+            raise ConfigError(f"predictor is only used with safety 'both' (not {self.safety!r})")
         for name in ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) < 1:
-                raise ConfigError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_seeds > MAX_SEEDS:
-            raise ConfigError(f"num-seeds must be <= {MAX_SEEDS}, got {self.num_seeds}")
+            raise ConfigError(f"num_seeds must be <= {MAX_SEEDS}, got {self.num_seeds}")
         for name in ("seed", "eval_seed"):
             if getattr(self, name) < 0:
-                raise ConfigError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         """JSON form (nested configs as dicts)."""
@@ -160,8 +167,34 @@ def _episode_row(log: EpisodeLog) -> dict:
     return row
 
 
-def _as_strings(row: dict) -> dict[str, str]:
-    return {k: str(v) for k, v in row.items()}
+EPISODE_TYPES = {k: v for k, v in typing.get_type_hints(EpisodeLog).items()
+                 if k not in ("overrides", "violations")}
+"""Column types of metrics.csv (plus an int column per module count)."""
+EVAL_TYPES = typing.get_type_hints(EvalLog)
+"""Column types of evals.csv."""
+
+
+def typed_row(row: dict[str, str], types: dict[str, type], where: str) -> dict:
+    """A CSV row with each value as its column's type (``int``, ``float``, ``bool``, ``str``)."""
+    out = {}
+    for name, text in row.items():
+        kind = types.get(name, int)
+        try:
+            if kind is bool:
+                if text not in ("True", "False"):
+                    raise ValueError(text)
+                out[name] = text == "True"
+            else:
+                out[name] = kind(text)
+        except (TypeError, ValueError):
+            raise CheckpointError(f"{where}: column {name!r} holds {text!r}, not a {kind.__name__}") from None
+    return out
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """Every row of a run's metrics.csv, typed (for reports)."""
+    with open(path, newline="") as fh:
+        return [typed_row(row, EPISODE_TYPES, str(path)) for row in csv.DictReader(fh)]
 
 
 def _csv_text(rows: list[dict]) -> str:
@@ -174,7 +207,7 @@ def _csv_text(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def _read_csv(path: Path, n_rows: int, fields: set[str]) -> list[dict]:
+def _read_csv(path: Path, n_rows: int, fields: dict[str, type]) -> list[dict]:
     """The first ``n_rows`` rows of a run's CSV, checked to be whole rows of this run's columns."""
     if n_rows == 0:
         return []
@@ -188,17 +221,17 @@ def _read_csv(path: Path, n_rows: int, fields: set[str]) -> list[dict]:
     if len(rows) < n_rows:
         raise CheckpointError(f"{path} has {len(rows)} rows but the checkpoint recorded {n_rows}")
     rows = rows[:n_rows]  # rows written after the checkpoint are replayed by the resumed run
-    if set(rows[0]) != fields or any(None in row or None in row.values() for row in rows):
+    if set(rows[0]) != set(fields) or any(None in row or None in row.values() for row in rows):
         raise CheckpointError(f"{path} has other columns than this run writes, or rows with missing or "
                               "extra fields (edited or truncated)")
-    return rows
+    return [typed_row(row, fields, str(path)) for row in rows]
 
 
 class Run:
     """A run directory and the trainer it drives."""
 
-    def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False
-                 ) -> None:
+    def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False,
+                 options: str | None = None) -> None:
         run_dir = check_directory(run_dir, "run directory")
         _check_memory(cfg)
         if resume and not started(run_dir):
@@ -209,7 +242,7 @@ class Run:
         modules = learned_modules(cfg)
         if modules is not None and cfg.predictor_sha256 is None:  # as verified when it was loaded
             cfg = replace(cfg, predictor_sha256=modules["both"][0].predictor.sha256)
-        self.cfg, self.dir, self.swap_predictor = cfg, Path(run_dir), swap_predictor
+        self.cfg, self.dir, self.swap_predictor, self.options = cfg, Path(run_dir), swap_predictor, options
         self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
                                    cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules)
         self.episodes: list[dict] = []
@@ -231,6 +264,11 @@ class Run:
             orphan.unlink()
         self.dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
+        self._write_options()
+
+    def _write_options(self) -> None:
+        if self.options is not None:
+            write_text_atomic(self.dir / OPTIONS_FILE, self.options)
 
     def _check_compatible(self, stored: TrainAgentConfig) -> None:
         differ = config_differences(stored, self.cfg)
@@ -249,16 +287,16 @@ class Run:
         state = parse_record(RunState, raw_state, str(self.dir / f"{CHECKPOINT_STEM}.json"), CheckpointError)
         self.trainer.load(arrays)
         self.steps, self.saves = state.steps, state.saves
-        episode_fields = set(EpisodeLog._fields) - {"overrides", "violations"}
-        episode_fields |= set(self.trainer.module_counts)
+        episode_fields = EPISODE_TYPES | dict.fromkeys(self.trainer.module_counts, int)
         self.episodes = _read_csv(self.dir / METRICS_FILE, state.metrics_rows, episode_fields)
-        self.evals = _read_csv(self.dir / EVALS_FILE, state.eval_rows, set(EvalLog._fields))
+        self.evals = _read_csv(self.dir / EVALS_FILE, state.eval_rows, EVAL_TYPES)
 
         saved_target = stored.episodes if state.episodes is None else state.episodes
         if self.cfg.episodes > saved_target:  # extending: agents that had finished evaluate again
             self.trainer.counters["next_eval"][...] = _next_evals(self.trainer, self.cfg.eval_every)
         if self.cfg != stored:
             write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
+        self._write_options()
 
     def save(self) -> None:
         """Write metrics, the learning curve and a checkpoint (in that order: the checkpoint last)."""
@@ -273,9 +311,9 @@ class Run:
         save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(), state, self.saves)
 
     def record(self, episodes: list[EpisodeLog], evals: list[EvalLog]) -> None:
-        """Keep the logs of one step, as the strings their CSV holds (so resumed rows compare equal)."""
-        self.episodes += [_as_strings(_episode_row(e)) for e in episodes]
-        self.evals += [_as_strings(e._asdict()) for e in evals]
+        """Keep the logs of one step as typed rows (the CSV's text parses back to equal values)."""
+        self.episodes += [_episode_row(e) for e in episodes]
+        self.evals += [e._asdict() for e in evals]
 
 
 def started(run_dir: Path) -> bool:
@@ -348,7 +386,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 
 def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-                max_steps: int | None = None, swap_predictor: bool = False) -> TrainSummary:
+                max_steps: int | None = None, swap_predictor: bool = False,
+                options: str | None = None) -> TrainSummary:
     """Train (or resume) a run.
 
     Args:
@@ -358,15 +397,16 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
         progress: show a progress bar.
         max_steps: stop early after that many lockstep steps (tests).
         swap_predictor: on resume, accept a different predictor (``iterate``).
+        options: the effective command options (YAML), written as ``config.yaml``.
     """
-    run = Run(cfg, run_dir, resume, swap_predictor)
+    run = Run(cfg, run_dir, resume, swap_predictor, options)
     trainer = run.trainer
     total = cfg.episodes * cfg.num_seeds
     start_steps, start = trainer.counters["env_steps"].sum(), time.perf_counter()
     steps_here = 0
     bar = tqdm(total=total, initial=int(trainer.counters["episodes_done"].sum()), unit="ep",
                desc=f"train {cfg.safety}", disable=not progress, leave=False)
-    collisions = sum(r["collision"] == "True" for r in run.episodes)
+    collisions = sum(r["collision"] for r in run.episodes)
     try:
         while not trainer.done and (max_steps is None or steps_here < max_steps):
             episodes, evals = trainer.step()
@@ -400,3 +440,46 @@ def with_traffic(cfg: TrainAgentConfig, lo: int, hi: int) -> TrainAgentConfig:
     """The config with another traffic range."""
     highway = replace(cfg.highway, traffic=replace(cfg.highway.traffic, count_min=lo, count_max=hi))
     return replace(cfg, highway=highway)
+
+
+@dataclass(frozen=True)
+class TrainAgentOptions:
+    """Options of ``safelane train-agent``."""
+
+    run_dir: Path
+    """Run directory (must be new unless resume)."""
+    resume: bool = False
+    """Continue an interrupted run, or extend a finished one to more episodes."""
+    run: TrainAgentConfig = flatten(default_factory=TrainAgentConfig)
+    """The run itself."""
+
+
+def run_command(options: TrainAgentOptions, session: Session) -> TrainSummary:
+    """``safelane train-agent``: train, writing the effective options as ``config.yaml``."""
+    return train_agent(options.run, options.run_dir, resume=options.resume, progress=session.progress,
+                       options=dump_config(options))
+
+
+def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
+    """The text summary of a training session."""
+    lines = [f"trained {len(summary.episodes_done)} agent(s) to {summary.episodes_done} episodes, "
+             f"{sum(summary.env_steps)} env-steps at {summary.env_steps_per_s:,.0f}/s this session"]
+    for row in summary.final_eval:
+        lines.append(f"  {row['variant']}/seed{row['seed']}: greedy return {float(row['mean_return']):.1f}, "
+                     f"collision rate {float(row['collision_rate']):.2f} at episode {row['episode']}")
+    lines.append(f"run directory: {summary.run_dir}")
+    return "\n".join(lines)
+
+
+COMMAND = Command(
+    config=TrainAgentOptions, run=run_command, render=render,
+    description="Train DDQN agents (the paper's Table I) on the batched highway. The run directory gets "
+                "config.json, config.yaml (these options; replay them with --config), metrics.csv (per "
+                "episode), evals.csv (greedy evaluation every eval-every episodes on fixed seeds), "
+                "learning_curve.png and a resumable checkpoint. Several num-seeds train together in "
+                "one batched computation.",
+    aliases={"--checkpoint-every": "checkpoint_every_steps",
+             "--dynamic-penalty": "penalties.dynamic_penalty"},
+    shortcuts={"--traffic": traffic_range("highway.traffic")},
+)
+"""``safelane train-agent``."""

@@ -1,4 +1,4 @@
-"""Double DQN for a stack of independent agents (seed Table I, DESIGN.md section 4).
+"""Double DQN for a stack of independent agents (the paper's Table I; docs/agent.md).
 
 :class:`AgentBatch` holds every agent's online and target parameters, Adam moments and random stream.
 Acting and learning are single compiled calls over all agents: with one agent they run on one
@@ -26,7 +26,7 @@ AGENT_STREAM = 1
 
 @dataclass(frozen=True)
 class DDQNConfig:
-    """Hyperparameters of the DDQN learner (seed Table I where it gives them)."""
+    """Hyperparameters of the DDQN learner (the paper's Table I where it gives them)."""
 
     gamma: float = 0.9
     """Discount factor (Table I)."""

@@ -1,4 +1,4 @@
-"""The dynamically-learned safety module (seed Algorithm 1, lines 14-17; DESIGN.md section 3).
+"""The dynamically-learned safety module (the paper's Algorithm 1, lines 14-17; docs/agent.md).
 
 After each transition, a frozen k-step predictor looks ahead from the last h (state, action) pairs
 of every environment (the current pair included) and predicts ``ŝ_{t+1..t+k}`` for all of them in one

@@ -1,4 +1,4 @@
-"""The Q-network of seed Table I (20 -> 100 -> 100 -> 8, leaky ReLU) for a stack of agents, in numba.
+"""The Q-network of the paper's Table I (20 -> 100 -> 100 -> 8, leaky ReLU) for a stack of agents, in numba.
 
 The experiments train several independent agents (variants x seeds). Their parameters are stacked,
 one row per agent, in a flat float32 array ``theta[a]``; a layer is a view into that row. Forward,
@@ -17,7 +17,7 @@ import numpy as np
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
 
 HIDDEN = 100
-"""Width of both hidden layers (seed Table I)."""
+"""Width of both hidden layers (the paper's Table I)."""
 LEAKY_SLOPE = 0.01
 """Negative slope of the leaky ReLU (torch's default)."""
 LAYER_SHAPES = ((STATE_DIM, HIDDEN), (HIDDEN, HIDDEN), (HIDDEN, N_ACTIONS))

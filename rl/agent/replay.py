@@ -2,7 +2,7 @@
 
 Each :class:`RingBuffer` holds ``(n_agents, capacity, ...)`` arrays and overwrites its oldest rows
 when full. ``terminated`` is stored as given; truncation is never stored as terminal (a time-limit end
-still bootstraps), and every collision-buffer sample is terminal (seed Algorithm 1: ``y = r``).
+still bootstraps), and every collision-buffer sample is terminal (the paper's Algorithm 1: ``y = r``).
 """
 
 from __future__ import annotations

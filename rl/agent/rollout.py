@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import SafetyModule
@@ -18,7 +19,7 @@ from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
 from safelane.rl.highway.sim import HighwaySim
 
-_STEP_FIELDS = ("obs", "next_obs", "policy_action", "action", "reward", "terminated", "truncated",
+_STEP_FIELDS = ("state", "next_state", "policy_action", "action", "reward", "terminated", "truncated",
                 "collision", "override", "rule_violation", "ego_y", "ego_v", "traffic_dx",
                 "traffic_y", "traffic_v")
 
@@ -57,7 +58,7 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
         chosen = policy.act(obs, states)
         if epsilon > 0:
             explore = rng.random(num_envs) < epsilon
-            chosen = np.where(explore, rng.integers(0, 8, num_envs), chosen)
+            chosen = np.where(explore, rng.integers(0, N_ACTIONS, num_envs), chosen)
         executed, override = chosen, np.zeros(num_envs, dtype=bool)
         if shield is not None:
             verdict = shield.pre_action(states, chosen)
@@ -67,7 +68,7 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
         r = sim.step(executed)
         ended = r.terminations | r.truncations
         next_states = np.where(ended[:, None], r.final_states, r.states)
-        buf.write(rows, t, obs=states, next_obs=next_states, policy_action=chosen, action=executed,
+        buf.write(rows, t, state=states, next_state=next_states, policy_action=chosen, action=executed,
                   reward=r.rewards, terminated=r.terminations, truncated=r.truncations,
                   collision=r.collisions, override=override, rule_violation=r.rule_violations,
                   ego_y=kin.ego_y_m, ego_v=kin.ego_v_mps, traffic_dx=kin.dx_m, traffic_y=kin.y_m,
@@ -88,7 +89,7 @@ class _Buffers:
     """Per-environment arrays of the episode in progress, written for all environments at once."""
 
     def __init__(self, n_envs: int, max_steps: int, max_traffic: int) -> None:
-        shapes = {"obs": (20,), "next_obs": (20,), "traffic_dx": (max_traffic,),
+        shapes = {"state": (STATE_DIM,), "next_state": (STATE_DIM,), "traffic_dx": (max_traffic,),
                   "traffic_y": (max_traffic,), "traffic_v": (max_traffic,)}
         dtypes = {"policy_action": np.int64, "action": np.int64, "terminated": bool, "truncated": bool,
                   "collision": bool, "override": bool, "rule_violation": bool}

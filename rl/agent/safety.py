@@ -1,4 +1,4 @@
-"""Safety modules (DESIGN.md section 3): small objects with a pre-action and a post-action check.
+"""Safety modules (docs/agent.md): small objects with a pre-action and a post-action check.
 
 A module answers two questions of the training loop and returns typed verdicts; the loop applies
 every module the same way, so the dynamically-learned module of a later stage plugs in beside the
@@ -21,6 +21,7 @@ import numpy as np
 from safelane.core.definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, Action
 from safelane.rl.highway import safety_rule as rule
 from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.kernel import as_record_array
 
 
 class PreActionVerdict(NamedTuple):
@@ -68,6 +69,72 @@ class SafetyModule(Protocol):
         """Environments in ``mask`` begin a new episode (modules with history reset it)."""
         ...
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The module's state for a checkpoint (empty for a module without history)."""
+        ...
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`arrays` output."""
+        ...
+
+
+class PreActionParams(NamedTuple):
+    """The config values the compiled pre-action check reads, by name (built by :meth:`from_config`).
+
+    The check takes the tuple as a one-row structured array
+    (:func:`~safelane.rl.highway.kernel.as_record_array`) and reads ``p.<field>``.
+    """
+
+    sensing_range_m: float
+    """Slots at or beyond this distance are empty (the sentinel) [m]."""
+    front_time_s: float
+    """T_min of the rule for a front vehicle [s]."""
+    front_gap_m: float
+    """d_min of the rule for a front vehicle [m]."""
+    rear_time_s: float
+    """T_min of the rule for a rear vehicle in a target lane [s]."""
+    rear_gap_m: float
+    """d_min of the rule for a rear vehicle in a target lane [m]."""
+    dt_s: float
+    """Step of the one-step constant-speed prediction [s]."""
+    ego_speed_min_mps: float
+    """Lower clip of the predicted ego speed [m/s]."""
+    ego_speed_max_mps: float
+    """Upper clip of the predicted ego speed [m/s]."""
+    accel_mps2: float
+    """Ego acceleration of the accelerate actions [m/s^2]."""
+    brake_mps2: float
+    """Ego deceleration of the brake actions [m/s^2]."""
+    hard_brake_mps2: float
+    """Ego deceleration of the hard-brake action [m/s^2]."""
+    collision_length_m: float
+    """Centre distance at which the time to collision ends [m]."""
+    hard_brake_ttc_s: float
+    """T_hb: a time to collision at or below this selects hard braking [s]."""
+    brake_ttc_s: float
+    """T_b: a time to collision in (T_hb, T_b] selects braking [s]."""
+
+    @classmethod
+    def from_config(cls, cfg: HighwayConfig) -> PreActionParams:
+        """The pre-action check's parameters of ``cfg`` (the only place they are mapped)."""
+        r = cfg.rule
+        return cls(
+            sensing_range_m=cfg.sensing_range_m,
+            front_time_s=r.front_time_s,
+            front_gap_m=r.front_gap_m,
+            rear_time_s=r.rear_time_s,
+            rear_gap_m=r.rear_gap_m,
+            dt_s=cfg.dt_s,
+            ego_speed_min_mps=cfg.ego_speed_min_mps,
+            ego_speed_max_mps=cfg.ego_speed_max_mps,
+            accel_mps2=cfg.accel_mps2,
+            brake_mps2=cfg.brake_mps2,
+            hard_brake_mps2=cfg.hard_brake_mps2,
+            collision_length_m=cfg.collision_length_m,
+            hard_brake_ttc_s=r.hard_brake_ttc_s,
+            brake_ttc_s=r.brake_ttc_s,
+        )
+
 
 class HandcraftedSafety:
     """The handcrafted module: the static rule on a one-step constant-speed prediction.
@@ -75,7 +142,7 @@ class HandcraftedSafety:
     Pre-action, the chosen action's outcome is predicted with traffic at constant speed; it is
     unsafe when the rule fails for the front vehicle in the ego lane or, for a lateral action, for the
     front or rear vehicle of the target lane. The replacement is chosen by time to collision
-    (seed eq. a_safe). Post-action, the rule on the observed next state or a collision is a violation.
+    (the paper's a_safe). Post-action, the rule on the observed next state or a collision is a violation.
 
     Args:
         config: the highway (rule parameters, dynamics for the prediction).
@@ -87,12 +154,8 @@ class HandcraftedSafety:
     def __init__(self, config: HighwayConfig, penalty: float) -> None:
         self.config = config
         self.penalty = float(penalty)
-        r = config.rule
-        self._params = np.array([
-            config.sensing_range_m, r.front_time_s, r.front_gap_m, r.rear_time_s, r.rear_gap_m,
-            config.dt_s, config.lateral_step_m, config.road_max_y_m, config.ego_speed_min_mps,
-            config.ego_speed_max_mps, config.accel_mps2, config.brake_mps2, config.hard_brake_mps2,
-            config.collision_length_m, r.hard_brake_ttc_s, r.brake_ttc_s])
+        self.check_params = PreActionParams.from_config(config)
+        self._params = as_record_array(self.check_params)
 
     def pre_action(self, states: np.ndarray, actions: np.ndarray) -> PreActionVerdict:
         """Unsafe where the predicted outcome fails the rule and the TTC action differs.
@@ -116,6 +179,13 @@ class HandcraftedSafety:
     def episode_start(self, mask: np.ndarray) -> None:
         """The handcrafted module keeps no history."""
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """No state to checkpoint."""
+        return {}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Nothing to restore."""
+
 
 def reference_pre_action(states: np.ndarray, actions: np.ndarray, config: HighwayConfig) -> PreActionVerdict:
     """The handcrafted pre-action check written with the vectorized rule functions (the reference)."""
@@ -135,23 +205,25 @@ _rear = nb.njit(inline="always", cache=True)(rule.rear_margin)
 def _slot_margin(s, slot, dv_shift, p):
     """Rule margin of ``slot`` in the constant-speed one-step prediction of state row ``s``."""
     dx, dv = s[2 + 3 * slot], s[3 + 3 * slot]
-    if abs(dx) >= p[0]:  # empty slot: the sentinel stays where it is
+    if abs(dx) >= p.sensing_range_m:  # empty slot: the sentinel stays where it is
         return np.inf
-    dx_next, dv_next = dx + dv * p[5], dv + dv_shift
-    if abs(dx_next) >= p[0]:  # the vehicle leaves the sensing range
+    dx_next, dv_next = dx + dv * p.dt_s, dv + dv_shift
+    if abs(dx_next) >= p.sensing_range_m:  # the vehicle leaves the sensing range
         return np.inf
     if slot < 3:
-        return _front(dx_next, dv_next, p[1], p[2])
-    return _rear(dx_next, dv_next, p[3], p[4])
+        return _front(dx_next, dv_next, p.front_time_s, p.front_gap_m)
+    return _rear(dx_next, dv_next, p.rear_time_s, p.rear_gap_m)
 
 
 @nb.njit(cache=True)
-def _pre_action(states, actions, p, unsafe, replacement, margin):
+def _pre_action(states, actions, params, unsafe, replacement, margin):
+    p = params[0]  # PreActionParams.from_config, as a one-row structured array
     for b in range(states.shape[0]):
         s, a = states[b], actions[b]
         kind, lat = _KIND[a], _LAT[a]
-        acc = 0.0 if kind == 0 else (p[10] if kind == 1 else (-p[11] if kind == 2 else -p[12]))
-        v_new = min(max(s[1] + acc * p[5], p[8]), p[9])
+        acc = 0.0 if kind == 0 else (
+            p.accel_mps2 if kind == 1 else (-p.brake_mps2 if kind == 2 else -p.hard_brake_mps2))
+        v_new = min(max(s[1] + acc * p.dt_s, p.ego_speed_min_mps), p.ego_speed_max_mps)
         shift = s[1] - v_new
         m = _slot_margin(s, 1, shift, p)
         if lat == 1:
@@ -159,12 +231,12 @@ def _pre_action(states, actions, p, unsafe, replacement, margin):
         elif lat == -1:
             m = min(m, min(_slot_margin(s, 2, shift, p), _slot_margin(s, 5, shift, p)))
         ttc = np.inf
-        if s[5] < p[0] and -s[6] > 0:
-            ttc = max(s[5] - p[13], 0.0) / -s[6]
+        if s[5] < p.sensing_range_m and -s[6] > 0:
+            ttc = max(s[5] - p.collision_length_m, 0.0) / -s[6]
         r = Action.MAINTAIN
-        if ttc <= p[14]:
+        if ttc <= p.hard_brake_ttc_s:
             r = Action.HARD_BRAKE
-        elif ttc <= p[15]:
+        elif ttc <= p.brake_ttc_s:
             r = Action.BRAKE
         margin[b] = m
         replacement[b] = r

@@ -191,7 +191,7 @@ class DDQNTrainer:
         return executed
 
     def _store(self, actions, r, next_obs, next_states, active) -> None:
-        """Route the transitions to the safe and collision buffers (seed Algorithm 1, lines 9-17)."""
+        """Route the transitions to the safe and collision buffers (the paper's Algorithm 1, lines 9-17)."""
         rewards = r.rewards.astype(np.float32)
         to_collision = np.zeros(len(actions), dtype=bool)
         collision_reward = rewards.copy()
@@ -223,9 +223,9 @@ class DDQNTrainer:
                 agent=int(a), seed=spec.seed, variant=spec.variant, episode=int(c["episodes_done"][a]),
                 env_steps=int(c["env_steps"][a]), total_reward=float(self.sums["reward"][a]),
                 length=int(c["length"][a]), collision=bool(r.terminations[a]),
-                overrides={k[10:]: int(v[a]) for k, v in self.module_counts.items()
+                overrides={k.removeprefix("overrides_"): int(v[a]) for k, v in self.module_counts.items()
                            if k.startswith("overrides_")},
-                violations={k[11:]: int(v[a]) for k, v in self.module_counts.items()
+                violations={k.removeprefix("violations_"): int(v[a]) for k, v in self.module_counts.items()
                             if k.startswith("violations_")},
                 epsilon=float(eps[a]),
                 mean_loss=float(self.sums["loss"][a] / c["loss_count"][a]) if c["loss_count"][a]
@@ -276,8 +276,7 @@ class DDQNTrainer:
         out |= {f"sums.{k}": v.copy() for k, v in self.sums.items()}
         out |= {f"modules.{k}": v.copy() for k, v in self.module_counts.items()}
         for module, _ in self.modules:  # modules with history (the learned one) save it too
-            if hasattr(module, "arrays"):
-                out |= {f"module_state.{module.name}.{k}": v for k, v in module.arrays().items()}
+            out |= {f"module_state.{module.name}.{k}": v for k, v in module.arrays().items()}
         out |= {"obs": self.obs.copy(), "states": self.states.copy()}
         return out
 
@@ -303,6 +302,5 @@ class DDQNTrainer:
         for k, v in group("modules.").items():
             self.module_counts[k][...] = v
         for module, _ in self.modules:
-            if hasattr(module, "load"):
-                module.load(group(f"module_state.{module.name}."))
+            module.load(group(f"module_state.{module.name}."))
         self.obs, self.states = arrays["obs"].copy(), arrays["states"].copy()

@@ -1,6 +1,6 @@
 """Typed configuration of the highway simulator, its traffic, reward and safety rule.
 
-Defaults follow DESIGN.md section 2 and 3; where the paper is silent the value is a documented
+Defaults are those of docs/simulator.md and docs/agent.md; where the paper is silent the value is a documented
 default, never a constant buried in code. Every config validates itself on construction and raises
 :class:`~safelane.core.errors.ConfigError` with one line naming the field.
 """
@@ -110,7 +110,7 @@ class TrafficConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward of seed eqs. (2)-(4) plus a collision penalty.
+    """Reward of the paper's eqs. (2)-(4) plus a collision penalty.
 
     The desired values are chosen "subject to traffic" as follows: ``v_des`` is the ego's maximum
     speed when the lane ahead is free within ``lead_lookahead_m`` and the leader's speed (clipped to
@@ -136,7 +136,7 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class SafetyRuleConfig:
-    """The static safety rule of seed eq. (static) and the time-to-collision thresholds."""
+    """The static safety rule of the paper's eq. (static) and the time-to-collision thresholds."""
 
     front_time_s: float = 3.0
     """T_min for a front vehicle: seconds of closing speed the gap must cover [s]."""

@@ -50,7 +50,7 @@ class HighwayEnv(gym.Env):
     """One highway environment (a batch of one) with the standard gymnasium API.
 
     Args:
-        config: a :class:`HighwayConfig` or its ``to_dict()`` form; defaults to DESIGN.md's values.
+        config: a :class:`HighwayConfig` or its ``to_dict()`` form; defaults to :class:`HighwayConfig` ().
     """
 
     metadata: dict[str, Any] = {"render_modes": []}

@@ -8,18 +8,23 @@ Layout (struct of arrays, one row per environment ``b``):
   aggressive flag, and two scratch columns for the simultaneous update.
 - ``n_traffic[b]``: active vehicles (rows ``i < n_traffic[b]``), ``t[b]``: steps taken this episode.
 - ``rng[b]``: per-environment splitmix64 state, so results do not depend on threads or batch size.
+- ``params``: the config values the kernels read, a :class:`KernelParams` built by
+  :meth:`KernelParams.from_config` and passed as a one-row structured array; kernels read ``p.<field>``.
 
 Traffic lives on a ring of length ``2 * wrap`` centred on the ego; the sensing range is at most half
 of ``wrap``, so a vehicle is never seen jumping across the seam. Per step the kernel (1) decides every
 traffic vehicle's acceleration and lane change from the current state, (2) advances positions with the
-current speeds and then speeds with the accelerations (seed eqs. 5-7), (3) checks collisions, builds the
+current speeds and then speeds with the accelerations (the paper's eqs. 5-7), (3) checks collisions, builds the
 20 affordance indicators and the reward terms, and (4) autoresets finished environments. The agent's
 normalized observation is the affine map of :func:`safelane.rl.highway.observation.observation_affine`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import typing
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -29,13 +34,6 @@ from safelane.rl.highway import reward as _rw
 from safelane.rl.highway import safety_rule as _rule
 from safelane.rl.highway.config import SPAWN_EDGE_GAP_M, HighwayConfig
 from safelane.rl.highway.rng import uniform as _uniform
-
-# --- parameter vector indices (module globals are compile-time constants for numba) -------------
-(P_DT, P_STEPS, P_LANES, P_LANE_W, P_VMIN, P_VMAX, P_ACC, P_BRK, P_HBRK, P_LAT, P_COL_L, P_COL_W,
- P_SENSE, P_WRAP, T_NMIN, T_NMAX, T_VFLOOR, T_IDM_A, T_IDM_B, T_IDM_T, T_IDM_S0, T_MAXDEC,
- T_AGG_SHARE, T_AGG_T, T_AGG_S0, T_LC_RATE, T_LC_BLOCKED, T_FRONT_ACC, T_REAR_ACC, T_AGG_ACC,
- T_HB_RATE, T_HB_DEC, T_HB_STEPS, T_CELL, T_CLEAR, R_LOOK, R_GAPMIN, R_GAPTIME, R_COLL,
- S_FRONT_T, S_FRONT_D, T_ACC_T, T_AGG_ACC_T, N_PARAMS) = range(44)
 
 # --- traffic columns ------------------------------------------------------------------------
 V_DX, V_Y, V_V, V_VMAX, V_YTGT, V_BRAKE, V_AGG, V_ACC, V_NTGT, N_VCOLS = range(10)
@@ -62,26 +60,187 @@ _LONG_KIND = np.asarray(LONGITUDINAL_KIND, dtype=np.int64)
 _LAT_DIR = np.asarray(LATERAL_DIRECTION, dtype=np.int64)
 
 
-def params_from_config(cfg: HighwayConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Flatten a config into the kernel's parameter vector and traffic speed choices."""
-    t, r, s = cfg.traffic, cfg.reward, cfg.rule
-    values = [
-        cfg.dt_s, cfg.episode_steps, cfg.n_lanes, cfg.lane_width_m, cfg.ego_speed_min_mps,
-        cfg.ego_speed_max_mps, cfg.accel_mps2, cfg.brake_mps2, cfg.hard_brake_mps2,
-        cfg.lateral_step_m, cfg.collision_length_m, cfg.collision_width_m, cfg.sensing_range_m,
-        cfg.wrap_m, t.count_min, t.count_max, t.speed_min_mps, t.idm_accel_mps2,
-        t.idm_comfort_decel_mps2, t.idm_time_headway_s, t.idm_min_gap_m, t.max_decel_mps2,
-        t.aggressive_share, t.aggressive_time_headway_s, t.aggressive_min_gap_m,
-        t.lane_change_rate_per_s * cfg.dt_s, t.blocked_lane_change_rate_per_s * cfg.dt_s,
-        t.front_gap_accept_m, t.rear_gap_accept_m, t.aggressive_gap_accept_m,
-        t.hard_brake_rate_per_s * cfg.dt_s, t.hard_brake_decel_mps2,
-        max(1.0, round(t.hard_brake_duration_s / cfg.dt_s)), t.spawn_cell_m,
-        t.spawn_ego_clearance_m, r.lead_lookahead_m, r.gap_min_m, r.gap_time_s,
-        r.collision_penalty, s.front_time_s, s.front_gap_m, t.gap_accept_time_s,
-        t.aggressive_gap_accept_time_s,
-    ]
-    assert len(values) == N_PARAMS
-    return np.asarray(values, dtype=np.float64), np.asarray(t.speed_choices_mps, dtype=np.float64)
+class KernelParams(NamedTuple):
+    """Every config value the kernels read, by name, built in one place (:meth:`from_config`).
+
+    Field names follow the config's with their units; a ``traffic_``, ``reward_`` or ``rule_`` prefix
+    marks the sub-config where the bare name would be ambiguous. Rates per second become
+    probabilities per step (``*_prob_per_step`` = rate * dt) and the hard-brake duration a step
+    count. The kernels take the tuple as a one-row structured array (:meth:`to_array`, the same fields
+    in the same order) and read ``p.<field>``: numba unboxes an array argument in a fraction of the
+    time it takes for a 43-field tuple, which matters for the one-environment fast path.
+    """
+
+    dt_s: float
+    """Decision step [s]."""
+    episode_steps: int
+    """Steps before truncation."""
+    n_lanes: int
+    """Number of lanes; lane 0 is the rightmost."""
+    lane_width_m: float
+    """Lane width [m]."""
+    ego_speed_min_mps: float
+    """Lower clip of the ego speed [m/s]."""
+    ego_speed_max_mps: float
+    """Upper clip of the ego speed [m/s]."""
+    accel_mps2: float
+    """Ego acceleration of the accelerate action [m/s^2]."""
+    brake_mps2: float
+    """Ego deceleration of the brake actions [m/s^2]."""
+    hard_brake_mps2: float
+    """Ego deceleration of the hard-brake action [m/s^2]."""
+    lateral_step_m: float
+    """Lateral displacement of one lateral action (ego) and per step of a lane change (traffic) [m]."""
+    collision_length_m: float
+    """Collision when the centre distance |dx| is below this (also the IDM's vehicle length) [m]."""
+    collision_width_m: float
+    """... and |dy| is below this (also the lane-occupancy width of traffic) [m]."""
+    sensing_range_m: float
+    """Vehicles farther than this are not seen; empty slots read this distance [m]."""
+    wrap_m: float
+    """Traffic lives on a ring of length 2 * wrap_m centred on the ego [m]."""
+    traffic_count_min: int
+    """Fewest traffic vehicles in an episode."""
+    traffic_count_max: int
+    """Most traffic vehicles in an episode."""
+    traffic_speed_min_mps: float
+    """Floor of traffic speed [m/s]."""
+    idm_accel_mps2: float
+    """IDM maximum acceleration a [m/s^2]."""
+    idm_comfort_decel_mps2: float
+    """IDM comfortable deceleration b [m/s^2]."""
+    idm_time_headway_s: float
+    """IDM time headway T of a normal driver [s]."""
+    idm_min_gap_m: float
+    """IDM jam distance s0 of a normal driver [m]."""
+    traffic_max_decel_mps2: float
+    """Strongest deceleration the IDM may command [m/s^2]."""
+    aggressive_share: float
+    """Share of drivers that are aggressive."""
+    aggressive_time_headway_s: float
+    """IDM time headway of an aggressive driver [s]."""
+    aggressive_min_gap_m: float
+    """IDM jam distance of an aggressive driver [m]."""
+    lane_change_prob_per_step: float
+    """Probability per step of a spontaneous lane change (rate per second * dt)."""
+    blocked_lane_change_prob_per_step: float
+    """Probability per step of a lane change when blocked by a slower leader (rate per second * dt)."""
+    front_gap_accept_m: float
+    """Gap ahead in the target lane a normal driver needs to change lanes [m]."""
+    rear_gap_accept_m: float
+    """Gap behind in the target lane a normal driver needs to change lanes [m]."""
+    aggressive_gap_accept_m: float
+    """Front and rear gap an aggressive driver accepts for a cut-in [m]."""
+    gap_accept_time_s: float
+    """Seconds of closing speed a normal driver adds to its accepted gaps [s]."""
+    aggressive_gap_accept_time_s: float
+    """Seconds of closing speed an aggressive driver adds to its accepted gaps [s]."""
+    traffic_hard_brake_prob_per_step: float
+    """Probability per step of an unprovoked hard-braking event (rate per second * dt)."""
+    traffic_hard_brake_decel_mps2: float
+    """Deceleration of a traffic hard-braking event [m/s^2]."""
+    traffic_hard_brake_steps: int
+    """Steps a hard-braking event lasts (its duration over dt, rounded, at least 1)."""
+    spawn_cell_m: float
+    """Reset places vehicles in cells of this length, at most one per cell and lane [m]."""
+    spawn_ego_clearance_m: float
+    """No vehicle is placed within this distance of the ego in the ego's lane at reset [m]."""
+    reward_lead_lookahead_m: float
+    """A leader closer than this sets the desired speed of the speed reward [m]."""
+    reward_gap_min_m: float
+    """Constant part of the reward's safe distance d_safe [m]."""
+    reward_gap_time_s: float
+    """Seconds of closing speed added to d_safe [s]."""
+    collision_penalty: float
+    """Subtracted from the reward on the step of a collision."""
+    rule_front_time_s: float
+    """T_min of the static rule for the front vehicle (``rule_violations`` flag) [s]."""
+    rule_front_gap_m: float
+    """d_min of the static rule for the front vehicle [m]."""
+
+    @classmethod
+    def from_config(cls, cfg: HighwayConfig) -> KernelParams:
+        """The kernel parameters of ``cfg`` (the only place config values are mapped to them)."""
+        t, r, s = cfg.traffic, cfg.reward, cfg.rule
+        return cls(
+            dt_s=cfg.dt_s,
+            episode_steps=cfg.episode_steps,
+            n_lanes=cfg.n_lanes,
+            lane_width_m=cfg.lane_width_m,
+            ego_speed_min_mps=cfg.ego_speed_min_mps,
+            ego_speed_max_mps=cfg.ego_speed_max_mps,
+            accel_mps2=cfg.accel_mps2,
+            brake_mps2=cfg.brake_mps2,
+            hard_brake_mps2=cfg.hard_brake_mps2,
+            lateral_step_m=cfg.lateral_step_m,
+            collision_length_m=cfg.collision_length_m,
+            collision_width_m=cfg.collision_width_m,
+            sensing_range_m=cfg.sensing_range_m,
+            wrap_m=cfg.wrap_m,
+            traffic_count_min=t.count_min,
+            traffic_count_max=t.count_max,
+            traffic_speed_min_mps=t.speed_min_mps,
+            idm_accel_mps2=t.idm_accel_mps2,
+            idm_comfort_decel_mps2=t.idm_comfort_decel_mps2,
+            idm_time_headway_s=t.idm_time_headway_s,
+            idm_min_gap_m=t.idm_min_gap_m,
+            traffic_max_decel_mps2=t.max_decel_mps2,
+            aggressive_share=t.aggressive_share,
+            aggressive_time_headway_s=t.aggressive_time_headway_s,
+            aggressive_min_gap_m=t.aggressive_min_gap_m,
+            lane_change_prob_per_step=t.lane_change_rate_per_s * cfg.dt_s,
+            blocked_lane_change_prob_per_step=t.blocked_lane_change_rate_per_s * cfg.dt_s,
+            front_gap_accept_m=t.front_gap_accept_m,
+            rear_gap_accept_m=t.rear_gap_accept_m,
+            aggressive_gap_accept_m=t.aggressive_gap_accept_m,
+            gap_accept_time_s=t.gap_accept_time_s,
+            aggressive_gap_accept_time_s=t.aggressive_gap_accept_time_s,
+            traffic_hard_brake_prob_per_step=t.hard_brake_rate_per_s * cfg.dt_s,
+            traffic_hard_brake_decel_mps2=t.hard_brake_decel_mps2,
+            traffic_hard_brake_steps=max(1, round(t.hard_brake_duration_s / cfg.dt_s)),
+            spawn_cell_m=t.spawn_cell_m,
+            spawn_ego_clearance_m=t.spawn_ego_clearance_m,
+            reward_lead_lookahead_m=r.lead_lookahead_m,
+            reward_gap_min_m=r.gap_min_m,
+            reward_gap_time_s=r.gap_time_s,
+            collision_penalty=r.collision_penalty,
+            rule_front_time_s=s.front_time_s,
+            rule_front_gap_m=s.front_gap_m,
+        )
+
+    def to_array(self) -> np.ndarray:
+        """This tuple as the kernels take it: a one-row structured array (see :func:`as_record_array`)."""
+        return as_record_array(self)
+
+
+def as_record_array(params: NamedTuple) -> np.ndarray:
+    """A NamedTuple of ints and floats as a one-row structured array with the same field names.
+
+    Numba reads ``array[0].<field>`` like the tuple's attribute; ``int`` fields become ``int64`` and
+    ``float`` fields ``float64`` (the annotations decide, so a value of the wrong kind is an error).
+    Every array of one NamedTuple class shares one dtype object (:func:`record_dtype`).
+    """
+    dtype = record_dtype(type(params))
+    hints = typing.get_type_hints(type(params))
+    for name, value in zip(params._fields, params, strict=True):
+        if not isinstance(value, int | float | np.integer | np.floating) or isinstance(value, bool):
+            raise TypeError(f"{type(params).__name__}.{name} must be a number, got {value!r}")
+        if hints[name] is int and not float(value).is_integer():
+            raise TypeError(f"{type(params).__name__}.{name} must be an integer, got {value!r}")
+    return np.array([tuple(params)], dtype=dtype)
+
+
+@functools.cache
+def record_dtype(params_type: type) -> np.dtype:
+    """The structured dtype of :func:`as_record_array` for a NamedTuple class, one object per class.
+
+    One object, not equal copies: numba's dispatcher caches a structured array's type keyed by its
+    dtype, and a dtype equal to the cached one but not the same object is compared field by field on
+    every call (about 2 us for the kernel's parameters, a third of a one-environment step).
+    """
+    kinds = {int: np.int64, float: np.float64}
+    hints = typing.get_type_hints(params_type)
+    return np.dtype([(name, kinds[hints[name]]) for name in params_type._fields], align=True)
 
 
 # --- small geometry helpers -------------------------------------------------------------------
@@ -108,33 +267,33 @@ def _in_lane(y_other, y_lane, ytgt_other, width):
 # --- reset ------------------------------------------------------------------------------------
 @nb.njit(cache=True)
 def _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells):
-    lane_w = p[P_LANE_W]
-    n_lanes = int(p[P_LANES])
-    nmin, nmax = int(p[T_NMIN]), int(p[T_NMAX])
+    lane_w = p.lane_width_m
+    n_lanes = p.n_lanes
+    nmin, nmax = p.traffic_count_min, p.traffic_count_max
     n = nmin + min(int(_uniform(rng, b) * (nmax - nmin + 1)), nmax - nmin)
     ego_lane = min(int(_uniform(rng, b) * n_lanes), n_lanes - 1)
     ego[b, 0] = ego_lane * lane_w
-    ego[b, 1] = p[P_VMIN] + _uniform(rng, b) * (p[P_VMAX] - p[P_VMIN])
+    ego[b, 1] = p.ego_speed_min_mps + _uniform(rng, b) * (p.ego_speed_max_mps - p.ego_speed_min_mps)
 
-    cell = p[T_CELL]
-    per_lane = int(2.0 * p[P_WRAP] // cell)
-    clear = p[T_CLEAR]
+    cell = p.spawn_cell_m
+    per_lane = int(2.0 * p.wrap_m // cell)
+    clear = p.spawn_ego_clearance_m
     n_valid = 0
     for c in range(n_lanes * per_lane):
         lane = c // per_lane
-        start = -p[P_WRAP] + (c % per_lane) * cell
+        start = -p.wrap_m + (c % per_lane) * cell
         if lane == ego_lane and start < clear and start + cell > -clear:
             continue
         cells[b, n_valid] = c
         n_valid += 1
-    half = 0.5 * p[P_COL_L] + SPAWN_EDGE_GAP_M
+    half = 0.5 * p.collision_length_m + SPAWN_EDGE_GAP_M
     for i in range(n):  # partial Fisher-Yates: n distinct cells
         k = i + min(int(_uniform(rng, b) * (n_valid - i)), n_valid - i - 1)
         c = cells[b, k]
         cells[b, k] = cells[b, i]
         cells[b, i] = c
         lane = c // per_lane
-        start = -p[P_WRAP] + (c % per_lane) * cell
+        start = -p.wrap_m + (c % per_lane) * cell
         veh[b, i, V_DX] = start + half + _uniform(rng, b) * (cell - 2.0 * half)
         veh[b, i, V_Y] = lane * lane_w
         veh[b, i, V_YTGT] = lane * lane_w
@@ -142,7 +301,7 @@ def _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells):
         veh[b, i, V_VMAX] = vmax
         veh[b, i, V_V] = vmax
         veh[b, i, V_BRAKE] = 0.0
-        veh[b, i, V_AGG] = 1.0 if _uniform(rng, b) < p[T_AGG_SHARE] else 0.0
+        veh[b, i, V_AGG] = 1.0 if _uniform(rng, b) < p.aggressive_share else 0.0
         veh[b, i, V_ACC] = 0.0
         veh[b, i, V_NTGT] = lane * lane_w
     for i in range(n, veh.shape[1]):
@@ -156,7 +315,7 @@ def _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells):
 @nb.njit(cache=True)
 def _observe(b, ego, veh, n_traffic, p, state):
     """Write the 20 physical affordance indicators of environment ``b`` into ``state[b]``."""
-    lane_w, n_lanes, sense = p[P_LANE_W], int(p[P_LANES]), p[P_SENSE]
+    lane_w, n_lanes, sense = p.lane_width_m, p.n_lanes, p.sensing_range_m
     y_e, v_e = ego[b, 0], ego[b, 1]
     ego_lane = _lane_of(y_e, lane_w, n_lanes)
     state[b, 0] = y_e
@@ -166,10 +325,10 @@ def _observe(b, ego, veh, n_traffic, p, state):
         base = 2 + 3 * s
         if s < 3:
             state[b, base] = sense
-            state[b, base + 1] = p[P_VMAX] - v_e
+            state[b, base + 1] = p.ego_speed_max_mps - v_e
         else:
             state[b, base] = -sense
-            state[b, base + 1] = p[P_VMIN] - v_e
+            state[b, base + 1] = p.ego_speed_min_mps - v_e
         state[b, base + 2] = (ego_lane + offset) * lane_w - y_e
     for i in range(n_traffic[b]):
         dx = veh[b, i, V_DX]
@@ -200,7 +359,7 @@ def _leader(b, i, ego, veh, n, p):
 
     Only vehicles within half the ring ahead count; beyond that the road is free (+inf).
     """
-    ring, width = 2.0 * p[P_WRAP], p[P_COL_W] - GEOMETRY_EPS_M
+    ring, width = 2.0 * p.wrap_m, p.collision_width_m - GEOMETRY_EPS_M
     dx_i, y_i, ytgt_i = veh[b, i, V_DX], veh[b, i, V_Y], veh[b, i, V_YTGT]
     gap, v_lead = 0.5 * ring, 0.0
     for j in range(n):
@@ -223,17 +382,17 @@ def _leader(b, i, ego, veh, n, p):
 
 @nb.njit(cache=True)
 def _idm_accel(v, v0, gap, v_lead, aggressive, p):
-    a_max, b_comf = p[T_IDM_A], p[T_IDM_B]
-    headway = p[T_AGG_T] if aggressive else p[T_IDM_T]
-    s0 = p[T_AGG_S0] if aggressive else p[T_IDM_S0]
+    a_max, b_comf = p.idm_accel_mps2, p.idm_comfort_decel_mps2
+    headway = p.aggressive_time_headway_s if aggressive else p.idm_time_headway_s
+    s0 = p.aggressive_min_gap_m if aggressive else p.idm_min_gap_m
     free = 1.0 - (v / v0) ** 4
     if gap == np.inf:
         acc = a_max * free
     else:
-        s = max(gap - p[P_COL_L], 0.1)
+        s = max(gap - p.collision_length_m, 0.1)
         s_star = s0 + max(0.0, v * headway + v * (v - v_lead) / (2.0 * math.sqrt(a_max * b_comf)))
         acc = a_max * (free - (s_star / s) ** 2)
-    return min(max(acc, -p[T_MAXDEC]), a_max)
+    return min(max(acc, -p.traffic_max_decel_mps2), a_max)
 
 
 @nb.njit(cache=True)
@@ -243,11 +402,11 @@ def _gap_accepted(b, i, y_lane, ego, veh, n, p, aggressive):
     A gap must exceed a base distance plus ``time`` seconds of closing speed to the vehicle ahead
     (if ``i`` is faster) and from the vehicle behind (if it is faster).
     """
-    ring, width = 2.0 * p[P_WRAP], p[P_COL_W] - GEOMETRY_EPS_M
+    ring, width = 2.0 * p.wrap_m, p.collision_width_m - GEOMETRY_EPS_M
     dx_i, v_i = veh[b, i, V_DX], veh[b, i, V_V]
-    base = p[T_AGG_ACC] if aggressive else p[T_FRONT_ACC]
-    base_rear = p[T_AGG_ACC] if aggressive else p[T_REAR_ACC]
-    time = p[T_AGG_ACC_T] if aggressive else p[T_ACC_T]
+    base = p.aggressive_gap_accept_m if aggressive else p.front_gap_accept_m
+    base_rear = p.aggressive_gap_accept_m if aggressive else p.rear_gap_accept_m
+    time = p.aggressive_gap_accept_time_s if aggressive else p.gap_accept_time_s
     for j in range(n + 1):
         if j == i:
             continue
@@ -274,21 +433,21 @@ def _decide(b, i, ego, veh, n, p, rng):
     gap, v_lead = _leader(b, i, ego, veh, n, p)
     acc = _idm_accel(v, v0, gap, v_lead, aggressive, p)
     braking = veh[b, i, V_BRAKE] > 0.0
-    if not braking and _uniform(rng, b) < p[T_HB_RATE]:
-        veh[b, i, V_BRAKE] = p[T_HB_STEPS]
+    if not braking and _uniform(rng, b) < p.traffic_hard_brake_prob_per_step:
+        veh[b, i, V_BRAKE] = p.traffic_hard_brake_steps
         braking = True
     if braking:
-        acc = min(acc, -p[T_HB_DEC])
+        acc = min(acc, -p.traffic_hard_brake_decel_mps2)
         veh[b, i, V_BRAKE] -= 1.0
     veh[b, i, V_ACC] = acc
     veh[b, i, V_NTGT] = veh[b, i, V_YTGT]
 
     u_change, u_dir = _uniform(rng, b), _uniform(rng, b)
-    n_lanes, lane_w = int(p[P_LANES]), p[P_LANE_W]
+    n_lanes, lane_w = p.n_lanes, p.lane_width_m
     if n_lanes < 2 or braking or veh[b, i, V_YTGT] != veh[b, i, V_Y]:
         return
     blocked = gap < BLOCKED_LOOKAHEAD_M and v_lead < v0 - 1.0
-    if u_change >= (p[T_LC_BLOCKED] if blocked else p[T_LC_RATE]):
+    if u_change >= (p.blocked_lane_change_prob_per_step if blocked else p.lane_change_prob_per_step):
         return
     lane = _lane_of(veh[b, i, V_Y], lane_w, n_lanes)
     direction = 1 if u_dir < 0.5 else -1
@@ -301,7 +460,7 @@ def _decide(b, i, ego, veh, n, p, rng):
 
 @nb.njit(cache=True)
 def _move_traffic(b, i, ego, veh, p, ring):
-    dt = p[P_DT]
+    dt = p.dt_s
     dx = veh[b, i, V_DX] + (veh[b, i, V_V] - ego[b, 1]) * dt
     half = 0.5 * ring
     if dx >= half:
@@ -312,12 +471,12 @@ def _move_traffic(b, i, ego, veh, p, ring):
     ytgt = veh[b, i, V_NTGT]
     veh[b, i, V_YTGT] = ytgt
     diff = ytgt - veh[b, i, V_Y]
-    if abs(diff) <= p[P_LAT] + 1e-9:
+    if abs(diff) <= p.lateral_step_m + 1e-9:
         veh[b, i, V_Y] = ytgt
     else:
-        veh[b, i, V_Y] += p[P_LAT] if diff > 0 else -p[P_LAT]
+        veh[b, i, V_Y] += p.lateral_step_m if diff > 0 else -p.lateral_step_m
     v_new = veh[b, i, V_V] + veh[b, i, V_ACC] * dt
-    veh[b, i, V_V] = min(max(v_new, p[T_VFLOOR]), veh[b, i, V_VMAX])
+    veh[b, i, V_V] = min(max(v_new, p.traffic_speed_min_mps), veh[b, i, V_VMAX])
 
 
 # --- reward -----------------------------------------------------------------------------------
@@ -325,26 +484,27 @@ def _move_traffic(b, i, ego, veh, p, ring):
 def _reward(b, state, collided, p, out):
     y_e, v_e = state[b, 0], state[b, 1]
     d_lead, v_lead = state[b, 5], v_e + state[b, 6]
-    if d_lead < p[R_LOOK]:
-        v_des = min(max(v_lead, p[P_VMIN]), p[P_VMAX])
+    if d_lead < p.reward_lead_lookahead_m:
+        v_des = min(max(v_lead, p.ego_speed_min_mps), p.ego_speed_max_mps)
     else:
-        v_des = p[P_VMAX]
-    y_des = _lane_of(y_e, p[P_LANE_W], int(p[P_LANES])) * p[P_LANE_W]
-    d_safe = _safe_distance(v_e, v_lead, p[R_GAPMIN], p[R_GAPTIME])
+        v_des = p.ego_speed_max_mps
+    y_des = _lane_of(y_e, p.lane_width_m, p.n_lanes) * p.lane_width_m
+    d_safe = _safe_distance(v_e, v_lead, p.reward_gap_min_m, p.reward_gap_time_s)
     r_v = _speed_reward(v_e, v_des)
     r_y = _lane_reward(y_e, y_des)
     r_x = _gap_reward(d_lead, d_safe)
-    r_c = -p[R_COLL] if collided else 0.0
+    r_c = -p.collision_penalty if collided else 0.0
     out[b, O_SPEED], out[b, O_LANE], out[b, O_GAP], out[b, O_COLLISION] = r_v, r_y, r_x, r_c
     out[b, O_REWARD] = r_v + r_y + r_x + r_c
 
 
 # --- step -------------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
+def _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
               final_state, final_obs, scalars, flags, autoreset):
+    p = params[0]  # read per environment: a record captured by a prange loop does not lower
     n = n_traffic[b]
-    ring = 2.0 * p[P_WRAP]
+    ring = 2.0 * p.wrap_m
     a = actions[b]
     for i in range(n):
         _decide(b, i, ego, veh, n, p, rng)
@@ -354,21 +514,21 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine,
     kind = _LONG_KIND[a]
     acc = 0.0
     if kind == 1:
-        acc = p[P_ACC]
+        acc = p.accel_mps2
     elif kind == 2:
-        acc = -p[P_BRK]
+        acc = -p.brake_mps2
     elif kind == 3:
-        acc = -p[P_HBRK]
-    old_lane = _lane_of(ego[b, 0], p[P_LANE_W], int(p[P_LANES]))
-    step = p[P_LAT]
+        acc = -p.hard_brake_mps2
+    old_lane = _lane_of(ego[b, 0], p.lane_width_m, p.n_lanes)
+    step = p.lateral_step_m
     y_new = round((ego[b, 0] + _LAT_DIR[a] * step) / step) * step
-    ego[b, 0] = min(max(y_new, 0.0), (p[P_LANES] - 1.0) * p[P_LANE_W])
-    ego[b, 1] = min(max(ego[b, 1] + acc * p[P_DT], p[P_VMIN]), p[P_VMAX])
+    ego[b, 0] = min(max(y_new, 0.0), (p.n_lanes - 1.0) * p.lane_width_m)
+    ego[b, 1] = min(max(ego[b, 1] + acc * p.dt_s, p.ego_speed_min_mps), p.ego_speed_max_mps)
 
     collided = False
-    width = p[P_COL_W] - GEOMETRY_EPS_M
+    width = p.collision_width_m - GEOMETRY_EPS_M
     for i in range(n):
-        if abs(veh[b, i, V_DX]) < p[P_COL_L] and abs(veh[b, i, V_Y] - ego[b, 0]) < width:
+        if abs(veh[b, i, V_DX]) < p.collision_length_m and abs(veh[b, i, V_Y] - ego[b, 0]) < width:
             collided = True
     _observe(b, ego, veh, n_traffic, p, state)
     _normalize(b, state, affine, obs)
@@ -376,11 +536,11 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine,
     t[b] += 1
     fc_dx, fc_dv = state[b, 5], state[b, 6]
     flags[b, F_COLLISION] = collided
-    margin = _front_margin(fc_dx, fc_dv, p[S_FRONT_T], p[S_FRONT_D])
-    flags[b, F_VIOLATION] = fc_dx < p[P_SENSE] and margin <= 0.0
-    flags[b, F_LANE_CHANGE] = _lane_of(ego[b, 0], p[P_LANE_W], int(p[P_LANES])) != old_lane
+    margin = _front_margin(fc_dx, fc_dv, p.rule_front_time_s, p.rule_front_gap_m)
+    flags[b, F_VIOLATION] = fc_dx < p.sensing_range_m and margin <= 0.0
+    flags[b, F_LANE_CHANGE] = _lane_of(ego[b, 0], p.lane_width_m, p.n_lanes) != old_lane
     flags[b, F_TERMINATED] = collided
-    flags[b, F_TRUNCATED] = (not collided) and t[b] >= int(p[P_STEPS])
+    flags[b, F_TRUNCATED] = (not collided) and t[b] >= p.episode_steps
     if autoreset and (flags[b, F_TERMINATED] or flags[b, F_TRUNCATED]):
         final_state[b, :] = state[b, :]
         final_obs[b, :] = obs[b, :]
@@ -391,27 +551,29 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine,
 
 # Two module-level loops rather than one function jitted twice: numba's cache keys on the function,
 # not on the parallel flag, so one source function would share (and clobber) a cache entry.
+# ``params`` is :meth:`KernelParams.to_array`; the kernels read ``p = params[0]`` by field name.
 @nb.njit(cache=True)
-def step_serial(ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
+def step_serial(ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
                 final_state, final_obs, scalars, flags, autoreset):
     """Step every environment on one thread (lowest call overhead; used for small batches)."""
     for b in range(ego.shape[0]):
-        _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
+        _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
                   final_state, final_obs, scalars, flags, autoreset)
 
 
 @nb.njit(cache=True, parallel=True)
-def step_parallel(ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
+def step_parallel(ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
                   final_state, final_obs, scalars, flags, autoreset):
     """Step every environment, spreading them over numba's threads."""
     for b in nb.prange(ego.shape[0]):
-        _step_one(b, ego, veh, n_traffic, t, rng, actions, p, speeds, cells, affine, state, obs,
+        _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
                   final_state, final_obs, scalars, flags, autoreset)
 
 
 @nb.njit(cache=True)
-def reset_serial(mask, ego, veh, n_traffic, t, rng, p, speeds, cells, affine, state, obs):
+def reset_serial(mask, ego, veh, n_traffic, t, rng, params, speeds, cells, affine, state, obs):
     """Reset the environments selected by ``mask``."""
+    p = params[0]
     for b in range(ego.shape[0]):
         if mask[b]:
             _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells)
@@ -419,7 +581,10 @@ def reset_serial(mask, ego, veh, n_traffic, t, rng, p, speeds, cells, affine, st
             _normalize(b, state, affine, obs)
 
 
-observe = _observe
-"""Rebuild the state of one environment from its arrays (after loading a scene)."""
+@nb.njit(cache=True)
+def observe(b, ego, veh, n_traffic, params, state):
+    """Rebuild the state of environment ``b`` from its arrays (after loading a scene)."""
+    _observe(b, ego, veh, n_traffic, params[0], state)
+
 
 assert STATE_DIM == 20

@@ -1,7 +1,7 @@
 """The agent's normalized observation: an affine map of the 20 physical affordance indicators.
 
 ``ego_y / lane_width``, ``(v - v_min) / (v_max - v_min)`` and, per slot, ``dx / sensing_range``,
-``dv / (v_max - v_min)``, ``dy / lane_width`` (with DESIGN's defaults: ``d/120``, ``(v - 22)/10``,
+``dv / (v_max - v_min)``, ``dy / lane_width`` (with the default config: ``d/120``, ``(v - 22)/10``,
 ``dv/10``, ``y/3.6``). Datasets store physical units; this is the one place that maps them.
 
 >>> import numpy as np

@@ -1,4 +1,4 @@
-"""Reward terms of seed eqs. (2)-(4), one small function each.
+"""Reward terms of the paper's eqs. (2)-(4), one small function each.
 
 The functions are plain arithmetic, so the same code runs on numpy arrays (analysis, tests) and is
 compiled by numba for scalars inside the simulator kernel. All terms are <= 0; a perfect step earns 0.

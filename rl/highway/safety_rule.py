@@ -1,4 +1,4 @@
-"""The static safety rule of seed eq. (static) and time to collision, as pure vectorized functions.
+"""The static safety rule of the paper's eq. (static) and time to collision, as pure vectorized functions.
 
 The rule ``d - T_min * v_close > d_min`` is checked on the 20-dimensional physical state: for the front
 vehicle in the ego lane (``v_close = v_ego - v_front = -dv``) and, for a lateral action, for the front
@@ -113,7 +113,7 @@ def safe_action_by_ttc(ttc_s: np.ndarray, rule: SafetyRuleConfig) -> np.ndarray:
 def predict_constant_speed(states: np.ndarray, actions: np.ndarray, cfg: HighwayConfig) -> np.ndarray:
     """One-step outcome of ``actions`` with traffic at constant speed (the handcrafted check's model).
 
-    Positions advance with the current speeds (seed eqs. 5-7: x(t+1) = x + v dt), the ego speed takes
+    Positions advance with the current speeds (the paper's eqs. 5-7: x(t+1) = x + v dt), the ego speed takes
     the action's acceleration, and a lateral action shifts every slot's dy by the lateral step.
     Empty slots keep their sentinel distance; their dv follows the new ego speed like a real one.
     """

@@ -129,7 +129,10 @@ class HighwaySim:
         self.autoreset = autoreset
         use_parallel = self.num_envs >= PARALLEL_MIN_ENVS if parallel is None else parallel
         self._step_kernel = K.step_parallel if use_parallel else K.step_serial
-        self._params, self._speeds = K.params_from_config(self.config)
+        # the config values the kernels read, by name; they get them as a one-row structured array
+        self.kernel_params = K.KernelParams.from_config(self.config)
+        self._params = self.kernel_params.to_array()
+        self._speeds = np.asarray(self.config.traffic.speed_choices_mps, dtype=np.float64)
         B, N = self.num_envs, max(1, self.config.traffic.count_max)
         cells = self.config.n_lanes * int(2 * self.config.wrap_m // self.config.traffic.spawn_cell_m)
         self._ego = np.zeros((B, 2))

@@ -1,16 +1,13 @@
 """collect and the datasets commands through the CLI, including the exact MCAP round trip."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
+
+from ..conftest import run_cli as cli
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def cli(*args):
-    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True,
-                          text=True, timeout=300)
 
 
 def test_collect_inspect_and_mcap_round_trip(tmp_path):

@@ -34,9 +34,10 @@ def make_frame() -> pd.DataFrame:
             obs[3] = np.float32(-0.0)
             obs[4] = np.float32(1e-40)  # subnormal
             rows.append({
-                "episode_id": 10 + episode, "step": step, "obs": obs,
+                "episode_id": 10 + episode, "step": step, "state": obs,
                 "policy_action": int(rng.integers(8)), "action": int(rng.integers(8)),
-                "reward": np.float32(rng.normal()), "next_obs": rng.normal(0.0, 30.0, 20).astype(np.float32),
+                "reward": np.float32(rng.normal()),
+                "next_state": rng.normal(0.0, 30.0, 20).astype(np.float32),
                 "terminated": step == 4 and episode == 0, "truncated": step == 4 and episode == 1,
                 "collision": step == 4 and episode == 0, "override": bool(step % 2),
                 "rule_violation": step == 3, "n_traffic": n, "seed": 2**40 + episode,
@@ -55,7 +56,7 @@ def make_frame() -> pd.DataFrame:
 def good_record(**changes) -> dict:
     """A valid step message (as a Python dict), with ``changes`` applied."""
     record = {name: 0 for name in ("episode_id", "step", "policy_action", "action", "n_traffic", "seed")}
-    record.update(reward=0.5, ego_y=0.0, ego_v=25.0, obs=[0.0] * 20, next_obs=[1.0] * 20,
+    record.update(reward=0.5, ego_y=0.0, ego_v=25.0, state=[0.0] * 20, next_state=[1.0] * 20,
                   traffic_dx=[], traffic_y=[], traffic_v=[])
     record.update(dict.fromkeys(("terminated", "truncated", "collision", "override", "rule_violation"),
                                 False))
@@ -174,7 +175,7 @@ def test_lane_geometry_follows_arguments(tmp_path, frame):
 
 
 @pytest.mark.parametrize(("bad", "field", "index"), [
-    ({"obs": [0.0] * 19}, "obs", 1),
+    ({"state": [0.0] * 19}, "state", 1),
     ({"action": 9}, "action", 1),
     ({"policy_action": -1}, "policy_action", 1),
     ({"terminated": 1}, "terminated", 1),
@@ -182,7 +183,7 @@ def test_lane_geometry_follows_arguments(tmp_path, frame):
     ({"reward": "high"}, "reward", 1),
     ({"n_traffic": 2, "traffic_dx": [1.0, 2.0], "traffic_y": [0.0], "traffic_v": [20.0, 21.0]},
      "traffic_y", 1),
-    ({"next_obs": [0.0] * 19 + [True]}, "next_obs", 1),
+    ({"next_state": [0.0] * 19 + [True]}, "next_state", 1),
     ({"ego_v": 1e39}, "ego_v", 1),
 ])
 def test_bad_field_names_index_topic_and_field(tmp_path, bad, field, index):
@@ -195,10 +196,10 @@ def test_bad_field_names_index_topic_and_field(tmp_path, bad, field, index):
     assert text.startswith(f"message {index} on {STEP_TOPIC}: field '{field}'")
 
 
-def test_obs_of_length_19_message(tmp_path):
+def test_state_of_length_19_message(tmp_path):
     path = tmp_path / "bad.mcap"
-    write_by_hand(path, [good_record()] * 3 + [good_record(obs=[0.0] * 19)])
-    with pytest.raises(McapFormatError, match=r"^message 3 on /safelane/step: field 'obs' must be a "
+    write_by_hand(path, [good_record()] * 3 + [good_record(state=[0.0] * 19)])
+    with pytest.raises(McapFormatError, match=r"^message 3 on /safelane/step: field 'state' must be a "
                                               r"list of 20 numbers$"):
         import_mcap(path)
 
@@ -307,8 +308,8 @@ def test_export_is_atomic_and_leaves_no_temporary_file(tmp_path, frame):
 def test_failed_export_keeps_old_file_and_leaves_no_temporary(tmp_path, frame):
     path = tmp_path / "rollout.mcap"
     path.write_bytes(b"old content")
-    frame.at[7, "obs"] = frame.at[7, "obs"][:19]
-    with pytest.raises(McapFormatError, match="cannot export row 7: field 'obs' must be a list of 20"):
+    frame.at[7, "state"] = frame.at[7, "state"][:19]
+    with pytest.raises(McapFormatError, match="cannot export row 7: field 'state' must be a list of 20"):
         export_mcap(frame, path, "ds")
     assert [p.name for p in tmp_path.iterdir()] == ["rollout.mcap"]
     assert path.read_bytes() == b"old content"
@@ -339,3 +340,13 @@ def test_step_messages_are_plain_json(exported):
     assert channel.message_encoding == "json"
     assert json.loads(schema.data) == STEP_JSON_SCHEMA
     assert set(json.loads(message.data)) == set(COLUMNS)
+
+
+def test_messages_of_schema_1_with_obs_fields_import_under_the_new_names(tmp_path):
+    old = good_record()
+    old["obs"], old["next_obs"] = old.pop("state"), old.pop("next_state")
+    path = tmp_path / "old.mcap"
+    write_by_hand(path, [old, {**old, "step": 1}])
+    frame, _ = import_mcap(path)
+    assert list(frame.columns) == list(COLUMNS) and "obs" not in frame.columns
+    assert list(frame["next_state"].iloc[1]) == [1.0] * 20

@@ -15,6 +15,8 @@ from safelane.datasets.validate import diff, validate
 from safelane.datasets.windows import SequenceWindows
 from safelane.training.collect import CollectConfig, collect
 
+from ..conftest import run_cli as cli
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -41,7 +43,7 @@ def test_publish_read_and_lineage(tmp_path):
     df = store.read_pandas("rollouts")                            # bare name = latest
     assert len(df) == m2.rows
     assert df["episode_id"].nunique() == 24 and df["episode_id"].max() == 23
-    assert df["obs"].iloc[0].shape == (20,) and df["obs"].iloc[0].dtype == np.float32
+    assert df["state"].iloc[0].shape == (20,) and df["state"].iloc[0].dtype == np.float32
     assert (df["traffic_dx"].map(len) == df["n_traffic"]).all()
     assert validate(store, v2) == []
     d = diff(store, v1, v2)
@@ -101,7 +103,7 @@ def test_newer_major_format_is_refused(tmp_path):
     rule_collect(store)
     mpath = tmp_path / "rollouts" / "manifests" / "v1.json"
     data = json.loads(mpath.read_text())
-    data["schema_version"] = "2.0"
+    data["schema_version"] = "3.0"
     mpath.write_text(json.dumps(data))
     with pytest.raises(StoreError, match="upgrade safelane"):
         store.manifest("rollouts@v1")
@@ -159,8 +161,8 @@ def test_sigkilled_collector_leaves_no_version_and_the_next_collect_works(tmp_pa
 def test_windows_from_a_version_never_cross_episodes(tmp_path):
     store = DatasetStore(tmp_path)
     v1 = rule_collect(store, episodes=8)
-    cols = store.read_arrays(v1, ("episode_id", "obs", "next_obs", "action"))
-    w = SequenceWindows.build(cols["episode_id"], cols["obs"], cols["next_obs"], cols["action"],
+    cols = store.read_arrays(v1, ("episode_id", "state", "next_state", "action"))
+    w = SequenceWindows.build(cols["episode_id"], cols["state"], cols["next_state"], cols["action"],
                               history=10, horizon=5)
     batch = w.get(np.arange(len(w)))
     assert batch.states.shape == (len(w), 10, 20) and batch.targets.shape == (len(w), 5, 20)
@@ -168,8 +170,8 @@ def test_windows_from_a_version_never_cross_episodes(tmp_path):
     # consecutive history states and targets follow each other inside one episode
     first = w.get(np.array([0]))
     ep0 = cols["episode_id"] == cols["episode_id"][0]
-    np.testing.assert_array_equal(first.states[0], cols["obs"][ep0][:10])
-    np.testing.assert_array_equal(first.targets[0], cols["obs"][ep0][10:15])
+    np.testing.assert_array_equal(first.states[0], cols["state"][ep0][:10])
+    np.testing.assert_array_equal(first.targets[0], cols["state"][ep0][10:15])
     train, val, test = w.split(seed=0)
     parts = [set(w.window_episode[p]) for p in (train, val, test)]
     assert not (parts[0] & parts[1] or parts[0] & parts[2] or parts[1] & parts[2])
@@ -194,10 +196,11 @@ def test_duckdb_and_polars_read_a_version_from_its_file_list(tmp_path):
     ("collect", "--policy", "rule", "--episodes", "2", "--dataset", "r", "--parent", "r@v4"),
 ])
 def test_cli_bad_ids_are_one_line(tmp_path, args):
-    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args, "--store", str(tmp_path)],
-                       capture_output=True, text=True, timeout=300)
+    store = tmp_path / "store"
+    r = cli(*args, "--store", store)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert not any(tmp_path.iterdir()) or not (tmp_path / "x").exists()
+    assert not store.exists() or not any(store.iterdir())  # nothing was created, inside or beside it
+    assert [p.name for p in tmp_path.iterdir()] in ([], ["store"])
 
 
 def test_readme_duckdb_and_polars_snippet_runs(tmp_path):
@@ -212,3 +215,18 @@ def test_readme_duckdb_and_polars_snippet_runs(tmp_path):
     assert mean == pytest.approx(df["reward"].mean(), rel=1e-5) and crashes == df["collision"].sum()
     per_episode = pl.scan_parquet(files).group_by("episode_id").agg(pl.col("reward").sum()).collect()
     assert per_episode.height == 4
+
+
+def test_files_of_schema_1_read_with_the_state_columns_renamed(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    store = DatasetStore(tmp_path)
+    rule_collect(store, episodes=4)
+    table = store.read_table("rollouts@v1")
+    legacy = {"state": "obs", "next_state": "next_obs"}
+    old = table.rename_columns([legacy.get(n, n) for n in table.schema.names])
+    sink = pa.BufferOutputStream()
+    pq.write_table(old, sink)
+    back = store.parse_file(sink.getvalue(), "old file")
+    assert back.schema.names == table.schema.names and back.equals(table)

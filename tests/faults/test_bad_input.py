@@ -134,7 +134,7 @@ def test_any_number_for_lr_is_refused_in_one_line_when_it_cannot_work(tmp_path, 
         ok = 0 < float(text) <= 1  # learning rates are in (0, 1]
     except ValueError:
         ok = False
-    assert ("--lr" in err) == (not ok), (text, err)
+    assert ("lr must be" in err or "--lr" in err) == (not ok), (text, err)
 
 
 @FUZZ

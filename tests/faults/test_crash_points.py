@@ -180,9 +180,9 @@ def whole_loop(tmp_path_factory):
     return iterate_outputs(kill_then_rerun(ITERATE, "--run-dir", run, None))
 
 
-@pytest.mark.parametrize("point", ["train:step:3", "loop:agent", "store:after-manifest:1", "loop:fit",
-                                   "train:step:700", "loop:train:2", "store:after-manifest:3",
-                                   "loop:evaluate:2"])
+@pytest.mark.parametrize("point", ["train:step:3", "stage:agent", "store:after-manifest:1", "stage:fit",
+                                   "train:step:700", "stage:train:2", "store:after-manifest:3",
+                                   "stage:evaluate:2"])
 def test_iterate_recovers(whole_loop, tmp_path, point):
     run = kill_then_rerun(ITERATE, "--run-dir", tmp_path / "loop", point)
     text, evals, arrays = iterate_outputs(run)

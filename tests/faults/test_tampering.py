@@ -48,7 +48,7 @@ def world(tmp_path_factory) -> Path:
         r = cli(*args)
         assert r.returncode == 0, (args, r.stderr)
     assert killed(cli(*REPRODUCE, "--out", w / "repro", crash="stage:collect"))
-    assert killed(cli(*ITERATE, "--run-dir", w / "loop", crash="loop:dataset"))
+    assert killed(cli(*ITERATE, "--run-dir", w / "loop", crash="stage:dataset"))
     return w
 
 

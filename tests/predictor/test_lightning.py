@@ -19,7 +19,7 @@ def windows_from_rollouts(episodes=12):
     eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=0)
     ep = np.concatenate([np.full(len(e.reward), i) for i, e in enumerate(eps)])
     cat = lambda f: np.concatenate([getattr(e, f) for e in eps])  # noqa: E731
-    return SequenceWindows.build(ep, cat("obs").astype(np.float32), cat("next_obs").astype(np.float32),
+    return SequenceWindows.build(ep, cat("state").astype(np.float32), cat("next_state").astype(np.float32),
                                  cat("action"), history=10, horizon=5)
 
 

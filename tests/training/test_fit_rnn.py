@@ -2,14 +2,12 @@
 
 import json
 import pickle
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-import cli
+from safelane import cli
 from safelane.core.errors import ConfigError
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore
@@ -18,6 +16,8 @@ from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy
 from safelane.training.fit_rnn import FitConfig, fit_rnn
+
+from ..conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png")
@@ -173,8 +173,8 @@ def test_nan_in_the_data_is_refused(tmp_path, capsys):
     store = DatasetStore(tmp_path / "s")
 
     def poison(columns):
-        columns["obs"] = np.array(columns["obs"], copy=True)
-        columns["obs"][7, 3] = np.nan
+        columns["state"] = np.array(columns["state"], copy=True)
+        columns["state"][7, 3] = np.nan
 
     publish(store, "bad", 4, seed=0, mutate=poison)
     code, _, err = run(capsys, "fit-rnn", "--dataset", "bad", "--run-dir", str(tmp_path / "x"),
@@ -188,8 +188,7 @@ def test_a_pickle_given_as_init_from_is_refused_without_running(store_dir, tmp_p
     evil.write_bytes(pickle.dumps(_Payload(str(marker))))
     args = ["fit-rnn", "--dataset", "roll", "--run-dir", str(tmp_path / "x"), "--init-from", str(evil),
             "--store", str(store_dir)]
-    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True, text=True,
-                       timeout=300)
+    r = run_cli(*args)
     assert r.returncode == 2 and "sha256" in r.stderr and not marker.exists()
 
 
@@ -217,6 +216,26 @@ def test_a_fit_that_diverges_writes_no_artifact(store_dir, tmp_path, monkeypatch
 def test_learning_rates_outside_0_1_are_refused(store_dir, tmp_path, capsys, lr):
     code, _, err = run(capsys, "fit-rnn", "--dataset", "roll", "--run-dir", str(tmp_path / "p"), "--lr", lr,
                        "--store", str(store_dir))
-    assert code == 2 and "--lr" in err and len(err.strip().splitlines()) == 1
+    assert code == 2 and ("lr must be" in err or "--lr" in err) and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "p").exists()
 
+
+
+def test_replay_mix_keeps_new_windows_and_a_seeded_share_of_old_ones():
+    from safelane.datasets.windows import SequenceWindows
+    from safelane.training.fit_rnn import replay_mix
+
+    episodes = np.repeat(np.arange(10), 20)                       # 10 episodes of 20 steps
+    states = np.zeros((len(episodes), 20), np.float32)
+    windows = SequenceWindows.build(episodes, states, states, np.zeros(len(episodes), np.int64), 2, 2)
+    split = (np.arange(len(windows)), np.arange(0), np.arange(len(windows))[:5])
+    mixed = replay_mix(windows, split, new_from=8, fraction=0.25, seed=3)
+    part = mixed[0]
+    episode = windows.window_episode[part]
+    new_total = int((windows.window_episode >= 8).sum())
+    assert (episode >= 8).sum() == new_total                     # every new window is kept
+    assert (episode < 8).sum() == round(new_total * 0.25 / 0.75)  # old ones are a quarter of the mix
+    assert np.all(np.diff(part) > 0)                              # sorted, no repeats
+    assert np.array_equal(mixed[0], replay_mix(windows, split, 8, 0.25, seed=3)[0])
+    assert not np.array_equal(mixed[0], replay_mix(windows, split, 8, 0.25, seed=4)[0])
+    assert len(mixed[1]) == 0 and len(mixed[2]) == 0              # no new windows there: none kept

@@ -6,11 +6,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
+from safelane import cli
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
 from safelane.training import iterate as iterate_module
 from safelane.training.checkpoint import load_checkpoint
+
+pytestmark = pytest.mark.slow  # end-to-end loops (minutes); `make test-slow` and CI run them
 
 ARGS = ("--iterations", "2", "--episodes-per-iteration", "3", "--collect-episodes", "20",
         "--fit-epochs", "1", "--eval-episodes", "10", "--no-progress")

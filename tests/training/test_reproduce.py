@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-import cli
+from safelane import cli
 from safelane.predictor.artifact import save_artifact
 from safelane.predictor.features import Normalizer
 from safelane.predictor.model import PredictorConfig, StatePredictor
@@ -17,6 +17,7 @@ def run(capsys, *args):
     return code, out.out, out.err
 
 
+@pytest.mark.slow
 def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
     out = tmp_path / "repro"
     args = ("reproduce", "--episodes", "4", "--collect-episodes", "20", "--eval-episodes", "10",
@@ -46,7 +47,7 @@ def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
 def test_reproduce_refuses_another_scale_in_the_same_directory(tmp_path, capsys):
     (tmp_path / "stages.json").write_text(json.dumps({"scale": {"episodes": 1}, "done": {}}))
     code, _, err = run(capsys, "reproduce", "--out", str(tmp_path), "--no-progress")
-    assert code == 2 and "another scale" in err
+    assert code == 2 and "other settings" in err
 
 
 def artifact(path, dt_s):
@@ -56,7 +57,7 @@ def artifact(path, dt_s):
 
 
 @pytest.mark.parametrize("extra, message", [
-    ((), "needs --predictor"),
+    ((), "needs predictor"),
     (("--predictor", "missing.safetensors"), "does not exist"),
     (("--predictor", "{dt}"), "dt_s is 0.5 in the artifact but the environment needs 1.0"),
 ])

@@ -7,7 +7,7 @@ from safelane.training.simulate import SimulateConfig, format_table, run_simulat
 
 
 def test_runs_exactly_the_requested_episodes():
-    report = run_simulate(SimulateConfig(episodes=37, num_envs=8, traffic_min=5, traffic_max=25),
+    report = run_simulate(SimulateConfig(episodes=37, num_envs=8),
                           progress=False)
     assert report.overall.episodes == 37
     assert sum(d.episodes for d in report.densities) == 37

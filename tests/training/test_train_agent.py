@@ -17,6 +17,8 @@ from safelane.training.checkpoint import CheckpointError
 from safelane.training.evaluate import EvaluateConfig, evaluate, load_agents
 from safelane.training.train_agent import TrainAgentConfig, train_agent
 
+from ..conftest import run_cli as cli
+
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = DDQNConfig(learning_starts=100, buffer_size=5000, collision_buffer_size=1000,
                    epsilon_decay_steps=2000, target_sync_every=100)
@@ -28,9 +30,6 @@ def small_cfg(**kw):
     return TrainAgentConfig(**(base | kw))
 
 
-def cli(*args):
-    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True,
-                          text=True, timeout=600)
 
 
 def rows(path):
@@ -245,3 +244,19 @@ def test_a_directory_with_other_files_is_not_taken_over(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match="holds other files"):
         train_agent(small_cfg(episodes=2), tmp_path, progress=False)
+
+
+def test_nested_options_reach_the_run_and_its_saved_config_replays_it(tmp_path):
+    args = ["train-agent", "--safety", "handcrafted", "--episodes", "3", "--eval-every", "2",
+            "--eval-episodes", "2", "--ddqn.lr", "5e-4", "--highway.traffic.aggressive-share", "0.3",
+            "--no-progress"]
+    assert cli(*args, "--run-dir", tmp_path / "a").returncode == 0
+    recorded = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert recorded["ddqn"]["lr"] == 5e-4 and recorded["highway"]["traffic"]["aggressive_share"] == 0.3
+    r = cli("train-agent", "--config", tmp_path / "a" / "config.yaml", "--run-dir", tmp_path / "b",
+            "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "b" / "config.json").read_text()) == recorded
+    for name in ("metrics.csv", "evals.csv"):
+        assert rows(tmp_path / "a" / name) == rows(tmp_path / "b" / name)
+    np.testing.assert_array_equal(theta(tmp_path / "a"), theta(tmp_path / "b"))

@@ -78,3 +78,32 @@ def test_compiled_check_equals_reference_on_random_states():
         np.testing.assert_array_equal(fast.replacement, ref.replacement)
         np.testing.assert_allclose(fast.margin_m, ref.margin_m, rtol=1e-12, atol=1e-9)
         states = sim.step(actions).states
+
+
+@pytest.mark.parametrize(("brake_ttc_s", "replacement"), [(4.0, Action.BRAKE), (3.9, Action.MAINTAIN)])
+def test_pre_action_reads_the_configured_brake_ttc(brake_ttc_s, replacement):
+    # TTC = (28 - 8) / 5 = 4.0 s: braking with the default T_b = 4 s, maintain once T_b is below it
+    from dataclasses import replace
+
+    from safelane.rl.agent.safety import reference_pre_action
+
+    cfg = replace(CFG, rule=replace(CFG.rule, brake_ttc_s=brake_ttc_s))
+    module = HandcraftedSafety(cfg, penalty=10.0)
+    assert module.check_params.brake_ttc_s == brake_ttc_s
+    s, a = state(Scene(3.6, 27.0, ((28.0, 3.6, 22.0),))), np.array([Action.ACCELERATE])
+    verdict = module.pre_action(s, a)
+    assert verdict.unsafe[0] and verdict.replacement[0] == replacement
+    assert reference_pre_action(s, a, cfg).replacement[0] == replacement
+
+
+def test_pre_action_reads_the_configured_rear_gap():
+    # the lane change of test_lane_change_into_closing_rear_vehicle_is_caught: the predicted rear gap is
+    # 20 - 6 = 14 m closing at 6 m/s, margin 14 - T_min * 6 - d_min: -10 m by default, 14 m with zeros
+    from dataclasses import replace
+
+    cfg = replace(CFG, rule=replace(CFG.rule, rear_gap_m=0.0, rear_time_s=0.0))
+    module = HandcraftedSafety(cfg, penalty=10.0)
+    assert (module.check_params.rear_gap_m, module.check_params.rear_time_s) == (0.0, 0.0)
+    s = state(Scene(3.6, 26.0, ((-20.0, 7.2, 32.0),)))
+    assert MODULE.pre_action(s, np.array([Action.MAINTAIN_LEFT])).unsafe[0]
+    assert not module.pre_action(s, np.array([Action.MAINTAIN_LEFT])).unsafe[0]

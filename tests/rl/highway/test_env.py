@@ -156,6 +156,16 @@ def test_stable_baselines3_dqn_trains_on_env():
     env = gym.make(ENV_ID)
     model = sb3.DQN("MlpPolicy", env, learning_starts=64, batch_size=32, buffer_size=1000,
                     train_freq=4, policy_kwargs={"net_arch": [100, 100]}, seed=0, device="cpu")
+    before = [p.detach().clone() for p in model.q_net.parameters()]
     model.learn(total_timesteps=600)
-    action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
-    assert 0 <= int(action) < 8
+    assert model.num_timesteps == 600 and model._n_updates >= (600 - 64) // 4
+    after = [p.detach().numpy() for p in model.q_net.parameters()]
+    assert any(not np.array_equal(a.numpy(), b) for a, b in zip(before, after, strict=True))
+    obs, _ = env.reset(seed=0)
+    ended, steps = False, 0
+    while not ended:  # the trained greedy policy drives a whole episode through the standard API
+        action, _ = model.predict(obs, deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(int(action))
+        assert np.isfinite(reward) and env.observation_space.contains(obs)
+        ended, steps = terminated or truncated, steps + 1
+    assert 1 <= steps <= 200

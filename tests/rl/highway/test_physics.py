@@ -29,7 +29,7 @@ def one_step(config, scene, action):
     ],
 )
 def test_one_step_of_each_action(quiet_config, action, y_m, v_mps):
-    # A car 50 m ahead at 25 m/s: positions advance with the *old* speeds (seed eq. 5),
+    # A car 50 m ahead at 25 m/s: positions advance with the *old* speeds (the paper's eq. 5),
     # so dx = 50 + (25 - 27) * 1 s = 48 whatever the action; dv uses the new ego speed.
     _, r = one_step(quiet_config, Scene(3.6, 27.0, ((50.0, 3.6, 25.0),)), action)
     state = r.states[0]

@@ -1,4 +1,4 @@
-"""Reward terms of seed eqs. (2)-(4) and their use in the simulator."""
+"""Reward terms of the paper's eqs. (2)-(4) and their use in the simulator."""
 
 import math
 

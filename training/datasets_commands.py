@@ -1,0 +1,247 @@
+"""``datasets ACTION``: inspect, validate, compare, export and import versions of the rollout store.
+
+The work is done by :mod:`safelane.datasets` (store, validate, publishing); this module holds each
+action's options, its run and its text output. It imports nothing heavy at import time, so these
+commands start without torch, Lightning or the simulator.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from safelane.core.options import Command, Session, positional
+
+
+def _store(root: str | None):
+    from safelane.datasets.store import DatasetStore, store_root
+
+    return DatasetStore(store_root(root))
+
+
+@dataclass(frozen=True)
+class ListOptions:
+    """Options of ``safelane datasets list``."""
+
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+@dataclass(frozen=True)
+class Listing:
+    """Every version, and the ones whose manifest could not be read."""
+
+    versions: list[dict[str, Any]]
+    """id, rows, episodes and created_at of each readable version."""
+    unreadable: list[str] = field(default_factory=list)
+    """One line per manifest that could not be read."""
+
+
+def _list(options: ListOptions, session: Session) -> Listing:
+    import sys
+
+    from safelane.core.options import one_line
+    from safelane.datasets.store import StoreError
+
+    store, listing = _store(options.store), Listing([])
+    for name in store.names():
+        for v in store.versions(name):
+            try:
+                m = store.manifest(f"{name}@v{v}")
+            except StoreError as exc:
+                listing.unreadable.append(str(exc))
+                print(f"safelane datasets list: {one_line(str(exc))}", file=sys.stderr)
+                continue
+            listing.versions.append({"id": m.id, "rows": m.rows, "episodes": m.episodes,
+                                     "created_at": m.created_at})
+    return listing
+
+
+def _render_list(listing: Listing, options: ListOptions) -> str:
+    return "\n".join(f"{v['id']}\t{v['rows']} rows\t{v['episodes']} episodes\t{v['created_at']}"
+                     for v in listing.versions)
+
+
+LIST = Command(config=ListOptions, run=_list, render=_render_list, progress=False, config_file=False,
+               exit_code=lambda listing: 1 if listing.unreadable else 0,
+               description="One version id per line, with rows, episodes and date. Exits 1 if a manifest "
+                           "cannot be read (each named on stderr).")
+"""``safelane datasets list``."""
+
+
+@dataclass(frozen=True)
+class ShowOptions:
+    """Options of ``safelane datasets show``."""
+
+    id: str = positional()
+    """NAME or NAME@vN."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def _show(options: ShowOptions, session: Session):
+    store = _store(options.store)
+    manifest = store.manifest(options.id)
+    return manifest, store.lineage(manifest.id)
+
+
+def _render_show(shown, options: ShowOptions) -> str:
+    m, lineage = shown
+    prov, st = m.provenance, m.statistics
+    reward = st.get("reward")
+    mean = f"{reward['mean']:.3f}" if isinstance(reward, dict) and isinstance(reward.get("mean"),
+                                                                                int | float) else "?"
+    return "\n".join([
+        f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)",
+        f"  created  {m.created_at}; schema {m.schema_version}",
+        f"  parents  {', '.join(m.parents) or '-'}  (lineage: {' <- '.join(lineage)})",
+        f"  policy   {prov.get('policy')}  checkpoint sha256 {prov.get('policy_checkpoint_sha256')}",
+        f"  command  {prov.get('command')}",
+        f"  code     {prov.get('code_version')}; seed {prov.get('seed')}",
+        f"  collisions {st.get('collisions')}, overrides {st.get('overrides')}, "
+        f"truncations {st.get('truncations')}; reward mean {mean}"])
+
+
+SHOW = Command(config=ShowOptions, run=_show, render=_render_show, progress=False, config_file=False,
+               to_json=lambda shown: json.loads(shown[0].to_json()),
+               description="Rows, episodes, size, parents and lineage, provenance and statistics of a "
+                           "version; --json prints its whole manifest.")
+"""``safelane datasets show``."""
+
+
+@dataclass(frozen=True)
+class ValidateOptions:
+    """Options of ``safelane datasets validate``."""
+
+    id: str = positional()
+    """NAME or NAME@vN."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+@dataclass(frozen=True)
+class Validation:
+    """The outcome of ``datasets validate``."""
+
+    id: str
+    """The version checked."""
+    rows: int
+    """Rows its manifest records."""
+    problems: list[str]
+    """Every problem found (empty when sound)."""
+
+
+def _validate(options: ValidateOptions, session: Session) -> Validation:
+    from safelane.datasets.validate import validate
+
+    store = _store(options.store)
+    problems = validate(store, options.id)
+    ident = store.resolve(options.id)
+    return Validation(str(ident), 0 if problems else store.manifest(ident).rows, problems)
+
+
+def _render_validate(result: Validation, options: ValidateOptions) -> str:
+    if result.problems:
+        return "\n".join([f"{result.id}: {len(result.problems)} problem(s)",
+                          *(f"  {line}" for line in result.problems)])
+    return f"{result.id}: ok ({result.rows} rows verified)"
+
+
+VALIDATE = Command(config=ValidateOptions, run=_validate, render=_render_validate, progress=False,
+                   config_file=False, exit_code=lambda result: 1 if result.problems else 0,
+                   description="Recompute every file's sha256 and check the manifest, schema, rows and "
+                               "episodes of a version. Exits 1 and lists the problems if any.")
+"""``safelane datasets validate``."""
+
+
+@dataclass(frozen=True)
+class DiffOptions:
+    """Options of ``safelane datasets diff``."""
+
+    a: str = positional()
+    """The first version, NAME@vN."""
+    b: str = positional()
+    """The second version."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def _diff(options: DiffOptions, session: Session) -> dict[str, Any]:
+    from safelane.datasets.validate import diff
+
+    return diff(_store(options.store), options.a, options.b)
+
+
+def _render_diff(out: dict[str, Any], options: DiffOptions) -> str:
+    changed = sorted(out["feature_mean_change"].items(), key=lambda kv: -abs(kv[1]))[:5]
+    return "\n".join([
+        f"{out['a']} -> {out['b']}: rows {out['rows'][0]} -> {out['rows'][1]}, episodes "
+        f"{out['episodes'][0]} -> {out['episodes'][1]}, files shared {out['files_shared']}, only in "
+        f"{out['a']} {out['files_only_in_a']}, only in {out['b']} {out['files_only_in_b']}",
+        f"  policy {out['policy'][0]} -> {out['policy'][1]}; collisions {out['collisions'][0]} -> "
+        f"{out['collisions'][1]}; overrides {out['overrides'][0]} -> {out['overrides'][1]}",
+        "  largest feature mean changes: " + ", ".join(f"{k} {v:+.3f}" for k, v in changed)])
+
+
+DIFF = Command(config=DiffOptions, run=_diff, render=_render_diff, progress=False, config_file=False,
+               to_json=lambda out: out,
+               description="Compare two versions: rows, episodes, shared files, policy, collisions, "
+                           "overrides and the largest changes of the feature means.")
+"""``safelane datasets diff``."""
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """Options of ``safelane datasets export-mcap``."""
+
+    id: str = positional()
+    """NAME or NAME@vN."""
+    out: str
+    """The .mcap file to write (replaced atomically)."""
+    episodes: tuple[int, ...] | None = None
+    """Episode ids to write, e.g. 0,3 (default: all)."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def _export(options: ExportOptions, session: Session) -> tuple[str, int]:
+    from safelane.core.fileio import check_file_target
+    from safelane.datasets.publishing import export_mcap_version
+
+    check_file_target(options.out, "out")
+    episodes = None if options.episodes is None else list(options.episodes)
+    return export_mcap_version(_store(options.store), options.id, options.out, episodes)
+
+
+EXPORT_MCAP = Command(config=ExportOptions, run=_export, progress=False, config_file=False, to_json=None,
+                      render=lambda done, options: f"wrote {done[1]} steps of {done[0]} to {options.out}",
+                      description="Write a version (or some of its episodes) as MCAP for Foxglove: one "
+                                  "step channel plus a 3D scene of the road and the vehicles.")
+"""``safelane datasets export-mcap``."""
+
+
+@dataclass(frozen=True)
+class ImportOptions:
+    """Options of ``safelane datasets import-mcap``."""
+
+    path: str = positional()
+    """An .mcap written by export-mcap."""
+    dataset: str
+    """Dataset name of the new version."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def _import(options: ImportOptions, session: Session) -> str:
+    from safelane.datasets.publishing import import_mcap_version
+
+    return import_mcap_version(_store(options.store), options.dataset, options.path,
+                               command=session.command_line)
+
+
+IMPORT_MCAP = Command(config=ImportOptions, run=_import, render=lambda version, options: version,
+                      progress=False, config_file=False, to_json=None,
+                      description="Read the step channel of an MCAP file back and publish it as a new "
+                                  "version (checked first: refused unless it would pass validate).")
+"""``safelane datasets import-mcap``."""
