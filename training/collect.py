@@ -81,7 +81,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
     parent_id, parent_manifest = None, None
     if cfg.parent is not None:
         if parse_id(cfg.parent).name != cfg.dataset:
-            raise StoreError(f"--parent {cfg.parent} is not a version of {cfg.dataset}")
+            raise StoreError(f"parent {cfg.parent} is not a version of {cfg.dataset}")
         parent_id = store.resolve(cfg.parent)
         parent_manifest = store.manifest(parent_id)
     if cfg.policy == "rule":

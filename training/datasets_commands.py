@@ -71,8 +71,8 @@ LIST = Command(config=ListOptions, run=_list, render=_render_list, progress=Fals
 
 
 @dataclass(frozen=True)
-class ShowOptions:
-    """Options of ``safelane datasets show``."""
+class VersionOptions:
+    """Options of ``safelane datasets show`` and ``datasets validate``: one version."""
 
     id: str = positional()
     """NAME or NAME@vN."""
@@ -80,13 +80,13 @@ class ShowOptions:
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
 
 
-def _show(options: ShowOptions, session: Session):
+def _show(options: VersionOptions, session: Session):
     store = _store(options.store)
     manifest = store.manifest(options.id)
     return manifest, store.lineage(manifest.id)
 
 
-def _render_show(shown, options: ShowOptions) -> str:
+def _render_show(shown, options: VersionOptions) -> str:
     m, lineage = shown
     prov, st = m.provenance, m.statistics
     reward = st.get("reward")
@@ -103,21 +103,11 @@ def _render_show(shown, options: ShowOptions) -> str:
         f"truncations {st.get('truncations')}; reward mean {mean}"])
 
 
-SHOW = Command(config=ShowOptions, run=_show, render=_render_show, progress=False, config_file=False,
+SHOW = Command(config=VersionOptions, run=_show, render=_render_show, progress=False, config_file=False,
                to_json=lambda shown: json.loads(shown[0].to_json()),
                description="Rows, episodes, size, parents and lineage, provenance and statistics of a "
                            "version; --json prints its whole manifest.")
 """``safelane datasets show``."""
-
-
-@dataclass(frozen=True)
-class ValidateOptions:
-    """Options of ``safelane datasets validate``."""
-
-    id: str = positional()
-    """NAME or NAME@vN."""
-    store: str | None = None
-    """Dataset store root (default $SAFELANE_STORE or ./data)."""
 
 
 @dataclass(frozen=True)
@@ -132,7 +122,7 @@ class Validation:
     """Every problem found (empty when sound)."""
 
 
-def _validate(options: ValidateOptions, session: Session) -> Validation:
+def _validate(options: VersionOptions, session: Session) -> Validation:
     from safelane.datasets.validate import validate
 
     store = _store(options.store)
@@ -141,14 +131,14 @@ def _validate(options: ValidateOptions, session: Session) -> Validation:
     return Validation(str(ident), 0 if problems else store.manifest(ident).rows, problems)
 
 
-def _render_validate(result: Validation, options: ValidateOptions) -> str:
+def _render_validate(result: Validation, options: VersionOptions) -> str:
     if result.problems:
         return "\n".join([f"{result.id}: {len(result.problems)} problem(s)",
                           *(f"  {line}" for line in result.problems)])
     return f"{result.id}: ok ({result.rows} rows verified)"
 
 
-VALIDATE = Command(config=ValidateOptions, run=_validate, render=_render_validate, progress=False,
+VALIDATE = Command(config=VersionOptions, run=_validate, render=_render_validate, progress=False,
                    config_file=False, exit_code=lambda result: 1 if result.problems else 0,
                    description="Recompute every file's sha256 and check the manifest, schema, rows and "
                                "episodes of a version. Exits 1 and lists the problems if any.")

@@ -81,7 +81,8 @@ class TrainAgentConfig:
     predictor: str | None = None
     """Frozen predictor artifact of the learned module (``both`` only)."""
     predictor_sha256: str | None = None
-    """Its sha256, recorded when the run starts (a resume with another file is refused)."""
+    """Its expected sha256 (none: any); the loaded file's is recorded, and a resume with another file
+    is refused."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
@@ -240,8 +241,12 @@ class Run:
             _check_new(run_dir)
 
         modules = learned_modules(cfg)
-        if modules is not None and cfg.predictor_sha256 is None:  # as verified when it was loaded
-            cfg = replace(cfg, predictor_sha256=modules["both"][0].predictor.sha256)
+        if modules is not None:  # the digest as verified when it was loaded
+            digest = modules["both"][0].predictor.sha256
+            if cfg.predictor_sha256 not in (None, digest):
+                raise ConfigError(f"predictor {cfg.predictor} has sha256 {digest}, not the predictor_sha256 "
+                                  f"asked for ({cfg.predictor_sha256})")
+            cfg = replace(cfg, predictor_sha256=digest)
         self.cfg, self.dir, self.swap_predictor, self.options = cfg, Path(run_dir), swap_predictor, options
         self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
                                    cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules)

@@ -14,9 +14,10 @@ Layout (struct of arrays, one row per environment ``b``):
 Traffic lives on a ring of length ``2 * wrap`` centred on the ego; the sensing range is at most half
 of ``wrap``, so a vehicle is never seen jumping across the seam. Per step the kernel (1) decides every
 traffic vehicle's acceleration and lane change from the current state, (2) advances positions with the
-current speeds and then speeds with the accelerations (the paper's eqs. 5-7), (3) checks collisions, builds the
-20 affordance indicators and the reward terms, and (4) autoresets finished environments. The agent's
-normalized observation is the affine map of :func:`safelane.rl.highway.observation.observation_affine`.
+current speeds and then speeds with the accelerations (the paper's eqs. 5-7), (3) checks collisions,
+builds the 20 affordance indicators and the reward terms, and (4) autoresets finished environments.
+The agent's normalized observation is the affine map of
+:func:`safelane.rl.highway.observation.observation_affine`.
 """
 
 from __future__ import annotations

@@ -60,11 +60,13 @@ def artifact(path, dt_s):
     ((), "needs predictor"),
     (("--predictor", "missing.safetensors"), "does not exist"),
     (("--predictor", "{dt}"), "dt_s is 0.5 in the artifact but the environment needs 1.0"),
+    (("--predictor", "{good}", "--predictor-sha256", "0" * 64), "not the predictor_sha256 asked for"),
 ])
 def test_train_agent_both_needs_a_matching_predictor(tmp_path, capsys, extra, message):
     bad = artifact(tmp_path / "p.safetensors", dt_s=0.5)
-    extra = tuple(str(bad) if e == "{dt}" else str(tmp_path / e) if e.endswith(".safetensors") else e
-                  for e in extra)
+    good = artifact(tmp_path / "g.safetensors", dt_s=1.0)
+    named = {"{dt}": str(bad), "{good}": str(good)}
+    extra = tuple(named.get(e) or (str(tmp_path / e) if e.endswith(".safetensors") else e) for e in extra)
     code, _, err = run(capsys, "train-agent", "--safety", "both", *extra, "--episodes", "1",
                        "--run-dir", str(tmp_path / "run"), "--no-progress")
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
