@@ -18,9 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_datasets_and_predictor_import_neither_gymnasium_nor_the_simulator():
-    code = ("import sys, safelane.datasets.store, safelane.datasets.validate, "
-            "safelane.datasets.publishing, safelane.predictor.artifact, safelane.predictor.report, "
-            "safelane.predictor.lightning; "
+    code = ("import sys, safelane.datasets, safelane.predictor, safelane.datasets.store, "
+            "safelane.datasets.validate, safelane.datasets.publishing, safelane.predictor.metrics, "
+            "safelane.predictor.report; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('gymnasium', 'numba') "
             "or m.startswith(('safelane.rl.highway.sim', 'safelane.rl.highway.kernel', "
             "'safelane.rl.agent'))]; "
@@ -40,14 +40,17 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
+SIMULATOR = ("gymnasium", "safelane.rl.highway.env", "safelane.rl.highway.sim", "safelane.rl.highway.kernel")
+
+
 @pytest.mark.parametrize("package, forbidden", [
     ("rl", ("safelane.predictor", "safelane.training", "safelane.datasets", "safelane.cli", "pyarrow",
             "lightning")),
     ("core", ("safelane.rl", "safelane.datasets", "safelane.predictor", "safelane.training", "safelane.cli",
               "torch", "gymnasium", "numba")),
-    ("datasets", ("safelane.predictor", "safelane.training", "safelane.cli", "lightning",
-                  "safelane.rl.agent")),
-    ("predictor", ("safelane.training", "safelane.cli", "safelane.rl.agent")),
+    ("datasets", ("safelane.predictor", "safelane.training", "safelane.cli", "lightning", "safelane.rl.agent",
+                  *SIMULATOR)),
+    ("predictor", ("safelane.training", "safelane.cli", "safelane.rl.agent", *SIMULATOR)),
 ])
 def test_each_package_imports_only_in_the_intended_direction(package, forbidden):
     for path in sorted((ROOT / package).rglob("*.py")):

@@ -182,6 +182,7 @@ def test_bad_input_is_one_line(tmp_path, args):
     assert not (tmp_path / "missing").exists()
 
 
+@pytest.mark.slow  # a real subprocess SIGKILLed mid-run (the fault suite kills at every named point too)
 def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path):
     import os
     import signal
