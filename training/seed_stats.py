@@ -1,0 +1,148 @@
+"""Seed-level statistics for the paper's claims: paired bootstrap effects, verdicts and power.
+
+An RL result is a sample of seeds, not of episodes: the episodes of one seed share its networks, so
+pooling them as if independent (a Wilson interval over all episodes) claims more certainty than the
+experiment has, and such a verdict can flip on another machine. Here every interval comes from
+resampling **seeds** (rliable's stratified bootstrap: seeds are resampled independently within each
+stratum, e.g. each traffic density), **paired**: seed ``i`` of both variants shares its initial
+weights and its evaluation episodes, so the same resampled seeds are used for both. Verdict words
+come only from these intervals.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+CONFIDENCE = 0.95
+"""Coverage of every interval."""
+N_BOOTSTRAP = 10_000
+"""Bootstrap replicates per interval."""
+
+
+@dataclass(frozen=True)
+class Effect:
+    """How variant ``a`` compares with variant ``b`` on one endpoint, over seeds."""
+
+    estimate: float
+    """Relative change ``pooled(a) / pooled(b) - 1`` (-0.2: a is 20 % lower)."""
+    ci95: tuple[float, float]
+    """Seed-level bootstrap interval of the estimate."""
+    difference: float
+    """``pooled(a) - pooled(b)``, in the endpoint's units."""
+    difference_ci95: tuple[float, float]
+    """Its interval."""
+    seeds: int
+    """Paired seeds the comparison rests on."""
+    verdict: str
+    """``lower``, ``higher`` or ``tie`` (the interval of the difference holds 0)."""
+
+
+def pooled(values: np.ndarray) -> np.ndarray:
+    """Mean over strata of the mean over seeds; ``values`` is ``(..., seeds, strata)``."""
+    return values.mean(axis=-2).mean(axis=-1)
+
+
+def paired_effect(a: np.ndarray, b: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0) -> Effect:
+    """Compare ``a`` with ``b``: per-seed, per-stratum values, ``(seeds, strata)``, row i paired.
+
+    Args:
+        a: the endpoint of variant a (e.g. the collision rate per seed and density).
+        b: the same for variant b, with the same seeds in the same rows.
+        n_boot: bootstrap replicates.
+        seed: seed of the resampling (the interval is reproducible).
+
+    Returns:
+        The effect, its intervals and the verdict.
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[0] < 2:
+        raise ValueError(f"need two (seeds >= 2, strata) arrays of one shape, got {a.shape} and {b.shape}")
+    n_seeds, n_strata = a.shape
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n_seeds, size=(n_boot, n_seeds, n_strata))   # seeds resampled per stratum
+    cols = np.arange(n_strata)[None, None, :]
+    ra, rb = pooled(a[idx, cols]), pooled(b[idx, cols])
+    lo_q, hi_q = (1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2
+    diff = ra - rb
+    d_lo, d_hi = (float(x) for x in np.quantile(diff, [lo_q, hi_q]))
+    base = float(pooled(b))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(rb > 0, ra / rb - 1.0, np.nan)
+    rel_ci = tuple(float(x) for x in np.nanquantile(rel, [lo_q, hi_q])) if np.isfinite(rel).any() \
+        else (math.nan, math.nan)
+    return Effect(float(pooled(a)) / base - 1.0 if base > 0 else math.nan, rel_ci,
+                  float(pooled(a) - pooled(b)), (d_lo, d_hi), n_seeds, verdict(d_lo, d_hi))
+
+
+def verdict(lo: float, hi: float) -> str:
+    """``lower`` when the whole interval of a - b is below 0, ``higher`` above it, else ``tie``."""
+    if hi < 0:
+        return "lower"
+    if lo > 0:
+        return "higher"
+    return "tie"
+
+
+def paired_sd(a: np.ndarray, b: np.ndarray) -> float:
+    """Standard deviation over seeds of the per-seed difference of the pooled endpoint."""
+    per_seed = np.asarray(a, dtype=np.float64).mean(axis=-1) - np.asarray(b, dtype=np.float64).mean(axis=-1)
+    return float(np.std(per_seed, ddof=1))
+
+
+def power(seeds: int, effect: float, sd: float, alpha: float = 1 - CONFIDENCE) -> float:
+    """Power of a two-sided paired t-test with ``seeds`` pairs to detect a mean difference ``effect``.
+
+    >>> round(power(10, 1.0, 1.0), 3)   # Cohen's d = 1 with 10 pairs
+    0.803
+    """
+    from scipy.stats import nct, t
+
+    df = seeds - 1
+    crit = t.ppf(1 - alpha / 2, df)
+    shift = effect / (sd / math.sqrt(seeds))
+    return float(1 - nct.cdf(crit, df, shift) + nct.cdf(-crit, df, shift))
+
+
+def seeds_for_power(effect: float, sd: float, target: float = 0.8, alpha: float = 1 - CONFIDENCE,
+                    most: int = 10_000) -> int:
+    """Fewest paired seeds whose test detects a difference ``effect`` with probability ``target``.
+
+    Args:
+        effect: the difference to detect (e.g. 20 % of the baseline's collision rate).
+        sd: the standard deviation over seeds of the per-seed difference (:func:`paired_sd`).
+        target: the power wanted.
+        alpha: the test's two-sided level.
+        most: give up above this many seeds.
+
+    >>> seeds_for_power(0.5, 1.0)   # Cohen's d = 0.5 needs 34 pairs for 80 % power
+    34
+    """
+    if not (effect > 0 and sd > 0):
+        raise ValueError(f"need effect > 0 and sd > 0, got {effect} and {sd}")
+    for n in range(2, most + 1):
+        if power(n, effect, sd, alpha) >= target:
+            return n
+    raise ValueError(f"more than {most} seeds would be needed")
+
+
+def normalized_auc(curves: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Area under each seed's learning curve, scaled to [0, 1] by the returns ``low`` .. ``high``.
+
+    ``curves`` is ``(seeds, blocks)`` of block-mean returns on a common block grid; the area is the
+    mean over blocks of ``(r - low) / (high - low)``, so 1 means "at ``high`` from the first block".
+    """
+    if not high > low:
+        raise ValueError(f"need high > low, got {low} and {high}")
+    return ((np.asarray(curves, dtype=np.float64) - low) / (high - low)).mean(axis=-1)
+
+
+def episodes_to_threshold(curves: np.ndarray, episodes: np.ndarray, threshold: float) -> np.ndarray:
+    """Per seed, the first block end where the block-mean return reaches ``threshold`` (inf if never)."""
+    curves = np.asarray(curves, dtype=np.float64)
+    reached = curves >= threshold
+    first = np.where(reached.any(axis=-1), reached.argmax(axis=-1), -1)
+    ep = np.asarray(episodes, dtype=np.float64)
+    return np.where(first >= 0, ep[np.maximum(first, 0)], np.inf)
