@@ -4,11 +4,16 @@
    return per block of episodes, mean and min-max band over seeds.)
 2. Does ``both`` collide less than ``handcrafted`` at every density? (Fig. 5: evaluation collision
    rate per density, seeds pooled, 95 % Wilson intervals.)
+
+With two or more seeds the report also compares the variants seed by seed (paired, stratified
+bootstrap: :mod:`safelane.training.seed_stats`) on the collision rate pooled over the densities and
+on the normalized area under the learning curve, and states the power of the collision comparison.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections import defaultdict
 from dataclasses import asdict
 from pathlib import Path
@@ -20,6 +25,7 @@ from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
 from .plots import collision_bars, learning_curve
+from .seed_stats import paired_effect, paired_sd, pooled, power, seeds_for_power
 from .train_agent import read_metrics
 
 VARIANTS = ("none", "handcrafted", "both")
@@ -95,6 +101,68 @@ def compare(pooled: list[dict], a: str, b: str) -> list[dict]:
     return out
 
 
+WORDS = {"collision_rate": {"lower": "fewer", "higher": "more", "tie": "tie"},
+         "learning_auc": {"lower": "slower", "higher": "faster", "tie": "tie"}}
+"""How a seed-level verdict is worded for each endpoint."""
+DETECT_REDUCTION = 0.2
+"""The relative reduction of the collision rate the power is computed for."""
+
+
+def seed_rates(rows: list[dict], variant: str) -> tuple[list[int], np.ndarray]:
+    """Seeds and the ``(seeds, densities)`` collision rates of one variant's evaluation rows."""
+    by = {(int(r["policy"].split("seed")[-1]), int(r["traffic"])): r["collisions"] / r["episodes"]
+          for r in rows if r["policy"].split("/")[0] == variant}
+    seeds, densities = sorted({k[0] for k in by}), sorted({k[1] for k in by})
+    return seeds, np.array([[by[(s, d)] for d in densities] for s in seeds])
+
+
+def seed_level_claims(rows: list[dict], curves: dict[str, list[dict]]) -> dict[str, Any]:
+    """Paired seed-level comparisons of the collision rate and the learning-curve area, and power.
+
+    Seed ``i`` of every variant shares its initial weights and its evaluation episodes, so the
+    variants are compared seed by seed (:func:`safelane.training.seed_stats.paired_effect`).
+    """
+    rates = {v: seed_rates(rows, v) for v in VARIANTS}
+    seeds = rates["handcrafted"][0]
+    out: dict[str, Any] = {"seeds": len(seeds), "comparisons": {}, "power": None}
+    if len(seeds) < 2 or any(rates[v][0] != seeds for v in VARIANTS):
+        out["note"] = (f"{len(seeds)} seed(s): a seed-level interval needs at least 2 seeds shared by "
+                       "every variant; no seed-level verdict")
+        return out
+    auc = _learning_auc(curves, seeds)
+    for a, b in (("both", "handcrafted"), ("handcrafted", "none")):
+        for endpoint, values in (("collision_rate", {v: r[1] for v, r in rates.items()}),
+                                 ("learning_auc", auc)):
+            e = paired_effect(values[a], values[b])
+            out["comparisons"][f"{endpoint}: {a} vs {b}"] = {**asdict(e), "words": WORDS[endpoint][e.verdict]}
+    hc, both = rates["handcrafted"][1], rates["both"][1]
+    sd, base = paired_sd(both, hc), float(pooled(hc))
+    target = DETECT_REDUCTION * base
+    able = sd > 0 and target > 0
+    out["power"] = {"endpoint": "collision_rate: both vs handcrafted", "baseline": base,
+                    "relative_reduction": DETECT_REDUCTION, "paired_sd": sd,
+                    "power_with_these_seeds": power(len(seeds), target, sd) if able else None,
+                    "seeds_for_80_percent": seeds_for_power(target, sd) if able else None}
+    return out
+
+
+def _learning_auc(curves: dict[str, list[dict]], seeds: list[int]) -> dict[str, np.ndarray]:
+    """Per variant, ``(seeds, 1)`` areas under the block-return curves, normalized over every curve."""
+    from .seed_stats import normalized_auc
+
+    returns = [r["mean_return"] for v in VARIANTS for r in curves[v]]
+    low, high = min(returns), max(returns)
+    if not high > low:
+        high = low + 1.0
+    out = {}
+    for v in VARIANTS:
+        grid = sorted({r["episode"] for r in curves[v]})
+        table = {(r["seed"], r["episode"]): r["mean_return"] for r in curves[v]}
+        curve = np.array([[table[(s, e)] for e in grid] for s in seeds])
+        out[v] = normalized_auc(curve, low, high)[:, None]
+    return out
+
+
 def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
                            predictor: dict[str, Any]) -> dict[str, Any]:
     """report.md, fig4_learning_curves.png and fig5_collisions.png; returns what they claim."""
@@ -114,7 +182,8 @@ def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
               "episodes_to_reach_handcrafted_final_return": reach,
               "final_block_return": {v: _final(curves[v]) for v in VARIANTS},
               "training_collisions_per_seed": {v: sum(r["collisions"] for r in curves[v]) / scale.seeds
-                                               for v in VARIANTS}}
+                                               for v in VARIANTS},
+              "seed_level": seed_level_claims(rows, curves)}
     write_text_atomic(out / "report.md", _markdown(scale, done, dataset, predictor, pooled, claims))
     write_text_atomic(out / "claims.json", json.dumps(claims, indent=1) + "\n")
     return {"report": str(out / "report.md"), "figures": ["fig4_learning_curves.png", "fig5_collisions.png"]}
@@ -155,6 +224,30 @@ def _markdown(scale, done, dataset, predictor, pooled, claims) -> str:
               "|---:|---:|---:|---|"]
     for c in claims["both_vs_handcrafted"]:
         lines.append(f"| {c['traffic']} | {c['both']:.3f} | {c['handcrafted']:.3f} | {c['verdict']} |")
+    lines += _seed_level_markdown(claims["seed_level"])
     lines += ["", "## Stage times", "", "| stage | wall s |", "|---|---:|"]
     lines += [f"| {name} | {out['wall_s']:.0f} |" for name, out in done.items()]
     return "\n".join(lines) + "\n"
+
+
+def _seed_level_markdown(level: dict[str, Any]) -> list[str]:
+    lines = ["", "## Seed-level comparisons (paired by seed, stratified bootstrap over densities)", ""]
+    if "note" in level:
+        return [*lines, level["note"] + "."]
+    lines += [f"{level['seeds']} paired seeds. Effect = relative change of the first variant against the "
+              "second; the verdict is \"tie\" whenever the 95 % interval of the difference holds 0.", "",
+              "| endpoint | effect [95 % CI] | difference [95 % CI] | verdict |", "|---|---|---|---|"]
+    for name, e in level["comparisons"].items():
+        lo, hi = e["ci95"]
+        dlo, dhi = e["difference_ci95"]
+        effect = f"{e['estimate']:+.1%} [{lo:+.1%}, {hi:+.1%}]" if math.isfinite(e["estimate"]) \
+            else "n/a (zero baseline)"
+        difference = f"{e['difference']:+.4f} [{dlo:+.4f}, {dhi:+.4f}]"
+        lines.append(f"| {name} | {effect} | {difference} | {e['words']} |")
+    p = level["power"]
+    if p and p["seeds_for_80_percent"]:
+        lines += ["", f"Power: to detect a {p['relative_reduction']:.0%} lower collision rate than "
+                  f"handcrafted's {p['baseline']:.3f} with the measured seed-to-seed spread of the paired "
+                  f"difference ({p['paired_sd']:.4f}), these {level['seeds']} seeds give "
+                  f"{p['power_with_these_seeds']:.0%} power; 80 % needs {p['seeds_for_80_percent']} seeds."]
+    return lines

@@ -68,3 +68,44 @@ def test_block_returns_average_whole_blocks_per_seed(tmp_path):
     rows = block_returns(path, 2)
     assert [(r["seed"], r["episode"], r["mean_return"], r["collisions"]) for r in rows] == [
         (0, 2, 1.5, 1), (0, 4, 3.5, 0), (1, 2, 11.5, 1), (1, 4, 13.5, 0)]
+
+
+def _rows_and_curves(seeds, rate, blocks=3):
+    from safelane.training.repro_report import VARIANTS
+
+    rows, curves = [], {v: [] for v in VARIANTS}
+    for v in VARIANTS:
+        for s in range(seeds):
+            for traffic in (5, 15, 25):
+                collisions = int(round(200 * rate[v] * (1 + 0.2 * s) * traffic / 15))
+                rows.append(row(f"{v}/seed{s}", traffic, 200, collisions))
+            for k in range(blocks):
+                curves[v].append({"variant": v, "seed": s, "episode": 100 * (k + 1),
+                                  "mean_return": -100.0 + 30 * k + (20 if v == "both" else 0) + s,
+                                  "collisions": 0})
+    return rows, curves
+
+
+def test_seed_level_claims_pair_seeds_and_word_the_verdicts():
+    from safelane.training.repro_report import seed_level_claims
+
+    rows, curves = _rows_and_curves(6, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
+    level = seed_level_claims(rows, curves)
+    c = level["comparisons"]
+    assert level["seeds"] == 6
+    assert c["collision_rate: both vs handcrafted"]["words"] == "fewer"
+    assert c["collision_rate: both vs handcrafted"]["estimate"] == pytest.approx(-0.5, abs=0.02)
+    assert c["collision_rate: handcrafted vs none"]["words"] == "fewer"
+    assert c["learning_auc: both vs handcrafted"]["words"] == "faster"
+    assert c["learning_auc: handcrafted vs none"]["words"] == "tie"   # identical curves
+    p = level["power"]
+    assert p["baseline"] == pytest.approx(0.06 * 1.5, abs=0.005)  # seeds scale the rate by 1 + 0.2 s
+    assert p["seeds_for_80_percent"] >= 2 and 0 < p["power_with_these_seeds"] <= 1
+
+
+def test_one_seed_gives_no_seed_level_verdict():
+    from safelane.training.repro_report import seed_level_claims
+
+    rows, curves = _rows_and_curves(1, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
+    level = seed_level_claims(rows, curves)
+    assert level["comparisons"] == {} and "no seed-level verdict" in level["note"]
