@@ -39,6 +39,8 @@ from safelane.core.errors import ConfigError
 
 EXIT_BAD_INPUT = 2
 """Exit status for bad input (invalid arguments, configs, files)."""
+OPTIONS_FILE = "config.yaml"
+"""Where a command writes its effective options in its run directory (``--config`` replays them)."""
 MAX_CONFIG_BYTES = 1 << 20
 """Largest ``--config`` file read."""
 _SEP = "\x1f"

@@ -54,7 +54,7 @@ def export_mcap_version(store: DatasetStore, text: str, path: str | Path,
     from .mcap import export_mcap
 
     ident = store.resolve(text)
-    table = store.read_table(ident) if episodes is None else store.read_episodes(ident, episodes)
+    table = store.read_table(ident, episodes=episodes)
     highway = HighwayConfig.from_dict(store.manifest(ident).provenance.get("highway", {}),
                                       f"{ident} provenance highway")
     n = export_mcap(table.to_pandas(), path, str(ident), lane_width_m=highway.lane_width_m,

@@ -245,20 +245,29 @@ class DatasetStore:
         return f"{self._dir(name)}/{entry.path}"
 
     # --- reading -------------------------------------------------------------------------------
-    def read_table(self, text: str | DatasetId, verify: bool = True) -> pa.Table:
-        """The whole version as one Arrow table (file hashes verified first)."""
+    def read_table(self, text: str | DatasetId, verify: bool = True,
+                   episodes: list[int] | None = None) -> pa.Table:
+        """The version (or the rows of some of its episodes) as one Arrow table, hashes verified first.
+
+        With ``episodes``, only the row groups whose ``episode_id`` statistics can hold a wanted id
+        are decoded (collect writes whole episodes per row group), then rows are filtered; a wanted
+        id the version lacks is a StoreError.
+        """
         ident = self.resolve(text)
-        manifest = self.manifest(ident)
+        wanted = None if episodes is None else sorted({int(e) for e in episodes})
         tables = []
-        for entry in manifest.files:
+        for entry in self.manifest(ident).files:
             data = self.read_bytes(self.file_path(ident.name, entry))
             if verify and hashlib.sha256(data).hexdigest() != entry.sha256:
                 raise StoreError(f"{ident}: {entry.path} does not match its sha256 (corrupt or "
                                  "tampered); run `datasets validate`")
-            tables.append(self.parse_file(data, f"{ident}: {entry.path}"))
-        if not tables:
-            return arrow_schema().empty_table()
-        return pa.concat_tables(tables)
+            tables.append(self.parse_file(data, f"{ident}: {entry.path}", wanted))
+        table = pa.concat_tables(tables) if tables else arrow_schema().empty_table()
+        if wanted is not None:
+            missing = sorted(set(wanted) - set(table.column("episode_id").to_pylist()))
+            if missing:
+                raise StoreError(f"{ident} has no episode {missing[0]}")
+        return table
 
     def read_arrays(self, text: str | DatasetId, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
         """Chosen columns of a version as numpy arrays (``state``/``next_state`` as ``(N, 20)`` float32)."""
@@ -274,32 +283,11 @@ class DatasetStore:
                 out[name] = col.to_numpy(zero_copy_only=False)
         return out
 
-    def read_episodes(self, text: str | DatasetId, episode_ids: list[int]) -> pa.Table:
-        """The rows of some episodes of a version, in file order (file hashes verified first).
-
-        Only the row groups whose ``episode_id`` statistics can hold a wanted id are decoded (collect
-        writes whole episodes per row group), then rows are filtered; StoreError names a missing id.
-        """
-        ident = self.resolve(text)
-        wanted = sorted(set(int(e) for e in episode_ids))
-        tables = []
-        for entry in self.manifest(ident).files:
-            data = self.read_bytes(self.file_path(ident.name, entry))
-            if hashlib.sha256(data).hexdigest() != entry.sha256:
-                raise StoreError(f"{ident}: {entry.path} does not match its sha256 (corrupt or "
-                                 "tampered); run `datasets validate`")
-            tables.append(self.parse_file(data, f"{ident}: {entry.path}", wanted))
-        table = pa.concat_tables(tables) if tables else arrow_schema().empty_table()
-        missing = sorted(set(wanted) - set(table.column("episode_id").to_pylist()))
-        if missing:
-            raise StoreError(f"{ident} has no episode {missing[0]}")
-        return table
-
     def parse_file(self, data: pa.Buffer | bytes, where: str, episodes: list[int] | None = None
                    ) -> pa.Table:
         """Decode the bytes of one data file; StoreError unless it is Parquet with the rollout schema.
 
-        With ``episodes``, only the rows of those episode ids (see :meth:`read_episodes`).
+        With ``episodes``, only the rows of those episode ids (see :meth:`read_table`).
         """
         # Arrow's pool threads can release their last reference to the source after the read has
         # returned. Were it a buffer of Python memory, that release would need the GIL, and during

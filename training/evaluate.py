@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
-from safelane.core.options import Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.rl.agent.evaluation import overall, run_episodes
 from safelane.rl.agent.qnet import N_PARAMS
 from safelane.rl.agent.safety import HandcraftedSafety
@@ -175,7 +175,7 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     out = check_directory(Path(options.out) if options.out else default_out, "out")
     rows = evaluate(policies, options.evaluation, progress=session.progress)
     write_report(rows, out, options.evaluation)
-    write_text_atomic(out / "config.yaml", dump_config(options))
+    write_text_atomic(out / OPTIONS_FILE, dump_config(options))
     return EvaluateResult(rows, str(out))
 
 

@@ -25,7 +25,7 @@ from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
-from safelane.core.options import Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.datasets.store import DatasetStore, StoreError, store_root
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
@@ -409,8 +409,8 @@ class FitOptions:
 
     fit: FitConfig = flatten()
     """The fit."""
-    run_dir: Path | None = None
-    """Run directory (created if needed); required unless fast-dev-run."""
+    run_dir: Path
+    """Run directory (created if needed; a fast-dev-run writes nothing to it)."""
     replace: bool = False
     """Replace the fitted predictor the run directory already holds (refused otherwise)."""
     store: str | None = None
@@ -419,13 +419,10 @@ class FitOptions:
 
 def run_command(options: FitOptions, session: Session) -> FitSummary:
     """``safelane fit-rnn``: fit, and write the effective options as ``config.yaml``."""
-    if options.run_dir is None and not options.fit.fast_dev_run:
-        raise ConfigError("run_dir is required (as --run-dir or in --config)")
-    run_dir = options.run_dir or Path(tempfile.gettempdir())
-    summary = fit_rnn(options.fit, DatasetStore(store_root(options.store)), run_dir,
+    summary = fit_rnn(options.fit, DatasetStore(store_root(options.store)), options.run_dir,
                       progress=session.progress, replace=options.replace)
     if summary.artifact:
-        write_text_atomic(Path(run_dir) / "config.yaml", dump_config(options))
+        write_text_atomic(options.run_dir / OPTIONS_FILE, dump_config(options))
     return summary
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
-from safelane.core.options import Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.datasets.ids import check_name
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
@@ -106,7 +106,7 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
     state = StageRecord(run_dir / STATE_FILE, LoopRecord, "config", fixed,
                         "only --iterations may change on a rerun", {"bootstrap": {}, "iterations": []})
     if options is not None:
-        write_text_atomic(run_dir / "config.yaml", options)
+        write_text_atomic(run_dir / OPTIONS_FILE, options)
     predictor = _starting_predictor(cfg, run_dir, store, state, highway, progress, log)
     holdout = state.run(state.data["bootstrap"], "holdout", lambda: collect(
         CollectConfig(dataset=f"{cfg.dataset}-holdout", episodes=cfg.collect_episodes,

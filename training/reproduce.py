@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
-from safelane.core.options import Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.datasets.store import DatasetStore
 
 from .collect import CollectConfig, collect
@@ -122,7 +122,7 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
                          "use a new --out, or the scale it was started with", {"done": {}})
     done = stages.data["done"]
     if options is not None:
-        write_text_atomic(out / "config.yaml", options)
+        write_text_atomic(out / OPTIONS_FILE, options)
     store = DatasetStore(out / "store")
     runs = out / "agents"
 

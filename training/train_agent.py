@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, write_text_atomic
-from safelane.core.options import Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.records import parse_record, read_json_file
 from safelane.rl.agent.ddqn import DDQNConfig
 from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
@@ -38,8 +38,6 @@ from .plots import learning_curve
 from .shortcuts import traffic_range
 
 CONFIG_FILE = "config.json"
-OPTIONS_FILE = "config.yaml"
-"""The effective command options (``--config`` replays them)."""
 CHECKPOINT_STEM = "checkpoint"
 METRICS_FILE = "metrics.csv"
 EVALS_FILE = "evals.csv"
