@@ -60,10 +60,11 @@ class Scale:
 SCALES = {
     "quick": Scale(episodes=300, seeds=1, collect_episodes=300, fit_max_epochs=4, eval_episodes=1000,
                    eval_every=50, block=50),
-    "paper": Scale(episodes=3500, seeds=3, collect_episodes=2700, fit_max_epochs=12, eval_episodes=3000),
+    "paper": Scale(episodes=3500, seeds=8, collect_episodes=2700, fit_max_epochs=12, eval_episodes=3000),
 }
-"""``paper``: the paper's Table I (3,500 episodes) for 3 seeds, ~500k transitions for the predictor and 3,000
-evaluation episodes per policy; ``quick``: the same pipeline small enough for ``make run``."""
+"""``paper``: the paper's Table I (3,500 episodes) for 8 seeds (the most that fit in an hour on 2 cores,
+trained as one batch per variant), ~500k transitions for the predictor and 3,000 evaluation episodes per
+policy; ``quick``: the same pipeline small enough for ``make run``."""
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,7 @@ class ReproduceConfig:
     """How big the reproduction is (a scale and its overrides)."""
 
     scale: Literal["quick", "paper"] = "quick"
-    """quick: 300 episodes, 1 seed (minutes); paper: 3,500 episodes, 3 seeds (the paper's Table I)."""
+    """quick: 300 episodes, 1 seed (minutes); paper: 3,500 episodes, 8 seeds (the paper's Table I)."""
     seeds: int | None = None
     """Overrides the scale's number of seeds."""
     episodes: int | None = None
