@@ -46,10 +46,43 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
     plt.close(fig)
 
 
-def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per traffic density") -> None:
-    """Grouped bars of collision rate per density and policy, with 95 % Wilson intervals.
+def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, ylabel: str,
+                band_label: str = "band: 95 % seed-bootstrap interval of the mean") -> None:
+    """Learning curves: every seed faintly, their mean, and a labelled interval band per variant.
 
-    ``rows`` need ``policy``, ``traffic``, ``collision_rate`` and ``collision_ci95`` (lo, hi).
+    ``series`` maps a variant to ``(episodes, values)`` with ``values`` ``(seeds, points)``; the band is
+    the seed-bootstrap interval of the mean (:func:`safelane.training.seed_stats.mean_interval`).
+    """
+    from .seed_stats import mean_interval
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for k, (variant, (episodes, values)) in enumerate(series.items()):
+        color = f"C{k}"
+        for seed_curve in values:
+            ax.plot(episodes, seed_curve, color=color, alpha=0.18, linewidth=0.7)
+        ax.plot(episodes, values.mean(axis=0), color=color, linewidth=1.8,
+                label=f"{variant}: mean of {len(values)} seeds (thin: each seed)")
+        if len(values) > 1:
+            lo, hi = mean_interval(values)
+            ax.fill_between(episodes, lo, hi, color=color, alpha=0.25, linewidth=0,
+                            label=band_label if k == 0 else None)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per traffic density",
+                   ylabel: str = "collision rate (95 % Wilson interval)") -> None:
+    """Grouped bars of collision rate per density and policy, with 95 % intervals.
+
+    ``rows`` need ``policy``, ``traffic``, ``collision_rate`` and ``collision_ci95`` (lo, hi; ``None``
+    draws no error bar); ``ylabel`` says what the interval is.
     """
     plt = _pyplot()
     policies = sorted({r["policy"] for r in rows})
@@ -60,13 +93,14 @@ def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per tr
     for k, policy in enumerate(policies):
         sel = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
         rate = np.array([sel[d]["collision_rate"] if d in sel else np.nan for d in densities])
-        lo = np.array([sel[d]["collision_ci95"][0] if d in sel else np.nan for d in densities])
-        hi = np.array([sel[d]["collision_ci95"][1] if d in sel else np.nan for d in densities])
-        ax.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, label=policy,
-               yerr=np.vstack([rate - lo, hi - rate]), capsize=3)
+        ci = [sel[d]["collision_ci95"] if d in sel and sel[d]["collision_ci95"] else (np.nan, np.nan)
+              for d in densities]
+        lo, hi = np.array([c[0] for c in ci]), np.array([c[1] for c in ci])
+        err = None if np.isnan(lo).all() else np.vstack([rate - lo, hi - rate])
+        ax.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, label=policy, yerr=err, capsize=3)
     ax.set_xticks(x, [str(d) for d in densities])
     ax.set_xlabel("traffic vehicles")
-    ax.set_ylabel("collision rate (95 % Wilson interval)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     ax.legend()

@@ -1,13 +1,15 @@
-"""The ``reproduce`` report: the paper's two questions answered from the recorded runs.
+"""The ``reproduce`` report: the paper's two questions answered with pre-stated, seed-level endpoints.
 
-1. Does ``both`` reach ``handcrafted``'s final return in fewer episodes? (Fig. 4: average training
-   return per block of episodes, mean and min-max band over seeds.)
-2. Does ``both`` collide less than ``handcrafted`` at every density? (Fig. 5: evaluation collision
-   rate per density, seeds pooled, 95 % Wilson intervals.)
+1. Does ``both`` collide less than ``handcrafted`` (and ``handcrafted`` than ``none``)? Primary
+   endpoint: the evaluation collision rate pooled over the densities, paired by seed.
+2. Does ``both`` learn faster? Secondary endpoints: the normalized area under the training-return
+   curve and the episodes to a fixed return threshold (Fig. 4: every seed, their mean and the
+   interval of the mean), with the final return, the per-density rates (Fig. 5), the evaluation
+   return and speed.
 
-With two or more seeds the report also compares the variants seed by seed (paired, stratified
-bootstrap: :mod:`safelane.training.seed_stats`) on the collision rate pooled over the densities and
-on the normalized area under the learning curve, and states the power of the collision comparison.
+The endpoints and the decision rule are in :mod:`safelane.training.repro_endpoints` and
+docs/reproduce.md; ``report.md`` and ``claims.json`` hold no wall-clock times, so a rerun on the same
+machine writes them byte for byte.
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ import numpy as np
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
-from .plots import collision_bars, learning_curve
-from .seed_stats import paired_effect, paired_sd, pooled, power, seeds_for_power
+from . import repro_endpoints as ep
+from .plots import collision_bars, seed_curves
+from .seed_stats import CONFIDENCE, N_BOOTSTRAP, mean_interval
 from .train_agent import read_metrics
 
-VARIANTS = ("none", "handcrafted", "both")
+VARIANTS = ep.VARIANTS
 
 
 def block_returns(metrics_csv: Path, block: int) -> list[dict]:
@@ -73,181 +76,157 @@ def pooled_collisions(rows: list[dict]) -> list[dict]:
     return out
 
 
-def episodes_to_reach(curve: list[dict], target: float) -> int | None:
-    """First block end where the seed-mean block return reaches ``target`` (None if never)."""
-    by_episode: dict[int, list[float]] = defaultdict(list)
-    for r in curve:
-        by_episode[r["episode"]].append(r["mean_return"])
-    for episode in sorted(by_episode):
-        if np.mean(by_episode[episode]) >= target:
-            return episode
-    return None
-
-
-def compare(pooled: list[dict], a: str, b: str) -> list[dict]:
-    """Per density: is ``a``'s collision rate below ``b``'s, and do the intervals separate?"""
-    rows = {(r["policy"], r["traffic"]): r for r in pooled}
-    out = []
-    for traffic in sorted({r["traffic"] for r in pooled}):
-        ra, rb = rows.get((a, traffic)), rows.get((b, traffic))
-        if ra is None or rb is None:
-            continue
-        less = ra["collision_rate"] < rb["collision_rate"]
-        separated = ra["collision_ci95"][1] < rb["collision_ci95"][0]
-        worse = ra["collision_ci95"][0] > rb["collision_ci95"][1]
-        verdict = "fewer (intervals separate)" if separated else "more (intervals separate)" if worse \
-            else "fewer (intervals overlap)" if less else "not fewer (intervals overlap)"
-        out.append({"traffic": traffic, a: ra["collision_rate"], b: rb["collision_rate"], "verdict": verdict})
-    return out
-
-
-WORDS = {"collision_rate": {"lower": "fewer", "higher": "more", "tie": "tie"},
-         "learning_auc": {"lower": "slower", "higher": "faster", "tie": "tie"}}
-"""How a seed-level verdict is worded for each endpoint."""
-DETECT_REDUCTION = 0.2
-"""The relative reduction of the collision rate the power is computed for."""
-
-
-def seed_rates(rows: list[dict], variant: str) -> tuple[list[int], np.ndarray]:
-    """Seeds and the ``(seeds, densities)`` collision rates of one variant's evaluation rows."""
-    by = {(int(r["policy"].split("seed")[-1]), int(r["traffic"])): r["collisions"] / r["episodes"]
-          for r in rows if r["policy"].split("/")[0] == variant}
-    seeds, densities = sorted({k[0] for k in by}), sorted({k[1] for k in by})
-    return seeds, np.array([[by[(s, d)] for d in densities] for s in seeds])
-
-
-def seed_level_claims(rows: list[dict], curves: dict[str, list[dict]]) -> dict[str, Any]:
-    """Paired seed-level comparisons of the collision rate and the learning-curve area, and power.
-
-    Seed ``i`` of every variant shares its initial weights and its evaluation episodes, so the
-    variants are compared seed by seed (:func:`safelane.training.seed_stats.paired_effect`).
-    """
-    rates = {v: seed_rates(rows, v) for v in VARIANTS}
-    seeds = rates["handcrafted"][0]
-    out: dict[str, Any] = {"seeds": len(seeds), "comparisons": {}, "power": None}
-    if len(seeds) < 2 or any(rates[v][0] != seeds for v in VARIANTS):
-        out["note"] = (f"{len(seeds)} seed(s): a seed-level interval needs at least 2 seeds shared by "
-                       "every variant; no seed-level verdict")
-        return out
-    auc = _learning_auc(curves, seeds)
-    for a, b in (("both", "handcrafted"), ("handcrafted", "none")):
-        for endpoint, values in (("collision_rate", {v: r[1] for v, r in rates.items()}),
-                                 ("learning_auc", auc)):
-            e = paired_effect(values[a], values[b])
-            out["comparisons"][f"{endpoint}: {a} vs {b}"] = {**asdict(e), "words": WORDS[endpoint][e.verdict]}
-    hc, both = rates["handcrafted"][1], rates["both"][1]
-    sd, base = paired_sd(both, hc), float(pooled(hc))
-    target = DETECT_REDUCTION * base
-    able = sd > 0 and target > 0
-    out["power"] = {"endpoint": "collision_rate: both vs handcrafted", "baseline": base,
-                    "relative_reduction": DETECT_REDUCTION, "paired_sd": sd,
-                    "power_with_these_seeds": power(len(seeds), target, sd) if able else None,
-                    "seeds_for_80_percent": seeds_for_power(target, sd) if able else None}
-    return out
-
-
-def _learning_auc(curves: dict[str, list[dict]], seeds: list[int]) -> dict[str, np.ndarray]:
-    """Per variant, ``(seeds, 1)`` areas under the block-return curves, normalized over every curve."""
-    from .seed_stats import normalized_auc
-
-    returns = [r["mean_return"] for v in VARIANTS for r in curves[v]]
-    low, high = min(returns), max(returns)
-    if not high > low:
-        high = low + 1.0
-    out = {}
-    for v in VARIANTS:
-        grid = sorted({r["episode"] for r in curves[v]})
-        table = {(r["seed"], r["episode"]): r["mean_return"] for r in curves[v]}
-        curve = np.array([[table[(s, e)] for e in grid] for s in seeds])
-        out[v] = normalized_auc(curve, low, high)[:, None]
-    return out
-
-
 def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
                            predictor: dict[str, Any]) -> dict[str, Any]:
-    """report.md, fig4_learning_curves.png and fig5_collisions.png; returns what they claim."""
+    """report.md, claims.json, fig4_learning_curves.png and fig5_collisions.png; returns their paths."""
     block = min(scale.block, scale.episodes)
     curves = {v: block_returns(out / "agents" / v / "metrics.csv", block) for v in VARIANTS}
-    learning_curve([r for v in VARIANTS for r in curves[v]], out / "fig4_learning_curves.png",
-                   title=f"Average training return per {block} episodes ({scale.seeds} seed(s))",
-                   ylabel=f"average cumulative reward per {block} episodes")
     rows = json.loads((out / "eval" / "rows.json").read_text())
-    pooled = pooled_collisions(rows)
-    per_seed = scale.eval_episodes // 5
-    collision_bars(pooled, out / "fig5_collisions.png",
-                   title=f"Collision rate per density ({per_seed * scale.seeds} episodes per bar)")
-    final_hc = _final(curves["handcrafted"])
-    reach = {v: episodes_to_reach(curves[v], final_hc) for v in VARIANTS}
-    claims = {"both_vs_handcrafted": compare(pooled, "both", "handcrafted"),
-              "episodes_to_reach_handcrafted_final_return": reach,
-              "final_block_return": {v: _final(curves[v]) for v in VARIANTS},
-              "training_collisions_per_seed": {v: sum(r["collisions"] for r in curves[v]) / scale.seeds
-                                               for v in VARIANTS},
-              "seed_level": seed_level_claims(rows, curves)}
-    write_text_atomic(out / "report.md", _markdown(scale, done, dataset, predictor, pooled, claims))
+    seeds, densities, tables = ep.seed_tables(rows, curves, scale.episodes, block)
+    claims = {"protocol": _protocol(block), "scale": asdict(scale),
+              **ep.endpoint_claims(seeds, densities, tables),
+              "per_density": _per_density(pooled_collisions(rows), tables, densities, len(seeds)),
+              "learning": _learning(curves, tables, scale.episodes)}
+    series = {v: (np.array(sorted({r["episode"] for r in curves[v]})), ep.curve_grid(curves[v], seeds))
+              for v in VARIANTS}
+    seed_curves(series, out / "fig4_learning_curves.png",
+                title=f"Training return per {block} episodes ({len(seeds)} seed(s))",
+                ylabel=f"mean return per {block} episodes")
+    collision_bars(claims["per_density"], out / "fig5_collisions.png",
+                   title=f"Collision rate per density ({len(seeds)} seed(s) x "
+                         f"{scale.eval_episodes // len(densities)} episodes)",
+                   ylabel="collision rate, mean of seeds" + (" (95 % seed-bootstrap interval)"
+                                                              if len(seeds) > 1 else ""))
+    write_text_atomic(out / "report.md", _markdown(scale, dataset, predictor, claims))
     write_text_atomic(out / "claims.json", json.dumps(claims, indent=1) + "\n")
-    return {"report": str(out / "report.md"), "figures": ["fig4_learning_curves.png", "fig5_collisions.png"]}
+    return {"report": str(out / "report.md"), "claims": str(out / "claims.json"),
+            "figures": ["fig4_learning_curves.png", "fig5_collisions.png"]}
 
 
-def _final(curve: list[dict]) -> float:
-    last = max(r["episode"] for r in curve)
-    return float(np.mean([r["mean_return"] for r in curve if r["episode"] == last]))
+def _protocol(block: int) -> dict[str, Any]:
+    return {"unit": "the seed; seed i of every variant shares its initial weights and evaluation episodes",
+            "primary": ep.COLLISIONS.label, "comparisons": [f"{a} vs {b}" for a, b in ep.PAIRS],
+            "secondary": ["collision rate per density (both vs handcrafted)"]
+            + [e.label for e in ep.SECONDARY],
+            "interval": f"{CONFIDENCE:.0%} percentile, paired seed bootstrap stratified over densities, "
+                        f"{N_BOOTSTRAP} replicates",
+            "verdict": "from the interval of a - b only; tie when it holds 0",
+            "block_episodes": block, "return_threshold": ep.RETURN_THRESHOLD,
+            "auc_normalization": [ep.AUC_LOW, ep.AUC_HIGH], "power_for_reduction": ep.DETECT_REDUCTION}
 
 
-def _markdown(scale, done, dataset, predictor, pooled, claims) -> str:
-    s = predictor["summary"]
+def _per_density(pooled_rows: list[dict], tables: dict, densities: list[int], n_seeds: int) -> list[dict]:
+    """Descriptive rows per (variant, density): seed-mean rate, its seed interval, pooled means."""
+    out = []
+    for r in pooled_rows:
+        rates = tables[r["policy"]]["collision_rate"][:, densities.index(r["traffic"])]
+        ci = [float(x[0]) for x in mean_interval(rates[:, None])] if n_seeds > 1 else None
+        out.append({**r, "collision_rate": float(rates.mean()), "collision_ci95": ci,
+                    "episode_pooled_wilson95": list(r["collision_ci95"])})
+    return out
+
+
+def _learning(curves: dict[str, list[dict]], tables: dict, episodes: int) -> dict[str, Any]:
+    out = {}
+    for v in VARIANTS:
+        steps = tables[v]["episodes_to_threshold"][:, 0]
+        out[v] = {"final_return": float(tables[v]["final_return"].mean()),
+                  "learning_auc": float(tables[v]["learning_auc"].mean()),
+                  "episodes_to_threshold": float(steps.mean()),
+                  "seeds_not_reaching_threshold": int((steps > episodes).sum()),
+                  "training_collisions_per_seed": sum(r["collisions"] for r in curves[v]) / len(steps)}
+    return out
+
+
+def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, Any]) -> str:
+    s, n = predictor["summary"], len(claims["seeds"])
     lines = ["# Reproduction of Baheri et al., safe DDQN with handcrafted and learned safety", "",
              f"Scale: {json.dumps(asdict(scale))}.", "",
              f"Data: `{dataset}` (greedy shielded rollouts of handcrafted/seed0). Predictor: "
              f"`{predictor['artifact']}` (sha256 `{predictor['sha256'][:16]}…`, {predictor['epochs']} "
              f"epochs, {predictor['windows']['train']:,} training windows). Test ADE model "
-             f"{s['model_ade_m']:.2f} m vs "
-             f"constant velocity {s['constant_velocity_ade_m']:.2f} m; violation-within-k AUPRC "
-             f"{s['model_auprc_within_k']:.3f} vs {s['constant_velocity_auprc_within_k']:.3f}.", "",
-             "## Learning speed (Fig. 4: fig4_learning_curves.png)", "",
-             "| variant | final block return | episodes to reach handcrafted's final return | "
-             "training collisions per seed |", "|---|---:|---:|---:|"]
-    for v in VARIANTS:
-        reach = claims["episodes_to_reach_handcrafted_final_return"][v]
-        lines.append(f"| {v} | {claims['final_block_return'][v]:.1f} | {reach if reach else 'not reached'} | "
-                     f"{claims['training_collisions_per_seed'][v]:.0f} |")
-    lines += ["", "## Collisions after training (Fig. 5: fig5_collisions.png)", "",
-              "Greedy policies; the handcrafted shield active for handcrafted and both (a runtime shield).",
-              "", "| variant | traffic | episodes | collisions | rate [95 % CI] | return | speed m/s | "
-              "lane changes/ep |", "|---|---:|---:|---:|---|---:|---:|---:|"]
-    for r in pooled:
-        lo, hi = r["collision_ci95"]
-        lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
-                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {r['mean_return']:.1f} | "
-                     f"{r['mean_speed_mps']:.2f} | {r['lane_changes_per_episode']:.2f} |")
-    lines += ["", "### both vs handcrafted, per density", "", "| traffic | both | handcrafted | verdict |",
-              "|---:|---:|---:|---|"]
-    for c in claims["both_vs_handcrafted"]:
-        lines.append(f"| {c['traffic']} | {c['both']:.3f} | {c['handcrafted']:.3f} | {c['verdict']} |")
-    lines += _seed_level_markdown(claims["seed_level"])
-    lines += ["", "## Stage times", "", "| stage | wall s |", "|---|---:|"]
-    lines += [f"| {name} | {out['wall_s']:.0f} |" for name, out in done.items()]
+             f"{s['model_ade_m']:.2f} m vs constant velocity {s['constant_velocity_ade_m']:.2f} m; "
+             f"violation-within-k AUPRC {s['model_auprc_within_k']:.3f} vs "
+             f"{s['constant_velocity_auprc_within_k']:.3f}.", "", *_protocol_markdown(claims, n)]
+    if "note" in claims:
+        lines += ["", f"**{claims['note']}.** The tables below describe this run only.", ""]
+    else:
+        lines += _comparisons_markdown(claims)
+    lines += _descriptive_markdown(claims, n, scale.episodes)
+    lines += ["", "## Reruns", "",
+              "Same commit, seeds, CPU kind and thread settings: this report, claims.json and every run "
+              "file are byte-identical. Another CPU kind rounds floating-point sums differently and the "
+              "training diverges: per-seed numbers change, and only verdicts whose "
+              "seed-level intervals are clear of zero should be expected to hold. A tie says these seeds "
+              "cannot tell, not that there is no effect."]
     return "\n".join(lines) + "\n"
 
 
-def _seed_level_markdown(level: dict[str, Any]) -> list[str]:
-    lines = ["", "## Seed-level comparisons (paired by seed, stratified bootstrap over densities)", ""]
-    if "note" in level:
-        return [*lines, level["note"] + "."]
-    lines += [f"{level['seeds']} paired seeds. Effect = relative change of the first variant against the "
-              "second; the verdict is \"tie\" whenever the 95 % interval of the difference holds 0.", "",
-              "| endpoint | effect [95 % CI] | difference [95 % CI] | verdict |", "|---|---|---|---|"]
-    for name, e in level["comparisons"].items():
-        lo, hi = e["ci95"]
-        dlo, dhi = e["difference_ci95"]
-        effect = f"{e['estimate']:+.1%} [{lo:+.1%}, {hi:+.1%}]" if math.isfinite(e["estimate"]) \
-            else "n/a (zero baseline)"
-        difference = f"{e['difference']:+.4f} [{dlo:+.4f}, {dhi:+.4f}]"
-        lines.append(f"| {name} | {effect} | {difference} | {e['words']} |")
-    p = level["power"]
-    if p and p["seeds_for_80_percent"]:
-        lines += ["", f"Power: to detect a {p['relative_reduction']:.0%} lower collision rate than "
-                  f"handcrafted's {p['baseline']:.3f} with the measured seed-to-seed spread of the paired "
-                  f"difference ({p['paired_sd']:.4f}), these {level['seeds']} seeds give "
-                  f"{p['power_with_these_seeds']:.0%} power; 80 % needs {p['seeds_for_80_percent']} seeds."]
+def _protocol_markdown(claims: dict[str, Any], n: int) -> list[str]:
+    p = claims["protocol"]
+    return ["## Endpoints (stated before the run: docs/reproduce.md)", "",
+            f"- Unit of evidence: {p['unit']}; {n} paired seed(s) per variant.",
+            f"- **Primary**: {p['primary']}, " + " and ".join(f"`{c}`" for c in p["comparisons"]) + ".",
+            "- Secondary: " + "; ".join(p["secondary"]) + f" (threshold {p['return_threshold']:.0f}, "
+            f"area normalized by returns {p['auc_normalization'][0]:.0f}..{p['auc_normalization'][1]:.0f}, "
+            f"{p['block_episodes']}-episode blocks).",
+            f"- Intervals: {p['interval']}; verdict {p['verdict']}."]
+
+
+def _effect_cells(c: dict[str, Any]) -> tuple[str, str]:
+    lo, hi = c["ci95"]
+    rel = f"{c['estimate']:+.1%} [{lo:+.1%}, {hi:+.1%}]" \
+        if math.isfinite(c["estimate"]) and c["b_value"] > 0 else "—"
+    dlo, dhi = c["difference_ci95"]
+    return rel, f"{c['difference']:+.4g} [{dlo:+.4g}, {dhi:+.4g}]"
+
+
+def _comparisons_markdown(claims: dict[str, Any]) -> list[str]:
+    lines = ["", "## Primary: collisions after training (pooled over densities)", "",
+             "| comparison | a | b | relative change [95 % CI] | difference [95 % CI] | verdict |",
+             "|---|---:|---:|---|---|---|"]
+    for c in claims["primary"]:
+        rel, diff = _effect_cells(c)
+        lines.append(f"| {c['a']} vs {c['b']} | {c['a_value']:.4f} | {c['b_value']:.4f} | {rel} | {diff} "
+                     f"| **{c['words']}** |")
+    p = claims["power"]
+    if p["seeds_for_80_percent"]:
+        lines += ["", f"Power: the per-seed difference `both − handcrafted` scatters by {p['paired_sd']:.4f}"
+                  f" over seeds; to detect a {p['relative_reduction']:.0%} lower rate than handcrafted's "
+                  f"{p['baseline']:.4f} (a difference of {p['relative_reduction'] * p['baseline']:.4f}) "
+                  f"these {len(claims['seeds'])} seeds give **{p['power_with_these_seeds']:.0%}** power; "
+                  f"80 % needs **{p['seeds_for_80_percent']}** seeds (`--seeds N`)."]
+    lines += ["", "## Secondary endpoints", "",
+              "| endpoint | comparison | stratum | a | b | relative change [95 % CI] | difference [95 % CI] "
+              "| verdict |", "|---|---|---|---:|---:|---|---|---|"]
+    for c in claims["secondary"]:
+        rel, diff = _effect_cells(c)
+        lines.append(f"| {c['label']} | {c['a']} vs {c['b']} | {c['stratum']} | {c['a_value']:.4g} | "
+                     f"{c['b_value']:.4g} | {rel} | {diff} | {c['words']} |")
+    return lines
+
+
+def _descriptive_markdown(claims: dict[str, Any], n: int, episodes: int) -> list[str]:
+    interval = "95 % seed interval" if n > 1 else "one seed, no interval"
+    lines = ["", "## Per density (Fig. 5: fig5_collisions.png)", "",
+             "Greedy policies; the handcrafted shield active for handcrafted and both (a runtime shield).",
+             f"Rate: mean over seeds [{interval}]; the episode-pooled Wilson interval is shown for reference "
+             "only (it treats one seed's episodes as independent, so it is too narrow).", "",
+             f"| variant | traffic | episodes | rate [{interval}] | Wilson (episodes) | return | speed m/s | "
+             "lane changes/ep |", "|---|---:|---:|---|---|---:|---:|---:|"]
+    for r in claims["per_density"]:
+        ci = f" [{r['collision_ci95'][0]:.3f}, {r['collision_ci95'][1]:.3f}]" if r["collision_ci95"] else ""
+        wlo, whi = r["episode_pooled_wilson95"]
+        lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collision_rate']:.3f}{ci} | "
+                     f"[{wlo:.3f}, {whi:.3f}] | {r['mean_return']:.1f} | {r['mean_speed_mps']:.2f} | "
+                     f"{r['lane_changes_per_episode']:.2f} |")
+    lines += ["", "## Learning (Fig. 4: fig4_learning_curves.png, every seed faintly, the mean and the 95 % "
+              "seed interval of the mean)", "",
+              f"| variant | final block return | normalized area | episodes to {ep.RETURN_THRESHOLD:.0f} "
+              "(mean over seeds) | seeds not reaching it | training collisions per seed |",
+              "|---|---:|---:|---:|---:|---:|"]
+    for v, r in claims["learning"].items():
+        lines.append(f"| {v} | {r['final_return']:.1f} | {r['learning_auc']:.3f} | "
+                     f"{r['episodes_to_threshold']:.0f} | {r['seeds_not_reaching_threshold']} | "
+                     f"{r['training_collisions_per_seed']:.0f} |")
     return lines

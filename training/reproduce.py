@@ -10,7 +10,8 @@ the finished ones and resumes an interrupted training run from its checkpoint):
 3. ``fit``: fit the k-step predictor on it (``fit-rnn``) and freeze it.
 4. ``none`` and ``both``: train the other two variants for every seed (``both`` with the predictor).
 5. ``evaluate``: every trained policy over the traffic-density grid.
-6. ``report``: ``report.md``, ``fig4_learning_curves.png`` and ``fig5_collisions.png``.
+6. ``report``: ``report.md``, ``claims.json``, ``fig4_learning_curves.png`` and ``fig5_collisions.png``
+   (the pre-stated endpoints of docs/reproduce.md; no wall-clock times, which stay in stages.json).
 """
 
 from __future__ import annotations
@@ -182,8 +183,9 @@ def run_command(options: ReproduceOptions, session: Session) -> dict[str, Any]:
 def render(stages: dict[str, Any], options: ReproduceOptions) -> str:
     """report.md and where the figures are."""
     out = Path(options.out)
-    return (out / "report.md").read_text() + f"report: {out}/report.md, fig4_learning_curves.png, " \
-        "fig5_collisions.png"
+    times = ", ".join(f"{name} {record['wall_s']:.0f} s" for name, record in stages["done"].items())
+    return (out / "report.md").read_text() + f"\nstage wall times: {times}\n" \
+        f"report: {out}/report.md, claims.json, fig4_learning_curves.png, fig5_collisions.png"
 
 
 COMMAND = Command(

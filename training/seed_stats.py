@@ -146,3 +146,18 @@ def episodes_to_threshold(curves: np.ndarray, episodes: np.ndarray, threshold: f
     first = np.where(reached.any(axis=-1), reached.argmax(axis=-1), -1)
     ep = np.asarray(episodes, dtype=np.float64)
     return np.where(first >= 0, ep[np.maximum(first, 0)], np.inf)
+
+
+def mean_interval(values: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Seed-bootstrap interval of the mean over seeds of each column of ``values`` ``(seeds, points)``.
+
+    Used for descriptions (a figure's band, a table's interval), not for verdicts. With one seed the
+    interval is that seed's value.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, values.shape[0], size=(n_boot, values.shape[0]))
+    means = values[idx].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2], axis=0)
+    return lo, hi

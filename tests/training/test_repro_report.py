@@ -1,12 +1,15 @@
-"""The logic that writes the paper's verdicts: pooling over seeds, the comparison, the learning curve."""
+"""The reproduce report: pooling, the pre-stated seed-level endpoints, their words, and the files."""
 
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 
-from safelane.training.repro_report import block_returns, compare, episodes_to_reach, pooled_collisions
+from safelane.training import repro_endpoints as ep
+from safelane.training.repro_report import block_returns, pooled_collisions, write_reproduce_report
+from safelane.training.reproduce import Scale
 
 
 def row(policy, traffic, episodes, collisions, ret=0.0):
@@ -26,33 +29,6 @@ def test_pooling_adds_seeds_and_weights_means_by_episodes():
     assert [r["policy"] for r in pooled] == ["handcrafted", "both"]  # variants in the paper's order
 
 
-@pytest.mark.parametrize("a, b, verdict", [
-    ((1000, 10), (1000, 100), "fewer (intervals separate)"),
-    ((1000, 100), (1000, 10), "more (intervals separate)"),
-    ((100, 9), (100, 10), "fewer (intervals overlap)"),
-    ((100, 10), (100, 10), "not fewer (intervals overlap)"),
-    ((100, 11), (100, 10), "not fewer (intervals overlap)"),
-])
-def test_a_verdict_says_separate_only_when_the_intervals_do(a, b, verdict):
-    pooled = pooled_collisions([row("both/seed0", 10, *a), row("handcrafted/seed0", 10, *b)])
-    (out,) = compare(pooled, "both", "handcrafted")
-    assert out["verdict"] == verdict and out["traffic"] == 10
-
-
-def test_compare_skips_densities_one_policy_lacks():
-    pooled = pooled_collisions([row("both/seed0", 5, 10, 1), row("both/seed0", 10, 10, 1),
-                                row("handcrafted/seed0", 10, 10, 2)])
-    assert [r["traffic"] for r in compare(pooled, "both", "handcrafted")] == [10]
-
-
-def test_episodes_to_reach_uses_the_mean_over_seeds():
-    curve = [{"episode": 100, "mean_return": -50.0}, {"episode": 100, "mean_return": -10.0},
-             {"episode": 200, "mean_return": -20.0}, {"episode": 200, "mean_return": -20.0}]
-    assert episodes_to_reach(curve, -30.0) == 100   # mean -30 at episode 100
-    assert episodes_to_reach(curve, -25.0) == 200
-    assert episodes_to_reach(curve, 0.0) is None
-
-
 def test_block_returns_average_whole_blocks_per_seed(tmp_path):
     path = tmp_path / "metrics.csv"
     fields = ["agent", "seed", "variant", "episode", "env_steps", "total_reward", "length", "collision",
@@ -61,51 +37,126 @@ def test_block_returns_average_whole_blocks_per_seed(tmp_path):
         w = csv.DictWriter(fh, fieldnames=fields)
         w.writeheader()
         for seed in (0, 1):
-            for ep in range(1, 6):  # 5 episodes: two whole blocks of 2, the last one dropped
-                w.writerow({"agent": seed, "seed": seed, "variant": "both", "episode": ep, "env_steps": ep,
-                            "total_reward": float(ep + 10 * seed), "length": 1, "collision": ep == 2,
+            for e in range(1, 6):  # 5 episodes: two whole blocks of 2, the last one dropped
+                w.writerow({"agent": seed, "seed": seed, "variant": "both", "episode": e, "env_steps": e,
+                            "total_reward": float(e + 10 * seed), "length": 1, "collision": e == 2,
                             "epsilon": 0.5, "mean_loss": "nan"})
     rows = block_returns(path, 2)
     assert [(r["seed"], r["episode"], r["mean_return"], r["collisions"]) for r in rows] == [
         (0, 2, 1.5, 1), (0, 4, 3.5, 0), (1, 2, 11.5, 1), (1, 4, 13.5, 0)]
 
 
-def _rows_and_curves(seeds, rate, blocks=3):
-    from safelane.training.repro_report import VARIANTS
 
-    rows, curves = [], {v: [] for v in VARIANTS}
-    for v in VARIANTS:
+
+def _rows_and_curves(seeds, rate, blocks=3, slow=()):
+    """Evaluation rows and block curves: rates scale with the seed (pairing), ``both`` learns faster."""
+    rows, curves = [], {v: [] for v in ep.VARIANTS}
+    for v in ep.VARIANTS:
         for s in range(seeds):
             for traffic in (5, 15, 25):
                 collisions = int(round(200 * rate[v] * (1 + 0.2 * s) * traffic / 15))
-                rows.append(row(f"{v}/seed{s}", traffic, 200, collisions))
+                rows.append(row(f"{v}/seed{s}", traffic, 200, collisions, ret=-50.0 - s))
             for k in range(blocks):
-                curves[v].append({"variant": v, "seed": s, "episode": 100 * (k + 1),
-                                  "mean_return": -100.0 + 30 * k + (20 if v == "both" else 0) + s,
-                                  "collisions": 0})
+                ret = -160.0 + 40 * k + (30 if v == "both" else 0) + s - (100 if v in slow else 0)
+                curves[v].append({"variant": v, "seed": s, "episode": 100 * (k + 1), "mean_return": ret,
+                                  "collisions": 1})
     return rows, curves
 
 
-def test_seed_level_claims_pair_seeds_and_word_the_verdicts():
-    from safelane.training.repro_report import seed_level_claims
+def claims_of(rows, curves, episodes=300, block=100):
+    return ep.endpoint_claims(*ep.seed_tables(rows, curves, episodes, block))
 
+
+def by_name(claims, endpoint, a="both", b="handcrafted", stratum=None):
+    found = [c for c in claims["primary"] + claims["secondary"] if c["endpoint"] == endpoint
+             and (c["a"], c["b"]) == (a, b) and (stratum is None or c["stratum"] == stratum)]
+    assert len(found) == 1, (endpoint, a, b, stratum, found)
+    return found[0]
+
+
+def test_the_primary_endpoint_pairs_seeds_and_words_the_verdict_from_its_interval():
     rows, curves = _rows_and_curves(6, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
-    level = seed_level_claims(rows, curves)
-    c = level["comparisons"]
-    assert level["seeds"] == 6
-    assert c["collision_rate: both vs handcrafted"]["words"] == "fewer"
-    assert c["collision_rate: both vs handcrafted"]["estimate"] == pytest.approx(-0.5, abs=0.02)
-    assert c["collision_rate: handcrafted vs none"]["words"] == "fewer"
-    assert c["learning_auc: both vs handcrafted"]["words"] == "faster"
-    assert c["learning_auc: handcrafted vs none"]["words"] == "tie"   # identical curves
-    p = level["power"]
+    claims = claims_of(rows, curves)
+    assert claims["seeds"] == list(range(6))
+    first, second = claims["primary"]
+    assert [(c["a"], c["b"]) for c in (first, second)] == [("both", "handcrafted"), ("handcrafted", "none")]
+    assert first["words"] == "fewer" and first["difference_ci95"][1] < 0
+    assert first["estimate"] == pytest.approx(-0.5, abs=0.02) and second["words"] == "fewer"
+    p = claims["power"]
     assert p["baseline"] == pytest.approx(0.06 * 1.5, abs=0.005)  # seeds scale the rate by 1 + 0.2 s
     assert p["seeds_for_80_percent"] >= 2 and 0 < p["power_with_these_seeds"] <= 1
 
 
-def test_one_seed_gives_no_seed_level_verdict():
-    from safelane.training.repro_report import seed_level_claims
+def test_identical_variants_tie_on_every_endpoint():
+    rows, curves = _rows_and_curves(5, {"none": 0.05, "handcrafted": 0.05, "both": 0.05})
+    claims = claims_of(rows, curves)
+    words = {c["endpoint"]: c["words"] for c in claims["primary"] + claims["secondary"]
+             if (c["a"], c["b"]) == ("handcrafted", "none")}
+    assert set(words.values()) == {"tie"} and len(words) == 1 + len(ep.SECONDARY)
 
+
+def test_secondary_endpoints_per_density_and_learning_speed():
+    rows, curves = _rows_and_curves(4, {"none": 0.12, "handcrafted": 0.06, "both": 0.03}, slow=("none",))
+    claims = claims_of(rows, curves)
+    assert [c["stratum"] for c in claims["secondary"][:3]] == ["5 vehicles", "15 vehicles", "25 vehicles"]
+    assert by_name(claims, "collision_rate", stratum="25 vehicles")["words"] == "fewer"
+    assert by_name(claims, "learning_auc")["words"] == "faster"
+    # both crosses -100 at episode 200 (-90 + s), handcrafted at 300 (-80 + s): fewer episodes = faster
+    threshold = by_name(claims, "episodes_to_threshold")
+    assert (threshold["a_value"], threshold["b_value"], threshold["words"]) == (200.0, 300.0, "faster")
+    # none never reaches -100 within 300 episodes: it counts 300 + one block
+    late = by_name(claims, "episodes_to_threshold", "handcrafted", "none")
+    assert late["b_value"] == 400.0 and late["words"] == "faster"
+    assert by_name(claims, "final_return")["words"] == "higher"
+    assert by_name(claims, "eval_return")["words"] == "tie"   # the rows give every variant one return
+
+
+def test_one_seed_gives_no_verdict_and_a_missing_cell_is_refused():
     rows, curves = _rows_and_curves(1, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
-    level = seed_level_claims(rows, curves)
-    assert level["comparisons"] == {} and "no seed-level verdict" in level["note"]
+    claims = claims_of(rows, curves)
+    assert claims["primary"] == [] and "no verdict" in claims["note"]
+    rows, curves = _rows_and_curves(3, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
+    with pytest.raises(ValueError, match="no evaluation of seed 2"):
+        claims_of(rows[:-1], curves)
+
+
+def write_run(out, seeds, rate, blocks=3):
+    rows, _ = _rows_and_curves(seeds, rate, blocks)
+    (out / "eval").mkdir(parents=True)
+    (out / "eval" / "rows.json").write_text(json.dumps(rows))
+    for v in ep.VARIANTS:
+        (out / "agents" / v).mkdir(parents=True)
+        with open(out / "agents" / v / "metrics.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["agent", "seed", "variant", "episode", "env_steps",
+                                               "total_reward", "length", "collision", "epsilon", "mean_loss"])
+            w.writeheader()
+            for s in range(seeds):
+                for e in range(1, 100 * blocks + 1):
+                    ret = -160.0 + 40 * ((e - 1) // 100) + (30 if v == "both" else 0) + s + (e % 7)
+                    w.writerow({"agent": s, "seed": s, "variant": v, "episode": e, "env_steps": e,
+                                "total_reward": ret, "length": 10, "collision": e % 50 == 0,
+                                "epsilon": 0.1, "mean_loss": 0.0})
+
+
+PREDICTOR = {"artifact": "p.safetensors", "sha256": "0" * 64, "epochs": 1, "windows": {"train": 10},
+             "summary": {"model_ade_m": 1.0, "constant_velocity_ade_m": 2.0, "model_auprc_within_k": 0.5,
+                         "constant_velocity_auprc_within_k": 0.2}}
+
+
+def test_the_report_states_the_endpoints_and_rewrites_byte_for_byte(tmp_path):
+    write_run(tmp_path, 4, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
+    scale = Scale(episodes=300, seeds=4, collect_episodes=1, fit_max_epochs=1, eval_episodes=600)
+    write_reproduce_report(tmp_path, scale, {}, "rollouts@v1", PREDICTOR)
+    files = ("report.md", "claims.json", "fig4_learning_curves.png", "fig5_collisions.png")
+    first = {name: (tmp_path / name).read_bytes() for name in files}
+    write_reproduce_report(tmp_path, scale, {}, "rollouts@v1", PREDICTOR)
+    assert {name: (tmp_path / name).read_bytes() for name in files} == first
+    report, claims = first["report.md"].decode(), json.loads(first["claims.json"])
+    assert "## Endpoints (stated before the run" in report and "**Primary**" in report
+    primary = claims["primary"][0]
+    assert f"| both vs handcrafted | {primary['a_value']:.4f}" in report
+    assert f"**{primary['words']}**" in report and primary["words"] == "fewer"
+    assert "80 % needs" in report and claims["protocol"]["return_threshold"] == ep.RETURN_THRESHOLD
+    assert all(r["collision_ci95"][0] <= r["collision_rate"] <= r["collision_ci95"][1]
+               for r in claims["per_density"])
+    assert "wall" not in report and "intervals separate" not in report

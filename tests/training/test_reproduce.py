@@ -44,6 +44,22 @@ def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
     assert (out / "report.md").read_bytes() == before
 
 
+@pytest.mark.slow
+def test_two_runs_with_the_same_seeds_write_the_same_report_byte_for_byte(tmp_path, capsys):
+    files = ("report.md", "claims.json", "fig4_learning_curves.png", "fig5_collisions.png")
+    reports = []
+    for name in ("first", "second"):
+        out = tmp_path / name
+        code, _, err = run(capsys, "reproduce", "--seeds", "2", "--episodes", "4", "--collect-episodes", "20",
+                           "--eval-episodes", "10", "--out", str(out), "--no-progress")
+        assert code == 0, err
+        reports.append({f: (out / f).read_bytes() for f in files})
+    assert reports[0] == reports[1]
+    claims = json.loads(reports[0]["claims.json"])
+    assert claims["seeds"] == [0, 1] and len(claims["primary"]) == 2
+    assert all(c["words"] in ("fewer", "more", "tie") for c in claims["primary"])
+
+
 def test_reproduce_refuses_another_scale_in_the_same_directory(tmp_path, capsys):
     (tmp_path / "stages.json").write_text(json.dumps({"scale": {"episodes": 1}, "done": {}}))
     code, _, err = run(capsys, "reproduce", "--out", str(tmp_path), "--no-progress")
