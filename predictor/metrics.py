@@ -64,8 +64,25 @@ def displacement(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict
             "miss_rate": float(np.mean(worst_final > MISS_THRESHOLD_M))}
 
 
+def ranked_counts(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """True and false positives at each distinct score threshold, highest score first.
+
+    Tied scores form one threshold (they are flagged together), so the result does not depend on the
+    order of the rows.
+    """
+    scores = np.asarray(scores, np.float64)
+    order = np.argsort(-scores, kind="stable")
+    ranked, hits = scores[order], np.asarray(labels, bool)[order]
+    ends = np.r_[np.flatnonzero(np.diff(ranked) != 0), len(ranked) - 1]   # last row of each tie group
+    tps = np.cumsum(hits)[ends]
+    return tps, ends + 1 - tps
+
+
 def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
-    """Area under the precision-recall curve as average precision (ties broken by order).
+    """Area under the precision-recall curve as average precision, one threshold per distinct score.
+
+    The step-wise sum ``sum_n (R_n - R_{n-1}) P_n`` of scikit-learn's ``average_precision_score``
+    (tested equal to it, ties included).
 
     >>> average_precision(np.array([1, 0, 1, 0]), np.array([0.9, 0.8, 0.7, 0.1]))
     0.8333333333333333
@@ -73,10 +90,10 @@ def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
     labels = np.asarray(labels, bool)
     if not labels.any():
         return float("nan")
-    order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
-    hits = labels[order]
-    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
-    return float(precision[hits].mean())
+    tps, fps = ranked_counts(labels, scores)
+    precision = tps / (tps + fps)
+    recall = tps / labels.sum()
+    return float(np.sum(np.diff(recall, prepend=0.0) * precision))
 
 
 def classification(labels: np.ndarray, margins: np.ndarray) -> dict[str, float]:

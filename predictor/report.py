@@ -22,7 +22,7 @@ from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_margin
 
 from .baselines import constant_velocity, persistence
-from .metrics import comparable_mask, evaluate_predictions
+from .metrics import comparable_mask, evaluate_predictions, ranked_counts
 
 BASELINES: Final = ("persistence", "constant_velocity")
 PR_POINTS: Final = 100
@@ -98,16 +98,15 @@ def summary(methods: dict[str, dict]) -> dict[str, Any]:
 
 
 def pr_curve(labels: np.ndarray, scores: np.ndarray, points: int = PR_POINTS) -> dict[str, list[float]]:
-    """Precision and recall at up to ``points`` thresholds (descending score), for plotting."""
+    """Precision and recall at up to ``points`` distinct thresholds (descending score), for plotting."""
     labels = np.asarray(labels, bool)
     if not labels.any():
         return {"precision": [], "recall": []}
     finite = np.clip(np.where(np.isfinite(scores), scores, -1e6), -1e6, 1e6)
-    order = np.argsort(-finite, kind="stable")
-    hits = np.cumsum(labels[order])
-    precision = hits / np.arange(1, len(hits) + 1)
-    recall = hits / labels.sum()
-    keep = np.unique(np.linspace(0, len(hits) - 1, min(points, len(hits))).astype(int))
+    tps, fps = ranked_counts(labels, finite)
+    precision = tps / (tps + fps)
+    recall = tps / labels.sum()
+    keep = np.unique(np.linspace(0, len(tps) - 1, min(points, len(tps))).astype(int))
     return {"precision": precision[keep].round(5).tolist(), "recall": recall[keep].round(5).tolist()}
 
 

@@ -21,6 +21,22 @@ def test_average_precision_worked_by_hand():
     assert np.isnan(average_precision(np.array([0, 0]), np.array([1.0, 2.0])))
 
 
+def test_average_precision_counts_tied_scores_as_one_threshold_like_sklearn():
+    from sklearn.metrics import average_precision_score
+
+    rng = np.random.default_rng(0)
+    labels = rng.random(2000) < 0.1
+    scores = np.round(rng.random(2000) + labels * 0.3, 1)     # 14 distinct values: many ties
+    assert average_precision(labels, scores) == pytest.approx(average_precision_score(labels, scores), 1e-12)
+    # persistence-like scores: half the windows tie at one value, so row order used to decide the metric
+    tied = np.where(rng.random(2000) < 0.5, 0.0, scores)
+    shuffled = rng.permutation(2000)
+    assert average_precision(labels, tied) == average_precision(labels[shuffled], tied[shuffled])
+    assert average_precision(labels, tied) == pytest.approx(average_precision_score(labels, tied), abs=1e-12)
+    # all tied: one threshold, precision = base rate
+    assert average_precision(labels, np.zeros(2000)) == pytest.approx(labels.mean())
+
+
 def test_classification_worked_by_hand():
     labels = np.array([True, True, False, False, True])
     margins = np.array([-1.0, 3.0, -2.0, 5.0, 0.0])          # predicted: T, F, T, F, T
