@@ -73,7 +73,7 @@ def ranked_counts(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, n
     scores = np.asarray(scores, np.float64)
     order = np.argsort(-scores, kind="stable")
     ranked, hits = scores[order], np.asarray(labels, bool)[order]
-    ends = np.r_[np.flatnonzero(np.diff(ranked) != 0), len(ranked) - 1]   # last row of each tie group
+    ends = np.r_[np.flatnonzero(ranked[1:] != ranked[:-1]), len(ranked) - 1]   # last of each tie group
     tps = np.cumsum(hits)[ends]
     return tps, ends + 1 - tps
 

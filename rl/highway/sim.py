@@ -212,6 +212,10 @@ class HighwaySim:
             bool(f[K.F_VIOLATION]), bool(f[K.F_LANE_CHANGE]),
         )
 
+    def current(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the current normalized observations and physical states."""
+        return self._obs.copy(), self._state.copy()
+
     STATE_ARRAYS = ("_ego", "_veh", "_n_traffic", "_t", "_rng", "_state", "_obs", "_needs_reset")
     """Arrays that determine the batch's future (checkpointed by :meth:`arrays`)."""
 

@@ -33,6 +33,10 @@ def test_average_precision_counts_tied_scores_as_one_threshold_like_sklearn():
     shuffled = rng.permutation(2000)
     assert average_precision(labels, tied) == average_precision(labels[shuffled], tied[shuffled])
     assert average_precision(labels, tied) == pytest.approx(average_precision_score(labels, tied), abs=1e-12)
+    # infinite scores tie with each other too (no front vehicle: an infinite rule margin)
+    infinite = np.where(rng.random(2000) < 0.3, -np.inf, scores)
+    assert average_precision(labels, infinite) == pytest.approx(average_precision_score(
+        labels, np.where(np.isinf(infinite), -1e9, infinite)), 1e-12)
     # all tied: one threshold, precision = base rate
     assert average_precision(labels, np.zeros(2000)) == pytest.approx(labels.mean())
 
