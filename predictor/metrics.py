@@ -96,6 +96,34 @@ def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
     return float(np.sum(np.diff(recall, prepend=0.0) * precision))
 
 
+ECE_BINS = 15
+"""Equal-width probability bins of the expected calibration error and the reliability diagram."""
+
+
+def probability_scores(labels: np.ndarray, probs: np.ndarray, bins: int = ECE_BINS) -> dict[str, object]:
+    """AUPRC, Brier, log-loss, expected calibration error and reliability bins of probabilities.
+
+    ECE is the count-weighted mean |observed frequency - mean probability| over equal-width bins
+    (Guo et al. 2017); the reliability rows give, per non-empty bin, the mean probability, the observed
+    frequency and the count.
+    """
+    labels = np.asarray(labels, bool)
+    p = np.clip(np.asarray(probs, np.float64), 0.0, 1.0)
+    eps = 1e-12
+    which = np.minimum((p * bins).astype(int), bins - 1)
+    count = np.bincount(which, minlength=bins)
+    mean_p = np.bincount(which, p, minlength=bins)
+    freq = np.bincount(which, labels.astype(np.float64), minlength=bins)
+    filled = count > 0
+    mean_p, freq = mean_p[filled] / count[filled], freq[filled] / count[filled]
+    return {"auprc": average_precision(labels, p), "brier": float(np.mean((p - labels) ** 2)),
+            "log_loss": float(-np.mean(np.where(labels, np.log(p + eps), np.log(1 - p + eps)))),
+            "ece": float(np.sum(count[filled] * np.abs(freq - mean_p)) / len(p)),
+            "reliability": {"mean_probability": mean_p.tolist(), "frequency": freq.tolist(),
+                            "count": count[filled].tolist()},
+            "positives": int(labels.sum()), "n": int(len(labels))}
+
+
 def classification(labels: np.ndarray, margins: np.ndarray) -> dict[str, float]:
     """Precision, recall, F1 (violation = margin <= 0), AUPRC and Brier score of one binary task."""
     labels = np.asarray(labels, bool)

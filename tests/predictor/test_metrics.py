@@ -41,6 +41,23 @@ def test_average_precision_counts_tied_scores_as_one_threshold_like_sklearn():
     assert average_precision(labels, np.zeros(2000)) == pytest.approx(labels.mean())
 
 
+def test_probability_scores_find_calibrated_and_miscalibrated_probabilities():
+    from safelane.predictor.metrics import probability_scores
+
+    rng = np.random.default_rng(0)
+    p = rng.beta(0.5, 3.0, 200_000)                           # known probabilities, mostly small
+    labels = rng.random(p.size) < p
+    calibrated = probability_scores(labels, p)
+    assert calibrated["ece"] < 0.005
+    entropy = -np.mean(p * np.log(p + 1e-12) + (1 - p) * np.log(1 - p + 1e-12))
+    assert calibrated["log_loss"] == pytest.approx(entropy, rel=0.02)
+    overconfident = probability_scores(labels, np.sqrt(p))     # every probability pushed up
+    assert overconfident["ece"] > 0.1 and overconfident["brier"] > calibrated["brier"]
+    assert overconfident["auprc"] == pytest.approx(calibrated["auprc"])  # a monotone map ranks alike
+    r = calibrated["reliability"]
+    assert sum(r["count"]) == p.size and np.allclose(r["frequency"], r["mean_probability"], atol=0.02)
+
+
 def test_classification_worked_by_hand():
     labels = np.array([True, True, False, False, True])
     margins = np.array([-1.0, 3.0, -2.0, 5.0, 0.0])          # predicted: T, F, T, F, T
