@@ -97,7 +97,10 @@ def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
                          f"{scale.eval_episodes // len(densities)} episodes)",
                    ylabel="collision rate, mean of seeds" + (" (95 % seed-bootstrap interval)"
                                                               if len(seeds) > 1 else ""))
-    write_text_atomic(out / "report.md", _markdown(scale, dataset, predictor, claims))
+    artifact = Path(predictor["artifact"])
+    shown = artifact.relative_to(out) if artifact.is_relative_to(out) else artifact   # no run-dir prefix
+    shown_predictor = {**predictor, "artifact": str(shown)}
+    write_text_atomic(out / "report.md", _markdown(scale, dataset, shown_predictor, claims))
     write_text_atomic(out / "claims.json", json.dumps(claims, indent=1) + "\n")
     return {"report": str(out / "report.md"), "claims": str(out / "claims.json"),
             "figures": ["fig4_learning_curves.png", "fig5_collisions.png"]}
