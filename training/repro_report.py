@@ -146,8 +146,8 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
     lines = ["# Reproduction of Baheri et al., safe DDQN with handcrafted and learned safety", "",
              f"Scale: {json.dumps(asdict(scale))}.", "",
              f"Data: `{dataset}` (greedy shielded rollouts of handcrafted/seed0). Predictor: "
-             f"`{predictor['artifact']}` (sha256 `{predictor['sha256'][:16]}…`, {predictor['epochs']} "
-             f"epochs, {predictor['windows']['train']:,} training windows). Test ADE model "
+             f"`{predictor['artifact']}` ({predictor['epochs']} epochs, "
+             f"{predictor['windows']['train']:,} training windows). Test ADE model "
              f"{s['model_ade_m']:.2f} m vs constant velocity {s['constant_velocity_ade_m']:.2f} m; "
              f"violation-within-k AUPRC {s['model_auprc_within_k']:.3f} vs "
              f"{s['constant_velocity_auprc_within_k']:.3f}.", "", *_protocol_markdown(claims, n)]
@@ -157,9 +157,11 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
         lines += _comparisons_markdown(claims)
     lines += _descriptive_markdown(claims, n, scale.episodes)
     lines += ["", "## Reruns", "",
-              "Same commit, seeds, CPU kind and thread settings: this report, claims.json and every run "
-              "file are byte-identical. Another CPU kind rounds floating-point sums differently and the "
-              "training diverges: per-seed numbers change, and only verdicts whose "
+              "Same commit, seeds, CPU kind and thread settings: this report, claims.json, the figures, "
+              "the metrics, checkpoint arrays and evaluation rows are byte-identical (files that record "
+              "when or how long, such as stages.json, dataset manifests and the predictor artifact's "
+              "metadata, differ in those fields only). Another CPU kind rounds floating-point sums "
+              "differently and the training diverges: per-seed numbers change, and only verdicts whose "
               "seed-level intervals are clear of zero should be expected to hold. A tie says these seeds "
               "cannot tell, not that there is no effect."]
     return "\n".join(lines) + "\n"
