@@ -94,9 +94,9 @@ def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
                 ylabel=f"mean return per {block} episodes")
     collision_bars(claims["per_density"], out / "fig5_collisions.png",
                    title=f"Collision rate per density ({len(seeds)} seed(s) x "
-                         f"{scale.eval_episodes // len(densities)} episodes)",
-                   ylabel="collision rate, mean of seeds" + (" (95 % seed-bootstrap interval)"
-                                                              if len(seeds) > 1 else ""))
+                         f"{scale.eval_episodes // len(densities)} episodes)"
+                         + ("\nerror bars: 95 % seed-bootstrap interval of the mean" if len(seeds) > 1 else ""),
+                   ylabel="collision rate, mean of seeds")
     artifact = Path(predictor["artifact"])
     shown = artifact.relative_to(out) if artifact.is_relative_to(out) else artifact   # no run-dir prefix
     shown_predictor = {**predictor, "artifact": str(shown)}
