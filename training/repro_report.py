@@ -92,10 +92,10 @@ def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
     seed_curves(series, out / "fig4_learning_curves.png",
                 title=f"Training return per {block} episodes ({len(seeds)} seed(s))",
                 ylabel=f"mean return per {block} episodes")
+    bars = "\nerror bars: 95 % seed-bootstrap interval of the mean" if len(seeds) > 1 else ""
     collision_bars(claims["per_density"], out / "fig5_collisions.png",
                    title=f"Collision rate per density ({len(seeds)} seed(s) x "
-                         f"{scale.eval_episodes // len(densities)} episodes)"
-                         + ("\nerror bars: 95 % seed-bootstrap interval of the mean" if len(seeds) > 1 else ""),
+                         f"{scale.eval_episodes // len(densities)} episodes){bars}",
                    ylabel="collision rate, mean of seeds")
     artifact = Path(predictor["artifact"])
     shown = artifact.relative_to(out) if artifact.is_relative_to(out) else artifact   # no run-dir prefix
