@@ -76,7 +76,7 @@ def pooled_collisions(rows: list[dict]) -> list[dict]:
     return out
 
 
-def write_reproduce_report(out: Path, scale, done: dict[str, Any], dataset: str,
+def write_reproduce_report(out: Path, scale, dataset: str,
                            predictor: dict[str, Any]) -> dict[str, Any]:
     """report.md, claims.json, fig4_learning_curves.png and fig5_collisions.png; returns their paths."""
     block = min(scale.block, scale.episodes)

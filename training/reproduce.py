@@ -159,7 +159,7 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     stages.run(done, "evaluate", run_evaluation, log)
     from .repro_report import write_reproduce_report
 
-    stages.run(done, "report", lambda: write_reproduce_report(out, scale, done, dataset,
+    stages.run(done, "report", lambda: write_reproduce_report(out, scale, dataset,
                                                         predictor), log)
     return stages.data
 

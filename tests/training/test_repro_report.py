@@ -146,10 +146,10 @@ PREDICTOR = {"artifact": "p.safetensors", "sha256": "0" * 64, "epochs": 1, "wind
 def test_the_report_states_the_endpoints_and_rewrites_byte_for_byte(tmp_path):
     write_run(tmp_path, 4, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
     scale = Scale(episodes=300, seeds=4, collect_episodes=1, fit_max_epochs=1, eval_episodes=600)
-    write_reproduce_report(tmp_path, scale, {}, "rollouts@v1", PREDICTOR)
+    write_reproduce_report(tmp_path, scale, "rollouts@v1", PREDICTOR)
     files = ("report.md", "claims.json", "fig4_learning_curves.png", "fig5_collisions.png")
     first = {name: (tmp_path / name).read_bytes() for name in files}
-    write_reproduce_report(tmp_path, scale, {}, "rollouts@v1", PREDICTOR)
+    write_reproduce_report(tmp_path, scale, "rollouts@v1", PREDICTOR)
     assert {name: (tmp_path / name).read_bytes() for name in files} == first
     report, claims = first["report.md"].decode(), json.loads(first["claims.json"])
     assert "## Endpoints (stated before the run" in report and "**Primary**" in report
