@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -79,6 +80,30 @@ def without_timing(obj):
     if isinstance(obj, list):
         return [without_timing(v) for v in obj]
     return obj
+
+
+METRIC_REL_TOL = 1e-6
+"""Relative tolerance of float metrics in recovered stage records. A frozen predictor scored on the
+same windows has twice (in CI, never here) given an ADE that differed in the ninth digit between
+processes; everything a stage decides (datasets, artifacts' settings, counts, evaluations) is exact."""
+
+
+def assert_same_records(got, want, where: str = "") -> None:
+    """Stage records equal: floats to :data:`METRIC_REL_TOL` (NaN equal to NaN), all else exactly."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), f"{where}: keys differ"
+        for k in want:
+            assert_same_records(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), f"{where}: lengths differ"
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert_same_records(g, w, f"{where}[{i}]")
+    elif isinstance(want, float) and not isinstance(got, bool):
+        assert isinstance(got, float | int), f"{where}: {got!r} != {want!r}"
+        assert (math.isnan(got) and math.isnan(want)) or math.isclose(got, want, rel_tol=METRIC_REL_TOL), \
+            f"{where}: {got!r} != {want!r}"
+    else:
+        assert type(got) is type(want) and got == want, f"{where}: {got!r} != {want!r}"
 
 
 def read_json(path: Path):

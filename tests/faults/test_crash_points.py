@@ -3,18 +3,21 @@
 A run "recovers" when the rerun (the same command, or ``--resume`` for train-agent) exits 0 and its
 outputs equal those of an uninterrupted run: metrics, evaluations and final networks of training,
 the data of a dataset version (and no extra version where a stage publishes), the tensors of a
-predictor, and the stage records of ``iterate`` and ``reproduce`` less their wall-clock fields.
+predictor, and the stage records of ``iterate`` and ``reproduce`` less their wall-clock fields (float
+metrics to rounding, see ``conftest.METRIC_REL_TOL``; datasets, counts, evaluations and networks
+exactly).
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from .conftest import checkpoint_arrays, cli, csv_rows, killed, read_json, without_timing
+from .conftest import assert_same_records, checkpoint_arrays, cli, csv_rows, killed, read_json, without_timing
 
 pytestmark = pytest.mark.slow
 
@@ -159,10 +162,15 @@ ITERATE = ["iterate", "--iterations", "2", "--episodes-per-iteration", "3", "--c
            "--fit-epochs", "1", "--eval-episodes", "5", "--no-progress"]
 
 
+def relative_paths(obj, root: Path, name: str):
+    """``obj`` with ``root`` in its strings replaced by ``name`` (two runs live in two directories)."""
+    return json.loads(json.dumps(obj).replace(str(root), name))
+
+
 def iterate_outputs(run: Path):
     state = without_timing(read_json(run / "iterate.json"))
-    text = str(state).replace(str(run), "RUN")
-    return text, csv_rows(run / "agent" / "evals.csv"), checkpoint_arrays(run / "agent")
+    agent = run / "agent"
+    return relative_paths(state, run, "RUN"), csv_rows(agent / "evals.csv"), checkpoint_arrays(agent)
 
 
 def kill_then_rerun(args: list, flag: str, path: Path, point: str | None) -> Path:
@@ -185,8 +193,8 @@ def whole_loop(tmp_path_factory):
                                    "stage:evaluate:2"])
 def test_iterate_recovers(whole_loop, tmp_path, point):
     run = kill_then_rerun(ITERATE, "--run-dir", tmp_path / "loop", point)
-    text, evals, arrays = iterate_outputs(run)
-    assert text == whole_loop[0]
+    state, evals, arrays = iterate_outputs(run)
+    assert_same_records(state, whole_loop[0])
     assert evals == whole_loop[1]
     for k in arrays:
         np.testing.assert_array_equal(arrays[k], whole_loop[2][k], err_msg=k)
@@ -201,7 +209,7 @@ REPRODUCE = ["reproduce", "--episodes", "3", "--collect-episodes", "12", "--eval
 
 def reproduce_outputs(out: Path):
     stages = without_timing(read_json(out / "stages.json"))
-    return str(stages).replace(str(out), "OUT"), checkpoint_arrays(out / "agents" / "both")
+    return relative_paths(stages, out, "OUT"), checkpoint_arrays(out / "agents" / "both")
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +223,7 @@ def whole_reproduction(tmp_path_factory):
 def test_reproduce_recovers(whole_reproduction, tmp_path, point):
     out = kill_then_rerun(REPRODUCE, "--out", tmp_path / "out", point)
     stages, arrays = reproduce_outputs(out)
-    assert stages == whole_reproduction[0]
+    assert_same_records(stages, whole_reproduction[0])
     for k in arrays:
         np.testing.assert_array_equal(arrays[k], whole_reproduction[1][k], err_msg=k)
 
