@@ -33,3 +33,9 @@ class EpisodeData(NamedTuple):
     """``(T, n_traffic)``."""
     traffic_y: np.ndarray
     traffic_v: np.ndarray
+    oracle_p_step: np.ndarray | None = None
+    """``(T, k)`` the simulator oracle's ``P(violation at step t+j)``, when collected with one."""
+    oracle_p_within: np.ndarray | None = None
+    """``(T,)`` its ``P(violation within k)``."""
+    oracle_mean_future: np.ndarray | None = None
+    """``(T, k, 20)`` its mean future states."""

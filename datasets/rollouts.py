@@ -9,6 +9,8 @@ import numpy as np
 from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
 
+from .schema import ORACLE_COLUMNS
+
 
 def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
                         ) -> tuple[dict[str, Any], list[int]]:
@@ -25,6 +27,10 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
     for name in ("state", "next_state", "policy_action", "action", "reward", "terminated", "truncated",
                  "collision", "override", "rule_violation", "ego_y", "ego_v"):
         columns[name] = cat(name)
+    if episodes and episodes[0].oracle_p_within is not None:
+        for name in ORACLE_COLUMNS:
+            columns[name] = cat(name).astype(np.float32).reshape(sum(lengths), -1)
+        columns[ORACLE_COLUMNS[0]] = columns[ORACLE_COLUMNS[0]][:, 0]
     # every row of an episode has its n_traffic vehicles, so each episode is one (T, n) block
     sizes = np.repeat([e.n_traffic for e in episodes], lengths)
     offsets = np.concatenate([[0], np.cumsum(sizes)])
@@ -58,6 +64,9 @@ def frame_to_columns(frame) -> tuple[dict[str, Any], list[int]]:
     for name in frame.columns:
         if name in ("state", "next_state"):
             columns[name] = np.stack(frame[name].to_numpy()) if len(frame) else np.zeros((0, STATE_DIM))
+        elif name in ORACLE_COLUMNS[1:]:
+            columns[name] = np.stack([np.asarray(v, np.float32) for v in frame[name]]) if len(frame) \
+                else np.zeros((0, 1), np.float32)
         elif name.startswith("traffic_"):
             rows = [np.asarray(v, dtype=np.float32) for v in frame[name]]
             offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from typing import Final
 
-SCHEMA_VERSION: Final = "2.0"
-"""Major.minor version of the row schema; readers refuse a newer major version."""
+SCHEMA_VERSION: Final = "2.1"
+"""Major.minor version of the row schema; readers refuse a newer major version. 2.1 added the
+optional oracle columns; a 2.1 file without them is a 2.0 file."""
 
 RENAMED_IN_2: Final = {"obs": "state", "next_obs": "next_state"}
 """Columns schema 1.x named otherwise (``obs`` held the physical state); readers rename them, so
@@ -35,6 +36,16 @@ COLUMN_ORDER: Final = ("episode_id", "step", "state", "policy_action", "action",
                        "terminated", "truncated", "collision", "override", "rule_violation",
                        "n_traffic", "seed", "ego_y", "ego_v", *RAGGED_COLUMNS)
 """Column order of the Parquet files."""
+
+
+ORACLE_COLUMNS: Final = ("oracle_p_within", "oracle_p_step", "oracle_mean_future")
+"""Optional columns (``collect --oracle-samples N``), all or none, after :data:`COLUMN_ORDER`:
+``oracle_p_within`` float32, the simulator oracle's ``P(rule violation at any of steps t+1..t+k)``;
+``oracle_p_step`` float32[k], ``P(violation at step t+j)``; ``oracle_mean_future`` float32[k * 20],
+the mean future state ``E[s_{t+j}]`` row-major over (j, feature). Estimated from the full simulator
+state at ``state`` with ``action`` executed first (the predictor sees that action), conditioned on
+the episode lasting to ``t + k`` (:mod:`safelane.rl.agent.oracle`); the manifest's provenance records
+the samples, the horizon and the seed."""
 
 
 def major(version: str) -> int:

@@ -36,6 +36,7 @@ from safelane.core.records import MAX_JSON_BYTES, parse_record
 from .ids import DatasetId, check_name, parse_id
 from .schema import (
     COLUMN_ORDER,
+    ORACLE_COLUMNS,
     RAGGED_COLUMNS,
     RENAMED_IN_2,
     SCALAR_COLUMNS,
@@ -62,13 +63,23 @@ class StoreError(SafelaneError):
     """A dataset is unknown, corrupt, or the store cannot do what was asked."""
 
 
-def arrow_schema() -> pa.Schema:
-    """The Arrow schema of a rollout file, with the schema version in its metadata."""
+def arrow_schema(oracle: bool = False) -> pa.Schema:
+    """The Arrow schema of a rollout file (with the oracle columns, if asked), versioned in its metadata."""
     types = {name: pa.from_numpy_dtype(np.dtype(dtype)) for name, dtype in SCALAR_COLUMNS}
     types |= {name: pa.list_(pa.float32(), STATE_DIM) for name in VECTOR_COLUMNS}
-    types |= {name: pa.list_(pa.float32()) for name in RAGGED_COLUMNS}
-    return pa.schema([pa.field(n, types[n], nullable=False) for n in COLUMN_ORDER],
+    types |= {name: pa.list_(pa.float32()) for name in RAGGED_COLUMNS + ORACLE_COLUMNS[1:]}
+    types[ORACLE_COLUMNS[0]] = pa.float32()
+    names = COLUMN_ORDER + (ORACLE_COLUMNS if oracle else ())
+    return pa.schema([pa.field(n, types[n], nullable=False) for n in names],
                      metadata={"safelane.schema_version": SCHEMA_VERSION})
+
+
+def rollout_schema_of(schema: pa.Schema) -> pa.Schema | None:
+    """The rollout schema ``schema`` is (without or with the oracle columns), or None."""
+    for oracle in (False, True):
+        if schema.equals(arrow_schema(oracle), check_metadata=False):
+            return arrow_schema(oracle)
+    return None
 
 
 @dataclass(frozen=True)
@@ -262,6 +273,8 @@ class DatasetStore:
                 raise StoreError(f"{ident}: {entry.path} does not match its sha256 (corrupt or "
                                  "tampered); run `datasets validate`")
             tables.append(self.parse_file(data, f"{ident}: {entry.path}", wanted))
+        if len({ORACLE_COLUMNS[0] in t.schema.names for t in tables}) > 1:
+            raise StoreError(f"{ident} mixes files with and without oracle columns")
         table = pa.concat_tables(tables) if tables else arrow_schema().empty_table()
         if wanted is not None:
             missing = sorted(set(wanted) - set(table.column("episode_id").to_pylist()))
@@ -277,6 +290,12 @@ class DatasetStore:
             col = table.column(name).combine_chunks()
             if name in VECTOR_COLUMNS:
                 out[name] = col.flatten().to_numpy(zero_copy_only=False).reshape(-1, STATE_DIM)
+            elif name in ORACLE_COLUMNS[1:]:  # one length per version (the oracle's horizon)
+                lengths = np.unique(col.value_lengths().to_numpy(zero_copy_only=False))
+                if len(lengths) > 1:
+                    raise StoreError(f"{text}: rows of {name} differ in length ({lengths.tolist()}); "
+                                     "run `datasets validate`")
+                out[name] = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), -1)
             elif name in RAGGED_COLUMNS:
                 raise StoreError(f"read_arrays does not return ragged column {name!r}; use read_table")
             else:
@@ -304,7 +323,7 @@ class DatasetStore:
             raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
         if any(name in RENAMED_IN_2 for name in table.schema.names):  # written with schema 1.x
             table = table.rename_columns([RENAMED_IN_2.get(n, n) for n in table.schema.names])
-        if not table.schema.equals(arrow_schema(), check_metadata=False):
+        if rollout_schema_of(table.schema) is None:
             raise StoreError(f"{where}: schema differs from the rollout schema "
                              f"(columns {', '.join(table.schema.names[:4])}, ...)")
         return table
@@ -451,7 +470,8 @@ def _read_episodes(parquet: pq.ParquetFile, episodes: list[int]) -> pa.Table:
 
 def arrow_table(columns: dict[str, np.ndarray | list]) -> pa.Table:
     """Column arrays (ragged ones as ``(values, offsets)``) as an Arrow table of the rollout schema."""
-    return pa.Table.from_pydict(_arrow_columns(columns), schema=arrow_schema())
+    oracle = ORACLE_COLUMNS[0] in columns
+    return pa.Table.from_pydict(_arrow_columns(columns, oracle), schema=arrow_schema(oracle))
 
 
 def _row_groups(bounds: list[int]) -> list[tuple[int, int]]:
@@ -466,8 +486,14 @@ def _row_groups(bounds: list[int]) -> list[tuple[int, int]]:
     return groups
 
 
-def _arrow_columns(columns: dict) -> dict[str, pa.Array]:
+def _arrow_columns(columns: dict, oracle: bool) -> dict[str, pa.Array]:
     out = {}
+    if oracle:
+        out[ORACLE_COLUMNS[0]] = pa.array(np.asarray(columns[ORACLE_COLUMNS[0]], dtype=np.float32))
+        for name in ORACLE_COLUMNS[1:]:
+            rows = np.asarray(columns[name], dtype=np.float32).reshape(len(columns["episode_id"]), -1)
+            out[name] = pa.FixedSizeListArray.from_arrays(pa.array(rows.reshape(-1)), rows.shape[1]) \
+                .cast(pa.list_(pa.float32()))
     for name, dtype in SCALAR_COLUMNS:
         out[name] = pa.array(np.asarray(columns[name], dtype=dtype))
     for name in VECTOR_COLUMNS:

@@ -6,10 +6,12 @@ import hashlib
 
 import numpy as np
 
+from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError
 
 from .ids import DatasetId, parse_id
-from .store import DatasetStore, Manifest, StoreError, arrow_schema
+from .schema import ORACLE_COLUMNS
+from .store import DatasetStore, Manifest, StoreError, rollout_schema_of
 
 STATISTICS_KEYS = ("features", "reward", "action_counts", "overrides", "collisions", "truncations")
 """What every manifest's statistics hold."""
@@ -30,8 +32,8 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
     except StoreError as exc:
         return [str(exc)]
     problems = _manifest_problems(store, ident, manifest)
-    expected_schema = arrow_schema()
     seen: set[int] = set()
+    oracle_lengths: set[tuple[int, ...]] = set()
     for entry in manifest.files:
         if entry.path != f"files/{entry.sha256}.parquet":
             problems.append(f"{entry.path}: file name does not match its recorded sha256")
@@ -50,15 +52,44 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
         except StoreError as exc:
             problems.append(str(exc))
             continue
-        if not table.schema.equals(expected_schema, check_metadata=False):
+        if rollout_schema_of(table.schema) is None:
             problems.append(f"{entry.path}: schema differs from the rollout schema")
             continue
+        if ORACLE_COLUMNS[0] in table.schema.names:
+            problems += oracle_problems(entry.path, table, oracle_lengths)
+        else:
+            oracle_lengths.add(())
         if table.num_rows != entry.rows:
             problems.append(f"{entry.path}: {table.num_rows} rows, manifest says {entry.rows}")
         episodes = len(np.unique(table.column("episode_id").to_numpy()))
         if episodes != entry.episodes:
             problems.append(f"{entry.path}: {episodes} episodes, manifest says {entry.episodes}")
         problems += episode_problems(entry.path, table, seen)
+    if len(oracle_lengths) > 1:
+        problems.append("files differ in their oracle columns (present in some, or of another horizon)")
+    return problems
+
+
+def oracle_problems(path: str, table, lengths: set[tuple[int, ...]]) -> list[str]:
+    """Oracle columns of one file: probabilities in [0, 1], finite futures, one horizon k per row.
+
+    Adds the file's ``(k, k * 20)`` to ``lengths`` (every file of a version must agree).
+    """
+    problems = []
+    p_within = table.column(ORACLE_COLUMNS[0]).to_numpy()
+    p_step = table.column(ORACLE_COLUMNS[1]).combine_chunks()
+    future = table.column(ORACLE_COLUMNS[2]).combine_chunks()
+    k, kd = (np.unique(c.value_lengths().to_numpy(zero_copy_only=False)) for c in (p_step, future))
+    if len(k) != 1 or len(kd) != 1 or k[0] < 1 or kd[0] != k[0] * STATE_DIM:
+        problems.append(f"{path}: oracle columns of unequal lengths ({k.tolist()} steps, {kd.tolist()} "
+                        "future values per row)")
+    else:
+        lengths.add((int(k[0]), int(kd[0])))
+    probs = np.concatenate([p_within, p_step.flatten().to_numpy(zero_copy_only=False)])
+    if not ((probs >= 0) & (probs <= 1)).all():  # NaN fails too
+        problems.append(f"{path}: oracle probabilities outside [0, 1]")
+    if not np.isfinite(future.flatten().to_numpy(zero_copy_only=False)).all():
+        problems.append(f"{path}: oracle mean future holds NaN or infinite values")
     return problems
 
 

@@ -87,6 +87,17 @@ class SequenceWindows:
         future = start[:, None] + self.history + np.arange(self.horizon)
         return WindowBatch(self.states[hist], self.actions[hist], self.states[future])
 
+    def last_rows(self, index: np.ndarray) -> np.ndarray:
+        """Transition row (in the columns :meth:`build` was given) of each window's last history state.
+
+        >>> ep = np.repeat([0, 1], [5, 3]); state = np.zeros((8, 20), np.float32)
+        >>> SequenceWindows.build(ep, state, state, np.zeros(8, np.int64), 2, 2).last_rows(np.arange(4))
+        array([1, 2, 3, 6])
+        """
+        packed = self.starts[index] + self.history - 1
+        closing = np.flatnonzero(self.actions < 0)  # one closing state after each episode
+        return packed - np.searchsorted(closing, packed)
+
     def split(self, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Window indices of train/val/test, split by a seeded permutation of episode ids."""

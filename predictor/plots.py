@@ -82,3 +82,22 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path)
+
+
+def plot_reliability(report: dict[str, Any], path: Path) -> Path:
+    """Reliability diagram of the oracle's ``P(violation within k)``: observed frequency per bin."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.6, 4.2), dpi=110)
+    ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="perfectly calibrated")
+    scores = report["oracle"]["within_k"]
+    bins = scores["reliability"]
+    ax.plot(bins["mean_probability"], bins["frequency"], marker="o",
+            label=f"oracle, N={report['oracle']['samples']} (ECE {scores['ece']:.4f})")
+    ax.set_xlabel("predicted P(violation within k)")
+    ax.set_ylabel("observed frequency")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title("Reliability of violation probabilities")
+    ax.legend(loc="upper left")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)

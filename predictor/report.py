@@ -23,6 +23,7 @@ from safelane.rl.highway.safety_rule import static_margin
 
 from .baselines import constant_velocity, persistence
 from .metrics import comparable_mask, evaluate_predictions, ranked_counts
+from .oracle_report import OracleWindows, oracle_markdown, oracle_section
 
 BASELINES: Final = ("persistence", "constant_velocity")
 PR_POINTS: Final = 100
@@ -36,7 +37,8 @@ def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig) -
 
 
 def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
-                 cfg: HighwayConfig, info: dict[str, Any]) -> dict[str, Any]:
+                 cfg: HighwayConfig, info: dict[str, Any], oracle: OracleWindows | None = None
+                 ) -> dict[str, Any]:
     """Metrics of every method on the same windows, per-step winners and a summary.
 
     Args:
@@ -45,10 +47,13 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
         targets: ``(n, k, 20)`` true future states.
         cfg: the environment (dt, sensing range, the rule).
         info: what was evaluated (dataset id, predictor, split), copied into the report.
+        oracle: the simulator oracle's columns for the same windows, if the version has them (the
+            report then gains an ``oracle`` section: :mod:`safelane.predictor.oracle_report`).
     """
     last = states[:, -1]
     mask = comparable_mask(last, targets, cfg.sensing_range_m)
-    labels = (static_margin(targets, cfg) <= 0).any(axis=1)
+    violations = static_margin(targets, cfg) <= 0
+    labels = violations.any(axis=1)
     methods = {}
     for name, pred in predictions.items():
         m = evaluate_predictions(pred, last, targets, cfg)
@@ -59,6 +64,11 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
               "horizon": int(targets.shape[1]), "dt_s": cfg.dt_s, "methods": methods,
               "winners": winners(methods)}
     report["summary"] = summary(methods)
+    if oracle is not None:
+        report["oracle"] = oracle_section(oracle, violations, mask, targets, methods)
+        report["summary"]["oracle_auprc_within_k"] = report["oracle"]["within_k"]["auprc"]
+        if "model" in methods:
+            report["summary"]["model_gap_closed_within_k"] = report["oracle"]["gap_closed_within_k"]["model"]
     return report
 
 
@@ -123,11 +133,13 @@ def write_report(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
     paths = [out / "report.json", out / "report.md"]
     write_text_atomic(paths[0], json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
     write_text_atomic(paths[1], markdown(report))
-    from .plots import plot_error_vs_horizon, plot_feature_errors, plot_pr_curve
+    from .plots import plot_error_vs_horizon, plot_feature_errors, plot_pr_curve, plot_reliability
 
     paths += [plot_error_vs_horizon(report, out / "error_vs_horizon.png"),
               plot_pr_curve(report, out / "pr_curve.png"),
               plot_feature_errors(report, out / "feature_errors.png")]
+    if "oracle" in report:
+        paths.append(plot_reliability(report, out / "reliability.png"))
     return paths
 
 
@@ -184,10 +196,14 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"Model beats constant velocity on ADE at every step: "
                      f"**{s['beats_constant_velocity_ade_every_step']}**; on violation-within-k AUPRC: "
                      f"**{s['beats_constant_velocity_auprc_within_k']}**.")
+    if "oracle" in report:
+        lines.extend(["", *oracle_markdown(report["oracle"], _fmt)[:-1]])
     if report.get("lineage"):
         chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
         lines.extend(["", f"Lineage: {chain}."])
-    lines.extend(["", "Figures: error_vs_horizon.png, pr_curve.png, feature_errors.png.", ""])
+    figures = "error_vs_horizon.png, pr_curve.png, feature_errors.png" + \
+        (", reliability.png" if "oracle" in report else "")
+    lines.extend(["", f"Figures: {figures}.", ""])
     return "\n".join(lines)
 
 

@@ -19,6 +19,7 @@ from safelane.core.options import Command, Session, flatten
 from safelane.datasets.ids import check_name, parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore, StoreError, store_root
+from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.rl.highway.config import HighwayConfig
@@ -26,6 +27,11 @@ from safelane.rl.highway.config import HighwayConfig
 from .checkpoint import checkpoint_sha256
 from .evaluate import load_agents, rule_policy
 from .train_agent import CHECKPOINT_STEM
+
+MAX_ORACLE_SAMPLES = 4096
+"""Most oracle copies per recorded step."""
+MAX_ORACLE_HORIZON = 50
+"""Longest oracle horizon (steps)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +54,12 @@ class CollectConfig:
     """Environment b is seeded seed + b."""
     num_envs: int = 256
     """Environments per batch."""
+    oracle_samples: int = 0
+    """Simulator copies per recorded step for the oracle columns (``oracle_p_within``, ``oracle_p_step``,
+    ``oracle_mean_future``; docs/datasets.md); 0 records none. Each step then costs ``samples x
+    horizon`` extra simulator steps: 64 is the usual choice (its Monte-Carlo error in RESULTS.md)."""
+    oracle_horizon: int = 5
+    """Steps ahead k of the oracle columns (match the predictor's horizon to score it)."""
     publish_key: str | None = None
     """Idempotency key of a pipeline stage: if a version of the dataset was already published with
     this key, it is returned instead of collecting again (a stage killed after publishing but before
@@ -65,6 +77,16 @@ class CollectConfig:
             raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ConfigError(f"epsilon must be in [0, 1], got {self.epsilon}")
+        if not 0 <= self.oracle_samples <= MAX_ORACLE_SAMPLES:
+            raise ConfigError(f"oracle_samples must be in 0..{MAX_ORACLE_SAMPLES}, got {self.oracle_samples}")
+        if not 1 <= self.oracle_horizon <= MAX_ORACLE_HORIZON:
+            raise ConfigError(f"oracle_horizon must be in 1..{MAX_ORACLE_HORIZON}, got {self.oracle_horizon}")
+
+    def oracle_provenance(self) -> dict[str, int] | None:
+        """What the manifest records of the oracle columns (None without them)."""
+        if self.oracle_samples == 0:
+            return None
+        return {"samples": self.oracle_samples, "horizon": self.oracle_horizon, "seed": self.seed}
 
 
 def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True) -> str:
@@ -84,6 +106,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
             raise StoreError(f"parent {cfg.parent} is not a version of {cfg.dataset}")
         parent_id = store.resolve(cfg.parent)
         parent_manifest = store.manifest(parent_id)
+        _check_oracle_matches(cfg, parent_id, parent_manifest.provenance.get("oracle"))
     if cfg.policy == "rule":
         named, checkpoint_sha = rule_policy(), None
     else:
@@ -102,8 +125,10 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
             rate = transitions / max(time.perf_counter() - start, 1e-9)
             bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
 
+        oracle = None if cfg.oracle_samples == 0 else Oracle(
+            named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.epsilon)
         episodes = record_episodes(named.policy, cfg.episodes, highway, cfg.num_envs, cfg.seed,
-                                   shield=shield, epsilon=cfg.epsilon, on_episode=on_episode)
+                                   shield=shield, epsilon=cfg.epsilon, on_episode=on_episode, oracle=oracle)
     crash_point("collect:recorded")
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
     columns, bounds = episodes_to_columns(episodes, first_id)
@@ -113,6 +138,8 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         "policy_checkpoint_sha256": checkpoint_sha, "highway": highway.to_dict(),
         "code_version": code_version(),
     }
+    if cfg.oracle_samples:
+        provenance["oracle"] = cfg.oracle_provenance()
     if cfg.publish_key is not None:
         provenance["publish_key"] = cfg.publish_key
     created = datetime.now(UTC).isoformat(timespec="seconds")
@@ -123,6 +150,18 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         inherited = store.read_arrays(parent_id, names)
         stats_columns = {n: np.concatenate([inherited[n], np.asarray(columns[n])]) for n in names}
     return store.publish(cfg.dataset, [entry], parents, statistics(stats_columns), provenance, created)
+
+
+def _check_oracle_matches(cfg: CollectConfig, parent: object, recorded: object) -> None:
+    """A child version has the oracle columns of its parent: both or neither, of one horizon."""
+    ours = cfg.oracle_provenance()
+    if (ours is None) != (recorded is None):
+        has = "has" if recorded is not None else "has no"
+        raise ConfigError(f"parent {parent} {has} oracle columns; collect its child "
+                          f"{'with' if recorded is not None else 'without'} --oracle-samples")
+    if ours is not None and isinstance(recorded, dict) and recorded.get("horizon") != ours["horizon"]:
+        raise ConfigError(f"parent {parent} has oracle horizon {recorded.get('horizon')}, not "
+                          f"{ours['horizon']}")
 
 
 def code_version() -> str:

@@ -21,11 +21,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from safelane.core.definitions import N_ACTIONS
-from safelane.core.errors import ConfigError
+from safelane.core.definitions import N_ACTIONS, STATE_DIM
+from safelane.core.errors import ConfigError, SafelaneError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.datasets.schema import ORACLE_COLUMNS
 from safelane.datasets.store import DatasetStore, StoreError, store_root
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
@@ -36,6 +37,7 @@ from safelane.predictor.artifact import (
 )
 from safelane.predictor.features import Normalizer
 from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.oracle_report import OracleWindows
 from safelane.predictor.report import baseline_predictions, build_report, write_report
 from safelane.rl.highway.config import HighwayConfig
 
@@ -136,6 +138,17 @@ class LoadedData:
     manifest_sha256: str
     windows: SequenceWindows
     highway: HighwayConfig
+    oracle: dict[str, Any] | None = None
+    """The version's oracle columns by transition row, with its ``samples`` and ``horizon``, if any."""
+
+    def oracle_windows(self, index: np.ndarray) -> OracleWindows | None:
+        """The oracle columns at windows ``index``; None without them or for another horizon."""
+        if self.oracle is None or self.oracle["horizon"] != self.windows.horizon:
+            return None
+        rows = self.windows.last_rows(index)
+        future = self.oracle["oracle_mean_future"][rows].reshape(len(rows), self.windows.horizon, -1)
+        return OracleWindows(self.oracle["oracle_p_step"][rows], self.oracle["oracle_p_within"][rows],
+                             future, int(self.oracle["samples"]))
 
 
 def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) -> LoadedData:
@@ -162,7 +175,26 @@ def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) 
                           ) from None
     highway = HighwayConfig.from_dict(manifest.provenance.get("highway", {}))
     digest = hashlib.sha256(manifest.to_json().encode()).hexdigest()
-    return LoadedData(str(ident), digest, windows, highway)
+    return LoadedData(str(ident), digest, windows, highway, _oracle_columns(store, ident, manifest))
+
+
+def _oracle_columns(store: DatasetStore, ident, manifest) -> dict[str, Any] | None:
+    """The oracle columns of a version collected with them (checked), else None."""
+    recorded = manifest.provenance.get("oracle")
+    if recorded is None:
+        return None
+    if not (isinstance(recorded, dict) and all(isinstance(recorded.get(k), int) and recorded[k] >= 1
+                                               for k in ("samples", "horizon"))):
+        raise StoreError(f"{ident}: provenance 'oracle' must hold positive integer samples and horizon")
+    cols = store.read_arrays(ident, ORACLE_COLUMNS)
+    k = recorded["horizon"]
+    if cols["oracle_p_step"].shape[1] != k or cols["oracle_mean_future"].shape[1] != k * STATE_DIM:
+        raise StoreError(f"{ident}: oracle columns do not have the recorded horizon {k}")
+    probs = np.concatenate([cols["oracle_p_within"], cols["oracle_p_step"].ravel()])
+    if not ((probs >= 0) & (probs <= 1)).all() or not np.isfinite(cols["oracle_mean_future"]).all():
+        raise StoreError(f"{ident}: oracle columns hold values outside [0, 1] or non-finite states; "
+                         "run `datasets validate`")
+    return {**cols, "samples": recorded["samples"], "horizon": k}
 
 
 def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
@@ -355,24 +387,31 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     batch = data.windows.get(index)
     predictions = {"model": predict_all(predictor, batch.states, batch.actions),
                    **baseline_predictions(batch.states, batch.targets.shape[1], data.highway)}
-    return build_report(predictions, batch.states, batch.targets, data.highway, info)
+    return build_report(predictions, batch.states, batch.targets, data.highway, info,
+                        data.oracle_windows(index))
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
                      out_dir: str | Path | None = None) -> tuple[dict[str, Any], Path]:
     """Score an existing artifact on any dataset version and write the report.
 
-    On the very version it was trained on (same manifest hash) only the recorded test split is used,
-    so the figures stay honest; on any other version every window counts.
+    On the very version it was trained on (same manifest hash), or on a re-collection of its
+    transitions (e.g. with oracle columns: same rows, episodes and statistics as that version, found
+    in the same store), only the recorded test split is used, so the figures stay honest; on any
+    other version every window counts.
     """
     predictor = FrozenPredictor.load(artifact)
     meta = predictor.metadata
     data = load_windows(store, dataset, meta["history"], meta["horizon"])
     predictor.require(environment_expectations(data.highway))
     index, split_name = np.arange(len(data.windows)), "all"
-    if meta.get("dataset_manifest_sha256") == data.manifest_sha256 and "split_seed" in meta:
+    if "split_seed" in meta:
+        if meta.get("dataset_manifest_sha256") == data.manifest_sha256:
+            split_name = "test (the version it was trained on)"
+        elif _same_transitions(store, meta.get("dataset"), data.dataset):
+            split_name = f"test (the transitions of {meta['dataset']} it was trained on)"
+    if split_name != "all":
         index = data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
-        split_name = "test (the version it was trained on)"
     info = {"dataset": data.dataset, "split": split_name, "predictor": str(artifact),
             "lineage": lineage(artifact)}
     report = evaluate_windows(predictor, data, index, info)
@@ -380,6 +419,20 @@ def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
     out = Path(out_dir) if out_dir is not None else Path(artifact).parent / f"report-{name}"
     write_report(report, out)
     return report, out
+
+
+def _same_transitions(store: DatasetStore, trained_on: Any, dataset: str) -> bool:
+    """Whether ``dataset`` re-holds the transitions of the version ``trained_on``.
+
+    Equal rows, episodes and statistics: the artifact's recorded split then names the same windows.
+    """
+    if not isinstance(trained_on, str):
+        return False
+    try:
+        a, b = store.manifest(store.resolve(trained_on)), store.manifest(store.resolve(dataset))
+    except SafelaneError:  # a malformed or missing id: not the same transitions
+        return False
+    return (a.rows, a.episodes, a.statistics) == (b.rows, b.episodes, b.statistics)
 
 
 def lineage(artifact: str | Path) -> list[dict[str, Any]]:
@@ -439,6 +492,9 @@ def render(summary: FitSummary, options: FitOptions) -> str:
         f"{s['constant_velocity_ade_m']:.3f} m, persistence {s['persistence_ade_m']:.3f} m",
         f"  violation-within-k AUPRC: model {s['model_auprc_within_k']:.3f}, constant velocity "
         f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}",
+        *([f"  the oracle's AUPRC (the limit): {s['oracle_auprc_within_k']:.3f}; the model closes "
+           f"{s['model_gap_closed_within_k']:.1%} of the gap from persistence"]
+          if "oracle_auprc_within_k" in s else []),
         f"  beats constant velocity at every step: {s['beats_constant_velocity_ade_every_step']}",
         f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])
 

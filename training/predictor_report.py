@@ -49,8 +49,10 @@ def render(result: ReportResult, options: PredictorReportOptions) -> str:
     """report.md, the artifact's lineage and where the files are."""
     out = Path(result.out)
     chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in result.report["lineage"])
-    return ((out / "report.md").read_text() + f"lineage: {chain}\nreport: {out}/report.md, report.json, "
-            "error_vs_horizon.png, pr_curve.png, feature_errors.png")
+    figures = "error_vs_horizon.png, pr_curve.png, feature_errors.png" + \
+        (", reliability.png" if "oracle" in result.report else "")
+    return (out / "report.md").read_text() + \
+        f"lineage: {chain}\nreport: {out}/report.md, report.json, {figures}"
 
 
 COMMAND = Command(

@@ -66,8 +66,8 @@ class Oracle:
         self.seed, self.shield, self.epsilon = int(seed), shield, float(epsilon)
         self._sims: dict[int, HighwaySim] = {}
 
-    def estimate(self, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray
-                 ) -> OracleEstimate:
+    def estimate(self, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray,
+                 first_actions: np.ndarray | None = None) -> OracleEstimate:
         """Estimates for environments ``envs`` of ``sim`` in their current state (before acting).
 
         Args:
@@ -76,6 +76,9 @@ class Oracle:
             keys: one integer per environment naming its episode (e.g. its seed and episode index),
                 mixed into the copies' random streams.
             steps: the step index of each environment within its episode.
+            first_actions: the action every copy of environment ``e`` executes first, ``(E,)``
+                (what a predictor sees as the window's last action); None lets the behaviour policy
+                choose it too.
         """
         envs = np.asarray(envs, dtype=np.int64)
         E, N, k = len(envs), self.samples, self.horizon
@@ -88,6 +91,8 @@ class Oracle:
         obs, states = copies.current()
         for j in range(k):
             actions = self._behaviour(obs, states, rng)
+            if j == 0 and first_actions is not None:
+                actions = np.repeat(np.asarray(first_actions, dtype=np.int64), N)
             r = copies.step(actions)
             stop = r.terminations | r.truncations
             next_states = np.where(stop[:, None], r.final_states, r.states)

@@ -14,6 +14,7 @@ import numpy as np
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
 from safelane.core.errors import ConfigError
+from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
@@ -26,7 +27,8 @@ _STEP_FIELDS = ("state", "next_state", "policy_action", "action", "reward", "ter
 
 def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
                     shield: SafetyModule | None = None, epsilon: float = 0.0,
-                    on_episode: Callable[[EpisodeData], None] | None = None) -> list[EpisodeData]:
+                    on_episode: Callable[[EpisodeData], None] | None = None,
+                    oracle: Oracle | None = None) -> list[EpisodeData]:
     """Roll ``policy`` out for exactly ``episodes`` episodes and return them, ordered.
 
     Args:
@@ -39,6 +41,10 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
             ``override``; ``policy_action`` keeps the policy's choice).
         epsilon: probability of a uniformly random policy action at each step.
         on_episode: called with each episode as it completes (progress bars).
+        oracle: if given, each recorded step also gets the oracle's estimates from the full simulator
+            state with the executed action first (the episode's ``oracle_*`` fields). The oracle
+            copies the environments and leaves them as they were, so the recorded transitions are
+            those of the same call without it.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
         raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
@@ -49,8 +55,10 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
     quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
     obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
     rng = np.random.default_rng([seed, 0xC011EC7])
-    buf = _Buffers(num_envs, config.episode_steps, max(1, config.traffic.count_max))
+    buf = _Buffers(num_envs, config.episode_steps, max(1, config.traffic.count_max),
+                   None if oracle is None else oracle.horizon)
     t = np.zeros(num_envs, dtype=np.int64)
+    recorded = np.zeros(num_envs, dtype=np.int64)  # episodes finished per environment (oracle keys)
     rows = np.arange(num_envs)
     done: list[list[EpisodeData]] = [[] for _ in range(num_envs)]
     while (quota > 0).any():
@@ -64,6 +72,8 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
             verdict = shield.pre_action(states, chosen)
             override = verdict.unsafe
             executed = np.where(override, verdict.replacement, chosen)
+        if oracle is not None:
+            _estimate(oracle, sim, buf, quota, t, executed, (seed + rows) * ORACLE_KEY_STRIDE + recorded)
         n_traffic = sim.n_traffic
         r = sim.step(executed)
         ended = r.terminations | r.truncations
@@ -78,6 +88,7 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
             episode = buf.episode(b, int(t[b]), seed + b, int(n_traffic[b]))
             done[b].append(episode)
             quota[b] -= 1
+            recorded[b] += 1
             if on_episode is not None:
                 on_episode(episode)
         t[ended] = 0
@@ -85,16 +96,36 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
     return [e for env_episodes in done for e in env_episodes]
 
 
+ORACLE_KEY_STRIDE = 1 << 20
+"""Oracle key of an episode: its environment's seed times this, plus the episodes that environment
+recorded before it."""
+
+
+def _estimate(oracle: Oracle, sim: HighwaySim, buf: _Buffers, quota: np.ndarray, t: np.ndarray,
+              executed: np.ndarray, keys: np.ndarray) -> None:
+    """The oracle's estimates for the environments still recording, written at their step."""
+    active = np.flatnonzero(quota > 0)
+    est = oracle.estimate(sim, active, keys[active], t[active], first_actions=executed[active])
+    buf.write(active, t[active], oracle_p_step=est.p_at_step, oracle_p_within=est.p_within,
+              oracle_mean_future=est.mean_future)
+
+
 class _Buffers:
     """Per-environment arrays of the episode in progress, written for all environments at once."""
 
-    def __init__(self, n_envs: int, max_steps: int, max_traffic: int) -> None:
+    def __init__(self, n_envs: int, max_steps: int, max_traffic: int, oracle_horizon: int | None = None
+                 ) -> None:
         shapes = {"state": (STATE_DIM,), "next_state": (STATE_DIM,), "traffic_dx": (max_traffic,),
                   "traffic_y": (max_traffic,), "traffic_v": (max_traffic,)}
         dtypes = {"policy_action": np.int64, "action": np.int64, "terminated": bool, "truncated": bool,
                   "collision": bool, "override": bool, "rule_violation": bool}
+        fields = _STEP_FIELDS
+        if oracle_horizon is not None:
+            k = oracle_horizon
+            shapes |= {"oracle_p_step": (k,), "oracle_mean_future": (k, STATE_DIM)}
+            fields += ("oracle_p_step", "oracle_p_within", "oracle_mean_future")
         self.arrays = {name: np.zeros((n_envs, max_steps, *shapes.get(name, ())),
-                                      dtype=dtypes.get(name, np.float64)) for name in _STEP_FIELDS}
+                                      dtype=dtypes.get(name, np.float64)) for name in fields}
 
     def write(self, rows: np.ndarray, t: np.ndarray, **values: np.ndarray) -> None:
         """Store one step of every environment at its own step index ``t[b]``."""

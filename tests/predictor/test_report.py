@@ -46,3 +46,40 @@ def test_pr_curve_ends_at_full_recall():
     curve = pr_curve(labels, np.array([0.9, 0.8, 0.7, 0.2, 0.1]))
     assert curve["recall"][-1] == 1.0 and curve["precision"][0] == 1.0
     assert pr_curve(np.zeros(3, bool), np.zeros(3)) == {"precision": [], "recall": []}
+
+
+def test_the_oracle_row_places_every_method_on_the_way_to_the_limit(tmp_path):
+    from safelane.predictor.oracle_report import OracleWindows
+    from safelane.rl.highway.safety_rule import static_margin
+
+    cfg = HighwayConfig()
+    states, targets = constant_velocity_windows()
+    preds = baseline_predictions(states, 3, cfg)
+    violations = static_margin(targets, cfg) <= 0
+    assert 0 < violations.any(axis=1).sum() < len(states)
+    # an oracle that knows the future: probability 1 exactly where the rule will fail
+    oracle = OracleWindows(violations.astype(np.float32), violations.any(axis=1).astype(np.float32),
+                           targets.astype(np.float64), samples=64)
+    report = build_report({"model": preds["constant_velocity"], **preds}, states, targets, cfg,
+                          {"dataset": "x@v1"}, oracle)
+    section = report["oracle"]
+    assert section["within_k"]["auprc"] == 1.0 and section["within_k"]["ece"] == 0.0
+    assert section["at_step_auprc"] == [1.0 if violations[:, j].any() else 0.0 for j in range(3)]
+    assert section["mean_future_displacement"]["ade"] == 0.0
+    assert section["gap_closed_within_k"]["persistence"] == 0.0
+    cv_share = section["gap_closed_within_k"]["constant_velocity"]
+    assert report["summary"]["model_gap_closed_within_k"] == cv_share
+    auprc = {n: m["rule"]["within_k"]["auprc"] for n, m in report["methods"].items()}
+    assert np.isclose(cv_share, (auprc["constant_velocity"] - auprc["persistence"])
+                      / (1.0 - auprc["persistence"]))
+    paths = write_report(report, tmp_path)
+    assert paths[-1].name == "reliability.png" and paths[-1].stat().st_size > 0
+    text = (tmp_path / "report.md").read_text()
+    assert "## The limit: the simulator oracle" in text and "| persistence | 0.000 |" in text
+
+
+def test_a_report_without_oracle_columns_has_no_oracle_row():
+    cfg = HighwayConfig()
+    states, targets = constant_velocity_windows()
+    report = build_report(baseline_predictions(states, 3, cfg), states, targets, cfg, {})
+    assert "oracle" not in report and "oracle_auprc_within_k" not in report["summary"]

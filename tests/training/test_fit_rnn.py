@@ -12,6 +12,7 @@ from safelane.core.errors import ConfigError
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
+from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy
@@ -23,15 +24,18 @@ ROOT = Path(__file__).resolve().parents[2]
 REPORT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png")
 
 
-def publish(store: DatasetStore, name: str, episodes: int, seed: int, mutate=None) -> str:
+def publish(store: DatasetStore, name: str, episodes: int, seed: int, mutate=None, oracle_samples=0) -> str:
     cfg = HighwayConfig()
-    eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=seed)
+    oracle = Oracle(RulePolicy(cfg), oracle_samples, horizon=5, seed=seed) if oracle_samples else None
+    eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=seed, oracle=oracle)
     columns, bounds = episodes_to_columns(eps, 0)
     if mutate is not None:
         mutate(columns)
     entry = store.write_file(name, columns, bounds)
-    return store.publish(name, [entry], [], statistics(columns), {"highway": cfg.to_dict()},
-                         "2026-01-01T00:00:00+00:00")
+    provenance = {"highway": cfg.to_dict()}
+    if oracle_samples:
+        provenance["oracle"] = {"samples": oracle_samples, "horizon": 5, "seed": seed}
+    return store.publish(name, [entry], [], statistics(columns), provenance, "2026-01-01T00:00:00+00:00")
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +106,24 @@ def test_short_fit_through_the_cli_writes_artifact_and_report(store_dir, tmp_pat
     assert all((tmp_path / "r" / n).is_file() for n in REPORT_FILES)
     other = json.loads((tmp_path / "r" / "report.json").read_text())
     assert other["dataset"] == "other@v1" and other["split"] == "all"
+
+
+def test_the_oracle_row_on_a_recollection_scores_the_same_test_windows(store_dir, tmp_path, capsys):
+    store = DatasetStore(tmp_path / "store")
+    publish(store, "roll", 24, seed=0)
+    publish(store, "roll-oracle", 24, seed=0, oracle_samples=4)  # the same transitions, and the oracle
+    run_dir = tmp_path / "p"
+    fit = fit_rnn(FitConfig("roll", hidden=8, max_epochs=1), store, run_dir, progress=False)
+    assert "oracle_auprc_within_k" not in fit.summary
+    code, out, err = run(capsys, "predictor-report", "--predictor", str(run_dir / "predictor.safetensors"),
+                         "--dataset", "roll-oracle", "--store", str(store.root), "--out", str(tmp_path / "r"))
+    assert code == 0, err
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["split"].startswith("test (the transitions of roll@v1")
+    assert report["windows"] == fit.windows["test"]
+    assert report["summary"]["model_ade_m"] == pytest.approx(fit.summary["model_ade_m"], rel=1e-9)
+    assert report["oracle"]["samples"] == 4 and "reliability.png" in out
+    assert (tmp_path / "r" / "reliability.png").is_file() and "## The limit" in out
 
 
 def test_short_fit_keeps_the_best_checkpoint_and_fine_tunes(store_dir, tmp_path, capsys):

@@ -89,3 +89,16 @@ def test_probabilities_match_independent_rollouts_within_monte_carlo_error():
 def test_bad_sizes_are_refused():
     with pytest.raises(Exception, match="samples and horizon"):
         Oracle(RulePolicy(CFG), samples=0, horizon=5)
+
+
+def test_the_first_action_is_the_one_given_then_the_policy_drives():
+    sim = scene_sim(EMPTY, EMPTY)
+    oracle = Oracle(RandomPolicy(0), samples=32, horizon=2)
+    accelerate, brake = 1, 2  # ego dynamics are deterministic: every copy ends step 1 alike
+    est = oracle.estimate(sim, np.arange(2), np.arange(2), np.zeros(2, np.int64),
+                          first_actions=np.array([accelerate, brake]))
+    ego_v = est.mean_future[:, 0, 1]
+    assert ego_v[0] > 27.0 > ego_v[1]
+    for b, action in enumerate((accelerate, brake)):
+        alone = scene_sim(EMPTY)
+        assert np.isclose(alone.step(np.array([action])).states[0, 1], ego_v[b], atol=1e-5)
