@@ -42,8 +42,12 @@ class ArtifactError(SafelaneError):
 
 
 def environment_expectations(config: HighwayConfig) -> dict[str, Any]:
-    """What an environment requires of a predictor's metadata beyond the feature and action names."""
-    return {"dt_s": config.dt_s, "sensing_range_m": config.sensing_range_m}
+    """What an environment requires of a predictor's metadata beyond the feature and action names.
+
+    ``risk_rule`` (the rule the labels of a risk head came from) is checked only for artifacts that
+    have a risk head.
+    """
+    return {"dt_s": config.dt_s, "sensing_range_m": config.sensing_range_m, "risk_rule": risk_rule_of(config)}
 
 
 def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[str, Any]) -> Path:
@@ -60,7 +64,8 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
     cfg = model.config
     meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
             "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
-            "feature_names": list(FEATURE_NAMES), "action_names": list(ACTION_NAMES),
+            "risk_head": cfg.risk_head, "feature_names": list(FEATURE_NAMES),
+            "action_names": list(ACTION_NAMES),
             "sensing_range_m": model.sensing_range_m, "dt_s": model.dt_s,
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
@@ -118,7 +123,8 @@ class FrozenPredictor:
         meta, tensors, digest = _read_verified(path)
         _validate(meta, path)
         _require(meta, path, expect or {})
-        cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"])
+        cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"],
+                              meta.get("risk_head", False))
         stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
         model = StatePredictor(cfg, stats, meta["sensing_range_m"], meta["dt_s"])
         try:
@@ -128,6 +134,20 @@ class FrozenPredictor:
             raise ArtifactError(f"{path}: tensors do not fit the recorded architecture ({' '.join(first)})") \
                 from None
         return cls(model, meta, path, digest)
+
+    @property
+    def has_risk_head(self) -> bool:
+        """Whether the artifact also predicts violation probabilities."""
+        return self.model.risk_head is not None
+
+    def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` (risk head)."""
+        if not self.has_risk_head:
+            raise ArtifactError(f"{self.path or 'this predictor'} has no risk head (fit with --risk-head)")
+        with torch.inference_mode():
+            out = self.model.risk_probabilities(torch.as_tensor(np.asarray(states, dtype=np.float32)),
+                                                torch.as_tensor(np.asarray(actions, dtype=np.int64)))
+        return out.numpy()
 
     def require(self, expect: dict[str, Any]) -> None:
         """Refuse (ArtifactError naming the field) unless the metadata holds every value of ``expect``."""
@@ -218,7 +238,23 @@ def _validate(meta: Any, path: Path) -> None:
 
 
 _OPTIONAL: Final = {"dataset": str, "dataset_manifest_sha256": str, "split_seed": int, "split": list,
-                    "metrics": dict, "fit": dict, "parent_artifact": (dict, type(None))}
+                    "metrics": dict, "fit": dict, "parent_artifact": (dict, type(None)), "risk_head": bool,
+                    "risk_rule": dict}
+
+
+RISK_RULE_KEYS: Final = ("front_time_s", "front_gap_m")
+"""The rule a risk head was trained to predict (its labels), recorded in ``risk_rule``."""
+
+
+def risk_rule_of(config: HighwayConfig) -> dict[str, float]:
+    """The ``risk_rule`` metadata of an environment's static rule."""
+    return {"front_time_s": float(config.rule.front_time_s), "front_gap_m": float(config.rule.front_gap_m)}
+
+
+def _positive_numbers(value: Any, keys: tuple[str, ...]) -> bool:
+    return isinstance(value, dict) and all(
+        isinstance(value.get(k), int | float) and not isinstance(value.get(k), bool)
+        and 0 < value[k] < float("inf") for k in keys)
 
 
 def _validate_optional(meta: dict[str, Any], path: Path) -> None:
@@ -226,6 +262,9 @@ def _validate_optional(meta: dict[str, Any], path: Path) -> None:
     for key, kind in _OPTIONAL.items():
         if key in meta:
             require_type(meta[key], kind, f"{path}: metadata {key!r}", ArtifactError)
+    if meta.get("risk_head") and not _positive_numbers(meta.get("risk_rule"), RISK_RULE_KEYS):
+        raise ArtifactError(f"{path}: a risk head needs metadata 'risk_rule' with positive "
+                            f"{' and '.join(RISK_RULE_KEYS)}")
     if "split_seed" in meta and meta["split_seed"] < 0:
         raise ArtifactError(f"{path}: metadata 'split_seed' must be >= 0")
     split = meta.get("split")
@@ -241,6 +280,8 @@ def _validate_optional(meta: dict[str, Any], path: Path) -> None:
 
 def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) -> None:
     for key, value in expect.items():
+        if key == "risk_rule" and not meta.get("risk_head"):
+            continue
         if meta.get(key) != value:
             raise ArtifactError(f"{path}: {key} is {meta.get(key)!r} in the artifact but the environment "
                                 f"needs {value!r}")

@@ -3,7 +3,8 @@
 The data module holds the episode-aware windows of :mod:`safelane.datasets.windows` in memory and
 serves batches by slicing a seeded permutation (no per-sample collate, ``num_workers=0``: the model is
 tiny and per-step overhead would dominate on a 2-core CPU). The loss is a smooth-L1 (Huber) error of the
-normalized residuals over comparable features only (a slot empty at time t or at t + j is masked out).
+normalized residuals over comparable features only (a slot empty at time t or at t + j is masked out),
+plus, for a predictor with a risk head, the binary cross-entropy of its violation probabilities.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ import numpy as np
 import torch
 
 from safelane.datasets.windows import SequenceWindows
+from safelane.rl.highway.safety_rule import front_margin
 
+from .features import DV_COLUMNS, DX_COLUMNS
 from .model import StatePredictor
 
 
@@ -73,36 +76,79 @@ class PredictorModule(L.LightningModule):
             squared loss would make the model hedge toward those jumps and lose on typical windows.
     """
 
-    def __init__(self, model: StatePredictor, lr: float = 1e-3, huber_beta: float = 0.01) -> None:
+    def __init__(self, model: StatePredictor, lr: float = 1e-3, huber_beta: float = 0.01,
+                 risk_weight: float = 1.0, risk_rule: tuple[float, float] | None = None) -> None:
         super().__init__()
         self.model, self.lr, self.huber_beta = model, lr, huber_beta
+        self.risk_weight, self.risk_rule = risk_weight, risk_rule
+        if model.risk_head is not None and risk_rule is None:
+            raise ValueError("a risk head needs the rule it predicts (front time gap [s], gap [m])")
 
-    def loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        """Smooth-L1 (Huber) error of the normalized deltas over comparable features."""
+    def losses(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor
+               ) -> dict[str, torch.Tensor]:
+        """The parts of the loss of a batch.
+
+        ``state``: smooth-L1 (Huber) error of the normalized deltas over comparable features;
+        ``risk`` (with a risk head): binary cross-entropy of the violation probabilities against the
+        labels of the true future; ``total``: ``state + risk_weight * risk``.
+
+        The cross-entropy is not re-weighted for the rare violations: it is a proper scoring rule, so
+        the probabilities stay calibrated (the report's ECE); AUPRC, not the loss, handles the
+        imbalance.
+        """
         m = self.model
-        pred = m.normalized_deltas(states, actions)
+        code = m.encode(states, actions)
         want = (targets - m.extrapolate(states)) / m.delta_std
         mask = comparable(states[:, -1:, :], targets, m.dx_index, m.sensing_range_m)
-        err = torch.nn.functional.smooth_l1_loss(pred, want, reduction="none", beta=self.huber_beta)
-        return (err * mask).sum() / mask.sum().clamp_min(1.0)
+        err = torch.nn.functional.smooth_l1_loss(m.deltas_from(code), want, reduction="none",
+                                                 beta=self.huber_beta)
+        out = {"state": (err * mask).sum() / mask.sum().clamp_min(1.0)}
+        if m.risk_head is None:
+            out["total"] = out["state"]
+            return out
+        labels = violation_labels(targets, m.sensing_range_m, *self.risk_rule)
+        out["risk"] = torch.nn.functional.binary_cross_entropy_with_logits(m.risk_logits(code), labels)
+        out["total"] = out["state"] + self.risk_weight * out["risk"]
+        return out
+
+    def loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """The total loss of a batch (see :meth:`losses`)."""
+        return self.losses(states, actions, targets)["total"]
+
+    def _log(self, split: str, batch, prog_bar: bool) -> torch.Tensor:
+        parts = self.losses(*batch)
+        self.log(f"{split}_loss", parts["total"], prog_bar=prog_bar, batch_size=len(batch[0]))
+        if "risk" in parts:
+            for name in ("state", "risk"):
+                self.log(f"{split}_{name}_loss", parts[name], batch_size=len(batch[0]))
+        return parts["total"]
 
     def training_step(self, batch, batch_idx):
-        """Loss of one training batch (logged as train_loss)."""
-        loss = self.loss(*batch)
-        self.log("train_loss", loss, prog_bar=True, batch_size=len(batch[0]))
-        return loss
+        """Loss of one training batch (logged as train_loss, and its parts with a risk head)."""
+        return self._log("train", batch, True)
 
     def validation_step(self, batch, batch_idx):
         """Log val_loss (ModelCheckpoint and EarlyStopping watch it)."""
-        self.log("val_loss", self.loss(*batch), prog_bar=True, batch_size=len(batch[0]))
+        self._log("val", batch, True)
 
     def test_step(self, batch, batch_idx):
         """Log test_loss."""
-        self.log("test_loss", self.loss(*batch), batch_size=len(batch[0]))
+        self._log("test", batch, False)
 
     def configure_optimizers(self):
         """Adam on the model's parameters."""
         return torch.optim.Adam(self.model.parameters(), lr=self.lr)
+
+
+def violation_labels(targets: torch.Tensor, sensing_range_m: float, front_time_s: float, front_gap_m: float
+                     ) -> torch.Tensor:
+    """``(n, k + 1)`` float labels: the static rule fails at step j, then at any step.
+
+    The torch twin of ``safety_rule.static_violation`` (the front slot of the ego lane).
+    """
+    dx, dv = targets[..., DX_COLUMNS[1]], targets[..., DV_COLUMNS[1]]
+    at_step = (dx < sensing_range_m) & (front_margin(dx, dv, front_time_s, front_gap_m) <= 0)
+    return torch.cat([at_step, at_step.any(dim=-1, keepdim=True)], dim=-1).to(targets.dtype)
 
 
 def comparable(last: torch.Tensor, targets: torch.Tensor, dx_index: torch.Tensor,

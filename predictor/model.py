@@ -51,6 +51,10 @@ class PredictorConfig:
     """History steps h fed to the encoder."""
     horizon: int = 5
     """Future steps k predicted."""
+    risk_head: bool = False
+    """Also output ``P(rule violation at step j)`` (j = 1..k) and ``P(violation within k)`` from the
+    encoder's last state: a second linear head, trained on the true future labels (``fit-rnn
+    --risk-head``)."""
 
     def __post_init__(self) -> None:
         from safelane.core.errors import ConfigError
@@ -80,6 +84,7 @@ class StatePredictor(nn.Module):
         rnn = nn.GRU if config.cell == "gru" else nn.LSTM
         self.encoder = rnn(INPUT_DIM, config.hidden, config.layers, batch_first=True)
         self.head = nn.Linear(config.hidden, config.horizon * STATE_DIM)
+        self.risk_head = nn.Linear(config.hidden, config.horizon + 1) if config.risk_head else None
         self.register_buffer("state_mean", torch.as_tensor(normalizer.state_mean))
         self.register_buffer("state_std", torch.as_tensor(normalizer.state_std))
         self.register_buffer("delta_std", torch.as_tensor(normalizer.delta_std))
@@ -100,11 +105,29 @@ class StatePredictor(nn.Module):
         """Predicted physical states ``(n, k, 20)`` for ``states (n, h, 20)`` and ``actions (n, h)``."""
         return self.denormalize(states, self.normalized_deltas(states, actions))
 
-    def normalized_deltas(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The head's raw output ``(n, k, 20)`` (the quantity the loss compares)."""
+    def encode(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The encoder's last hidden state ``(n, hidden)``."""
         out, _ = self.encoder(self.features(states, actions))
-        raw = self.head(out[:, -1]).view(-1, self.config.horizon, STATE_DIM)
+        return out[:, -1]
+
+    def deltas_from(self, code: torch.Tensor) -> torch.Tensor:
+        """Normalized residuals ``(n, k, 20)`` from an encoding (the quantity the state loss compares)."""
+        raw = self.head(code).view(-1, self.config.horizon, STATE_DIM)
         return nn.functional.softshrink(raw, OUTPUT_DEAD_ZONE)
+
+    def normalized_deltas(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The head's output ``(n, k, 20)`` for windows."""
+        return self.deltas_from(self.encode(states, actions))
+
+    def risk_logits(self, code: torch.Tensor) -> torch.Tensor:
+        """Logits ``(n, k + 1)`` of ``P(violation at step 1..k)`` then ``P(violation within k)``."""
+        if self.risk_head is None:
+            raise ValueError("this predictor has no risk head")
+        return self.risk_head(code)
+
+    def risk_probabilities(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` for windows."""
+        return torch.sigmoid(self.risk_logits(self.encode(states, actions)))
 
     def extrapolate(self, states: torch.Tensor) -> torch.Tensor:
         """``(n, k, 20)`` constant-relative-velocity extrapolation of the last state (the residual base)."""

@@ -1,4 +1,7 @@
-"""The oracle row of an accuracy report: how far every method is from the best possible.
+"""Violation probabilities in an accuracy report: the risk head's, and the oracle's (the limit).
+
+A predictor fitted with a risk head outputs ``P(violation at step j)`` and ``P(violation within k)``;
+they are scored as probabilities (:func:`probability_section`) beside the margin-scored rows.
 
 A version collected with ``--oracle-samples N`` carries, for every step, the simulator oracle's
 ``P(rule violation within k)`` and ``P(violation at step j)`` (Monte-Carlo over N copies of the full
@@ -33,8 +36,24 @@ class OracleWindows(NamedTuple):
     """Copies per estimate (N)."""
 
 
+def probability_section(p_step: np.ndarray, p_within: np.ndarray, violations: np.ndarray) -> dict[str, Any]:
+    """Probabilities of violation at each step ``(n, k)`` and within k ``(n,)`` against the truth.
+
+    ``within_k`` holds AUPRC, Brier, log-loss, ECE and reliability bins; ``at_step_auprc`` one AUPRC
+    per step.
+    """
+    return {"within_k": probability_scores(violations.any(axis=1), p_within),
+            "at_step_auprc": [probability_scores(violations[:, j], p_step[:, j])["auprc"]
+                              for j in range(violations.shape[1])]}
+
+
+def risk_section(risk: np.ndarray, violations: np.ndarray) -> dict[str, Any]:
+    """The risk head's ``(n, k + 1)`` probabilities scored (see :func:`probability_section`)."""
+    return probability_section(risk[:, :-1], risk[:, -1], violations)
+
+
 def oracle_section(oracle: OracleWindows, violations: np.ndarray, mask: np.ndarray, targets: np.ndarray,
-                   methods: dict[str, dict]) -> dict[str, Any]:
+                   methods: dict[str, dict], risk: dict[str, Any] | None = None) -> dict[str, Any]:
     """Scores of the oracle's probabilities and each method's share of the persistence→oracle gap.
 
     Args:
@@ -43,15 +62,17 @@ def oracle_section(oracle: OracleWindows, violations: np.ndarray, mask: np.ndarr
         mask: ``(n, k, 20)`` comparable features (as for the other methods' displacement).
         targets: ``(n, k, 20)`` true future states.
         methods: the report's scored methods (their ``rule.within_k.auprc`` is placed on the gap).
+        risk: the risk head's section, if the predictor has one (placed on the gap as ``model_risk``).
     """
-    within = probability_scores(violations.any(axis=1), oracle.p_within)
-    at_step = [probability_scores(violations[:, j], oracle.p_step[:, j])["auprc"]
-               for j in range(violations.shape[1])]
+    section = probability_section(oracle.p_step, oracle.p_within, violations)
+    limit = section["within_k"]["auprc"]
     base = methods["persistence"]["rule"]["within_k"]["auprc"]
-    return {"samples": int(oracle.samples), "within_k": within, "at_step_auprc": at_step,
+    scores = {name: m["rule"]["within_k"]["auprc"] for name, m in methods.items()}
+    if risk is not None:
+        scores["model_risk"] = risk["within_k"]["auprc"]
+    return {"samples": int(oracle.samples), **section,
             "mean_future_displacement": displacement(oracle.mean_future, targets, mask),
-            "gap_closed_within_k": {name: gap_share(m["rule"]["within_k"]["auprc"], base, within["auprc"])
-                                    for name, m in methods.items()}}
+            "gap_closed_within_k": {name: gap_share(a, base, limit) for name, a in scores.items()}}
 
 
 def gap_share(auprc: float, persistence: float, oracle: float) -> float:
@@ -64,6 +85,16 @@ def gap_share(auprc: float, persistence: float, oracle: float) -> float:
     if not (math.isfinite(gap) and gap > 0 and math.isfinite(auprc)):
         return float("nan")
     return round((auprc - persistence) / gap, 12)
+
+
+def risk_markdown(section: dict[str, Any], fmt) -> list[str]:
+    """The risk head's probabilities: AUPRC within k and per step, Brier, log-loss, ECE."""
+    w = section["within_k"]
+    return ["## The risk head: violation probabilities", "",
+            "| score | AUPRC within k | Brier | log-loss | ECE | AUPRC per step |",
+            "|---|---|---|---|---|---|",
+            f"| model_risk | {fmt(w['auprc'])} | {fmt(w['brier'], 4)} | {fmt(w['log_loss'], 4)} | "
+            f"{fmt(w['ece'], 4)} | {' / '.join(fmt(a) for a in section['at_step_auprc'])} |", ""]
 
 
 def oracle_markdown(section: dict[str, Any], fmt) -> list[str]:

@@ -85,14 +85,19 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
 
 
 def plot_reliability(report: dict[str, Any], path: Path) -> Path:
-    """Reliability diagram of the oracle's ``P(violation within k)``: observed frequency per bin."""
+    """Reliability diagram of ``P(violation within k)``: the risk head's and the oracle's, if present."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(4.6, 4.2), dpi=110)
     ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="perfectly calibrated")
-    scores = report["oracle"]["within_k"]
-    bins = scores["reliability"]
-    ax.plot(bins["mean_probability"], bins["frequency"], marker="o",
-            label=f"oracle, N={report['oracle']['samples']} (ECE {scores['ece']:.4f})")
+    for key, label in (("risk_head", "risk head"), ("oracle", "oracle")):
+        if key not in report:
+            continue
+        scores = report[key]["within_k"]
+        bins = scores["reliability"]
+        if key == "oracle":
+            label = f"oracle, N={report['oracle']['samples']}"
+        ax.plot(bins["mean_probability"], bins["frequency"], marker="o",
+                label=f"{label} (ECE {scores['ece']:.4f})")
     ax.set_xlabel("predicted P(violation within k)")
     ax.set_ylabel("observed frequency")
     ax.set_xlim(0, 1)

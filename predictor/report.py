@@ -23,7 +23,7 @@ from safelane.rl.highway.safety_rule import static_margin
 
 from .baselines import constant_velocity, persistence
 from .metrics import comparable_mask, evaluate_predictions, ranked_counts
-from .oracle_report import OracleWindows, oracle_markdown, oracle_section
+from .oracle_report import OracleWindows, oracle_markdown, oracle_section, risk_markdown, risk_section
 
 BASELINES: Final = ("persistence", "constant_velocity")
 PR_POINTS: Final = 100
@@ -37,8 +37,8 @@ def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig) -
 
 
 def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
-                 cfg: HighwayConfig, info: dict[str, Any], oracle: OracleWindows | None = None
-                 ) -> dict[str, Any]:
+                 cfg: HighwayConfig, info: dict[str, Any], oracle: OracleWindows | None = None,
+                 risk: np.ndarray | None = None) -> dict[str, Any]:
     """Metrics of every method on the same windows, per-step winners and a summary.
 
     Args:
@@ -49,6 +49,8 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
         info: what was evaluated (dataset id, predictor, split), copied into the report.
         oracle: the simulator oracle's columns for the same windows, if the version has them (the
             report then gains an ``oracle`` section: :mod:`safelane.predictor.oracle_report`).
+        risk: the model's risk-head probabilities ``(n, k + 1)``, if it has one (a ``risk_head``
+            section).
     """
     last = states[:, -1]
     mask = comparable_mask(last, targets, cfg.sensing_range_m)
@@ -64,11 +66,17 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
               "horizon": int(targets.shape[1]), "dt_s": cfg.dt_s, "methods": methods,
               "winners": winners(methods)}
     report["summary"] = summary(methods)
+    if risk is not None:
+        report["risk_head"] = risk_section(risk, violations)
+        w = report["risk_head"]["within_k"]
+        report["summary"].update(model_risk_auprc_within_k=w["auprc"], model_risk_ece_within_k=w["ece"])
     if oracle is not None:
-        report["oracle"] = oracle_section(oracle, violations, mask, targets, methods)
+        report["oracle"] = oracle_section(oracle, violations, mask, targets, methods, report.get("risk_head"))
         report["summary"]["oracle_auprc_within_k"] = report["oracle"]["within_k"]["auprc"]
-        if "model" in methods:
-            report["summary"]["model_gap_closed_within_k"] = report["oracle"]["gap_closed_within_k"]["model"]
+        shares = report["oracle"]["gap_closed_within_k"]
+        for name in ("model", "model_risk"):
+            if name in shares:
+                report["summary"][f"{name}_gap_closed_within_k"] = shares[name]
     return report
 
 
@@ -138,7 +146,7 @@ def write_report(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
     paths += [plot_error_vs_horizon(report, out / "error_vs_horizon.png"),
               plot_pr_curve(report, out / "pr_curve.png"),
               plot_feature_errors(report, out / "feature_errors.png")]
-    if "oracle" in report:
+    if "oracle" in report or "risk_head" in report:
         paths.append(plot_reliability(report, out / "reliability.png"))
     return paths
 
@@ -196,13 +204,15 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"Model beats constant velocity on ADE at every step: "
                      f"**{s['beats_constant_velocity_ade_every_step']}**; on violation-within-k AUPRC: "
                      f"**{s['beats_constant_velocity_auprc_within_k']}**.")
+    if "risk_head" in report:
+        lines.extend(["", *risk_markdown(report["risk_head"], _fmt)[:-1]])
     if "oracle" in report:
         lines.extend(["", *oracle_markdown(report["oracle"], _fmt)[:-1]])
     if report.get("lineage"):
         chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
         lines.extend(["", f"Lineage: {chain}."])
     figures = "error_vs_horizon.png, pr_curve.png, feature_errors.png" + \
-        (", reliability.png" if "oracle" in report else "")
+        (", reliability.png" if "oracle" in report or "risk_head" in report else "")
     lines.extend(["", f"Figures: {figures}.", ""])
     return "\n".join(lines)
 

@@ -33,6 +33,7 @@ from safelane.predictor.artifact import (
     ArtifactError,
     FrozenPredictor,
     environment_expectations,
+    risk_rule_of,
     save_artifact,
 )
 from safelane.predictor.features import Normalizer
@@ -89,6 +90,11 @@ class FitConfig:
     """Fine-tuning on fresh data: episodes with ids >= this are new; older ones are replayed."""
     replay_fraction: float = 0.3
     """With ``new_from_episode``: share of the training windows drawn from the older episodes."""
+    risk_head: bool = False
+    """Also train a risk head: ``P(rule violation at step j)`` and ``P(violation within k)`` from the
+    encoder, on the labels of the true future (docs/predictor.md)."""
+    risk_weight: float = 1.0
+    """Weight of the risk head's cross-entropy beside the state loss."""
 
     def __post_init__(self) -> None:
         PredictorConfig(*self.architecture(), self.history, self.horizon)
@@ -108,6 +114,8 @@ class FitConfig:
             raise ConfigError(f"split must be three fractions summing to 1, got {self.split}")
         if not 0.0 <= self.replay_fraction < 1.0:
             raise ConfigError(f"replay_fraction must be in [0, 1), got {self.replay_fraction}")
+        if not 0.0 < self.risk_weight < float("inf"):
+            raise ConfigError(f"risk_weight must be > 0, got {self.risk_weight}")
 
     def architecture(self, parent: PredictorConfig | None = None) -> tuple[str, int, int]:
         """(cell, hidden, layers): the given ones, else ``parent``'s, else gru, 64, 1."""
@@ -248,7 +256,9 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
         sample = data.windows.get(split[0][:200_000])
         stats = Normalizer.fit(sample.states, sample.targets, data.highway.dt_s, data.highway.sensing_range_m)
         model = StatePredictor(arch, stats, data.highway.sensing_range_m, data.highway.dt_s)
-    module = PredictorModule(model, lr=cfg.lr)
+    rule = risk_rule_of(data.highway)
+    module = PredictorModule(model, lr=cfg.lr, risk_weight=cfg.risk_weight,
+                             risk_rule=(rule["front_time_s"], rule["front_gap_m"]))
     datamodule = WindowDataModule(data.windows, split, batch_size=cfg.batch_size, seed=cfg.seed)
     start = time.perf_counter()
     with _quiet_lightning():
@@ -267,7 +277,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
         raise ConfigError(f"the fit on {data.dataset} diverged (non-finite loss or weights); nothing was "
                           "written; lower --lr")
     model.eval()
-    frozen = FrozenPredictor(model, {})
+    frozen = FrozenPredictor(model, {"risk_head": cfg.risk_head})
     info = {"dataset": data.dataset, "split": "test", "predictor": str(run_dir / ARTIFACT_NAME)}
     report = evaluate_windows(frozen, data, split[2], info)
     if not write:
@@ -279,6 +289,8 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
             "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
             "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
+    if cfg.risk_head:
+        meta["risk_rule"] = rule
     write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
     artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
@@ -308,11 +320,11 @@ def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from
 
 def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorConfig:
     own = PredictorConfig(*cfg.architecture(parent.model.config if parent else None), cfg.history,
-                          cfg.horizon)
+                          cfg.horizon, cfg.risk_head)
     if parent is None:
         return own
     theirs = parent.model.config
-    for name in ("cell", "hidden", "layers"):
+    for name in ("cell", "hidden", "layers", "risk_head"):
         if getattr(own, name) != getattr(theirs, name):
             raise ArtifactError(f"init_from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
                                 f"fit asks for {getattr(own, name)!r}")
@@ -371,13 +383,19 @@ class _quiet_lightning:
             lg.setLevel(level)
 
 
-def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """Predictions for many windows, in chunks of :data:`PREDICT_CHUNK`."""
+def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray, risk: bool = False
+                ) -> np.ndarray:
+    """Predictions for many windows, in chunks of :data:`PREDICT_CHUNK`.
+
+    States ``(n, k, 20)``, or with ``risk`` the risk head's ``(n, k + 1)`` probabilities.
+    """
     k = predictor.model.config.horizon
-    out = np.empty((len(states), k, states.shape[2]), dtype=np.float32)
+    shape = (len(states), k + 1) if risk else (len(states), k, states.shape[2])
+    out = np.empty(shape, dtype=np.float32)
+    predict = predictor.predict_risk if risk else predictor.predict
     for start in range(0, len(states), PREDICT_CHUNK):
         stop = start + PREDICT_CHUNK
-        out[start:stop] = predictor.predict(states[start:stop], actions[start:stop])
+        out[start:stop] = predict(states[start:stop], actions[start:stop])
     return out
 
 
@@ -387,8 +405,9 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     batch = data.windows.get(index)
     predictions = {"model": predict_all(predictor, batch.states, batch.actions),
                    **baseline_predictions(batch.states, batch.targets.shape[1], data.highway)}
+    risk = predict_all(predictor, batch.states, batch.actions, risk=True) if predictor.has_risk_head else None
     return build_report(predictions, batch.states, batch.targets, data.highway, info,
-                        data.oracle_windows(index))
+                        data.oracle_windows(index), risk)
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
@@ -492,8 +511,11 @@ def render(summary: FitSummary, options: FitOptions) -> str:
         f"{s['constant_velocity_ade_m']:.3f} m, persistence {s['persistence_ade_m']:.3f} m",
         f"  violation-within-k AUPRC: model {s['model_auprc_within_k']:.3f}, constant velocity "
         f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}",
-        *([f"  the oracle's AUPRC (the limit): {s['oracle_auprc_within_k']:.3f}; the model closes "
-           f"{s['model_gap_closed_within_k']:.1%} of the gap from persistence"]
+        *([f"  risk head: AUPRC {s['model_risk_auprc_within_k']:.3f}, ECE {s['model_risk_ece_within_k']:.4f}"]
+          if "model_risk_auprc_within_k" in s else []),
+        *([f"  the oracle's AUPRC (the limit): {s['oracle_auprc_within_k']:.3f}; share of the gap from "
+           "persistence closed: " + ", ".join(f"{n} {s[f'{n}_gap_closed_within_k']:.1%}" for n in
+                                            ("model", "model_risk") if f"{n}_gap_closed_within_k" in s)]
           if "oracle_auprc_within_k" in s else []),
         f"  beats constant velocity at every step: {s['beats_constant_velocity_ade_every_step']}",
         f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])

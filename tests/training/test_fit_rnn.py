@@ -225,8 +225,9 @@ class _Payload:
 def test_a_fit_that_diverges_writes_no_artifact(store_dir, tmp_path, monkeypatch):
     from safelane.predictor.lightning import PredictorModule
 
-    real = PredictorModule.loss
-    monkeypatch.setattr(PredictorModule, "loss", lambda self, *batch: real(self, *batch) * float("nan"))
+    real = PredictorModule.losses
+    monkeypatch.setattr(PredictorModule, "losses",
+                        lambda self, *batch: {k: v * float("nan") for k, v in real(self, *batch).items()})
     with pytest.raises(ConfigError, match="diverged"):
         fit_rnn(FitConfig("roll", hidden=8, max_epochs=2), DatasetStore(store_dir), tmp_path / "p",
                 progress=False)
