@@ -1,4 +1,4 @@
-"""The accuracy report: the model and both physics baselines on the same windows, and who wins.
+"""The accuracy report: the model and the physics baselines on the same windows, and who wins.
 
 :func:`build_report` scores every method with :func:`~safelane.predictor.metrics.evaluate_predictions`
 and names the winner at each horizon step (lowest gap displacement error, lowest RMSE per feature
@@ -21,19 +21,26 @@ from safelane.core.fileio import write_text_atomic
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_margin
 
-from .baselines import constant_velocity, persistence
+from .baselines import constant_velocity, idm, persistence
 from .metrics import comparable_mask, evaluate_predictions, ranked_counts
 from .oracle_report import OracleWindows, oracle_markdown, oracle_section, risk_markdown, risk_section
 
-BASELINES: Final = ("persistence", "constant_velocity")
+BASELINES: Final = ("persistence", "constant_velocity", "idm")
 PR_POINTS: Final = 100
 """Points kept per precision-recall curve in report.json."""
 
 
-def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig) -> dict[str, np.ndarray]:
-    """Predictions of both baselines for windows ``states (n, h, 20)``."""
-    return {"persistence": persistence(states, horizon),
-            "constant_velocity": constant_velocity(states, horizon, cfg.dt_s, cfg.sensing_range_m)}
+def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig,
+                         actions: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Predictions of the physics baselines for windows ``states (n, h, 20)``.
+
+    IDM needs the windows' executed ``actions (n, h)`` and is left out without them.
+    """
+    out = {"persistence": persistence(states, horizon),
+           "constant_velocity": constant_velocity(states, horizon, cfg.dt_s, cfg.sensing_range_m)}
+    if actions is not None:
+        out["idm"] = idm(states, actions, horizon, cfg)
+    return out
 
 
 def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,

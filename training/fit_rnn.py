@@ -404,7 +404,7 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     """The accuracy report of ``predictor`` and both baselines on the windows ``index`` of ``data``."""
     batch = data.windows.get(index)
     predictions = {"model": predict_all(predictor, batch.states, batch.actions),
-                   **baseline_predictions(batch.states, batch.targets.shape[1], data.highway)}
+                   **baseline_predictions(batch.states, batch.targets.shape[1], data.highway, batch.actions)}
     risk = predict_all(predictor, batch.states, batch.actions, risk=True) if predictor.has_risk_head else None
     return build_report(predictions, batch.states, batch.targets, data.highway, info,
                         data.oracle_windows(index), risk)

@@ -96,7 +96,7 @@ def test_short_fit_through_the_cli_writes_artifact_and_report(store_dir, tmp_pat
     assert meta["cell"] == "lstm" and meta["dataset"] == "roll@v1"
     assert len(meta["dataset_manifest_sha256"]) == 64 and "model_ade_m" in meta["metrics"]
     report = json.loads((run_dir / "report.json").read_text())
-    assert set(report["methods"]) == {"model", "persistence", "constant_velocity"}
+    assert set(report["methods"]) == {"model", "persistence", "constant_velocity", "idm"}
     assert len(report["winners"]["gap_displacement"]) == 5
 
     code, out, err = run(capsys, "predictor-report", "--predictor", str(run_dir / "predictor.safetensors"),
