@@ -96,6 +96,20 @@ def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
     return float(np.sum(np.diff(recall, prepend=0.0) * precision))
 
 
+def recall_at_precision(labels: np.ndarray, scores: np.ndarray, precision: float = 0.8) -> float:
+    """Largest recall over the thresholds whose precision is at least ``precision`` (0 if none).
+
+    >>> recall_at_precision(np.array([1, 1, 0, 1]), np.array([0.9, 0.8, 0.7, 0.1]))
+    0.6666666666666666
+    """
+    labels = np.asarray(labels, bool)
+    if not labels.any():
+        return float("nan")
+    tps, fps = ranked_counts(labels, np.asarray(scores, np.float64))
+    ok = tps / (tps + fps) >= precision
+    return float(tps[ok].max() / labels.sum()) if ok.any() else 0.0
+
+
 ECE_BINS = 15
 """Equal-width probability bins of the expected calibration error and the reliability diagram."""
 
@@ -116,7 +130,8 @@ def probability_scores(labels: np.ndarray, probs: np.ndarray, bins: int = ECE_BI
     freq = np.bincount(which, labels.astype(np.float64), minlength=bins)
     filled = count > 0
     mean_p, freq = mean_p[filled] / count[filled], freq[filled] / count[filled]
-    return {"auprc": average_precision(labels, p), "brier": float(np.mean((p - labels) ** 2)),
+    return {"auprc": average_precision(labels, p), "recall_at_p80": recall_at_precision(labels, p),
+            "brier": float(np.mean((p - labels) ** 2)),
             "log_loss": float(-np.mean(np.where(labels, np.log(p + eps), np.log(1 - p + eps)))),
             "ece": float(np.sum(count[filled] * np.abs(freq - mean_p)) / len(p)),
             "reliability": {"mean_probability": mean_p.tolist(), "frequency": freq.tolist(),
@@ -136,8 +151,10 @@ def classification(labels: np.ndarray, margins: np.ndarray) -> dict[str, float]:
     finite = np.clip(np.where(np.isfinite(margins), margins, 1e6), -1e6, 1e6)
     prob = 1.0 / (1.0 + np.exp(np.clip(finite / BRIER_SCALE_M, -50, 50)))
     return {"precision": precision, "recall": recall, "f1": f1,
-            "auprc": average_precision(labels, -finite), "brier": float(np.mean((prob - labels) ** 2)),
-            "positives": int(labels.sum()), "n": int(len(labels))}
+            "auprc": average_precision(labels, -finite),
+            "recall_at_p80": recall_at_precision(labels, -finite),
+            "brier": float(np.mean((prob - labels) ** 2)), "positives": int(labels.sum()),
+            "n": int(len(labels))}
 
 
 def rule_metrics(pred: np.ndarray, target: np.ndarray, cfg: HighwayConfig) -> dict[str, object]:

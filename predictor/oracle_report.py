@@ -91,9 +91,10 @@ def risk_markdown(section: dict[str, Any], fmt) -> list[str]:
     """The risk head's probabilities: AUPRC within k and per step, Brier, log-loss, ECE."""
     w = section["within_k"]
     return ["## The risk head: violation probabilities", "",
-            "| score | AUPRC within k | Brier | log-loss | ECE | AUPRC per step |",
-            "|---|---|---|---|---|---|",
-            f"| model_risk | {fmt(w['auprc'])} | {fmt(w['brier'], 4)} | {fmt(w['log_loss'], 4)} | "
+            "| score | AUPRC within k | recall at precision 0.8 | Brier | log-loss | ECE | AUPRC per step |",
+            "|---|---|---|---|---|---|---|",
+            f"| model_risk | {fmt(w['auprc'])} | {fmt(w['recall_at_p80'])} | {fmt(w['brier'], 4)} | "
+            f"{fmt(w['log_loss'], 4)} | "
             f"{fmt(w['ece'], 4)} | {' / '.join(fmt(a) for a in section['at_step_auprc'])} |", ""]
 
 
@@ -104,9 +105,11 @@ def oracle_markdown(section: dict[str, Any], fmt) -> list[str]:
              f"`P(violation within k)` from {section['samples']} simulator copies of the full state per "
              "window (the executed action first, the behaviour policy after): no predictor of the "
              "indicators can do better, up to the oracle's Monte-Carlo error.", "",
-             "| oracle | AUPRC | Brier | log-loss | ECE | ADE of its mean future [m] |",
-             "|---|---|---|---|---|---|",
-             f"| within k | {fmt(w['auprc'])} | {fmt(w['brier'], 4)} | {fmt(w['log_loss'], 4)} | "
+             "| oracle | AUPRC | recall at precision 0.8 | Brier | log-loss | ECE | ADE of its mean future "
+             "[m] |",
+             "|---|---|---|---|---|---|---|",
+             f"| within k | {fmt(w['auprc'])} | {fmt(w['recall_at_p80'])} | {fmt(w['brier'], 4)} | "
+             f"{fmt(w['log_loss'], 4)} | "
              f"{fmt(w['ece'], 4)} | {fmt(section['mean_future_displacement']['ade'])} |", "",
              "| method | share of the persistence→oracle AUPRC gap closed |", "|---|---|"]
     lines += [f"| {name} | {fmt(share)} |" for name, share in section["gap_closed_within_k"].items()]

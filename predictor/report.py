@@ -196,13 +196,13 @@ def markdown(report: dict[str, Any]) -> str:
     table("Rule violation at step j: AUPRC (score = -predicted margin)",
           lambda m: [s["auprc"] for s in m["rule"]["at_step"]], "violation_at_step_auprc")
     lines.extend(["## Violation within k", "",
-                  "| method | ADE [m] | FDE [m] | miss rate | precision | recall | F1 | AUPRC | Brier |",
-                  "|---|---|---|---|---|---|---|---|---|"])
+                  "| method | ADE [m] | FDE [m] | miss rate | precision | recall | F1 | AUPRC | recall at "
+                  "precision 0.8 | Brier |", "|---|---|---|---|---|---|---|---|---|---|"])
     for name, m in methods.items():
         d, w = m["displacement"], m["rule"]["within_k"]
         lines.append(f"| {name} | {_fmt(d['ade'])} | {_fmt(d['fde'])} | {_fmt(d['miss_rate'])} | "
                      f"{_fmt(w['precision'])} | {_fmt(w['recall'])} | {_fmt(w['f1'])} | {_fmt(w['auprc'])} | "
-                     f"{_fmt(w['brier'], 4)} |")
+                     f"{_fmt(w.get('recall_at_p80', float('nan')))} | {_fmt(w['brier'], 4)} |")
     first = methods[next(iter(methods))]["rule"]["within_k"]
     lines.extend(["", f"{first['positives']:,} of {first['n']:,} windows violate the rule within k; "
                       f"best AUPRC: {win['violation_within_k_auprc']}.", ""])
