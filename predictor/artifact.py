@@ -141,9 +141,14 @@ class FrozenPredictor:
         return self.model.risk_head is not None
 
     def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` (risk head)."""
+        """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` (risk head).
+
+        Small batches run compiled, as :meth:`predict` does.
+        """
         if not self.has_risk_head:
             raise ArtifactError(f"{self.path or 'this predictor'} has no risk head (fit with --risk-head)")
+        if len(states) <= COMPILED_MAX_BATCH:
+            return self.compiled.predict_risk(states, actions)
         with torch.inference_mode():
             out = self.model.risk_probabilities(torch.as_tensor(np.asarray(states, dtype=np.float32)),
                                                 torch.as_tensor(np.asarray(actions, dtype=np.int64)))

@@ -30,16 +30,28 @@ class CompiledPredictor:
         self.mean, self.std, self.delta_std = sd["state_mean"], sd["state_std"], sd["delta_std"]
         self.step_s = sd["step_s"][:, 0].copy()
         self.range_m = np.float32(model.sensing_range_m)
+        self.risk_w, self.risk_b = sd.get("risk_head.weight"), sd.get("risk_head.bias")
+
+    def _encode(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        x = _features(states, actions, self.mean, self.std, self.range_m)
+        for w_ih, w_hh, b_ih, b_hh in self.layers:
+            x = (_gru_layer if self.cell == "gru" else _lstm_layer)(x, w_ih, w_hh, b_ih, b_hh)
+        return x
 
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k, 20)`` physical predictions, identical (to float32 rounding) to the torch model."""
         states = np.ascontiguousarray(states, dtype=np.float32)
-        actions = np.ascontiguousarray(actions, dtype=np.int64)
-        x = _features(states, actions, self.mean, self.std, self.range_m)
-        for w_ih, w_hh, b_ih, b_hh in self.layers:
-            x = (_gru_layer if self.cell == "gru" else _lstm_layer)(x, w_ih, w_hh, b_ih, b_hh)
+        x = self._encode(states, np.ascontiguousarray(actions, dtype=np.int64))
         return _head(x, states, self.head_w, self.head_b, self.delta_std, self.step_s, self.range_m,
                      np.float32(OUTPUT_DEAD_ZONE))
+
+    def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``(n, k + 1)`` risk-head probabilities (the model must have a risk head)."""
+        if self.risk_w is None:
+            raise ValueError("this predictor has no risk head")
+        states = np.ascontiguousarray(states, dtype=np.float32)
+        x = self._encode(states, np.ascontiguousarray(actions, dtype=np.int64))
+        return _risk(x, self.risk_w, self.risk_b)
 
 
 @nb.njit(cache=True, fastmath=True)
@@ -134,4 +146,15 @@ def _head(x, states, w, bias, delta_std, step_s, range_m, dead_zone):  # pragma:
                 dx = states[b, h - 1, 2 + 3 * s]
                 if abs(dx) < range_m:
                     out[b, j, 2 + 3 * s] += step_s[j] * states[b, h - 1, 3 + 3 * s]
+    return out
+
+
+@nb.njit(cache=True, fastmath=True)
+def _risk(x, w, bias):  # pragma: no cover - compiled
+    n, h = x.shape[0], x.shape[1]
+    out = np.empty((n, w.shape[0]), dtype=np.float32)
+    for b in range(n):
+        _matvec(w, bias, x[b, h - 1], out[b])
+        for i in range(w.shape[0]):
+            out[b, i] = _sigmoid(out[b, i])
     return out

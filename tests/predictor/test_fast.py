@@ -34,3 +34,20 @@ def test_predict_uses_either_path_with_the_same_answer():
     big = frozen.predict(states, actions)                               # torch
     small = frozen.predict(states[:COMPILED_MAX_BATCH], actions[:COMPILED_MAX_BATCH])  # compiled
     np.testing.assert_allclose(small, big[:COMPILED_MAX_BATCH], rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("cell", ["gru", "lstm"])
+def test_the_compiled_risk_head_matches_torch(cell):
+    rng = np.random.default_rng(3)
+    states = (rng.standard_normal((COMPILED_MAX_BATCH + 3, 6, 20)) * 20).astype(np.float32)
+    actions = rng.integers(0, 8, states.shape[:2])
+    torch.manual_seed(0)
+    model = StatePredictor(PredictorConfig(cell=cell, hidden=16, history=6, horizon=3, risk_head=True),
+                           Normalizer.fit(states, states[:, :3])).eval()
+    frozen = FrozenPredictor(model, {})
+    big = frozen.predict_risk(states, actions)                          # torch
+    small = frozen.predict_risk(states[:2], actions[:2])                # compiled
+    with torch.no_grad():
+        ref = model.risk_probabilities(torch.from_numpy(states), torch.from_numpy(actions)).numpy()
+    np.testing.assert_allclose(big, ref, rtol=1e-6)
+    np.testing.assert_allclose(small, ref[:2], rtol=1e-4, atol=1e-5)
