@@ -56,13 +56,7 @@ def plot_pr_curve(report: dict[str, Any], path: Path) -> Path:
         curve = m["pr_curve_within_k"]
         auprc = m["rule"]["within_k"]["auprc"]
         ax.plot(curve["recall"], curve["precision"], label=f"{name} (AUPRC {auprc:.3f})")
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.02)
-    ax.set_title("Rule violation within k steps")
-    ax.legend(loc="lower left")
-    ax.grid(alpha=0.3)
+    _unit_axes(ax, "recall", "precision", "Rule violation within k steps", "lower left", top=1.02)
     return _save(fig, path)
 
 
@@ -98,11 +92,17 @@ def plot_reliability(report: dict[str, Any], path: Path) -> Path:
             label = f"oracle, N={report['oracle']['samples']}"
         ax.plot(bins["mean_probability"], bins["frequency"], marker="o",
                 label=f"{label} (ECE {scores['ece']:.4f})")
-    ax.set_xlabel("predicted P(violation within k)")
-    ax.set_ylabel("observed frequency")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1)
-    ax.set_title("Reliability of violation probabilities")
-    ax.legend(loc="upper left")
-    ax.grid(alpha=0.3)
+    _unit_axes(ax, "predicted P(violation within k)", "observed frequency",
+               "Reliability of violation probabilities", "upper left")
     return _save(fig, path)
+
+
+def _unit_axes(ax, xlabel: str, ylabel: str, title: str, legend: str, top: float = 1.0) -> None:
+    """Labels, a title, a legend and a grid on axes spanning [0, 1] x [0, top]."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, top)
+    ax.set_title(title)
+    ax.legend(loc=legend)
+    ax.grid(alpha=0.3)
