@@ -122,8 +122,9 @@ class Oracle:
         """A simulator holding ``samples`` copies of each environment, with fresh random streams."""
         n = len(envs) * self.samples
         copies = self._sims.get(n)
-        if copies is None or copies.config != sim.config:
-            copies = self._sims[n] = HighwaySim(n, sim.config, autoreset=True)
+        if copies is None or copies.config != sim.config:  # keep one: sizes shrink as collection ends
+            self._sims = {n: HighwaySim(n, sim.config, autoreset=True)}
+            copies = self._sims[n]
         state = {name: np.repeat(value[envs], self.samples, axis=0) for name, value in sim.arrays().items()}
         copy_index = np.tile(np.arange(self.samples, dtype=np.uint64), len(envs))
         base = np.repeat(_mix(_mix(np.asarray(keys, np.uint64) ^ np.uint64(self.seed))
