@@ -85,11 +85,18 @@ def oracle_problems(path: str, table, lengths: set[tuple[int, ...]]) -> list[str
                         "future values per row)")
     else:
         lengths.add((int(k[0]), int(kd[0])))
-    probs = np.concatenate([p_within, p_step.flatten().to_numpy(zero_copy_only=False)])
+    flat = (c.flatten().to_numpy(zero_copy_only=False) for c in (p_step, future))
+    return problems + [f"{path}: {p}" for p in oracle_value_problems(p_within, *flat)]
+
+
+def oracle_value_problems(p_within: np.ndarray, p_step: np.ndarray, mean_future: np.ndarray) -> list[str]:
+    """Oracle values out of their domain: probabilities outside [0, 1] (or NaN), non-finite futures."""
+    problems = []
+    probs = np.concatenate([np.ravel(p_within), np.ravel(p_step)])
     if not ((probs >= 0) & (probs <= 1)).all():  # NaN fails too
-        problems.append(f"{path}: oracle probabilities outside [0, 1]")
-    if not np.isfinite(future.flatten().to_numpy(zero_copy_only=False)).all():
-        problems.append(f"{path}: oracle mean future holds NaN or infinite values")
+        problems.append("oracle probabilities outside [0, 1]")
+    if not np.isfinite(mean_future).all():
+        problems.append("oracle mean future holds NaN or infinite values")
     return problems
 
 

@@ -28,6 +28,7 @@ from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.datasets.schema import ORACLE_COLUMNS
 from safelane.datasets.store import DatasetStore, StoreError, store_root
+from safelane.datasets.validate import oracle_value_problems
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
     ArtifactError,
@@ -198,10 +199,9 @@ def _oracle_columns(store: DatasetStore, ident, manifest) -> dict[str, Any] | No
     k = recorded["horizon"]
     if cols["oracle_p_step"].shape[1] != k or cols["oracle_mean_future"].shape[1] != k * STATE_DIM:
         raise StoreError(f"{ident}: oracle columns do not have the recorded horizon {k}")
-    probs = np.concatenate([cols["oracle_p_within"], cols["oracle_p_step"].ravel()])
-    if not ((probs >= 0) & (probs <= 1)).all() or not np.isfinite(cols["oracle_mean_future"]).all():
-        raise StoreError(f"{ident}: oracle columns hold values outside [0, 1] or non-finite states; "
-                         "run `datasets validate`")
+    problems = oracle_value_problems(*(cols[name] for name in ORACLE_COLUMNS))
+    if problems:
+        raise StoreError(f"{ident}: oracle columns: {problems[0]}; run `datasets validate`")
     return {**cols, "samples": recorded["samples"], "horizon": k}
 
 
