@@ -82,10 +82,12 @@ def without_timing(obj):
     return obj
 
 
-METRIC_REL_TOL = 1e-6
+METRIC_REL_TOL = 1e-5
 """Relative tolerance of float metrics in recovered stage records. A frozen predictor scored on the
-same windows has twice (in CI, never here) given an ADE that differed in the ninth digit between
-processes; everything a stage decides (datasets, artifacts' settings, counts, evaluations) is exact."""
+same windows has three times (in CI, never reproduced here) given an ADE that differed between
+processes, by up to 1.1e-6 relative, the size of float32 rounding carried through an LSTM; MKL's
+reproducibility mode is now pinned (``safelane.predictor``), this is the margin left for what it does
+not cover. Everything a stage decides (datasets, artifacts' settings, counts, evaluations) is exact."""
 
 
 def assert_same_records(got, want, where: str = "") -> None:
