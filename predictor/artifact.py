@@ -140,23 +140,35 @@ class FrozenPredictor:
         """Whether the artifact also predicts violation probabilities."""
         return self.model.risk_head is not None
 
+    @property
+    def risk_threshold(self) -> dict[str, Any] | None:
+        """The risk head's recorded flag threshold of ``P(violation within k)``, if any.
+
+        Chosen at fit time for a stated precision on the validation split: ``threshold`` (None if no
+        threshold reached it), ``precision_target``, and the precision and recall it gave there.
+        """
+        return self.metadata.get("risk_threshold")
+
     def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` (risk head).
 
         Small batches run compiled, as :meth:`predict` does.
         """
+        return self.predict_with_risk(states, actions)[1]
+
+    def predict_with_risk(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` and :meth:`predict_risk` of the same windows from one encoding."""
         if not self.has_risk_head:
             raise ArtifactError(f"{self.path or 'this predictor'} has no risk head (fit with --risk-head)")
+        self._check_windows(states, actions)
         if len(states) <= COMPILED_MAX_BATCH:
-            return self.compiled.predict_risk(states, actions)
+            return self.compiled.predict_with_risk(states, actions)
+        states_t, actions_t = _tensors(states, actions)
         with torch.inference_mode():
-            out = self.model.risk_probabilities(torch.as_tensor(np.asarray(states, dtype=np.float32)),
-                                                torch.as_tensor(np.asarray(actions, dtype=np.int64)))
-        return out.numpy()
-
-    def require(self, expect: dict[str, Any]) -> None:
-        """Refuse (ArtifactError naming the field) unless the metadata holds every value of ``expect``."""
-        _require(self.metadata, self.path, expect)
+            code = self.model.encode(states_t, actions_t)
+            pred = self.model.denormalize(states_t, self.model.deltas_from(code))
+            risk = torch.sigmoid(self.model.risk_logits(code))
+        return pred.numpy(), risk.numpy()
 
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k, 20)`` predicted physical states for ``states (n, h, 20)`` and ``actions (n, h)``.
@@ -165,17 +177,28 @@ class FrozenPredictor:
         :mod:`safelane.predictor.fast`; larger batches run the torch model under inference mode.
         Windows of another history length than the artifact's are refused.
         """
+        self._check_windows(states, actions)
+        if len(states) <= COMPILED_MAX_BATCH:
+            return self.compiled.predict(states, actions)
+        with torch.inference_mode():
+            out = self.model(*_tensors(states, actions))
+        return out.numpy()
+
+    def _check_windows(self, states: np.ndarray, actions: np.ndarray) -> None:
         h = self.model.config.history
         if np.ndim(states) != 3 or np.shape(states)[1:] != (h, len(FEATURE_NAMES)) \
                 or np.shape(actions) != np.shape(states)[:2]:
             raise ArtifactError(f"predict needs states (n, {h}, {len(FEATURE_NAMES)}) and actions (n, {h}), "
                                 f"got {np.shape(states)} and {np.shape(actions)}")
-        if len(states) <= COMPILED_MAX_BATCH:
-            return self.compiled.predict(states, actions)
-        with torch.inference_mode():
-            out = self.model(torch.as_tensor(np.asarray(states, dtype=np.float32)),
-                             torch.as_tensor(np.asarray(actions, dtype=np.int64)))
-        return out.numpy()
+
+    def require(self, expect: dict[str, Any]) -> None:
+        """Refuse (ArtifactError naming the field) unless the metadata holds every value of ``expect``."""
+        _require(self.metadata, self.path, expect)
+
+
+def _tensors(states: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    return (torch.as_tensor(np.asarray(states, dtype=np.float32)),
+            torch.as_tensor(np.asarray(actions, dtype=np.int64)))
 
 
 def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], str]:
@@ -244,7 +267,7 @@ def _validate(meta: Any, path: Path) -> None:
 
 _OPTIONAL: Final = {"dataset": str, "dataset_manifest_sha256": str, "split_seed": int, "split": list,
                     "metrics": dict, "fit": dict, "parent_artifact": (dict, type(None)), "risk_head": bool,
-                    "risk_rule": dict}
+                    "risk_rule": dict, "risk_threshold": dict}
 
 
 RISK_RULE_KEYS: Final = ("front_time_s", "front_gap_m")
@@ -270,6 +293,10 @@ def _validate_optional(meta: dict[str, Any], path: Path) -> None:
     if meta.get("risk_head") and not _positive_numbers(meta.get("risk_rule"), RISK_RULE_KEYS):
         raise ArtifactError(f"{path}: a risk head needs metadata 'risk_rule' with positive "
                             f"{' and '.join(RISK_RULE_KEYS)}")
+    threshold = meta.get("risk_threshold")
+    if threshold is not None and not (meta.get("risk_head") and _threshold_ok(threshold)):
+        raise ArtifactError(f"{path}: metadata 'risk_threshold' needs a risk head, a precision_target in "
+                            "(0, 1] and a threshold in [0, 1] or null")
     if "split_seed" in meta and meta["split_seed"] < 0:
         raise ArtifactError(f"{path}: metadata 'split_seed' must be >= 0")
     split = meta.get("split")
@@ -281,6 +308,14 @@ def _validate_optional(meta: dict[str, Any], path: Path) -> None:
     if parent is not None:
         for key in ("path", "sha256"):
             require_type(parent.get(key), str, f"{path}: metadata parent_artifact.{key}", ArtifactError)
+
+
+def _threshold_ok(record: dict[str, Any]) -> bool:
+    def number(v: Any) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool)
+
+    target, value = record.get("precision_target"), record.get("threshold", "missing")
+    return number(target) and 0 < target <= 1 and (value is None or (number(value) and 0 <= value <= 1))
 
 
 def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) -> None:

@@ -47,11 +47,16 @@ class CompiledPredictor:
 
     def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k + 1)`` risk-head probabilities (the model must have a risk head)."""
+        return self.predict_with_risk(states, actions)[1]
+
+    def predict_with_risk(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` and :meth:`predict_risk` from one encoding of the windows."""
         if self.risk_w is None:
             raise ValueError("this predictor has no risk head")
         states = np.ascontiguousarray(states, dtype=np.float32)
         x = self._encode(states, np.ascontiguousarray(actions, dtype=np.int64))
-        return _risk(x, self.risk_w, self.risk_b)
+        return (_head(x, states, self.head_w, self.head_b, self.delta_std, self.step_s, self.range_m,
+                      np.float32(OUTPUT_DEAD_ZONE)), _risk(x, self.risk_w, self.risk_b))
 
 
 @nb.njit(cache=True, fastmath=True)

@@ -110,6 +110,33 @@ def recall_at_precision(labels: np.ndarray, scores: np.ndarray, precision: float
     return float(tps[ok].max() / labels.sum()) if ok.any() else 0.0
 
 
+def threshold_for_precision(labels: np.ndarray, scores: np.ndarray, precision: float) -> dict[str, object]:
+    """The lowest score threshold whose flags (``score >= threshold``) have at least ``precision``.
+
+    The lowest such threshold has the largest recall among them. Returns the threshold (None when no
+    threshold reaches the precision, or there are no positives) with the precision and recall it
+    gives on these windows, and their counts.
+
+    >>> t = threshold_for_precision(np.array([1, 1, 0, 1]), np.array([0.9, 0.8, 0.7, 0.1]), 0.8)
+    >>> t["threshold"], round(t["recall"], 3)
+    (0.8, 0.667)
+    """
+    labels, scores = np.asarray(labels, bool), np.asarray(scores, np.float64)
+    out: dict[str, object] = {"precision_target": float(precision), "threshold": None, "precision": None,
+                              "recall": None, "windows": int(len(labels)), "positives": int(labels.sum())}
+    if not labels.any():
+        return out
+    tps, fps = ranked_counts(labels, scores)
+    ok = np.flatnonzero(tps / (tps + fps) >= precision)
+    if len(ok) == 0:
+        return out
+    i = ok[-1]                                   # the last qualifying group: lowest score, most recall
+    ranked = np.sort(scores)[::-1]
+    out.update(threshold=float(ranked[tps[i] + fps[i] - 1]), precision=float(tps[i] / (tps[i] + fps[i])),
+               recall=float(tps[i] / labels.sum()))
+    return out
+
+
 ECE_BINS = 15
 """Equal-width probability bins of the expected calibration error and the reliability diagram."""
 

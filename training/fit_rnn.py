@@ -38,10 +38,12 @@ from safelane.predictor.artifact import (
     save_artifact,
 )
 from safelane.predictor.features import Normalizer
+from safelane.predictor.metrics import threshold_for_precision
 from safelane.predictor.model import PredictorConfig, StatePredictor
 from safelane.predictor.oracle_report import OracleWindows
 from safelane.predictor.report import baseline_predictions, build_report, write_report
 from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.safety_rule import static_margin
 
 ARTIFACT_NAME = "predictor.safetensors"
 """File name of the frozen predictor inside a fit's run directory."""
@@ -96,6 +98,9 @@ class FitConfig:
     encoder, on the labels of the true future (docs/predictor.md)."""
     risk_weight: float = 1.0
     """Weight of the risk head's cross-entropy beside the state loss."""
+    risk_precision: float = 0.8
+    """With a risk head: the precision its flag threshold on ``P(violation within k)`` is chosen for, on
+    the validation split (the lowest threshold that reaches it; recorded as ``risk_threshold``)."""
 
     def __post_init__(self) -> None:
         PredictorConfig(*self.architecture(), self.history, self.horizon)
@@ -117,6 +122,8 @@ class FitConfig:
             raise ConfigError(f"replay_fraction must be in [0, 1), got {self.replay_fraction}")
         if not 0.0 < self.risk_weight < float("inf"):
             raise ConfigError(f"risk_weight must be > 0, got {self.risk_weight}")
+        if not 0.0 < self.risk_precision <= 1.0:
+            raise ConfigError(f"risk_precision must be in (0, 1], got {self.risk_precision}")
 
     def architecture(self, parent: PredictorConfig | None = None) -> tuple[str, int, int]:
         """(cell, hidden, layers): the given ones, else ``parent``'s, else gru, 64, 1."""
@@ -137,6 +144,8 @@ class FitSummary:
     windows: dict[str, int]
     fit_seconds: float
     summary: dict[str, Any]
+    risk_threshold: dict[str, Any] | None = None
+    """The risk head's flag threshold and what it gave on the validation split (risk heads only)."""
 
 
 @dataclass
@@ -291,13 +300,26 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
             "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
     if cfg.risk_head:
         meta["risk_rule"] = rule
+        meta["risk_threshold"] = risk_threshold(frozen, data, split[1], cfg.risk_precision)
     write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
     artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
     return FitSummary(str(artifact), sha256_file(artifact), data.dataset, arch.cell,
                       int(trainer.current_epoch),
                       {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
-                      round(fit_seconds, 2), report["summary"])
+                      round(fit_seconds, 2), report["summary"], meta.get("risk_threshold"))
+
+
+def risk_threshold(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray, precision: float
+                   ) -> dict[str, Any]:
+    """The risk head's flag threshold of ``P(violation within k)`` for ``precision`` on windows ``index``.
+
+    ``index`` is the validation split; the record holds the precision and recall it gives there.
+    """
+    batch = data.windows.get(index)
+    labels = (static_margin(batch.targets, data.highway) <= 0).any(axis=1)
+    scores = predict_all(predictor, batch.states, batch.actions, risk=True)[:, -1]
+    return {**threshold_for_precision(labels, scores, precision), "split": "validation"}
 
 
 def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from: int, fraction: float,
@@ -513,12 +535,21 @@ def render(summary: FitSummary, options: FitOptions) -> str:
         f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}",
         *([f"  risk head: AUPRC {s['model_risk_auprc_within_k']:.3f}, ECE {s['model_risk_ece_within_k']:.4f}"]
           if "model_risk_auprc_within_k" in s else []),
+        *([_threshold_line(summary.risk_threshold)] if summary.risk_threshold else []),
         *([f"  the oracle's AUPRC (the limit): {s['oracle_auprc_within_k']:.3f}; share of the gap from "
            "persistence closed: " + ", ".join(f"{n} {s[f'{n}_gap_closed_within_k']:.1%}" for n in
                                             ("model", "model_risk") if f"{n}_gap_closed_within_k" in s)]
           if "oracle_auprc_within_k" in s else []),
         f"  beats constant velocity at every step: {s['beats_constant_velocity_ade_every_step']}",
         f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])
+
+
+def _threshold_line(t: dict[str, Any]) -> str:
+    if t["threshold"] is None:
+        return (f"  risk flag threshold: none reaches precision {t['precision_target']:.2f} on the "
+                "validation split (train-agent --learned-signal risk then needs --risk-threshold)")
+    return (f"  risk flag threshold {t['threshold']:.4f}: precision {t['precision']:.3f}, recall "
+            f"{t['recall']:.3f} on the validation split (target precision {t['precision_target']:.2f})")
 
 
 COMMAND = Command(

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import os
 
+from safelane.core.errors import ConfigError
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
-from safelane.rl.agent.learned_safety import LearnedSafety
+from safelane.rl.agent.learned_safety import LearnedSafety, LearnedSafetyConfig
 from safelane.rl.highway.config import HighwayConfig
 
 
 def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty: float,
-                        num_envs: int) -> LearnedSafety:
+                        num_envs: int, learned: LearnedSafetyConfig | None = None) -> LearnedSafety:
     """Load a predictor artifact that must match ``config`` (features, actions, dt, sensing range).
 
     Args:
@@ -23,9 +24,29 @@ def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty:
         config: the highway the agent drives.
         penalty: R_dynamic.
         num_envs: environments (one history each).
+        learned: what the module flags (default: the point prediction's rule margin).
 
     Returns:
         The module, with the verified predictor.
     """
+    learned = learned or LearnedSafetyConfig()
     predictor = FrozenPredictor.load(path, expect=environment_expectations(config))
-    return LearnedSafety(predictor, config, penalty, num_envs)
+    if learned.signal == "point":
+        return LearnedSafety(predictor, config, penalty, num_envs)
+    return LearnedSafety(predictor, config, penalty, num_envs, risk_threshold(predictor, learned),
+                         proportional=learned.risk_penalty == "proportional")
+
+
+def risk_threshold(predictor: FrozenPredictor, learned: LearnedSafetyConfig) -> float:
+    """The given threshold, else the one the artifact records; refused without a risk head."""
+    if not predictor.has_risk_head:
+        raise ConfigError(f"{predictor.path}: the risk signal needs a predictor with a risk head "
+                          "(fit-rnn --risk-head)")
+    if learned.risk_threshold is not None:
+        return learned.risk_threshold
+    recorded = predictor.risk_threshold
+    if recorded is None or recorded.get("threshold") is None:
+        why = "records no risk threshold" if recorded is None else \
+            f"records none (no threshold reached precision {recorded['precision_target']} on validation)"
+        raise ConfigError(f"{predictor.path} {why}; pass --risk-threshold")
+    return float(recorded["threshold"])

@@ -30,6 +30,7 @@ from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.records import parse_record, read_json_file
 from safelane.rl.agent.ddqn import DDQNConfig
+from safelane.rl.agent.learned_safety import LearnedSafetyConfig
 from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
 from safelane.rl.highway.config import HighwayConfig
 
@@ -81,6 +82,8 @@ class TrainAgentConfig:
     predictor_sha256: str | None = None
     """Its expected sha256 (none: any); the loaded file's is recorded, and a resume with another file
     is refused."""
+    learned: LearnedSafetyConfig = field(default_factory=LearnedSafetyConfig)
+    """What the learned module of ``both`` flags (the point prediction, or the risk head)."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
@@ -89,6 +92,8 @@ class TrainAgentConfig:
             raise ConfigError("safety 'both' needs predictor (a fit-rnn predictor.safetensors)")
         if self.safety != "both" and self.predictor is not None:
             raise ConfigError(f"predictor is only used with safety 'both' (not {self.safety!r})")
+        if self.safety != "both" and self.learned != LearnedSafetyConfig():
+            raise ConfigError(f"the learned options are only used with safety 'both' (not {self.safety!r})")
         for name in ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -363,7 +368,8 @@ def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
         return None
     from safelane.training.learned_safety import load_learned_safety
 
-    module = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty, cfg.num_seeds)
+    module = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty, cfg.num_seeds,
+                                 cfg.learned)
     return {"both": [module]}
 
 
@@ -482,7 +488,8 @@ COMMAND = Command(
                 "learning_curve.png and a resumable checkpoint. Several num-seeds train together in "
                 "one batched computation.",
     aliases={"--checkpoint-every": "checkpoint_every_steps",
-             "--dynamic-penalty": "penalties.dynamic_penalty"},
+             "--dynamic-penalty": "penalties.dynamic_penalty", "--learned-signal": "learned.signal",
+             "--risk-threshold": "learned.risk_threshold", "--risk-penalty": "learned.risk_penalty"},
     shortcuts={"--traffic": traffic_range("highway.traffic")},
 )
 """``safelane train-agent``."""

@@ -6,6 +6,10 @@ batched call. If the static rule fails in any predicted state, the transition is
 stored as ``(s_t, a_t, ŝ_{t+1}, -R_dynamic)`` in the collision buffer, in addition to its normal
 route (the module is not exclusive), so the agent is punished for a violation *before* it happens.
 
+With the risk signal (:class:`LearnedSafetyConfig`), a transition is a violation when the predictor's
+risk head puts ``P(violation within k)`` at or above a threshold instead, and its penalty may scale
+with that probability; ``ŝ_{t+1}`` still comes from the point prediction of the same encoding.
+
 History padding: at an episode's start fewer than h pairs exist; the missing older pairs are copies
 of the episode's first (state, action), i.e. the ego is taken to have been in that situation for the
 whole history. The predictor's residual base (constant relative velocity from the last state) does
@@ -14,7 +18,8 @@ not depend on the padding, only the learned correction does.
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -37,6 +42,47 @@ class KStepPredictor(Protocol):
         ...
 
 
+@runtime_checkable
+class RiskPredictor(KStepPredictor, Protocol):
+    """A predictor with a risk head (``FrozenPredictor`` of a ``fit-rnn --risk-head`` fit)."""
+
+    def predict_with_risk(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ``(n, k, STATE_DIM)`` states and the ``(n, k + 1)`` risk probabilities of the windows."""
+        ...
+
+
+SIGNALS = ("point", "risk")
+"""What flags a step: the point prediction's rule margin, or the risk head's probability."""
+RISK_PENALTIES = ("flat", "proportional")
+"""How a risk-flagged step is penalized."""
+
+
+@dataclass(frozen=True)
+class LearnedSafetyConfig:
+    """What the learned module flags and how it penalizes."""
+
+    signal: Literal["point", "risk"] = "point"
+    """point: the static rule fails in some predicted state (the paper's); risk: the risk head's
+    ``P(violation within k)`` is at or above risk_threshold (needs a ``fit-rnn --risk-head`` predictor)."""
+    risk_threshold: float | None = None
+    """With signal risk: the flag threshold; none means the one the predictor records (chosen at fit time
+    on the validation split for ``fit-rnn --risk-precision``)."""
+    risk_penalty: Literal["flat", "proportional"] = "flat"
+    """With signal risk: a flagged step's penalty is R_dynamic (flat) or R_dynamic times
+    ``P(violation within k)`` (proportional)."""
+
+    def __post_init__(self) -> None:
+        if self.signal not in SIGNALS:
+            raise ConfigError(f"learned signal must be one of {', '.join(SIGNALS)}, got {self.signal!r}")
+        if self.risk_penalty not in RISK_PENALTIES:
+            raise ConfigError(f"risk_penalty must be one of {', '.join(RISK_PENALTIES)}, "
+                              f"got {self.risk_penalty!r}")
+        if self.risk_threshold is not None and not 0.0 <= self.risk_threshold <= 1.0:
+            raise ConfigError(f"risk_threshold must be in [0, 1], got {self.risk_threshold}")
+        if self.signal == "point" and (self.risk_threshold is not None or self.risk_penalty != "flat"):
+            raise ConfigError("risk_threshold and risk_penalty are only used with learned signal 'risk'")
+
+
 class LearnedSafety:
     """Punish predicted rule violations within the predictor's horizon.
 
@@ -45,15 +91,25 @@ class LearnedSafety:
         config: the highway (rule parameters, observation scaling).
         penalty: R_dynamic.
         num_envs: environments (one history each).
+        risk_threshold: flag by the risk head's ``P(violation within k) >= risk_threshold`` instead of
+            the point prediction's margin (the predictor must be a :class:`RiskPredictor`).
+        proportional: with ``risk_threshold``, penalize a flagged step by ``penalty * P``.
     """
 
     name = "dynamic"
 
-    def __init__(self, predictor: KStepPredictor, config: HighwayConfig, penalty: float, num_envs: int
-                 ) -> None:
+    def __init__(self, predictor: KStepPredictor, config: HighwayConfig, penalty: float, num_envs: int,
+                 risk_threshold: float | None = None, proportional: bool = False) -> None:
         if not penalty >= 0:
             raise ConfigError(f"the dynamic penalty must be >= 0, got {penalty}")
+        if risk_threshold is not None and not isinstance(predictor, RiskPredictor):
+            raise ConfigError("the risk signal needs a predictor with a risk head")
+        if proportional and risk_threshold is None:
+            raise ConfigError("a proportional penalty needs the risk signal (a risk threshold)")
         self.predictor, self.config, self.penalty = predictor, config, float(penalty)
+        self.risk_threshold, self.proportional = risk_threshold, proportional
+        self.last_risk: np.ndarray | None = None
+        """``P(violation within k)`` of the last transitions (risk signal only)."""
         self.history = int(predictor.metadata["history"])
         self.horizon = int(predictor.metadata["horizon"])
         self.states = np.zeros((num_envs, self.history, STATE_DIM), dtype=np.float32)
@@ -70,11 +126,19 @@ class LearnedSafety:
                     collisions: np.ndarray) -> PostActionVerdict:
         """Append ``(s_t, a_t)`` to every history, predict k steps, and flag predicted violations."""
         self._push(states, actions)
-        predicted = self.predictor.predict(self.states, self.actions)            # (B, k, 20)
+        if self.risk_threshold is None:
+            predicted = self.predictor.predict(self.states, self.actions)            # (B, k, 20)
+        else:
+            predicted, risk = self.predictor.predict_with_risk(self.states, self.actions)
+            self.last_risk = risk[:, -1]
         self.last_prediction = predicted
         margin = rule.static_margin(predicted.astype(np.float64), self.config).min(axis=1)
         next_obs = normalize_states(predicted[:, 0], self.config).astype(np.float32)
-        return PostActionVerdict(margin <= 0.0, margin, next_obs, exclusive=False)
+        if self.risk_threshold is None:
+            return PostActionVerdict(margin <= 0.0, margin, next_obs, exclusive=False)
+        penalty = (self.penalty * self.last_risk).astype(np.float32) if self.proportional else None
+        return PostActionVerdict(self.last_risk >= self.risk_threshold, margin, next_obs, exclusive=False,
+                                 penalty=penalty)
 
     def episode_start(self, mask: np.ndarray) -> None:
         """Environments in ``mask`` start over with an empty history."""

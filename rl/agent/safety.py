@@ -46,6 +46,8 @@ class PostActionVerdict(NamedTuple):
     """Next observation to store with the collision sample; None means the observed one."""
     exclusive: bool
     """True: a violating transition goes to the collision buffer instead of the safe buffer."""
+    penalty: np.ndarray | None = None
+    """R per row (a violation's reward is at most ``-penalty``); None means the module's own R."""
 
 
 class SafetyModule(Protocol):

@@ -201,7 +201,8 @@ class DDQNTrainer:
                 continue
             violation = verdict.violation & mask & active
             self.module_counts[f"violations_{module.name}"] += violation
-            penalized = np.minimum(rewards, -module.penalty).astype(np.float32)
+            r_module = module.penalty if verdict.penalty is None else verdict.penalty
+            penalized = np.minimum(rewards, -r_module).astype(np.float32)
             if verdict.exclusive:
                 to_collision |= violation
                 collision_reward = np.where(violation, np.minimum(collision_reward, penalized),

@@ -51,3 +51,9 @@ def test_the_compiled_risk_head_matches_torch(cell):
         ref = model.risk_probabilities(torch.from_numpy(states), torch.from_numpy(actions)).numpy()
     np.testing.assert_allclose(big, ref, rtol=1e-6)
     np.testing.assert_allclose(small, ref[:2], rtol=1e-4, atol=1e-5)
+    pred_big, risk_big = frozen.predict_with_risk(states, actions)   # one encoding for both heads
+    pred_small, risk_small = frozen.predict_with_risk(states[:2], actions[:2])
+    np.testing.assert_array_equal(risk_big, big)
+    np.testing.assert_array_equal(pred_big, frozen.predict(states, actions))
+    np.testing.assert_array_equal(risk_small, small)
+    np.testing.assert_array_equal(pred_small, frozen.predict(states[:2], actions[:2]))

@@ -97,3 +97,20 @@ def test_perfect_prediction_scores_perfectly():
     assert m["displacement"]["ade"] == 0.0 and m["displacement"]["miss_rate"] == 0.0
     within = m["rule"]["within_k"]
     assert within["positives"] > 0 and within["f1"] == 1.0 and within["auprc"] == 1.0
+
+
+def test_threshold_for_precision_is_the_lowest_threshold_reaching_it():
+    from safelane.predictor.metrics import threshold_for_precision
+
+    rng = np.random.default_rng(3)
+    labels = rng.random(400) < 0.2
+    scores = np.round(np.where(labels, rng.random(400) * 0.6 + 0.3, rng.random(400) * 0.7), 2)  # ties
+    for target in (0.5, 0.7, 0.9):
+        got = threshold_for_precision(labels, scores, target)
+        ok = [t for t in np.unique(scores) if labels[scores >= t].mean() >= target]
+        assert got["threshold"] == (min(ok) if ok else None)
+        if ok:
+            flagged = scores >= got["threshold"]
+            assert got["precision"] == labels[flagged].mean() and got["recall"] == labels[flagged].mean() \
+                * flagged.sum() / labels.sum()
+    assert threshold_for_precision(np.zeros(5, bool), np.arange(5.0), 0.5)["threshold"] is None

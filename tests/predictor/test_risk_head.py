@@ -101,3 +101,23 @@ def test_a_predictor_without_a_risk_head_says_so(tmp_path):
     assert not frozen.has_risk_head
     with pytest.raises(ArtifactError, match="no risk head"):
         frozen.predict_risk(states, actions)
+
+
+@pytest.mark.parametrize("threshold", [{"precision_target": 0.8, "threshold": 1.5},
+                                       {"precision_target": 0.0, "threshold": 0.5},
+                                       {"threshold": 0.5}, "0.5"])
+def test_a_tampered_risk_threshold_is_refused(tmp_path, threshold):
+    states, actions, targets, _ = known_risk_windows(64, 6)
+    model = StatePredictor(PredictorConfig(hidden=8, history=2, horizon=1, risk_head=True),
+                           Normalizer.fit(states, targets))
+    rule = {"front_time_s": RULE[0], "front_gap_m": RULE[1]}
+    with pytest.raises(ArtifactError, match="risk_threshold"):
+        FrozenPredictor.load(save_artifact(tmp_path / "p.safetensors", model,
+                                           {"risk_rule": rule, "risk_threshold": threshold}))
+    fine = {"risk_rule": rule, "risk_threshold": {"precision_target": 0.8, "threshold": None}}
+    assert FrozenPredictor.load(save_artifact(tmp_path / "q.safetensors", model, fine)).risk_threshold \
+        == fine["risk_threshold"]
+    point = StatePredictor(PredictorConfig(hidden=8, history=2, horizon=1), Normalizer.fit(states, targets))
+    with pytest.raises(ArtifactError, match="risk_threshold"):
+        FrozenPredictor.load(save_artifact(tmp_path / "r.safetensors", point,
+                                           {"risk_threshold": fine["risk_threshold"]}))

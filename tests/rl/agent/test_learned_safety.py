@@ -91,3 +91,40 @@ def test_module_history_survives_a_checkpoint_round_trip():
 def test_negative_penalty_is_refused():
     with pytest.raises(ValueError, match="penalty"):
         LearnedSafety(StubPredictor(1.0), HighwayConfig(), -1.0, 1)
+
+
+class StubRiskPredictor(StubPredictor):
+    """A safe point prediction and a fixed ``P(violation within k)`` per environment."""
+
+    def __init__(self, p_within: list[float]) -> None:
+        super().__init__(front_dx=120.0)
+        self.p_within = np.asarray(p_within, dtype=np.float32)
+
+    def predict_with_risk(self, states, actions):
+        risk = np.repeat(self.p_within[:, None], self.metadata["horizon"] + 1, axis=1)
+        return self.predict(states, actions), risk
+
+
+def risk_trainer(p_within, threshold, proportional):
+    module = LearnedSafety(StubRiskPredictor(p_within), HighwayConfig(), 8.0, 2, threshold, proportional)
+    return DDQNTrainer([AgentSpec(0, "both"), AgentSpec(1, "both")], HighwayConfig(), DDQN, SafetyConfig(),
+                       episodes=3, eval_every=10**6, eval_episodes=1, extra_modules={"both": [module]})
+
+
+@pytest.mark.parametrize("proportional", [False, True])
+def test_the_risk_signal_flags_at_the_threshold_and_scales_the_penalty(proportional):
+    tr = risk_trainer([0.25, 0.75], threshold=0.5, proportional=proportional)
+    before = tr.collision.arrays()["size"].copy()
+    tr.step()
+    assert tr.module_counts["violations_dynamic"].tolist() == [0, 1]   # the point margin is safe for both
+    stored = tr.collision.arrays()
+    assert stored["size"][1] - before[1] >= 1
+    reward = stored["rewards"][1, stored["size"][1] - 1]
+    assert reward <= (-8.0 * 0.75 if proportional else -8.0) and (reward > -8.0 or not proportional)
+
+
+def test_the_risk_signal_needs_a_risk_predictor():
+    with pytest.raises(ValueError, match="risk head"):
+        LearnedSafety(StubPredictor(120.0), HighwayConfig(), 8.0, 1, risk_threshold=0.5)
+    with pytest.raises(ValueError, match="proportional"):
+        LearnedSafety(StubRiskPredictor([0.5]), HighwayConfig(), 8.0, 1, proportional=True)
