@@ -2,7 +2,8 @@
 
 1. ``FrozenPredictor.predict`` at batch 1, 64 and 1,024 (default model: GRU and LSTM, hidden 64,
    h = 10, k = 5), next to each backend alone (compiled numba kernels, eager torch) and torch on one
-   thread; medians of many calls.
+   thread, and ``predict_with_risk`` of a model with a risk head (what the risk-aware learned module
+   calls); medians of many calls.
 2. The arithmetic floor at batch 1,024: the model's multiply-adds divided by the rate of the same
    matrix products in torch on this machine.
 3. Training throughput of ``both`` relative to ``handcrafted`` (one agent, each case in its own
@@ -32,13 +33,14 @@ from safelane.predictor.model import PredictorConfig, StatePredictor
 BATCHES = (1, 64, 1024)
 
 
-def make_predictor(cell: str) -> FrozenPredictor:
+def make_predictor(cell: str, risk_head: bool = False) -> FrozenPredictor:
     """A default-size predictor with random weights (latency does not depend on the values)."""
     rng = np.random.default_rng(0)
     states = (rng.standard_normal((256, 10, 20)) * 20).astype(np.float32)
     torch.manual_seed(0)
-    return FrozenPredictor(StatePredictor(PredictorConfig(cell=cell), Normalizer.fit(states, states[:, :5])),
-                           {"history": 10, "horizon": 5})
+    model = StatePredictor(PredictorConfig(cell=cell, risk_head=risk_head),
+                           Normalizer.fit(states, states[:, :5]))
+    return FrozenPredictor(model, {"history": 10, "horizon": 5})
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -54,7 +56,7 @@ def median_ms(fn, repeats: int) -> float:
 
 def latency(cell: str, quick: bool) -> dict[str, dict[int, float]]:
     """Milliseconds per call for each backend and batch size."""
-    fp = make_predictor(cell)
+    fp, risky = make_predictor(cell), make_predictor(cell, risk_head=True)
     rng = np.random.default_rng(1)
     out: dict[str, dict[int, float]] = {"auto (2 threads)": {}, "compiled": {}, "torch 2 threads": {},
                                         "torch 1 thread": {}}
@@ -74,6 +76,8 @@ def latency(cell: str, quick: bool) -> dict[str, dict[int, float]]:
         for name, (threads, call) in calls.items():
             torch.set_num_threads(threads)
             out[name][b] = median_ms(call, reps if b < 1024 or name != "compiled" else 5)
+        out.setdefault("states + risk head (risk-aware module)", {})[b] = median_ms(
+            lambda s=s, a=a: risky.predict_with_risk(s, a), reps)
     torch.set_num_threads(2)
     return out
 

@@ -64,7 +64,7 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
     cfg = model.config
     meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
             "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
-            "risk_head": cfg.risk_head, "feature_names": list(FEATURE_NAMES),
+            "risk_head": cfg.risk_head, "modes": cfg.modes, "feature_names": list(FEATURE_NAMES),
             "action_names": list(ACTION_NAMES),
             "sensing_range_m": model.sensing_range_m, "dt_s": model.dt_s,
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
@@ -124,7 +124,7 @@ class FrozenPredictor:
         _validate(meta, path)
         _require(meta, path, expect or {})
         cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"],
-                              meta.get("risk_head", False))
+                              meta.get("risk_head", False), meta.get("modes", 1))
         stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
         model = StatePredictor(cfg, stats, meta["sensing_range_m"], meta["dt_s"])
         try:
@@ -183,6 +183,25 @@ class FrozenPredictor:
         with torch.inference_mode():
             out = self.model(*_tensors(states, actions))
         return out.numpy()
+
+    @property
+    def modes(self) -> int:
+        """Future trajectories K the artifact predicts (1: a point prediction only)."""
+        return self.model.config.modes
+
+    def predict_modes(self, states: np.ndarray, actions: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every trajectory of a ``fit-rnn --modes K`` artifact (K > 1).
+
+        Returns the trajectories ``(n, K, k, 20)``, their probabilities ``(n, K)`` and the Laplace
+        scales of their gap features ``(n, K, k, 6)`` [m].
+        """
+        if self.modes == 1:
+            raise ArtifactError(f"{self.path or 'this predictor'} predicts one trajectory (fit with --modes)")
+        self._check_windows(states, actions)
+        with torch.inference_mode():
+            out = self.model.modes(*_tensors(states, actions))
+        return tuple(t.numpy() for t in out)  # type: ignore[return-value]
 
     def _check_windows(self, states: np.ndarray, actions: np.ndarray) -> None:
         h = self.model.config.history
@@ -252,8 +271,12 @@ def _validate(meta: Any, path: Path) -> None:
         raise ArtifactError(f"{path}: feature names do not match the environment's 20 indicators")
     if meta["action_names"] != list(ACTION_NAMES):
         raise ArtifactError(f"{path}: action names do not match the environment's action set")
+    modes = meta.get("modes", 1)
+    if not isinstance(modes, int) or isinstance(modes, bool):
+        raise ArtifactError(f"{path}: metadata 'modes' has the wrong type")
     try:
-        PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"])
+        PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"],
+                        modes=modes)
     except SafelaneError as exc:
         raise ArtifactError(f"{path}: metadata {exc}") from None
     for key in ("dt_s", "sensing_range_m"):

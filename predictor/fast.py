@@ -31,6 +31,10 @@ class CompiledPredictor:
         self.step_s = sd["step_s"][:, 0].copy()
         self.range_m = np.float32(model.sensing_range_m)
         self.risk_w, self.risk_b = sd.get("risk_head.weight"), sd.get("risk_head.bias")
+        self.mode_w, self.mode_b = sd.get("mode_head.weight"), sd.get("mode_head.bias")
+        rows = self.horizon * len(self.mean)
+        self.mode_heads = [(self.head_w[m * rows:(m + 1) * rows], self.head_b[m * rows:(m + 1) * rows])
+                           for m in range(cfg.modes)]
 
     def _encode(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         x = _features(states, actions, self.mean, self.std, self.range_m)
@@ -41,9 +45,17 @@ class CompiledPredictor:
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k, 20)`` physical predictions, identical (to float32 rounding) to the torch model."""
         states = np.ascontiguousarray(states, dtype=np.float32)
-        x = self._encode(states, np.ascontiguousarray(actions, dtype=np.int64))
-        return _head(x, states, self.head_w, self.head_b, self.delta_std, self.step_s, self.range_m,
-                     np.float32(OUTPUT_DEAD_ZONE))
+        return self._point(self._encode(states, np.ascontiguousarray(actions, dtype=np.int64)), states)
+
+    def _point(self, x: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """The point prediction from an encoding: the only trajectory, or the most probable one."""
+        dead_zone = np.float32(OUTPUT_DEAD_ZONE)
+        outs = [_head(x, states, w, b, self.delta_std, self.step_s, self.range_m, dead_zone)
+                for w, b in self.mode_heads]
+        if len(outs) == 1:
+            return outs[0]
+        top = _linear_last(x, self.mode_w, self.mode_b).argmax(axis=1)
+        return np.stack(outs, axis=1)[np.arange(len(top)), top]
 
     def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k + 1)`` risk-head probabilities (the model must have a risk head)."""
@@ -55,8 +67,8 @@ class CompiledPredictor:
             raise ValueError("this predictor has no risk head")
         states = np.ascontiguousarray(states, dtype=np.float32)
         x = self._encode(states, np.ascontiguousarray(actions, dtype=np.int64))
-        return (_head(x, states, self.head_w, self.head_b, self.delta_std, self.step_s, self.range_m,
-                      np.float32(OUTPUT_DEAD_ZONE)), _risk(x, self.risk_w, self.risk_b))
+        risk = _linear_last(x, self.risk_w, self.risk_b)
+        return self._point(x, states), (1.0 / (1.0 + np.exp(-risk))).astype(np.float32)
 
 
 @nb.njit(cache=True, fastmath=True)
@@ -155,11 +167,9 @@ def _head(x, states, w, bias, delta_std, step_s, range_m, dead_zone):  # pragma:
 
 
 @nb.njit(cache=True, fastmath=True)
-def _risk(x, w, bias):  # pragma: no cover - compiled
+def _linear_last(x, w, bias):  # pragma: no cover - compiled
     n, h = x.shape[0], x.shape[1]
     out = np.empty((n, w.shape[0]), dtype=np.float32)
     for b in range(n):
         _matvec(w, bias, x[b, h - 1], out[b])
-        for i in range(w.shape[0]):
-            out[b, i] = _sigmoid(out[b, i])
     return out

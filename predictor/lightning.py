@@ -90,7 +90,8 @@ class PredictorModule(L.LightningModule):
 
         ``state``: smooth-L1 (Huber) error of the normalized deltas over comparable features;
         ``risk`` (with a risk head): binary cross-entropy of the violation probabilities against the
-        labels of the true future; ``total``: ``state + risk_weight * risk``.
+        labels of the true future; with K > 1 trajectories, ``mode`` and ``scale`` as well
+        (:meth:`_mode_losses`); ``total``: their sum, the risk term weighted by ``risk_weight``.
 
         The cross-entropy is not re-weighted for the rare violations: it is a proper scoring rule, so
         the probabilities stay calibrated (the report's ECE); AUPRC, not the loss, handles the
@@ -100,15 +101,42 @@ class PredictorModule(L.LightningModule):
         code = m.encode(states, actions)
         want = (targets - m.extrapolate(states)) / m.delta_std
         mask = comparable(states[:, -1:, :], targets, m.dx_index, m.sensing_range_m)
-        err = torch.nn.functional.smooth_l1_loss(m.deltas_from(code), want, reduction="none",
-                                                 beta=self.huber_beta)
-        out = {"state": (err * mask).sum() / mask.sum().clamp_min(1.0)}
+        if m.mode_head is None:
+            err = torch.nn.functional.smooth_l1_loss(m.deltas_from(code), want, reduction="none",
+                                                     beta=self.huber_beta)
+            out = {"state": (err * mask).sum() / mask.sum().clamp_min(1.0)}
+        else:
+            out = self._mode_losses(code, want, mask)
+        out.setdefault("total", out["state"])
         if m.risk_head is None:
-            out["total"] = out["state"]
             return out
         labels = violation_labels(targets, m.sensing_range_m, *self.risk_rule)
         out["risk"] = torch.nn.functional.binary_cross_entropy_with_logits(m.risk_logits(code), labels)
-        out["total"] = out["state"] + self.risk_weight * out["risk"]
+        out["total"] = out["total"] + self.risk_weight * out["risk"]
+        return out
+
+    def _mode_losses(self, code: torch.Tensor, want: torch.Tensor, mask: torch.Tensor
+                     ) -> dict[str, torch.Tensor]:
+        """Winner-takes-all over K trajectories (MTP, Cui et al. 2019).
+
+        ``state``: the Huber error of each window's best trajectory only; ``mode``: cross-entropy of
+        the trajectory probabilities against that best one; ``scale``: Laplace NLL of the gap
+        features around the best trajectory (its means held fixed), which teaches the scales.
+        """
+        m = self.model
+        deltas = m.mode_deltas(code)                                                   # (n, K, k, 20)
+        err = torch.nn.functional.smooth_l1_loss(deltas, want[:, None].expand_as(deltas), reduction="none",
+                                                 beta=self.huber_beta)
+        per_mode = (err * mask[:, None]).sum(dim=(2, 3))                               # (n, K)
+        best = per_mode.argmin(dim=1)
+        rows = torch.arange(len(best), device=best.device)
+        out = {"state": per_mode[rows, best].sum() / mask.sum().clamp_min(1.0),
+               "mode": torch.nn.functional.cross_entropy(m.mode_logits(code), best)}
+        gap_mask = mask[..., m.dx_index]
+        log_b = m.mode_log_scales(code)[rows, best][..., None]                          # (n, k, 1)
+        miss = (want[..., m.dx_index] - deltas[rows, best][..., m.dx_index].detach()).abs()
+        out["scale"] = ((log_b + miss * torch.exp(-log_b)) * gap_mask).sum() / gap_mask.sum().clamp_min(1.0)
+        out["total"] = out["state"] + out["mode"] + out["scale"]
         return out
 
     def loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -118,8 +146,8 @@ class PredictorModule(L.LightningModule):
     def _log(self, split: str, batch, prog_bar: bool) -> torch.Tensor:
         parts = self.losses(*batch)
         self.log(f"{split}_loss", parts["total"], prog_bar=prog_bar, batch_size=len(batch[0]))
-        if "risk" in parts:
-            for name in ("state", "risk"):
+        if len(parts) > 2:
+            for name in sorted(parts.keys() - {"total"}):
                 self.log(f"{split}_{name}_loss", parts[name], batch_size=len(batch[0]))
         return parts["total"]
 

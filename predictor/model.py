@@ -35,6 +35,8 @@ MAX_LAYERS = 16
 """Most stacked recurrent layers."""
 MAX_STEPS = 200
 """Most history or horizon steps: a window never crosses an episode, and episodes are 200 steps."""
+MAX_MODES = 16
+"""Most future trajectories of a multi-modal head."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,10 @@ class PredictorConfig:
     """Also output ``P(rule violation at step j)`` (j = 1..k) and ``P(violation within k)`` from the
     encoder's last state: a second linear head, trained on the true future labels (``fit-rnn
     --risk-head``)."""
+    modes: int = 1
+    """Future trajectories K: with K > 1 the head outputs K residual trajectories, a probability per
+    trajectory and a per-step Laplace scale of the gap features (``fit-rnn --modes``); the point
+    prediction is the most probable trajectory."""
 
     def __post_init__(self) -> None:
         from safelane.core.errors import ConfigError
@@ -62,7 +68,7 @@ class PredictorConfig:
         if self.cell not in ("gru", "lstm"):
             raise ConfigError(f"cell must be gru or lstm, got {self.cell!r}")
         for name, most in (("hidden", MAX_HIDDEN), ("layers", MAX_LAYERS), ("history", MAX_STEPS),
-                           ("horizon", MAX_STEPS)):
+                           ("horizon", MAX_STEPS), ("modes", MAX_MODES)):
             if not 1 <= getattr(self, name) <= most:
                 raise ConfigError(f"{name} must be in 1..{most}, got {getattr(self, name)}")
 
@@ -83,7 +89,10 @@ class StatePredictor(nn.Module):
         self.config = config
         rnn = nn.GRU if config.cell == "gru" else nn.LSTM
         self.encoder = rnn(INPUT_DIM, config.hidden, config.layers, batch_first=True)
-        self.head = nn.Linear(config.hidden, config.horizon * STATE_DIM)
+        self.head = nn.Linear(config.hidden, config.modes * config.horizon * STATE_DIM)
+        multi = config.modes > 1
+        self.mode_head = nn.Linear(config.hidden, config.modes) if multi else None
+        self.scale_head = nn.Linear(config.hidden, config.modes * config.horizon) if multi else None
         self.risk_head = nn.Linear(config.hidden, config.horizon + 1) if config.risk_head else None
         self.register_buffer("state_mean", torch.as_tensor(normalizer.state_mean))
         self.register_buffer("state_std", torch.as_tensor(normalizer.state_std))
@@ -111,9 +120,44 @@ class StatePredictor(nn.Module):
         return out[:, -1]
 
     def deltas_from(self, code: torch.Tensor) -> torch.Tensor:
-        """Normalized residuals ``(n, k, 20)`` from an encoding (the quantity the state loss compares)."""
-        raw = self.head(code).view(-1, self.config.horizon, STATE_DIM)
+        """Normalized residuals ``(n, k, 20)`` from an encoding (the quantity the state loss compares).
+
+        With several modes, those of the most probable trajectory.
+        """
+        deltas = self.mode_deltas(code)
+        if self.mode_head is None:
+            return deltas[:, 0]
+        top = self.mode_head(code).argmax(dim=-1)
+        return deltas[torch.arange(len(deltas), device=deltas.device), top]
+
+    def mode_deltas(self, code: torch.Tensor) -> torch.Tensor:
+        """Normalized residuals ``(n, K, k, 20)`` of every trajectory."""
+        raw = self.head(code).view(-1, self.config.modes, self.config.horizon, STATE_DIM)
         return nn.functional.softshrink(raw, OUTPUT_DEAD_ZONE)
+
+    def mode_logits(self, code: torch.Tensor) -> torch.Tensor:
+        """``(n, K)`` logits of the trajectories' probabilities (K > 1)."""
+        if self.mode_head is None:
+            raise ValueError("this predictor has one mode")
+        return self.mode_head(code)
+
+    def mode_log_scales(self, code: torch.Tensor) -> torch.Tensor:
+        """``(n, K, k)`` log Laplace scales of each trajectory's gap features, in normalized units (K > 1)."""
+        if self.scale_head is None:
+            raise ValueError("this predictor has one mode")
+        return self.scale_head(code).view(-1, self.config.modes, self.config.horizon).clamp(-7.0, 7.0)
+
+    def modes(self, states: torch.Tensor, actions: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every trajectory ``(n, K, k, 20)`` in physical units (K > 1).
+
+        Returns them with their probabilities ``(n, K)`` and the Laplace scales ``(n, K, k, 6)`` of their
+        gap features in metres.
+        """
+        code = self.encode(states, actions)
+        trajectories = self.extrapolate(states)[:, None] + self.mode_deltas(code) * self.delta_std
+        scales = self.mode_log_scales(code).exp()[..., None] * self.delta_std[:, self.dx_index]
+        return trajectories, torch.softmax(self.mode_logits(code), dim=-1), scales
 
     def normalized_deltas(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The head's output ``(n, k, 20)`` for windows."""

@@ -23,6 +23,7 @@ from safelane.rl.highway.safety_rule import static_margin
 
 from .baselines import constant_velocity, idm, persistence
 from .metrics import comparable_mask, evaluate_predictions, ranked_counts
+from .modes_report import mode_metrics, modes_markdown
 from .oracle_report import OracleWindows, oracle_markdown, oracle_section, risk_markdown, risk_section
 
 BASELINES: Final = ("persistence", "constant_velocity", "idm")
@@ -45,7 +46,8 @@ def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig,
 
 def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
                  cfg: HighwayConfig, info: dict[str, Any], oracle: OracleWindows | None = None,
-                 risk: np.ndarray | None = None) -> dict[str, Any]:
+                 risk: np.ndarray | None = None,
+                 modes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
     """Metrics of every method on the same windows, per-step winners and a summary.
 
     Args:
@@ -58,6 +60,9 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
             report then gains an ``oracle`` section: :mod:`safelane.predictor.oracle_report`).
         risk: the model's risk-head probabilities ``(n, k + 1)``, if it has one (a ``risk_head``
             section).
+        modes: the model's K trajectories, their probabilities and gap scales (``FrozenPredictor.
+            predict_modes``), if it has K > 1 (a ``modes`` section,
+            :mod:`safelane.predictor.modes_report`).
     """
     last = states[:, -1]
     mask = comparable_mask(last, targets, cfg.sensing_range_m)
@@ -73,6 +78,15 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
               "horizon": int(targets.shape[1]), "dt_s": cfg.dt_s, "methods": methods,
               "winners": winners(methods)}
     report["summary"] = summary(methods)
+    if "model" in predictions:
+        report["model_trajectory"] = mode_metrics(predictions["model"][:, None], np.ones((len(last), 1)),
+                                                  last, targets, cfg)
+    if modes is not None:
+        report["modes"] = mode_metrics(modes[0], modes[1], last, targets, cfg, modes[2])
+        m = report["modes"]
+        report["summary"].update(modes=m["modes"], model_min_ade_k_m=m["min_ade_m"],
+                                 model_min_fde_k_m=m["min_fde_m"], model_brier_min_fde_m=m["brier_min_fde_m"],
+                                 model_miss_rate_k=m["miss_rate"])
     if risk is not None:
         report["risk_head"] = risk_section(risk, violations)
         w = report["risk_head"]["within_k"]
@@ -211,6 +225,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"Model beats constant velocity on ADE at every step: "
                      f"**{s['beats_constant_velocity_ade_every_step']}**; on violation-within-k AUPRC: "
                      f"**{s['beats_constant_velocity_auprc_within_k']}**.")
+    if "modes" in report:
+        lines.extend(["", *modes_markdown(report["modes"], report["model_trajectory"], _fmt)[:-1]])
     if "risk_head" in report:
         lines.extend(["", *risk_markdown(report["risk_head"], _fmt)[:-1]])
     if "oracle" in report:

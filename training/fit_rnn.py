@@ -98,12 +98,16 @@ class FitConfig:
     encoder, on the labels of the true future (docs/predictor.md)."""
     risk_weight: float = 1.0
     """Weight of the risk head's cross-entropy beside the state loss."""
+    modes: int = 1
+    """Future trajectories K: with K > 1 the head predicts K trajectories with probabilities and gap
+    scales (winner-takes-all training); the report adds minADE@K, minFDE@K, brier-minFDE, the miss
+    rate and the NLL per step. The point prediction is the most probable trajectory."""
     risk_precision: float = 0.8
     """With a risk head: the precision its flag threshold on ``P(violation within k)`` is chosen for, on
     the validation split (the lowest threshold that reaches it; recorded as ``risk_threshold``)."""
 
     def __post_init__(self) -> None:
-        PredictorConfig(*self.architecture(), self.history, self.horizon)
+        PredictorConfig(*self.architecture(), self.history, self.horizon, modes=self.modes)
         for name in ("max_epochs", "patience", "batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -342,11 +346,11 @@ def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from
 
 def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorConfig:
     own = PredictorConfig(*cfg.architecture(parent.model.config if parent else None), cfg.history,
-                          cfg.horizon, cfg.risk_head)
+                          cfg.horizon, cfg.risk_head, cfg.modes)
     if parent is None:
         return own
     theirs = parent.model.config
-    for name in ("cell", "hidden", "layers", "risk_head"):
+    for name in ("cell", "hidden", "layers", "risk_head", "modes"):
         if getattr(own, name) != getattr(theirs, name):
             raise ArtifactError(f"init_from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
                                 f"fit asks for {getattr(own, name)!r}")
@@ -428,8 +432,17 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     predictions = {"model": predict_all(predictor, batch.states, batch.actions),
                    **baseline_predictions(batch.states, batch.targets.shape[1], data.highway, batch.actions)}
     risk = predict_all(predictor, batch.states, batch.actions, risk=True) if predictor.has_risk_head else None
+    modes = predict_modes_all(predictor, batch.states, batch.actions) if predictor.modes > 1 else None
     return build_report(predictions, batch.states, batch.targets, data.highway, info,
-                        data.oracle_windows(index), risk)
+                        data.oracle_windows(index), risk, modes)
+
+
+def predict_modes_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`FrozenPredictor.predict_modes` for many windows, in chunks of :data:`PREDICT_CHUNK`."""
+    parts = [predictor.predict_modes(states[i:i + PREDICT_CHUNK], actions[i:i + PREDICT_CHUNK])
+             for i in range(0, len(states), PREDICT_CHUNK)]
+    return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))  # type: ignore[return-value]
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
@@ -536,6 +549,9 @@ def render(summary: FitSummary, options: FitOptions) -> str:
         *([f"  risk head: AUPRC {s['model_risk_auprc_within_k']:.3f}, ECE {s['model_risk_ece_within_k']:.4f}"]
           if "model_risk_auprc_within_k" in s else []),
         *([_threshold_line(summary.risk_threshold)] if summary.risk_threshold else []),
+        *([f"  K = {s['modes']} trajectories: minADE@K {s['model_min_ade_k_m']:.3f} m, minFDE@K "
+           f"{s['model_min_fde_k_m']:.3f} m, brier-minFDE {s['model_brier_min_fde_m']:.3f} m, miss rate "
+           f"{s['model_miss_rate_k']:.3f}"] if "modes" in s else []),
         *([f"  the oracle's AUPRC (the limit): {s['oracle_auprc_within_k']:.3f}; share of the gap from "
            "persistence closed: " + ", ".join(f"{n} {s[f'{n}_gap_closed_within_k']:.1%}" for n in
                                             ("model", "model_risk") if f"{n}_gap_closed_within_k" in s)]

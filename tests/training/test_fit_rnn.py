@@ -262,3 +262,21 @@ def test_replay_mix_keeps_new_windows_and_a_seeded_share_of_old_ones():
     assert np.array_equal(mixed[0], replay_mix(windows, split, 8, 0.25, seed=3)[0])
     assert not np.array_equal(mixed[0], replay_mix(windows, split, 8, 0.25, seed=4)[0])
     assert len(mixed[1]) == 0 and len(mixed[2]) == 0              # no new windows there: none kept
+
+
+def test_a_multi_modal_fit_reports_its_trajectories(store_dir, tmp_path, capsys):
+    run_dir = tmp_path / "m"
+    code, out, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--modes", "3",
+                         "--run-dir", str(run_dir), "--max-epochs", "1", "--store", str(store_dir), "--json")
+    assert code == 0, err
+    summary = json.loads(out)["summary"]
+    assert summary["modes"] == 3 and summary["model_min_ade_k_m"] > 0
+    report = json.loads((run_dir / "report.json").read_text())
+    # the most probable trajectory is one of the K
+    assert report["modes"]["min_fde_m"] <= report["model_trajectory"]["min_fde_m"] + 1e-9
+    assert len(report["modes"]["nll_per_step"]) == 5 and "## K = 3 trajectories" in \
+        (run_dir / "report.md").read_text()
+    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--modes", "2", "--init-from",
+                       str(run_dir / "predictor.safetensors"), "--run-dir", str(tmp_path / "n"),
+                       "--max-epochs", "1", "--store", str(store_dir))
+    assert code == 2 and "modes" in err and len(err.strip().splitlines()) == 1
