@@ -1,15 +1,17 @@
-"""The versioned Parquet store: the only module that imports pyarrow.
+"""The versioned Parquet store (with :mod:`.objectstore`, the only modules that import pyarrow).
 
-Layout under the store root (through ``pyarrow.fs``; tested on the local filesystem)::
+Layout under the store root, a local directory or ``s3://bucket/prefix`` (through ``pyarrow.fs``)::
 
     <name>/files/<sha256>.parquet     content-addressed data files (zstd, whole episodes per row group)
     <name>/manifests/v<N>.json        one immutable manifest per version
-    <name>/tmp/                       temporary files of publishes in progress (pid in the name)
+    <name>/tmp/                       temporary files of local publishes in progress (pid in the name)
 
-A version is published by writing its new data files first (to ``tmp``, then renamed to their
-content hash), then its manifest with an exclusive create. A crash therefore leaves at most
-unreferenced files, never a visible half-version, and two concurrent publishers get two distinct
-version numbers. A child version lists its parent's files instead of copying them.
+A version is published by writing its new data files first (locally to ``tmp``, then renamed to their
+content hash; on S3 straight to their content-addressed key, a PUT being atomic), then its manifest
+with an exclusive create (a hard link locally, a conditional PUT on S3). A crash therefore leaves at
+most unreferenced files, never a visible half-version, and two concurrent publishers, on one host or
+on several, get two distinct version numbers. A child version lists its parent's files instead of
+copying them.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from safelane.core.fileio import fsync_path, pid_alive
 from safelane.core.records import MAX_JSON_BYTES, parse_record
 
 from .ids import DatasetId, check_name, parse_id
+from .objectstore import ObjectStoreError, create_exclusive, describe, open_root
 from .schema import (
     COLUMN_ORDER,
     ORACLE_COLUMNS,
@@ -154,12 +157,15 @@ class DatasetStore:
     """A store of versioned rollout datasets rooted at a local path or a ``pyarrow.fs`` URI."""
 
     def __init__(self, root: str | os.PathLike) -> None:
-        root = str(root)
-        self.local = "://" not in root
-        if not self.local:
-            self.fs, self.root = pafs.FileSystem.from_uri(root)
-        else:
-            self.fs, self.root = pafs.LocalFileSystem(), str(Path(root).resolve())
+        try:
+            self.fs, self.root, self.s3 = open_root(str(root))
+        except ObjectStoreError as exc:
+            raise StoreError(str(exc)) from None
+        self.local = self.s3 is None
+        if self.s3 is not None and not self._exists(self.s3.bucket):
+            raise StoreError(f"store {self.uri}: bucket {self.s3.bucket!r} does not exist (or is not visible "
+                             "with these credentials)")
+        if self.local:
             for part in (Path(self.root), *Path(self.root).parents):
                 if part.exists():
                     if not part.is_dir():
@@ -171,13 +177,27 @@ class DatasetStore:
         return f"{self.root}/{check_name(name)}"
 
     def _exists(self, path: str) -> bool:
-        return self.fs.get_file_info(path).type != pafs.FileType.NotFound
+        try:
+            return self.fs.get_file_info(path).type != pafs.FileType.NotFound
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: {describe(exc)}") from None
+
+    def _list(self, path: str) -> list[pafs.FileInfo]:
+        try:
+            return self.fs.get_file_info(pafs.FileSelector(path))
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: {describe(exc)}") from None
+
+    @property
+    def uri(self) -> str:
+        """The root as given to readers: a local path or ``s3://bucket/prefix``."""
+        return self.root if self.s3 is None else self.s3.uri
 
     def names(self) -> list[str]:
         """Dataset names in the store."""
         if not self._exists(self.root):
             return []
-        infos = self.fs.get_file_info(pafs.FileSelector(self.root))
+        infos = self._list(self.root)
         return sorted(i.base_name for i in infos if i.type == pafs.FileType.Directory
                       and self._exists(f"{i.path}/manifests"))
 
@@ -187,7 +207,7 @@ class DatasetStore:
         if not self._exists(path):
             return []
         out = []
-        for info in self.fs.get_file_info(pafs.FileSelector(path)):
+        for info in self._list(path):
             stem = info.base_name.removesuffix(".json")
             if info.base_name.endswith(".json") and stem[:1] == "v" and stem[1:].isdigit():
                 out.append(int(stem[1:]))
@@ -333,9 +353,14 @@ class DatasetStore:
         return self.read_table(text).to_pandas()
 
     def local_files(self, text: str | DatasetId) -> list[str]:
-        """Paths of a version's files, for DuckDB, polars or any Parquet reader."""
+        """Paths of a version's files inside the store's filesystem (local paths for a local store)."""
         ident = self.resolve(text)
         return [self.file_path(ident.name, e) for e in self.manifest(ident).files]
+
+    def files(self, text: str | DatasetId) -> list[str]:
+        """A version's files as URIs any Parquet reader opens: local paths, or ``s3://bucket/key``."""
+        paths = self.local_files(text)
+        return paths if self.s3 is None else [f"s3://{p}" for p in paths]
 
     def read_bytes(self, path: str) -> pa.Buffer:
         """The bytes of a store file, in memory Arrow owns (hashable like ``bytes``: buffer protocol).
@@ -361,9 +386,10 @@ class DatasetStore:
         row groups are cut at those boundaries.
         """
         directory = self._dir(name)
-        for sub in ("files", "tmp", "manifests"):
-            self.fs.create_dir(f"{directory}/{sub}", recursive=True)
-        self._clean_stale_tmp(directory)
+        if self.local:
+            for sub in ("files", "tmp", "manifests"):
+                self.fs.create_dir(f"{directory}/{sub}", recursive=True)
+            self._clean_stale_tmp(directory)
         table = arrow_table(columns)
         tmp = f"{directory}/tmp/{os.getpid()}-{os.urandom(4).hex()}.parquet"
         sink = pa.BufferOutputStream()
@@ -384,10 +410,12 @@ class DatasetStore:
 
     def _write_durably(self, tmp: str, final: str, data: bytes) -> None:
         """Write ``data`` to ``tmp`` and rename it to ``final``; on a local disk fsync both."""
-        if not self.local:
-            with self.fs.open_output_stream(tmp) as fh:
-                fh.write(data)
-            self.fs.move(tmp, final)
+        if not self.local:  # a PUT is atomic: the key holds all of the bytes or none
+            try:
+                with self.fs.open_output_stream(final) as fh:
+                    fh.write(data)
+            except OSError as exc:
+                raise StoreError(f"store {self.uri}: cannot write {final} ({describe(exc)})") from None
             return
         with open(tmp, "wb") as fh:
             fh.write(data)
@@ -422,8 +450,11 @@ class DatasetStore:
 
     def _create_exclusive(self, path: str, text: str) -> bool:
         """Create ``path`` with ``text`` unless it exists; False if another writer got there first."""
-        if not self.local:
-            raise StoreError("publishing needs exclusive create, implemented for local stores only")
+        if self.s3 is not None:
+            try:
+                return create_exclusive(self.s3, path, text.encode())
+            except ObjectStoreError as exc:
+                raise StoreError(str(exc)) from None
 
         tmp = f"{Path(path).parent.parent}/tmp/{os.getpid()}-{os.urandom(4).hex()}.json"
         with open(tmp, "w") as fh:

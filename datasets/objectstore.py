@@ -1,0 +1,131 @@
+"""Store roots on S3-compatible object stores: the filesystem, and the create that commits a manifest.
+
+A root is a local path (or ``file://`` URI) or ``s3://bucket/prefix``. The endpoint of an S3 root is
+``?endpoint_override=HOST:PORT[&scheme=http]`` in the URI, else ``$AWS_ENDPOINT_URL``, else AWS;
+credentials and region come from the usual AWS environment variables and files. Reads and data-file
+writes go through ``pyarrow.fs.S3FileSystem``; the one write that must not overwrite, a version's
+manifest, is a ``PutObject`` with ``If-None-Match: *`` (boto3, the ``s3`` extra), which S3 and
+compatible servers refuse with 412 when the key exists, so two publishers on different hosts cannot
+both create one version.
+"""
+
+from __future__ import annotations
+
+import os
+import urllib.parse
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow.fs as pafs
+
+from safelane.core.errors import SafelaneError
+
+CONNECT_TIMEOUT_S = 5.0
+"""Seconds to wait for a connection to the object store before a call fails."""
+REQUEST_TIMEOUT_S = 60.0
+"""Seconds a single request may take."""
+RETRIES = 3
+"""Attempts of a failing request (an unreachable endpoint fails after these, in seconds, not minutes)."""
+
+
+class ObjectStoreError(SafelaneError):
+    """The object store cannot be reached or refused a request."""
+
+
+@dataclass(frozen=True)
+class S3Root:
+    """Where an ``s3://`` store lives."""
+
+    bucket: str
+    """The bucket."""
+    prefix: str
+    """Key prefix of the store inside the bucket (no leading or trailing slash; may be empty)."""
+    endpoint: str | None
+    """``scheme://host:port`` of an S3-compatible server; None means AWS (or ``$AWS_ENDPOINT_URL``)."""
+
+    @property
+    def uri(self) -> str:
+        """``s3://bucket/prefix``."""
+        return f"s3://{self.bucket}/{self.prefix}".rstrip("/")
+
+
+def open_root(root: str) -> tuple[pafs.FileSystem, str, S3Root | None]:
+    """The filesystem, the root path inside it, and the S3 location of a store root.
+
+    Raises:
+        ObjectStoreError: an unsupported scheme or a malformed ``s3://`` URI.
+    """
+    if "://" not in root or root.startswith("file://"):
+        path = urllib.parse.urlparse(root).path if root.startswith("file://") else root
+        return pafs.LocalFileSystem(), str(Path(path).resolve()), None
+    scheme = root.split("://", 1)[0]
+    if scheme != "s3":
+        raise ObjectStoreError(f"unsupported store URI scheme {scheme!r} in {root} (use a local path or "
+                               "s3://bucket/prefix)")
+    location = parse_s3(root)
+    fs = pafs.S3FileSystem(endpoint_override=_host(location.endpoint), scheme=_scheme(location.endpoint),
+                           region=os.environ.get("AWS_DEFAULT_REGION") or os.environ.get("AWS_REGION")
+                           or "us-east-1", connect_timeout=CONNECT_TIMEOUT_S,
+                           request_timeout=REQUEST_TIMEOUT_S,
+                           retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=RETRIES))
+    return fs, f"{location.bucket}/{location.prefix}".rstrip("/"), location
+
+
+def parse_s3(uri: str) -> S3Root:
+    """The bucket, prefix and endpoint of ``s3://bucket/prefix[?endpoint_override=H:P&scheme=http]``."""
+    parts = urllib.parse.urlparse(uri)
+    if not parts.netloc:
+        raise ObjectStoreError(f"{uri}: an s3:// store needs a bucket (s3://bucket/prefix)")
+    query = urllib.parse.parse_qs(parts.query)
+    unknown = set(query) - {"endpoint_override", "scheme"}
+    if unknown:
+        raise ObjectStoreError(f"{uri}: unknown option {sorted(unknown)[0]!r} (endpoint_override, scheme)")
+    endpoint = os.environ.get("AWS_ENDPOINT_URL") or None
+    if "endpoint_override" in query:
+        endpoint = f"{query.get('scheme', ['https'])[0]}://{query['endpoint_override'][0]}"
+    return S3Root(parts.netloc, parts.path.strip("/"), endpoint)
+
+
+def _host(endpoint: str | None) -> str | None:
+    return None if endpoint is None else urllib.parse.urlparse(endpoint).netloc
+
+
+def _scheme(endpoint: str | None) -> str:
+    return "https" if endpoint is None else urllib.parse.urlparse(endpoint).scheme or "https"
+
+
+def create_exclusive(location: S3Root, key: str, data: bytes) -> bool:
+    """Put ``data`` at ``key`` (a full ``bucket/...`` path) unless it exists; False if it does.
+
+    Raises:
+        ObjectStoreError: the store refused for another reason (no bucket, no access, unreachable).
+    """
+    try:
+        import boto3
+        from botocore.config import Config
+        from botocore.exceptions import BotoCoreError, ClientError
+    except ImportError:
+        raise ObjectStoreError("publishing to an s3:// store needs boto3 (pip install 'safelane[s3]')") \
+            from None
+    client = boto3.client("s3", endpoint_url=location.endpoint, config=Config(
+        connect_timeout=CONNECT_TIMEOUT_S, read_timeout=REQUEST_TIMEOUT_S,
+        retries={"max_attempts": RETRIES, "mode": "standard"}))
+    bucket, _, name = key.partition("/")
+    try:
+        client.put_object(Bucket=bucket, Key=name, Body=data, IfNoneMatch="*")
+        return True
+    except ClientError as exc:
+        code = exc.response.get("Error", {}).get("Code", "")
+        if code in ("PreconditionFailed", "ConditionalRequestConflict") or \
+                exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode") == 412:
+            return False
+        raise ObjectStoreError(f"{location.uri}: {code or 'error'}: "
+                               f"{exc.response.get('Error', {}).get('Message', exc)}") from None
+    except BotoCoreError as exc:
+        raise ObjectStoreError(f"{location.uri}: {exc}") from None
+
+
+def describe(exc: BaseException) -> str:
+    """The first line of a pyarrow/OS error, for a one-line message."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text
