@@ -39,6 +39,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
                              "write episodes as MCAP for Foxglove (steps + 3D scene)"),
     "datasets import-mcap": ("safelane.training.datasets_commands:IMPORT_MCAP",
                              "read an MCAP step channel back into a new version"),
+    "datasets push": ("safelane.training.datasets_commands:PUSH",
+                      "copy a version and its ancestors to another store (directory or s3://)"),
+    "datasets pull": ("safelane.training.datasets_commands:PULL",
+                      "copy a version and its ancestors from another store"),
+    "datasets gc": ("safelane.training.datasets_commands:GC",
+                    "remove unreferenced data files older than a grace period"),
 }
 """Command name -> (``module:attribute`` of its :class:`~safelane.core.options.Command`, one-line help)."""
 
@@ -59,8 +65,8 @@ def _usage(group: str = "") -> str:
         if not group and short.startswith("datasets "):
             if "datasets" not in shown:
                 shown.add("datasets")
-                lines.append(f"  {'datasets':<{width}}  list, show, validate, diff, export-mcap and "
-                             "import-mcap dataset versions")
+                lines.append(f"  {'datasets':<{width}}  list, show, validate, diff, export-mcap, "
+                             "import-mcap, push, pull and gc dataset versions")
             continue
         lines.append(f"  {short:<{width}}  {COMMANDS[name][1]}")
     lines += ["", f"Run 'safelane {group}{'ACTION' if group else 'COMMAND'} --help' for its options."]

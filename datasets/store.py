@@ -35,7 +35,7 @@ from safelane.core.failpoints import crash_point
 from safelane.core.fileio import fsync_path, pid_alive
 from safelane.core.records import MAX_JSON_BYTES, parse_record
 
-from .ids import DatasetId, check_name, parse_id
+from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
 from .objectstore import ObjectStoreError, create_exclusive, describe, open_root
 from .schema import (
     COLUMN_ORDER,
@@ -391,7 +391,6 @@ class DatasetStore:
                 self.fs.create_dir(f"{directory}/{sub}", recursive=True)
             self._clean_stale_tmp(directory)
         table = arrow_table(columns)
-        tmp = f"{directory}/tmp/{os.getpid()}-{os.urandom(4).hex()}.parquet"
         sink = pa.BufferOutputStream()
         # No dictionary encoding: float columns do not repeat, and without it files were both
         # smaller (136 vs 148 bytes per transition) and 1.6x faster to write.
@@ -401,12 +400,83 @@ class DatasetStore:
                 writer.write_table(table.slice(lo, hi - lo), row_group_size=hi - lo)
         data = sink.getvalue().to_pybytes()
         digest = hashlib.sha256(data).hexdigest()
-        final = f"{directory}/files/{digest}.parquet"
-        if not self._exists(final):
-            self._write_durably(tmp, final, data)
+        entry = FileEntry(f"files/{digest}.parquet", digest, table.num_rows, len(data),
+                          len(episode_bounds) - 1)
+        self.put_file(name, entry, data)
         crash_point("store:file-written")
-        return FileEntry(f"files/{digest}.parquet", digest, table.num_rows, len(data),
-                         len(episode_bounds) - 1)
+        return entry
+
+    def put_file(self, name: str, entry: FileEntry, data: bytes) -> None:
+        """Store the bytes of a content-addressed data file (their sha256 must be ``entry.sha256``).
+
+        A file already there keeps its bytes but counts as just written (its modification time is
+        renewed, by a fresh PUT on S3), so ``datasets gc`` leaves it to the publish that needs it.
+        """
+        if hashlib.sha256(data).hexdigest() != entry.sha256:
+            raise StoreError(f"{name}: the bytes of {entry.path} do not match its sha256")
+        final = self.file_path(name, entry)
+        if self.local:
+            self.fs.create_dir(f"{self._dir(name)}/files", recursive=True)
+            self.fs.create_dir(f"{self._dir(name)}/tmp", recursive=True)
+            if Path(final).is_file():
+                os.utime(final)
+                return
+        self._write_durably(f"{self._dir(name)}/tmp/{os.getpid()}-{os.urandom(4).hex()}.parquet", final, data)
+
+    def commit_manifest(self, manifest: Manifest) -> bool:
+        """Create the manifest of ``manifest.id`` exactly (exclusive create); False if that version exists.
+
+        For copies between stores: the data files it names must already be in this store.
+        """
+        ident = parse_id(manifest.id)
+        directory = self._dir(ident.name)
+        if self.local:
+            for sub in ("manifests", "tmp"):
+                self.fs.create_dir(f"{directory}/{sub}", recursive=True)
+        return self._create_exclusive(f"{directory}/manifests/v{ident.version}.json", manifest.to_json())
+
+    # --- housekeeping (gc) ----------------------------------------------------------------------
+    def exists(self, path: str) -> bool:
+        """Whether a path of this store's filesystem exists."""
+        return self._exists(path)
+
+    def dataset_dirs(self) -> list[str]:
+        """Names of every dataset directory, with or without a published version."""
+        if not self._exists(self.root):
+            return []
+        return sorted(i.base_name for i in self._list(self.root) if i.type == pafs.FileType.Directory
+                      and NAME_PATTERN.fullmatch(i.base_name))
+
+    def stored_files(self, name: str) -> list[tuple[str, str]]:
+        """``(path, path relative to the dataset)`` of its data files and temporaries."""
+        out = []
+        for sub in ("files", "tmp"):
+            where = f"{self._dir(name)}/{sub}"
+            if self._exists(where):
+                out += [(i.path, f"{sub}/{i.base_name}") for i in self._list(where)
+                        if i.type == pafs.FileType.File]
+        return out
+
+    def modified_at(self, path: str) -> float:
+        """Last modification of a file, in seconds since the epoch (inf if it is gone)."""
+        try:
+            info = self.fs.get_file_info(path)
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: {describe(exc)}") from None
+        return float("inf") if info.type == pafs.FileType.NotFound else info.mtime.timestamp()
+
+    def remove(self, path: str) -> None:
+        """Delete one file (gone already is fine)."""
+        try:
+            self.fs.delete_file(path)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: cannot delete {path} ({describe(exc)})") from None
+
+    def has_version(self, ident: DatasetId) -> bool:
+        """Whether ``name@vN`` is published here."""
+        return ident.version in self.versions(ident.name)
 
     def _write_durably(self, tmp: str, final: str, data: bytes) -> None:
         """Write ``data`` to ``tmp`` and rename it to ``final``; on a local disk fsync both."""

@@ -8,7 +8,7 @@ commands start without torch, Lightning or the simulator.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from safelane.core.options import Command, Session, positional
@@ -235,3 +235,103 @@ IMPORT_MCAP = Command(config=ImportOptions, run=_import, render=lambda version, 
                       description="Read the step channel of an MCAP file back and publish it as a new "
                                   "version (checked first: refused unless it would pass validate).")
 """``safelane datasets import-mcap``."""
+
+
+@dataclass(frozen=True)
+class PushOptions:
+    """Options of ``safelane datasets push``."""
+
+    id: str = positional()
+    """NAME or NAME@vN to copy, with every version it descends from."""
+    to: str
+    """The destination store: a directory or s3://bucket/prefix."""
+    store: str | None = None
+    """The source store (default $SAFELANE_STORE or ./data)."""
+
+
+@dataclass(frozen=True)
+class PullOptions:
+    """Options of ``safelane datasets pull``."""
+
+    id: str = positional()
+    """NAME or NAME@vN to copy, with every version it descends from."""
+    origin: str
+    """The source store (``--from``): a directory or s3://bucket/prefix."""
+    store: str | None = None
+    """The destination store (default $SAFELANE_STORE or ./data)."""
+
+
+def _push(options: PushOptions, session: Session):
+    from safelane.datasets.transfer import copy_version
+
+    return copy_version(_store(options.store), _store(options.to), options.id)
+
+
+def _pull(options: PullOptions, session: Session):
+    from safelane.datasets.transfer import copy_version
+
+    return copy_version(_store(options.origin), _store(options.store), options.id)
+
+
+def _render_transfer(done, options) -> str:
+    copied = ", ".join(done.copied) or "nothing new"
+    present = f"; already there: {', '.join(done.present)}" if done.present else ""
+    return (f"{done.id}: copied {copied} ({done.files_copied} file(s), {done.bytes_copied:,} bytes; "
+            f"{done.files_present} file(s) already there, verified){present}")
+
+
+_TRANSFER_HELP = ("with every version it descends from, oldest first: data files verified against their "
+                  "sha256 on arrival, each manifest written last at the same NAME@vN. Idempotent and "
+                  "resumable (a rerun copies only what is missing); a destination whose NAME@vN differs is "
+                  "refused before anything is written.")
+PUSH = Command(config=PushOptions, run=_push, render=_render_transfer, progress=False, config_file=False,
+               to_json=lambda done: asdict(done),
+               description="Copy a version from --store to --to (a directory or s3://bucket/prefix) "
+                           + _TRANSFER_HELP)
+"""``safelane datasets push``."""
+PULL = Command(config=PullOptions, run=_pull, render=_render_transfer, progress=False, config_file=False,
+               to_json=lambda done: asdict(done), aliases={"--from": "origin"},
+               description="Copy a version from --from (a directory or s3://bucket/prefix) to --store "
+                           + _TRANSFER_HELP)
+"""``safelane datasets pull``."""
+
+
+@dataclass(frozen=True)
+class GcOptions:
+    """Options of ``safelane datasets gc``."""
+
+    older_than: str
+    """Grace period, e.g. 90s, 30m, 12h, 7d: younger unreferenced files are kept (a publish in progress
+    may own them); use one longer than your longest publish."""
+    dry_run: bool = False
+    """List what would be removed, remove nothing."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def _gc(options: GcOptions, session: Session):
+    from safelane.core.errors import ConfigError
+    from safelane.datasets.transfer import collect_garbage, parse_duration
+
+    try:
+        grace = parse_duration(options.older_than)
+    except ValueError as exc:
+        raise ConfigError(f"older_than: {exc}") from None
+    return collect_garbage(_store(options.store), grace, options.dry_run)
+
+
+def _render_gc(out, options: GcOptions) -> str:
+    verb = "would remove" if options.dry_run else "removed"
+    lines = [f"{verb} {len(out.removed)} unreferenced file(s); kept {out.referenced} referenced and "
+             f"{out.kept_young} younger than {options.older_than}",
+             *(f"  {path}" for path in out.removed),
+             *(f"  skipped {line}" for line in out.skipped)]
+    return "\n".join(lines)
+
+
+GC = Command(config=GcOptions, run=_gc, render=_render_gc, progress=False, config_file=False,
+             to_json=lambda out: asdict(out), exit_code=lambda out: 1 if out.skipped else 0,
+             description="Remove data files no manifest references and temporaries of interrupted "
+                         "publishes, once older than --older-than. Never a referenced file, never a younger "
+                         "one; a dataset with an unreadable manifest is skipped (exit 1).")
+"""``safelane datasets gc``."""

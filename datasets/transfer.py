@@ -1,0 +1,150 @@
+"""Copy versions between stores (``datasets push`` / ``pull``) and collect unreferenced files (``gc``).
+
+A copy takes a version and every version it descends from (its parents, theirs, ...: the destination
+must be able to validate it), oldest first. For each, the data files come first, each verified
+against its sha256 as it arrives (a file the destination already holds with the right bytes is not
+copied again), and the manifest last, created exactly at the source's ``name@vN``. An interrupted
+copy therefore leaves at most content-addressed files no manifest names, and a rerun copies only
+what is missing. A destination whose ``name@vN`` differs from the source's is refused before anything
+is written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import time
+from dataclasses import dataclass, field
+
+from safelane.core.failpoints import crash_point
+
+from .ids import DatasetId
+from .store import DatasetStore, FileEntry, StoreError
+
+
+@dataclass
+class Transfer:
+    """What a copy did."""
+
+    id: str
+    """The version asked for."""
+    copied: list[str] = field(default_factory=list)
+    """Versions committed by this copy, oldest first."""
+    present: list[str] = field(default_factory=list)
+    """Versions the destination already held, identical."""
+    files_copied: int = 0
+    """Data files written."""
+    bytes_copied: int = 0
+    """Their bytes."""
+    files_present: int = 0
+    """Data files already there with the right bytes."""
+
+
+def copy_version(src: DatasetStore, dst: DatasetStore, text: str) -> Transfer:
+    """Copy version ``text`` of ``src`` and its ancestors to ``dst`` (see the module docstring)."""
+    if src.uri == dst.uri:
+        raise StoreError(f"source and destination are the same store ({src.uri})")
+    ident = src.resolve(text)
+    chain = [(v, src.manifest(v)) for v in _ancestors(src, ident)]
+    for version, manifest in chain:                     # refuse a conflict before writing anything
+        if dst.has_version(version) and dst.manifest(version).to_json() != manifest.to_json():
+            raise StoreError(f"{version} exists in {dst.uri} with other content; nothing was copied")
+    done = Transfer(str(ident))
+    for version, manifest in chain:
+        if dst.has_version(version):
+            done.present.append(str(version))
+            continue
+        for entry in manifest.files:
+            _copy_file(src, dst, version.name, entry, done)
+        if not dst.commit_manifest(manifest) and dst.manifest(version).to_json() != manifest.to_json():
+            raise StoreError(f"{version} was created in {dst.uri} by another writer during the copy")
+        done.copied.append(str(version))
+    return done
+
+
+def _ancestors(store: DatasetStore, ident: DatasetId) -> list[DatasetId]:
+    """``ident`` and every version it descends from, each after its parents."""
+    order: list[DatasetId] = []
+
+    def visit(v: DatasetId, path: tuple[DatasetId, ...]) -> None:
+        if v in order:
+            return
+        if v in path:
+            raise StoreError(f"{v}: its parents form a cycle; run `datasets validate`")
+        for parent in store.manifest(v).parents:
+            visit(store.resolve(parent), (*path, v))
+        order.append(v)
+
+    visit(ident, ())
+    return order
+
+
+def _copy_file(src: DatasetStore, dst: DatasetStore, name: str, entry: FileEntry, done: Transfer) -> None:
+    target = dst.file_path(name, entry)
+    if dst.exists(target) and hashlib.sha256(dst.read_bytes(target)).hexdigest() == entry.sha256:
+        done.files_present += 1
+        return
+    data = src.read_bytes(src.file_path(name, entry))
+    if hashlib.sha256(data).hexdigest() != entry.sha256:
+        raise StoreError(f"{name}: {entry.path} in {src.uri} does not match its sha256 (corrupt); nothing "
+                         "more was copied; run `datasets validate`")
+    dst.put_file(name, entry, data.to_pybytes())
+    done.files_copied += 1
+    done.bytes_copied += entry.bytes
+    crash_point("store:copied-file")
+
+
+DURATION = re.compile(r"(\d+(?:\.\d+)?)([smhd])")
+"""A grace period: a number and a unit, e.g. ``90s``, ``30m``, ``12h``, ``7d``."""
+UNIT_S = {"s": 1, "m": 60, "h": 3600, "d": 86400}
+
+
+def parse_duration(text: str) -> float:
+    """Seconds of ``90s``, ``30m``, ``12h`` or ``7d``."""
+    m = DURATION.fullmatch(text.strip())
+    if m is None:
+        raise ValueError(f"expected a duration such as 90s, 30m, 12h or 7d, got {text!r}")
+    return float(m.group(1)) * UNIT_S[m.group(2)]
+
+
+@dataclass
+class Collection:
+    """What ``gc`` found and removed."""
+
+    removed: list[str] = field(default_factory=list)
+    """Unreferenced files older than the grace period (removed unless a dry run)."""
+    kept_young: int = 0
+    """Unreferenced files younger than the grace period (a publish in progress may own them)."""
+    referenced: int = 0
+    """Files some manifest names (never removed)."""
+    skipped: list[str] = field(default_factory=list)
+    """Datasets left alone because a manifest could not be read (its references are unknown)."""
+
+
+def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = False) -> Collection:
+    """Remove data files no manifest references and temporaries, if older than ``older_than_s``.
+
+    Files are listed first, manifests read second, and each candidate's age is checked again just
+    before it is removed, so a publish that reuses an old file (which renews its time,
+    :meth:`DatasetStore.put_file`) and commits within the grace period keeps it.
+    """
+    out = Collection()
+    for name in store.dataset_dirs():
+        listed = store.stored_files(name)
+        try:
+            referenced = {e.path for v in store.versions(name)
+                          for e in store.manifest(DatasetId(name, v)).files}
+        except StoreError as exc:
+            out.skipped.append(f"{name}: {exc}")
+            continue
+        for path, relative in listed:
+            if relative in referenced:
+                out.referenced += 1
+            elif time.time() - store.modified_at(path) < older_than_s:
+                out.kept_young += 1
+            else:
+                out.removed.append(path)
+                if not dry_run:
+                    store.remove(path)
+    return out
+
