@@ -44,6 +44,22 @@ class WindowBatches:
                 torch.from_numpy(batch.targets)
 
 
+def shard_by_episode(window_episode: np.ndarray, index: np.ndarray, world: int, rank: int) -> np.ndarray:
+    """Rank ``rank``'s share of windows ``index``: those of every ``world``-th episode.
+
+    Each share is cut to the length of the smallest, so every rank takes the same number of steps
+    (ddp needs it).
+
+    >>> shard_by_episode(np.array([0, 0, 1, 1, 1, 2]), np.arange(6), 2, 1)
+    array([2, 3, 4])
+    """
+    if world == 1:
+        return index
+    episodes = np.unique(window_episode[index])
+    shares = [index[np.isin(window_episode[index], episodes[r::world])] for r in range(world)]
+    return shares[rank][:min(len(s) for s in shares)]
+
+
 class WindowDataModule(L.LightningDataModule):
     """Train/val/test windows of one dataset version (split by episode)."""
 
@@ -53,11 +69,14 @@ class WindowDataModule(L.LightningDataModule):
         self.windows, self.split, self.batch_size, self.seed = windows, split, batch_size, seed
 
     def train_dataloader(self):
-        """Shuffled training batches."""
-        return WindowBatches(self.windows, self.split[0], self.batch_size, True, self.seed)
+        """Shuffled training batches (of this rank's episodes under ddp)."""
+        trainer = self.trainer
+        world, rank = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
+        index = shard_by_episode(self.windows.window_episode, self.split[0], world, rank)
+        return WindowBatches(self.windows, index, self.batch_size, True, self.seed + rank)
 
     def val_dataloader(self):
-        """Validation batches in order."""
+        """Validation batches in order (every rank validates every window: one val_loss for all)."""
         return WindowBatches(self.windows, self.split[1], self.batch_size, False, self.seed)
 
     def test_dataloader(self):

@@ -85,6 +85,13 @@ class FitConfig:
     """An artifact to fine-tune from (its architecture and normalization are kept)."""
     accelerator: Literal["cpu", "gpu", "cuda", "mps", "auto"] = "cpu"
     """Lightning accelerator (``cpu``, ``gpu``, ``cuda``, ``mps``, ``auto``)."""
+    strategy: Literal["auto", "ddp"] = "auto"
+    """auto: one process; ddp: DistributedDataParallel over devices x num_nodes processes (gloo on CPU,
+    NCCL on GPU), the training windows sharded by episode; only rank 0 writes (docs/scale.md)."""
+    devices: int = 1
+    """Processes (CPU) or GPUs per node; more than 1 needs strategy ddp."""
+    num_nodes: int = 1
+    """Machines of a ddp fit (each runs the same command; Lightning's MASTER_ADDR/NODE_RANK)."""
     fast_dev_run: bool = False
     """One batch of training and validation only: a smoke test that writes nothing to the run dir."""
     extra_metadata: dict[str, Any] = field(default_factory=dict)
@@ -122,6 +129,12 @@ class FitConfig:
                 or abs(sum(self.split) - 1) > 1e-6:
 
             raise ConfigError(f"split must be three fractions summing to 1, got {self.split}")
+        if self.devices < 1 or self.num_nodes < 1:
+            raise ConfigError(f"devices and num_nodes must be >= 1, got {self.devices} and {self.num_nodes}")
+        if self.strategy not in ("auto", "ddp"):
+            raise ConfigError(f"strategy must be auto or ddp, got {self.strategy!r}")
+        if self.strategy == "auto" and (self.devices > 1 or self.num_nodes > 1):
+            raise ConfigError("several devices or nodes need strategy ddp (--strategy ddp)")
         if not 0.0 <= self.replay_fraction < 1.0:
             raise ConfigError(f"replay_fraction must be in [0, 1), got {self.replay_fraction}")
         if not 0.0 < self.risk_weight < float("inf"):
@@ -279,6 +292,10 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     if trainer.interrupted:
         raise KeyboardInterrupt
     fit_seconds = time.perf_counter() - start
+    if trainer.global_rank != 0:        # a ddp rank other than 0: rank 0 evaluates and writes
+        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch),
+                          {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
+                          round(fit_seconds, 2), {})
     crash_point("fit:trained")
     if best is not None and best.best_model_path:
         state = torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
@@ -375,9 +392,15 @@ def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
                                                              patience=cfg.patience)]
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
+    strategy = "auto"
+    if cfg.strategy == "ddp":
+        from lightning.pytorch.strategies import DDPStrategy
+
+        strategy = DDPStrategy(process_group_backend="gloo" if cfg.accelerator == "cpu" else None)
     try:
         trainer = L.Trainer(
-            max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=1, deterministic=True,
+            max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=cfg.devices,
+            num_nodes=cfg.num_nodes, strategy=strategy, deterministic=True,
             callbacks=callbacks, logger=CSVLogger(run_dir, name="logs"), fast_dev_run=cfg.fast_dev_run,
             enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
             log_every_n_steps=50)
@@ -538,6 +561,8 @@ def render(summary: FitSummary, options: FitOptions) -> str:
     if options.fit.fast_dev_run:
         return (f"smoke test passed on {summary.dataset}: one batch of training and validation; "
                 "nothing was written")
+    if not summary.artifact:
+        return f"ddp: this rank trained its share of {summary.dataset}; rank 0 evaluates and writes"
     s = summary.summary
     return "\n".join([
         f"fitted {summary.cell} on {summary.dataset} ({summary.windows['train']:,} training windows) "
