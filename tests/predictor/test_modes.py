@@ -14,6 +14,8 @@ from safelane.predictor.model import PredictorConfig, StatePredictor
 from safelane.predictor.modes_report import mode_metrics
 from safelane.rl.highway.config import HighwayConfig
 
+from .conftest import train_plainly
+
 CFG = HighwayConfig()
 
 
@@ -32,15 +34,7 @@ def fit(modes: int, states, actions, targets) -> StatePredictor:
     torch.manual_seed(0)
     model = StatePredictor(PredictorConfig(hidden=16, history=2, horizon=1, modes=modes),
                            Normalizer.fit(states, targets))
-    module = PredictorModule(model, lr=1e-2)
-    opt = module.configure_optimizers()
-    batches = [tuple(torch.from_numpy(a[i:i + 500]) for a in (states, actions, targets))
-               for i in range(0, len(states), 500)]
-    for _ in range(15):
-        for batch in batches:
-            opt.zero_grad()
-            module.loss(*batch).backward()
-            opt.step()
+    train_plainly(PredictorModule(model, lr=1e-2), states, actions, targets, epochs=15)
     return model.eval()
 
 

@@ -20,6 +20,8 @@ from safelane.predictor.model import PredictorConfig, StatePredictor
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_violation
 
+from .conftest import train_plainly
+
 CFG = HighwayConfig()
 RULE = (CFG.rule.front_time_s, CFG.rule.front_gap_m)
 
@@ -55,15 +57,7 @@ def test_a_risk_head_learns_a_known_probability_calibrated():
     torch.manual_seed(0)
     model = StatePredictor(PredictorConfig(hidden=16, history=2, horizon=1, risk_head=True),
                            Normalizer.fit(states, targets))
-    module = PredictorModule(model, lr=1e-2, risk_rule=RULE)
-    opt = module.configure_optimizers()
-    batches = [tuple(torch.from_numpy(a[i:i + 500]) for a in (states, actions, targets))
-               for i in range(0, len(states), 500)]
-    for _ in range(12):
-        for batch in batches:
-            opt.zero_grad()
-            module.loss(*batch).backward()
-            opt.step()
+    train_plainly(PredictorModule(model, lr=1e-2, risk_rule=RULE), states, actions, targets, epochs=12)
     test_states, test_actions, test_targets, p_true = known_risk_windows(4_000, 3)
     with torch.no_grad():
         risk = model.risk_probabilities(torch.from_numpy(test_states), torch.from_numpy(test_actions)).numpy()
