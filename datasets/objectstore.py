@@ -64,8 +64,7 @@ def open_root(root: str) -> tuple[pafs.FileSystem, str, S3Root | None]:
                                "s3://bucket/prefix)")
     location = parse_s3(root)
     fs = pafs.S3FileSystem(endpoint_override=_host(location.endpoint), scheme=_scheme(location.endpoint),
-                           region=os.environ.get("AWS_DEFAULT_REGION") or os.environ.get("AWS_REGION")
-                           or "us-east-1", connect_timeout=CONNECT_TIMEOUT_S,
+                           region=_region(location), connect_timeout=CONNECT_TIMEOUT_S,
                            request_timeout=REQUEST_TIMEOUT_S,
                            retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=RETRIES))
     return fs, f"{location.bucket}/{location.prefix}".rstrip("/"), location
@@ -84,6 +83,20 @@ def parse_s3(uri: str) -> S3Root:
     if "endpoint_override" in query:
         endpoint = f"{query.get('scheme', ['https'])[0]}://{query['endpoint_override'][0]}"
     return S3Root(parts.netloc, parts.path.strip("/"), endpoint)
+
+
+def _region(location: S3Root) -> str:
+    """The region from the environment; on AWS without one, the bucket's own (asked of AWS)."""
+    region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+    if region:
+        return region
+    if location.endpoint is None:
+        try:
+            return pafs.resolve_s3_region(location.bucket)
+        except OSError as exc:
+            raise ObjectStoreError(f"{location.uri}: cannot find the bucket's region ({describe(exc)})") \
+                from None
+    return "us-east-1"
 
 
 def _host(endpoint: str | None) -> str | None:
