@@ -7,6 +7,15 @@ and exits non-zero, so a user never sees a traceback for a mistake in what they 
 from __future__ import annotations
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type's name if the message is empty).
+
+    For wrapping a library's error in one of ours, which must print as one line.
+    """
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class SafelaneError(ValueError):
     """Base class of user-facing errors (bad configuration, bad input, corrupt files)."""
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-from safelane.core.errors import SafelaneError
+from safelane.core.errors import SafelaneError, first_line
 
 CONNECT_TIMEOUT_S = 5.0
 """Seconds to wait for a connection to the object store before a call fails."""
@@ -94,7 +94,7 @@ def _region(location: S3Root) -> str:
         try:
             return pafs.resolve_s3_region(location.bucket)
         except OSError as exc:
-            raise ObjectStoreError(f"{location.uri}: cannot find the bucket's region ({describe(exc)})") \
+            raise ObjectStoreError(f"{location.uri}: cannot find the bucket's region ({first_line(exc)})") \
                 from None
     return "us-east-1"
 
@@ -136,9 +136,3 @@ def create_exclusive(location: S3Root, key: str, data: bytes) -> bool:
                                f"{exc.response.get('Error', {}).get('Message', exc)}") from None
     except BotoCoreError as exc:
         raise ObjectStoreError(f"{location.uri}: {exc}") from None
-
-
-def describe(exc: BaseException) -> str:
-    """The first line of a pyarrow/OS error, for a one-line message."""
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return text

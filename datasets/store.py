@@ -30,13 +30,13 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from safelane.core.definitions import STATE_DIM
-from safelane.core.errors import SafelaneError
+from safelane.core.errors import SafelaneError, first_line
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import fsync_path, pid_alive
 from safelane.core.records import MAX_JSON_BYTES, parse_record
 
 from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
-from .objectstore import ObjectStoreError, create_exclusive, describe, open_root
+from .objectstore import ObjectStoreError, create_exclusive, open_root
 from .schema import (
     COLUMN_ORDER,
     ORACLE_COLUMNS,
@@ -176,17 +176,29 @@ class DatasetStore:
     def _dir(self, name: str) -> str:
         return f"{self.root}/{check_name(name)}"
 
-    def _exists(self, path: str) -> bool:
+    def _info(self, what: str | pafs.FileSelector):
+        """``fs.get_file_info`` of a path (or of a directory's entries), its errors as StoreError."""
         try:
-            return self.fs.get_file_info(path).type != pafs.FileType.NotFound
+            return self.fs.get_file_info(what)
         except OSError as exc:
-            raise StoreError(f"store {self.uri}: {describe(exc)}") from None
+            raise StoreError(f"store {self.uri}: {first_line(exc)}") from None
+
+    def _exists(self, path: str) -> bool:
+        return self._info(path).type != pafs.FileType.NotFound
 
     def _list(self, path: str) -> list[pafs.FileInfo]:
-        try:
-            return self.fs.get_file_info(pafs.FileSelector(path))
-        except OSError as exc:
-            raise StoreError(f"store {self.uri}: {describe(exc)}") from None
+        return self._info(pafs.FileSelector(path))
+
+    def _local_dirs(self, name: str, *subs: str) -> None:
+        """Create the dataset's ``subs`` directories on a local store (S3 has no directories)."""
+        if self.local:
+            for sub in subs:
+                self.fs.create_dir(f"{self._dir(name)}/{sub}", recursive=True)
+
+    @staticmethod
+    def _tmp_beside(path: str) -> str:
+        """A fresh temporary in the ``tmp`` directory of the dataset holding ``path`` (pid in the name)."""
+        return f"{Path(path).parent.parent}/tmp/{os.getpid()}-{os.urandom(4).hex()}{Path(path).suffix}"
 
     @property
     def uri(self) -> str:
@@ -385,11 +397,9 @@ class DatasetStore:
         ``episode_bounds`` are the row indices where episodes start, plus the row count at the end;
         row groups are cut at those boundaries.
         """
-        directory = self._dir(name)
+        self._local_dirs(name, "files", "tmp", "manifests")
         if self.local:
-            for sub in ("files", "tmp", "manifests"):
-                self.fs.create_dir(f"{directory}/{sub}", recursive=True)
-            self._clean_stale_tmp(directory)
+            self._clean_stale_tmp(self._dir(name))
         table = arrow_table(columns)
         sink = pa.BufferOutputStream()
         # No dictionary encoding: float columns do not repeat, and without it files were both
@@ -402,7 +412,7 @@ class DatasetStore:
         digest = hashlib.sha256(data).hexdigest()
         entry = FileEntry(f"files/{digest}.parquet", digest, table.num_rows, len(data),
                           len(episode_bounds) - 1)
-        self.put_file(name, entry, data)
+        self._store_file(name, entry, data)        # its name is the hash of these very bytes
         crash_point("store:file-written")
         return entry
 
@@ -414,14 +424,15 @@ class DatasetStore:
         """
         if hashlib.sha256(data).hexdigest() != entry.sha256:
             raise StoreError(f"{name}: the bytes of {entry.path} do not match its sha256")
+        self._store_file(name, entry, data)
+
+    def _store_file(self, name: str, entry: FileEntry, data: bytes) -> None:
         final = self.file_path(name, entry)
-        if self.local:
-            self.fs.create_dir(f"{self._dir(name)}/files", recursive=True)
-            self.fs.create_dir(f"{self._dir(name)}/tmp", recursive=True)
-            if Path(final).is_file():
-                os.utime(final)
-                return
-        self._write_durably(f"{self._dir(name)}/tmp/{os.getpid()}-{os.urandom(4).hex()}.parquet", final, data)
+        self._local_dirs(name, "files", "tmp")
+        if self.local and Path(final).is_file():
+            os.utime(final)
+            return
+        self._write_durably(final, data)
 
     def commit_manifest(self, manifest: Manifest) -> bool:
         """Create the manifest of ``manifest.id`` exactly (exclusive create); False if that version exists.
@@ -429,11 +440,9 @@ class DatasetStore:
         For copies between stores: the data files it names must already be in this store.
         """
         ident = parse_id(manifest.id)
-        directory = self._dir(ident.name)
-        if self.local:
-            for sub in ("manifests", "tmp"):
-                self.fs.create_dir(f"{directory}/{sub}", recursive=True)
-        return self._create_exclusive(f"{directory}/manifests/v{ident.version}.json", manifest.to_json())
+        self._local_dirs(ident.name, "manifests", "tmp")
+        return self._create_exclusive(f"{self._dir(ident.name)}/manifests/v{ident.version}.json",
+                                      manifest.to_json())
 
     # --- housekeeping (gc) ----------------------------------------------------------------------
     def exists(self, path: str) -> bool:
@@ -459,10 +468,7 @@ class DatasetStore:
 
     def modified_at(self, path: str) -> float:
         """Last modification of a file, in seconds since the epoch (inf if it is gone)."""
-        try:
-            info = self.fs.get_file_info(path)
-        except OSError as exc:
-            raise StoreError(f"store {self.uri}: {describe(exc)}") from None
+        info = self._info(path)
         return float("inf") if info.type == pafs.FileType.NotFound else info.mtime.timestamp()
 
     def remove(self, path: str) -> None:
@@ -472,21 +478,18 @@ class DatasetStore:
         except FileNotFoundError:
             pass
         except OSError as exc:
-            raise StoreError(f"store {self.uri}: cannot delete {path} ({describe(exc)})") from None
+            raise StoreError(f"store {self.uri}: cannot delete {path} ({first_line(exc)})") from None
 
-    def has_version(self, ident: DatasetId) -> bool:
-        """Whether ``name@vN`` is published here."""
-        return ident.version in self.versions(ident.name)
-
-    def _write_durably(self, tmp: str, final: str, data: bytes) -> None:
-        """Write ``data`` to ``tmp`` and rename it to ``final``; on a local disk fsync both."""
+    def _write_durably(self, final: str, data: bytes) -> None:
+        """Write ``data`` to a temporary and rename it to ``final``, fsyncing both; on S3 one PUT."""
         if not self.local:  # a PUT is atomic: the key holds all of the bytes or none
             try:
                 with self.fs.open_output_stream(final) as fh:
                     fh.write(data)
             except OSError as exc:
-                raise StoreError(f"store {self.uri}: cannot write {final} ({describe(exc)})") from None
+                raise StoreError(f"store {self.uri}: cannot write {final} ({first_line(exc)})") from None
             return
+        tmp = self._tmp_beside(final)
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -497,7 +500,7 @@ class DatasetStore:
     def publish(self, name: str, files: list[FileEntry], parents: list[str], statistics: dict,
                 provenance: dict, created_at: str) -> str:
         """Write the manifest of a new version (exclusive create); returns its id ``name@vN``."""
-        directory = self._dir(name)
+        check_name(name)
         resolved = [self.resolve(p) for p in parents]
         inherited: list[FileEntry] = []
         for parent in resolved:
@@ -513,7 +516,7 @@ class DatasetStore:
                                 sum(f.rows for f in all_files), sum(f.episodes for f in all_files),
                                 sum(f.bytes for f in all_files), SCHEMA_VERSION, statistics,
                                 provenance)
-            if self._create_exclusive(f"{directory}/manifests/v{version}.json", manifest.to_json()):
+            if self.commit_manifest(manifest):
                 crash_point("store:after-manifest")
                 return manifest.id
         raise StoreError(f"could not allocate a version of {name} (too much contention)")
@@ -526,7 +529,7 @@ class DatasetStore:
             except ObjectStoreError as exc:
                 raise StoreError(str(exc)) from None
 
-        tmp = f"{Path(path).parent.parent}/tmp/{os.getpid()}-{os.urandom(4).hex()}.json"
+        tmp = self._tmp_beside(path)
         with open(tmp, "w") as fh:
             fh.write(text)
             fh.flush()

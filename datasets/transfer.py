@@ -46,12 +46,14 @@ def copy_version(src: DatasetStore, dst: DatasetStore, text: str) -> Transfer:
         raise StoreError(f"source and destination are the same store ({src.uri})")
     ident = src.resolve(text)
     chain = [(v, src.manifest(v)) for v in _ancestors(src, ident)]
+    published = {name: set(dst.versions(name)) for name in {v.name for v, _ in chain}}   # one listing each
+    there = {v for v, _ in chain if v.version in published[v.name]}
     for version, manifest in chain:                     # refuse a conflict before writing anything
-        if dst.has_version(version) and dst.manifest(version).to_json() != manifest.to_json():
+        if version in there and dst.manifest(version).to_json() != manifest.to_json():
             raise StoreError(f"{version} exists in {dst.uri} with other content; nothing was copied")
     done = Transfer(str(ident))
     for version, manifest in chain:
-        if dst.has_version(version):
+        if version in there:
             done.present.append(str(version))
             continue
         for entry in manifest.files:
