@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
-from safelane.core.errors import ConfigError, SafelaneError
+from safelane.core.errors import ConfigError, SafelaneError, first_line
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
@@ -339,7 +339,7 @@ def risk_threshold(predictor: FrozenPredictor, data: LoadedData, index: np.ndarr
     """
     batch = data.windows.get(index)
     labels = (static_margin(batch.targets, data.highway) <= 0).any(axis=1)
-    scores = predict_all(predictor, batch.states, batch.actions, risk=True)[:, -1]
+    scores = predict_all(predictor, batch.states, batch.actions, risk=True)[1][:, -1]
     return {**threshold_for_precision(labels, scores, precision), "split": "validation"}
 
 
@@ -406,8 +406,7 @@ def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
             log_every_n_steps=50)
     except MisconfigurationException as exc:
 
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"accelerator {cfg.accelerator}: {first}") from None
+        raise ConfigError(f"accelerator {cfg.accelerator}: {first_line(exc)}") from None
     return trainer, best
 
 
@@ -432,40 +431,43 @@ class _quiet_lightning:
             lg.setLevel(level)
 
 
-def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray, risk: bool = False
-                ) -> np.ndarray:
+def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray, risk: bool = False):
     """Predictions for many windows, in chunks of :data:`PREDICT_CHUNK`.
 
-    States ``(n, k, 20)``, or with ``risk`` the risk head's ``(n, k + 1)`` probabilities.
+    States ``(n, k, 20)``; with ``risk``, the pair of them and the risk head's ``(n, k + 1)``
+    probabilities, both from one encoding of each window.
     """
-    k = predictor.model.config.horizon
-    shape = (len(states), k + 1) if risk else (len(states), k, states.shape[2])
-    out = np.empty(shape, dtype=np.float32)
-    predict = predictor.predict_risk if risk else predictor.predict
-    for start in range(0, len(states), PREDICT_CHUNK):
-        stop = start + PREDICT_CHUNK
-        out[start:stop] = predict(states[start:stop], actions[start:stop])
-    return out
+    if risk:
+        return in_chunks(predictor.predict_with_risk, states, actions)
+    return in_chunks(lambda s, a: (predictor.predict(s, a),), states, actions)[0]
+
+
+def predict_modes_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`FrozenPredictor.predict_modes` for many windows, in chunks of :data:`PREDICT_CHUNK`."""
+    return in_chunks(predictor.predict_modes, states, actions)  # type: ignore[return-value]
+
+
+def in_chunks(call, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``call(states, actions)`` (which returns a tuple of arrays) over chunks, each output concatenated."""
+    parts = [call(states[i:i + PREDICT_CHUNK], actions[i:i + PREDICT_CHUNK])
+             for i in range(0, max(len(states), 1), PREDICT_CHUNK)]
+    return tuple(np.concatenate(outputs) for outputs in zip(*parts, strict=True))
 
 
 def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray,
                      info: dict[str, Any]) -> dict[str, Any]:
     """The accuracy report of ``predictor`` and both baselines on the windows ``index`` of ``data``."""
     batch = data.windows.get(index)
-    predictions = {"model": predict_all(predictor, batch.states, batch.actions),
+    if predictor.has_risk_head:
+        model, risk = predict_all(predictor, batch.states, batch.actions, risk=True)
+    else:
+        model, risk = predict_all(predictor, batch.states, batch.actions), None
+    predictions = {"model": model,
                    **baseline_predictions(batch.states, batch.targets.shape[1], data.highway, batch.actions)}
-    risk = predict_all(predictor, batch.states, batch.actions, risk=True) if predictor.has_risk_head else None
     modes = predict_modes_all(predictor, batch.states, batch.actions) if predictor.modes > 1 else None
     return build_report(predictions, batch.states, batch.targets, data.highway, info,
                         data.oracle_windows(index), risk, modes)
-
-
-def predict_modes_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:meth:`FrozenPredictor.predict_modes` for many windows, in chunks of :data:`PREDICT_CHUNK`."""
-    parts = [predictor.predict_modes(states[i:i + PREDICT_CHUNK], actions[i:i + PREDICT_CHUNK])
-             for i in range(0, len(states), PREDICT_CHUNK)]
-    return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))  # type: ignore[return-value]
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
