@@ -5,6 +5,9 @@ passes ``crash_point(NAME)``. Names are listed where they are passed (``before-r
 ``after-replace:FILE``, ``store:...``, ``train:step``, ``stage:...``); without the variable the call
 costs one dictionary lookup. The tests use it to prove that a run killed at any of these points
 recovers on its rerun to what an uninterrupted run produces.
+
+With ``SAFELANE_CRASH_ONCE=FILE`` as well, the kill happens only in the first process to create
+``FILE``: a Ray worker killed at a crash point is restarted and must then get past it.
 """
 
 from __future__ import annotations
@@ -24,5 +27,16 @@ def crash_point(name: str) -> None:
     if target != name:
         return
     _passes[name] = _passes.get(name, 0) + 1
-    if _passes[name] == int(nth):
+    if _passes[name] == int(nth) and _first_to_claim(os.environ.get("SAFELANE_CRASH_ONCE")):
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _first_to_claim(marker: str | None) -> bool:
+    """True without a marker file, else whether this process created it (exclusively)."""
+    if not marker:
+        return True
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True

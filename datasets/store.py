@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import re
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -60,6 +61,10 @@ DEFAULT_STORE = "data"
 def store_root(store: str | None) -> str:
     """``store``, else $SAFELANE_STORE, else ./data."""
     return store or os.environ.get("SAFELANE_STORE") or DEFAULT_STORE
+
+
+HOST_TAG = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:63] or "host"
+"""This host's name in temporaries (letters and digits only)."""
 
 
 class StoreError(SafelaneError):
@@ -162,6 +167,8 @@ class DatasetStore:
         except ObjectStoreError as exc:
             raise StoreError(str(exc)) from None
         self.local = self.s3 is None
+        self.location = self.root if self.local else str(root)
+        """What opens this very store in another process: the absolute path, or the URI as given."""
         if self.s3 is not None and not self._exists(self.s3.bucket):
             raise StoreError(f"store {self.uri}: bucket {self.s3.bucket!r} does not exist (or is not visible "
                              "with these credentials)")
@@ -197,8 +204,13 @@ class DatasetStore:
 
     @staticmethod
     def _tmp_beside(path: str) -> str:
-        """A fresh temporary in the ``tmp`` directory of the dataset holding ``path`` (pid in the name)."""
-        return f"{Path(path).parent.parent}/tmp/{os.getpid()}-{os.urandom(4).hex()}{Path(path).suffix}"
+        """A fresh temporary in the ``tmp`` directory of the dataset holding ``path``.
+
+        Its name starts with the writer's process id and host (``PID-HOST-RANDOM``), so only the
+        host that wrote it judges whether its writer is gone (on a filesystem shared by Ray nodes).
+        """
+        name = f"{os.getpid()}-{HOST_TAG}-{os.urandom(4).hex()}{Path(path).suffix}"
+        return f"{Path(path).parent.parent}/tmp/{name}"
 
     @property
     def uri(self) -> str:
@@ -544,11 +556,16 @@ class DatasetStore:
             Path(tmp).unlink(missing_ok=True)
 
     def _clean_stale_tmp(self, directory: str) -> None:
-        """Remove temporaries of publishers that are no longer running (crashed or killed)."""
+        """Remove temporaries of this host's publishers that are no longer running (crashed or killed).
+
+        Another host's temporaries are left alone (its process ids mean nothing here): ``datasets gc``
+        removes them after the grace period.
+        """
         tmp_dir = f"{directory}/tmp"
         for info in self.fs.get_file_info(pafs.FileSelector(tmp_dir)):
-            pid = info.base_name.split("-", 1)[0]
-            if pid.isdigit() and not pid_alive(int(pid)):
+            pid, _, rest = info.base_name.partition("-")
+            host = rest.rsplit("-", 1)[0] if "-" in rest else HOST_TAG  # no host: an older name
+            if pid.isdigit() and host == HOST_TAG and not pid_alive(int(pid)):
                 try:
                     self.fs.delete_file(info.path)
                 except FileNotFoundError:  # another publisher cleaned it first

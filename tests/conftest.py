@@ -73,3 +73,19 @@ def bucket(s3_server, request):
     name = re.sub(r"[^a-z0-9-]", "-", request.node.name.lower())[:50].strip("-") + "-b"
     boto3.client("s3", endpoint_url=s3_server).create_bucket(Bucket=name)
     return f"s3://{name}"
+
+
+@pytest.fixture(scope="session")
+def ray_runtime():
+    """One real Ray runtime (2 CPUs, no dashboard) for the test session, shut down after.
+
+    Yields its address: commands run in this process use it as it is; a subprocess joins it with
+    ``--ray-address``.
+    """
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()

@@ -5,27 +5,30 @@ from __future__ import annotations
 import json
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from safelane.core.episode import EpisodeData
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.options import Command, Session, flatten
 from safelane.datasets.ids import check_name, parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
-from safelane.datasets.store import DatasetStore, StoreError, store_root
+from safelane.datasets.store import DatasetStore, FileEntry, StoreError, store_root
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
-from safelane.rl.highway.config import HighwayConfig
 
+from .backend import DEFAULT_EPISODES_PER_SHARD, INLINE, BackendConfig, Shard, map_shards, plan_shards
 from .checkpoint import checkpoint_sha256
-from .evaluate import load_agents, rule_policy
+from .evaluate import NamedPolicy, load_agents, rule_policy
 from .train_agent import CHECKPOINT_STEM
 
 MAX_ORACLE_SAMPLES = 4096
@@ -53,7 +56,11 @@ class CollectConfig:
     seed: int = 0
     """Environment b is seeded seed + b."""
     num_envs: int = 256
-    """Environments per batch."""
+    """Environments per batch (per shard)."""
+    episodes_per_shard: int = DEFAULT_EPISODES_PER_SHARD
+    """Episodes per shard: one batched simulator and one data file each; shard i's environments are
+    seeded ``seed + i x num_envs + b``. The version's bytes depend on this, not on the backend or the
+    number of workers."""
     oracle_samples: int = 0
     """Simulator copies per recorded step for the oracle columns (``oracle_p_within``, ``oracle_p_step``,
     ``oracle_mean_future``; docs/datasets.md); 0 records none. Each step then costs ``samples x
@@ -73,6 +80,8 @@ class CollectConfig:
             raise ConfigError(f"num_envs must be >= 1, got {self.num_envs}")
         if self.episodes <= 0:
             raise ConfigError(f"episodes must be > 0, got {self.episodes}")
+        if self.episodes_per_shard < 1:
+            raise ConfigError(f"episodes_per_shard must be >= 1, got {self.episodes_per_shard}")
         if self.policy == "agent" and self.agent is None:
             raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -89,12 +98,15 @@ class CollectConfig:
         return {"samples": self.oracle_samples, "horizon": self.oracle_horizon, "seed": self.seed}
 
 
-def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True) -> str:
-    """Record the episodes and publish them; returns the new version id.
+def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True,
+            backend: BackendConfig = INLINE) -> str:
+    """Record the episodes shard by shard and publish them; returns the new version id.
 
     The parent (a bare name means its latest version) is resolved once, at the start: the new
     version's episode ids, statistics and parent link all refer to that exact version, whatever is
-    published meanwhile.
+    published meanwhile. Each shard (:func:`~safelane.training.backend.plan_shards`) is written as
+    one data file as soon as it is recorded, inline or by a Ray worker; the manifest naming them all
+    is written last, by this process, so the version's bytes do not depend on the backend.
     """
     if cfg.publish_key is not None:
         done = store.find_published(cfg.dataset, cfg.publish_key)
@@ -112,30 +124,12 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
     else:
         named = load_agents(Path(cfg.agent))[0]
         checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
-    highway: HighwayConfig = named.highway
-    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
-    with tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.dataset}", disable=not progress,
-              leave=False) as bar:
-        start, transitions = time.perf_counter(), 0
-
-        def on_episode(episode) -> None:
-            nonlocal transitions
-            transitions += len(episode.reward)
-            bar.update(1)
-            rate = transitions / max(time.perf_counter() - start, 1e-9)
-            bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
-
-        oracle = None if cfg.oracle_samples == 0 else Oracle(
-            named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.epsilon)
-        episodes = record_episodes(named.policy, cfg.episodes, highway, cfg.num_envs, cfg.seed,
-                                   shield=shield, epsilon=cfg.epsilon, on_episode=on_episode, oracle=oracle)
-    crash_point("collect:recorded")
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
-    columns, bounds = episodes_to_columns(episodes, first_id)
-    entry = store.write_file(cfg.dataset, columns, bounds)
+    parts = _record_shards(cfg, named, store, first_id, backend, progress)
+    crash_point("collect:recorded")
     provenance = {
         "command": command, "config": asdict(cfg), "policy": named.name, "seed": cfg.seed,
-        "policy_checkpoint_sha256": checkpoint_sha, "highway": highway.to_dict(),
+        "policy_checkpoint_sha256": checkpoint_sha, "highway": named.highway.to_dict(),
         "code_version": code_version(),
     }
     if cfg.oracle_samples:
@@ -144,12 +138,89 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         provenance["publish_key"] = cfg.publish_key
     created = datetime.now(UTC).isoformat(timespec="seconds")
     parents = [str(parent_id)] if parent_id is not None else []
-    stats_columns = columns
-    if parent_id is not None:  # statistics describe the whole version, inherited rows included
-        names = ("state", "reward", "action", "override", "collision", "truncated")
-        inherited = store.read_arrays(parent_id, names)
-        stats_columns = {n: np.concatenate([inherited[n], np.asarray(columns[n])]) for n in names}
-    return store.publish(cfg.dataset, [entry], parents, statistics(stats_columns), provenance, created)
+    # statistics describe the whole version, inherited rows included
+    blocks = [store.read_arrays(parent_id, STATS_COLUMNS)] if parent_id is not None else []
+    blocks += [part.stats_columns for part in parts]
+    stats_columns = {n: np.concatenate([np.asarray(b[n]) for b in blocks]) for n in STATS_COLUMNS}
+    return store.publish(cfg.dataset, [part.entry for part in parts], parents, statistics(stats_columns),
+                         provenance, created)
+
+
+STATS_COLUMNS = ("state", "reward", "action", "override", "collision", "truncated")
+"""The columns a version's statistics are computed from."""
+
+
+@dataclass(frozen=True)
+class ShardPart:
+    """What recording one shard returns to the publisher."""
+
+    entry: FileEntry
+    """Its data file, already in the store."""
+    stats_columns: dict[str, np.ndarray]
+    """Its :data:`STATS_COLUMNS`."""
+
+
+@dataclass(frozen=True)
+class _Recorder:
+    """A worker's state for recording shards (built once per worker)."""
+
+    cfg: CollectConfig
+    named: NamedPolicy
+    store: DatasetStore
+    first_id: int
+    shield: HandcraftedSafety | None
+    oracle: Oracle | None
+    on_episode: Callable[[EpisodeData], None] | None
+
+
+def _recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_id: int,
+              on_episode: Callable[[EpisodeData], None] | None = None) -> _Recorder:
+    """The state a worker records shards with; opens the store at ``location`` itself."""
+    shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None
+    oracle = None if cfg.oracle_samples == 0 else Oracle(
+        named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.epsilon)
+    return _Recorder(cfg, named, DatasetStore(location), first_id, shield, oracle, on_episode)
+
+
+def record_shard(rec: _Recorder, shard: Shard) -> ShardPart:
+    """Record one shard's episodes and write them as one data file."""
+    cfg = rec.cfg
+    episodes = record_episodes(rec.named.policy, shard.episodes, rec.named.highway, cfg.num_envs,
+                               shard.seed, shield=rec.shield, epsilon=cfg.epsilon,
+                               on_episode=rec.on_episode, oracle=rec.oracle)
+    crash_point("collect:shard")
+    columns, bounds = episodes_to_columns(episodes, rec.first_id + shard.first_episode)
+    entry = rec.store.write_file(cfg.dataset, columns, bounds)
+    return ShardPart(entry, {n: np.asarray(columns[n]) for n in STATS_COLUMNS})
+
+
+def _record_shards(cfg: CollectConfig, named: NamedPolicy, store: DatasetStore, first_id: int,
+                   backend: BackendConfig, progress: bool) -> list[ShardPart]:
+    """Every shard's part, in shard order, with a progress bar of episodes and transitions/s."""
+    shards = plan_shards(cfg.episodes, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
+    with tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.dataset}", disable=not progress,
+              leave=False) as bar:
+        start, transitions = time.perf_counter(), 0
+
+        def advance(episodes: int, steps: int) -> None:
+            nonlocal transitions
+            transitions += steps
+            bar.update(episodes)
+            rate = transitions / max(time.perf_counter() - start, 1e-9)
+            bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
+
+        inline = backend.backend == "inline"
+        setup = partial(_recorder, store.location, named, cfg, first_id,
+                        (lambda e: advance(1, len(e.reward))) if inline else None)
+        on_result = None if inline else lambda i, part: advance(shards[i].episodes, part.entry.rows)
+        return map_shards(backend, setup, record_shard, shards, on_result, forward_env=FORWARDED_ENV)
+
+
+FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN",
+                 "AWS_REGION", "AWS_DEFAULT_REGION", "AWS_PROFILE", "SAFELANE_CRASH_AT",
+                 "SAFELANE_CRASH_ONCE")
+"""Environment variables a Ray worker gets from the command that started it (if set there): where
+the store is and how to sign in to it, and the fault suite's crash points."""
 
 
 def _check_oracle_matches(cfg: CollectConfig, parent: object, recorded: object) -> None:
@@ -187,12 +258,15 @@ class CollectOptions:
     """What is recorded, and into which dataset."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
+    scale_out: BackendConfig = flatten(default_factory=BackendConfig)
+    """Where the shards are recorded (the version is the same for every choice)."""
 
 
 def run_command(options: CollectOptions, session: Session):
     """``safelane collect``: record and publish; returns the new version's manifest."""
     store = DatasetStore(store_root(options.store))
-    version = collect(options.collection, store, command=session.command_line, progress=session.progress)
+    version = collect(options.collection, store, command=session.command_line, progress=session.progress,
+                      backend=options.scale_out)
     return store.manifest(version)
 
 

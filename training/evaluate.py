@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -20,12 +22,13 @@ from tqdm.auto import tqdm
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
-from safelane.rl.agent.evaluation import overall, run_episodes
+from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
 from safelane.rl.agent.qnet import N_PARAMS
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import GreedyQPolicy, Policy, RulePolicy
 
+from .backend import DEFAULT_EPISODES_PER_SHARD, INLINE, BackendConfig, Shard, map_shards, plan_shards
 from .checkpoint import CheckpointError, load_checkpoint
 from .plots import collision_bars
 from .train_agent import CHECKPOINT_STEM, TrainAgentConfig
@@ -42,9 +45,14 @@ class EvaluateConfig:
     seed: int = 0
     """Episode b at a density is seeded seed + b (the same traffic for every policy)."""
     num_envs: int = 256
-    """Environments per batch."""
+    """Environments per batch (per shard)."""
+    episodes_per_shard: int = DEFAULT_EPISODES_PER_SHARD
+    """Episodes per shard of each density: shard i's environments are seeded ``seed + i x num_envs
+    + b``. The rows depend on this, not on the backend or the number of workers."""
 
     def __post_init__(self) -> None:
+        if self.episodes_per_shard < 1:
+            raise ConfigError(f"episodes_per_shard must be >= 1, got {self.episodes_per_shard}")
         if self.episodes < len(self.traffic) or self.episodes <= 0:
             raise ConfigError(f"episodes must be >= the number of densities ({len(self.traffic)}), "
                               f"got {self.episodes}")
@@ -83,24 +91,64 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
                         spec.variant != "none", cfg.highway) for i, spec in enumerate(cfg.specs())]
 
 
-def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True) -> list[dict]:
-    """One row per (policy, density)."""
-    rows = []
+def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,
+             backend: BackendConfig = INLINE) -> list[dict]:
+    """One row per (policy, density).
+
+    Each density's episodes are cut into fixed shards (:func:`~safelane.training.backend.plan_shards`)
+    run inline or on Ray workers; a row merges its shards' episodes in shard order, so the rows are
+    the same for every backend and number of workers.
+    """
     per_density = cfg.episodes // len(cfg.traffic)
+    shards = plan_shards(per_density, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
+    tasks = [EvalTask(p, n, shard) for p in range(len(policies)) for n in cfg.traffic for shard in shards]
     bar = tqdm(total=per_density * len(cfg.traffic) * len(policies), unit="ep", desc="evaluate",
                disable=not progress, leave=False)
-    for named in policies:
-        for n in cfg.traffic:
-            highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=n,
-                                                              count_max=n))
-            shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
-            result = run_episodes(named.policy, per_density, highway, cfg.num_envs, cfg.seed,
-                                  on_episode=lambda _: bar.update(1), shield=shield)
-            stats = overall(result.episodes)
-            rows.append({"policy": named.name, "traffic": n, "shield": named.shielded,
-                         **{k: v for k, v in stats.to_dict().items() if k != "label"}})
+    inline = backend.backend == "inline"
+    setup = partial(_Evaluator, policies, cfg.num_envs, (lambda _: bar.update(1)) if inline else None)
+    on_result = None if inline else lambda i, records: bar.update(len(records))
+    results = map_shards(backend, setup, evaluate_shard, tasks, on_result)
     bar.close()
+    merged: dict[tuple[int, int], list[EpisodeRecord]] = {}
+    for task, records in zip(tasks, results, strict=True):
+        merged.setdefault((task.policy, task.traffic), []).extend(records)
+    rows = []
+    for (p, n), records in merged.items():
+        named = policies[p]
+        stats = overall(records)
+        rows.append({"policy": named.name, "traffic": n, "shield": named.shielded,
+                     **{k: v for k, v in stats.to_dict().items() if k != "label"}})
     return rows
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    """One shard of one policy's episodes at one density."""
+
+    policy: int
+    """Index of the policy."""
+    traffic: int
+    """Traffic vehicles of every episode."""
+    shard: Shard
+    """Which of the density's episodes."""
+
+
+class _Evaluator:
+    """A worker's state for evaluation: the policies to evaluate."""
+
+    def __init__(self, policies: list[NamedPolicy], num_envs: int,
+                 on_episode: Callable[[EpisodeRecord], None] | None = None) -> None:
+        self.policies, self.num_envs, self.on_episode = policies, num_envs, on_episode
+
+
+def evaluate_shard(ev: _Evaluator, task: EvalTask) -> list[EpisodeRecord]:
+    """The episodes of one shard (the handcrafted shield active for shielded policies)."""
+    named = ev.policies[task.policy]
+    n = task.traffic
+    highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=n, count_max=n))
+    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    return run_episodes(named.policy, task.shard.episodes, highway, ev.num_envs, task.shard.seed,
+                        on_episode=ev.on_episode, shield=shield).episodes
 
 
 def write_report(rows: list[dict], out_dir: Path, cfg: EvaluateConfig) -> None:
@@ -152,6 +200,8 @@ class EvaluateOptions:
     """Report directory (default AGENT/eval, or runs/eval-rule)."""
     evaluation: EvaluateConfig = flatten(default_factory=EvaluateConfig)
     """The density grid and episodes."""
+    scale_out: BackendConfig = flatten(default_factory=BackendConfig)
+    """Where the shards run (the rows are the same for every choice)."""
 
 
 @dataclass(frozen=True)
@@ -173,7 +223,7 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     default_out = Path(options.agent[0]) / "eval" if options.agent else Path("runs/eval-rule")
     out = check_directory(Path(options.out) if options.out else default_out, "out")
-    rows = evaluate(policies, options.evaluation, progress=session.progress)
+    rows = evaluate(policies, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
     write_text_atomic(out / OPTIONS_FILE, dump_config(options))
     return EvaluateResult(rows, str(out))

@@ -96,7 +96,7 @@ def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per tr
         ci = [sel[d]["collision_ci95"] if d in sel and sel[d]["collision_ci95"] else (np.nan, np.nan)
               for d in densities]
         lo, hi = np.array([c[0] for c in ci]), np.array([c[1] for c in ci])
-        err = None if np.isnan(lo).all() else np.vstack([rate - lo, hi - rate])
+        err = None if np.isnan(lo).all() else np.clip(np.vstack([rate - lo, hi - rate]), 0.0, None)
         ax.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, label=policy, yerr=err, capsize=3)
     ax.set_xticks(x, [str(d) for d in densities])
     ax.set_xlabel("traffic vehicles")

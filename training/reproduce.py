@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -27,6 +28,7 @@ from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.datasets.store import DatasetStore
 
+from .backend import INLINE, BackendConfig, map_shards
 from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .evaluate import write_report as write_evaluation
@@ -111,11 +113,16 @@ class StagesRecord:
 
 
 def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
-              log: Callable[[str], None] = print, options: str | None = None) -> dict[str, Any]:
+              log: Callable[[str], None] = print, options: str | None = None,
+              backend: BackendConfig = INLINE) -> dict[str, Any]:
     """Run (or resume) every stage; returns the contents of stages.json.
 
     ``options`` (the effective command options, YAML) is written as ``config.yaml`` once the stage
-    record has accepted this invocation's settings.
+    record has accepted this invocation's settings. With the Ray backend the training runs are Ray
+    tasks (``handcrafted`` and ``none`` side by side, then ``both`` after the predictor; each
+    variant's seeds stay one vectorised run), and collection and evaluation run their shards on Ray
+    workers; every output equals the inline run's. ``OUT`` must then be on a filesystem the workers
+    share.
     """
     out = check_directory(out, "--out")
     scale = cfg.resolved()
@@ -128,19 +135,30 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     store = DatasetStore(out / "store")
     runs = out / "agents"
 
+    on_ray = backend.backend == "ray"
+    trainer = partial(_VariantTrainer, scale, runs)
+    beside: dict[str, dict[str, Any]] = {}  # none, trained on Ray beside handcrafted
+
     def train(variant: str, predictor: str | None = None) -> dict[str, Any]:
-        run_dir = runs / variant
-        tcfg = TrainAgentConfig(safety=variant, episodes=scale.episodes, num_seeds=scale.seeds,
-                                eval_every=scale.eval_every, predictor=predictor)
-        summary = train_stage(tcfg, run_dir, progress)
-        return {"run_dir": str(run_dir), "env_steps": sum(summary.env_steps),
-                "env_steps_per_s": round(summary.env_steps_per_s, 1)}
+        if variant in beside:
+            return beside.pop(variant)
+        tasks = [TrainTask(variant, predictor)]
+        if on_ray and variant == "handcrafted" and "none" not in done:  # needs no predictor either
+            tasks.append(TrainTask("none"))
+        if on_ray:
+            results = map_shards(backend, trainer, train_variant, tasks)
+        else:
+            results = [train_variant(trainer(progress), tasks[0])]
+        for task, result in zip(tasks, results, strict=True):
+            result["run_dir"] = str(runs / task.variant)
+        beside.update(zip([t.variant for t in tasks[1:]], results[1:], strict=True))
+        return results[0]
 
     stages.run(done, "handcrafted", lambda: train("handcrafted"), log)
     dataset = stages.run(done, "collect", lambda: {"dataset": collect(
         CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes, agent=str(runs / "handcrafted"),
                       seed=10_000_000, publish_key="reproduce:collect"), store, command="reproduce",
-        progress=progress)}, log)["dataset"]
+        progress=progress, backend=backend)}, log)["dataset"]
 
     predictor = stages.run(done, "fit", lambda: asdict(fit_rnn(
         FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store, out / "predictor",
@@ -151,7 +169,7 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     def run_evaluation() -> dict[str, Any]:
         ecfg = EvaluateConfig(episodes=scale.eval_episodes)
         policies = [p for v in ("none", "handcrafted", "both") for p in load_agents(runs / v)]
-        rows = evaluate(policies, ecfg, progress=progress)
+        rows = evaluate(policies, ecfg, progress=progress, backend=backend)
         write_evaluation(rows, out / "eval", ecfg)
         write_text_atomic(out / "eval" / "rows.json", json.dumps(rows, indent=1))
         return {"dir": str(out / "eval"), "policies": len(policies)}
@@ -165,6 +183,33 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
 
 
 @dataclass(frozen=True)
+class TrainTask:
+    """One variant's training run (all of its seeds)."""
+
+    variant: str
+    """``none``, ``handcrafted`` or ``both``."""
+    predictor: str | None = None
+    """The frozen predictor of ``both``."""
+
+
+class _VariantTrainer:
+    """What a worker trains variants with: the scale and where the runs go."""
+
+    def __init__(self, scale: Scale, runs: Path, progress: bool = False) -> None:
+        self.scale, self.runs, self.progress = scale, runs, progress
+
+
+def train_variant(trainer: _VariantTrainer, task: TrainTask) -> dict[str, Any]:
+    """Train (or resume) ``runs/VARIANT`` to the scale's episodes; its stage outputs but ``run_dir``."""
+    scale = trainer.scale
+    tcfg = TrainAgentConfig(safety=task.variant, episodes=scale.episodes, num_seeds=scale.seeds,
+                            eval_every=scale.eval_every, predictor=task.predictor)
+    summary = train_stage(tcfg, trainer.runs / task.variant, trainer.progress)
+    return {"env_steps": sum(summary.env_steps),
+            "env_steps_per_s": round(summary.env_steps_per_s, 1)}
+
+
+@dataclass(frozen=True)
 class ReproduceOptions:
     """Options of ``safelane reproduce``."""
 
@@ -172,12 +217,14 @@ class ReproduceOptions:
     """Output directory (resumed if it exists)."""
     reproduction: ReproduceConfig = flatten(default_factory=ReproduceConfig)
     """The scale."""
+    scale_out: BackendConfig = flatten(default_factory=BackendConfig)
+    """Where training runs, collection and evaluation run (the outputs are the same for every choice)."""
 
 
 def run_command(options: ReproduceOptions, session: Session) -> dict[str, Any]:
     """``safelane reproduce``: run or resume every stage; returns stages.json."""
     return reproduce(options.reproduction, options.out, progress=session.progress, log=session.log,
-                     options=dump_config(options))
+                     options=dump_config(options), backend=options.scale_out)
 
 
 def render(stages: dict[str, Any], options: ReproduceOptions) -> str:

@@ -141,6 +141,18 @@ def test_a_publisher_that_loses_the_cleanup_race_carries_on(store, monkeypatch):
     assert not (tmp / "999999999-dead.parquet").exists()
 
 
+def test_only_this_hosts_dead_temporaries_are_cleaned(store):
+    """On a filesystem shared by several hosts, another host's process ids mean nothing here."""
+    from safelane.datasets.store import HOST_TAG
+
+    tmp = Path(store.root) / "r" / "tmp"
+    ours, theirs = tmp / f"999999999-{HOST_TAG}-ab12.parquet", tmp / "999999999-otherhost-ab12.parquet"
+    ours.write_bytes(b"x")
+    theirs.write_bytes(b"x")
+    rule_collect(store, seed=8)
+    assert not ours.exists() and theirs.exists()
+
+
 
 def test_import_refuses_steps_out_of_order_and_interleaved_episodes(store, tmp_path):
     from safelane.datasets.mcap import export_mcap

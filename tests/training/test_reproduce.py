@@ -87,3 +87,22 @@ def test_train_agent_both_needs_a_matching_predictor(tmp_path, capsys, extra, me
                        "--run-dir", str(tmp_path / "run"), "--no-progress")
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run" / "checkpoint.json").exists()
+
+
+@pytest.mark.slow
+def test_reproduce_on_ray_writes_the_claims_and_tables_of_the_inline_run(tmp_path, capsys, ray_runtime):
+    files = ("report.md", "claims.json", "eval/evaluation.csv", "eval/rows.json", "predictor/report.json")
+    outputs = {}
+    for backend in ("inline", "ray"):
+        out = tmp_path / backend
+        code, stdout, err = run(capsys, "reproduce", "--seeds", "2", "--episodes", "4", "--collect-episodes",
+                                "20", "--eval-episodes", "10", "--out", str(out), "--no-progress",
+                                "--backend", backend, "--workers", "2")
+        assert code == 0, err
+        outputs[backend] = {f: (out / f).read_bytes() for f in files}
+        report = json.loads(outputs[backend].pop("predictor/report.json"))
+        assert report.pop("predictor") == str(out / "predictor" / "predictor.safetensors")
+        outputs[backend]["predictor report"] = report
+        stages = json.loads((out / "stages.json").read_text())
+        assert list(stages["done"]) == ["handcrafted", "collect", "fit", "none", "both", "evaluate", "report"]
+    assert outputs["ray"] == outputs["inline"]

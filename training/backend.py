@@ -1,0 +1,116 @@
+"""Where rollout work runs: inline in this process, or on Ray actors (``--backend ray``).
+
+Rollouts are cut into fixed shards of episodes (:func:`plan_shards`) whose layout depends only on the
+episodes asked for, ``episodes_per_shard``, ``num_envs`` and the seed, never on the worker count; each
+shard is one batched simulator of its own seeds and exploration stream. A shard's result therefore
+depends only on the shard, and :func:`map_shards` returns the results in shard order whichever worker
+ran which shard: a dataset collected with 1, 2 or 64 Ray workers has the bytes of the inline one.
+
+Ray is imported only when the Ray backend runs (``safelane[scale]``).
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar
+
+from safelane.core.errors import ConfigError
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+DEFAULT_EPISODES_PER_SHARD = 1024
+"""Episodes per shard unless a command sets it (a collection or evaluation up to this size is one
+batch, as before sharding)."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Where shards of rollouts run (results are the same for every choice)."""
+
+    backend: Literal["inline", "ray"] = "inline"
+    """``inline`` (this process, one shard after the other) or ``ray`` (Ray actors, one shard each at
+    a time; needs ``pip install 'safelane[scale]'``)."""
+    workers: int = 2
+    """Ray actors (one CPU each) with ``--backend ray``."""
+    ray_address: str | None = None
+    """Ray cluster to join (``HOST:PORT`` of its head, ``ray://HOST:PORT`` or ``auto``); default: a
+    local Ray runtime with ``workers`` CPUs, started for this command and stopped after it."""
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
+        if self.backend == "inline" and self.ray_address is not None:
+            raise ConfigError("ray_address needs backend 'ray'")
+
+
+INLINE = BackendConfig()
+"""The default backend: this process."""
+
+
+@dataclass(frozen=True)
+class Shard:
+    """A fixed slice of a rollout's episodes."""
+
+    index: int
+    """Position of the shard (its results come at this place)."""
+    first_episode: int
+    """Episodes of the rollout before this shard."""
+    episodes: int
+    """Episodes in the shard."""
+    seed: int
+    """Environment ``b`` of the shard's batch is seeded ``seed + b`` (the rollout's seed plus
+    ``index x num_envs``: no two shards share an environment seed)."""
+
+
+def plan_shards(episodes: int, episodes_per_shard: int, num_envs: int, seed: int) -> list[Shard]:
+    """The shards of ``episodes`` episodes: ``episodes_per_shard`` each, the last one the rest.
+
+    >>> [(s.first_episode, s.episodes, s.seed) for s in plan_shards(10, 4, 2, 100)]
+    [(0, 4, 100), (4, 4, 102), (8, 2, 104)]
+    """
+    if episodes_per_shard < 1:
+        raise ConfigError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+    return [Shard(i, lo, min(episodes_per_shard, episodes - lo), seed + i * num_envs)
+            for i, lo in enumerate(range(0, episodes, episodes_per_shard))]
+
+
+def map_shards(backend: BackendConfig, setup: Callable[[], Any], work: Callable[[Any, T], R],
+               tasks: Sequence[T], on_result: Callable[[int, R], None] | None = None,
+               forward_env: Sequence[str] = ()) -> list[R]:
+    """``[work(setup(), task) for task in tasks]``, inline or on Ray, in task order.
+
+    Args:
+        backend: where to run.
+        setup: builds a worker's state (the policies, a store handle), once per worker.
+        work: runs one task with that state; must not depend on which worker runs it.
+        tasks: the tasks (shards).
+        on_result: called with ``(task index, result)`` as each finishes (progress bars).
+        forward_env: names of environment variables the Ray workers get from this process (those set).
+    """
+    if backend.backend == "ray":
+        from .ray_backend import run_on_ray
+
+        return run_on_ray(backend, setup, work, tasks, on_result, forward_env)
+    state, results = setup(), []
+    for i, task in enumerate(tasks):
+        results.append(work(state, task))
+        if on_result is not None:
+            on_result(i, results[-1])
+    return results
+
+
+def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
+    """Refuse a ``HOST:PORT`` Ray address that nothing listens on (Ray itself waits minutes)."""
+    if address == "auto":
+        return
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise ConfigError(f"ray address {address!r} is not HOST:PORT, ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ConfigError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc})") from None

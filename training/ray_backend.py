@@ -1,0 +1,139 @@
+"""Ray actors for :func:`safelane.training.backend.map_shards` (imported only with ``--backend ray``).
+
+Each actor builds its worker state once (the policies, a store handle, a simulator per shard) and then
+runs one shard at a time; the driver hands the next shard to whichever actor finishes first and puts
+every result at its shard's place. An actor whose process dies is restarted by Ray and the shard it
+was running is run again (``max_restarts`` / ``max_task_retries``): a shard writes only
+content-addressed files, so a repeat writes the same bytes, and nothing is published until the
+driver has every shard.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from safelane.core.errors import SafelaneError
+
+from .backend import BackendConfig, check_ray_address
+
+MAX_RESTARTS = 3
+"""Times a dead worker is restarted (and its shard retried) before the command fails."""
+PINNED_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                  "NUMBA_NUM_THREADS": "1"}
+"""One thread per worker: Ray gives each actor one CPU."""
+
+
+class RayBackendError(SafelaneError):
+    """The Ray backend could not run a shard (a worker died too often, the runtime failed)."""
+
+
+class _Worker:
+    """Holds one worker's state and runs shards with it."""
+
+    def __init__(self, setup: list, cwd: str) -> None:
+        import ray
+        import torch
+
+        torch.set_num_threads(1)
+        if os.path.isdir(cwd):  # relative paths mean what they mean to the command (shared filesystems)
+            os.chdir(cwd)
+        self.state = ray.get(setup[0])()
+
+    def run(self, work: Callable[[Any, Any], Any], task: Any) -> Any:
+        return work(self.state, task)
+
+
+def run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[[Any, Any], Any],
+               tasks: Sequence[Any], on_result: Callable[[int, Any], None] | None,
+               forward_env: Sequence[str]) -> list[Any]:
+    """Run ``work(state, task)`` for every task on ``backend.workers`` actors; results in task order."""
+    import ray
+
+    started = connect(backend)
+    env = {**PINNED_THREADS, **{k: os.environ[k] for k in forward_env if k in os.environ}}
+    worker = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_Worker)
+    # The setup goes to the object store once; the actors get its reference inside a list (Ray then
+    # passes it as it is), and this process holds it until every shard is done, for restarts.
+    setup_ref = ray.put(setup)
+    actors = [worker.options(runtime_env={"env_vars": env}).remote([setup_ref], os.getcwd())
+              for _ in range(min(backend.workers, len(tasks)))]
+    try:
+        return _schedule(actors, work, tasks, on_result)
+    finally:
+        for actor in actors:
+            ray.kill(actor)
+        if started:
+            ray.shutdown()
+
+
+def _schedule(actors: list, work: Callable, tasks: Sequence[Any],
+              on_result: Callable[[int, Any], None] | None) -> list[Any]:
+    """Keep every actor busy with the next task until all are done."""
+    import ray
+
+    results: list[Any] = [None] * len(tasks)
+    waiting = list(range(len(tasks)))[::-1]
+    running: dict[Any, tuple[int, Any]] = {}
+
+    def submit(actor) -> None:
+        i = waiting.pop()
+        running[actor.run.remote(work, tasks[i])] = (i, actor)
+
+    for actor in actors[:len(waiting)]:
+        submit(actor)
+    while running:
+        (ref,), _ = ray.wait(list(running), num_returns=1)
+        i, actor = running.pop(ref)
+        results[i] = _get(ref, i)
+        if on_result is not None:
+            on_result(i, results[i])
+        if waiting:
+            submit(actor)
+    return results
+
+
+def _get(ref, index: int) -> Any:
+    """A task's result; a safelane error raised in the worker is raised here as itself (one line)."""
+    import ray
+    from ray.exceptions import RayActorError, RayError, RayTaskError
+
+    try:
+        return ray.get(ref)
+    except RayTaskError as exc:
+        if isinstance(exc.cause, SafelaneError):
+            raise exc.cause from None
+        raise RayBackendError(f"shard {index} failed in its Ray worker: "
+                              f"{type(exc.cause).__name__}: {exc.cause}") from None
+    except RayActorError:
+        raise RayBackendError(f"shard {index}: its Ray worker died {MAX_RESTARTS + 1} times") from None
+    except RayError as exc:
+        raise RayBackendError(f"shard {index}: Ray failed ({str(exc).strip().splitlines()[0]})") from None
+
+
+def connect(backend: BackendConfig) -> bool:
+    """Join the configured Ray cluster, or start a local runtime; True if this call started it.
+
+    A runtime already initialised in this process (a test session's, a notebook's) is used as it is.
+    """
+    import ray
+
+    address = backend.ray_address
+    if address is not None:
+        check_ray_address(address)
+    if ray.is_initialized():
+        current = ray.get_runtime_context().gcs_address
+        if address not in (None, "auto", current, f"ray://{current}"):
+            raise RayBackendError(f"this process is already connected to the Ray cluster at {current}, "
+                                  f"not {address}")
+        return False
+    if address is not None:
+        try:
+            ray.init(address=address, logging_level="ERROR")
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise RayBackendError(f"cannot join the Ray cluster at {address} "
+                                  f"({str(exc).strip().splitlines()[0]})") from None
+        return True
+    ray.init(num_cpus=backend.workers, include_dashboard=False, logging_level="ERROR")
+    return True
