@@ -173,7 +173,7 @@ class _Recorder:
     on_episode: Callable[[EpisodeData], None] | None
 
 
-def _recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_id: int,
+def shard_recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_id: int,
               on_episode: Callable[[EpisodeData], None] | None = None) -> _Recorder:
     """The state a worker records shards with; opens the store at ``location`` itself."""
     shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None
@@ -210,7 +210,7 @@ def _record_shards(cfg: CollectConfig, named: NamedPolicy, store: DatasetStore, 
             bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
 
         inline = backend.backend == "inline"
-        setup = partial(_recorder, store.location, named, cfg, first_id,
+        setup = partial(shard_recorder, store.location, named, cfg, first_id,
                         (lambda e: advance(1, len(e.reward))) if inline else None)
         on_result = None if inline else lambda i, part: advance(shards[i].episodes, part.entry.rows)
         return map_shards(backend, setup, record_shard, shards, on_result, forward_env=FORWARDED_ENV)
