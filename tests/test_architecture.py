@@ -84,3 +84,16 @@ def test_every_config_field_of_every_command_is_an_option_with_its_docstring(nam
 
 def test_the_command_line_holds_no_option_declarations():
     assert "add_argument" not in (ROOT / "cli.py").read_text()
+
+
+def test_ray_is_imported_only_by_the_ray_backend():
+    """Ray is an optional extra (safelane[scale]): the commands import it only when --backend ray runs."""
+    importers = [str(p.relative_to(ROOT)) for package in ("core", "rl", "datasets", "predictor", "training")
+                 for p in sorted((ROOT / package).rglob("*.py")) if any(m.split(".")[0] == "ray"
+                                                                        for m in _imports(p))]
+    assert importers == ["training/ray_backend.py"]
+    code = ("import sys, safelane.cli, safelane.training.collect, safelane.training.evaluate, "
+            "safelane.training.reproduce; bad = [m for m in sys.modules if m.split('.')[0] == 'ray' "
+            "or m == 'safelane.training.ray_backend']; print(bad); assert not bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

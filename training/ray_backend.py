@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 from safelane.core.errors import SafelaneError
@@ -30,18 +31,22 @@ class RayBackendError(SafelaneError):
 
 
 class _Worker:
-    """Holds one worker's state and runs shards with it."""
+    """Builds one worker's state on its first shard and runs shards with it."""
 
-    def __init__(self, setup: list, cwd: str) -> None:
-        import ray
+    def __init__(self, cwd: str) -> None:
         import torch
 
         torch.set_num_threads(1)
         if os.path.isdir(cwd):  # relative paths mean what they mean to the command (shared filesystems)
             os.chdir(cwd)
-        self.state = ray.get(setup[0])()
+        self.state: Any = None
+        self.built = False
 
-    def run(self, work: Callable[[Any, Any], Any], task: Any) -> Any:
+    def run(self, setup: list, work: Callable[[Any, Any], Any], task: Any) -> Any:
+        if not self.built:  # also after a restart: a restarted actor starts from __init__
+            import ray
+
+            self.state, self.built = ray.get(setup[0])(), True
         return work(self.state, task)
 
 
@@ -54,13 +59,13 @@ def run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
     started = connect(backend)
     env = {**PINNED_THREADS, **{k: os.environ[k] for k in forward_env if k in os.environ}}
     worker = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_Worker)
-    # The setup goes to the object store once; the actors get its reference inside a list (Ray then
-    # passes it as it is), and this process holds it until every shard is done, for restarts.
-    setup_ref = ray.put(setup)
-    actors = [worker.options(runtime_env={"env_vars": env}).remote([setup_ref], os.getcwd())
+    # The setup goes to the object store once; each shard gets its reference inside a list (Ray
+    # passes it as it is, and the worker fetches it on its first shard), held here until all are done.
+    setup_ref = [ray.put(setup)]
+    actors = [worker.options(runtime_env={"env_vars": env}).remote(os.getcwd())
               for _ in range(min(backend.workers, len(tasks)))]
     try:
-        return _schedule(actors, work, tasks, on_result)
+        return _schedule(actors, partial(_call, setup_ref, work), tasks, on_result)
     finally:
         for actor in actors:
             ray.kill(actor)
@@ -68,9 +73,14 @@ def run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
             ray.shutdown()
 
 
-def _schedule(actors: list, work: Callable, tasks: Sequence[Any],
+def _call(setup: list, work: Callable, actor, task: Any):
+    """Start ``work`` on ``task`` in ``actor``; its result's reference."""
+    return actor.run.remote(setup, work, task)
+
+
+def _schedule(actors: list, submit_to: Callable, tasks: Sequence[Any],
               on_result: Callable[[int, Any], None] | None) -> list[Any]:
-    """Keep every actor busy with the next task until all are done."""
+    """Keep every actor busy with the next task (``submit_to(actor, task)``) until all are done."""
     import ray
 
     results: list[Any] = [None] * len(tasks)
@@ -79,7 +89,7 @@ def _schedule(actors: list, work: Callable, tasks: Sequence[Any],
 
     def submit(actor) -> None:
         i = waiting.pop()
-        running[actor.run.remote(work, tasks[i])] = (i, actor)
+        running[submit_to(actor, tasks[i])] = (i, actor)
 
     for actor in actors[:len(waiting)]:
         submit(actor)
