@@ -3,7 +3,9 @@ store, and a predictor fit in one process vs DDP over two.
 
 1. **Collect**: ``--episodes`` episodes of a DDQN greedy policy (fresh weights) behind the handcrafted
    shield, in shards of ``--episodes-per-shard`` (one data file each, local store), inline and on a
-   local Ray runtime with 1 and 2 workers; transitions/s (median of ``--repeats``). Ray's start-up
+   local Ray runtime with 1 and 2 workers; transitions/s (median of ``--repeats``). Inline runs with
+   numba's threads (both cores in its parallel kernels) and pinned to one thread, as a Ray worker is:
+   a worker's throughput is compared with the latter. Ray's start-up
    (``ray.init``) and its per-command cost (actors, a one-shard collect) are timed apart. The
    versions' file hashes are checked equal across backends.
 2. **Storage**: one version of >= ``--rows`` transitions written (publish) and read back in full
@@ -32,6 +34,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # the inline path gets the threads a Ray worker gets
+
+import numba  # noqa: E402
 
 from safelane.datasets.rollouts import episodes_to_columns  # noqa: E402
 from safelane.datasets.store import DatasetStore  # noqa: E402
@@ -78,9 +82,14 @@ def bench_collect(args, work: Path) -> dict:
             ray_backend = BackendConfig(backend="ray", workers=workers)
             tiny_walls = [collect_once(ray_backend, root, named, tiny)[0] for _ in range(args.repeats)]
             out[f"ray{workers}_per_command_s"] = round(statistics.median(tiny_walls), 2)
-        for name, backend in (("inline", BackendConfig()), ("ray1", BackendConfig(backend="ray", workers=1)),
+        for name, backend in (("inline", BackendConfig()), ("inline_1thread", BackendConfig()),
+                              ("ray1", BackendConfig(backend="ray", workers=1)),
                               ("ray2", BackendConfig(backend="ray", workers=2))):
+            threads = numba.get_num_threads()
+            if name == "inline_1thread":  # what one Ray worker gets
+                numba.set_num_threads(1)
             runs = [collect_once(backend, root, named, cfg) for _ in range(args.repeats)]
+            numba.set_num_threads(threads)
             walls = [r[0] for r in runs]
             rows = runs[0][1]
             hashes[name] = runs[0][2]
@@ -90,7 +99,7 @@ def bench_collect(args, work: Path) -> dict:
                   f"({out[name]['transitions_per_s']:,}/s)", flush=True)
     finally:
         ray.shutdown()
-    inline = out["inline"]["transitions_per_s"]
+    inline = out["inline_1thread"]["transitions_per_s"]
     for workers in (1, 2):
         name = f"ray{workers}"
         rate = out[name]["transitions_per_s"]
@@ -99,7 +108,9 @@ def bench_collect(args, work: Path) -> dict:
         out[name]["vs_inline"] = round(rate / inline, 3)
         out[name]["per_worker_vs_inline"] = round(rate / workers / inline, 3)
         out[name]["per_worker_vs_inline_without_per_command_cost"] = round(steady / workers / inline, 3)
-    out["same_files_for_every_backend"] = hashes["inline"] == hashes["ray1"] == hashes["ray2"]
+    out["ray2_vs_inline_all_threads"] = round(out["ray2"]["transitions_per_s"]
+                                              / out["inline"]["transitions_per_s"], 3)
+    out["same_files_for_every_backend"] = len({tuple(h) for h in hashes.values()}) == 1
     return out
 
 

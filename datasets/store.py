@@ -260,8 +260,7 @@ class DatasetStore:
         if info.size > MAX_JSON_BYTES:
             raise StoreError(f"{ident}: manifest is larger than {MAX_JSON_BYTES >> 20} MiB")
         try:
-
-            with self.fs.open_input_stream(path) as fh:
+            with self.fs.open_input_file(path) as fh:
                 text = fh.read().decode("utf-8")
         except UnicodeDecodeError:
             raise StoreError(f"{ident}: manifest is not UTF-8 text (corrupt)") from None
@@ -393,8 +392,8 @@ class DatasetStore:
         last reference goes, and Arrow's pool threads may drop that reference late, even during
         interpreter shutdown, which aborts the process (see :meth:`parse_file`).
         """
-        try:
-            with self.fs.open_input_stream(path) as fh:
+        try:  # a random-access file reads the whole object in one request; S3's input stream
+            with self.fs.open_input_file(path) as fh:  # fetches it in small ranges (40 MB: 7 s vs 0.15 s)
                 return fh.read_buffer()
         except FileNotFoundError:
             raise StoreError(f"data file {path} is missing") from None

@@ -91,8 +91,12 @@ def map_shards(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
         forward_env: names of environment variables the Ray workers get from this process (those set).
     """
     if backend.backend == "ray":
-        from .ray_backend import run_on_ray
-
+        try:
+            from .ray_backend import run_on_ray
+        except ImportError as exc:
+            if exc.name != "ray":
+                raise
+            raise ConfigError("--backend ray needs Ray: pip install 'safelane[scale]'") from None
         return run_on_ray(backend, setup, work, tasks, on_result, forward_env)
     state, results = setup(), []
     for i, task in enumerate(tasks):

@@ -15,6 +15,9 @@ from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any
 
+import ray
+from ray.exceptions import RayActorError, RayError, RayTaskError
+
 from safelane.core.errors import SafelaneError
 
 from .backend import BackendConfig, check_ray_address
@@ -44,8 +47,6 @@ class _Worker:
 
     def run(self, setup: list, work: Callable[[Any, Any], Any], task: Any) -> Any:
         if not self.built:  # also after a restart: a restarted actor starts from __init__
-            import ray
-
             self.state, self.built = ray.get(setup[0])(), True
         return work(self.state, task)
 
@@ -54,8 +55,6 @@ def run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
                tasks: Sequence[Any], on_result: Callable[[int, Any], None] | None,
                forward_env: Sequence[str]) -> list[Any]:
     """Run ``work(state, task)`` for every task on ``backend.workers`` actors; results in task order."""
-    import ray
-
     started = connect(backend)
     env = {**PINNED_THREADS, **{k: os.environ[k] for k in forward_env if k in os.environ}}
     worker = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_Worker)
@@ -81,8 +80,6 @@ def _call(setup: list, work: Callable, actor, task: Any):
 def _schedule(actors: list, submit_to: Callable, tasks: Sequence[Any],
               on_result: Callable[[int, Any], None] | None) -> list[Any]:
     """Keep every actor busy with the next task (``submit_to(actor, task)``) until all are done."""
-    import ray
-
     results: list[Any] = [None] * len(tasks)
     waiting = list(range(len(tasks)))[::-1]
     running: dict[Any, tuple[int, Any]] = {}
@@ -106,9 +103,6 @@ def _schedule(actors: list, submit_to: Callable, tasks: Sequence[Any],
 
 def _get(ref, index: int) -> Any:
     """A task's result; a safelane error raised in the worker is raised here as itself (one line)."""
-    import ray
-    from ray.exceptions import RayActorError, RayError, RayTaskError
-
     try:
         return ray.get(ref)
     except RayTaskError as exc:
@@ -127,8 +121,6 @@ def connect(backend: BackendConfig) -> bool:
 
     A runtime already initialised in this process (a test session's, a notebook's) is used as it is.
     """
-    import ray
-
     address = backend.ray_address
     if address is not None:
         check_ray_address(address)

@@ -145,3 +145,33 @@ def test_the_docs_snippet_runs(bucket, s3_server):
     scope: dict = {}
     exec(snippet.replace("s3://team/safelane", f"{bucket}/safelane"), scope)   # noqa: S102 - our own docs
     assert scope["arrow_files"].count_rows() == store.manifest("rollouts@v1").rows
+
+
+def test_wrong_credentials_are_one_line_and_write_nothing(tmp_path):
+    """A server that checks signatures (moto with authentication on, its own process) refuses unknown keys."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              env={**os.environ, "INITIAL_NO_AUTH_ACTION_COUNT": "0"},
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(200):
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        env = {**os.environ, "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "AKIAWRONG",
+               "AWS_SECRET_ACCESS_KEY": "wrong", "AWS_DEFAULT_REGION": "us-east-1"}
+        r = subprocess.run([sys.executable, "cli.py", "collect", "--policy", "rule", "--episodes", "2",
+                            "--dataset", "roll", "--store", "s3://team/data"], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "s3://team/data" in r.stderr, r.stderr
+    finally:
+        server.terminate()
+        server.wait(timeout=30)

@@ -117,3 +117,13 @@ def test_ray_address_without_the_ray_backend_is_refused():
         BackendConfig(ray_address="127.0.0.1:6379")
     with pytest.raises(ValueError, match="cannot reach"):
         check_ray_address("127.0.0.1:1", timeout_s=1.0)
+
+
+def test_the_ray_backend_without_ray_installed_is_one_line(tmp_path, monkeypatch):
+    import sys as _sys
+
+    monkeypatch.setitem(_sys.modules, "ray", None)  # import ray now raises ImportError(name="ray")
+    monkeypatch.delitem(_sys.modules, "safelane.training.ray_backend", raising=False)
+    result = run_cli(*COLLECT, "--policy", "rule", "--store", tmp_path / "s", "--backend", "ray")
+    assert result.returncode == 2 and "pip install 'safelane[scale]'" in result.stderr
+    assert not (tmp_path / "s").exists()
