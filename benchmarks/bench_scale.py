@@ -5,7 +5,8 @@ store, and a predictor fit in one process vs DDP over two.
    shield, in shards of ``--episodes-per-shard`` (one data file each, local store), inline and on a
    local Ray runtime with 1 and 2 workers; transitions/s (median of ``--repeats``). Inline runs with
    numba's threads (both cores in its parallel kernels) and pinned to one thread, as a Ray worker is:
-   a worker's throughput is compared with the latter. Ray's start-up
+   a worker's throughput is compared with the latter, in all and in steady state (the shards that end
+   after every worker has finished one, over the time they took). Ray's start-up
    (``ray.init``) and its per-command cost (actors, a one-shard collect) are timed apart. The
    versions' file hashes are checked equal across backends.
 2. **Storage**: one version of >= ``--rows`` transitions written (publish) and read back in full
@@ -52,14 +53,22 @@ from bench_cli import cpu_model  # noqa: E402
 
 
 def collect_once(backend: BackendConfig, root: str, named: NamedPolicy, cfg: CollectConfig
-                 ) -> tuple[float, int, list[str]]:
-    """Wall seconds, transitions and file hashes of one sharded collection into a fresh store."""
+                 ) -> tuple[float, int, list[str], float]:
+    """Wall seconds, transitions, file hashes and steady transitions/s of one sharded collection.
+
+    Steady: the transitions of the shards that finished after every worker had finished one, over
+    the time from that moment to the last shard (start-up and first-shard costs left out).
+    """
     shutil.rmtree(root, ignore_errors=True)
     shards = plan_shards(cfg.episodes, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
+    done: list[tuple[float, int]] = []
     start = time.perf_counter()
-    parts = map_shards(backend, partial(shard_recorder, root, named, cfg, 0), record_shard, shards)
+    parts = map_shards(backend, partial(shard_recorder, root, named, cfg, 0), record_shard, shards,
+                       on_result=lambda i, part: done.append((time.perf_counter(), part.entry.rows)))
     wall = time.perf_counter() - start
-    return wall, sum(p.entry.rows for p in parts), [p.entry.sha256 for p in parts]
+    warm = min(backend.workers if backend.backend == "ray" else 1, len(done) - 1)
+    steady = sum(r for _, r in done[warm:]) / max(done[-1][0] - done[warm - 1][0], 1e-9) if warm else 0.0
+    return wall, sum(p.entry.rows for p in parts), [p.entry.sha256 for p in parts], steady
 
 
 def bench_collect(args, work: Path) -> dict:
@@ -94,7 +103,8 @@ def bench_collect(args, work: Path) -> dict:
             rows = runs[0][1]
             hashes[name] = runs[0][2]
             out[name] = {"wall_s": [round(w, 2) for w in walls], "transitions": rows,
-                         "transitions_per_s": round(rows / statistics.median(walls))}
+                         "transitions_per_s": round(rows / statistics.median(walls)),
+                         "steady_transitions_per_s": round(statistics.median(r[3] for r in runs))}
             print(f"collect {name}: {rows:,} transitions, median {statistics.median(walls):.2f} s "
                   f"({out[name]['transitions_per_s']:,}/s)", flush=True)
     finally:
@@ -103,11 +113,11 @@ def bench_collect(args, work: Path) -> dict:
     for workers in (1, 2):
         name = f"ray{workers}"
         rate = out[name]["transitions_per_s"]
-        steady = out[name]["transitions"] / max(statistics.median(out[name]["wall_s"])
-                                               - out[f"{name}_per_command_s"], 1e-9)
+        steady_inline = out["inline_1thread"]["steady_transitions_per_s"]
         out[name]["vs_inline"] = round(rate / inline, 3)
         out[name]["per_worker_vs_inline"] = round(rate / workers / inline, 3)
-        out[name]["per_worker_vs_inline_without_per_command_cost"] = round(steady / workers / inline, 3)
+        out[name]["steady_per_worker_vs_inline"] = round(
+            out[name]["steady_transitions_per_s"] / workers / steady_inline, 3)
     out["ray2_vs_inline_all_threads"] = round(out["ray2"]["transitions_per_s"]
                                               / out["inline"]["transitions_per_s"], 3)
     out["same_files_for_every_backend"] = len({tuple(h) for h in hashes.values()}) == 1
