@@ -30,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -71,10 +72,36 @@ def collect_once(backend: BackendConfig, root: str, named: NamedPolicy, cfg: Col
     return wall, sum(p.entry.rows for p in parts), [p.entry.sha256 for p in parts], steady
 
 
+def bench_policy() -> NamedPolicy:
+    """The behaviour policy of the collect part: fresh DDQN weights behind the handcrafted shield."""
+    return NamedPolicy("bench", GreedyQPolicy(qnet.init_params([0])[0]), True, HighwayConfig())
+
+
+def side_by_side(root: str, cfg: CollectConfig, start_at: float) -> float:
+    """In a process of its own: one inline 1-thread collection starting at ``start_at``; steady rate."""
+    numba.set_num_threads(1)
+    named = bench_policy()
+    collect_once(BackendConfig(), root, named, replace(cfg, episodes=8, num_envs=8))  # load the kernels
+    collect_once(BackendConfig(), root, named, cfg)
+    time.sleep(max(0.0, start_at - time.time()))
+    return collect_once(BackendConfig(), root, named, cfg)[3]
+
+
+def two_inline_processes(work: Path, cfg: CollectConfig) -> list[float]:
+    """Steady transitions/s of two inline 1-thread collectors running at once (no Ray)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    start_at = time.time() + 40.0
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        runs = [pool.submit(side_by_side, str(work / f"side{i}"), cfg, start_at) for i in range(2)]
+        return [r.result() for r in runs]
+
+
 def bench_collect(args, work: Path) -> dict:
     import ray
 
-    named = NamedPolicy("bench", GreedyQPolicy(qnet.init_params([0])[0]), True, HighwayConfig())
+    named = bench_policy()
     cfg = CollectConfig(dataset="bench", policy="rule", episodes=args.episodes,
                         episodes_per_shard=args.episodes_per_shard, num_envs=args.num_envs)
     tiny = CollectConfig(dataset="bench", policy="rule", episodes=8, num_envs=8)
@@ -109,6 +136,11 @@ def bench_collect(args, work: Path) -> dict:
                   f"({out[name]['transitions_per_s']:,}/s)", flush=True)
     finally:
         ray.shutdown()
+    side = [two_inline_processes(work, cfg) for _ in range(args.repeats)]
+    out["two_inline_1thread_processes_steady_transitions_per_s"] = [[round(r) for r in pair] for pair in side]
+    solo = out["inline_1thread"]["steady_transitions_per_s"]
+    out["two_inline_processes_per_process_vs_inline"] = round(
+        statistics.median(r for pair in side for r in pair) / solo, 3)
     inline = out["inline_1thread"]["transitions_per_s"]
     for workers in (1, 2):
         name = f"ray{workers}"
