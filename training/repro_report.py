@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections import defaultdict
 from dataclasses import asdict
 from pathlib import Path
@@ -34,11 +35,28 @@ from .train_agent import read_metrics
 VARIANTS = ep.VARIANTS
 
 
-def block_returns(metrics_csv: Path, block: int) -> list[dict]:
-    """Mean training return per ``block`` episodes, one row per (seed, block)."""
+SEED_RUN = re.compile(r"seed(\d+)")
+"""Name of a one-seed run inside a variant's directory (the Ray backend trains each seed apart)."""
+
+
+def variant_runs(runs: Path, variant: str) -> list[Path]:
+    """A variant's train-agent runs, in seed order.
+
+    ``runs/VARIANT`` itself when it holds every seed in one run, else its ``seedK`` runs (the seeds
+    trained apart).
+    """
+    base = Path(runs) / variant
+    seeds = sorted((p for p in base.glob("seed*") if SEED_RUN.fullmatch(p.name) and p.is_dir()),
+                   key=lambda p: int(p.name[4:])) if base.is_dir() else []
+    return [base] if (base / "config.json").exists() or not seeds else seeds
+
+
+def block_returns(metrics_csv: Path | list[Path], block: int) -> list[dict]:
+    """Mean training return per ``block`` episodes, one row per (seed, block), from one or more runs."""
     by_seed: dict[int, list[tuple[int, float, bool]]] = defaultdict(list)
     variant = None
-    for row in read_metrics(metrics_csv):
+    files = metrics_csv if isinstance(metrics_csv, list) else [metrics_csv]
+    for row in (r for f in files for r in read_metrics(f)):
         variant = row["variant"]
         by_seed[row["seed"]].append((row["episode"], row["total_reward"], row["collision"]))
     rows = []
@@ -80,7 +98,8 @@ def write_reproduce_report(out: Path, scale, dataset: str,
                            predictor: dict[str, Any]) -> dict[str, Any]:
     """report.md, claims.json, fig4_learning_curves.png and fig5_collisions.png; returns their paths."""
     block = min(scale.block, scale.episodes)
-    curves = {v: block_returns(out / "agents" / v / "metrics.csv", block) for v in VARIANTS}
+    curves = {v: block_returns([r / "metrics.csv" for r in variant_runs(out / "agents", v)], block)
+              for v in VARIANTS}
     rows = json.loads((out / "eval" / "rows.json").read_text())
     seeds, densities, tables = ep.seed_tables(rows, curves, scale.episodes, block)
     claims = {"protocol": _protocol(block), "scale": asdict(scale),

@@ -33,8 +33,9 @@ from .collect import CollectConfig, collect
 from .evaluate import EvaluateConfig, evaluate, load_agents
 from .evaluate import write_report as write_evaluation
 from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
+from .repro_report import variant_runs
 from .stages import StageRecord, train_stage
-from .train_agent import TrainAgentConfig
+from .train_agent import TrainAgentConfig, started
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
@@ -118,11 +119,11 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     """Run (or resume) every stage; returns the contents of stages.json.
 
     ``options`` (the effective command options, YAML) is written as ``config.yaml`` once the stage
-    record has accepted this invocation's settings. With the Ray backend the training runs are Ray
-    tasks (``handcrafted`` and ``none`` side by side, then ``both`` after the predictor; each
-    variant's seeds stay one vectorised run), and collection and evaluation run their shards on Ray
-    workers; every output equals the inline run's. ``OUT`` must then be on a filesystem the workers
-    share.
+    record has accepted this invocation's settings. With the Ray backend every (variant, seed) is a
+    training task of its own in ``agents/VARIANT/seedK`` (``handcrafted`` and ``none`` together,
+    then ``both`` after the predictor), and collection and evaluation run their shards on Ray
+    workers; every output equals the inline run's, whose seeds train in lockstep in
+    ``agents/VARIANT``. ``OUT`` must then be on a filesystem the workers share.
     """
     out = check_directory(out, "--out")
     scale = cfg.resolved()
@@ -139,24 +140,35 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     trainer = partial(_VariantTrainer, scale, runs)
     beside: dict[str, dict[str, Any]] = {}  # none, trained on Ray beside handcrafted
 
+    def tasks_of(variant: str, predictor: str | None = None) -> list[TrainTask]:
+        """One task for all seeds, or one per seed on Ray (a started run keeps its layout)."""
+        apart = variant_runs(runs, variant) != [runs / variant] or (on_ray and not started(runs / variant))
+        seeds = range(scale.seeds) if apart else [None]
+        return [TrainTask(variant, predictor, seed) for seed in seeds]
+
     def train(variant: str, predictor: str | None = None) -> dict[str, Any]:
         if variant in beside:
             return beside.pop(variant)
-        tasks = [TrainTask(variant, predictor)]
+        tasks = tasks_of(variant, predictor)
         if on_ray and variant == "handcrafted" and "none" not in done:  # needs no predictor either
-            tasks.append(TrainTask("none"))
+            tasks += tasks_of("none")
         if on_ray:
             results = map_shards(backend, trainer, train_variant, tasks)
         else:
-            results = [train_variant(trainer(progress), tasks[0])]
+            results = [train_variant(trainer(progress), task) for task in tasks]
+        outputs: dict[str, dict[str, Any]] = {}
         for task, result in zip(tasks, results, strict=True):
-            result["run_dir"] = str(runs / task.variant)
-        beside.update(zip([t.variant for t in tasks[1:]], results[1:], strict=True))
-        return results[0]
+            total = outputs.setdefault(task.variant, {"run_dir": str(runs / task.variant), "env_steps": 0,
+                                                      "env_steps_per_s": 0.0})
+            total["env_steps"] += result["env_steps"]
+            total["env_steps_per_s"] = round(total["env_steps_per_s"] + result["env_steps_per_s"], 1)
+        beside.update({v: o for v, o in outputs.items() if v != variant})
+        return outputs[variant]
 
     stages.run(done, "handcrafted", lambda: train("handcrafted"), log)
     dataset = stages.run(done, "collect", lambda: {"dataset": collect(
-        CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes, agent=str(runs / "handcrafted"),
+        CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes,
+                      agent=str(variant_runs(runs, "handcrafted")[0]),
                       seed=10_000_000, publish_key="reproduce:collect"), store, command="reproduce",
         progress=progress, backend=backend)}, log)["dataset"]
 
@@ -168,7 +180,8 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
 
     def run_evaluation() -> dict[str, Any]:
         ecfg = EvaluateConfig(episodes=scale.eval_episodes)
-        policies = [p for v in ("none", "handcrafted", "both") for p in load_agents(runs / v)]
+        policies = [p for v in ("none", "handcrafted", "both") for run in variant_runs(runs, v)
+                    for p in load_agents(run)]
         rows = evaluate(policies, ecfg, progress=progress, backend=backend)
         write_evaluation(rows, out / "eval", ecfg)
         write_text_atomic(out / "eval" / "rows.json", json.dumps(rows, indent=1))
@@ -184,12 +197,15 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
 
 @dataclass(frozen=True)
 class TrainTask:
-    """One variant's training run (all of its seeds)."""
+    """One variant's training run: all of its seeds, or one."""
 
     variant: str
     """``none``, ``handcrafted`` or ``both``."""
     predictor: str | None = None
     """The frozen predictor of ``both``."""
+    seed: int | None = None
+    """None: every seed in one run ``runs/VARIANT``; else that seed alone in ``runs/VARIANT/seedK``
+    (seed k trained alone learns exactly what it learns beside the others: a test checks it)."""
 
 
 class _VariantTrainer:
@@ -201,10 +217,12 @@ class _VariantTrainer:
 
 def train_variant(trainer: _VariantTrainer, task: TrainTask) -> dict[str, Any]:
     """Train (or resume) ``runs/VARIANT`` to the scale's episodes; its stage outputs but ``run_dir``."""
-    scale = trainer.scale
+    scale, run_dir = trainer.scale, trainer.runs / task.variant
     tcfg = TrainAgentConfig(safety=task.variant, episodes=scale.episodes, num_seeds=scale.seeds,
                             eval_every=scale.eval_every, predictor=task.predictor)
-    summary = train_stage(tcfg, trainer.runs / task.variant, trainer.progress)
+    if task.seed is not None:
+        tcfg, run_dir = replace(tcfg, seed=task.seed, num_seeds=1), run_dir / f"seed{task.seed}"
+    summary = train_stage(tcfg, run_dir, trainer.progress)
     return {"env_steps": sum(summary.env_steps),
             "env_steps_per_s": round(summary.env_steps_per_s, 1)}
 

@@ -160,3 +160,16 @@ def test_the_report_states_the_endpoints_and_rewrites_byte_for_byte(tmp_path):
     assert all(r["collision_ci95"][0] <= r["collision_rate"] <= r["collision_ci95"][1]
                for r in claims["per_density"])
     assert "wall" not in report and "intervals separate" not in report
+
+
+def test_a_variants_runs_are_one_run_or_one_per_seed_in_seed_order(tmp_path):
+    from safelane.training.repro_report import variant_runs
+
+    (tmp_path / "none").mkdir()
+    (tmp_path / "none" / "config.json").write_text("{}")
+    for seed in (10, 2, 0):
+        (tmp_path / "both" / f"seed{seed}").mkdir(parents=True)
+    (tmp_path / "both" / "seedx").mkdir()
+    assert variant_runs(tmp_path, "none") == [tmp_path / "none"]
+    assert variant_runs(tmp_path, "both") == [tmp_path / "both" / f"seed{s}" for s in (0, 2, 10)]
+    assert variant_runs(tmp_path, "handcrafted") == [tmp_path / "handcrafted"]  # not started

@@ -91,6 +91,7 @@ def test_train_agent_both_needs_a_matching_predictor(tmp_path, capsys, extra, me
 
 @pytest.mark.slow
 def test_reproduce_on_ray_writes_the_claims_and_tables_of_the_inline_run(tmp_path, capsys, ray_runtime):
+    """Ray trains each (variant, seed) apart; inline trains a variant's seeds in one lockstep run."""
     files = ("report.md", "claims.json", "eval/evaluation.csv", "eval/rows.json", "predictor/report.json")
     outputs = {}
     for backend in ("inline", "ray"):
@@ -106,3 +107,9 @@ def test_reproduce_on_ray_writes_the_claims_and_tables_of_the_inline_run(tmp_pat
         stages = json.loads((out / "stages.json").read_text())
         assert list(stages["done"]) == ["handcrafted", "collect", "fit", "none", "both", "evaluate", "report"]
     assert outputs["ray"] == outputs["inline"]
+    for variant in ("none", "handcrafted", "both"):  # on Ray every (variant, seed) was its own task
+        assert (tmp_path / "inline" / "agents" / variant / "config.json").is_file()
+        for seed in (0, 1):
+            run_dir = tmp_path / "ray" / "agents" / variant / f"seed{seed}"
+            config = json.loads((run_dir / "config.json").read_text())
+            assert config["seed"] == seed and config["num_seeds"] == 1

@@ -261,3 +261,25 @@ def test_nested_options_reach_the_run_and_its_saved_config_replays_it(tmp_path):
     for name in ("metrics.csv", "evals.csv"):
         assert rows(tmp_path / "a" / name) == rows(tmp_path / "b" / name)
     np.testing.assert_array_equal(theta(tmp_path / "a"), theta(tmp_path / "b"))
+
+
+def test_a_seed_trained_alone_learns_what_it_learns_beside_other_seeds(tmp_path):
+    """What lets reproduce --backend ray train each seed as its own task with the inline claims."""
+    from tests.conftest import run_cli
+
+    base = ("train-agent", "--episodes", "12", "--safety", "handcrafted", "--no-progress")
+    assert run_cli(*base, "--num-seeds", "2", "--run-dir", tmp_path / "both").returncode == 0
+    assert run_cli(*base, "--seed", "1", "--run-dir", tmp_path / "alone").returncode == 0
+
+    def rows(run, seed):
+        with open(tmp_path / run / "metrics.csv") as fh:
+            return [{k: v for k, v in r.items() if k != "agent"} for r in csv.DictReader(fh)
+                    if r["seed"] == seed]
+
+    alone, beside = rows("alone", "1"), rows("both", "1")
+    assert len(alone) == 12 and alone == beside
+    assert any(r["mean_loss"] != "nan" for r in alone)  # learning had started
+    def theta(run):
+        return load_file(str(next((tmp_path / run).glob("checkpoint-*.safetensors"))))["agents.theta"]
+
+    assert theta("alone")[0].tobytes() == theta("both")[1].tobytes()
