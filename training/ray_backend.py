@@ -26,7 +26,7 @@ MAX_RESTARTS = 3
 """Times a dead worker is restarted (and its shard retried) before the command fails."""
 PINNED_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                   "NUMBA_NUM_THREADS": "1"}
-"""One thread per worker: Ray gives each actor one CPU."""
+"""One thread per worker (BLAS, OpenMP and so torch, numba): Ray gives each actor one CPU."""
 
 
 class RayBackendError(SafelaneError):
@@ -37,9 +37,8 @@ class _Worker:
     """Builds one worker's state on its first shard and runs shards with it."""
 
     def __init__(self, cwd: str) -> None:
-        import torch
-
-        torch.set_num_threads(1)
+        # torch, if a shard needs it, reads its thread count from OMP_NUM_THREADS (PINNED_THREADS):
+        # not importing it here saves a worker a second or two of start-up.
         if os.path.isdir(cwd):  # relative paths mean what they mean to the command (shared filesystems)
             os.chdir(cwd)
         self.state: Any = None
