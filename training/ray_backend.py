@@ -57,12 +57,13 @@ def run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
     started = connect(backend)
     env = {**PINNED_THREADS, **{k: os.environ[k] for k in forward_env if k in os.environ}}
     worker = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_Worker)
-    # The setup goes to the object store once; each shard gets its reference inside a list (Ray
-    # passes it as it is, and the worker fetches it on its first shard), held here until all are done.
-    setup_ref = [ray.put(setup)]
-    actors = [worker.options(runtime_env={"env_vars": env}).remote(os.getcwd())
-              for _ in range(min(backend.workers, len(tasks)))]
+    actors: list = []
     try:
+        # The setup goes to the object store once; each shard gets its reference inside a list (Ray
+        # passes it as it is, and the worker fetches it on its first shard), held here until the end.
+        setup_ref = [ray.put(setup)]
+        actors += [worker.options(runtime_env={"env_vars": env}).remote(os.getcwd())
+                   for _ in range(min(backend.workers, len(tasks)))]
         return _schedule(actors, partial(_call, setup_ref, work), tasks, on_result)
     finally:
         for actor in actors:
