@@ -65,14 +65,19 @@ class Shard:
     ``index x num_envs``: no two shards share an environment seed)."""
 
 
+def check_shard_size(episodes_per_shard: int) -> None:
+    """Refuse a shard size below one episode (the check of every config with ``episodes_per_shard``)."""
+    if episodes_per_shard < 1:
+        raise ConfigError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+
+
 def plan_shards(episodes: int, episodes_per_shard: int, num_envs: int, seed: int) -> list[Shard]:
     """The shards of ``episodes`` episodes: ``episodes_per_shard`` each, the last one the rest.
 
     >>> [(s.first_episode, s.episodes, s.seed) for s in plan_shards(10, 4, 2, 100)]
     [(0, 4, 100), (4, 4, 102), (8, 2, 104)]
     """
-    if episodes_per_shard < 1:
-        raise ConfigError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+    check_shard_size(episodes_per_shard)
     return [Shard(i, lo, min(episodes_per_shard, episodes - lo), seed + i * num_envs)
             for i, lo in enumerate(range(0, episodes, episodes_per_shard))]
 

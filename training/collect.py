@@ -26,7 +26,15 @@ from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 
-from .backend import DEFAULT_EPISODES_PER_SHARD, INLINE, BackendConfig, Shard, map_shards, plan_shards
+from .backend import (
+    DEFAULT_EPISODES_PER_SHARD,
+    INLINE,
+    BackendConfig,
+    Shard,
+    check_shard_size,
+    map_shards,
+    plan_shards,
+)
 from .checkpoint import checkpoint_sha256
 from .evaluate import NamedPolicy, load_agents, rule_policy
 from .train_agent import CHECKPOINT_STEM
@@ -80,8 +88,7 @@ class CollectConfig:
             raise ConfigError(f"num_envs must be >= 1, got {self.num_envs}")
         if self.episodes <= 0:
             raise ConfigError(f"episodes must be > 0, got {self.episodes}")
-        if self.episodes_per_shard < 1:
-            raise ConfigError(f"episodes_per_shard must be >= 1, got {self.episodes_per_shard}")
+        check_shard_size(self.episodes_per_shard)
         if self.policy == "agent" and self.agent is None:
             raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -174,7 +181,7 @@ class _Recorder:
 
 
 def shard_recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_id: int,
-              on_episode: Callable[[EpisodeData], None] | None = None) -> _Recorder:
+                   on_episode: Callable[[EpisodeData], None] | None = None) -> _Recorder:
     """The state a worker records shards with; opens the store at ``location`` itself."""
     shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None
     oracle = None if cfg.oracle_samples == 0 else Oracle(

@@ -28,7 +28,15 @@ from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import GreedyQPolicy, Policy, RulePolicy
 
-from .backend import DEFAULT_EPISODES_PER_SHARD, INLINE, BackendConfig, Shard, map_shards, plan_shards
+from .backend import (
+    DEFAULT_EPISODES_PER_SHARD,
+    INLINE,
+    BackendConfig,
+    Shard,
+    check_shard_size,
+    map_shards,
+    plan_shards,
+)
 from .checkpoint import CheckpointError, load_checkpoint
 from .plots import collision_bars
 from .train_agent import CHECKPOINT_STEM, TrainAgentConfig
@@ -51,8 +59,7 @@ class EvaluateConfig:
     + b``. The rows depend on this, not on the backend or the number of workers."""
 
     def __post_init__(self) -> None:
-        if self.episodes_per_shard < 1:
-            raise ConfigError(f"episodes_per_shard must be >= 1, got {self.episodes_per_shard}")
+        check_shard_size(self.episodes_per_shard)
         if self.episodes < len(self.traffic) or self.episodes <= 0:
             raise ConfigError(f"episodes must be >= the number of densities ({len(self.traffic)}), "
                               f"got {self.episodes}")

@@ -137,7 +137,7 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     runs = out / "agents"
 
     on_ray = backend.backend == "ray"
-    trainer = partial(_VariantTrainer, scale, runs)
+    trainer = partial(_VariantTrainer, scale, runs, progress and not on_ray)
     beside: dict[str, dict[str, Any]] = {}  # none, trained on Ray beside handcrafted
 
     def tasks_of(variant: str, predictor: str | None = None) -> list[TrainTask]:
@@ -152,10 +152,7 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         tasks = tasks_of(variant, predictor)
         if on_ray and variant == "handcrafted" and "none" not in done:  # needs no predictor either
             tasks += tasks_of("none")
-        if on_ray:
-            results = map_shards(backend, trainer, train_variant, tasks)
-        else:
-            results = [train_variant(trainer(progress), task) for task in tasks]
+        results = map_shards(backend, trainer, train_variant, tasks)
         outputs: dict[str, dict[str, Any]] = {}
         for task, result in zip(tasks, results, strict=True):
             total = outputs.setdefault(task.variant, {"run_dir": str(runs / task.variant), "env_steps": 0,
