@@ -25,6 +25,7 @@ from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, f
 from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
 from safelane.rl.agent.qnet import N_PARAMS
 from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.rl.agent.trainer import SHIELDED_VARIANTS
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import GreedyQPolicy, Policy, RulePolicy
 
@@ -95,7 +96,7 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
         raise CheckpointError(f"checkpoint of {run_dir} has wrong shapes: agents.theta is {shape}, "
                               f"expected {[cfg.num_seeds, N_PARAMS]}")
     return [NamedPolicy(f"{spec.variant}/seed{spec.seed}", GreedyQPolicy(theta[i]),
-                        spec.variant != "none", cfg.highway) for i, spec in enumerate(cfg.specs())]
+                        spec.variant in SHIELDED_VARIANTS, cfg.highway) for i, spec in enumerate(cfg.specs())]
 
 
 def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,

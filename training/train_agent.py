@@ -30,6 +30,7 @@ from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.records import parse_record, read_json_file
 from safelane.rl.agent.ddqn import DDQNConfig
+from safelane.rl.agent.lagrangian import LagrangianConfig
 from safelane.rl.agent.learned_safety import LearnedSafetyConfig
 from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeLog, EvalLog, SafetyConfig
 from safelane.rl.highway.config import HighwayConfig
@@ -55,8 +56,9 @@ REPLAY_BYTES_PER_TRANSITION = 2 * 20 * 4 + 8 + 4 + 1
 class TrainAgentConfig:
     """The run: what is trained and how (saved as config.json in the run directory)."""
 
-    safety: Literal["none", "handcrafted", "both"] = "handcrafted"
-    """Safety variant: none, handcrafted, or both (handcrafted + the learned module; needs predictor)."""
+    safety: Literal["none", "handcrafted", "both", "lagrangian"] = "handcrafted"
+    """Safety variant: none, handcrafted, both (handcrafted + the learned module; needs predictor), or
+    lagrangian (no shield: DDQN on ``r - lambda * cost`` with a PID multiplier on the episodic cost)."""
     episodes: int = 3500
     """Training episodes per agent (the paper's Table I)."""
     seed: int = 0
@@ -84,6 +86,8 @@ class TrainAgentConfig:
     is refused."""
     learned: LearnedSafetyConfig = field(default_factory=LearnedSafetyConfig)
     """What the learned module of ``both`` flags (the point prediction, or the risk head)."""
+    lagrangian: LagrangianConfig = field(default_factory=LagrangianConfig)
+    """The cost limit and PID gains of ``lagrangian`` (the cost itself is ``highway.cost``)."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
@@ -94,6 +98,9 @@ class TrainAgentConfig:
             raise ConfigError(f"predictor is only used with safety 'both' (not {self.safety!r})")
         if self.safety != "both" and self.learned != LearnedSafetyConfig():
             raise ConfigError(f"the learned options are only used with safety 'both' (not {self.safety!r})")
+        if self.safety != "lagrangian" and self.lagrangian != LagrangianConfig():
+            raise ConfigError("the cost limit and PID gains are only used with safety 'lagrangian' "
+                              f"(not {self.safety!r})")
         for name in ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -252,7 +259,8 @@ class Run:
             cfg = replace(cfg, predictor_sha256=digest)
         self.cfg, self.dir, self.swap_predictor, self.options = cfg, Path(run_dir), swap_predictor, options
         self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
-                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules)
+                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules,
+                                   lagrangian=cfg.lagrangian)
         self.episodes: list[dict] = []
         self.evals: list[dict] = []
         self.steps = 0
@@ -489,7 +497,8 @@ COMMAND = Command(
                 "one batched computation.",
     aliases={"--checkpoint-every": "checkpoint_every_steps",
              "--dynamic-penalty": "penalties.dynamic_penalty", "--learned-signal": "learned.signal",
-             "--risk-threshold": "learned.risk_threshold", "--risk-penalty": "learned.risk_penalty"},
+             "--risk-threshold": "learned.risk_threshold", "--risk-penalty": "learned.risk_penalty",
+             "--cost-limit": "lagrangian.cost_limit"},
     shortcuts={"--traffic": traffic_range("highway.traffic")},
 )
 """``safelane train-agent``."""

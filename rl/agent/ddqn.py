@@ -109,13 +109,13 @@ def act_parallel(theta, obs, epsilon, rng, active, out):
 
 @nb.njit(cache=True)
 def _learn_one(a, theta, target, adam_m, adam_v, steps, main, main_size, coll, coll_size, dual,
-               rng, batch, gamma, lr, huber, losses):
+               multiplier, rng, batch, gamma, lr, huber, losses):
     obs = np.empty((batch, main[0].shape[2]), dtype=np.float32)
     actions = np.empty(batch, dtype=np.int64)
     rewards = np.empty(batch, dtype=np.float32)
     next_obs = np.empty_like(obs)
     terminal = np.empty(batch, dtype=np.bool_)
-    sample_into(a, main, main_size[a], coll, coll_size[a], dual[a], rng,
+    sample_into(a, main, main_size[a], coll, coll_size[a], dual[a], multiplier[a], rng,
                 (obs, actions, rewards, next_obs, terminal))
     steps[a] += 1
     losses[a] = qnet._update_one(theta[a], target[a], adam_m[a], adam_v[a], steps[a], obs, actions,
@@ -125,22 +125,22 @@ def _learn_one(a, theta, target, adam_m, adam_v, steps, main, main_size, coll, c
 
 @nb.njit(cache=True)
 def learn_serial(theta, target, adam_m, adam_v, steps, active, main, main_size, coll, coll_size,
-                 dual, rng, batch, gamma, lr, huber, losses):
+                 dual, multiplier, rng, batch, gamma, lr, huber, losses):
     """Sample a mini-batch and take one double-DQN step for each active agent (one thread)."""
     for a in range(theta.shape[0]):
         if active[a]:
             _learn_one(a, theta, target, adam_m, adam_v, steps, main, main_size, coll, coll_size,
-                       dual, rng, batch, gamma, lr, huber, losses)
+                       dual, multiplier, rng, batch, gamma, lr, huber, losses)
 
 
 @nb.njit(cache=True, parallel=True)
 def learn_parallel(theta, target, adam_m, adam_v, steps, active, main, main_size, coll, coll_size,
-                   dual, rng, batch, gamma, lr, huber, losses):
+                   dual, multiplier, rng, batch, gamma, lr, huber, losses):
     """As :func:`learn_serial`, agents spread over threads."""
     for a in nb.prange(theta.shape[0]):
         if active[a]:
             _learn_one(a, theta, target, adam_m, adam_v, steps, main, main_size, coll, coll_size,
-                       dual, rng, batch, gamma, lr, huber, losses)
+                       dual, multiplier, rng, batch, gamma, lr, huber, losses)
 
 
 class AgentBatch:
@@ -183,16 +183,18 @@ class AgentBatch:
         return q[0].argmax(axis=1)
 
     def learn(self, active: np.ndarray, main: RingBuffer, collision: RingBuffer,
-              dual: np.ndarray) -> np.ndarray:
+              dual: np.ndarray, multiplier: np.ndarray | None = None) -> np.ndarray:
         """One gradient step for each active agent; returns the losses (NaN where inactive).
 
-        Target networks are synced every ``target_sync_every`` updates of each agent.
+        Agent ``a`` learns from ``r - multiplier[a] * c`` (default: the reward alone). Target networks
+        are synced every ``target_sync_every`` updates of each agent.
         """
         losses = np.full(self.n_agents, np.nan)
+        multiplier = np.zeros(self.n_agents) if multiplier is None else np.asarray(multiplier, np.float64)
         c = self.config
         self._learn(self.theta, self.target, self.adam_m, self.adam_v, self.adam_steps, active,
                     main.as_tuple(), main.size, collision.as_tuple(), collision.size,
-                    dual, self.rng, c.batch_size, c.gamma, c.lr, c.loss == "huber", losses)
+                    dual, multiplier, self.rng, c.batch_size, c.gamma, c.lr, c.loss == "huber", losses)
         self.updates += active
         sync = active & (self.updates % c.target_sync_every == 0)
         if sync.any():

@@ -5,7 +5,9 @@ action (storing the unsafe pair as a terminal ``-R`` sample); the batched simula
 module judges the transition (a violation's reward becomes at most ``-R`` and the transition goes to
 the collision buffer); the rest goes to the safe buffer; every agent takes one gradient step on a
 mini-batch drawn 50 % / 50 % from its two buffers. The ``none`` variant has no modules and one
-uniform buffer. Agents finish independently after ``episodes`` episodes each.
+uniform buffer; so has ``lagrangian``, which learns from ``r - lambda * cost`` with a PID-controlled
+multiplier per agent (:mod:`safelane.rl.agent.lagrangian`) instead of a shield. Agents finish
+independently after ``episodes`` episodes each.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.ddqn import AgentBatch, DDQNConfig, epsilon_at
 from safelane.rl.agent.evaluation import overall, run_episodes
+from safelane.rl.agent.lagrangian import LagrangianConfig, PIDLagrangian
 from safelane.rl.agent.replay import RingBuffer
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
 from safelane.rl.highway.config import HighwayConfig
@@ -26,8 +29,11 @@ from safelane.rl.highway.sim import HighwaySim
 
 _NEVER = np.iinfo(np.int64).max
 
-VARIANTS = ("none", "handcrafted", "both")
-"""Safety variants of the paper: no module, the handcrafted module, handcrafted + learned."""
+VARIANTS = ("none", "handcrafted", "both", "lagrangian")
+"""Safety variants: the paper's three (no module, the handcrafted module, handcrafted + learned) and
+the constrained-RL baseline (a PID Lagrangian on the episodic cost, no shield)."""
+SHIELDED_VARIANTS = ("handcrafted", "both")
+"""Variants that run the handcrafted runtime shield (in training and evaluation)."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,8 @@ class EpisodeLog(NamedTuple):
     total_reward: float
     length: int
     collision: bool
+    cost: float
+    lagrange_multiplier: float
     overrides: dict[str, int]
     violations: dict[str, int]
     epsilon: float
@@ -103,12 +111,14 @@ class DDQNTrainer:
         eval_episodes: episodes per evaluation, on seeds ``eval_seed + i``.
         eval_seed: first evaluation seed (fixed, so every evaluation sees the same traffic).
         extra_modules: further safety modules per variant name (the learned module of ``both``).
+        lagrangian: the constraint and gains of the ``lagrangian`` agents' multiplier.
     """
 
     def __init__(self, specs: list[AgentSpec], highway: HighwayConfig, ddqn: DDQNConfig,
                  safety: SafetyConfig, episodes: int, eval_every: int = 100, eval_episodes: int = 20,
                  eval_seed: int = 1_000_000,
-                 extra_modules: dict[str, list[SafetyModule]] | None = None) -> None:
+                 extra_modules: dict[str, list[SafetyModule]] | None = None,
+                 lagrangian: LagrangianConfig | None = None) -> None:
         if episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {episodes}")
         if not specs:
@@ -117,7 +127,8 @@ class DDQNTrainer:
         self.eval_every, self.eval_episodes, self.eval_seed = eval_every, eval_episodes, eval_seed
         n = len(specs)
         variants = np.array([s.variant for s in specs])
-        self.dual = variants != "none"
+        self.dual = np.isin(variants, SHIELDED_VARIANTS)
+        self.lagrange = PIDLagrangian(n, lagrangian or LagrangianConfig(), variants == "lagrangian")
         handcrafted = HandcraftedSafety(highway, safety.handcraft_penalty)
         self.modules: list[tuple[SafetyModule, np.ndarray]] = [(handcrafted, self.dual.copy())]
         for variant, modules in (extra_modules or {}).items():
@@ -131,7 +142,7 @@ class DDQNTrainer:
         self.obs, self.states = self.sim.reset(seeds=[s.seed for s in specs])
         self.counters = {name: np.zeros(n, dtype=np.int64) for name in
                          ("episodes_done", "env_steps", "length", "next_eval", "loss_count")}
-        self.sums = {"reward": np.zeros(n), "loss": np.zeros(n)}
+        self.sums = {"reward": np.zeros(n), "loss": np.zeros(n), "cost": np.zeros(n)}
         self.module_counts = {f"{kind}_{m.name}": np.zeros(n, dtype=np.int64)
                               for m, _ in self.modules for kind in ("overrides", "violations")}
         self._all_true = np.ones(n, dtype=bool)
@@ -163,10 +174,12 @@ class DDQNTrainer:
         learners = active & (c["env_steps"] > self.ddqn.learning_starts)
         learners &= c["env_steps"] % self.ddqn.train_every == 0
         if learners.any():
-            losses = self.agents.learn(learners, self.main, self.collision, self.dual)
+            losses = self.agents.learn(learners, self.main, self.collision, self.dual,
+                                       self.lagrange.multiplier)
             self.sums["loss"] += np.where(learners, losses, 0.0)
             c["loss_count"] += learners
         self.sums["reward"] += np.where(active, r.rewards, 0.0)
+        self.sums["cost"] += np.where(active, r.costs, 0.0)
         c["length"] += active
         episodes = self._finish_episodes(ended & active, r, eps)
         for m, _ in self.modules:
@@ -211,12 +224,14 @@ class DDQNTrainer:
                 stored_next = next_obs if verdict.next_obs is None else verdict.next_obs
                 self.collision.add(violation, self.obs, actions, penalized, stored_next,
                                    self._all_true)
-        self.main.add(active & ~to_collision, self.obs, actions, rewards, next_obs, r.terminations)
+        self.main.add(active & ~to_collision, self.obs, actions, rewards, next_obs, r.terminations,
+                      r.costs)
         self.collision.add(active & to_collision, self.obs, actions, collision_reward, next_obs,
-                           self._all_true)
+                           self._all_true, r.costs)
 
     def _finish_episodes(self, finished: np.ndarray, r, eps: np.ndarray) -> list[EpisodeLog]:
         c, logs = self.counters, []
+        self.lagrange.update(finished, self.sums["cost"])
         for a in np.flatnonzero(finished):
             c["episodes_done"][a] += 1
             spec = self.specs[a]
@@ -224,6 +239,7 @@ class DDQNTrainer:
                 agent=int(a), seed=spec.seed, variant=spec.variant, episode=int(c["episodes_done"][a]),
                 env_steps=int(c["env_steps"][a]), total_reward=float(self.sums["reward"][a]),
                 length=int(c["length"][a]), collision=bool(r.terminations[a]),
+                cost=float(self.sums["cost"][a]), lagrange_multiplier=float(self.lagrange.multiplier[a]),
                 overrides={k.removeprefix("overrides_"): int(v[a]) for k, v in self.module_counts.items()
                            if k.startswith("overrides_")},
                 violations={k.removeprefix("violations_"): int(v[a]) for k, v in self.module_counts.items()
@@ -276,6 +292,7 @@ class DDQNTrainer:
         out |= {f"counters.{k}": v.copy() for k, v in self.counters.items()}
         out |= {f"sums.{k}": v.copy() for k, v in self.sums.items()}
         out |= {f"modules.{k}": v.copy() for k, v in self.module_counts.items()}
+        out |= {f"lagrange.{k}": v.copy() for k, v in self.lagrange.arrays().items()}
         for module, _ in self.modules:  # modules with history (the learned one) save it too
             out |= {f"module_state.{module.name}.{k}": v for k, v in module.arrays().items()}
         out |= {"obs": self.obs.copy(), "states": self.states.copy()}
@@ -302,6 +319,7 @@ class DDQNTrainer:
             self.sums[k][...] = v
         for k, v in group("modules.").items():
             self.module_counts[k][...] = v
+        self.lagrange.load(group("lagrange."))
         for module, _ in self.modules:
             module.load(group(f"module_state.{module.name}."))
         self.obs, self.states = arrays["obs"].copy(), arrays["states"].copy()

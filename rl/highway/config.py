@@ -159,6 +159,54 @@ class SafetyRuleConfig:
 
 
 @dataclass(frozen=True)
+class ResponsibilityConfig:
+    """Responsibility-Sensitive Safety (Shalev-Shwartz et al. 2017) parameters of collision attribution.
+
+    The RSS safe longitudinal distance between a rear vehicle at speed ``v_r`` and a front one at
+    ``v_f`` is the gap the rear needs if it accelerates at ``accel_max_mps2`` for ``response_time_s``
+    and then brakes at ``brake_min_mps2`` while the front brakes at ``brake_max_mps2``. On this highway
+    nobody drives slower than the speed floor ``v_floor`` (the lower of the ego's and the traffic's
+    minimum speeds), so braking ends there instead of at a stop (docs/simulator.md):
+    ``max(0, (v_r - v_floor) rho + a rho^2 / 2 + (v_r + a rho - v_floor)^2 / (2 b_min)
+    - (v_f - v_floor)^2 / (2 b_max))``, which is the textbook formula when ``v_floor = 0``.
+    """
+
+    response_time_s: float = 1.0
+    """rho: the rear vehicle's response time (one decision step: the ego answers at its next action) [s]."""
+    accel_max_mps2: float = 2.0
+    """a_max,accel: the most the rear vehicle may accelerate during the response time (the ego's
+    accelerate action) [m/s^2]."""
+    brake_min_mps2: float = 2.0
+    """b_min: the braking a proper response commits to (the ego's brake action; its hard brake is
+    more) [m/s^2]."""
+    brake_max_mps2: float = 6.0
+    """b_max: the hardest the front vehicle may brake (the traffic's strongest IDM deceleration)
+    [m/s^2]."""
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        for name in ("response_time_s", "accel_max_mps2"):
+            _require(getattr(self, name) >= 0, f"rss {name} must be >= 0")
+        for name in ("brake_min_mps2", "brake_max_mps2"):
+            _require(getattr(self, name) > 0, f"rss {name} must be > 0")
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """The per-step cost of constrained RL (``info["cost"]``, the safety-gymnasium convention)."""
+
+    violation: float = 1.0
+    """Cost of a step after which the static rule fails for the front vehicle (``rule_violation``)."""
+    collision: float = 0.0
+    """Cost added on the step of a collision (0: the cost counts rule violations only)."""
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        for name in ("violation", "collision"):
+            _require(getattr(self, name) >= 0, f"cost {name} must be >= 0")
+
+
+@dataclass(frozen=True)
 class HighwayConfig:
     """The three-lane highway: geometry, ego dynamics, sensing, episode length."""
 
@@ -196,6 +244,10 @@ class HighwayConfig:
     """Reward terms."""
     rule: SafetyRuleConfig = field(default_factory=SafetyRuleConfig)
     """The static safety rule (used for ``info['rule_violation']`` and by the safety modules)."""
+    rss: ResponsibilityConfig = field(default_factory=ResponsibilityConfig)
+    """RSS parameters of ``info['ego_responsible']`` (who is responsible for a collision)."""
+    cost: CostConfig = field(default_factory=CostConfig)
+    """The per-step cost ``info['cost']``."""
 
     def __post_init__(self) -> None:
         _check_finite(self)

@@ -9,6 +9,11 @@ Both are registered as ``safelane/Highway-v0`` (:data:`ENV_ID`) when this module
 The vector env autoresets in the same step (``AutoresetMode.SAME_STEP``): when an episode ends, the
 returned observation already starts the next episode and ``infos["final_obs"]`` (masked by
 ``infos["_final_obs"]``) holds the last observation of the one that ended.
+
+Besides the reward terms, every step's info has ``cost`` (the safety-gymnasium convention: 1 for a
+static-rule violation, see :class:`~safelane.rl.highway.config.CostConfig`), ``collision_cause``
+(a name of :data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES`, ``"none"`` without a
+collision) and ``ego_responsible`` (the ego is responsible for the collision by RSS).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import observation_bounds
+from safelane.rl.highway.responsibility import COLLISION_CAUSES
 from safelane.rl.highway.sim import HighwaySim, StepResult
 
 
@@ -42,8 +48,13 @@ def _step_info(result: StepResult, n_traffic: np.ndarray) -> dict[str, np.ndarra
         "state": result.states, "collision": result.collisions,
         "rule_violation": result.rule_violations, "lane_change": result.lane_changes,
         "n_traffic": n_traffic, "reward_speed": speed, "reward_lane": lane, "reward_gap": gap,
-        "reward_collision": collision,
+        "reward_collision": collision, "cost": result.costs,
+        "collision_cause": _CAUSE_NAMES[result.collision_causes],
+        "ego_responsible": result.ego_responsible,
     }
+
+
+_CAUSE_NAMES = np.asarray(COLLISION_CAUSES)
 
 
 class HighwayEnv(gym.Env):
@@ -81,7 +92,8 @@ class HighwayEnv(gym.Env):
         info = {
             "state": r.state, "collision": r.collision, "rule_violation": r.rule_violation,
             "lane_change": r.lane_change, "reward_speed": speed, "reward_lane": lane,
-            "reward_gap": gap, "reward_collision": collision,
+            "reward_gap": gap, "reward_collision": collision, "cost": r.cost,
+            "collision_cause": COLLISION_CAUSES[r.collision_cause], "ego_responsible": r.ego_responsible,
         }
         return r.obs, r.reward, r.terminated, r.truncated, info
 

@@ -5,7 +5,10 @@ Layout (struct of arrays, one row per environment ``b``):
 - ``ego[b] = (y, v)``: lateral position and speed of the ego [m, m/s]; the ego sits at x = 0.
 - ``veh[b, i, :]``: traffic vehicle ``i`` (columns ``V_*``): position relative to the ego, lateral
   position, speed, desired speed, target lateral position (lane change), remaining hard-brake steps,
-  aggressive flag, and two scratch columns for the simultaneous update.
+  aggressive flag, two scratch columns for the simultaneous update, and its relation to the ego for
+  collision attribution (:mod:`safelane.rl.highway.responsibility`): lateral overlap at the end of the
+  last step, an RSS danger in progress, its cause, whether the ego caused it, whether the ego failed
+  to brake during it.
 - ``n_traffic[b]``: active vehicles (rows ``i < n_traffic[b]``), ``t[b]``: steps taken this episode.
 - ``rng[b]``: per-environment splitmix64 state, so results do not depend on threads or batch size.
 - ``params``: the config values the kernels read, a :class:`KernelParams` built by
@@ -15,7 +18,8 @@ Traffic lives on a ring of length ``2 * wrap`` centred on the ego; the sensing r
 of ``wrap``, so a vehicle is never seen jumping across the seam. Per step the kernel (1) decides every
 traffic vehicle's acceleration and lane change from the current state, (2) advances positions with the
 current speeds and then speeds with the accelerations (the paper's eqs. 5-7), (3) checks collisions,
-builds the 20 affordance indicators and the reward terms, and (4) autoresets finished environments.
+attributes them (cause and the ego's responsibility), builds the 20 affordance indicators, the reward
+terms and the cost, and (4) autoresets finished environments.
 The agent's normalized observation is the affine map of
 :func:`safelane.rl.highway.observation.observation_affine`.
 """
@@ -31,18 +35,20 @@ import numba as nb
 import numpy as np
 
 from safelane.core.definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, STATE_DIM
+from safelane.rl.highway import responsibility as _rss
 from safelane.rl.highway import reward as _rw
 from safelane.rl.highway import safety_rule as _rule
 from safelane.rl.highway.config import SPAWN_EDGE_GAP_M, HighwayConfig
 from safelane.rl.highway.rng import uniform as _uniform
 
 # --- traffic columns ------------------------------------------------------------------------
-V_DX, V_Y, V_V, V_VMAX, V_YTGT, V_BRAKE, V_AGG, V_ACC, V_NTGT, N_VCOLS = range(10)
+V_DX, V_Y, V_V, V_VMAX, V_YTGT, V_BRAKE, V_AGG, V_ACC, V_NTGT = range(9)
+V_OVERLAP, V_DANGER, V_CAUSE, V_EGO_CAUSED, V_NO_RESPONSE, N_VCOLS = range(9, 15)
 
 # --- flag columns of the step output ----------------------------------------------------------
-F_TERMINATED, F_TRUNCATED, F_COLLISION, F_VIOLATION, F_LANE_CHANGE, N_FLAGS = range(6)
-# --- scalar columns: total reward, then the terms of rl.reward.REWARD_TERMS -------------------
-O_REWARD, O_SPEED, O_LANE, O_GAP, O_COLLISION, N_SCALARS = range(6)
+F_TERMINATED, F_TRUNCATED, F_COLLISION, F_VIOLATION, F_LANE_CHANGE, F_RESPONSIBLE, N_FLAGS = range(7)
+# --- scalar columns: total reward, the terms of rl.reward.REWARD_TERMS, the cost ----------------
+O_REWARD, O_SPEED, O_LANE, O_GAP, O_COLLISION, O_COST, N_SCALARS = range(7)
 
 BLOCKED_LOOKAHEAD_M = 60.0
 """A leader closer than this and slower than the driver's desired speed makes it want to change lanes [m]."""
@@ -56,6 +62,7 @@ _lane_reward = nb.njit(inline="always", cache=True)(_rw.lane_reward)
 _gap_reward = nb.njit(inline="always", cache=True)(_rw.gap_reward)
 _safe_distance = nb.njit(inline="always", cache=True)(_rw.safe_distance)
 _front_margin = nb.njit(inline="always", cache=True)(_rule.front_margin)
+_rss_distance = nb.njit(inline="always", cache=True)(_rss.rss_distance)
 
 _LONG_KIND = np.asarray(LONGITUDINAL_KIND, dtype=np.int64)
 _LAT_DIR = np.asarray(LATERAL_DIRECTION, dtype=np.int64)
@@ -158,6 +165,20 @@ class KernelParams(NamedTuple):
     """T_min of the static rule for the front vehicle (``rule_violations`` flag) [s]."""
     rule_front_gap_m: float
     """d_min of the static rule for the front vehicle [m]."""
+    rss_response_time_s: float
+    """RSS response time rho of the rear vehicle [s]."""
+    rss_accel_max_mps2: float
+    """RSS: most the rear vehicle accelerates during the response time [m/s^2]."""
+    rss_brake_min_mps2: float
+    """RSS: braking of a proper response (an ego action braking at least this much counts) [m/s^2]."""
+    rss_brake_max_mps2: float
+    """RSS: hardest braking of the front vehicle [m/s^2]."""
+    speed_floor_mps: float
+    """Nobody drives slower (the lower of the ego's and the traffic's minimum speeds) [m/s]."""
+    cost_violation: float
+    """Cost of a step with a static-rule violation."""
+    cost_collision: float
+    """Cost added on the step of a collision."""
 
     @classmethod
     def from_config(cls, cfg: HighwayConfig) -> KernelParams:
@@ -207,6 +228,13 @@ class KernelParams(NamedTuple):
             collision_penalty=r.collision_penalty,
             rule_front_time_s=s.front_time_s,
             rule_front_gap_m=s.front_gap_m,
+            rss_response_time_s=cfg.rss.response_time_s,
+            rss_accel_max_mps2=cfg.rss.accel_max_mps2,
+            rss_brake_min_mps2=cfg.rss.brake_min_mps2,
+            rss_brake_max_mps2=cfg.rss.brake_max_mps2,
+            speed_floor_mps=min(cfg.ego_speed_min_mps, t.speed_min_mps),
+            cost_violation=cfg.cost.violation,
+            cost_collision=cfg.cost.collision,
         )
 
     def to_array(self) -> np.ndarray:
@@ -310,6 +338,65 @@ def _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells):
             veh[b, i, col] = np.nan
     n_traffic[b] = n
     t[b] = 0
+    _start_tracking(b, ego, veh, n, p)
+
+
+# --- collision attribution (rl.highway.responsibility) ---------------------------------------
+@nb.njit(inline="always", cache=True)
+def _overlaps(b, i, ego, veh, p):
+    """Vehicle ``i``'s body overlaps the ego's laterally (the lateral half of the collision test)."""
+    return abs(veh[b, i, V_Y] - ego[b, 0]) < p.collision_width_m - GEOMETRY_EPS_M
+
+
+@nb.njit(cache=True)
+def _track(b, i, ego, veh, p, ego_moved, ego_braked, at_start):
+    """Update vehicle ``i``'s danger with the ego after a step (or at the start of an episode).
+
+    A danger holds while the bodies overlap laterally and the gap is below the RSS safe distance of
+    whichever is behind. Its cause and whether the ego caused it are fixed when it begins; the ego
+    failing to brake while it is behind in a danger that held before this step is recorded too.
+    """
+    dx = veh[b, i, V_DX]
+    ego_behind = dx >= 0.0
+    if veh[b, i, V_DANGER] > 0.5 and ego_behind and not ego_braked:
+        veh[b, i, V_NO_RESPONSE] = 1.0
+    overlap = _overlaps(b, i, ego, veh, p)
+    unsafe = False
+    if overlap:
+        v_e, v_i = ego[b, 1], veh[b, i, V_V]
+        v_rear, v_front = (v_e, v_i) if ego_behind else (v_i, v_e)
+        safe = _rss_distance(v_rear, v_front, p.rss_response_time_s, p.rss_accel_max_mps2,
+                             p.rss_brake_min_mps2, p.rss_brake_max_mps2, p.speed_floor_mps)
+        unsafe = abs(dx) - p.collision_length_m < safe
+    if not unsafe:
+        veh[b, i, V_DANGER] = 0.0
+        veh[b, i, V_CAUSE] = 0.0
+        veh[b, i, V_EGO_CAUSED] = 0.0
+        veh[b, i, V_NO_RESPONSE] = 0.0
+    elif veh[b, i, V_DANGER] < 0.5:
+        if veh[b, i, V_OVERLAP] < 0.5 and not at_start:  # a lateral move created the overlap
+            cause = _rss.CAUSE_EGO_LANE_CHANGE if ego_moved else _rss.CAUSE_CUT_IN
+            ego_caused = ego_moved
+        else:  # the gap closed (or the episode started this way: nobody's doing)
+            cause = _rss.CAUSE_EGO_REAR_END if ego_behind else _rss.CAUSE_REAR_ENDED
+            ego_caused = ego_behind and not at_start
+        veh[b, i, V_DANGER] = 1.0
+        veh[b, i, V_CAUSE] = cause
+        veh[b, i, V_EGO_CAUSED] = 1.0 if ego_caused else 0.0
+        veh[b, i, V_NO_RESPONSE] = 0.0
+    veh[b, i, V_OVERLAP] = 1.0 if overlap else 0.0
+
+
+@nb.njit(cache=True)
+def _start_tracking(b, ego, veh, n, p):
+    """Begin attribution for an episode: no history, dangers that exist now are nobody's doing."""
+    for i in range(n):
+        veh[b, i, V_OVERLAP] = 0.0
+        veh[b, i, V_DANGER] = 0.0
+        veh[b, i, V_CAUSE] = 0.0
+        veh[b, i, V_EGO_CAUSED] = 0.0
+        veh[b, i, V_NO_RESPONSE] = 0.0
+        _track(b, i, ego, veh, p, False, True, True)
 
 
 # --- observation ------------------------------------------------------------------------------
@@ -482,7 +569,7 @@ def _move_traffic(b, i, ego, veh, p, ring):
 
 # --- reward -----------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _reward(b, state, collided, p, out):
+def _reward(b, state, collided, violation, p, out):
     y_e, v_e = state[b, 0], state[b, 1]
     d_lead, v_lead = state[b, 5], v_e + state[b, 6]
     if d_lead < p.reward_lead_lookahead_m:
@@ -497,12 +584,13 @@ def _reward(b, state, collided, p, out):
     r_c = -p.collision_penalty if collided else 0.0
     out[b, O_SPEED], out[b, O_LANE], out[b, O_GAP], out[b, O_COLLISION] = r_v, r_y, r_x, r_c
     out[b, O_REWARD] = r_v + r_y + r_x + r_c
+    out[b, O_COST] = (p.cost_violation if violation else 0.0) + (p.cost_collision if collided else 0.0)
 
 
 # --- step -------------------------------------------------------------------------------------
 @nb.njit(cache=True)
 def _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
-              final_state, final_obs, scalars, flags, autoreset):
+              final_state, final_obs, scalars, flags, causes, autoreset):
     p = params[0]  # read per environment: a record captured by a prange loop does not lower
     n = n_traffic[b]
     ring = 2.0 * p.wrap_m
@@ -522,23 +610,32 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, af
         acc = -p.hard_brake_mps2
     old_lane = _lane_of(ego[b, 0], p.lane_width_m, p.n_lanes)
     step = p.lateral_step_m
-    y_new = round((ego[b, 0] + _LAT_DIR[a] * step) / step) * step
+    y_old = ego[b, 0]
+    y_new = round((y_old + _LAT_DIR[a] * step) / step) * step
     ego[b, 0] = min(max(y_new, 0.0), (p.n_lanes - 1.0) * p.lane_width_m)
     ego[b, 1] = min(max(ego[b, 1] + acc * p.dt_s, p.ego_speed_min_mps), p.ego_speed_max_mps)
 
-    collided = False
-    width = p.collision_width_m - GEOMETRY_EPS_M
+    ego_moved = ego[b, 0] != y_old
+    ego_braked = acc <= -p.rss_brake_min_mps2
+    hit, hit_dx = -1, np.inf
     for i in range(n):
-        if abs(veh[b, i, V_DX]) < p.collision_length_m and abs(veh[b, i, V_Y] - ego[b, 0]) < width:
-            collided = True
+        _track(b, i, ego, veh, p, ego_moved, ego_braked, False)
+        dx = abs(veh[b, i, V_DX])
+        if dx < p.collision_length_m and veh[b, i, V_OVERLAP] > 0.5 and dx < hit_dx:
+            hit, hit_dx = i, dx
+    collided = hit >= 0
+    causes[b] = int(veh[b, hit, V_CAUSE]) if collided else _rss.CAUSE_NONE
+    flags[b, F_RESPONSIBLE] = collided and (veh[b, hit, V_EGO_CAUSED] > 0.5
+                                            or veh[b, hit, V_NO_RESPONSE] > 0.5)
     _observe(b, ego, veh, n_traffic, p, state)
     _normalize(b, state, affine, obs)
-    _reward(b, state, collided, p, scalars)
-    t[b] += 1
     fc_dx, fc_dv = state[b, 5], state[b, 6]
-    flags[b, F_COLLISION] = collided
     margin = _front_margin(fc_dx, fc_dv, p.rule_front_time_s, p.rule_front_gap_m)
-    flags[b, F_VIOLATION] = fc_dx < p.sensing_range_m and margin <= 0.0
+    violation = fc_dx < p.sensing_range_m and margin <= 0.0
+    _reward(b, state, collided, violation, p, scalars)
+    t[b] += 1
+    flags[b, F_COLLISION] = collided
+    flags[b, F_VIOLATION] = violation
     flags[b, F_LANE_CHANGE] = _lane_of(ego[b, 0], p.lane_width_m, p.n_lanes) != old_lane
     flags[b, F_TERMINATED] = collided
     flags[b, F_TRUNCATED] = (not collided) and t[b] >= p.episode_steps
@@ -555,20 +652,20 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, af
 # ``params`` is :meth:`KernelParams.to_array`; the kernels read ``p = params[0]`` by field name.
 @nb.njit(cache=True)
 def step_serial(ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
-                final_state, final_obs, scalars, flags, autoreset):
+                final_state, final_obs, scalars, flags, causes, autoreset):
     """Step every environment on one thread (lowest call overhead; used for small batches)."""
     for b in range(ego.shape[0]):
         _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
-                  final_state, final_obs, scalars, flags, autoreset)
+                  final_state, final_obs, scalars, flags, causes, autoreset)
 
 
 @nb.njit(cache=True, parallel=True)
 def step_parallel(ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
-                  final_state, final_obs, scalars, flags, autoreset):
+                  final_state, final_obs, scalars, flags, causes, autoreset):
     """Step every environment, spreading them over numba's threads."""
     for b in nb.prange(ego.shape[0]):
         _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, affine, state, obs,
-                  final_state, final_obs, scalars, flags, autoreset)
+                  final_state, final_obs, scalars, flags, causes, autoreset)
 
 
 @nb.njit(cache=True)
@@ -580,6 +677,12 @@ def reset_serial(mask, ego, veh, n_traffic, t, rng, params, speeds, cells, affin
             _reset_one(b, ego, veh, n_traffic, t, rng, p, speeds, cells)
             _observe(b, ego, veh, n_traffic, p, state)
             _normalize(b, state, affine, obs)
+
+
+@nb.njit(cache=True)
+def start_tracking(b, ego, veh, n_traffic, params):
+    """Begin collision attribution for environment ``b`` as it is now (after loading a scene)."""
+    _start_tracking(b, ego, veh, n_traffic[b], params[0])
 
 
 @nb.njit(cache=True)

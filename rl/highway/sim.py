@@ -50,6 +50,13 @@ class StepResult(NamedTuple):
     """The static safety rule fails for the front vehicle in the ego lane after the step."""
     lane_changes: np.ndarray
     """The ego's lane index changed this step."""
+    costs: np.ndarray
+    """The step's cost (``config.cost``: the rule violation, plus collisions if configured), ``(B,)``."""
+    collision_causes: np.ndarray
+    """Class of this step's collision, an index into
+    :data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES` (0 = none), ``(B,) int64``."""
+    ego_responsible: np.ndarray
+    """The ego is responsible for this step's collision by RSS (False without one), ``(B,) bool``."""
     final_obs: np.ndarray
     """Last observation of the episodes that ended this step (rows where an episode ended)."""
     final_states: np.ndarray
@@ -77,6 +84,12 @@ class SingleStep(NamedTuple):
     """The static rule fails after the step."""
     lane_change: bool
     """The ego's lane index changed."""
+    cost: float
+    """The step's cost."""
+    collision_cause: int
+    """Class of the collision (0 = none; see :data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES`)."""
+    ego_responsible: bool
+    """The ego is responsible for the collision by RSS."""
 
 
 class Scene(NamedTuple):
@@ -86,8 +99,9 @@ class Scene(NamedTuple):
     """Ego lateral position [m]."""
     ego_v_mps: float
     """Ego speed [m/s]."""
-    traffic: tuple[tuple[float, float, float], ...] = ()
-    """``(dx, y, v)`` per traffic vehicle; each keeps its lane and has desired speed ``v``."""
+    traffic: tuple[tuple[float, ...], ...] = ()
+    """``(dx, y, v)`` per traffic vehicle, each keeping its lane with desired speed ``v``; or
+    ``(dx, y, v, y_target)`` for one already changing lanes toward ``y_target``."""
     step: int = 0
     """Steps already taken in the episode."""
 
@@ -148,6 +162,7 @@ class HighwaySim:
         self._affine = np.stack(observation_affine(self.config))
         self._scalars = np.zeros((B, K.N_SCALARS))
         self._flags = np.zeros((B, K.N_FLAGS), dtype=np.bool_)
+        self._causes = np.zeros(B, dtype=np.int64)
         self._needs_reset = np.ones(B, dtype=np.bool_)
         self._one_action = np.zeros(1, dtype=np.int64)
 
@@ -187,12 +202,14 @@ class HighwaySim:
         return StepResult(
             obs=self._obs.copy(), states=self._state.copy(),
             rewards=self._scalars[:, K.O_REWARD].copy(),
-            reward_terms=self._scalars[:, K.O_SPEED:].copy(),
+            reward_terms=self._scalars[:, K.O_SPEED:K.O_COST].copy(),
             terminations=flags[:, K.F_TERMINATED].copy(),
             truncations=flags[:, K.F_TRUNCATED].copy(),
             collisions=flags[:, K.F_COLLISION].copy(),
             rule_violations=flags[:, K.F_VIOLATION].copy(),
             lane_changes=flags[:, K.F_LANE_CHANGE].copy(),
+            costs=self._scalars[:, K.O_COST].copy(), collision_causes=self._causes.copy(),
+            ego_responsible=flags[:, K.F_RESPONSIBLE].copy(),
             final_obs=self._final_obs.copy(), final_states=self._final_state.copy(),
         )
 
@@ -209,7 +226,8 @@ class HighwaySim:
             self._obs[0].copy(), self._state[0].copy(), float(s[K.O_REWARD]),
             (float(s[K.O_SPEED]), float(s[K.O_LANE]), float(s[K.O_GAP]), float(s[K.O_COLLISION])),
             bool(f[K.F_TERMINATED]), bool(f[K.F_TRUNCATED]), bool(f[K.F_COLLISION]),
-            bool(f[K.F_VIOLATION]), bool(f[K.F_LANE_CHANGE]),
+            bool(f[K.F_VIOLATION]), bool(f[K.F_LANE_CHANGE]), float(s[K.O_COST]),
+            int(self._causes[0]), bool(f[K.F_RESPONSIBLE]),
         )
 
     def current(self) -> tuple[np.ndarray, np.ndarray]:
@@ -238,7 +256,7 @@ class HighwaySim:
         self._step_kernel(self._ego, self._veh, self._n_traffic, self._t, self._rng, actions,
                           self._params, self._speeds, self._cells, self._affine, self._state,
                           self._obs, self._final_state, self._final_obs, self._scalars, self._flags,
-                          self.autoreset)
+                          self._causes, self.autoreset)
         if not self.autoreset:
             self._needs_reset |= self._flags[:, K.F_TERMINATED] | self._flags[:, K.F_TRUNCATED]
 
@@ -249,13 +267,19 @@ class HighwaySim:
                               f"{self._veh.shape[1]} (traffic count_max)")
         self._ego[b] = (scene.ego_y_m, scene.ego_v_mps)
         self._veh[b] = np.nan
-        for i, (dx, y, v) in enumerate(scene.traffic):
+        for i, vehicle in enumerate(scene.traffic):
+            if len(vehicle) not in (3, 4):
+                raise ConfigError(f"scene vehicle {i} needs (dx, y, v) or (dx, y, v, y_target), "
+                                  f"got {vehicle!r}")
+            dx, y, v = vehicle[:3]
+            target = vehicle[3] if len(vehicle) == 4 else y
             self._veh[b, i, [K.V_DX, K.V_Y, K.V_V, K.V_VMAX, K.V_YTGT, K.V_BRAKE, K.V_AGG,
-                             K.V_ACC, K.V_NTGT]] = (dx, y, v, v, y, 0.0, 0.0, 0.0, y)
+                             K.V_ACC, K.V_NTGT]] = (dx, y, v, v, target, 0.0, 0.0, 0.0, target)
         self._n_traffic[b] = len(scene.traffic)
         self._t[b] = scene.step
         self._rng[b] = seed_state(seed)
         self._needs_reset[b] = False
+        K.start_tracking(b, self._ego, self._veh, self._n_traffic, self._params)
         K.observe(b, self._ego, self._veh, self._n_traffic, self._params, self._state)
         self._obs[b] = normalize_states(self._state[b], self.config)
         return self._obs[b].copy(), self._state[b].copy()

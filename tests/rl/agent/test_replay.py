@@ -19,7 +19,7 @@ def draw(main, coll, dual, n=10_000):
     out = (np.empty((n, 20), np.float32), np.empty(n, np.int64), np.empty(n, np.float32),
            np.empty((n, 20), np.float32), np.empty(n, bool))
     rng = np.array([seed_state(0)])
-    sample_into(0, main.as_tuple(), main.size[0], coll.as_tuple(), coll.size[0], dual, rng, out)
+    sample_into(0, main.as_tuple(), main.size[0], coll.as_tuple(), coll.size[0], dual, 0.0, rng, out)
     return out
 
 

@@ -16,7 +16,7 @@ from safelane.rl.highway.kernel import KernelParams, as_record_array
 from safelane.rl.highway.sim import HighwaySim, Scene
 
 FC_DX = slot_index("FC", "dx")
-SECTIONS = ("traffic", "reward", "rule")
+SECTIONS = ("traffic", "reward", "rule", "rss", "cost")
 
 # Which config fields each parameter is computed from (written out independently of from_config, so a
 # parameter read from the wrong field, or a new field left out here, fails the mapping tests below).
@@ -46,6 +46,13 @@ KERNEL_SOURCES = {
     "collision_penalty": ("reward.collision_penalty",),
     "rule_front_time_s": ("rule.front_time_s",),
     "rule_front_gap_m": ("rule.front_gap_m",),
+    **{f"rss_{name}": (f"rss.{name}",) for name in ("response_time_s", "accel_max_mps2", "brake_min_mps2",
+                                                     "brake_max_mps2")},
+    # the lower of the two minimum speeds; the perturbation raises traffic's above the ego's (22 m/s),
+    # so only the ego's shows here: test_the_speed_floor_is_the_lower_minimum_speed covers both
+    "speed_floor_mps": ("ego_speed_min_mps",),
+    "cost_violation": ("cost.violation",),
+    "cost_collision": ("cost.collision",),
 }
 PRE_ACTION_SOURCES = {
     **{name: (name,) for name in ("sensing_range_m", "dt_s", "ego_speed_min_mps", "ego_speed_max_mps",
@@ -80,7 +87,7 @@ def perturbed(path):
     """The default config with one field changed (up if valid, else down) and the new value."""
     cfg = HighwayConfig()
     old = getattr(getattr(cfg, path.split(".")[0]), path.split(".")[1]) if "." in path else getattr(cfg, path)
-    candidates = (old + 1, old - 1) if isinstance(old, int) else (old * 1.5, old * 0.6)
+    candidates = (old + 1, old - 1) if isinstance(old, int) or old == 0 else (old * 1.5, old * 0.6)
     for new in candidates:
         try:
             return with_value(cfg, path, new), new
@@ -91,6 +98,14 @@ def perturbed(path):
 
 def changed_fields(before: NamedTuple, after: NamedTuple) -> set[str]:
     return {name for name in before._fields if getattr(before, name) != getattr(after, name)}
+
+
+def test_the_speed_floor_is_the_lower_minimum_speed():
+    cfg = HighwayConfig()
+    slow = with_value(cfg, "traffic.speed_min_mps", 18.0)
+    assert KernelParams.from_config(cfg).speed_floor_mps == 22.0
+    assert KernelParams.from_config(slow).speed_floor_mps == 18.0
+    assert KernelParams.from_config(with_value(cfg, "ego_speed_min_mps", 20.0)).speed_floor_mps == 20.0
 
 
 def test_the_source_tables_list_every_field():
