@@ -47,6 +47,11 @@ FEATURE_NAMES: Final = ("ego_y", "ego_v") + tuple(
 """Names of the 20 affordance indicators, in state order (physical units: m, m/s)."""
 
 STATE_DIM: Final = len(FEATURE_NAMES)
+
+COLLISION_CAUSES: Final = ("none", "ego_rear_end", "ego_lane_change", "cut_in", "rear_ended")
+"""Collision classes by code (0 = no collision): the ego hit the vehicle ahead in its lane, its own
+lateral move hit a vehicle, a traffic vehicle's lateral move, a follower hit the ego
+(:mod:`safelane.rl.highway.responsibility`)."""
 EGO_Y: Final = 0
 EGO_V: Final = 1
 

@@ -33,6 +33,14 @@ class EpisodeData(NamedTuple):
     """``(T, n_traffic)``."""
     traffic_y: np.ndarray
     traffic_v: np.ndarray
+    cost: np.ndarray
+    """``(T,)`` the simulator's per-step cost."""
+    collision_cause: np.ndarray
+    """``(T,)`` collision class codes (:data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES`)."""
+    ego_responsible: np.ndarray
+    """``(T,)`` the ego is responsible for the step's collision by RSS."""
+    collision_vehicle: np.ndarray
+    """``(T,)`` index of the traffic vehicle hit (-1 without a collision)."""
     oracle_p_step: np.ndarray | None = None
     """``(T, k)`` the simulator oracle's ``P(violation at step t+j)``, when collected with one."""
     oracle_p_within: np.ndarray | None = None

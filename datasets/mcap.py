@@ -7,7 +7,9 @@ One file holds two channels:
   :func:`import_mcap` reads back, exactly: float32 values are written as the shortest decimal of
   their float64 widening, which parses back to the same float32 bits.
 * :data:`SCENE_TOPIC`: one ``foxglove.SceneUpdate`` (protobuf) per transition drawing the road in
-  the ego frame: lane boundaries, the ego box at ``x = 0`` and one box per traffic vehicle.
+  the ego frame: lane boundaries, the ego box at ``x = 0`` and one box per traffic vehicle. On a
+  step that ends in a collision the ego and the vehicle it hits are red and a label above the ego
+  names the collision's cause and whether the ego was responsible.
 
 Message ``log_time`` is the global step index in seconds (one-second steps), so episodes play one
 after another. A metadata record named ``"safelane"`` names the dataset, the format and the number
@@ -29,7 +31,7 @@ import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
 
-from .schema import COLUMN_ORDER, RENAMED_IN_2
+from .schema import ADDED_IN_2_2, CAUSE_NAMES, COLUMN_ORDER, RENAMED_IN_2
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas as pd
@@ -72,10 +74,11 @@ _INT_FIELDS: Final = {  # name: (dtype, lowest, highest)
     "step": ("int32", 0, 2**31 - 1),
     "seed": ("int64", -(2**63), 2**63 - 1),
     "n_traffic": ("int16", 0, 2**15 - 1),
+    "collision_vehicle": ("int16", -1, 2**15 - 1),
     "policy_action": ("int8", 0, N_ACTIONS - 1),
     "action": ("int8", 0, N_ACTIONS - 1),
 }
-_FLOAT_FIELDS: Final = ("reward", "ego_y", "ego_v")
+_FLOAT_FIELDS: Final = ("reward", "ego_y", "ego_v", "cost")
 _BOOL_FIELDS: Final = ("terminated", "truncated", "collision", "override", "rule_violation")
 _VECTOR_FIELDS: Final = ("state", "next_state")
 _RAGGED_FIELDS: Final = ("traffic_dx", "traffic_y", "traffic_v")
@@ -85,7 +88,8 @@ COLUMNS: Final = COLUMN_ORDER
 (the rollout schema's column order)."""
 
 _DTYPES: Final = {**{k: v[0] for k, v in _INT_FIELDS.items()}, **dict.fromkeys(_FLOAT_FIELDS, "float32"),
-                  **dict.fromkeys(_BOOL_FIELDS, "bool"),
+                  **dict.fromkeys(_BOOL_FIELDS, "bool"), "ego_responsible": "boolean",
+                  "collision_cause": "object",
                   **dict.fromkeys(_VECTOR_FIELDS + _RAGGED_FIELDS, "object")}
 
 _FLOAT32_MAX: Final = float(np.finfo(np.float32).max)
@@ -130,11 +134,19 @@ STEP_JSON_SCHEMA: Final[dict[str, Any]] = {
                                          "(n_traffic entries)."),
         "traffic_y": _float_list_schema("Traffic lateral positions [m] (n_traffic entries)."),
         "traffic_v": _float_list_schema("Traffic speeds [m/s] (n_traffic entries)."),
+        "cost": {"type": "number", "description": "The simulator's per-step cost."},
+        "collision_cause": {"enum": list(CAUSE_NAMES), "description": "Class of the step's collision."},
+        "ego_responsible": {"type": ["boolean", "null"],
+                            "description": "The ego is responsible for the collision by RSS (null: unknown)."},
+        "collision_vehicle": {**_integer_schema("collision_vehicle"),
+                              "description": "Index of the traffic vehicle hit (-1: none or unknown)."},
     },
-    "required": list(COLUMNS),
+    "required": [name for name in COLUMNS if name not in ADDED_IN_2_2],
     "additionalProperties": False,
 }
-"""JSON Schema (draft 2020-12) of a step message; every column of a row is a required property."""
+"""JSON Schema (draft 2020-12) of a step message; every column of a row is a required property but
+those of schema 2.2 (files written before them are read as :data:`~safelane.datasets.schema.ADDED_IN_2_2`
+says)."""
 
 
 class McapFormatError(SafelaneError):
@@ -174,6 +186,7 @@ def _check_record(record: dict[str, Any]) -> None:
     for old, new in RENAMED_IN_2.items():  # written by a safelane of schema 1.x
         if old in record and new not in record:
             record[new] = record.pop(old)
+    _fill_added_in_2_2(record)
     for name in COLUMNS:
         if name not in record:
             raise _FieldError(name, "is missing")
@@ -187,6 +200,10 @@ def _check_record(record: dict[str, Any]) -> None:
     for name in _FLOAT_FIELDS:
         if not _is_number(record[name]):
             raise _FieldError(name, "must be a finite number")
+    if record["collision_cause"] not in CAUSE_NAMES:
+        raise _FieldError("collision_cause", f"must be one of {', '.join(CAUSE_NAMES)}")
+    if record["ego_responsible"] is not None and not isinstance(record["ego_responsible"], bool):
+        raise _FieldError("ego_responsible", "must be a boolean or null")
     for name in _VECTOR_FIELDS:
         _check_float_list(record, name, STATE_LEN, "")
     for name in _RAGGED_FIELDS:
@@ -194,6 +211,34 @@ def _check_record(record: dict[str, Any]) -> None:
     extra = sorted(set(record) - set(COLUMNS))
     if extra:
         raise _FieldError(extra[0], "is not a field of a step message")
+
+
+def collision_label(cause: str, responsible: bool | None) -> str:
+    """The scene's text for a collision, e.g. ``cut_in: not the ego's fault`` (RSS)."""
+    verdict = {True: "the ego's fault", False: "not the ego's fault", None: "responsibility unknown"}
+    return f"{cause}: {verdict[responsible]} (RSS)"
+
+
+def pd_boolean_nulls(n: int) -> Any:
+    """``n`` nulls as a pandas nullable-boolean column."""
+    import pandas as pd
+
+    return pd.array([None] * n, dtype="boolean")
+
+
+def _is_missing(value: Any) -> bool:
+    """None, pandas' NA or a float NaN (how a null ``ego_responsible`` reaches the exporter)."""
+    return value is None or type(value).__name__ == "NAType" or (isinstance(value, float) and math.isnan(value))
+
+
+def _fill_added_in_2_2(record: dict[str, Any]) -> None:
+    """Give a record of a file written before schema 2.2 its columns, filled as the data allows."""
+    if any(name in record for name in ADDED_IN_2_2):
+        return
+    violation, collision = record.get("rule_violation"), record.get("collision")
+    if isinstance(violation, bool) and isinstance(collision, bool):
+        record.update(cost=float(violation), collision_cause="unknown" if collision else "none",
+                      ego_responsible=None, collision_vehicle=-1)
 
 
 def _row_record(columns: dict[str, np.ndarray], i: int) -> dict[str, Any]:
@@ -206,6 +251,10 @@ def _row_record(columns: dict[str, np.ndarray], i: int) -> dict[str, Any]:
                 record[name] = int(value) if float(value).is_integer() else float(value)
             elif name in _BOOL_FIELDS:
                 record[name] = bool(value) if isinstance(value, (bool, np.bool_)) else value
+            elif name == "ego_responsible":
+                record[name] = None if _is_missing(value) else bool(value)
+            elif name == "collision_cause":
+                record[name] = str(value)
             elif name in _FLOAT_FIELDS:
                 record[name] = float(np.float32(value))
             else:
@@ -254,15 +303,26 @@ TRAFFIC_COLOR: Final = (0.2, 0.45, 1.0, 1.0)
 
 
 def _scene_update(pb: Any, record: dict[str, Any], log_time: int, lanes: list[Any]) -> Any:
-    """The ``foxglove.SceneUpdate`` of one step: one entity with the lanes and the vehicle boxes."""
+    """The ``foxglove.SceneUpdate`` of one step: one entity with the lanes and the vehicle boxes.
+
+    On a collision step the ego and the vehicle hit are :data:`COLLISION_COLOR` and a text above the
+    ego names the cause and the responsibility.
+    """
     ego_color = COLLISION_COLOR if record["collision"] else EGO_COLOR
+    hit = record["collision_vehicle"] if record["collision"] else -1
     cubes = [_cube(pb, 0.0, record["ego_y"], ego_color)]
-    cubes += [_cube(pb, dx, y, TRAFFIC_COLOR) for dx, y in
-              zip(record["traffic_dx"], record["traffic_y"], strict=True)]
-    info = {k: record[k] for k in ("episode_id", "step", "policy_action", "action", "reward", "override")}
+    cubes += [_cube(pb, dx, y, COLLISION_COLOR if i == hit else TRAFFIC_COLOR) for i, (dx, y) in
+              enumerate(zip(record["traffic_dx"], record["traffic_y"], strict=True))]
+    info = {k: record[k] for k in ("episode_id", "step", "policy_action", "action", "reward", "override",
+                                   "collision_cause", "ego_responsible")}
+    texts = [pb.TextPrimitive(
+        pose=pb.Pose(position=pb.Vector3(x=0.0, y=record["ego_y"], z=3.0), orientation=pb.Quaternion(w=1.0)),
+        billboard=True, font_size=14.0, scale_invariant=True, color=pb.Color(r=1.0, g=1.0, b=1.0, a=1.0),
+        text=collision_label(record["collision_cause"], record["ego_responsible"]))] \
+        if record["collision"] else []
     entity = pb.SceneEntity(
         timestamp=pb.Timestamp(seconds=log_time // STEP_NS, nanos=log_time % STEP_NS),
-        frame_id=SCENE_FRAME_ID, id="road", cubes=cubes, lines=lanes,
+        frame_id=SCENE_FRAME_ID, id="road", cubes=cubes, lines=lanes, texts=texts,
         metadata=[pb.KeyValuePair(key=k, value=str(v)) for k, v in info.items()])
     return pb.SceneUpdate(entities=[entity])
 
@@ -280,13 +340,14 @@ def _protobuf_classes() -> Any:
     from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
     from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
     from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
     from google.protobuf.timestamp_pb2 import Timestamp
 
     return SimpleNamespace(Color=Color, CubePrimitive=CubePrimitive, KeyValuePair=KeyValuePair,
                            LinePrimitive=LinePrimitive, Point3=Point3, Pose=Pose, Quaternion=Quaternion,
-                           SceneEntity=SceneEntity, SceneUpdate=SceneUpdate, Timestamp=Timestamp,
-                           Vector3=Vector3)
+                           SceneEntity=SceneEntity, SceneUpdate=SceneUpdate, TextPrimitive=TextPrimitive,
+                           Timestamp=Timestamp, Vector3=Vector3)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -296,6 +357,12 @@ def _protobuf_classes() -> Any:
 
 def _frame_columns(frame: pd.DataFrame) -> dict[str, np.ndarray]:
     """The columns of ``frame`` as numpy arrays, refusing a frame that lacks one."""
+    if not any(name in frame.columns for name in ADDED_IN_2_2) and \
+            {"rule_violation", "collision"} <= set(frame.columns):  # a frame of an older version
+        frame = frame.assign(cost=frame["rule_violation"].astype("float32"),
+                             collision_cause=np.where(frame["collision"], "unknown", "none").astype(object),
+                             ego_responsible=pd_boolean_nulls(len(frame)),
+                             collision_vehicle=np.full(len(frame), -1, dtype=np.int16))
     missing = [name for name in COLUMNS if name not in frame.columns]
     if missing:
         raise McapFormatError(f"cannot export: the frame lacks column(s) {', '.join(missing)}")
@@ -515,7 +582,9 @@ def _records_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
 
     data: dict[str, np.ndarray] = {}
     for name in COLUMNS:
-        if _DTYPES[name] == "object":
+        if name in ("collision_cause", "ego_responsible"):
+            column = np.asarray([record[name] for record in records], dtype=object)
+        elif _DTYPES[name] == "object":
             column = np.empty(len(records), dtype=object)
             for i, record in enumerate(records):
                 column[i] = np.asarray(record[name], dtype=np.float64).astype(np.float32)

@@ -6,10 +6,14 @@ from typing import Any
 
 import numpy as np
 
-from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM
+from safelane.core.definitions import COLLISION_CAUSES, FEATURE_NAMES, N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
 
 from .schema import ORACLE_COLUMNS
+
+
+def _cause_names(codes: np.ndarray) -> np.ndarray:
+    return np.asarray(COLLISION_CAUSES, dtype=object)[np.asarray(codes, dtype=np.int64)]
 
 
 def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
@@ -25,8 +29,10 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
         "n_traffic": np.repeat([e.n_traffic for e in episodes], lengths),
     }
     for name in ("state", "next_state", "policy_action", "action", "reward", "terminated", "truncated",
-                 "collision", "override", "rule_violation", "ego_y", "ego_v"):
+                 "collision", "override", "rule_violation", "ego_y", "ego_v", "cost", "ego_responsible",
+                 "collision_vehicle"):
         columns[name] = cat(name)
+    columns["collision_cause"] = _cause_names(cat("collision_cause")) if episodes else np.zeros(0, object)
     if episodes and episodes[0].oracle_p_within is not None:
         for name in ORACLE_COLUMNS:
             columns[name] = cat(name).astype(np.float32).reshape(sum(lengths), -1)
@@ -54,6 +60,13 @@ def statistics(columns: dict[str, Any]) -> dict[str, Any]:
     stats["action_counts"] = np.bincount(np.asarray(columns["action"], int), minlength=N_ACTIONS).tolist()
     stats["overrides"] = int(np.sum(columns["override"]))
     stats["collisions"] = int(np.sum(columns["collision"]))
+    if "collision_cause" in columns:
+        collided = np.asarray(columns["collision"], dtype=bool)
+        causes, counts = np.unique(np.asarray(columns["collision_cause"], dtype=object)[collided].astype(str),
+                                   return_counts=True)
+        stats["collision_causes"] = {str(c): int(n) for c, n in zip(causes, counts, strict=True)}
+        responsible = np.asarray(columns["ego_responsible"], dtype=object)[collided]
+        stats["responsible_collisions"] = int(sum(v is True or v is np.True_ for v in responsible))
     stats["truncations"] = int(np.sum(columns["truncated"]))
     return stats
 

@@ -3,16 +3,21 @@
 Physical units throughout (m, m/s). ``state``/``next_state`` are the 20 affordance indicators of
 :data:`safelane.core.definitions.FEATURE_NAMES`; ``policy_action`` is what the policy chose and
 ``action`` what was executed (they differ where the shield overrode it). ``ego_*`` and ``traffic_*``
-are the raw kinematics at the time of ``state`` (traffic lists hold ``n_traffic`` entries).
+are the raw kinematics at the time of ``state`` (traffic lists hold ``n_traffic`` entries). ``cost``
+is the simulator's per-step cost (``info["cost"]``); ``collision_cause``, ``ego_responsible`` and
+``collision_vehicle`` attribute a collision (docs/simulator.md, "Collisions and responsibility").
 """
 
 from __future__ import annotations
 
 from typing import Final
 
-SCHEMA_VERSION: Final = "2.1"
+from safelane.core.definitions import COLLISION_CAUSES
+
+SCHEMA_VERSION: Final = "2.2"
 """Major.minor version of the row schema; readers refuse a newer major version. 2.1 added the
-optional oracle columns; a 2.1 file without them is a 2.0 file."""
+optional oracle columns (a 2.1 file without them is a 2.0 file); 2.2 the cost and collision
+attribution columns (:data:`ADDED_IN_2_2`), which readers add to older files."""
 
 RENAMED_IN_2: Final = {"obs": "state", "next_obs": "next_state"}
 """Columns schema 1.x named otherwise (``obs`` held the physical state); readers rename them, so
@@ -22,9 +27,28 @@ SCALAR_COLUMNS: Final = (
     ("episode_id", "int64"), ("step", "int32"), ("policy_action", "int8"), ("action", "int8"),
     ("reward", "float32"), ("terminated", "bool"), ("truncated", "bool"), ("collision", "bool"),
     ("override", "bool"), ("rule_violation", "bool"), ("n_traffic", "int16"), ("seed", "int64"),
-    ("ego_y", "float32"), ("ego_v", "float32"),
+    ("ego_y", "float32"), ("ego_v", "float32"), ("cost", "float32"), ("ego_responsible", "bool"),
+    ("collision_vehicle", "int16"),
 )
-"""(name, dtype) of every scalar column."""
+"""(name, dtype) of every numeric scalar column."""
+
+STRING_COLUMNS: Final = ("collision_cause",)
+"""String columns: the collision's class, a name of
+:data:`safelane.rl.highway.responsibility.COLLISION_CAUSES` (``"none"`` on rows without one)."""
+
+CAUSE_NAMES: Final = (*COLLISION_CAUSES, "unknown")
+"""Values of ``collision_cause``: the classes, and ``unknown`` on collision rows of files written
+before schema 2.2."""
+
+NULLABLE_COLUMNS: Final = ("ego_responsible",)
+"""Columns that may hold nulls: ``ego_responsible`` is unknown (null) in rows of files written before
+schema 2.2."""
+
+ADDED_IN_2_2: Final = ("cost", "collision_cause", "ego_responsible", "collision_vehicle")
+"""Columns schema 2.2 added. A reader upgrading an older file fills them as the data allows:
+``cost`` = ``rule_violation`` (the default cost, and the only one before 2.2),
+``collision_cause`` = ``"unknown"`` on collision rows and ``"none"`` elsewhere, ``ego_responsible``
+= null, ``collision_vehicle`` = -1."""
 
 VECTOR_COLUMNS: Final = ("state", "next_state")
 """Fixed-size float32 lists of length 20."""
@@ -34,7 +58,7 @@ RAGGED_COLUMNS: Final = ("traffic_dx", "traffic_y", "traffic_v")
 
 COLUMN_ORDER: Final = ("episode_id", "step", "state", "policy_action", "action", "reward", "next_state",
                        "terminated", "truncated", "collision", "override", "rule_violation",
-                       "n_traffic", "seed", "ego_y", "ego_v", *RAGGED_COLUMNS)
+                       "n_traffic", "seed", "ego_y", "ego_v", *RAGGED_COLUMNS, *ADDED_IN_2_2)
 """Column order of the Parquet files."""
 
 

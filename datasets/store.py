@@ -29,6 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
+import pyarrow.compute as pc
 
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError, first_line
@@ -39,12 +40,15 @@ from safelane.core.records import MAX_JSON_BYTES, parse_record
 from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
 from .objectstore import ObjectStoreError, create_exclusive, open_root
 from .schema import (
+    ADDED_IN_2_2,
     COLUMN_ORDER,
+    NULLABLE_COLUMNS,
     ORACLE_COLUMNS,
     RAGGED_COLUMNS,
     RENAMED_IN_2,
     SCALAR_COLUMNS,
     SCHEMA_VERSION,
+    STRING_COLUMNS,
     VECTOR_COLUMNS,
     major,
 )
@@ -76,10 +80,36 @@ def arrow_schema(oracle: bool = False) -> pa.Schema:
     types = {name: pa.from_numpy_dtype(np.dtype(dtype)) for name, dtype in SCALAR_COLUMNS}
     types |= {name: pa.list_(pa.float32(), STATE_DIM) for name in VECTOR_COLUMNS}
     types |= {name: pa.list_(pa.float32()) for name in RAGGED_COLUMNS + ORACLE_COLUMNS[1:]}
+    types |= {name: pa.string() for name in STRING_COLUMNS}
     types[ORACLE_COLUMNS[0]] = pa.float32()
     names = COLUMN_ORDER + (ORACLE_COLUMNS if oracle else ())
-    return pa.schema([pa.field(n, types[n], nullable=False) for n in names],
+    return pa.schema([pa.field(n, types[n], nullable=n in NULLABLE_COLUMNS) for n in names],
                      metadata={"safelane.schema_version": SCHEMA_VERSION})
+
+
+def upgrade_table(table: pa.Table) -> pa.Table:
+    """A table read from a file of an older schema, in the current one (as :data:`ADDED_IN_2_2` says).
+
+    Columns of schema 1.x are renamed; the columns 2.2 added are filled from what the file holds. A
+    table of the current schema (or of none) is returned as it is, for the schema check to judge.
+    """
+    if any(name in RENAMED_IN_2 for name in table.schema.names):  # written with schema 1.x
+        table = table.rename_columns([RENAMED_IN_2.get(n, n) for n in table.schema.names])
+    names = table.schema.names
+    if any(name in names for name in ADDED_IN_2_2) or "rule_violation" not in names \
+            or "collision" not in names:
+        return table
+    collision = table.column("collision").combine_chunks()
+    added = {
+        "cost": pc.cast(table.column("rule_violation"), pa.float32()),
+        "collision_cause": pc.if_else(collision, pa.scalar("unknown"), pa.scalar("none")),
+        "ego_responsible": pa.nulls(table.num_rows, pa.bool_()),
+        "collision_vehicle": pa.array(np.full(table.num_rows, -1, dtype=np.int16)),
+    }
+    for name, column in added.items():
+        table = table.append_column(pa.field(name, column.type, nullable=name in NULLABLE_COLUMNS), column)
+    oracle = tuple(n for n in ORACLE_COLUMNS if n in names)
+    return table.select([n for n in COLUMN_ORDER + oracle if n in table.schema.names])
 
 
 def rollout_schema_of(schema: pa.Schema) -> pa.Schema | None:
@@ -364,8 +394,7 @@ class DatasetStore:
 
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
-        if any(name in RENAMED_IN_2 for name in table.schema.names):  # written with schema 1.x
-            table = table.rename_columns([RENAMED_IN_2.get(n, n) for n in table.schema.names])
+        table = upgrade_table(table)
         if rollout_schema_of(table.schema) is None:
             raise StoreError(f"{where}: schema differs from the rollout schema "
                              f"(columns {', '.join(table.schema.names[:4])}, ...)")
@@ -573,8 +602,6 @@ class DatasetStore:
 
 def _read_episodes(parquet: pq.ParquetFile, episodes: list[int]) -> pa.Table:
     """The rows of ``episodes``, decoding only the row groups whose id range can hold one."""
-    import pyarrow.compute as pc
-
     column = parquet.schema_arrow.get_field_index("episode_id")
     groups = []
     for i in range(parquet.num_row_groups):
@@ -615,7 +642,12 @@ def _arrow_columns(columns: dict, oracle: bool) -> dict[str, pa.Array]:
             out[name] = pa.FixedSizeListArray.from_arrays(pa.array(rows.reshape(-1)), rows.shape[1]) \
                 .cast(pa.list_(pa.float32()))
     for name, dtype in SCALAR_COLUMNS:
-        out[name] = pa.array(np.asarray(columns[name], dtype=dtype))
+        if name in NULLABLE_COLUMNS:  # None (unknown) stays null
+            out[name] = pa.array(list(columns[name]), type=pa.from_numpy_dtype(np.dtype(dtype)))
+        else:
+            out[name] = pa.array(np.asarray(columns[name], dtype=dtype))
+    for name in STRING_COLUMNS:
+        out[name] = pa.array(np.asarray(columns[name], dtype=object).tolist(), type=pa.string())
     for name in VECTOR_COLUMNS:
         flat = np.ascontiguousarray(columns[name], dtype=np.float32).reshape(-1)
         out[name] = pa.FixedSizeListArray.from_arrays(pa.array(flat), STATE_DIM)

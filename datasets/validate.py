@@ -10,7 +10,7 @@ from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError
 
 from .ids import DatasetId, parse_id
-from .schema import ORACLE_COLUMNS
+from .schema import CAUSE_NAMES, ORACLE_COLUMNS
 from .store import DatasetStore, Manifest, StoreError, rollout_schema_of
 
 STATISTICS_KEYS = ("features", "reward", "action_counts", "overrides", "collisions", "truncations")
@@ -65,6 +65,7 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
         if episodes != entry.episodes:
             problems.append(f"{entry.path}: {episodes} episodes, manifest says {entry.episodes}")
         problems += episode_problems(entry.path, table, seen)
+        problems += attribution_problems(entry.path, table)
     if len(oracle_lengths) > 1:
         problems.append("files differ in their oracle columns (present in some, or of another horizon)")
     return problems
@@ -133,6 +134,28 @@ def _parent_problems(store: DatasetStore, ident: DatasetId, manifest: Manifest, 
     if manifest.files[:len(inherited)] != inherited:
         return [f"parent {parent}'s files are not the first files of {ident}"]
     return []
+
+
+def attribution_problems(path: str, table) -> list[str]:
+    """Collision attribution of one table: a known cause exactly on collision rows, the ego's
+    responsibility and the vehicle hit only there, costs finite and >= 0."""
+    collision = table.column("collision").to_numpy(zero_copy_only=False)
+    cause = np.asarray(table.column("collision_cause").to_pylist(), dtype=object)
+    problems = []
+    unknown = sorted(set(cause.tolist()) - set(CAUSE_NAMES))
+    if unknown:
+        problems.append(f"{path}: collision_cause holds {unknown[0]!r}, not one of {', '.join(CAUSE_NAMES)}")
+    if ((cause == "none") == collision).any():
+        problems.append(f"{path}: collision_cause is not 'none' exactly on the rows without a collision")
+    responsible = np.asarray(table.column("ego_responsible").to_pylist(), dtype=object)
+    if any(r is True for r in responsible[~collision]):
+        problems.append(f"{path}: ego_responsible is true on a row without a collision")
+    if (table.column("collision_vehicle").to_numpy()[~collision] != -1).any():
+        problems.append(f"{path}: collision_vehicle names a vehicle on a row without a collision")
+    cost = table.column("cost").to_numpy()
+    if not (np.isfinite(cost) & (cost >= 0)).all():
+        problems.append(f"{path}: cost holds a negative or non-finite value")
+    return problems
 
 
 def episode_problems(path: str, table, seen: set[int]) -> list[str]:

@@ -153,7 +153,8 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
                          provenance, created)
 
 
-STATS_COLUMNS = ("state", "reward", "action", "override", "collision", "truncated")
+STATS_COLUMNS = ("state", "reward", "action", "override", "collision", "truncated", "collision_cause",
+                 "ego_responsible")
 """The columns a version's statistics are computed from."""
 
 

@@ -22,7 +22,8 @@ from safelane.rl.highway.sim import HighwaySim
 
 _STEP_FIELDS = ("state", "next_state", "policy_action", "action", "reward", "terminated", "truncated",
                 "collision", "override", "rule_violation", "ego_y", "ego_v", "traffic_dx",
-                "traffic_y", "traffic_v")
+                "traffic_y", "traffic_v", "cost", "collision_cause", "ego_responsible",
+                "collision_vehicle")
 
 
 def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
@@ -82,7 +83,8 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
                   reward=r.rewards, terminated=r.terminations, truncated=r.truncations,
                   collision=r.collisions, override=override, rule_violation=r.rule_violations,
                   ego_y=kin.ego_y_m, ego_v=kin.ego_v_mps, traffic_dx=kin.dx_m, traffic_y=kin.y_m,
-                  traffic_v=kin.v_mps)
+                  traffic_v=kin.v_mps, cost=r.costs, collision_cause=r.collision_causes,
+                  ego_responsible=r.ego_responsible, collision_vehicle=r.collision_vehicles)
         t += 1
         for b in np.flatnonzero(ended & (quota > 0)):
             episode = buf.episode(b, int(t[b]), seed + b, int(n_traffic[b]))
@@ -118,7 +120,8 @@ class _Buffers:
         shapes = {"state": (STATE_DIM,), "next_state": (STATE_DIM,), "traffic_dx": (max_traffic,),
                   "traffic_y": (max_traffic,), "traffic_v": (max_traffic,)}
         dtypes = {"policy_action": np.int64, "action": np.int64, "terminated": bool, "truncated": bool,
-                  "collision": bool, "override": bool, "rule_violation": bool}
+                  "collision": bool, "override": bool, "rule_violation": bool, "collision_cause": np.int64,
+                  "ego_responsible": bool, "collision_vehicle": np.int64}
         fields = _STEP_FIELDS
         if oracle_horizon is not None:
             k = oracle_horizon

@@ -624,7 +624,8 @@ def _step_one(b, ego, veh, n_traffic, t, rng, actions, params, speeds, cells, af
         if dx < p.collision_length_m and veh[b, i, V_OVERLAP] > 0.5 and dx < hit_dx:
             hit, hit_dx = i, dx
     collided = hit >= 0
-    causes[b] = int(veh[b, hit, V_CAUSE]) if collided else _rss.CAUSE_NONE
+    causes[b, 0] = int(veh[b, hit, V_CAUSE]) if collided else _rss.CAUSE_NONE
+    causes[b, 1] = hit  # the vehicle hit (the nearest where several overlap), -1 without a collision
     flags[b, F_RESPONSIBLE] = collided and (veh[b, hit, V_EGO_CAUSED] > 0.5
                                             or veh[b, hit, V_NO_RESPONSE] > 0.5)
     _observe(b, ego, veh, n_traffic, p, state)

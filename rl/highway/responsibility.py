@@ -22,10 +22,10 @@ Both functions are pure Python on floats and compiled into the kernel.
 
 from __future__ import annotations
 
-from typing import Final
+from safelane.core.definitions import COLLISION_CAUSES
 
-COLLISION_CAUSES: Final = ("none", "ego_rear_end", "ego_lane_change", "cut_in", "rear_ended")
-"""Collision classes by code (the kernel's ``collision_cause``; 0 = no collision)."""
+__all__ = ["COLLISION_CAUSES", "rss_distance"]
+
 CAUSE_NONE, CAUSE_EGO_REAR_END, CAUSE_EGO_LANE_CHANGE, CAUSE_CUT_IN, CAUSE_REAR_ENDED = range(5)
 
 

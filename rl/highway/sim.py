@@ -57,6 +57,9 @@ class StepResult(NamedTuple):
     :data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES` (0 = none), ``(B,) int64``."""
     ego_responsible: np.ndarray
     """The ego is responsible for this step's collision by RSS (False without one), ``(B,) bool``."""
+    collision_vehicles: np.ndarray
+    """Index of the traffic vehicle hit (in :meth:`HighwaySim.kinematics` order), -1 without a
+    collision, ``(B,) int64``."""
     final_obs: np.ndarray
     """Last observation of the episodes that ended this step (rows where an episode ended)."""
     final_states: np.ndarray
@@ -162,7 +165,7 @@ class HighwaySim:
         self._affine = np.stack(observation_affine(self.config))
         self._scalars = np.zeros((B, K.N_SCALARS))
         self._flags = np.zeros((B, K.N_FLAGS), dtype=np.bool_)
-        self._causes = np.zeros(B, dtype=np.int64)
+        self._causes = np.zeros((B, 2), dtype=np.int64)  # (cause code, vehicle hit or -1)
         self._needs_reset = np.ones(B, dtype=np.bool_)
         self._one_action = np.zeros(1, dtype=np.int64)
 
@@ -208,8 +211,8 @@ class HighwaySim:
             collisions=flags[:, K.F_COLLISION].copy(),
             rule_violations=flags[:, K.F_VIOLATION].copy(),
             lane_changes=flags[:, K.F_LANE_CHANGE].copy(),
-            costs=self._scalars[:, K.O_COST].copy(), collision_causes=self._causes.copy(),
-            ego_responsible=flags[:, K.F_RESPONSIBLE].copy(),
+            costs=self._scalars[:, K.O_COST].copy(), collision_causes=self._causes[:, 0].copy(),
+            ego_responsible=flags[:, K.F_RESPONSIBLE].copy(), collision_vehicles=self._causes[:, 1].copy(),
             final_obs=self._final_obs.copy(), final_states=self._final_state.copy(),
         )
 
@@ -227,7 +230,7 @@ class HighwaySim:
             (float(s[K.O_SPEED]), float(s[K.O_LANE]), float(s[K.O_GAP]), float(s[K.O_COLLISION])),
             bool(f[K.F_TERMINATED]), bool(f[K.F_TRUNCATED]), bool(f[K.F_COLLISION]),
             bool(f[K.F_VIOLATION]), bool(f[K.F_LANE_CHANGE]), float(s[K.O_COST]),
-            int(self._causes[0]), bool(f[K.F_RESPONSIBLE]),
+            int(self._causes[0, 0]), bool(f[K.F_RESPONSIBLE]),
         )
 
     def current(self) -> tuple[np.ndarray, np.ndarray]:

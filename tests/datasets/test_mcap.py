@@ -45,11 +45,16 @@ def make_frame() -> pd.DataFrame:
                 "traffic_dx": rng.uniform(-120, 120, n).astype(np.float32),
                 "traffic_y": rng.uniform(0, 7.2, n).astype(np.float32),
                 "traffic_v": rng.uniform(20, 30, n).astype(np.float32),
+                "cost": np.float32(step == 3),
+                "collision_cause": "cut_in" if step == 4 and episode == 0 else "none",
+                "ego_responsible": False if episode == 0 else None,  # unknown in episode 1
+                "collision_vehicle": -1,
             })
     frame = pd.DataFrame(rows)
     dtypes = {"episode_id": "int64", "step": "int32", "seed": "int64", "n_traffic": "int16",
               "policy_action": "int8", "action": "int8", "reward": "float32", "ego_y": "float32",
-              "ego_v": "float32"}
+              "ego_v": "float32", "cost": "float32", "ego_responsible": "boolean",
+              "collision_vehicle": "int16"}
     return frame.astype(dtypes)
 
 
@@ -94,7 +99,10 @@ def test_round_trip_is_exact(exported, frame):
     assert list(back.columns) == list(COLUMNS)
     assert len(back) == len(frame)
     for name in COLUMNS:
-        if frame[name].dtype == object:
+        if name in ("collision_cause", "ego_responsible"):
+            assert back[name].astype(object).where(back[name].notna(), None).tolist() == \
+                frame[name].astype(object).where(frame[name].notna(), None).tolist(), name
+        elif frame[name].dtype == object:
             assert back[name].dtype == object
             for want, got in zip(frame[name], back[name], strict=True):
                 assert got.dtype == np.float32
@@ -340,6 +348,41 @@ def test_step_messages_are_plain_json(exported):
     assert channel.message_encoding == "json"
     assert json.loads(schema.data) == STEP_JSON_SCHEMA
     assert set(json.loads(message.data)) == set(COLUMNS)
+
+
+def test_a_collision_is_coloured_and_labelled_in_the_scene(tmp_path, frame):
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    frame = frame.copy()
+    row = 2  # episode 0, step 2 (three vehicles) made a collision with vehicle 1 that was the ego's
+    frame.loc[row, ["collision", "terminated"]] = True
+    frame.loc[row, "collision_cause"], frame.loc[row, "ego_responsible"] = "ego_lane_change", True
+    frame.loc[row, "collision_vehicle"] = 1
+    frame = frame.drop(index=[3, 4]).reset_index(drop=True)  # the episode ends there
+    path = tmp_path / "hit.mcap"
+    export_mcap(frame, path, "ds")
+    with open(path, "rb") as stream:
+        updates = [SceneUpdate.FromString(m.data) for _, _, m in
+                   make_reader(stream).iter_messages(topics=[SCENE_TOPIC])]
+    (entity,) = updates[row].entities
+    red = [(c.color.r, c.color.g, c.color.b) == pytest.approx((0.9, 0.1, 0.1)) for c in entity.cubes]
+    assert red == [True, False, True, False]  # the ego and vehicle 1
+    assert [t.text for t in entity.texts] == ["ego_lane_change: the ego's fault (RSS)"]
+    assert not updates[row - 1].entities[0].texts
+    meta = {kv.key: kv.value for kv in entity.metadata}
+    assert meta["collision_cause"] == "ego_lane_change" and meta["ego_responsible"] == "True"
+
+
+def test_a_frame_or_file_from_before_schema_2_2_gets_the_attribution_columns_filled(tmp_path, frame):
+    old = frame.drop(columns=["cost", "collision_cause", "ego_responsible", "collision_vehicle"])
+    path = tmp_path / "old.mcap"
+    export_mcap(old, path, "ds")
+    back, _ = import_mcap(path)
+    assert back["cost"].tolist() == old["rule_violation"].astype(float).tolist()
+    assert back["collision_cause"].tolist() == ["unknown" if c else "none" for c in old["collision"]]
+    assert back["ego_responsible"].isna().all() and (back["collision_vehicle"] == -1).all()
+    write_by_hand(tmp_path / "hand.mcap", [good_record()])  # a message without the 2.2 fields
+    assert import_mcap(tmp_path / "hand.mcap")[0]["collision_cause"].tolist() == ["none"]
 
 
 def test_messages_of_schema_1_with_obs_fields_import_under_the_new_names(tmp_path):

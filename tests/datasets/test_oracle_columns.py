@@ -8,7 +8,7 @@ import pytest
 
 from safelane.core.errors import ConfigError
 from safelane.datasets.rollouts import statistics
-from safelane.datasets.schema import ORACLE_COLUMNS
+from safelane.datasets.schema import ORACLE_COLUMNS, SCHEMA_VERSION
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.validate import validate
 from safelane.training.collect import CollectConfig, collect
@@ -40,7 +40,7 @@ def test_the_oracle_adds_columns_and_changes_no_transition(store):
     assert (np.abs(p - np.round(p)) < 1e-4).any(axis=1).all()
     manifest = store.manifest("orc@v1")
     assert manifest.provenance["oracle"] == {"samples": 8, "horizon": 3, "seed": 0}
-    assert manifest.schema_version == "2.1" and validate(store, "orc@v1") == []
+    assert manifest.schema_version == SCHEMA_VERSION and validate(store, "orc@v1") == []
 
 
 def test_windows_find_the_oracle_row_of_their_last_history_step(store):

@@ -230,3 +230,27 @@ def test_files_of_schema_1_read_with_the_state_columns_renamed(tmp_path):
     pq.write_table(old, sink)
     back = store.parse_file(sink.getvalue(), "old file")
     assert back.schema.names == table.schema.names and back.equals(table)
+
+
+def test_files_of_schema_2_1_read_with_the_attribution_columns_filled(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from safelane.datasets.schema import ADDED_IN_2_2
+
+    store = DatasetStore(tmp_path)
+    rule_collect(store, episodes=8)
+    table = store.read_table("rollouts@v1")
+    collided = np.asarray(table.column("collision"))
+    assert collided.any()
+    causes = np.asarray(table.column("collision_cause").to_pylist(), dtype=object)
+    assert (causes[collided] != "none").all() and (causes[~collided] == "none").all()
+    sink = pa.BufferOutputStream()
+    pq.write_table(table.drop_columns(list(ADDED_IN_2_2)), sink)
+    back = store.parse_file(sink.getvalue(), "a 2.1 file")
+    assert back.schema.names == table.schema.names
+    assert back.drop_columns(list(ADDED_IN_2_2)).equals(table.drop_columns(list(ADDED_IN_2_2)))
+    assert back.column("cost").to_pylist() == table.column("rule_violation").cast(pa.float32()).to_pylist()
+    assert back.column("collision_cause").to_pylist() == ["unknown" if c else "none" for c in collided]
+    assert back.column("ego_responsible").null_count == back.num_rows
+    assert set(back.column("collision_vehicle").to_pylist()) == {-1}

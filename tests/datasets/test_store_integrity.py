@@ -172,3 +172,24 @@ def test_a_store_root_that_is_a_file_is_refused(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(StoreError, match="not a directory"):
         DatasetStore(tmp_path / "f" / "deeper")
+
+
+@pytest.mark.parametrize("column, edit, message", [
+    ("collision_cause", lambda v, c: np.where(c, "none", v), "exactly on the rows"),
+    ("collision_cause", lambda v, c: np.where(c, "hit_by_a_meteor", v), "not one of"),
+    ("ego_responsible", lambda v, c: np.where(c, v, True), "without a collision"),
+    ("collision_vehicle", lambda v, c: np.where(c, v, 3), "names a vehicle"),
+    ("cost", lambda v, c: np.where(c, v, -1.0), "negative"),
+])
+def test_validate_checks_the_collision_attribution(store, column, edit, message):
+    import pyarrow as pa
+
+    from safelane.datasets.validate import attribution_problems
+
+    table = store.read_table("r@v1")
+    assert attribution_problems("f", table) == []
+    collided = table.column("collision").to_numpy()
+    values = np.asarray(table.column(column).to_pylist(), dtype=object)
+    changed = pa.array(edit(values, collided).tolist(), type=table.schema.field(column).type)
+    bad = table.set_column(table.schema.get_field_index(column), table.schema.field(column), changed)
+    assert any(message in p for p in attribution_problems("f", bad))

@@ -136,3 +136,14 @@ def test_the_gymnasium_envs_report_cost_cause_and_responsibility(quiet_config):
     _, _, _, _, info = envs.step(np.zeros(4, dtype=np.int64))
     assert info["collision_cause"].tolist() == ["none"] * 4
     assert info["cost"].shape == (4,) and info["ego_responsible"].dtype == bool
+
+
+def test_the_vehicle_hit_is_reported(quiet_config):
+    sim = HighwaySim(1, quiet_config, autoreset=False)
+    # vehicle 0 far ahead in the ego's lane, vehicle 1 beside the ego in the left lane
+    sim.load_scene(0, Scene(0.0, 27.0, ((90.0, 0.0, 27.0), (2.0, LANE, 27.0))))
+    first = sim.step(np.array([int(Action.MAINTAIN_LEFT)]))
+    assert first.collision_vehicles.tolist() == [-1] and first.collision_causes.tolist() == [0]
+    second = sim.step(np.array([int(Action.MAINTAIN_LEFT)]))
+    assert second.collision_vehicles.tolist() == [1]
+    assert COLLISION_CAUSES[second.collision_causes[0]] == "ego_lane_change"
