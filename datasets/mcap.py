@@ -137,7 +137,8 @@ STEP_JSON_SCHEMA: Final[dict[str, Any]] = {
         "cost": {"type": "number", "description": "The simulator's per-step cost."},
         "collision_cause": {"enum": list(CAUSE_NAMES), "description": "Class of the step's collision."},
         "ego_responsible": {"type": ["boolean", "null"],
-                            "description": "The ego is responsible for the collision by RSS (null: unknown)."},
+                            "description": "The ego is responsible for the collision by RSS "
+                                           "(null: unknown)."},
         "collision_vehicle": {**_integer_schema("collision_vehicle"),
                               "description": "Index of the traffic vehicle hit (-1: none or unknown)."},
     },
@@ -228,7 +229,9 @@ def pd_boolean_nulls(n: int) -> Any:
 
 def _is_missing(value: Any) -> bool:
     """None, pandas' NA or a float NaN (how a null ``ego_responsible`` reaches the exporter)."""
-    return value is None or type(value).__name__ == "NAType" or (isinstance(value, float) and math.isnan(value))
+    if isinstance(value, float):
+        return math.isnan(value)
+    return value is None or type(value).__name__ == "NAType"
 
 
 def _fill_added_in_2_2(record: dict[str, Any]) -> None:

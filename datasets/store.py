@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
-import pyarrow.compute as pc
 
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError, first_line

@@ -137,8 +137,11 @@ def _parent_problems(store: DatasetStore, ident: DatasetId, manifest: Manifest, 
 
 
 def attribution_problems(path: str, table) -> list[str]:
-    """Collision attribution of one table: a known cause exactly on collision rows, the ego's
-    responsibility and the vehicle hit only there, costs finite and >= 0."""
+    """Problems of the collision attribution of one table.
+
+    A known cause exactly on collision rows, the ego's responsibility and the vehicle hit only there,
+    costs finite and >= 0.
+    """
     collision = table.column("collision").to_numpy(zero_copy_only=False)
     cause = np.asarray(table.column("collision_cause").to_pylist(), dtype=object)
     problems = []
