@@ -1,10 +1,10 @@
-"""Classify the rule policy's collisions: cut-ins (partner moving laterally) vs rear-endings.
+"""Classify a scripted policy's collisions with the simulator's own attribution (cause and RSS fault).
 
-Runs ``--episodes`` episodes (seeds 0, 1, ...) of the ``rule`` policy and, for each collision,
-reports whether the partner was changing lanes in the colliding step, whether it was an aggressive
-driver and whether it was ahead of the ego one step before.
+Runs ``--episodes`` episodes (seeds 0, 1, ...) of the ``rule`` policy (or ``--policy``) and counts its
+collisions by class (``ego_rear_end``, ``ego_lane_change``, ``cut_in``, ``rear_ended``) and by whether
+the ego was responsible by RSS (docs/simulator.md, "Collisions and responsibility").
 
-    python benchmarks/collision_causes.py [--episodes 1000] [--traffic 5:25]
+    python benchmarks/collision_causes.py [--episodes 1000] [--traffic 5:25] [--policy rule]
 """
 
 from __future__ import annotations
@@ -13,37 +13,17 @@ import argparse
 import collections
 from dataclasses import replace
 
-import numpy as np
-
-from safelane.rl.highway import kernel as K
+from safelane.rl.agent.evaluation import run_episodes
 from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.policies import RulePolicy
-from safelane.rl.highway.sim import HighwaySim
+from safelane.rl.highway.policies import make_policy
 
 
-def classify(cfg: HighwayConfig, episodes: int) -> tuple[int, collections.Counter]:
-    policy, causes = RulePolicy(cfg), collections.Counter()
-    width = cfg.collision_width_m - K.GEOMETRY_EPS_M
-    for seed in range(episodes):
-        sim = HighwaySim(1, cfg, autoreset=False)
-        _, states = sim.reset(seeds=[seed])
-        for _ in range(cfg.episode_steps):
-            before = sim.kinematics()
-            aggressive = sim._veh[0, :, K.V_AGG] > 0.5  # benchmark-only peek at the driver type
-            r = sim.step(policy.act(states, states))
-            states = r.states
-            if r.truncations[0]:
-                break
-            if r.terminations[0]:
-                after = sim.kinematics()
-                hit = np.abs(after.dx_m[0]) < cfg.collision_length_m
-                hit &= np.abs(after.y_m[0] - after.ego_y_m[0]) < width
-                i = np.flatnonzero(hit)[0]
-                lateral = after.y_m[0, i] != before.y_m[0, i]  # partner was changing lanes
-                causes[("cut-in" if lateral else "rear-ending",
-                        "aggressive" if aggressive[i] else "normal",
-                        "ahead" if before.dx_m[0, i] > 0 else "behind")] += 1
-                break
+def classify(cfg: HighwayConfig, episodes: int, policy: str = "rule") -> tuple[int, collections.Counter]:
+    """Collisions in ``episodes`` episodes and their counts by (cause, responsible)."""
+    records = run_episodes(make_policy(policy, cfg, seed=0), episodes, cfg, num_envs=min(256, episodes),
+                           seed=0).episodes
+    causes = collections.Counter((r.collision_cause, "ego responsible" if r.responsible else "not the ego's")
+                                 for r in records if r.collided)
     return int(sum(causes.values())), causes
 
 
@@ -51,12 +31,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--traffic", default="5:25")
+    parser.add_argument("--policy", default="rule")
     args = parser.parse_args()
     lo, hi = (int(x) for x in args.traffic.split(":"))
     cfg = HighwayConfig()
     cfg = replace(cfg, traffic=replace(cfg.traffic, count_min=lo, count_max=hi))
-    total, causes = classify(cfg, args.episodes)
-    print(f"{total} collisions in {args.episodes} rule episodes (traffic {lo}:{hi})")
+    total, causes = classify(cfg, args.episodes, args.policy)
+    print(f"{total} collisions in {args.episodes} {args.policy} episodes (traffic {lo}:{hi})")
     for key, count in causes.most_common():
         print(f"  {' / '.join(key):40s} {count}")
 

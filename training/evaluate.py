@@ -1,9 +1,12 @@
 """``evaluate``: trained agents (or the rule baseline) over a grid of traffic densities.
 
-Per density the report gives episodes, collisions, the collision rate with a 95 % Wilson interval,
-mean speed, shield overrides and lane changes, as ``evaluation.csv``, ``evaluation.md`` and the
-grouped bar chart ``collisions.png`` (the paper's Fig. 5). The handcrafted shield of ``handcrafted`` agents
-stays active: it is a runtime shield, so it is part of the policy being evaluated.
+Per density the report gives episodes, collisions, the collision rate with a 95 % Wilson interval, the
+rate of collisions the ego was responsible for by RSS (and every collision's class), mean speed and
+return with intervals, shield overrides, lane changes and the episodic cost, as ``evaluation.csv``,
+``evaluation.md`` and the grouped bar chart ``collisions.png`` (the paper's Fig. 5); the safety-speed
+Pareto front of the policies is ``pareto.png`` and ``pareto.md`` (:mod:`safelane.training.pareto`).
+The handcrafted shield of ``handcrafted`` agents stays active: it is a runtime shield, so it is part of
+the policy being evaluated.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from .backend import (
     plan_shards,
 )
 from .checkpoint import CheckpointError, load_checkpoint
+from .pareto import write_pareto
 from .plots import collision_bars
 from .train_agent import CHECKPOINT_STEM, TrainAgentConfig
 
@@ -165,25 +169,43 @@ def write_report(rows: list[dict], out_dir: Path, cfg: EvaluateConfig) -> None:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
-    writer.writerows({**r, "collision_ci95": "{:.4f};{:.4f}".format(*r["collision_ci95"])} for r in rows)
+    writer.writerows({k: _csv_cell(v) for k, v in r.items()} for r in rows)
     write_text_atomic(out_dir / "evaluation.csv", buf.getvalue())
     write_text_atomic(out_dir / "evaluation.md", markdown_table(rows, cfg))
     collision_bars(rows, out_dir / "collisions.png",
                    title=f"Collision rate per density ({cfg.episodes // len(cfg.traffic)} episodes each)")
+    write_pareto(rows, out_dir)
+
+
+def _csv_cell(value):
+    """A CSV cell: an interval as ``lo;hi``, the cause counts as ``cause=n;...``."""
+    if isinstance(value, list | tuple):
+        return ";".join(f"{v:.4f}" for v in value)
+    if isinstance(value, dict):
+        return ";".join(f"{k}={v}" for k, v in value.items())
+    return value
 
 
 def markdown_table(rows: list[dict], cfg: EvaluateConfig) -> str:
     """The report as a Markdown table, with a note on the shield."""
     lines = [f"Evaluation: {cfg.episodes // len(cfg.traffic)} episodes per density, seeds {cfg.seed}+, "
              "greedy policies.", "",
-             "| policy | traffic | episodes | collisions | rate [95 % CI] | speed m/s | overrides/ep "
-             "| lane changes/ep | return |", "|---|---:|---:|---:|---|---:|---:|---:|---:|"]
+             "| policy | traffic | episodes | collisions | rate [95 % CI] | ego responsible [95 % CI] "
+             "| causes | speed m/s | overrides/ep | lane changes/ep | cost/ep | return |",
+             "|---|---:|---:|---:|---|---|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         lo, hi = r["collision_ci95"]
+        rlo, rhi = r["responsible_ci95"]
+        causes = ", ".join(f"{k} {v}" for k, v in r["collision_causes"].items() if v) or "-"
         lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
-                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {r['mean_speed_mps']:.2f} | "
+                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | "
+                     f"{r['responsible_rate']:.3f} [{rlo:.3f}, {rhi:.3f}] | {causes} | "
+                     f"{r['mean_speed_mps']:.2f} | "
                      f"{r['overrides_per_episode']:.2f} | {r['lane_changes_per_episode']:.2f} | "
-                     f"{r['mean_return']:.1f} |")
+                     f"{r['cost_per_episode']:.2f} | {r['mean_return']:.1f} |")
+    lines += ["", "Intervals are over the episodes of one policy (Wilson for rates). `ego responsible`: "
+                  "collisions the ego was responsible for by RSS (docs/simulator.md); causes: "
+                  "ego_rear_end, ego_lane_change, cut_in, rear_ended."]
     if any(r["shield"] for r in rows):
         lines += ["", "The handcrafted shield was active for the safe variants (a runtime shield: it "
                       "replaces unsafe actions at execution time, so `overrides/ep` counts them)."]
@@ -241,14 +263,16 @@ def render(result: EvaluateResult, options: EvaluateOptions) -> str:
     """The per-density table and where the report is."""
     out = result.out
     return (markdown_table(result.rows, options.evaluation)
-            + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png")
+            + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png, "
+              f"{out}/pareto.md, {out}/pareto.png")
 
 
 COMMAND = Command(
     config=EvaluateOptions, run=run_command, render=render, to_json=lambda result: result.rows,
     description="Evaluate the greedy policies of a train-agent run (every seed in it), or the scripted "
                 "rule baseline, over a grid of traffic densities. Writes evaluation.csv, evaluation.md, "
-                "collisions.png and config.yaml. The handcrafted shield stays active for handcrafted "
+                "collisions.png, the safety-speed Pareto front (pareto.md, pareto.csv, pareto.png) "
+                "and config.yaml. The handcrafted shield stays active for handcrafted "
                 "agents (it is a runtime shield).",
 )
 """``safelane evaluate``."""

@@ -28,6 +28,7 @@ from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
 from . import repro_endpoints as ep
+from .pareto import front, goal_lines, goals, pareto_points
 from .plots import collision_bars, seed_curves
 from .seed_stats import CONFIDENCE, N_BOOTSTRAP, mean_interval
 from .train_agent import read_metrics
@@ -100,12 +101,18 @@ def write_reproduce_report(out: Path, scale, dataset: str,
     block = min(scale.block, scale.episodes)
     curves = {v: block_returns([r / "metrics.csv" for r in variant_runs(out / "agents", v)], block)
               for v in VARIANTS}
-    rows = json.loads((out / "eval" / "rows.json").read_text())
+    all_rows = json.loads((out / "eval" / "rows.json").read_text())
+    rows = [r for r in all_rows if r["policy"].split("/")[0] in VARIANTS]  # the paper's comparison
     seeds, densities, tables = ep.seed_tables(rows, curves, scale.episodes, block)
     claims = {"protocol": _protocol(block), "scale": asdict(scale),
               **ep.endpoint_claims(seeds, densities, tables),
               "per_density": _per_density(pooled_collisions(rows), tables, densities, len(seeds)),
               "learning": _learning(curves, tables, scale.episodes)}
+    if any(r["policy"] == "rule" for r in all_rows):
+        points = pareto_points(all_rows)
+        claims["pareto"] = {"points": [asdict(p) for p in points if p.traffic == "all"],
+                            "front": {o: sorted(front(points, o)) for o in ("mean_speed_mps", "mean_return")},
+                            "goals": goals(points, all_rows)}
     series = {v: (np.array(sorted({r["episode"] for r in curves[v]})), ep.curve_grid(curves[v], seeds))
               for v in VARIANTS}
     seed_curves(series, out / "fig4_learning_curves.png",
@@ -175,6 +182,8 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
     else:
         lines += _comparisons_markdown(claims)
     lines += _descriptive_markdown(claims, n, scale.episodes)
+    if "pareto" in claims:
+        lines += _pareto_markdown(claims["pareto"])
     lines += ["", "## Reruns", "",
               "Same commit, seeds, CPU kind and thread settings: this report, claims.json, the figures, "
               "the metrics, checkpoint arrays and evaluation rows are byte-identical (files that record "
@@ -184,6 +193,26 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
               "seed-level intervals are clear of zero should be expected to hold. A tie says these seeds "
               "cannot tell, not that there is no effect."]
     return "\n".join(lines) + "\n"
+
+
+def _pareto_markdown(pareto: dict[str, Any]) -> list[str]:
+    """Every policy family against the rule: the pooled Pareto table and the goals (issue 15)."""
+    lines = ["", "## Safety vs speed (every policy and the scripted rule)", "",
+             "Pooled over the densities, 95 % intervals (over seeds for a trained variant, over episodes "
+             "for the rule); `ego responsible`: collisions that were the ego's fault by RSS. The figure "
+             "and the per-density table are `eval/pareto.png` and `eval/pareto.md`.", "",
+             "| family | all collisions | ego responsible | speed m/s | return | front |",
+             "|---|---|---|---|---|---|"]
+    for p in pareto["points"]:
+        cells = []
+        for metric, fmt in (("collision_rate", ".4f"), ("responsible_rate", ".4f"), ("mean_speed_mps", ".2f"),
+                            ("mean_return", ".1f")):
+            lo, hi = p["intervals"][metric]
+            cells.append(f"{p['values'][metric]:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]")
+        marks = "/".join(n for n, k in (("speed", "mean_speed_mps"), ("return", "mean_return"))
+                         if p["family"] in pareto["front"][k])
+        lines.append(f"| {p['family']} | {' | '.join(cells)} | {marks} |")
+    return lines + ["", *goal_lines(pareto["goals"])]
 
 
 def _protocol_markdown(claims: dict[str, Any], n: int) -> list[str]:

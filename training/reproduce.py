@@ -8,10 +8,13 @@ the finished ones and resumes an interrupted training run from its checkpoint):
    give the same agents, the runs are seeded).
 2. ``collect``: roll the first seed's greedy, shielded policy out into a new dataset version.
 3. ``fit``: fit the k-step predictor on it (``fit-rnn``) and freeze it.
-4. ``none`` and ``both``: train the other two variants for every seed (``both`` with the predictor).
-5. ``evaluate``: every trained policy over the traffic-density grid.
+4. ``none`` and ``both``: train the other two variants for every seed (``both`` with the predictor),
+   then ``lagrangian`` (the constrained-RL baseline) when ``--variants`` includes it.
+5. ``evaluate``: every trained policy and the scripted rule over the traffic-density grid (with the
+   safety-speed Pareto front, ``eval/pareto.*``).
 6. ``report``: ``report.md``, ``claims.json``, ``fig4_learning_curves.png`` and ``fig5_collisions.png``
-   (the pre-stated endpoints of docs/reproduce.md; no wall-clock times, which stay in stages.json).
+   (the pre-stated endpoints of docs/reproduce.md; no wall-clock times, which stay in stages.json) and
+   the Pareto front of every policy against the rule.
 """
 
 from __future__ import annotations
@@ -30,15 +33,17 @@ from safelane.datasets.store import DatasetStore
 
 from .backend import INLINE, BackendConfig, map_shards
 from .collect import CollectConfig, collect
-from .evaluate import EvaluateConfig, evaluate, load_agents
+from .evaluate import EvaluateConfig, evaluate, load_agents, rule_policy
 from .evaluate import write_report as write_evaluation
 from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
 from .repro_report import variant_runs
 from .stages import StageRecord, train_stage
-from .train_agent import TrainAgentConfig, started
+from .train_agent import VARIANTS, TrainAgentConfig, started
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
+PAPER_VARIANTS = ("none", "handcrafted", "both")
+"""The variants of the paper's comparison (always trained)."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,8 @@ class Scale:
     """Greedy evaluation period during training (episodes)."""
     block: int = 100
     """Episodes per point of the Fig. 4 learning curve."""
+    variants: tuple[str, ...] = PAPER_VARIANTS
+    """Variants trained and evaluated: the paper's three, and ``lagrangian`` if asked."""
 
 
 SCALES = {
@@ -85,10 +92,16 @@ class ReproduceConfig:
     """Overrides the scale's recorded episodes."""
     eval_episodes: int | None = None
     """Overrides the scale's evaluation episodes per policy."""
+    variants: tuple[str, ...] = ()
+    """Variants to train besides the paper's none, handcrafted and both (which the claims need):
+    ``lagrangian`` adds the constrained-RL baseline with the same seeds and evaluation."""
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ConfigError(f"unknown scale {self.scale!r} (choose {', '.join(SCALES)})")
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            raise ConfigError(f"unknown variant {unknown[0]!r} (choose {', '.join(VARIANTS)})")
         for name in _OVERRIDES:
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -97,7 +110,8 @@ class ReproduceConfig:
     def resolved(self) -> Scale:
         """The scale with the overrides applied."""
         given = {name: getattr(self, name) for name in _OVERRIDES if getattr(self, name) is not None}
-        return replace(SCALES[self.scale], **given)
+        extra = tuple(v for v in VARIANTS if v in self.variants and v not in PAPER_VARIANTS)
+        return replace(SCALES[self.scale], **given, variants=PAPER_VARIANTS + extra)
 
 
 _OVERRIDES = ("seeds", "episodes", "collect_episodes", "eval_episodes")
@@ -174,11 +188,13 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
         progress=progress, replace=True)), log)
     stages.run(done, "none", lambda: train("none"), log)
     stages.run(done, "both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
+    for extra in scale.variants[len(PAPER_VARIANTS):]:
+        stages.run(done, extra, lambda extra=extra: train(extra), log)
 
     def run_evaluation() -> dict[str, Any]:
         ecfg = EvaluateConfig(episodes=scale.eval_episodes)
-        policies = [p for v in ("none", "handcrafted", "both") for run in variant_runs(runs, v)
-                    for p in load_agents(run)]
+        policies = [p for v in scale.variants for run in variant_runs(runs, v) for p in load_agents(run)]
+        policies.append(rule_policy())
         rows = evaluate(policies, ecfg, progress=progress, backend=backend)
         write_evaluation(rows, out / "eval", ecfg)
         write_text_atomic(out / "eval" / "rows.json", json.dumps(rows, indent=1))
@@ -197,7 +213,7 @@ class TrainTask:
     """One variant's training run: all of its seeds, or one."""
 
     variant: str
-    """``none``, ``handcrafted`` or ``both``."""
+    """``none``, ``handcrafted``, ``both`` or ``lagrangian``."""
     predictor: str | None = None
     """The frozen predictor of ``both``."""
     seed: int | None = None

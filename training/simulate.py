@@ -94,16 +94,21 @@ def run_simulate(cfg: SimulateConfig, progress: bool = True) -> SimulateReport:
 def format_table(report: SimulateReport) -> str:
     """The per-density summary as an aligned text table."""
     head = (f"{'traffic':>8} {'episodes':>8} {'collisions':>10} {'rate':>6} {'95% CI':>15} "
-            f"{'speed m/s':>9} {'lane chg/ep':>11} {'viol/100 st':>11} {'return':>8}")
+            f"{'responsible':>11} {'95% CI':>15} {'speed m/s':>9} {'lane chg/ep':>11} {'viol/100 st':>11} "
+            f"{'return':>8}")
     rows = [head, "-" * len(head)]
     for d in [*report.densities, report.overall]:
         lo, hi = d.collision_ci95
+        rlo, rhi = d.responsible_ci95
         rows.append(
             f"{d.label:>8} {d.episodes:>8d} {d.collisions:>10d} {d.collision_rate:>6.3f} "
-            f"{f'[{lo:.3f}, {hi:.3f}]':>15} {d.mean_speed_mps:>9.2f} "
+            f"{f'[{lo:.3f}, {hi:.3f}]':>15} {d.responsible_rate:>11.3f} {f'[{rlo:.3f}, {rhi:.3f}]':>15} "
+            f"{d.mean_speed_mps:>9.2f} "
             f"{d.lane_changes_per_episode:>11.2f} {d.rule_violations_per_100_steps:>11.2f} "
             f"{d.mean_return:>8.1f}"
         )
+    causes = ", ".join(f"{k} {v}" for k, v in report.overall.collision_causes.items() if v) or "none"
+    rows.append(f"collision causes: {causes}; responsible = the ego's fault by RSS (docs/simulator.md)")
     rate = report.env_steps / max(report.wall_s, 1e-9)
     c = report.config
     traffic = c.highway.traffic
@@ -119,8 +124,9 @@ COMMAND = Command(
     render=lambda report, cfg: format_table(report),
     to_json=SimulateReport.to_dict,
     description="Roll a scripted ego policy out on the batched highway and print, per traffic density, "
-                "the collision rate with a 95% Wilson interval, mean speed, lane changes and "
-                "static-rule violations.",
+                "the collision rate with a 95% Wilson interval, the rate of collisions the ego was "
+                "responsible for (RSS) and their causes, mean speed, lane changes and static-rule "
+                "violations.",
     shortcuts={"--traffic": traffic_range("highway.traffic")},
 )
 """``safelane simulate``."""

@@ -42,8 +42,10 @@ class StageRecord:
 
     def __init__(self, path: Path, layout: type, settings_key: str, settings: dict[str, Any], hint: str,
                  sections: dict[str, Any]) -> None:
+        import json
         from dataclasses import asdict
 
+        settings = json.loads(json.dumps(settings))  # as recorded: tuples become lists
         self.path = Path(path)
         self.data: dict[str, Any] = {}
         if self.path.exists():

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from safelane.core.definitions import COLLISION_CAUSES
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
@@ -62,6 +63,30 @@ class EpisodeRecord:
     """Steps after which the static rule failed."""
     overrides: int = 0
     """Actions the runtime shield replaced."""
+    collision_cause: str = "none"
+    """Class of the collision that ended the episode (:data:`~safelane.core.definitions.COLLISION_CAUSES`)."""
+    responsible: bool = False
+    """The ego was responsible for that collision by RSS."""
+    cost: float = 0.0
+    """Episodic cost (sum of the per-step ``cost``)."""
+
+
+def mean_ci95(values, weights=None, z: float = Z_95) -> tuple[float, float]:
+    """Normal-approximation 95 % interval of a (weighted) mean of independent episodes.
+
+    With ``weights`` (e.g. steps) the mean is the ratio ``sum(w x) / sum(w)``, whose standard error is
+    the delta method's ``sqrt(sum(w^2 (x - mean)^2)) / sum(w)``. One value gives a zero-width interval.
+
+    >>> [round(x, 3) for x in mean_ci95([1.0, 2.0, 3.0])]
+    [0.868, 3.132]
+    """
+    x = np.asarray(values, dtype=np.float64)
+    w = np.ones_like(x) if weights is None else np.asarray(weights, dtype=np.float64)
+    mean = float((w * x).sum() / w.sum())
+    if len(x) < 2:
+        return (mean, mean)
+    se = math.sqrt(float((w * w * (x - mean) ** 2).sum()) * len(x) / (len(x) - 1)) / float(w.sum())
+    return (mean - z * se, mean + z * se)
 
 
 @dataclass(frozen=True)
@@ -78,20 +103,36 @@ class DensityStats:
     """collisions / episodes."""
     collision_ci95: tuple[float, float]
     """Wilson 95 % interval of the collision rate."""
+    responsible_collisions: int
+    """Collisions the ego was responsible for by RSS."""
+    responsible_rate: float
+    """responsible_collisions / episodes."""
+    responsible_ci95: tuple[float, float]
+    """Wilson 95 % interval of the responsible rate."""
+    collision_causes: dict[str, int]
+    """Collisions per class (every class of :data:`~safelane.core.definitions.COLLISION_CAUSES` but
+    ``none``)."""
     mean_speed_mps: float
     """Step-weighted mean ego speed."""
+    mean_speed_ci95: tuple[float, float]
+    """95 % interval of the mean speed over episodes (delta method of the step-weighted mean)."""
     lane_changes_per_episode: float
     """Mean ego lane changes per episode."""
     rule_violations_per_100_steps: float
     """Static-rule failures per 100 steps."""
     mean_return: float
     """Mean undiscounted return."""
+    mean_return_ci95: tuple[float, float]
+    """95 % interval of the mean return over episodes (normal approximation)."""
+    cost_per_episode: float
+    """Mean episodic cost."""
     overrides_per_episode: float = 0.0
     """Mean actions replaced by the runtime shield per episode."""
 
     def to_dict(self) -> dict:
         """JSON-friendly form."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        return {k: (list(v) if isinstance(v, tuple) else dict(v) if isinstance(v, dict) else v)
+                for k, v in self.__dict__.items()}
 
 
 @dataclass
@@ -155,6 +196,9 @@ class _Accumulators:
         self.lane_changes = np.zeros(n, dtype=np.int64)
         self.violations = np.zeros(n, dtype=np.int64)
         self.overrides = np.zeros(n, dtype=np.int64)
+        self.cost = np.zeros(n)
+        self.cause = np.zeros(n, dtype=np.int64)
+        self.responsible = np.zeros(n, dtype=bool)
 
     def add(self, r) -> None:
         self.steps += 1
@@ -164,11 +208,16 @@ class _Accumulators:
         self.speed += speed_after
         self.lane_changes += r.lane_changes
         self.violations += r.rule_violations
+        self.cost += r.costs
+        self.cause = np.where(r.collisions, r.collision_causes, self.cause)
+        self.responsible |= r.ego_responsible
 
     def finish(self, b: int, n_traffic: int, collided: bool) -> EpisodeRecord:
         return EpisodeRecord(n_traffic, int(self.steps[b]), collided, float(self.reward[b]),
                              float(self.speed[b] / self.steps[b]), int(self.lane_changes[b]),
-                             int(self.violations[b]), int(self.overrides[b]))
+                             int(self.violations[b]), int(self.overrides[b]),
+                             COLLISION_CAUSES[int(self.cause[b])], bool(self.responsible[b]),
+                             float(self.cost[b]))
 
     def clear(self, b: int) -> None:
         self.steps[b] = 0
@@ -177,6 +226,9 @@ class _Accumulators:
         self.lane_changes[b] = 0
         self.violations[b] = 0
         self.overrides[b] = 0
+        self.cost[b] = 0.0
+        self.cause[b] = 0
+        self.responsible[b] = False
 
 
 def density_bins(lo: int, hi: int, width: int) -> list[tuple[int, int]]:
@@ -206,13 +258,21 @@ def overall(records: list[EpisodeRecord]) -> DensityStats:
 def _stats(label: str, sel: list[EpisodeRecord]) -> DensityStats:
     n = len(sel)
     collisions = sum(r.collided for r in sel)
+    responsible = sum(r.collided and r.responsible for r in sel)
     steps = sum(r.steps for r in sel)
+    speeds, lengths = [r.mean_speed_mps for r in sel], [r.steps for r in sel]
+    causes = {c: sum(r.collided and r.collision_cause == c for r in sel) for c in COLLISION_CAUSES[1:]}
     return DensityStats(
         label=label, episodes=n, collisions=collisions, collision_rate=collisions / n,
         collision_ci95=wilson_interval(collisions, n),
+        responsible_collisions=responsible, responsible_rate=responsible / n,
+        responsible_ci95=wilson_interval(responsible, n), collision_causes=causes,
         mean_speed_mps=sum(r.mean_speed_mps * r.steps for r in sel) / steps,
+        mean_speed_ci95=mean_ci95(speeds, lengths),
         lane_changes_per_episode=sum(r.lane_changes for r in sel) / n,
         rule_violations_per_100_steps=100.0 * sum(r.rule_violations for r in sel) / steps,
         mean_return=sum(r.total_reward for r in sel) / n,
+        mean_return_ci95=mean_ci95([r.total_reward for r in sel]),
+        cost_per_episode=sum(r.cost for r in sel) / n,
         overrides_per_episode=sum(r.overrides for r in sel) / n,
     )

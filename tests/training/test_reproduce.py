@@ -21,14 +21,20 @@ def run(capsys, *args):
 def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
     out = tmp_path / "repro"
     args = ("reproduce", "--episodes", "4", "--collect-episodes", "20", "--eval-episodes", "10",
-            "--out", str(out), "--no-progress")
+            "--variants", "lagrangian", "--out", str(out), "--no-progress")
     code, stdout, err = run(capsys, *args)
     assert code == 0, err
     for name in ("report.md", "fig4_learning_curves.png", "fig5_collisions.png", "claims.json",
-                 "predictor/predictor.safetensors", "eval/evaluation.csv"):
+                 "predictor/predictor.safetensors", "eval/evaluation.csv", "eval/pareto.png",
+                 "eval/pareto.md"):
         assert (out / name).is_file(), name
     stages = json.loads((out / "stages.json").read_text())
-    assert list(stages["done"]) == ["handcrafted", "collect", "fit", "none", "both", "evaluate", "report"]
+    assert list(stages["done"]) == ["handcrafted", "collect", "fit", "none", "both", "lagrangian", "evaluate",
+                                    "report"]
+    claims = json.loads((out / "claims.json").read_text())
+    families = [p["family"] for p in claims["pareto"]["points"]]
+    assert sorted(families) == ["both", "handcrafted", "lagrangian", "none", "rule"]
+    assert "Safety vs speed" in (out / "report.md").read_text()
     assert stages["done"]["collect"]["dataset"] == "rollouts@v1"
     report = (out / "report.md").read_text()
     assert "rollouts@v1" in report and "both vs handcrafted" in report
@@ -40,7 +46,7 @@ def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
     before = (out / "report.md").read_bytes()
     code, stdout, err = run(capsys, *args)
     assert code == 0, err
-    assert stdout.count("done before, skipped") == 7
+    assert stdout.count("done before, skipped") == 8
     assert (out / "report.md").read_bytes() == before
 
 

@@ -1,0 +1,265 @@
+"""The safety-speed Pareto front of evaluated policies, with intervals and the goals of issue 15.
+
+The rows of ``evaluate`` (one per policy and density) are grouped by policy family: ``rule``, and each
+trained variant (``none/seed0``, ``none/seed1``, ... form ``none``). Per family, per density and pooled
+over the densities (the mean of the per-density values), the table gives the collision rate (all and
+those the ego was responsible for by RSS), the mean speed and the mean return, each with a 95 %
+interval:
+
+- a family of several seeds is a sample of agents: its intervals come from resampling seeds (the
+  seed-level bootstrap of :mod:`safelane.training.seed_stats`, every density of a resampled seed kept
+  together);
+- a single policy (the scripted rule, or one seed) has only its episodes: Wilson intervals for rates,
+  the episode-level intervals of ``evaluate`` for speed and return (pooled: their half-widths combined
+  as independent).
+
+A family is on the front when no other family has a lower-or-equal pooled collision rate and a
+higher-or-equal pooled speed (return), one of them strictly: point estimates, said as such. The
+verdicts against the rule baseline come from intervals only: "fewer collisions" at a density when
+the family's interval lies wholly below the rule's, and a return "at least as high" unless its
+interval lies wholly below the rule's.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from safelane.core.fileio import write_text_atomic
+from safelane.rl.agent.evaluation import wilson_interval
+
+from .seed_stats import N_BOOTSTRAP, mean_interval
+
+METRICS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return")
+"""What every point of the table has, each with an interval."""
+MOONSHOT_DENSITIES = (5, 10, 15)
+"""Densities of the moonshot goal: zero responsible collisions there."""
+MOONSHOT_SPEED_SHARE = 0.9
+"""... at no less than this share of the rule's mean speed at every density."""
+DOMINANCE_DENSITIES = 3
+"""Densities with fewer collisions (intervals apart) a family needs to dominate the rule."""
+
+
+@dataclass(frozen=True)
+class Point:
+    """One family at one density (or pooled, ``traffic = "all"``)."""
+
+    family: str
+    traffic: str
+    seeds: int
+    episodes: int
+    values: dict[str, float]
+    """Point estimate of each of :data:`METRICS`."""
+    intervals: dict[str, tuple[float, float]]
+    """Its 95 % interval."""
+
+
+def family_of(policy: str) -> str:
+    """``handcrafted/seed3`` -> ``handcrafted``; ``rule`` -> ``rule``."""
+    return policy.split("/", 1)[0]
+
+
+def pareto_points(rows: list[dict]) -> list[Point]:
+    """Every family's points: one per density, then the pooled one."""
+    by_family: dict[str, dict[str, dict[int, dict]]] = defaultdict(lambda: defaultdict(dict))
+    for r in rows:
+        by_family[family_of(r["policy"])][r["policy"]][int(r["traffic"])] = r
+    points = []
+    for family, policies in by_family.items():
+        densities = sorted(set.intersection(*(set(p) for p in policies.values())))
+        grid = [[policies[p][d] for d in densities] for p in sorted(policies)]
+        points += _family_points(family, grid, densities)
+    return points
+
+
+def _family_points(family: str, grid: list[list[dict]], densities: list[int]) -> list[Point]:
+    seeds = len(grid)
+    values = {m: np.array([[_value(r, m) for r in row] for row in grid]) for m in METRICS}
+    episodes = np.array([[r["episodes"] for r in row] for row in grid])
+    points = []
+    for j, d in enumerate(densities):
+        column = [row[j] for row in grid]
+        intervals = {m: _interval(values[m][:, [j]], column, m) for m in METRICS}
+        points.append(Point(family, str(d), seeds, int(episodes[:, j].sum()),
+                            {m: float(values[m][:, j].mean()) for m in METRICS}, intervals))
+    pooled = {m: float(values[m].mean()) for m in METRICS}
+    intervals = {m: _interval(values[m], [r for row in grid for r in row], m) for m in METRICS}
+    points.append(Point(family, "all", seeds, int(episodes.sum()), pooled, intervals))
+    return points
+
+
+def _value(row: dict, metric: str) -> float:
+    return float(row[metric])
+
+
+def _interval(values: np.ndarray, rows: list[dict], metric: str) -> tuple[float, float]:
+    """The 95 % interval of the mean of ``values`` ``(seeds, densities)`` (see the module docstring)."""
+    if values.shape[0] > 1:  # seeds: resample whole agents, pool over densities in each replicate
+        lo, hi = mean_interval(values.mean(axis=1, keepdims=True), n_boot=N_BOOTSTRAP)
+        return (float(lo[0]), float(hi[0]))
+    if metric in ("collision_rate", "responsible_rate"):
+        count = "collisions" if metric == "collision_rate" else "responsible_collisions"
+        # equal episodes per density, so the pooled rate is the rate over all episodes
+        return wilson_interval(sum(r[count] for r in rows), sum(r["episodes"] for r in rows))
+    key = "mean_speed_ci95" if metric == "mean_speed_mps" else "mean_return_ci95"
+    half = np.array([(r[key][1] - r[key][0]) / 2 for r in rows])
+    centre = float(np.mean([r[metric] for r in rows]))
+    width = float(np.sqrt((half ** 2).sum()) / len(rows))
+    return (centre - width, centre + width)
+
+
+def front(points: list[Point], objective: str) -> set[str]:
+    """Families on the pooled front of (collision rate down, ``objective`` up), by point estimates."""
+    pooled = [p for p in points if p.traffic == "all"]
+    def dominates(q: Point, p: Point) -> bool:
+        (qc, qo), (pc, po) = ((x.values["collision_rate"], x.values[objective]) for x in (q, p))
+        return qc <= pc and qo >= po and (qc < pc or qo > po)
+
+    return {p.family for p in pooled if not any(dominates(q, p) for q in pooled if q is not p)}
+
+
+def goals(points: list[Point], rows: list[dict]) -> dict:
+    """The issue's two goals, judged from intervals, with what blocks them where they are not met."""
+    by = {(p.family, p.traffic): p for p in points}
+    families = sorted({p.family for p in points})
+    out: dict = {"dominance": {}, "moonshot": {}}
+    if "rule" not in families:
+        return out
+    rule_densities = [p.traffic for p in points if p.family == "rule" and p.traffic != "all"]
+    def interval(family: str, traffic: str, metric: str) -> tuple[float, float]:
+        return by[(family, traffic)].intervals[metric]
+
+    for family in (f for f in families if f != "rule"):
+        fewer = [d for d in rule_densities if (family, d) in by and
+                 interval(family, d, "collision_rate")[1] < interval("rule", d, "collision_rate")[0]]
+        return_ok = interval(family, "all", "mean_return")[1] >= interval("rule", "all", "mean_return")[0]
+        out["dominance"][family] = {
+            "fewer_collisions_at": fewer, "return_not_lower": return_ok,
+            "met": len(fewer) >= DOMINANCE_DENSITIES and return_ok}
+    rule_speed = {int(r["traffic"]): r["mean_speed_mps"] for r in rows if r["policy"] == "rule"}
+    for policy in sorted({r["policy"] for r in rows if r["policy"] != "rule"}):
+        mine = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
+        responsible = sum(mine[d]["responsible_collisions"] for d in MOONSHOT_DENSITIES if d in mine)
+        others = sum(mine[d]["collisions"] - mine[d]["responsible_collisions"]
+                     for d in MOONSHOT_DENSITIES if d in mine)
+        shares = {d: mine[d]["mean_speed_mps"] / rule_speed[d] for d in mine if d in rule_speed}
+        out["moonshot"][policy] = {
+            "responsible_at_5_15": responsible, "not_responsible_at_5_15": others,
+            "lowest_speed_share": min(shares.values()) if shares else float("nan"),
+            "met": responsible == 0 and bool(shares) and min(shares.values()) >= MOONSHOT_SPEED_SHARE
+            and all(d in mine for d in MOONSHOT_DENSITIES)}
+    return out
+
+
+def write_pareto(rows: list[dict], out_dir: Path) -> dict:
+    """``pareto.csv``, ``pareto.md``, ``pareto.json`` and ``pareto.png`` in ``out_dir``; returns the JSON."""
+    points = pareto_points(rows)
+    fronts = {objective: sorted(front(points, objective)) for objective in ("mean_speed_mps", "mean_return")}
+    result = {"points": [asdict(p) for p in points], "front": fronts, "goals": goals(points, rows)}
+    write_text_atomic(out_dir / "pareto.csv", _csv(points))
+    write_text_atomic(out_dir / "pareto.md", markdown(points, result))
+    write_text_atomic(out_dir / "pareto.json", json.dumps(result, indent=2))
+    pareto_figure(points, fronts, out_dir / "pareto.png")
+    return result
+
+
+def _csv(points: list[Point]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["family", "traffic", "seeds", "episodes",
+                     *[f"{m}{s}" for m in METRICS for s in ("", "_lo", "_hi")]])
+    for p in points:
+        writer.writerow([p.family, p.traffic, p.seeds, p.episodes,
+                         *[f"{x:.6g}" for m in METRICS for x in (p.values[m], *p.intervals[m])]])
+    return buf.getvalue()
+
+
+def _cell(p: Point, metric: str, fmt: str) -> str:
+    lo, hi = p.intervals[metric]
+    return f"{p.values[metric]:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+
+def markdown(points: list[Point], result: dict) -> str:
+    """The table (pooled first, then per density) and the goals in words."""
+    lines = ["# Safety vs speed: the Pareto front", "",
+             "Collision rates (all, and those the ego was responsible for by RSS), mean speed and return "
+             "with 95 % intervals: over seeds (a seed-level bootstrap) for a family of several seeds, "
+             "over episodes for a single policy. `front`: not dominated in (collision rate, speed) / "
+             "(collision rate, return) by point estimates.", "",
+             "| family | traffic | seeds | all collisions | ego responsible | speed m/s | return | front |",
+             "|---|---|---:|---|---|---|---|---|"]
+    order = sorted(points, key=lambda p: (p.traffic != "all", int(p.traffic) if p.traffic != "all" else 0,
+                                          p.family))
+    for p in order:
+        marks = "/".join(name for name, key in (("speed", "mean_speed_mps"), ("return", "mean_return"))
+                         if p.traffic == "all" and p.family in result["front"][key]) or ""
+        lines.append(f"| {p.family} | {p.traffic} | {p.seeds} | {_cell(p, 'collision_rate', '.4f')} | "
+                     f"{_cell(p, 'responsible_rate', '.4f')} | {_cell(p, 'mean_speed_mps', '.2f')} | "
+                     f"{_cell(p, 'mean_return', '.1f')} | {marks} |")
+    lines += ["", *goal_lines(result["goals"])]
+    return "\n".join(lines) + "\n"
+
+
+def goal_lines(goals_: dict) -> list[str]:
+    """The goals of issue 15 in words (empty without the rule baseline)."""
+    if not goals_["dominance"]:
+        return ["Evaluate with `--policy rule` beside the agents to judge the goals against the rule."]
+    lines = ["## Goals", "",
+             f"**Dominates the rule** (fewer collisions, intervals apart, at >= {DOMINANCE_DENSITIES} "
+             "densities, and a pooled return whose interval is not below the rule's):"]
+    for family, g in goals_["dominance"].items():
+        where = ", ".join(g["fewer_collisions_at"]) or "no density"
+        lines.append(f"- {family}: {'met' if g['met'] else 'not met'} - fewer at {where}; return "
+                     f"{'not lower' if g['return_not_lower'] else 'lower (interval below the rule)'}")
+    lines += ["", f"**Moonshot** (no responsible collision at {'/'.join(map(str, MOONSHOT_DENSITIES))} "
+                  f"vehicles, >= {MOONSHOT_SPEED_SHARE:.0%} of the rule's speed at every density), "
+                  "per policy:"]
+    for policy, g in goals_["moonshot"].items():
+        lines.append(f"- {policy}: {'met' if g['met'] else 'not met'} - {g['responsible_at_5_15']} "
+                     f"collisions the ego was responsible for at 5-15 vehicles (and "
+                     f"{g['not_responsible_at_5_15']} that were another driver's by RSS); speed at least "
+                     f"{g['lowest_speed_share']:.1%} of the rule's at every density")
+    return lines
+
+
+def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
+    """Pooled collision rate against speed and against return, with intervals; densities faint."""
+    from .plots import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2), dpi=150)
+    families = sorted({p.family for p in points})
+    colors = {f: plt.get_cmap("tab10")(k % 10) for k, f in enumerate(families)}
+    for ax, objective, label in ((axes[0], "mean_speed_mps", "mean speed [m/s]"),
+                                 (axes[1], "mean_return", "mean return")):
+        for f in families:
+            mine = [p for p in points if p.family == f]
+            pooled = next(p for p in mine if p.traffic == "all")
+            dens = [p for p in mine if p.traffic != "all"]
+            ax.scatter([p.values["collision_rate"] for p in dens], [p.values[objective] for p in dens],
+                       color=colors[f], alpha=0.25, s=12)
+            x, y = pooled.values["collision_rate"], pooled.values[objective]
+            (xlo, xhi), (ylo, yhi) = pooled.intervals["collision_rate"], pooled.intervals[objective]
+            ax.errorbar([x], [y], xerr=[[x - xlo], [xhi - x]], yerr=[[y - ylo], [yhi - y]], fmt="o",
+                        color=colors[f], capsize=3, label=f)
+            ax.scatter([pooled.values["responsible_rate"]], [y], facecolors="none", edgecolors=colors[f],
+                       s=40)
+        on = sorted((p for p in points if p.traffic == "all" and p.family in fronts[objective]),
+                    key=lambda p: p.values["collision_rate"])
+        ax.step([p.values["collision_rate"] for p in on], [p.values[objective] for p in on], where="post",
+                color="0.4", linestyle="--", linewidth=1, label="front (point estimates)")
+        ax.set_xlabel("collision rate (filled: all, open: ego responsible)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("pooled over densities (faint: each density); 95 % intervals")
+    axes[1].legend(loc="best", fontsize=8, framealpha=0.8)
+    fig.tight_layout()
+    fig.savefig(path)
+    fig.savefig(path.with_suffix(".pdf"))
+    plt.close(fig)
