@@ -4,9 +4,11 @@ Both train the seed's network (20 -> 100 -> 100 -> 8, leaky ReLU, Adam 1e-3) wit
 per environment step on mini-batches of 32 (safelane: 16 safe + 16 collision samples for the
 handcrafted variant), on the same gymnasium env. Reported: env-steps/s (median of --repeats runs,
 after a warm-up), the cost of 9 agents batched relative to one, and the update's floor on this
-machine (the same matrix products, alone, in a compiled loop).
+machine (the same matrix products, alone, in a compiled loop), and the constrained baseline's cost
+(``lagrangian``: no shield, a PID multiplier and ``r - lambda * c`` in every sampled batch) relative
+to ``handcrafted``.
 
-    python benchmarks/bench_agent.py [--quick] [--json out.json]
+    python benchmarks/bench_agent.py [--quick] [--json out.json] [--cases NAME ...]
 """
 
 from __future__ import annotations
@@ -117,6 +119,7 @@ def median_of(fn, repeats, *args):
 CASES = {
     "safelane_handcrafted_1": (safelane_rate, (1, "handcrafted")),
     "safelane_none_1": (safelane_rate, (1, "none")),
+    "safelane_lagrangian_1": (safelane_rate, (1, "lagrangian")),
     "safelane_handcrafted_9": (safelane_rate, (9, "handcrafted")),
     "sb3_dqn": (sb3_rate, ()),
 }
@@ -137,6 +140,8 @@ def main() -> None:
     parser.add_argument("--json")
     parser.add_argument("--case", choices=sorted(CASES), help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, default=4_000)
+    parser.add_argument("--cases", nargs="+", choices=sorted(CASES), default=list(CASES),
+                        help="measure only these cases (alternating, --repeats rounds)")
     args = parser.parse_args()
     if args.case:
         fn, fargs = CASES[args.case]
@@ -148,17 +153,27 @@ def main() -> None:
     u = results["update"]
     print(f"one update: {u['update_us_1_agents']:.0f} us (matrix products alone: "
           f"{u['matmul_floor_us']:.0f} us); 9 agents batched: {u['update_us_9_agents']:.0f} us")
-    for key in CASES:
-        runs = [run_case(key, steps) for _ in range(repeats)]
-        med = None if runs[0] is None else statistics.median(runs)
-        results[key] = {"median": med, "runs": runs}
+    runs: dict[str, list] = {key: [] for key in args.cases}
+    for _ in range(repeats):  # alternate the cases, so a noisy minute hits them all alike
+        for key in args.cases:
+            runs[key].append(run_case(key, steps))
+    for key in args.cases:
+        med = None if runs[key][0] is None else statistics.median(runs[key])
+        results[key] = {"median": med, "runs": runs[key]}
         print(f"{key:>24}: " + ("not installed" if med is None else f"{med:10,.0f} env-steps/s (per agent)"))
-    sb3 = results["sb3_dqn"]["median"]
-    one, nine = results["safelane_handcrafted_1"]["median"], results["safelane_handcrafted_9"]["median"]
-    if sb3:
+    median = {key: results[key]["median"] for key in args.cases}
+    one, nine, sb3 = (median.get(k) for k in ("safelane_handcrafted_1", "safelane_handcrafted_9", "sb3_dqn"))
+    if sb3 and one:
         print(f"safelane handcrafted / SB3 DQN: {one / sb3:.1f}x")
-    print(f"9 agents batched: {9 * nine:,.0f} env-steps/s in total; wall time of 9 vs 1 agent for the "
-          f"same steps each: {one / nine:.2f}x")
+    if one and nine:
+        print(f"9 agents batched: {9 * nine:,.0f} env-steps/s in total; wall time of 9 vs 1 agent for the "
+              f"same steps each: {one / nine:.2f}x")
+    lag = median.get("safelane_lagrangian_1")
+    if one and lag:
+        ratios = [h / g for h, g in zip(runs["safelane_handcrafted_1"], runs["safelane_lagrangian_1"],
+                                        strict=True)]
+        print(f"training time of lagrangian vs handcrafted (same steps): {one / lag:.2f}x "
+              f"(per round: {', '.join(f'{r:.2f}' for r in ratios)})")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

@@ -107,3 +107,41 @@ def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per tr
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def constraint_curves(metrics: list[dict], limit: float, path: Path, block: int = 100) -> None:
+    """A constrained run's training: block means of the episodic return and cost (against the limit),
+    and the Lagrange multiplier, per seed (thin) and their mean.
+
+    ``metrics`` are ``metrics.csv`` rows (``seed``, ``episode``, ``total_reward``, ``cost``,
+    ``lagrange_multiplier``).
+    """
+    plt = _pyplot()
+    by_seed: dict[int, list[dict]] = defaultdict(list)
+    for row in metrics:
+        by_seed[int(row["seed"])].append(row)
+    n = min(len(rows) for rows in by_seed.values())
+    block = max(1, min(block, n // 10))  # at least ten points on a short run
+    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6), dpi=150)
+    panels = (("total_reward", "episodic return"), ("cost", "episodic cost"),
+              ("lagrange_multiplier", "Lagrange multiplier (episode end)"))
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        curves = []
+        for rows in by_seed.values():
+            rows = sorted(rows, key=lambda r: int(r["episode"]))[: n - n % block]
+            values = np.array([float(r[key]) for r in rows]).reshape(-1, block).mean(axis=1)
+            curves.append(values)
+            ends = np.arange(1, len(values) + 1) * block
+            ax.plot(ends, values, color="C0", alpha=0.2, linewidth=0.7)
+        ax.plot(ends, np.mean(curves, axis=0), color="C0", linewidth=1.8, marker="o", markersize=2,
+                label=f"mean of {len(curves)} seed(s) (thin: each)")
+        if key == "cost":
+            ax.axhline(limit, color="C3", linestyle="--", label=f"cost limit {limit:g}")
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(label)
+        ax.set_title(f"mean per {block} episodes", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
@@ -36,7 +37,7 @@ from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeL
 from safelane.rl.highway.config import HighwayConfig
 
 from .checkpoint import CheckpointError, has_checkpoint, load_checkpoint, save_checkpoint
-from .plots import learning_curve
+from .plots import constraint_curves, learning_curve
 from .shortcuts import traffic_range
 
 CONFIG_FILE = "config.json"
@@ -44,7 +45,9 @@ CHECKPOINT_STEM = "checkpoint"
 METRICS_FILE = "metrics.csv"
 EVALS_FILE = "evals.csv"
 CURVE_FILE = "learning_curve.png"
-RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE, CURVE_FILE)
+CONSTRAINT_FILE = "constraint.png"
+"""Episodic return, cost against the limit and the multiplier over training (``lagrangian`` runs)."""
+RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE, CURVE_FILE, CONSTRAINT_FILE)
 """What a run writes before its first checkpoint (a directory holding only these starts over)."""
 MAX_SEEDS = 4096
 """Most agents one run trains together."""
@@ -168,6 +171,21 @@ class TrainSummary:
     wall_s: float
     env_steps_per_s: float
     final_eval: list[dict]
+    constraint: dict | None = None
+    """``lagrangian`` runs: OmniSafe's report - the episodic return and cost of the last 100 episodes
+    (mean over agents), the cost limit, and the cost rate over all of training (cost per step)."""
+
+
+def constraint_summary(episodes: list[dict], limit: float, last: int = 100) -> dict:
+    """The constrained run's figures (see :attr:`TrainSummary.constraint`) from its metrics rows."""
+    by_agent: dict[int, list[dict]] = {}
+    for row in episodes:
+        by_agent.setdefault(int(row["agent"]), []).append(row)
+    tails = [sorted(rows, key=lambda r: int(r["episode"]))[-last:] for rows in by_agent.values()]
+    return {"episodic_return": float(np.mean([np.mean([r["total_reward"] for r in t]) for t in tails])),
+            "episodic_cost": float(np.mean([np.mean([r["cost"] for r in t]) for t in tails])),
+            "cost_limit": limit, "last_episodes": min(len(t) for t in tails),
+            "cost_rate": float(sum(r["cost"] for r in episodes) / max(1, sum(r["length"] for r in episodes)))}
 
 
 def _episode_row(log: EpisodeLog) -> dict:
@@ -321,6 +339,8 @@ class Run:
         if self.evals:
             learning_curve(self.evals, self.dir / CURVE_FILE,
                            title=f"{self.cfg.safety}: greedy evaluation every {self.cfg.eval_every} episodes")
+        if self.cfg.safety == "lagrangian" and self.episodes:
+            constraint_curves(self.episodes, self.cfg.lagrangian.cost_limit, self.dir / CONSTRAINT_FILE)
         self.saves += 1
         state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
                  "eval_rows": len(self.evals), "episodes": self.cfg.episodes}
@@ -448,9 +468,11 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
     final = {}
     for row in run.evals:
         final[int(row["agent"])] = row
+    constraint = constraint_summary(run.episodes, cfg.lagrangian.cost_limit) \
+        if cfg.safety == "lagrangian" and run.episodes else None
     return TrainSummary(str(run_dir), trainer.counters["episodes_done"].tolist(), env_steps.tolist(),
                         wall, float(env_steps.sum() - start_steps) / max(wall, 1e-9),
-                        [final[k] for k in sorted(final)])
+                        [final[k] for k in sorted(final)], constraint)
 
 
 def with_traffic(cfg: TrainAgentConfig, lo: int, hi: int) -> TrainAgentConfig:
@@ -484,6 +506,11 @@ def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
     for row in summary.final_eval:
         lines.append(f"  {row['variant']}/seed{row['seed']}: greedy return {float(row['mean_return']):.1f}, "
                      f"collision rate {float(row['collision_rate']):.2f} at episode {row['episode']}")
+    if summary.constraint:
+        c = summary.constraint
+        lines.append(f"  last {c['last_episodes']} episodes: return {c['episodic_return']:.1f}, episodic cost "
+                     f"{c['episodic_cost']:.2f} (limit {c['cost_limit']:g}); cost rate over training "
+                     f"{c['cost_rate']:.4f} per step")
     lines.append(f"run directory: {summary.run_dir}")
     return "\n".join(lines)
 

@@ -79,3 +79,30 @@ def test_lagrangian_agents_learn_from_the_penalised_reward_and_log_the_multiplie
     assert lag_loss and lag_loss != none_loss
     arrays = trainer.arrays()
     assert arrays["lagrange.multiplier"][0] == lag[-1].lagrange_multiplier
+
+
+def test_train_agent_lagrangian_reports_like_omnisafe_and_plots_the_constraint(tmp_path, capsys):
+    import json
+
+    from safelane import cli
+
+    run = tmp_path / "lag"
+    code = cli.main(["train-agent", "--safety", "lagrangian", "--cost-limit", "1.5", "--episodes", "6",
+                     "--eval-every", "3", "--eval-episodes", "2", "--run-dir", str(run), "--no-progress",
+                     "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    c = summary["constraint"]
+    assert c["cost_limit"] == 1.5 and c["last_episodes"] == 6
+    rows = (run / "metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    costs = [float(r.split(",")[header.index("cost")]) for r in rows[1:]]
+    lengths = [int(r.split(",")[header.index("length")]) for r in rows[1:]]
+    assert c["cost_rate"] == pytest.approx(sum(costs) / sum(lengths))
+    assert (run / "constraint.png").stat().st_size > 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["lagrangian"]["cost_limit"] == 1.5
+    # the constraint's options belong to lagrangian only
+    assert cli.main(["train-agent", "--safety", "none", "--cost-limit", "3", "--episodes", "2",
+                     "--run-dir", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert "only used with safety 'lagrangian'" in capsys.readouterr().err
