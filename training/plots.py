@@ -110,8 +110,9 @@ def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per tr
 
 
 def constraint_curves(metrics: list[dict], limit: float, path: Path, block: int = 100) -> None:
-    """A constrained run's training: block means of the episodic return and cost (against the limit),
-    and the Lagrange multiplier, per seed (thin) and their mean.
+    """A constrained run's training: return, cost against the limit and the multiplier.
+
+    Block means per seed (thin) and their mean.
 
     ``metrics`` are ``metrics.csv`` rows (``seed``, ``episode``, ``total_reward``, ``cost``,
     ``lagrange_multiplier``).

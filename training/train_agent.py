@@ -508,8 +508,8 @@ def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
                      f"collision rate {float(row['collision_rate']):.2f} at episode {row['episode']}")
     if summary.constraint:
         c = summary.constraint
-        lines.append(f"  last {c['last_episodes']} episodes: return {c['episodic_return']:.1f}, episodic cost "
-                     f"{c['episodic_cost']:.2f} (limit {c['cost_limit']:g}); cost rate over training "
+        lines.append(f"  last {c['last_episodes']} episodes: return {c['episodic_return']:.1f}, "
+                     f"episodic cost {c['episodic_cost']:.2f} (limit {c['cost_limit']:g}); cost rate over training "
                      f"{c['cost_rate']:.4f} per step")
     lines.append(f"run directory: {summary.run_dir}")
     return "\n".join(lines)
