@@ -509,8 +509,8 @@ def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
     if summary.constraint:
         c = summary.constraint
         lines.append(f"  last {c['last_episodes']} episodes: return {c['episodic_return']:.1f}, "
-                     f"episodic cost {c['episodic_cost']:.2f} (limit {c['cost_limit']:g}); cost rate over training "
-                     f"{c['cost_rate']:.4f} per step")
+                     f"episodic cost {c['episodic_cost']:.2f} (limit {c['cost_limit']:g}); "
+                     f"cost rate over training {c['cost_rate']:.4f} per step")
     lines.append(f"run directory: {summary.run_dir}")
     return "\n".join(lines)
 
