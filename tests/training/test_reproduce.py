@@ -33,7 +33,8 @@ def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
                                     "report"]
     claims = json.loads((out / "claims.json").read_text())
     families = [p["family"] for p in claims["pareto"]["points"]]
-    assert sorted(families) == ["both", "handcrafted", "lagrangian", "none", "rule"]
+    assert sorted(set(families)) == ["both", "handcrafted", "lagrangian", "none", "rule"]
+    assert set(claims["pareto"]["causes"]["rule"]) >= {"all", "responsible", "cut_in"}
     assert "Safety vs speed" in (out / "report.md").read_text()
     assert stages["done"]["collect"]["dataset"] == "rollouts@v1"
     report = (out / "report.md").read_text()
