@@ -642,8 +642,10 @@ def _arrow_columns(columns: dict, oracle: bool) -> dict[str, pa.Array]:
             out[name] = pa.FixedSizeListArray.from_arrays(pa.array(rows.reshape(-1)), rows.shape[1]) \
                 .cast(pa.list_(pa.float32()))
     for name, dtype in SCALAR_COLUMNS:
-        if name in NULLABLE_COLUMNS:  # None (unknown) stays null
-            out[name] = pa.array(list(columns[name]), type=pa.from_numpy_dtype(np.dtype(dtype)))
+        if name in NULLABLE_COLUMNS:  # None, pandas' NA or NaN (unknown) is null
+            values = [None if v is None or type(v).__name__ == "NAType" or (isinstance(v, float) and v != v)
+                      else bool(v) for v in columns[name]]
+            out[name] = pa.array(values, type=pa.from_numpy_dtype(np.dtype(dtype)))
         else:
             out[name] = pa.array(np.asarray(columns[name], dtype=dtype))
     for name in STRING_COLUMNS:

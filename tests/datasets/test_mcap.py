@@ -393,3 +393,18 @@ def test_messages_of_schema_1_with_obs_fields_import_under_the_new_names(tmp_pat
     frame, _ = import_mcap(path)
     assert list(frame.columns) == list(COLUMNS) and "obs" not in frame.columns
     assert list(frame["next_state"].iloc[1]) == [1.0] * 20
+
+
+def test_an_mcap_with_unknown_responsibility_imports_as_a_valid_version(tmp_path, frame):
+    from safelane.datasets.publishing import import_mcap_version
+    from safelane.datasets.store import DatasetStore
+    from safelane.datasets.validate import validate
+
+    path = tmp_path / "old.mcap"
+    export_mcap(frame.drop(columns=["cost", "collision_cause", "ego_responsible", "collision_vehicle"]), path,
+                "ds")
+    store = DatasetStore(tmp_path / "store")
+    version = import_mcap_version(store, "imported", path)
+    assert validate(store, version) == []
+    table = store.read_table(version)
+    assert table.column("ego_responsible").null_count == len(frame)
