@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from safelane.core.definitions import COLLISION_CAUSES
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
@@ -80,7 +81,7 @@ def pareto_points(rows: list[dict]) -> list[Point]:
 
 def _family_points(family: str, grid: list[list[dict]], densities: list[int]) -> list[Point]:
     seeds = len(grid)
-    values = {m: np.array([[_value(r, m) for r in row] for row in grid]) for m in METRICS}
+    values = {m: np.array([[float(r[m]) for r in row] for row in grid]) for m in METRICS}
     episodes = np.array([[r["episodes"] for r in row] for row in grid])
     points = []
     for j, d in enumerate(densities):
@@ -92,10 +93,6 @@ def _family_points(family: str, grid: list[list[dict]], densities: list[int]) ->
     intervals = {m: _interval(values[m], [r for row in grid for r in row], m) for m in METRICS}
     points.append(Point(family, "all", seeds, int(episodes.sum()), pooled, intervals))
     return points
-
-
-def _value(row: dict, metric: str) -> float:
-    return float(row[metric])
 
 
 def _interval(values: np.ndarray, rows: list[dict], metric: str) -> tuple[float, float]:
@@ -161,9 +158,10 @@ def write_pareto(rows: list[dict], out_dir: Path) -> dict:
     """``pareto.csv``, ``pareto.md``, ``pareto.json`` and ``pareto.png`` in ``out_dir``; returns the JSON."""
     points = pareto_points(rows)
     fronts = {objective: sorted(front(points, objective)) for objective in ("mean_speed_mps", "mean_return")}
-    result = {"points": [asdict(p) for p in points], "front": fronts, "goals": goals(points, rows)}
+    result = {"points": [asdict(p) for p in points], "front": fronts, "causes": collision_causes(rows),
+              "goals": goals(points, rows)}
     write_text_atomic(out_dir / "pareto.csv", _csv(points))
-    write_text_atomic(out_dir / "pareto.md", markdown(points, result))
+    write_text_atomic(out_dir / "pareto.md", markdown(result))
     write_text_atomic(out_dir / "pareto.json", json.dumps(result, indent=2))
     pareto_figure(points, fronts, out_dir / "pareto.png")
     return result
@@ -180,30 +178,58 @@ def _csv(points: list[Point]) -> str:
     return buf.getvalue()
 
 
-def _cell(p: Point, metric: str, fmt: str) -> str:
-    lo, hi = p.intervals[metric]
-    return f"{p.values[metric]:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+def collision_causes(rows: list[dict]) -> dict[str, dict[str, int]]:
+    """Per policy family, its collisions by cause and how many the ego was responsible for."""
+    out: dict[str, dict[str, int]] = {}
+    for r in rows:
+        counts = out.setdefault(family_of(r["policy"]), {"responsible": 0, "all": 0})
+        counts["all"] += r["collisions"]
+        counts["responsible"] += r["responsible_collisions"]
+        for cause, n in r["collision_causes"].items():
+            counts[cause] = counts.get(cause, 0) + n
+    return out
 
 
-def markdown(points: list[Point], result: dict) -> str:
-    """The table (pooled first, then per density) and the goals in words."""
+def markdown(result: dict) -> str:
+    """``pareto.md``: the table (pooled first, then per density), the causes and the goals in words."""
     lines = ["# Safety vs speed: the Pareto front", "",
              "Collision rates (all, and those the ego was responsible for by RSS), mean speed and return "
              "with 95 % intervals: over seeds (a seed-level bootstrap) for a family of several seeds, "
              "over episodes for a single policy. `front`: not dominated in (collision rate, speed) / "
-             "(collision rate, return) by point estimates.", "",
-             "| family | traffic | seeds | all collisions | ego responsible | speed m/s | return | front |",
+             "(collision rate, return) by point estimates.", ""]
+    return "\n".join([*lines, *result_lines(result)]) + "\n"
+
+
+def result_lines(result: dict) -> list[str]:
+    """The Markdown of a :func:`write_pareto` result (its JSON form): table, causes, goals."""
+    lines = ["| family | traffic | seeds | all collisions | ego responsible | speed m/s | return | front |",
              "|---|---|---:|---|---|---|---|---|"]
-    order = sorted(points, key=lambda p: (p.traffic != "all", int(p.traffic) if p.traffic != "all" else 0,
-                                          p.family))
+    order = sorted(result["points"], key=lambda p: (p["traffic"] != "all",
+                                                    int(p["traffic"]) if p["traffic"] != "all" else 0,
+                                                    p["family"]))
     for p in order:
         marks = "/".join(name for name, key in (("speed", "mean_speed_mps"), ("return", "mean_return"))
-                         if p.traffic == "all" and p.family in result["front"][key]) or ""
-        lines.append(f"| {p.family} | {p.traffic} | {p.seeds} | {_cell(p, 'collision_rate', '.4f')} | "
-                     f"{_cell(p, 'responsible_rate', '.4f')} | {_cell(p, 'mean_speed_mps', '.2f')} | "
-                     f"{_cell(p, 'mean_return', '.1f')} | {marks} |")
-    lines += ["", *goal_lines(result["goals"])]
-    return "\n".join(lines) + "\n"
+                         if p["traffic"] == "all" and p["family"] in result["front"][key])
+        cells = [_cell(p, metric, fmt) for metric, fmt in _FORMATS]
+        lines.append(f"| {p['family']} | {p['traffic']} | {p['seeds']} | {' | '.join(cells)} | {marks} |")
+    causes = COLLISION_CAUSES[1:]
+    lines += ["", "Collisions by cause over every evaluation episode of the family:", "",
+              f"| family | {' | '.join(causes)} | ego responsible / all |",
+              "|---|" + "---:|" * (len(causes) + 1)]
+    for family, c in result["causes"].items():
+        lines.append(f"| {family} | {' | '.join(str(c.get(k, 0)) for k in causes)} | "
+                     f"{c['responsible']} / {c['all']} |")
+    return lines + ["", *goal_lines(result["goals"])]
+
+
+_FORMATS = (("collision_rate", ".4f"), ("responsible_rate", ".4f"), ("mean_speed_mps", ".2f"),
+            ("mean_return", ".1f"))
+"""How each of :data:`METRICS` is printed in the tables."""
+
+
+def _cell(point: dict, metric: str, fmt: str) -> str:
+    lo, hi = point["intervals"][metric]
+    return f"{point['values'][metric]:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
 
 
 def goal_lines(goals_: dict) -> list[str]:

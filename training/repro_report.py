@@ -28,7 +28,7 @@ from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
 from . import repro_endpoints as ep
-from .pareto import front, goal_lines, goals, pareto_points
+from .pareto import result_lines
 from .plots import collision_bars, seed_curves
 from .seed_stats import CONFIDENCE, N_BOOTSTRAP, mean_interval
 from .train_agent import read_metrics
@@ -108,11 +108,9 @@ def write_reproduce_report(out: Path, scale, dataset: str,
               **ep.endpoint_claims(seeds, densities, tables),
               "per_density": _per_density(pooled_collisions(rows), tables, densities, len(seeds)),
               "learning": _learning(curves, tables, scale.episodes)}
-    if any(r["policy"] == "rule" for r in all_rows):
-        points = pareto_points(all_rows)
-        claims["pareto"] = {"points": [asdict(p) for p in points],
-                            "front": {o: sorted(front(points, o)) for o in ("mean_speed_mps", "mean_return")},
-                            "causes": collision_causes(all_rows), "goals": goals(points, all_rows)}
+    pareto = out / "eval" / "pareto.json"  # written by the evaluation stage (with the rule)
+    if any(r["policy"] == "rule" for r in all_rows) and pareto.is_file():
+        claims["pareto"] = json.loads(pareto.read_text())
     series = {v: (np.array(sorted({r["episode"] for r in curves[v]})), ep.curve_grid(curves[v], seeds))
               for v in VARIANTS}
     seed_curves(series, out / "fig4_learning_curves.png",
@@ -195,43 +193,12 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
     return "\n".join(lines) + "\n"
 
 
-def collision_causes(rows: list[dict]) -> dict[str, dict[str, int]]:
-    """Per policy family, its collisions by cause and how many the ego was responsible for."""
-    out: dict[str, dict[str, int]] = {}
-    for r in rows:
-        counts = out.setdefault(r["policy"].split("/")[0], {"responsible": 0, "all": 0})
-        counts["all"] += r["collisions"]
-        counts["responsible"] += r["responsible_collisions"]
-        for cause, n in r["collision_causes"].items():
-            counts[cause] = counts.get(cause, 0) + n
-    return out
-
-
 def _pareto_markdown(pareto: dict[str, Any]) -> list[str]:
     """Every policy family against the rule: the Pareto table, the causes and the goals (issue 15)."""
-    lines = ["", "## Safety vs speed (every policy and the scripted rule)", "",
-             "Pooled over the densities (`all`) and per density, 95 % intervals (over seeds for a trained "
-             "variant, over episodes for the rule); `ego responsible`: collisions that were the ego's fault "
-             "by RSS (docs/simulator.md). The figure is `eval/pareto.png`.", "",
-             "| family | traffic | all collisions | ego responsible | speed m/s | return | front |",
-             "|---|---|---|---|---|---|---|"]
-    for p in sorted(pareto["points"], key=lambda p: (p["traffic"] != "all", p["traffic"].zfill(4))):
-        cells = []
-        for metric, fmt in (("collision_rate", ".4f"), ("responsible_rate", ".4f"), ("mean_speed_mps", ".2f"),
-                            ("mean_return", ".1f")):
-            lo, hi = p["intervals"][metric]
-            cells.append(f"{p['values'][metric]:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]")
-        marks = "/".join(n for n, k in (("speed", "mean_speed_mps"), ("return", "mean_return"))
-                         if p["traffic"] == "all" and p["family"] in pareto["front"][k])
-        lines.append(f"| {p['family']} | {p['traffic']} | {' | '.join(cells)} | {marks} |")
-    causes = ("ego_rear_end", "ego_lane_change", "cut_in", "rear_ended")
-    lines += ["", "Collisions by cause over every evaluation episode of the family:", "",
-              f"| family | {' | '.join(causes)} | ego responsible / all |",
-              "|---|" + "---:|" * (len(causes) + 1)]
-    for family, c in pareto["causes"].items():
-        lines.append(f"| {family} | {' | '.join(str(c.get(k, 0)) for k in causes)} | "
-                     f"{c['responsible']} / {c['all']} |")
-    return lines + ["", *goal_lines(pareto["goals"])]
+    return ["", "## Safety vs speed (every policy and the scripted rule)", "",
+            "Pooled over the densities (`all`) and per density, 95 % intervals (over seeds for a trained "
+            "variant, over episodes for the rule); `ego responsible`: collisions that were the ego's fault "
+            "by RSS (docs/simulator.md). The figure is `eval/pareto.png`.", "", *result_lines(pareto)]
 
 
 def _protocol_markdown(claims: dict[str, Any], n: int) -> list[str]:
