@@ -10,6 +10,8 @@ from __future__ import annotations
 from enum import IntEnum
 from typing import Final
 
+import numpy as np
+
 
 class Action(IntEnum):
     """The discrete action set; the value is the index the agent outputs."""
@@ -52,6 +54,15 @@ COLLISION_CAUSES: Final = ("none", "ego_rear_end", "ego_lane_change", "cut_in", 
 """Collision classes by code (0 = no collision): the ego hit the vehicle ahead in its lane, its own
 lateral move hit a vehicle, a traffic vehicle's lateral move, a follower hit the ego
 (:mod:`safelane.rl.highway.responsibility`)."""
+
+
+def collision_cause_names(codes) -> np.ndarray:
+    """The names of collision class codes, as an object array.
+
+    >>> collision_cause_names([0, 3]).tolist()
+    ['none', 'cut_in']
+    """
+    return np.asarray(COLLISION_CAUSES, dtype=object)[np.asarray(codes, dtype=np.int64)]
 EGO_Y: Final = 0
 EGO_V: Final = 1
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
 
-from .schema import ADDED_IN_2_2, CAUSE_NAMES, COLUMN_ORDER, RENAMED_IN_2
+from .schema import ADDED_IN_2_2, CAUSE_NAMES, COLUMN_ORDER, RENAMED_IN_2, is_missing
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pandas as pd
@@ -220,20 +220,6 @@ def collision_label(cause: str, responsible: bool | None) -> str:
     return f"{cause}: {verdict[responsible]} (RSS)"
 
 
-def pd_boolean_nulls(n: int) -> Any:
-    """``n`` nulls as a pandas nullable-boolean column."""
-    import pandas as pd
-
-    return pd.array([None] * n, dtype="boolean")
-
-
-def _is_missing(value: Any) -> bool:
-    """None, pandas' NA or a float NaN (how a null ``ego_responsible`` reaches the exporter)."""
-    if isinstance(value, float):
-        return math.isnan(value)
-    return value is None or type(value).__name__ == "NAType"
-
-
 def _fill_added_in_2_2(record: dict[str, Any]) -> None:
     """Give a record of a file written before schema 2.2 its columns, filled as the data allows."""
     if any(name in record for name in ADDED_IN_2_2):
@@ -247,15 +233,15 @@ def _fill_added_in_2_2(record: dict[str, Any]) -> None:
 def _row_record(columns: dict[str, np.ndarray], i: int) -> dict[str, Any]:
     """The JSON-ready step record of row ``i`` (Python ints, bools and float64-widened float32s)."""
     record: dict[str, Any] = {}
-    for name in COLUMNS:
-        value = columns[name][i]
+    for name, values in columns.items():
+        value = values[i]
         try:
             if name in _INT_FIELDS:
                 record[name] = int(value) if float(value).is_integer() else float(value)
             elif name in _BOOL_FIELDS:
                 record[name] = bool(value) if isinstance(value, (bool, np.bool_)) else value
             elif name == "ego_responsible":
-                record[name] = None if _is_missing(value) else bool(value)
+                record[name] = None if is_missing(value) else bool(value)
             elif name == "collision_cause":
                 record[name] = str(value)
             elif name in _FLOAT_FIELDS:
@@ -360,16 +346,12 @@ def _protobuf_classes() -> Any:
 
 def _frame_columns(frame: pd.DataFrame) -> dict[str, np.ndarray]:
     """The columns of ``frame`` as numpy arrays, refusing a frame that lacks one."""
-    if not any(name in frame.columns for name in ADDED_IN_2_2) and \
-            {"rule_violation", "collision"} <= set(frame.columns):  # a frame of an older version
-        frame = frame.assign(cost=frame["rule_violation"].astype("float32"),
-                             collision_cause=np.where(frame["collision"], "unknown", "none").astype(object),
-                             ego_responsible=pd_boolean_nulls(len(frame)),
-                             collision_vehicle=np.full(len(frame), -1, dtype=np.int16))
-    missing = [name for name in COLUMNS if name not in frame.columns]
+    legacy = not any(name in frame.columns for name in ADDED_IN_2_2)  # a frame of an older version:
+    wanted = [name for name in COLUMNS if not (legacy and name in ADDED_IN_2_2)]  # each record is filled
+    missing = [name for name in wanted if name not in frame.columns]
     if missing:
         raise McapFormatError(f"cannot export: the frame lacks column(s) {', '.join(missing)}")
-    return {name: frame[name].to_numpy() for name in COLUMNS}
+    return {name: frame[name].to_numpy() for name in wanted}
 
 
 def _compression() -> Any:

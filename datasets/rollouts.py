@@ -6,14 +6,10 @@ from typing import Any
 
 import numpy as np
 
-from safelane.core.definitions import COLLISION_CAUSES, FEATURE_NAMES, N_ACTIONS, STATE_DIM
+from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM, collision_cause_names
 from safelane.core.episode import EpisodeData
 
 from .schema import ORACLE_COLUMNS
-
-
-def _cause_names(codes: np.ndarray) -> np.ndarray:
-    return np.asarray(COLLISION_CAUSES, dtype=object)[np.asarray(codes, dtype=np.int64)]
 
 
 def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
@@ -32,7 +28,8 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
                  "collision", "override", "rule_violation", "ego_y", "ego_v", "cost", "ego_responsible",
                  "collision_vehicle"):
         columns[name] = cat(name)
-    columns["collision_cause"] = _cause_names(cat("collision_cause")) if episodes else np.zeros(0, object)
+    columns["collision_cause"] = collision_cause_names(cat("collision_cause")) if episodes \
+        else np.zeros(0, object)
     if episodes and episodes[0].oracle_p_within is not None:
         for name in ORACLE_COLUMNS:
             columns[name] = cat(name).astype(np.float32).reshape(sum(lengths), -1)

@@ -40,6 +40,17 @@ CAUSE_NAMES: Final = (*COLLISION_CAUSES, "unknown")
 """Values of ``collision_cause``: the classes, and ``unknown`` on collision rows of files written
 before schema 2.2."""
 
+def is_missing(value) -> bool:
+    """Whether a value of a nullable column is null: None, pandas' NA or a float NaN.
+
+    >>> [is_missing(v) for v in (None, float("nan"), False, True)]
+    [True, True, False, False]
+    """
+    if isinstance(value, float):
+        return value != value
+    return value is None or type(value).__name__ == "NAType"
+
+
 NULLABLE_COLUMNS: Final = ("ego_responsible",)
 """Columns that may hold nulls: ``ego_responsible`` is unknown (null) in rows of files written before
 schema 2.2."""

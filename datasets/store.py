@@ -50,6 +50,7 @@ from .schema import (
     SCHEMA_VERSION,
     STRING_COLUMNS,
     VECTOR_COLUMNS,
+    is_missing,
     major,
 )
 
@@ -643,8 +644,7 @@ def _arrow_columns(columns: dict, oracle: bool) -> dict[str, pa.Array]:
                 .cast(pa.list_(pa.float32()))
     for name, dtype in SCALAR_COLUMNS:
         if name in NULLABLE_COLUMNS:  # None, pandas' NA or NaN (unknown) is null
-            values = [None if v is None or type(v).__name__ == "NAType" or (isinstance(v, float) and v != v)
-                      else bool(v) for v in columns[name]]
+            values = [None if is_missing(v) else bool(v) for v in columns[name]]
             out[name] = pa.array(values, type=pa.from_numpy_dtype(np.dtype(dtype)))
         else:
             out[name] = pa.array(np.asarray(columns[name], dtype=dtype))

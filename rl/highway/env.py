@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from safelane.core.definitions import N_ACTIONS
+from safelane.core.definitions import N_ACTIONS, collision_cause_names
 from safelane.core.errors import ConfigError
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import observation_bounds
@@ -49,12 +49,9 @@ def _step_info(result: StepResult, n_traffic: np.ndarray) -> dict[str, np.ndarra
         "rule_violation": result.rule_violations, "lane_change": result.lane_changes,
         "n_traffic": n_traffic, "reward_speed": speed, "reward_lane": lane, "reward_gap": gap,
         "reward_collision": collision, "cost": result.costs,
-        "collision_cause": _CAUSE_NAMES[result.collision_causes],
+        "collision_cause": collision_cause_names(result.collision_causes),
         "ego_responsible": result.ego_responsible,
     }
-
-
-_CAUSE_NAMES = np.asarray(COLLISION_CAUSES)
 
 
 class HighwayEnv(gym.Env):

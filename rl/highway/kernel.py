@@ -389,13 +389,12 @@ def _track(b, i, ego, veh, p, ego_moved, ego_braked, at_start):
 
 @nb.njit(cache=True)
 def _start_tracking(b, ego, veh, n, p):
-    """Begin attribution for an episode: no history, dangers that exist now are nobody's doing."""
+    """Begin attribution for an episode: no history, dangers that exist now are nobody's doing.
+
+    With no danger in progress, :func:`_track` writes every attribution column of the vehicle.
+    """
     for i in range(n):
-        veh[b, i, V_OVERLAP] = 0.0
         veh[b, i, V_DANGER] = 0.0
-        veh[b, i, V_CAUSE] = 0.0
-        veh[b, i, V_EGO_CAUSED] = 0.0
-        veh[b, i, V_NO_RESPONSE] = 0.0
         _track(b, i, ego, veh, p, False, True, True)
 
 
