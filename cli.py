@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                 "roll a policy out and publish the rollouts as a new dataset version"),
     "fit-rnn": ("safelane.training.fit_rnn:COMMAND",
                 "train the LSTM/GRU k-step state predictor on a dataset version and freeze it"),
+    "record": ("safelane.training.record:COMMAND",
+               "videos (MP4/GIF) of greedy episodes of a trained agent or the rule baseline"),
     "predictor-report": ("safelane.training.predictor_report:COMMAND",
                          "score a frozen predictor on any dataset version"),
     "reproduce": ("safelane.training.reproduce:COMMAND",

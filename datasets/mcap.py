@@ -6,15 +6,24 @@ One file holds two channels:
   :data:`STEP_JSON_SCHEMA`) carrying every column of the row. This is the channel that
   :func:`import_mcap` reads back, exactly: float32 values are written as the shortest decimal of
   their float64 widening, which parses back to the same float32 bits.
-* :data:`SCENE_TOPIC`: one ``foxglove.SceneUpdate`` (protobuf) per transition drawing the road in
-  the ego frame: lane boundaries, the ego box at ``x = 0`` and one box per traffic vehicle. On a
-  step that ends in a collision the ego and the vehicle it hits are red and a label above the ego
-  names the collision's cause and whether the ego was responsible.
+* :data:`SCENE_TOPIC`: one ``foxglove.SceneUpdate`` (protobuf) per transition drawing the
+  :class:`~safelane.core.scene.Scene` of the step in the ``ego`` frame (the one the env's renderer
+  draws): lane boundaries, the ego box at ``x = 0``, one box per traffic vehicle (the six the agent
+  observes lighter). On a step that ends in a collision the ego and the vehicle it hits are red and
+  a label above the ego names the collision's cause and whether the ego was responsible.
+* :data:`TF_TOPIC`: one ``foxglove.FrameTransform`` per transition placing the ``ego`` frame in the
+  ``world`` frame (``x`` = distance the ego has driven in its episode), so the 3D panel can follow
+  the ego or watch it drive by.
+* :data:`PREDICTED_TOPIC` (when the export is given predictions): one ``SceneUpdate`` per transition
+  with the predictor's k-step futures as translucent boxes.
 
-Message ``log_time`` is the global step index in seconds (one-second steps), so episodes play one
-after another. A metadata record named ``"safelane"`` names the dataset, the format and the number
-of steps. The heavy packages (``mcap``, ``mcap_protobuf``, ``foxglove_schemas_protobuf``) are
-imported inside the functions that use them.
+Message ``log_time`` is ``start_time_ns`` plus the global step index times the step length, so
+episodes play one after another at real speed from a real date (the dataset's creation time by
+default). A metadata record named ``"safelane"`` names the dataset, the format, the number of steps,
+the start time and step length, and carries the source version's provenance (JSON), which
+:func:`import_mcap` returns and ``import-mcap`` keeps. :func:`foxglove_layout` is a Foxglove layout
+for these topics. The heavy packages (``mcap``, ``mcap_protobuf``, ``foxglove_schemas_protobuf``)
+are imported inside the functions that use them.
 """
 
 from __future__ import annotations
@@ -24,12 +33,14 @@ import math
 import os
 import secrets
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
+from safelane.core.scene import GHOST, ROLE_COLORS, VEHICLE_SIZE_M, Scene, build_scene, lane_lines
 
 from .schema import ADDED_IN_2_2, CAUSE_NAMES, COLUMN_ORDER, RENAMED_IN_2, is_missing
 
@@ -41,6 +52,15 @@ STEP_TOPIC: Final = "/safelane/step"
 
 SCENE_TOPIC: Final = "/safelane/scene"
 """Topic of the ``foxglove.SceneUpdate`` messages (one 3D scene per step)."""
+
+TF_TOPIC: Final = "/tf"
+"""Topic of the ``foxglove.FrameTransform`` messages (``world`` -> ``ego``, one per step)."""
+
+PREDICTED_TOPIC: Final = "/safelane/predicted"
+"""Topic of the predictor's futures (a ``foxglove.SceneUpdate`` per step), when exported."""
+
+WORLD_FRAME_ID: Final = "world"
+"""Parent frame of the ego frame: fixed to the road at the episode's start."""
 
 STEP_SCHEMA_NAME: Final = "safelane.Step"
 """Schema name of the step channel."""
@@ -62,9 +82,6 @@ STEP_NS: Final = 1_000_000_000
 
 ROAD_HALF_LENGTH_M: Final = 120.0
 """Lane boundaries are drawn from ``x = -ROAD_HALF_LENGTH_M`` to ``x = +ROAD_HALF_LENGTH_M``."""
-
-VEHICLE_SIZE_M: Final = (4.5, 1.8, 1.5)
-"""(length, width, height) of the boxes drawn for vehicles [m]."""
 
 SCENE_FRAME_ID: Final = "ego"
 """Frame of the scene entities: x along the road relative to the ego, y lateral, z up."""
@@ -259,61 +276,72 @@ def _row_record(columns: dict[str, np.ndarray], i: int) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------------
 
 
-def _cube(pb: Any, x: float, y: float, color: tuple[float, float, float, float]) -> Any:
+def _cube(pb: Any, x: float, y: float, length: float, width: float,
+          color: tuple[float, float, float, float]) -> Any:
     """A vehicle box centred at ``(x, y)`` on the road surface."""
-    length, width, height = VEHICLE_SIZE_M
+    height = VEHICLE_SIZE_M[2]
     return pb.CubePrimitive(
         pose=pb.Pose(position=pb.Vector3(x=x, y=y, z=height / 2), orientation=pb.Quaternion(w=1.0)),
         size=pb.Vector3(x=length, y=width, z=height),
         color=pb.Color(r=color[0], g=color[1], b=color[2], a=color[3]))
 
 
-def _lane_lines(pb: Any, lane_width_m: float, n_lanes: int) -> list[Any]:
-    """One line per lane boundary: lane ``i`` is centred at ``y = i * lane_width_m``."""
-    lines = []
-    for k in range(n_lanes + 1):
-        y = (k - 0.5) * lane_width_m
-        lines.append(pb.LinePrimitive(
-            type=pb.LinePrimitive.LINE_STRIP, pose=pb.Pose(orientation=pb.Quaternion(w=1.0)),
-            thickness=0.15, scale_invariant=False,
-            points=[pb.Point3(x=-ROAD_HALF_LENGTH_M, y=y), pb.Point3(x=ROAD_HALF_LENGTH_M, y=y)],
-            color=pb.Color(r=0.9, g=0.9, b=0.9, a=1.0)))
-    return lines
+def _lane_lines(pb: Any, lines_y_m: np.ndarray) -> list[Any]:
+    """One line per lane boundary."""
+    return [pb.LinePrimitive(
+        type=pb.LinePrimitive.LINE_STRIP, pose=pb.Pose(orientation=pb.Quaternion(w=1.0)),
+        thickness=0.15, scale_invariant=False,
+        points=[pb.Point3(x=-ROAD_HALF_LENGTH_M, y=float(y)), pb.Point3(x=ROAD_HALF_LENGTH_M, y=float(y))],
+        color=pb.Color(r=0.9, g=0.9, b=0.9, a=1.0)) for y in lines_y_m]
 
 
-EGO_COLOR: Final = (0.1, 0.8, 0.2, 1.0)
-"""Colour of the ego box (green); :data:`COLLISION_COLOR` on a colliding step."""
+def record_scene(record: dict[str, Any], lane_width_m: float, n_lanes: int) -> Scene:
+    """The :class:`~safelane.core.scene.Scene` of a step record (what the env's renderer would draw)."""
+    collision = bool(record["collision"])
+    return build_scene(record["ego_y"], record["traffic_dx"], record["traffic_y"], lane_width_m=lane_width_m,
+                       n_lanes=n_lanes, collision=collision,
+                       collision_vehicle=int(record["collision_vehicle"]),
+                       label=collision_label(record["collision_cause"], record["ego_responsible"])
+                       if collision else "", state=np.asarray(record["state"]))
 
-COLLISION_COLOR: Final = (0.9, 0.1, 0.1, 1.0)
-"""Colour of the ego box on a step that ends in a collision (red)."""
 
-TRAFFIC_COLOR: Final = (0.2, 0.45, 1.0, 1.0)
-"""Colour of the traffic boxes (blue)."""
+def _timestamp(pb: Any, log_time: int) -> Any:
+    return pb.Timestamp(seconds=log_time // STEP_NS, nanos=log_time % STEP_NS)
 
 
-def _scene_update(pb: Any, record: dict[str, Any], log_time: int, lanes: list[Any]) -> Any:
-    """The ``foxglove.SceneUpdate`` of one step: one entity with the lanes and the vehicle boxes.
-
-    On a collision step the ego and the vehicle hit are :data:`COLLISION_COLOR` and a text above the
-    ego names the cause and the responsibility.
-    """
-    ego_color = COLLISION_COLOR if record["collision"] else EGO_COLOR
-    hit = record["collision_vehicle"] if record["collision"] else -1
-    cubes = [_cube(pb, 0.0, record["ego_y"], ego_color)]
-    cubes += [_cube(pb, dx, y, COLLISION_COLOR if i == hit else TRAFFIC_COLOR) for i, (dx, y) in
-              enumerate(zip(record["traffic_dx"], record["traffic_y"], strict=True))]
+def _scene_update(pb: Any, scene: Scene, record: dict[str, Any], log_time: int, lanes: list[Any],
+                  entity_id: str = "road") -> Any:
+    """The ``foxglove.SceneUpdate`` of one step: one entity with the lanes and the boxes of ``scene``."""
+    cubes = [_cube(pb, *map(float, box), color) for box, color in zip(scene.boxes_m, scene.colors(),
+                                                                          strict=True)]
     info = {k: record[k] for k in ("episode_id", "step", "policy_action", "action", "reward", "override",
                                    "collision_cause", "ego_responsible")}
     texts = [pb.TextPrimitive(
-        pose=pb.Pose(position=pb.Vector3(x=0.0, y=record["ego_y"], z=3.0), orientation=pb.Quaternion(w=1.0)),
+        pose=pb.Pose(position=pb.Vector3(x=0.0, y=float(scene.boxes_m[0, 1]), z=3.0),
+                     orientation=pb.Quaternion(w=1.0)),
         billboard=True, font_size=14.0, scale_invariant=True, color=pb.Color(r=1.0, g=1.0, b=1.0, a=1.0),
-        text=collision_label(record["collision_cause"], record["ego_responsible"]))] \
-        if record["collision"] else []
+        text=scene.label)] if scene.label else []
     entity = pb.SceneEntity(
-        timestamp=pb.Timestamp(seconds=log_time // STEP_NS, nanos=log_time % STEP_NS),
-        frame_id=SCENE_FRAME_ID, id="road", cubes=cubes, lines=lanes, texts=texts,
-        metadata=[pb.KeyValuePair(key=k, value=str(v)) for k, v in info.items()])
+        timestamp=_timestamp(pb, log_time), frame_id=SCENE_FRAME_ID, id=entity_id, cubes=cubes, lines=lanes,
+        texts=texts, metadata=[pb.KeyValuePair(key=k, value=str(v)) for k, v in info.items()])
     return pb.SceneUpdate(entities=[entity])
+
+
+def _predicted_update(pb: Any, ghosts_m: np.ndarray, log_time: int) -> Any:
+    """The predictor's futures of one step as translucent boxes in the ego frame."""
+    length, width, _ = VEHICLE_SIZE_M
+    color = ROLE_COLORS[GHOST]
+    points = np.asarray(ghosts_m).reshape(-1, 2)
+    cubes = [_cube(pb, float(x), float(y), length, width, color) for x, y in points]
+    return pb.SceneUpdate(entities=[pb.SceneEntity(timestamp=_timestamp(pb, log_time),
+                                                   frame_id=SCENE_FRAME_ID, id="predicted", cubes=cubes)])
+
+
+def _frame_transform(pb: Any, x_m: float, log_time: int) -> Any:
+    """``world`` -> ``ego``: the ego ``x_m`` along the road (its lateral position is in the scene)."""
+    return pb.FrameTransform(timestamp=_timestamp(pb, log_time), parent_frame_id=WORLD_FRAME_ID,
+                             child_frame_id=SCENE_FRAME_ID, translation=pb.Vector3(x=x_m, y=0.0, z=0.0),
+                             rotation=pb.Quaternion(w=1.0))
 
 
 def _protobuf_classes() -> Any:
@@ -322,6 +350,7 @@ def _protobuf_classes() -> Any:
 
     from foxglove_schemas_protobuf.Color_pb2 import Color
     from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
     from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
     from foxglove_schemas_protobuf.Point3_pb2 import Point3
@@ -333,7 +362,8 @@ def _protobuf_classes() -> Any:
     from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
     from google.protobuf.timestamp_pb2 import Timestamp
 
-    return SimpleNamespace(Color=Color, CubePrimitive=CubePrimitive, KeyValuePair=KeyValuePair,
+    return SimpleNamespace(Color=Color, CubePrimitive=CubePrimitive, FrameTransform=FrameTransform,
+                           KeyValuePair=KeyValuePair,
                            LinePrimitive=LinePrimitive, Point3=Point3, Pose=Pose, Quaternion=Quaternion,
                            SceneEntity=SceneEntity, SceneUpdate=SceneUpdate, TextPrimitive=TextPrimitive,
                            Timestamp=Timestamp, Vector3=Vector3)
@@ -374,9 +404,43 @@ def _temporary_sibling(path: Path) -> tuple[Path, Any]:
         return tmp, os.fdopen(fd, "wb")
 
 
+@dataclass(frozen=True)
+class ExportSettings:
+    """How :func:`export_mcap` draws and times the steps (besides the rows themselves)."""
+
+    lane_width_m: float = 3.6
+    """Lane width used to draw the lane boundaries [m]."""
+    n_lanes: int = 3
+    """Number of lanes drawn (lane 0 is centred at ``y = 0``)."""
+    start_time_ns: int = 0
+    """Log time of the first step [ns since the Unix epoch]."""
+    step_ns: int = STEP_NS
+    """Log-time spacing of consecutive steps (the simulator's step) [ns]."""
+    provenance: dict[str, Any] | None = None
+    """The source version's provenance, stored in the metadata record as JSON."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lane_width_m) and self.lane_width_m > 0):
+            raise ConfigError(f"lane_width_m must be a positive number, got {self.lane_width_m}")
+        if int(self.n_lanes) != self.n_lanes or self.n_lanes < 1:
+            raise ConfigError(f"n_lanes must be a positive integer, got {self.n_lanes}")
+        if not 0 <= self.start_time_ns < 2**63 - 2**53:
+            raise ConfigError(f"start_time_ns must be in [0, 2^63 - 2^53), got {self.start_time_ns}")
+        if not 0 < self.step_ns <= 3600 * STEP_NS:
+            raise ConfigError(f"step_ns must be in (0, 1 h], got {self.step_ns}")
+
+
+def _metadata(dataset_id: str, n: int, settings: ExportSettings) -> dict[str, str]:
+    meta = {"dataset_id": dataset_id, "format": FORMAT, "steps": str(n),
+            "start_time_ns": str(settings.start_time_ns), "step_ns": str(settings.step_ns)}
+    if settings.provenance is not None:
+        meta["provenance"] = json.dumps(settings.provenance, sort_keys=True, default=str)
+    return meta
+
+
 def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id: str,
-                 lane_width_m: float, n_lanes: int) -> None:
-    """Write the MCAP content (both channels and the metadata record) to an open binary stream."""
+                 settings: ExportSettings, predicted: list[np.ndarray] | None) -> None:
+    """Write the MCAP content (the channels and the metadata record) to an open binary stream."""
     from mcap.writer import Writer
     from mcap_protobuf.schema import register_schema
 
@@ -387,9 +451,15 @@ def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id
                                          data=json.dumps(STEP_JSON_SCHEMA).encode())
     step_channel = writer.register_channel(topic=STEP_TOPIC, message_encoding="json",
                                            schema_id=step_schema)
+    scene_schema = register_schema(writer, pb.SceneUpdate)
     scene_channel = writer.register_channel(topic=SCENE_TOPIC, message_encoding="protobuf",
-                                            schema_id=register_schema(writer, pb.SceneUpdate))
-    lanes = _lane_lines(pb, lane_width_m, n_lanes)
+                                            schema_id=scene_schema)
+    tf_channel = writer.register_channel(topic=TF_TOPIC, message_encoding="protobuf",
+                                         schema_id=register_schema(writer, pb.FrameTransform))
+    predicted_channel = None if predicted is None else writer.register_channel(
+        topic=PREDICTED_TOPIC, message_encoding="protobuf", schema_id=scene_schema)
+    lanes = _lane_lines(pb, lane_lines(settings.lane_width_m, settings.n_lanes))
+    x_m, episode = 0.0, None
     for i in range(n):
         with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported below
             record = _row_record(columns, i)
@@ -397,17 +467,26 @@ def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id
             _check_record(record)
         except _FieldError as err:
             raise McapFormatError(f"cannot export row {i}: {err}") from None
-        log_time = i * STEP_NS
-        writer.add_message(step_channel, log_time=log_time, publish_time=log_time, sequence=i,
+        if record["episode_id"] != episode:
+            x_m, episode = 0.0, record["episode_id"]
+        t = settings.start_time_ns + i * settings.step_ns
+        writer.add_message(step_channel, log_time=t, publish_time=t, sequence=i,
                            data=json.dumps(record, allow_nan=False, separators=(",", ":")).encode())
-        writer.add_message(scene_channel, log_time=log_time, publish_time=log_time, sequence=i,
-                           data=_scene_update(pb, record, log_time, lanes).SerializeToString())
-    writer.add_metadata(METADATA_NAME, {"dataset_id": dataset_id, "format": FORMAT, "steps": str(n)})
+        scene = record_scene(record, settings.lane_width_m, settings.n_lanes)
+        writer.add_message(scene_channel, log_time=t, publish_time=t, sequence=i,
+                           data=_scene_update(pb, scene, record, t, lanes).SerializeToString())
+        writer.add_message(tf_channel, log_time=t, publish_time=t, sequence=i,
+                           data=_frame_transform(pb, x_m, t).SerializeToString())
+        if predicted_channel is not None:
+            writer.add_message(predicted_channel, log_time=t, publish_time=t, sequence=i,
+                               data=_predicted_update(pb, predicted[i], t).SerializeToString())
+        x_m += record["ego_v"] * settings.step_ns / STEP_NS
+    writer.add_metadata(METADATA_NAME, _metadata(dataset_id, n, settings))
     writer.finish()
 
 
-def export_mcap(frame: pd.DataFrame, path: str | Path, dataset_id: str, lane_width_m: float = 3.6,
-                n_lanes: int = 3) -> int:
+def export_mcap(frame: pd.DataFrame, path: str | Path, dataset_id: str,
+                settings: ExportSettings | None = None, predicted: list[np.ndarray] | None = None) -> int:
     """Write a rollout frame to an MCAP file that Foxglove can play.
 
     The file is written to a temporary sibling and renamed onto ``path`` at the end, so an interrupted
@@ -418,28 +497,27 @@ def export_mcap(frame: pd.DataFrame, path: str | Path, dataset_id: str, lane_wid
             columns of :data:`COLUMNS`.
         path: the MCAP file to write.
         dataset_id: identifier of the dataset, stored in the ``safelane`` metadata record.
-        lane_width_m: lane width used to draw the lane boundaries [m].
-        n_lanes: number of lanes drawn (lane 0 is centred at ``y = 0``).
+        settings: lanes, timing and provenance (:class:`ExportSettings` () by default).
+        predicted: per row, the predictor's future positions ``(P, 2)`` in the ego frame, written to
+            :data:`PREDICTED_TOPIC` (None: no such channel).
 
     Returns:
         The number of steps written.
 
     Raises:
-        ConfigError: ``lane_width_m`` or ``n_lanes`` is not positive.
         McapFormatError: the frame lacks a column or a row holds a value the format cannot carry
             (wrong length, action outside 0..7, NaN or infinity, ...).
     """
-    if not (math.isfinite(lane_width_m) and lane_width_m > 0):
-        raise ConfigError(f"lane_width_m must be a positive number, got {lane_width_m}")
-    if int(n_lanes) != n_lanes or n_lanes < 1:
-        raise ConfigError(f"n_lanes must be a positive integer, got {n_lanes}")
+    settings = settings or ExportSettings()
     columns = _frame_columns(frame)
     n = len(frame)
+    if predicted is not None and len(predicted) != n:
+        raise ConfigError(f"predicted has {len(predicted)} entries for {n} rows")
     path = Path(path)
     tmp, stream = _temporary_sibling(path)
     try:
         with stream:
-            _write_steps(stream, columns, n, str(dataset_id), float(lane_width_m), int(n_lanes))
+            _write_steps(stream, columns, n, str(dataset_id), settings, predicted)
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(tmp, path)
@@ -447,6 +525,42 @@ def export_mcap(frame: pd.DataFrame, path: str | Path, dataset_id: str, lane_wid
         tmp.unlink(missing_ok=True)
         raise
     return n
+
+
+def foxglove_layout() -> dict[str, Any]:
+    """A Foxglove layout for an exported file: the 3D scene, speed and gap plots, and the step table.
+
+    Import it in Foxglove with *Layouts -> Import from file*. The 3D panel follows the ``ego`` frame
+    and shows :data:`SCENE_TOPIC`, :data:`PREDICTED_TOPIC` and the transforms; the plots show the ego's
+    speed and the gaps (``dx``) to the vehicles ahead in the three lanes; the raw-messages panel shows
+    the current step record.
+    """
+    from safelane.core.definitions import slot_index
+
+    def series(path: str, label: str) -> dict[str, Any]:
+        return {"value": f"{STEP_TOPIC}.{path}", "enabled": True, "timestampMethod": "receiveTime",
+                "label": label}
+
+    gaps = [series(f"state[{slot_index(slot, 'dx')}]", f"{slot} dx [m]") for slot in ("FL", "FC", "FR")]
+    return {
+        "configById": {
+            "3D!scene": {"followTf": SCENE_FRAME_ID, "followMode": "follow-position",
+                         "scene": {"enableStats": False},
+                         "cameraState": {"distance": 60, "perspective": True, "phi": 50, "thetaOffset": 90,
+                                         "targetOffset": [20, 3.6, 0]},
+                         "topics": {SCENE_TOPIC: {"visible": True}, PREDICTED_TOPIC: {"visible": True}},
+                         "transforms": {f"frame:{SCENE_FRAME_ID}": {"visible": True}}},
+            "Plot!speed": {"title": "ego speed [m/s]", "paths": [series("ego_v", "ego_v [m/s]")],
+                           "showLegend": True, "isSynced": True},
+            "Plot!gaps": {"title": "gaps ahead [m]", "paths": gaps, "showLegend": True, "isSynced": True},
+            "RawMessages!step": {"topicPath": STEP_TOPIC, "diffEnabled": False, "expansion": "all"},
+        },
+        "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 4.0},
+        "layout": {"direction": "row", "splitPercentage": 60, "first": "3D!scene",
+                   "second": {"direction": "column", "first": {"direction": "column", "first": "Plot!speed",
+                                                                "second": "Plot!gaps"},
+                              "second": "RawMessages!step", "splitPercentage": 60}},
+    }
 
 
 # --------------------------------------------------------------------------------------------------
@@ -607,5 +721,6 @@ def import_mcap(path: str | Path) -> tuple[pd.DataFrame, dict[str, str]]:
     return _records_frame(records), metadata or {}
 
 
-__all__ = ["COLUMNS", "FORMAT", "SCENE_TOPIC", "STEP_JSON_SCHEMA", "STEP_SCHEMA_NAME", "STEP_TOPIC",
-           "McapFormatError", "export_mcap", "import_mcap"]
+__all__ = ["COLUMNS", "FORMAT", "PREDICTED_TOPIC", "SCENE_TOPIC", "STEP_JSON_SCHEMA", "STEP_SCHEMA_NAME",
+           "STEP_TOPIC", "TF_TOPIC", "ExportSettings", "McapFormatError", "export_mcap", "foxglove_layout",
+           "import_mcap"]

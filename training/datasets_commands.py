@@ -193,21 +193,84 @@ class ExportOptions:
     """Episode ids to write, e.g. 0,3 (default: all)."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
+    start_time: str | None = None
+    """ISO 8601 time of the first step, e.g. 2026-12-17T06:00:00Z (default: the version's creation time)."""
+    predictor: str | None = None
+    """A predictor.safetensors whose k-step futures are written as a second scene channel."""
+    layout: str | None = None
+    """Also write a Foxglove layout (JSON, import it in Foxglove) for the file to this path."""
 
 
-def _export(options: ExportOptions, session: Session) -> tuple[str, int]:
-    from safelane.core.fileio import check_file_target
+@dataclass(frozen=True)
+class ExportResult:
+    """What ``datasets export-mcap`` wrote."""
+
+    id: str
+    """The version exported."""
+    steps: int
+    """Steps written."""
+    out: str
+    """The MCAP file."""
+    layout: str | None
+    """The Foxglove layout file, if asked for."""
+
+
+def predicted_futures(artifact: str):
+    """A function giving, for each row of a rollout frame, the predictor's futures as ghost positions.
+
+    Row ``t`` of an episode is predicted from the ``h`` pairs ``(s, a)`` up to it, the history padded
+    with the episode's first pair (as the learned safety module does during training).
+    """
+    import numpy as np
+
+    from safelane.core.scene import future_positions
+    from safelane.predictor.artifact import FrozenPredictor, environment_expectations
+
+    def futures(frame, highway) -> list:
+        predictor = FrozenPredictor.load(artifact, expect=environment_expectations(highway))
+        h = int(predictor.metadata["history"])
+        states = np.stack(frame["state"].to_numpy()).astype(np.float32)
+        actions = frame["action"].to_numpy().astype(np.int64)
+        episode = frame["episode_id"].to_numpy()
+        start = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+        first = np.repeat(start, np.diff(np.r_[start, len(frame)]))
+        rows = np.maximum(np.arange(len(frame))[:, None] + np.arange(1 - h, 1)[None, :], first[:, None])
+        predicted = predictor.predict(states[rows], actions[rows]) if len(frame) else np.zeros((0, 1, 20))
+        return [future_positions(p, highway.dt_s, highway.sensing_range_m) for p in predicted]
+
+    return futures
+
+
+def _export(options: ExportOptions, session: Session) -> ExportResult:
+    from safelane.core.fileio import check_file_target, write_text_atomic
     from safelane.datasets.publishing import export_mcap_version
 
     check_file_target(options.out, "out")
+    if options.layout is not None:
+        check_file_target(options.layout, "layout")
     episodes = None if options.episodes is None else list(options.episodes)
-    return export_mcap_version(_store(options.store), options.id, options.out, episodes)
+    predicted = None if options.predictor is None else predicted_futures(options.predictor)
+    ident, n = export_mcap_version(_store(options.store), options.id, options.out, episodes,
+                                   start_time=options.start_time, predicted=predicted)
+    if options.layout is not None:
+        from safelane.datasets.mcap import foxglove_layout
+
+        write_text_atomic(options.layout, json.dumps(foxglove_layout(), indent=2) + "\n")
+    return ExportResult(ident, n, options.out, options.layout)
 
 
-EXPORT_MCAP = Command(config=ExportOptions, run=_export, progress=False, config_file=False, to_json=None,
-                      render=lambda done, options: f"wrote {done[1]} steps of {done[0]} to {options.out}",
-                      description="Write a version (or some of its episodes) as MCAP for Foxglove: one "
-                                  "step channel plus a 3D scene of the road and the vehicles.")
+def _render_export(done: ExportResult, options: ExportOptions) -> str:
+    layout = f"\nFoxglove layout: {done.layout} (Layouts > Import from file)" if done.layout else ""
+    return f"wrote {done.steps} steps of {done.id} to {done.out}{layout}"
+
+
+EXPORT_MCAP = Command(config=ExportOptions, run=_export, progress=False, config_file=False,
+                      render=_render_export,
+                      description="Write a version (or some of its episodes) as MCAP for Foxglove: the "
+                                  "step channel, a 3D scene of the road and the vehicles, the ego's frame "
+                                  "transforms, real timestamps and the version's provenance; with "
+                                  "--predictor also the predictor's futures, with --layout a Foxglove "
+                                  "layout (3D scene, speed and gap plots, the step table).")
 """``safelane datasets export-mcap``."""
 
 

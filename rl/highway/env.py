@@ -14,11 +14,22 @@ Besides the reward terms, every step's info has ``cost`` (the safety-gymnasium c
 static-rule violation, see :class:`~safelane.rl.highway.config.CostConfig`), ``collision_cause``
 (a name of :data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES`, ``"none"`` without a
 collision) and ``ego_responsible`` (the ego is responsible for the collision by RSS).
+
+Both take ``config=`` (a :class:`~safelane.rl.highway.config.HighwayConfig` or its ``to_dict()``
+form) and ``render_mode=``: ``"rgb_array"`` makes ``render()`` return the top-down frame of
+:mod:`safelane.rl.highway.render` (a tuple of frames, one per env, for the vector env), which is
+what ``gymnasium.wrappers.RecordVideo`` records; ``"human"`` shows it in a window (a display is
+needed). Unknown keywords are refused with :class:`~safelane.core.errors.ConfigError`::
+
+    env = gymnasium.make("safelane/Highway-v0", render_mode="rgb_array",
+                         config={"traffic": {"count_min": 10, "count_max": 10}})
 """
 
 from __future__ import annotations
 
-from typing import Any
+import difflib
+import os
+from typing import Any, Final
 
 import gymnasium as gym
 import numpy as np
@@ -26,10 +37,11 @@ from gymnasium.vector import AutoresetMode
 
 from safelane.core.definitions import N_ACTIONS, collision_cause_names
 from safelane.core.errors import ConfigError
+from safelane.core.scene import Scene, build_scene
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import observation_bounds
 from safelane.rl.highway.responsibility import COLLISION_CAUSES
-from safelane.rl.highway.sim import HighwaySim, StepResult
+from safelane.rl.highway.sim import HighwaySim, StepResult, TrafficKinematics
 
 
 def _resolve_config(config: HighwayConfig | dict | None) -> HighwayConfig:
@@ -40,6 +52,72 @@ def _resolve_config(config: HighwayConfig | dict | None) -> HighwayConfig:
     if isinstance(config, dict):
         return HighwayConfig.from_dict(config)
     raise ConfigError(f"config must be a HighwayConfig or a dict, got {type(config).__name__}")
+
+
+RENDER_MODES: Final = ("rgb_array", "human")
+"""The render modes of both envs."""
+
+
+def _refuse_unknown(cls: type, unknown: dict[str, Any], known: tuple[str, ...]) -> None:
+    """Raise :class:`ConfigError` naming the first unknown keyword (and the nearest known one)."""
+    if not unknown:
+        return
+    name = sorted(unknown)[0]
+    near = difflib.get_close_matches(name, known, n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    raise ConfigError(f"{cls.__name__} got an unknown keyword {name!r}{hint}; it takes {', '.join(known)}")
+
+
+def _check_render_mode(mode: str | None) -> str | None:
+    if mode is not None and mode not in RENDER_MODES:
+        raise ConfigError(f"render_mode must be one of {', '.join(RENDER_MODES)} or None, got {mode!r}")
+    if mode == "human" and os.name != "nt" and not (os.environ.get("DISPLAY") or
+                                                     os.environ.get("WAYLAND_DISPLAY")):
+        raise ConfigError("render_mode='human' needs a display (DISPLAY is not set); use 'rgb_array' "
+                          "and gymnasium.wrappers.RecordVideo, or `safelane record`")
+    return mode
+
+
+def env_scene(kin: TrafficKinematics, states: np.ndarray, config: HighwayConfig, i: int, collision: bool,
+              vehicle: int, ghosts_m: np.ndarray | None = None) -> Scene:
+    """The :class:`~safelane.core.scene.Scene` of environment ``i``.
+
+    Args:
+        kin: the simulator's :meth:`~safelane.rl.highway.sim.HighwaySim.kinematics`.
+        states: its physical states ``(B, 20)``.
+        config: its configuration.
+        i: the environment.
+        collision: the step ends in a collision.
+        vehicle: the traffic vehicle hit (-1: none).
+        ghosts_m: predicted positions ``(P, 2)`` to draw as ghosts.
+    """
+    return build_scene(float(kin.ego_y_m[i]), kin.dx_m[i], kin.y_m[i], lane_width_m=config.lane_width_m,
+                       n_lanes=config.n_lanes, collision=collision, collision_vehicle=vehicle,
+                       state=states[i], rule=(config.rule.front_time_s, config.rule.front_gap_m),
+                       range_m=config.sensing_range_m, ghosts_m=ghosts_m)
+
+
+class _HumanWindow:
+    """A matplotlib window that shows frames at the env's frame rate."""
+
+    def __init__(self, fps: float) -> None:
+        import matplotlib.pyplot as plt
+
+        self._plt, self._pause_s, self._image = plt, 1.0 / fps, None
+
+    def show(self, frame: np.ndarray) -> None:
+        if self._image is None:
+            _, ax = self._plt.subplots(figsize=(frame.shape[1] / 100, frame.shape[0] / 100))
+            ax.set_axis_off()
+            self._image = ax.imshow(frame)
+        else:
+            self._image.set_data(frame)
+        self._plt.pause(self._pause_s)
+
+    def close(self) -> None:
+        if self._image is not None:
+            self._plt.close(self._image.figure)
+            self._image = None
 
 
 def _step_info(result: StepResult, n_traffic: np.ndarray) -> dict[str, np.ndarray]:
@@ -61,10 +139,18 @@ class HighwayEnv(gym.Env):
         config: a :class:`HighwayConfig` or its ``to_dict()`` form; defaults to :class:`HighwayConfig` ().
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 1}
 
-    def __init__(self, config: HighwayConfig | dict | None = None) -> None:
+    def __init__(self, config: HighwayConfig | dict | None = None, render_mode: str | None = None,
+                 **unknown: Any) -> None:
+        _refuse_unknown(type(self), unknown, ("config", "render_mode"))
+        self.render_mode = _check_render_mode(render_mode)
         self.config = _resolve_config(config)
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s}
+        self._window: _HumanWindow | None = None
+        self._collision = (False, -1)
+        self.ghosts_m: np.ndarray | None = None
+        """Predicted positions ``(P, 2)`` in the ego frame drawn as ghosts by :meth:`render` (or None)."""
         self._sim = HighwaySim(1, self.config, autoreset=False, parallel=False)
         low, high = observation_bounds(self.config)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
@@ -80,6 +166,9 @@ class HighwayEnv(gym.Env):
             self._seeded = True
         else:
             obs, states = self._sim.reset()
+        self._collision, self.ghosts_m = (False, -1), None
+        if self.render_mode == "human":
+            self.render()
         return obs[0], {"state": states[0], "n_traffic": int(self._sim.n_traffic[0])}
 
     def step(self, action):
@@ -92,7 +181,36 @@ class HighwayEnv(gym.Env):
             "reward_gap": gap, "reward_collision": collision, "cost": r.cost,
             "collision_cause": COLLISION_CAUSES[r.collision_cause], "ego_responsible": r.ego_responsible,
         }
+        self._collision = (r.collision, r.collision_vehicle)
+        if self.render_mode == "human":
+            self.render()
         return r.obs, r.reward, r.terminated, r.truncated, info
+
+    def scene(self) -> Scene:
+        """What :meth:`render` draws: the current step as a :class:`~safelane.core.scene.Scene`."""
+        return env_scene(self._sim.kinematics(), self._sim.current()[1], self.config, 0, *self._collision,
+                         ghosts_m=self.ghosts_m)
+
+    def render(self) -> np.ndarray | None:
+        """The current frame (``rgb_array``: a ``(150, 600, 3)`` uint8 array); a window for ``human``."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from safelane.rl.highway.render import render_scene
+
+        frame = render_scene(self.scene())
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            self._window = _HumanWindow(self.metadata["render_fps"])
+        self._window.show(frame)
+        return None
+
+    def close(self) -> None:
+        """Close the ``human`` window, if any."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
     def kinematics(self):
         """Raw ego and traffic kinematics (see :class:`safelane.rl.highway.sim.TrafficKinematics`)."""
@@ -106,13 +224,21 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
         num_envs: number of environments.
         config: a :class:`HighwayConfig` or its ``to_dict()`` form.
         kinematics: add raw ego/traffic kinematics (``(B, N)`` arrays, NaN-padded) to ``infos``.
+        render_mode: ``"rgb_array"`` (``render()`` returns one frame per env) or None.
     """
 
-    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"],
+                                "render_fps": 1}
 
     def __init__(self, num_envs: int = 1, config: HighwayConfig | dict | None = None,
-                 kinematics: bool = False, **_: Any) -> None:
+                 kinematics: bool = False, render_mode: str | None = None, **unknown: Any) -> None:
+        _refuse_unknown(type(self), unknown, ("num_envs", "config", "kinematics", "render_mode"))
+        if render_mode not in (None, "rgb_array"):
+            raise ConfigError(f"the vector env renders only 'rgb_array', got render_mode={render_mode!r}")
+        self.render_mode = render_mode
         self.config = _resolve_config(config)
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s}
+        self._collisions = (np.zeros(num_envs if num_envs > 0 else 1, dtype=bool), None)
         self._sim = HighwaySim(num_envs, self.config, autoreset=True)
         self.num_envs = self._sim.num_envs
         self._kinematics = kinematics
@@ -135,11 +261,13 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
             seeds = None
         mask = None if options is None else options.get("reset_mask")
         obs, states = self._sim.reset(seeds=seeds, mask=mask)
+        self._collisions = (np.zeros(self.num_envs, dtype=bool), None)
         return obs, {"state": states, "n_traffic": self._sim.n_traffic}
 
     def step(self, actions):
         """Step every environment; see the module docstring for autoreset."""
         r = self._sim.step(actions)
+        self._collisions = (r.collisions & ~(r.terminations | r.truncations), r.collision_vehicles)
         infos = _step_info(r, self._sim.n_traffic)
         ended = r.terminations | r.truncations
         if ended.any():
@@ -151,6 +279,19 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
             infos.update(ego_y=kin.ego_y_m, ego_v=kin.ego_v_mps, traffic_dx=kin.dx_m,
                          traffic_y=kin.y_m, traffic_v=kin.v_mps)
         return r.obs, r.rewards, r.terminations, r.truncations, infos
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One ``(150, 600, 3)`` uint8 frame per env (``rgb_array``), else None."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from safelane.rl.highway.render import render_scene
+
+        hit, vehicles = self._collisions
+        kin, states = self._sim.kinematics(), self._sim.current()[1]
+        return tuple(render_scene(env_scene(kin, states, self.config, i, bool(hit[i]),
+                                            -1 if vehicles is None else int(vehicles[i])))
+                     for i in range(self.num_envs))
 
 
 ENV_ID = "safelane/Highway-v0"

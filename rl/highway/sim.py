@@ -93,6 +93,8 @@ class SingleStep(NamedTuple):
     """Class of the collision (0 = none; see :data:`~safelane.rl.highway.responsibility.COLLISION_CAUSES`)."""
     ego_responsible: bool
     """The ego is responsible for the collision by RSS."""
+    collision_vehicle: int
+    """Index of the traffic vehicle the ego collided with (-1: none)."""
 
 
 class Scene(NamedTuple):
@@ -230,7 +232,7 @@ class HighwaySim:
             (float(s[K.O_SPEED]), float(s[K.O_LANE]), float(s[K.O_GAP]), float(s[K.O_COLLISION])),
             bool(f[K.F_TERMINATED]), bool(f[K.F_TRUNCATED]), bool(f[K.F_COLLISION]),
             bool(f[K.F_VIOLATION]), bool(f[K.F_LANE_CHANGE]), float(s[K.O_COST]),
-            int(self._causes[0, 0]), bool(f[K.F_RESPONSIBLE]),
+            int(self._causes[0, 0]), bool(f[K.F_RESPONSIBLE]), int(self._causes[0, 1]),
         )
 
     def current(self) -> tuple[np.ndarray, np.ndarray]:

@@ -15,6 +15,8 @@ from safelane.datasets.mcap import (
     STEP_JSON_SCHEMA,
     STEP_SCHEMA_NAME,
     STEP_TOPIC,
+    TF_TOPIC,
+    ExportSettings,
     McapFormatError,
     export_mcap,
     import_mcap,
@@ -115,7 +117,8 @@ def test_round_trip_is_exact(exported, frame):
 
 def test_metadata_round_trip(exported):
     _, meta = import_mcap(exported)
-    assert meta == {"dataset_id": "ds-test", "format": "safelane.mcap/1", "steps": "10"}
+    assert meta == {"dataset_id": "ds-test", "format": "safelane.mcap/1", "steps": "10", "start_time_ns": "0",
+                    "step_ns": "1000000000"}
 
 
 def test_file_without_metadata_gives_empty_dict(tmp_path):
@@ -136,11 +139,11 @@ def test_empty_frame_round_trips(tmp_path, frame):
 
 def test_log_times_are_one_second_steps_across_episodes(exported):
     with open(exported, "rb") as stream:
-        times = {topic: [] for topic in (STEP_TOPIC, SCENE_TOPIC)}
+        times = {topic: [] for topic in (STEP_TOPIC, SCENE_TOPIC, TF_TOPIC)}
         for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
             times[channel.topic].append(message.log_time)
     expected = [i * 1_000_000_000 for i in range(10)]
-    assert times[STEP_TOPIC] == expected and times[SCENE_TOPIC] == expected
+    assert times[STEP_TOPIC] == times[SCENE_TOPIC] == times[TF_TOPIC] == expected
 
 
 def test_scene_channel_decodes_as_foxglove_scene_update(exported, frame):
@@ -175,7 +178,7 @@ def test_lane_geometry_follows_arguments(tmp_path, frame):
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     path = tmp_path / "two.mcap"
-    export_mcap(frame, path, "ds", lane_width_m=4.0, n_lanes=2)
+    export_mcap(frame, path, "ds", ExportSettings(lane_width_m=4.0, n_lanes=2))
     with open(path, "rb") as stream:
         _, _, message = next(make_reader(stream).iter_messages(topics=[SCENE_TOPIC]))
     lines = SceneUpdate.FromString(message.data).entities[0].lines

@@ -1,0 +1,205 @@
+"""``record``: videos of greedy episodes of a trained agent (or the rule baseline), as rl-zoo3 does.
+
+Each episode is driven by the agent's greedy policy with its runtime shield (``handcrafted`` and
+``both`` agents), rendered by the env's ``rgb_array`` mode (:mod:`safelane.rl.highway.render`) and
+written as one MP4 (H.264 through imageio-ffmpeg) or GIF per episode. For a ``both`` agent the
+predictor's k-step futures of the ego and the six observed vehicles are drawn as amber ghosts: each
+frame shows the state the action is chosen in and what the predictor expects that action to lead to.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from safelane.core.errors import ConfigError
+from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
+from safelane.core.scene import future_positions
+
+from .evaluate import NamedPolicy, load_agents, rule_policy
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.rl.agent.learned_safety import LearnedSafety
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """Options of ``safelane record``."""
+
+    agent: str | None = None
+    """A train-agent run directory (its final checkpoint)."""
+    policy: Literal["agent", "rule"] = "agent"
+    """``rule`` records the scripted baseline instead of an agent."""
+    seed_index: int = 0
+    """Which agent of a multi-seed run (0 = the first)."""
+    episodes: int = 2
+    """Episodes to record (one file each)."""
+    traffic: int = 15
+    """Traffic vehicles in every episode."""
+    seed: int = 0
+    """Episode i is seeded seed + i (the episodes `evaluate` runs at this density with the same seed)."""
+    out: str | None = None
+    """Directory of the videos (default AGENT/videos, or runs/videos-rule)."""
+    format: Literal["mp4", "gif"] = "mp4"
+    """Video format."""
+    fps: float = 4.0
+    """Frames per second of the video (one frame per simulator step; 1/dt_s is real time)."""
+    ghosts: bool = True
+    """Draw the predictor's k-step futures when the agent uses one (``both``)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.episodes > 1000:
+            raise ConfigError(f"episodes must be in 1..1000, got {self.episodes}")
+        if self.traffic < 0 or self.traffic > 200:
+            raise ConfigError(f"traffic must be in 0..200, got {self.traffic}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.seed_index < 0:
+            raise ConfigError(f"seed_index must be >= 0, got {self.seed_index}")
+        if not (np.isfinite(self.fps) and 0.1 <= self.fps <= 120):
+            raise ConfigError(f"fps must be in [0.1, 120], got {self.fps}")
+
+
+@dataclass(frozen=True)
+class RecordResult:
+    """Where the videos are."""
+
+    policy: str
+    """The policy recorded (``VARIANT/seedK`` or ``rule``)."""
+    files: list[str]
+    """One video per episode."""
+    steps: list[int]
+    """Steps of each episode (frames = steps + 1: the start and every step)."""
+    collisions: list[bool]
+    """Whether each episode ended in a collision."""
+
+
+def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
+    """The policy to record and, to draw ghosts, its learned module (``both`` agents), else None."""
+    if options.policy == "rule":
+        return rule_policy(), None
+    if options.agent is None:
+        raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
+    policies = load_agents(Path(options.agent))
+    if options.seed_index >= len(policies):
+        raise ConfigError(f"seed_index {options.seed_index} is out of range: {options.agent} holds "
+                          f"{len(policies)} agent(s)")
+    from .train_agent import TrainAgentConfig
+
+    named, predictor = policies[options.seed_index], TrainAgentConfig.read(Path(options.agent)).predictor
+    if predictor is None or not options.ghosts:
+        return named, None
+    from .learned_safety import load_learned_safety
+
+    return named, load_learned_safety(predictor, named.highway, 0.0, 1)
+
+
+def _check_writer(fmt: str) -> None:
+    needed = ["imageio"] + (["imageio_ffmpeg"] if fmt == "mp4" else ["PIL"])
+    missing = [m for m in needed if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ConfigError(f"recording {fmt} needs {', '.join(missing)}: pip install 'safelane[video]'")
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
+    """Write RGB frames to ``path`` (``.mp4`` or ``.gif``) through a temporary sibling and a rename."""
+    import imageio.v2 as imageio
+
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        if path.suffix == ".gif":
+            imageio.mimwrite(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
+        else:
+            with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=2,
+                                    pixelformat="yuv420p", ffmpeg_log_level="error") as writer:
+                for frame in frames:
+                    writer.append_data(frame)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
+                   traffic: int) -> tuple[list[np.ndarray], int, bool]:
+    """The frames of one greedy episode, its steps and whether it ended in a collision.
+
+    Args:
+        named: the policy (its shield is applied when ``named.shielded``).
+        learned: the learned module whose predictions are drawn as ghosts, or None.
+        seed: the episode's seed.
+        traffic: traffic vehicles.
+    """
+    from safelane.rl.agent.safety import HandcraftedSafety
+    from safelane.rl.highway.env import HighwayEnv
+
+    highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=traffic,
+                                                     count_max=traffic))
+    env = HighwayEnv(highway, render_mode="rgb_array")
+    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    if learned is not None:
+        learned.episode_start(np.ones(1, dtype=bool))
+    obs, info = env.reset(seed=seed)
+    state, frames, steps, collided = info["state"], [], 0, False
+    while True:
+        action = named.policy.act(obs[None], state[None])
+        if shield is not None:
+            verdict = shield.pre_action(state[None], action)
+            action = np.where(verdict.unsafe, verdict.replacement, action)
+        if learned is not None:
+            learned.post_action(state[None], action, state[None], np.zeros(1, dtype=bool))
+            env.ghosts_m = future_positions(learned.last_prediction[0].astype(np.float64), highway.dt_s,
+                                            highway.sensing_range_m)
+        frames.append(env.render())
+        obs, _, terminated, truncated, info = env.step(int(action[0]))
+        state, steps = info["state"], steps + 1
+        if terminated or truncated:
+            env.ghosts_m = None
+            frames.append(env.render())
+            collided = bool(info["collision"])
+            return frames, steps, collided
+
+
+def run_command(options: RecordOptions, session: Session) -> RecordResult:
+    """``safelane record``: render and write the episodes."""
+    _check_writer(options.format)
+    named, learned = _policy(options)
+    default = Path(options.agent) / "videos" if options.policy == "agent" else Path("runs/videos-rule")
+    out = check_directory(Path(options.out) if options.out else default, "out")
+    out.mkdir(parents=True, exist_ok=True)
+    files, steps, collisions = [], [], []
+    for i in range(options.episodes):
+        frames, n, collided = record_episode(named, learned, options.seed + i, options.traffic)
+        path = out / f"{named.name.replace('/', '-')}-traffic{options.traffic}-seed{options.seed + i}" \
+                     f".{options.format}"
+        write_video(frames, path, options.fps)
+        files.append(str(path))
+        steps.append(n)
+        collisions.append(collided)
+        session.log(f"episode {i + 1}/{options.episodes}: {n} steps"
+                    f"{', collision' if collided else ''} -> {path}")
+    write_text_atomic(out / OPTIONS_FILE, dump_config(options))
+    return RecordResult(named.name, files, steps, collisions)
+
+
+def render(result: RecordResult, options: RecordOptions) -> str:
+    """One line per video."""
+    return "\n".join(f"{path}  ({n} steps{', collision' if c else ''})"
+                     for path, n, c in zip(result.files, result.steps, result.collisions, strict=True))
+
+
+COMMAND = Command(
+    config=RecordOptions, run=run_command, render=render, progress=False,
+    description="Record greedy episodes of a train-agent run's agent (with its runtime shield) or of "
+                "the rule baseline as MP4 or GIF videos, one per episode: a top-down view of the three "
+                "lanes, the ego (green), traffic (blue; the six vehicles the agent observes lighter), "
+                "the rule's required gap ahead (faint green, red when violated), and for 'both' agents the "
+                "predictor's k-step futures as amber ghosts. Needs the video extra "
+                "(pip install 'safelane[video]').",
+)
+"""``safelane record``."""
