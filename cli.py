@@ -120,7 +120,7 @@ def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
     try:
         config, ns = parse_command(name, command, rest)
         as_json = bool(getattr(ns, "json", False))
-        session = Session(progress=not (getattr(ns, "no_progress", True) or as_json) and sys.stderr.isatty(),
+        session = Session(progress=not (getattr(ns, "no_progress", True) or as_json),
                           json=as_json, command_line=" ".join(["safelane", *argv]))
         result = command.run(config, session)
         _print(command, result, config, as_json)

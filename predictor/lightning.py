@@ -209,3 +209,39 @@ def comparable(last: torch.Tensor, targets: torch.Tensor, dx_index: torch.Tensor
     slots = occupied.repeat_interleave(3, dim=-1).to(targets.dtype)                 # (n, k, 18)
     ego = torch.ones_like(targets[..., :2])
     return torch.cat([ego, slots], dim=-1)
+
+
+class LineProgressCallback(L.Callback):
+    """Fit progress as one line every few seconds (:class:`~safelane.core.progress.LineProgress`).
+
+    Used instead of Lightning's progress bar when stderr is not a terminal: the line counts training
+    batches over all epochs and shows the epoch, the last training loss and the best validation loss.
+    """
+
+    def __init__(self) -> None:
+        self.bar = None
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Start counting the batches of every epoch."""
+        from safelane.core.progress import LineProgress
+
+        per_epoch = trainer.num_training_batches
+        total = int(per_epoch * trainer.max_epochs) if np.isfinite(per_epoch) and trainer.max_epochs > 0 \
+            else None
+        self.bar = LineProgress(total, "fit-rnn", "batch")
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch,
+                           batch_idx: int) -> None:
+        """Count a batch; the line shows the epoch and the latest losses."""
+        metrics = trainer.callback_metrics
+        shown = {"epoch": trainer.current_epoch + 1}
+        for name in ("train_loss", "val_loss"):
+            if name in metrics:
+                shown[name] = f"{float(metrics[name]):.4f}"
+        self.bar.set_postfix(**shown)
+        self.bar.update(1)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Print the last line."""
+        if self.bar is not None:
+            self.bar.close()

@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from safelane.core.episode import EpisodeData
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.options import Command, Session, flatten
+from safelane.core.progress import progress_bar
 from safelane.datasets.ids import check_name, parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore, FileEntry, StoreError, store_root
@@ -206,8 +206,8 @@ def _record_shards(cfg: CollectConfig, named: NamedPolicy, store: DatasetStore, 
                    backend: BackendConfig, progress: bool) -> list[ShardPart]:
     """Every shard's part, in shard order, with a progress bar of episodes and transitions/s."""
     shards = plan_shards(cfg.episodes, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
-    with tqdm(total=cfg.episodes, unit="ep", desc=f"collect {cfg.dataset}", disable=not progress,
-              leave=False) as bar:
+    with progress_bar(cfg.episodes, f"collect {cfg.dataset}", "ep", disable=not progress,
+                      leave=False) as bar:
         start, transitions = time.perf_counter(), 0
 
         def advance(episodes: int, steps: int) -> None:

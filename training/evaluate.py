@@ -20,11 +20,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.progress import progress_bar
 from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
 from safelane.rl.agent.qnet import N_PARAMS
 from safelane.rl.agent.safety import HandcraftedSafety
@@ -114,8 +114,8 @@ def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = 
     per_density = cfg.episodes // len(cfg.traffic)
     shards = plan_shards(per_density, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
     tasks = [EvalTask(p, n, shard) for p in range(len(policies)) for n in cfg.traffic for shard in shards]
-    bar = tqdm(total=per_density * len(cfg.traffic) * len(policies), unit="ep", desc="evaluate",
-               disable=not progress, leave=False)
+    bar = progress_bar(per_density * len(cfg.traffic) * len(policies), "evaluate", "ep",
+                       disable=not progress, leave=False)
     inline = backend.backend == "inline"
     setup = partial(_Evaluator, policies, cfg.num_envs, (lambda _: bar.update(1)) if inline else None)
     on_result = None if inline else lambda i, records: bar.update(len(records))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import sys
 import tempfile
 import time
 import warnings
@@ -44,6 +45,7 @@ from safelane.predictor.oracle_report import OracleWindows
 from safelane.predictor.report import baseline_predictions, build_report, write_report
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_margin
+from safelane.training.tensorboard import require_tensorboard
 
 ARTIFACT_NAME = "predictor.safetensors"
 """File name of the frozen predictor inside a fit's run directory."""
@@ -232,15 +234,17 @@ def _oracle_columns(store: DatasetStore, ident, manifest) -> dict[str, Any] | No
 
 
 def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
-            replace: bool = False) -> FitSummary:
+            replace: bool = False, logger: str = "csv") -> FitSummary:
     """Train, report and freeze one predictor (see the module docstring).
 
     Args:
         cfg: the fit.
         store: the dataset store.
         run_dir: the fit's directory.
-        progress: show Lightning's progress bar.
+        progress: show Lightning's progress bar (a line every few seconds when not on a terminal).
         replace: replace the finished fit ``run_dir`` already holds (refused otherwise).
+        logger: ``csv`` (Lightning's CSVLogger in ``logs/``) or ``tensorboard`` (also a
+            TensorBoardLogger in ``tensorboard/``).
 
     A ``fast_dev_run`` trains one batch in a temporary directory and writes nothing to ``run_dir``.
     """
@@ -250,11 +254,12 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
                           "replace (--replace) to overwrite it")
     if cfg.fast_dev_run:
         with tempfile.TemporaryDirectory(prefix="safelane-smoke-") as scratch:
-            return _fit(cfg, store, Path(scratch), progress, write=False)
-    return _fit(cfg, store, run_dir, progress, write=True)
+            return _fit(cfg, store, Path(scratch), progress, write=False, logger=logger)
+    return _fit(cfg, store, run_dir, progress, write=True, logger=logger)
 
 
-def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool) -> FitSummary:
+def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool,
+         logger: str = "csv") -> FitSummary:
     import lightning as L
     import torch
 
@@ -265,7 +270,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     arch = _architecture(cfg, parent)
     cfg = replace(cfg, cell=arch.cell, hidden=arch.hidden, layers=arch.layers)  # recorded resolved
     with _quiet_lightning():
-        trainer, best = _trainer(cfg, run_dir, progress)
+        trainer, best = _trainer(cfg, run_dir, progress, logger)
     data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
     if parent is not None:  # the parent's physics base and presence bits must fit this data
         parent.require(environment_expectations(data.highway))
@@ -380,16 +385,33 @@ def _parent_ref(parent: FrozenPredictor | None) -> dict[str, Any] | None:
     return {"path": str(parent.path), "sha256": parent.sha256, "dataset": parent.metadata.get("dataset")}
 
 
-def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
+def _loggers(run_dir: Path, logger: str) -> list:
+    """Lightning's CSVLogger in ``logs/`` (always), and a TensorBoardLogger in ``tensorboard/`` if asked."""
+    from lightning.pytorch.loggers import CSVLogger
+
+    loggers = [CSVLogger(run_dir, name="logs")]
+    if logger == "tensorboard":
+        require_tensorboard()
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(run_dir, name="tensorboard", default_hp_metric=False))
+    return loggers
+
+
+def _trainer(cfg: FitConfig, run_dir: Path, progress: bool, logger: str = "csv"):
     import lightning as L
     from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
+
+    from safelane.predictor.lightning import LineProgressCallback
 
     best = None if cfg.fast_dev_run else ModelCheckpoint(
         dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_top_k=1,
         enable_version_counter=False)
     callbacks = [] if best is None else [best, EarlyStopping(monitor="val_loss", mode="min",
                                                              patience=cfg.patience)]
+    bar = progress and sys.stderr.isatty()
+    if progress and not bar:  # not a terminal: a line every few seconds instead of a bar
+        callbacks.append(LineProgressCallback())
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     strategy = "auto"
@@ -401,8 +423,8 @@ def _trainer(cfg: FitConfig, run_dir: Path, progress: bool):
         trainer = L.Trainer(
             max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=cfg.devices,
             num_nodes=cfg.num_nodes, strategy=strategy, deterministic=True,
-            callbacks=callbacks, logger=CSVLogger(run_dir, name="logs"), fast_dev_run=cfg.fast_dev_run,
-            enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
+            callbacks=callbacks, logger=_loggers(run_dir, logger), fast_dev_run=cfg.fast_dev_run,
+            enable_progress_bar=bar, enable_model_summary=False, num_sanity_val_steps=0,
             log_every_n_steps=50)
     except MisconfigurationException as exc:
 
@@ -547,12 +569,15 @@ class FitOptions:
     """Replace the fitted predictor the run directory already holds (refused otherwise)."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
+    logger: Literal["csv", "tensorboard"] = "csv"
+    """Training logs: csv (RUN_DIR/logs/) or tensorboard (also RUN_DIR/tensorboard/; needs the tensorboard
+    extra)."""
 
 
 def run_command(options: FitOptions, session: Session) -> FitSummary:
     """``safelane fit-rnn``: fit, and write the effective options as ``config.yaml``."""
     summary = fit_rnn(options.fit, DatasetStore(store_root(options.store)), options.run_dir,
-                      progress=session.progress, replace=options.replace)
+                      progress=session.progress, replace=options.replace, logger=options.logger)
     if summary.artifact:
         write_text_atomic(options.run_dir / OPTIONS_FILE, dump_config(options))
     return summary

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
@@ -90,11 +90,13 @@ class LoopRecord:
 
 
 def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progress: bool = True,
-            log: Callable[[str], None] = print, options: str | None = None) -> dict[str, Any]:
+            log: Callable[[str], None] = print, options: str | None = None,
+            logger: str = "csv") -> dict[str, Any]:
     """Run (or resume) the loop; returns the contents of iterate.json.
 
     ``options`` (the effective command options, YAML) is written as ``config.yaml`` once the loop
-    record has accepted this invocation's settings.
+    record has accepted this invocation's settings; ``logger`` (``csv`` or ``tensorboard``) is how its
+    trainings and fits log.
     """
     run_dir = check_directory(run_dir, "--run-dir")
     highway = HighwayConfig()
@@ -107,7 +109,7 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
                         "only --iterations may change on a rerun", {"bootstrap": {}, "iterations": []})
     if options is not None:
         write_text_atomic(run_dir / OPTIONS_FILE, options)
-    predictor = _starting_predictor(cfg, run_dir, store, state, highway, progress, log)
+    predictor = _starting_predictor(cfg, run_dir, store, state, highway, progress, log, logger)
     holdout = state.run(state.data["bootstrap"], "holdout", lambda: collect(
         CollectConfig(dataset=f"{cfg.dataset}-holdout", episodes=cfg.collect_episodes,
                       agent=state.data["bootstrap"].get("agent"),
@@ -122,7 +124,7 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
             predictor = it["fit"]["artifact"]
             continue
         log(f"[iteration {k}/{cfg.iterations}] predictor {predictor}")
-        _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key)
+        _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key, logger)
         predictor = it["fit"]["artifact"]
     from .iterate_report import write_iterate_report
 
@@ -130,29 +132,30 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
     return state.data
 
 
-def _starting_predictor(cfg, run_dir, store, state, highway, progress, log) -> str:
+def _starting_predictor(cfg, run_dir, store, state, highway, progress, log, logger) -> str:
     if cfg.from_predictor is not None:
         return cfg.from_predictor
     boot = state.data["bootstrap"]
     log("[bootstrap] handcrafted agent -> collect -> fit-rnn")
     agent_dir = run_dir / "bootstrap" / "agent"
     state.run(boot, "agent", lambda: _train(TrainAgentConfig(
-        safety="handcrafted", episodes=cfg.episodes_per_iteration, seed=cfg.seed), agent_dir, progress), log)
+        safety="handcrafted", episodes=cfg.episodes_per_iteration, seed=cfg.seed), agent_dir, progress,
+        logger=logger), log)
     dataset = state.run(boot, "dataset", lambda: collect(
         CollectConfig(dataset=cfg.dataset, episodes=cfg.collect_episodes, agent=str(agent_dir),
                       seed=cfg.seed + 1_000_000, publish_key=f"iterate:{run_dir.resolve()}:bootstrap"),
         store, command="iterate bootstrap", progress=progress), log)
     fcfg = FitConfig(dataset=dataset, max_epochs=cfg.bootstrap_max_epochs, seed=cfg.seed)
     out = run_dir / "bootstrap" / "predictor"
-    fit = state.run(boot, "fit", lambda: _fit(fcfg, store, out, progress), log)
+    fit = state.run(boot, "fit", lambda: _fit(fcfg, store, out, progress, logger), log)
     return fit["artifact"]
 
 
-def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key) -> None:
+def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key, logger) -> None:
     agent_dir = run_dir / "agent"
     tcfg = TrainAgentConfig(safety="both", episodes=k * cfg.episodes_per_iteration, seed=cfg.seed,
                             predictor=str(predictor))
-    state.run(it, "train", lambda: {"run_dir": _train(tcfg, agent_dir, progress, swap=True),
+    state.run(it, "train", lambda: {"run_dir": _train(tcfg, agent_dir, progress, swap=True, logger=logger),
                                      "predictor": str(predictor)}, log)
     previous = _previous_dataset(state, k)
     parent_rows = store.manifest(previous).episodes if previous else 0
@@ -165,7 +168,8 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
     fcfg = FitConfig(dataset=dataset, init_from=str(predictor), max_epochs=cfg.fit_max_epochs, seed=cfg.seed,
                      new_from_episode=parent_rows, replay_fraction=cfg.replay_fraction,
                      extra_metadata={"iteration": k, "parent_dataset": previous})
-    fit = state.run(it, "fit", lambda: _fit(fcfg, store, run_dir / f"iter-{k}" / "predictor", progress), log)
+    fit = state.run(it, "fit", lambda: _fit(fcfg, store, run_dir / f"iter-{k}" / "predictor", progress,
+                                                    logger), log)
     state.run(it, "holdout_metrics", lambda: _score(fit["artifact"], store, holdout, 0), log)
 
     def agent_eval() -> dict[str, Any]:
@@ -187,13 +191,15 @@ def _previous_dataset(state: StageRecord, k: int) -> str | None:
     return state.data["bootstrap"].get("dataset")
 
 
-def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False) -> str:
-    train_stage(tcfg, run_dir, progress, swap_predictor=swap)
+def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False,
+           logger: str = "csv") -> str:
+    train_stage(tcfg, run_dir, progress, swap_predictor=swap, logger=logger)
     return str(run_dir)
 
 
-def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool) -> dict[str, Any]:
-    return asdict(fit_rnn(fcfg, store, out, progress=progress, replace=True))
+def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool,
+         logger: str = "csv") -> dict[str, Any]:
+    return asdict(fit_rnn(fcfg, store, out, progress=progress, replace=True, logger=logger))
 
 
 def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) -> dict[str, Any]:
@@ -219,6 +225,9 @@ class IterateOptions:
     """Dataset store root (default RUN_DIR/store)."""
     loop: IterateConfig = flatten(default_factory=IterateConfig)
     """The loop."""
+    logger: Literal["csv", "tensorboard"] = "csv"
+    """How the loop's trainings and fits log: csv, or tensorboard too (each agent and predictor directory
+    gains tensorboard/; needs the tensorboard extra)."""
 
 
 def run_command(options: IterateOptions, session: Session) -> dict[str, Any]:
@@ -226,7 +235,7 @@ def run_command(options: IterateOptions, session: Session) -> dict[str, Any]:
     run_dir = check_directory(options.run_dir, "run_dir")
     store = DatasetStore(options.store or run_dir / "store")
     return iterate(options.loop, run_dir, store, progress=session.progress, log=session.log,
-                   options=dump_config(options))
+                   options=dump_config(options), logger=options.logger)
 
 
 def render(state: dict[str, Any], options: IterateOptions) -> str:

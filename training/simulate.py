@@ -6,10 +6,9 @@ import platform
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
-from tqdm.auto import tqdm
-
 from safelane.core.errors import ConfigError
 from safelane.core.options import Command
+from safelane.core.progress import progress_bar
 from safelane.rl.agent.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import make_policy
@@ -75,8 +74,8 @@ def run_simulate(cfg: SimulateConfig, progress: bool = True) -> SimulateReport:
     """Run the rollout on ``cfg.highway``."""
     highway = cfg.highway
     policy = make_policy(cfg.policy, highway, seed=cfg.seed)
-    with tqdm(total=cfg.episodes, desc=f"simulate {cfg.policy}", unit="ep", disable=not progress,
-              leave=False) as bar:
+    with progress_bar(cfg.episodes, f"simulate {cfg.policy}", "ep", disable=not progress,
+                      leave=False) as bar:
         collisions = 0
 
         def on_episode(record) -> None:

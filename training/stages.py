@@ -89,7 +89,7 @@ class StageRecord:
         return outputs
 
 
-def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False):
+def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False, logger: str = "csv"):
     """Train ``run_dir`` to ``cfg.episodes``: start it, or resume it if it was started before.
 
     A run interrupted before its first checkpoint holds nothing worth keeping and starts over (see
@@ -98,4 +98,4 @@ def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False
     from .train_agent import started, train_agent
 
     return train_agent(cfg, run_dir, resume=started(run_dir), progress=progress,
-                       swap_predictor=swap_predictor)
+                       swap_predictor=swap_predictor, logger=logger)

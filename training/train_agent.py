@@ -16,6 +16,7 @@ import json
 import math
 import os
 import re
+import shutil
 import time
 import typing
 from dataclasses import asdict, dataclass, field, replace
@@ -23,12 +24,12 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.progress import progress_bar
 from safelane.core.records import parse_record, read_json_file
 from safelane.rl.agent.ddqn import DDQNConfig
 from safelane.rl.agent.lagrangian import LagrangianConfig
@@ -39,6 +40,7 @@ from safelane.rl.highway.config import HighwayConfig
 from .checkpoint import CheckpointError, has_checkpoint, load_checkpoint, save_checkpoint
 from .plots import constraint_curves, learning_curve
 from .shortcuts import traffic_range
+from .tensorboard import BOARD_DIR, AgentBoards, require_tensorboard
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_STEM = "checkpoint"
@@ -260,8 +262,10 @@ class Run:
     """A run directory and the trainer it drives."""
 
     def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False,
-                 options: str | None = None) -> None:
+                 options: str | None = None, logger: str = "csv") -> None:
         run_dir = check_directory(run_dir, "run directory")
+        if logger == "tensorboard":
+            require_tensorboard()
         _check_memory(cfg)
         if resume and not started(run_dir):
             raise ConfigError(f"cannot resume {run_dir}: it does not exist (start the run without --resume)")
@@ -287,6 +291,10 @@ class Run:
             self._resume()
         else:
             self._create(resume)
+        self.boards = None if logger != "tensorboard" else AgentBoards(
+            self.dir, [f"{s.variant}-seed{s.seed}" for s in cfg.specs()],
+            [int(n) for n in self.trainer.counters["episodes_done"]])
+        self.boarded = (len(self.episodes), len(self.evals))
 
     def _create(self, resume: bool) -> None:
         """Start the run from its beginning (a run that never checkpointed has nothing to keep)."""
@@ -294,6 +302,7 @@ class Run:
             self._check_compatible(TrainAgentConfig.read(self.dir))
         for name in RUN_FILES:
             (self.dir / name).unlink(missing_ok=True)
+        shutil.rmtree(self.dir / BOARD_DIR, ignore_errors=True)
         for orphan in self.dir.glob(f"{CHECKPOINT_STEM}-*.safetensors"):  # arrays without a pointer
             orphan.unlink()
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -341,6 +350,9 @@ class Run:
                            title=f"{self.cfg.safety}: greedy evaluation every {self.cfg.eval_every} episodes")
         if self.cfg.safety == "lagrangian" and self.episodes:
             constraint_curves(self.episodes, self.cfg.lagrangian.cost_limit, self.dir / CONSTRAINT_FILE)
+        if self.boards is not None:  # before the checkpoint: a resume purges what it does not keep
+            self.boards.write(self.episodes[self.boarded[0]:], self.evals[self.boarded[1]:])
+            self.boarded = (len(self.episodes), len(self.evals))
         self.saves += 1
         state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
                  "eval_rows": len(self.evals), "episodes": self.cfg.episodes}
@@ -373,7 +385,7 @@ def _check_new(run_dir: Path) -> None:
 
 def _run_file(name: str) -> bool:
     """Whether a file name is one a run writes (arrays of an unfinished checkpoint and temporaries too)."""
-    return name in RUN_FILES or name.startswith(".") or \
+    return name in RUN_FILES or name == BOARD_DIR or name.startswith(".") or \
         re.fullmatch(rf"{CHECKPOINT_STEM}-[0-9]+\.safetensors", name) is not None
 
 
@@ -424,7 +436,7 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                 max_steps: int | None = None, swap_predictor: bool = False,
-                options: str | None = None) -> TrainSummary:
+                options: str | None = None, logger: str = "csv") -> TrainSummary:
     """Train (or resume) a run.
 
     Args:
@@ -435,14 +447,15 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
         max_steps: stop early after that many lockstep steps (tests).
         swap_predictor: on resume, accept a different predictor (``iterate``).
         options: the effective command options (YAML), written as ``config.yaml``.
+        logger: ``csv`` (metrics.csv, evals.csv) or ``tensorboard`` (those and RUN_DIR/tensorboard/).
     """
-    run = Run(cfg, run_dir, resume, swap_predictor, options)
+    run = Run(cfg, run_dir, resume, swap_predictor, options, logger)
     trainer = run.trainer
     total = cfg.episodes * cfg.num_seeds
     start_steps, start = trainer.counters["env_steps"].sum(), time.perf_counter()
     steps_here = 0
-    bar = tqdm(total=total, initial=int(trainer.counters["episodes_done"].sum()), unit="ep",
-               desc=f"train {cfg.safety}", disable=not progress, leave=False)
+    bar = progress_bar(total, f"train {cfg.safety}", "ep", disable=not progress,
+                       initial=int(trainer.counters["episodes_done"].sum()), leave=False)
     collisions = sum(r["collision"] for r in run.episodes)
     try:
         while not trainer.done and (max_steps is None or steps_here < max_steps):
@@ -463,6 +476,8 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
         run.save()
     finally:
         bar.close()
+        if run.boards is not None:
+            run.boards.close()
     wall = time.perf_counter() - start
     env_steps = trainer.counters["env_steps"]
     final = {}
@@ -491,12 +506,15 @@ class TrainAgentOptions:
     """Continue an interrupted run, or extend a finished one to more episodes."""
     run: TrainAgentConfig = flatten(default_factory=TrainAgentConfig)
     """The run itself."""
+    logger: Literal["csv", "tensorboard"] = "csv"
+    """Training logs: csv (metrics.csv, evals.csv) or tensorboard (also RUN_DIR/tensorboard/, one run per
+    agent; needs the tensorboard extra)."""
 
 
 def run_command(options: TrainAgentOptions, session: Session) -> TrainSummary:
     """``safelane train-agent``: train, writing the effective options as ``config.yaml``."""
     return train_agent(options.run, options.run_dir, resume=options.resume, progress=session.progress,
-                       options=dump_config(options))
+                       options=dump_config(options), logger=options.logger)
 
 
 def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
