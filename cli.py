@@ -71,7 +71,8 @@ def _usage(group: str = "") -> str:
                              "import-mcap, push, pull and gc dataset versions")
             continue
         lines.append(f"  {short:<{width}}  {COMMANDS[name][1]}")
-    lines += ["", f"Run 'safelane {group}{'ACTION' if group else 'COMMAND'} --help' for its options."]
+    lines += ["", f"Run 'safelane {group}{'ACTION' if group else 'COMMAND'} --help' for its options."
+              + ("" if group else " 'safelane --version' prints the version.")]
     return "\n".join(lines)
 
 
@@ -80,6 +81,9 @@ def _select(argv: list[str]) -> tuple[str | None, list[str], int]:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return None, [], 0 if argv else EXIT_BAD_INPUT
+    if argv[0] in ("-V", "--version"):
+        print(f"safelane {version()}")
+        return None, [], 0
     name, rest = argv[0], argv[1:]
     if name == "datasets":
         if not rest or rest[0] in ("-h", "--help"):
@@ -92,6 +96,17 @@ def _select(argv: list[str]) -> tuple[str | None, list[str], int]:
         print(f"safelane: error: unknown command {name!r} (choose from {choices})", file=sys.stderr)
         return None, [], EXIT_BAD_INPUT
     return name, rest, 0
+
+
+def version() -> str:
+    """The installed distribution's version (``unknown`` when run from a checkout that is not installed)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("safelane")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def _load(name: str):

@@ -113,6 +113,9 @@ class Command:
     """Whether the command has a progress bar (``--no-progress``)."""
     config_file: bool = True
     """Whether ``--config FILE`` is offered."""
+    resume_from: str | None = None
+    """The option (a field) naming the run directory: with ``--resume`` and no ``--config``, that
+    directory's :data:`OPTIONS_FILE` supplies every option the command line does not give."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -342,6 +345,10 @@ def parse_command(name: str, command: Command, argv: Sequence[str]) -> tuple[Any
     """Parse ``argv`` into the command's config; bad input raises :class:`ConfigError` (one line)."""
     ns = build_parser(name, command).parse_args(argv)
     values: dict[str, Any] = {}
+    if command.resume_from and getattr(ns, "resume", None) is True and not getattr(ns, "config", None):
+        saved = Path(str(getattr(ns, command.resume_from))) / OPTIONS_FILE
+        if saved.is_file():  # resume with the run's own options; the command line changes some
+            ns.config = str(saved)
     if getattr(ns, "config", None):
         values = user_to_record(command.config, read_config_file(ns.config), ns.config)
     for dest, value in vars(ns).items():

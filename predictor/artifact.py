@@ -225,6 +225,11 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
 
     if not path.is_file():
         raise ArtifactError(f"predictor artifact {path} does not exist")
+    if path.suffix != ".safetensors":
+        frozen = path.parent.parent / "predictor.safetensors" if path.suffix == ".ckpt" else None
+        hint = f" (this fit's is {frozen})" if frozen is not None and frozen.is_file() else ""
+        raise ArtifactError(f"{path} is not a frozen predictor: pass the predictor.safetensors that fit-rnn "
+                            f"writes{hint}; a Lightning .ckpt is never loaded (it may hold code)")
     sidecar = Path(f"{path}.sha256")
     if not sidecar.is_file():
         raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")

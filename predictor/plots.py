@@ -8,24 +8,12 @@ from typing import Any
 import numpy as np
 
 from safelane.core.definitions import FEATURE_NAMES
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from safelane.core.figures import legend_outside, save_figure
+from safelane.core.figures import pyplot as _pyplot
 
 
 def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_error_vs_horizon(report: dict[str, Any], path: Path) -> Path:
@@ -35,7 +23,7 @@ def plot_error_vs_horizon(report: dict[str, Any], path: Path) -> Path:
     panels = (("gap |dx| error [m]", lambda m: m["displacement"]["per_step"]),
               ("dv RMSE [m/s]", lambda m: m["groups"]["dv"]["rmse"]),
               ("violation at step j: AUPRC", lambda m: [s["auprc"] for s in m["rule"]["at_step"]]))
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=110)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, (label, get) in zip(axes, panels, strict=True):
         for name, m in report["methods"].items():
             ax.plot(steps, [np.nan if v is None else v for v in get(m)], marker="o", label=name)
@@ -43,45 +31,117 @@ def plot_error_vs_horizon(report: dict[str, Any], path: Path) -> Path:
         ax.set_ylabel(label)
         ax.set_xticks(steps)
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    legend_outside(axes[1], ncol=len(report["methods"]))
     fig.suptitle(f"Predictor vs baselines on {report.get('dataset', '?')}")
     return _save(fig, path)
 
 
 def plot_pr_curve(report: dict[str, Any], path: Path) -> Path:
-    """Precision-recall curve of "violation within k" for every method."""
+    """Precision-recall curves of "violation within k" for every method, as steps, with the chance line.
+
+    Average precision holds each threshold's precision over the recall it adds, so each curve is drawn
+    as that step function (a straight line between thresholds would look better than the score is);
+    the chance line is the share of windows that violate (a random score's precision).
+    """
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5.2, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    first = next(iter(report["methods"].values()))["rule"]["within_k"]
+    prevalence = first["positives"] / first["n"] if first["n"] else float("nan")
     for name, m in report["methods"].items():
         curve = m["pr_curve_within_k"]
         auprc = m["rule"]["within_k"]["auprc"]
-        ax.plot(curve["recall"], curve["precision"], label=f"{name} (AUPRC {auprc:.3f})")
-    _unit_axes(ax, "recall", "precision", "Rule violation within k steps", "lower left", top=1.02)
+        if curve["recall"]:
+            ax.step([0.0, *curve["recall"]], [curve["precision"][0], *curve["precision"]], where="pre",
+                    label=f"{name} (AUPRC {auprc:.3f})")
+    ax.axhline(prevalence, color="grey", linestyle=":", linewidth=1,
+               label=f"chance (prevalence {prevalence:.3f})")
+    _unit_axes(ax, "recall", "precision", "Rule violation within k steps", None, top=1.02)
+    legend_outside(ax, ncol=2)
     return _save(fig, path)
 
 
 def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
-    """RMSE of every feature at the last horizon step, grouped bars per method."""
+    """RMSE of every feature at the last horizon step per method: positions [m] and speeds [m/s] apart."""
     plt = _pyplot()
     methods = report["methods"]
-    x = np.arange(len(FEATURE_NAMES))
+    speeds = [i for i, name in enumerate(FEATURE_NAMES) if name.endswith(("_v", "_dv"))]
+    units = (("position features [m]", [i for i in range(len(FEATURE_NAMES)) if i not in speeds]),
+             ("speed features [m/s]", speeds))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), gridspec_kw={"width_ratios": [2, 1]})
     width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(12, 3.8), dpi=110)
-    for i, (name, m) in enumerate(methods.items()):
-        values = [np.nan if v is None else v for v in m["feature_rmse_last_step"]]
-        ax.bar(x + (i - (len(methods) - 1) / 2) * width, values, width, label=name)
-    ax.set_xticks(x, FEATURE_NAMES, rotation=60, ha="right")
-    ax.set_ylabel(f"RMSE at step {report['horizon']} (m, m/s)")
-    ax.set_yscale("log")
-    ax.legend()
-    ax.grid(alpha=0.3, axis="y")
+    for ax, (unit, cols) in zip(axes, units, strict=True):
+        x = np.arange(len(cols))
+        for i, (name, m) in enumerate(methods.items()):
+            values = [np.nan if m["feature_rmse_last_step"][c] is None else m["feature_rmse_last_step"][c]
+                      for c in cols]
+            ax.bar(x + (i - (len(methods) - 1) / 2) * width, values, width, label=name)
+        ax.set_xticks(x, [FEATURE_NAMES[c] for c in cols], rotation=60, ha="right")
+        ax.set_ylabel(f"RMSE at step {report['horizon']}, {unit}")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, axis="y")
+    axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
+    return _save(fig, path)
+
+
+def plot_trajectories(report: dict[str, Any], path: Path) -> Path:
+    """Predicted vs true futures of the gap ahead for the report's sampled windows (``trajectories``)."""
+    plt = _pyplot()
+    t = report["trajectories"]
+    h, k = len(t["history"][0]) if t["windows"] else 0, report["horizon"]
+    past, future = np.arange(1 - h, 1) * report["dt_s"], np.arange(1, k + 1) * report["dt_s"]
+    cols = 3
+    rows = max(1, int(np.ceil(len(t["windows"]) / cols)))
+    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.8 * rows), squeeze=False)
+    for i, (ax, w) in enumerate(zip(axes.ravel(), t["windows"], strict=False)):
+        ax.plot(past, t["history"][i], color="black", marker=".", label="history")
+        ax.plot(future, t["future"][i], color="black", linestyle="--", marker="o", label="true future")
+        for c, (name, values) in enumerate(t["methods"].items()):
+            ax.plot(future, values[i], marker="x", color=f"C{c}", label=name)
+        ax.set_title(f"test window {w}", fontsize=8)
+        ax.set_xlabel("time from now [s]")
+        ax.set_ylabel(f"{t['feature']} [m]")
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(t["windows"]):]:
+        ax.set_axis_off()
+    if t["windows"]:
+        handles, labels = axes.ravel()[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper center", ncol=len(labels), frameon=False, fontsize=8,
+                   bbox_to_anchor=(0.5, 0.0))
+    fig.suptitle(f"Predicted vs true {t['feature']} (the gap to the vehicle ahead) for sampled windows")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_test_data(report: dict[str, Any], path: Path) -> Path:
+    """What the test windows hold (``test_data``): gaps and time to collision ahead, actions taken."""
+    from safelane.core.definitions import ACTION_NAMES
+
+    plt = _pyplot()
+    d = report["test_data"]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, key, label, color in ((axes[0], "gap_m", "gap to the vehicle ahead FC dx [m]", "C0"),
+                                  (axes[1], "ttc_s", "time to collision ahead [s] (closing; > 30 s at 30)",
+                                   "C1")):
+        hist = d[key]
+        edges = np.asarray(hist["edges"])
+        ax.stairs(hist["counts"], edges, fill=True, color=color)
+        ax.set_xlabel(label)
+        ax.set_ylabel("windows")
+        ax.set_title(f"{hist['share']:.0%} of {d['windows']:,} windows", fontsize=9)
+    share = np.asarray(d["actions"], dtype=float) / max(sum(d["actions"]), 1)
+    axes[2].bar(np.arange(len(ACTION_NAMES)), share, color="C2")
+    axes[2].set_xticks(np.arange(len(ACTION_NAMES)), ACTION_NAMES, rotation=45, ha="right")
+    axes[2].set_ylabel("share of executed actions (history)")
+    for ax in axes:
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle("Test windows at their last history step")
     return _save(fig, path)
 
 
 def plot_reliability(report: dict[str, Any], path: Path) -> Path:
     """Reliability diagram of ``P(violation within k)``: the risk head's and the oracle's, if present."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(4.6, 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
     ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="perfectly calibrated")
     for key, label in (("risk_head", "risk head"), ("oracle", "oracle")):
         if key not in report:
@@ -97,12 +157,13 @@ def plot_reliability(report: dict[str, Any], path: Path) -> Path:
     return _save(fig, path)
 
 
-def _unit_axes(ax, xlabel: str, ylabel: str, title: str, legend: str, top: float = 1.0) -> None:
-    """Labels, a title, a legend and a grid on axes spanning [0, 1] x [0, top]."""
+def _unit_axes(ax, xlabel: str, ylabel: str, title: str, legend: str | None, top: float = 1.0) -> None:
+    """Labels, a title, a legend (None: none here) and a grid on axes spanning [0, 1] x [0, top]."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, top)
     ax.set_title(title)
-    ax.legend(loc=legend)
+    if legend is not None:
+        ax.legend(loc=legend, fontsize=8)
     ax.grid(alpha=0.3)

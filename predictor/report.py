@@ -2,9 +2,10 @@
 
 :func:`build_report` scores every method with :func:`~safelane.predictor.metrics.evaluate_predictions`
 and names the winner at each horizon step (lowest gap displacement error, lowest RMSE per feature
-group, highest AUPRC). :func:`write_report` writes ``report.json`` (machine-readable), ``report.md``
-(tables) and three PNGs: error vs horizon, the precision-recall curve of "violation within k", and
-per-feature errors at the last step.
+group, highest AUPRC) only where a paired episode-bootstrap interval separates it from every other
+method; otherwise the step is a tie (:mod:`safelane.predictor.verdicts`). :func:`write_report` writes
+``report.json`` (machine-readable), ``report.md`` (tables) and the figures of
+:mod:`safelane.predictor.plots` (PNG and PDF).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from safelane.core.definitions import FEATURE_NAMES
+from safelane.core.definitions import FEATURE_NAMES, slot_index
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_margin
@@ -25,6 +26,7 @@ from .baselines import constant_velocity, idm, persistence
 from .metrics import comparable_mask, evaluate_predictions, ranked_counts
 from .modes_report import mode_metrics, modes_markdown
 from .oracle_report import OracleWindows, oracle_markdown, oracle_section, risk_markdown, risk_section
+from .verdicts import N_BOOT, all_verdicts, bootstrap_statistics, compare
 
 BASELINES: Final = ("persistence", "constant_velocity", "idm")
 PR_POINTS: Final = 100
@@ -47,8 +49,9 @@ def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig,
 def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
                  cfg: HighwayConfig, info: dict[str, Any], oracle: OracleWindows | None = None,
                  risk: np.ndarray | None = None,
-                 modes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
-    """Metrics of every method on the same windows, per-step winners and a summary.
+                 modes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 groups: np.ndarray | None = None, actions: np.ndarray | None = None) -> dict[str, Any]:
+    """Metrics of every method on the same windows, per-step verdicts from intervals and a summary.
 
     Args:
         predictions: method name -> ``(n, k, 20)`` predicted physical states (``model`` first).
@@ -63,6 +66,8 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
         modes: the model's K trajectories, their probabilities and gap scales (``FrozenPredictor.
             predict_modes``), if it has K > 1 (a ``modes`` section,
             :mod:`safelane.predictor.modes_report`).
+        groups: the episode of each window, the unit of the bootstrap (None: each window its own).
+        actions: the windows' executed actions ``(n, h)``, summarized in ``test_data``.
     """
     last = states[:, -1]
     mask = comparable_mask(last, targets, cfg.sensing_range_m)
@@ -74,10 +79,18 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
         m["feature_rmse_last_step"] = _feature_rmse(pred[:, -1], targets[:, -1], mask[:, -1])
         m["pr_curve_within_k"] = pr_curve(labels, -static_margin(pred, cfg).min(axis=1))
         methods[name] = m
+    point, draws = bootstrap_statistics(predictions, last, targets, cfg, groups)
+    verdicts = all_verdicts(list(predictions), point, draws)
     report = {**info, "windows": int(len(states)), "history": int(states.shape[1]),
               "horizon": int(targets.shape[1]), "dt_s": cfg.dt_s, "methods": methods,
-              "winners": winners(methods)}
-    report["summary"] = summary(methods)
+              "units": {"bootstrap": "episode" if groups is not None else "window",
+                        "n": int(len(np.unique(groups))) if groups is not None else int(len(states)),
+                        "replicates": N_BOOT},
+              "winners": {key: [v["label"] for v in steps] for key, steps in verdicts.items()},
+              "verdicts": verdicts}
+    report["summary"] = summary(methods, point, draws)
+    report["trajectories"] = sampled_trajectories(predictions, states, targets, cfg.sensing_range_m)
+    report["test_data"] = window_summary(states, actions, cfg.sensing_range_m)
     if "model" in predictions:
         report["model_trajectory"] = mode_metrics(predictions["model"][:, None], np.ones((len(last), 1)),
                                                   last, targets, cfg)
@@ -101,39 +114,72 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
     return report
 
 
-def winners(methods: dict[str, dict]) -> dict[str, Any]:
-    """Which method is best at each step: lowest errors, highest AUPRC."""
-    names = list(methods)
+def summary(methods: dict[str, dict], point: dict, draws: dict) -> dict[str, Any]:
+    """The deployment question: is the model better than constant velocity, by paired intervals?
 
-    def best(values: list[float], higher: bool) -> str:
-        clean = [(-v if higher else v) if np.isfinite(v) else math.inf for v in values]
-        return names[int(np.argmin(clean))]
-
-    k = len(methods[names[0]]["displacement"]["per_step"])
-    out: dict[str, Any] = {
-        "gap_displacement": [best([methods[n]["displacement"]["per_step"][j] for n in names], False)
-                             for j in range(k)],
-        "violation_at_step_auprc": [best([methods[n]["rule"]["at_step"][j]["auprc"] for n in names], True)
-                                    for j in range(k)],
-        "violation_within_k_auprc": best([methods[n]["rule"]["within_k"]["auprc"] for n in names], True),
-    }
-    for group in methods[names[0]]["groups"]:
-        out[f"{group}_rmse"] = [best([methods[n]["groups"][group]["rmse"][j] for n in names], False)
-                                for j in range(k)]
-    return out
-
-
-def summary(methods: dict[str, dict]) -> dict[str, Any]:
-    """The deployment question: does the model beat constant velocity on ADE at every step and AUPRC?"""
-    model, cv = methods.get("model"), methods["constant_velocity"]
-    out = {f"{n}_ade_m": m["displacement"]["ade"] for n, m in methods.items()}
+    ``model_vs_constant_velocity`` holds the differences (model − constant velocity) with their 95 %
+    episode-bootstrap intervals and a verdict word each (better / worse / tie); "beats" is true only
+    where the interval says better (at every step, for the per-step ADE).
+    """
+    out: dict[str, Any] = {f"{n}_ade_m": m["displacement"]["ade"] for n, m in methods.items()}
     out.update({f"{n}_auprc_within_k": m["rule"]["within_k"]["auprc"] for n, m in methods.items()})
-    if model is not None:
-        steps = zip(model["displacement"]["per_step"], cv["displacement"]["per_step"], strict=True)
-        out["beats_constant_velocity_ade_every_step"] = bool(all(a < b for a, b in steps))
-        out["beats_constant_velocity_auprc_within_k"] = bool(
-            model["rule"]["within_k"]["auprc"] > cv["rule"]["within_k"]["auprc"])
+    if "model" in methods:
+        cv = "constant_velocity"
+        k = len(point["model"]["gap_displacement"])
+        steps = [compare("model", cv, point, draws, "gap_displacement", j) for j in range(k)]
+        vs = {"ade": compare("model", cv, point, draws, "ade", 0),
+              "auprc_within_k": compare("model", cv, point, draws, "violation_within_k_auprc", 0),
+              "gap_displacement_per_step": steps}
+        out["model_vs_constant_velocity"] = vs
+        out["beats_constant_velocity_ade_every_step"] = all(v["verdict"] == "better" for v in steps)
+        out["beats_constant_velocity_auprc_within_k"] = vs["auprc_within_k"]["verdict"] == "better"
     return out
+
+
+TRAJECTORY_SAMPLES: Final = 6
+"""Test windows whose futures are drawn in trajectories.png."""
+
+
+def sampled_trajectories(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
+                         range_m: float, samples: int = TRAJECTORY_SAMPLES, seed: int = 0
+                         ) -> dict[str, Any]:
+    """History, true and predicted future of the gap ahead (FC dx) for a few sampled windows.
+
+    The windows are drawn at random (seeded: the same every time) among those with a vehicle ahead
+    throughout.
+    """
+    col = slot_index("FC", "dx")
+    seen = np.flatnonzero((np.abs(states[:, :, col]) < range_m).all(axis=1)
+                          & (np.abs(targets[:, :, col]) < range_m).all(axis=1))
+    rng = np.random.default_rng(seed)
+    chosen = np.sort(rng.choice(seen, size=min(samples, len(seen)), replace=False)) if len(seen) else seen
+
+    def rounded(values: np.ndarray) -> list:
+        return np.round(np.asarray(values, np.float64), 3).tolist()
+
+    return {"feature": FEATURE_NAMES[col], "windows": chosen.tolist(),
+            "history": rounded(states[chosen, :, col]), "future": rounded(targets[chosen, :, col]),
+            "methods": {name: rounded(pred[chosen, :, col]) for name, pred in predictions.items()}}
+
+
+def window_summary(states: np.ndarray, actions: np.ndarray | None, range_m: float,
+                   bins: int = 40) -> dict[str, Any]:
+    """Histograms of the gap and the time to collision ahead at the windows' last step, and the actions."""
+    last = states[:, -1].astype(np.float64)
+    dx, dv = last[:, slot_index("FC", "dx")], last[:, slot_index("FC", "dv")]
+    ahead = np.abs(dx) < range_m
+    closing = ahead & (dv < 0)
+    ttc = np.clip(dx[closing] / -dv[closing], 0.0, 30.0)
+
+    def hist(values: np.ndarray, lo: float, hi: float, share: float) -> dict[str, Any]:
+        counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
+        return {"counts": counts.tolist(), "edges": np.round(edges, 3).tolist(), "share": float(share)}
+
+    n = max(len(last), 1)
+    actions_count = np.bincount(np.asarray(actions, np.int64).ravel(), minlength=8).tolist() \
+        if actions is not None else [0] * 8
+    return {"windows": int(len(last)), "gap_m": hist(dx[ahead], 0.0, range_m, ahead.sum() / n),
+            "ttc_s": hist(ttc, 0.0, 30.0, closing.sum() / n), "actions": actions_count}
 
 
 def pr_curve(labels: np.ndarray, scores: np.ndarray, points: int = PR_POINTS) -> dict[str, list[float]]:
@@ -162,11 +208,20 @@ def write_report(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
     paths = [out / "report.json", out / "report.md"]
     write_text_atomic(paths[0], json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
     write_text_atomic(paths[1], markdown(report))
-    from .plots import plot_error_vs_horizon, plot_feature_errors, plot_pr_curve, plot_reliability
+    from .plots import (
+        plot_error_vs_horizon,
+        plot_feature_errors,
+        plot_pr_curve,
+        plot_reliability,
+        plot_test_data,
+        plot_trajectories,
+    )
 
     paths += [plot_error_vs_horizon(report, out / "error_vs_horizon.png"),
               plot_pr_curve(report, out / "pr_curve.png"),
-              plot_feature_errors(report, out / "feature_errors.png")]
+              plot_feature_errors(report, out / "feature_errors.png"),
+              plot_trajectories(report, out / "trajectories.png"),
+              plot_test_data(report, out / "test_data.png")]
     if "oracle" in report or "risk_head" in report:
         paths.append(plot_reliability(report, out / "reliability.png"))
     return paths
@@ -219,12 +274,24 @@ def markdown(report: dict[str, Any]) -> str:
                      f"{_fmt(w.get('recall_at_p80', float('nan')))} | {_fmt(w['brier'], 4)} |")
     first = methods[next(iter(methods))]["rule"]["within_k"]
     lines.extend(["", f"{first['positives']:,} of {first['n']:,} windows violate the rule within k; "
-                      f"best AUPRC: {win['violation_within_k_auprc']}.", ""])
+                      f"best AUPRC: {win['violation_within_k_auprc'][0]}.", ""])
+    units = report["units"]
+    lines.append(f"Verdicts (**best** rows, \"better\", \"tie\") come from paired 95 % bootstrap "
+                 f"intervals over {units['n']:,} {units['bootstrap']}s ({units['replicates']} replicates): a "
+                 "method is best only where its interval against every other excludes zero; otherwise the "
+                 "methods it cannot be told from tie with it.")
     s = report["summary"]
-    if "beats_constant_velocity_ade_every_step" in s:
-        lines.append(f"Model beats constant velocity on ADE at every step: "
-                     f"**{s['beats_constant_velocity_ade_every_step']}**; on violation-within-k AUPRC: "
-                     f"**{s['beats_constant_velocity_auprc_within_k']}**.")
+    if "model_vs_constant_velocity" in s:
+        vs = s["model_vs_constant_velocity"]
+
+        def said(v: dict, digits: int = 3) -> str:
+            lo, hi = v["ci95"]
+            return (f"{v['difference']:+.{digits}f} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]: "
+                    f"**{v['verdict']}**")
+
+        lines.extend(["", f"Model vs constant velocity (model − constant velocity): ADE {said(vs['ade'])} m; "
+                          f"violation-within-k AUPRC {said(vs['auprc_within_k'])}; better at every step's "
+                          f"gap displacement: **{s['beats_constant_velocity_ade_every_step']}**."])
     if "modes" in report:
         lines.extend(["", *modes_markdown(report["modes"], report["model_trajectory"], _fmt)[:-1]])
     if "risk_head" in report:
@@ -234,9 +301,9 @@ def markdown(report: dict[str, Any]) -> str:
     if report.get("lineage"):
         chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
         lines.extend(["", f"Lineage: {chain}."])
-    figures = "error_vs_horizon.png, pr_curve.png, feature_errors.png" + \
+    figures = "error_vs_horizon.png, pr_curve.png, feature_errors.png, trajectories.png, test_data.png" + \
         (", reliability.png" if "oracle" in report or "risk_head" in report else "")
-    lines.extend(["", f"Figures: {figures}.", ""])
+    lines.extend(["", f"Figures: {figures} (each also as PDF).", ""])
     return "\n".join(lines)
 
 

@@ -75,6 +75,9 @@ class CollectConfig:
     horizon`` extra simulator steps: 64 is the usual choice (its Monte-Carlo error in RESULTS.md)."""
     oracle_horizon: int = 5
     """Steps ahead k of the oracle columns (match the predictor's horizon to score it)."""
+    new_lineage: bool = False
+    """Allow a version without a parent whose policy differs from the dataset's latest version (by
+    default that is refused: ``--dataset NAME`` would then silently resolve to another policy's data)."""
     publish_key: str | None = None
     """Idempotency key of a pipeline stage: if a version of the dataset was already published with
     this key, it is returned instead of collecting again (a stage killed after publishing but before
@@ -131,6 +134,8 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
     else:
         named = load_agents(Path(cfg.agent))[0]
         checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
+    if parent_id is None and not cfg.new_lineage:
+        _check_same_policy(store, cfg.dataset, named.name, checkpoint_sha)
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
     parts = _record_shards(cfg, named, store, first_id, backend, progress)
     crash_point("collect:recorded")
@@ -229,6 +234,21 @@ FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY
                  "SAFELANE_CRASH_ONCE")
 """Environment variables a Ray worker gets from the command that started it (if set there): where
 the store is and how to sign in to it, and the fault suite's crash points."""
+
+
+def _check_same_policy(store: DatasetStore, dataset: str, policy: str, checkpoint_sha: str | None) -> None:
+    """Refuse a parentless version of another policy than the dataset's latest (see ``new_lineage``)."""
+    versions = store.versions(dataset)
+    if not versions:
+        return
+    latest = f"{dataset}@v{versions[-1]}"
+    recorded = store.manifest(latest).provenance
+    theirs = (recorded.get("policy"), recorded.get("policy_checkpoint_sha256"))
+    if theirs != (policy, checkpoint_sha):
+        which = policy if theirs[0] != policy else f"{policy} of another checkpoint"
+        raise ConfigError(f"{latest}, the latest version of {dataset}, holds rollouts of {theirs[0]}, "
+                          f"these would be of {which}: pass --parent {latest} to extend it, "
+                          "--new-lineage for an unrelated version, or another --dataset name")
 
 
 def _check_oracle_matches(cfg: CollectConfig, parent: object, recorded: object) -> None:

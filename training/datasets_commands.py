@@ -14,10 +14,22 @@ from typing import Any
 from safelane.core.options import Command, Session, positional
 
 
-def _store(root: str | None):
-    from safelane.datasets.store import DatasetStore, store_root
+def _store(root: str | None, existing: bool = True):
+    """The store at ``root``.
 
-    return DatasetStore(store_root(root))
+    With ``existing``, a local store that does not exist is an error: a mistyped path would otherwise
+    read as an empty store.
+    """
+    import os
+
+    from safelane.datasets.store import DatasetStore, StoreError, store_root
+
+    path = store_root(root)
+    if existing and "://" not in path and not os.path.isdir(path):
+        where = "" if root else " (the default: --store or $SAFELANE_STORE name another)"
+        raise StoreError(f"no dataset store at {path}{where}; collect, reproduce and iterate create one "
+                         "(reproduce and iterate keep theirs in OUT/store and RUN_DIR/store)")
+    return DatasetStore(path)
 
 
 @dataclass(frozen=True)
@@ -289,7 +301,7 @@ class ImportOptions:
 def _import(options: ImportOptions, session: Session) -> str:
     from safelane.datasets.publishing import import_mcap_version
 
-    return import_mcap_version(_store(options.store), options.dataset, options.path,
+    return import_mcap_version(_store(options.store, existing=False), options.dataset, options.path,
                                command=session.command_line)
 
 
@@ -327,13 +339,13 @@ class PullOptions:
 def _push(options: PushOptions, session: Session):
     from safelane.datasets.transfer import copy_version
 
-    return copy_version(_store(options.store), _store(options.to), options.id)
+    return copy_version(_store(options.store), _store(options.to, existing=False), options.id)
 
 
 def _pull(options: PullOptions, session: Session):
     from safelane.datasets.transfer import copy_version
 
-    return copy_version(_store(options.origin), _store(options.store), options.id)
+    return copy_version(_store(options.origin), _store(options.store, existing=False), options.id)
 
 
 def _render_transfer(done, options) -> str:

@@ -253,6 +253,11 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     default_out = Path(options.agent[0]) / "eval" if options.agent else Path("runs/eval-rule")
     out = check_directory(Path(options.out) if options.out else default_out, "out")
+    cfg = options.evaluation
+    per_density = cfg.episodes // len(cfg.traffic)
+    if per_density * len(cfg.traffic) != cfg.episodes:
+        session.log(f"note: {cfg.episodes} episodes over {len(cfg.traffic)} densities: {per_density} per "
+                    f"density, {per_density * len(cfg.traffic)} in all")
     rows = evaluate(policies, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
     write_text_atomic(out / OPTIONS_FILE, dump_config(options))

@@ -45,6 +45,7 @@ from safelane.predictor.oracle_report import OracleWindows
 from safelane.predictor.report import baseline_predictions, build_report, write_report
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_margin
+from safelane.training.plots import fit_losses
 from safelane.training.tensorboard import require_tensorboard
 
 ARTIFACT_NAME = "predictor.safetensors"
@@ -320,6 +321,9 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
                           {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
                           round(fit_seconds, 2), report["summary"])
     write_report(report, run_dir)
+    logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
+    if logged.is_file():
+        fit_losses(logged, run_dir / "loss.png")
     meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
             "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
@@ -489,7 +493,8 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
                    **baseline_predictions(batch.states, batch.targets.shape[1], data.highway, batch.actions)}
     modes = predict_modes_all(predictor, batch.states, batch.actions) if predictor.modes > 1 else None
     return build_report(predictions, batch.states, batch.targets, data.highway, info,
-                        data.oracle_windows(index), risk, modes)
+                        data.oracle_windows(index), risk, modes, groups=data.windows.window_episode[index],
+                        actions=batch.actions)
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
@@ -608,8 +613,17 @@ def render(summary: FitSummary, options: FitOptions) -> str:
            "persistence closed: " + ", ".join(f"{n} {s[f'{n}_gap_closed_within_k']:.1%}" for n in
                                             ("model", "model_risk") if f"{n}_gap_closed_within_k" in s)]
           if "oracle_auprc_within_k" in s else []),
-        f"  beats constant velocity at every step: {s['beats_constant_velocity_ade_every_step']}",
+        _versus_line(s["model_vs_constant_velocity"]),
         f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])
+
+
+def _versus_line(vs: dict[str, Any]) -> str:
+    """Model vs constant velocity, each difference with its paired episode-bootstrap interval."""
+    ade, auprc = vs["ade"], vs["auprc_within_k"]
+    return (f"  vs constant velocity (95 % episode bootstrap): ADE {ade['difference']:+.3f} m "
+            f"[{ade['ci95'][0]:+.3f}, {ade['ci95'][1]:+.3f}] {ade['verdict']}; AUPRC "
+            f"{auprc['difference']:+.3f} [{auprc['ci95'][0]:+.3f}, {auprc['ci95'][1]:+.3f}] "
+            f"{auprc['verdict']}")
 
 
 def _threshold_line(t: dict[str, Any]) -> str:
@@ -626,8 +640,10 @@ COMMAND = Command(
                 "dataset version with Lightning: episode-aware windows split by episode, normalization "
                 "from the training split, ModelCheckpoint and EarlyStopping on the validation loss, "
                 "CSVLogger. Writes RUN_DIR/config.json, config.yaml (these options), logs/, checkpoints/, "
-                "the accuracy report (report.json, report.md, PNGs: model vs persistence and constant "
-                "velocity on the test split) and the frozen artifact RUN_DIR/predictor.safetensors "
-                "(replaced only when the fit finishes).",
+                "the accuracy report (report.json, report.md, figures as PNG and PDF: model vs "
+                "persistence, constant velocity and IDM on the test split, verdicts from paired "
+                "episode-bootstrap intervals), loss.png (training and validation loss) and the frozen "
+                "artifact RUN_DIR/predictor.safetensors (replaced only when the fit finishes). "
+                "--logger tensorboard adds RUN_DIR/tensorboard/.",
 )
 """``safelane fit-rnn``."""

@@ -239,9 +239,15 @@ def run_command(options: IterateOptions, session: Session) -> dict[str, Any]:
 
 
 def render(state: dict[str, Any], options: IterateOptions) -> str:
-    """iterations.md."""
+    """iterations.md, then where the store is and the versions the loop published."""
     report = Path(options.run_dir) / "iterations.md"
-    return report.read_text() if report.exists() else ""
+    store = options.store or Path(options.run_dir) / "store"
+    boot = state.get("bootstrap", {})
+    versions = (boot.get("dataset"), boot.get("holdout"), *(it.get("dataset") for it in state["iterations"]))
+    published = [v for v in versions if isinstance(v, str)]
+    return (report.read_text() if report.exists() else "") + \
+        f"\nstore: {store} (published {', '.join(published) or 'nothing yet'}; see it with: safelane " \
+        f"datasets list --store {store})"
 
 
 COMMAND = Command(

@@ -7,6 +7,7 @@ import io
 from pathlib import Path
 from typing import Any
 
+from safelane.core.figures import legend_outside, pyplot, save_figure
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 
@@ -65,29 +66,30 @@ def _fmt(value) -> str:
 
 
 def _plot(table: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Four panels, one quantity each: held-out ADE, drift ADE, collision rate and return per iteration."""
+    plt = pyplot()
     k = [r["iteration"] for r in table]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
-    axes[0].plot(k, [r["holdout_model_ade_m"] for r in table], marker="o", label="model, held-out")
-    axes[0].plot(k, [r["holdout_cv_ade_m"] for r in table], marker="o", ls="--",
-                 label="constant velocity, held-out")
-    axes[0].plot(k, [r["drift_prev_model_ade_m"] for r in table], marker="s",
-                 label="previous model, newest data")
-    axes[0].set_ylabel("ADE [m]")
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
+    panels = ((axes[0], "held-out ADE [m]", (("holdout_model_ade_m", "model", "o", "-"),
+                                             ("holdout_cv_ade_m", "constant velocity", "o", "--"))),
+              (axes[1], "ADE on the newest policy's data [m]",
+               (("drift_prev_model_ade_m", "previous model (before fine-tuning)", "s", "-"),
+                ("drift_cv_ade_m", "constant velocity", "o", "--"))))
+    for ax, label, lines in panels:
+        for key, name, marker, style in lines:
+            ax.plot(k, [r[key] for r in table], marker=marker, linestyle=style, label=name)
+        ax.set_ylabel(label)
+        legend_outside(ax, ncol=1)
     rate = [r["eval_collision_rate"] for r in table]
     err = [[r["eval_collision_rate"] - r["eval_ci_lo"] for r in table],
            [r["eval_ci_hi"] - r["eval_collision_rate"] for r in table]]
-    axes[1].errorbar(k, rate, yerr=err, marker="o", capsize=3)
-    axes[1].set_ylabel("evaluation collision rate (95 % CI)")
+    axes[2].errorbar(k, rate, yerr=err, marker="o", capsize=3)
+    axes[2].set_ylabel("evaluation collision rate (95 % Wilson)")
+    axes[3].plot(k, [r["eval_mean_return"] for r in table], marker="o", color="C2")
+    axes[3].set_ylabel("evaluation mean return")
     for ax in axes:
         ax.set_xlabel("iteration")
         ax.set_xticks(k)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    fig.suptitle("iterate: the predictor and the agent per iteration")
+    save_figure(fig, path)

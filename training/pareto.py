@@ -256,10 +256,10 @@ def goal_lines(goals_: dict) -> list[str]:
 
 def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
     """Pooled collision rate against speed and against return, with intervals; densities faint."""
-    from .plots import _pyplot
+    from safelane.core.figures import pyplot, save_figure
 
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2), dpi=150)
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2))
     families = sorted({p.family for p in points})
     colors = {f: plt.get_cmap("tab10")(k % 10) for k, f in enumerate(families)}
     for ax, objective, label in ((axes[0], "mean_speed_mps", "mean speed [m/s]"),
@@ -284,8 +284,6 @@ def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].set_title("pooled over densities (faint: each density); 95 % intervals")
-    axes[1].legend(loc="best", fontsize=8, framealpha=0.8)
+    axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
-    fig.savefig(path.with_suffix(".pdf"))
-    plt.close(fig)
+    save_figure(fig, path)

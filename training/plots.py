@@ -7,14 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from safelane.core.figures import integer_ticks, legend_outside, save_figure
+from safelane.core.figures import pyplot as _pyplot
 
 
 def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluation during training",
@@ -22,10 +16,10 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
     """Average cumulative reward of the greedy policy vs training episode, one line per variant.
 
     ``evals`` rows need ``variant``, ``seed``, ``episode`` and ``mean_return``; with several seeds the
-    line is their mean and the band their min-max.
+    line is their mean and the (labelled) band their min-max.
     """
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
     by_variant: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
     for row in evals:
         by_variant[row["variant"]][int(row["episode"])].append(float(row["mean_return"]))
@@ -33,17 +27,19 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
         episodes = np.array(sorted(points))
         values = [points[e] for e in episodes]
         mean = np.array([np.mean(v) for v in values])
-        ax.plot(episodes, mean, marker="o", markersize=3, label=variant)
-        if max(len(v) for v in values) > 1:
-            ax.fill_between(episodes, [min(v) for v in values], [max(v) for v in values], alpha=0.2)
+        seeds = max(len(v) for v in values)
+        ax.plot(episodes, mean, marker="o", markersize=3,
+                label=variant if seeds == 1 else f"{variant}: mean of {seeds} seeds")
+        if seeds > 1:
+            ax.fill_between(episodes, [min(v) for v in values], [max(v) for v in values], alpha=0.2,
+                            label=f"{variant}: min-max over seeds")
+    integer_ticks(ax, [int(r["episode"]) for r in evals])
     ax.set_xlabel("training episode")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    legend_outside(ax)
+    save_figure(fig, path)
 
 
 def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, ylabel: str,
@@ -56,7 +52,7 @@ def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, ti
     from .seed_stats import mean_interval
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for k, (variant, (episodes, values)) in enumerate(series.items()):
         color = f"C{k}"
         for seed_curve in values:
@@ -71,10 +67,8 @@ def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, ti
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    legend_outside(ax, ncol=2, fontsize=7)
+    save_figure(fig, path)
 
 
 def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per traffic density",
@@ -88,7 +82,7 @@ def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per tr
     policies = sorted({r["policy"] for r in rows})
     densities = sorted({int(r["traffic"]) for r in rows})
     width = 0.8 / max(len(policies), 1)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
     x = np.arange(len(densities))
     for k, policy in enumerate(policies):
         sel = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
@@ -103,10 +97,8 @@ def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per tr
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    legend_outside(ax)
+    save_figure(fig, path)
 
 
 def constraint_curves(metrics: list[dict], limit: float, path: Path, block: int = 100) -> None:
@@ -123,7 +115,7 @@ def constraint_curves(metrics: list[dict], limit: float, path: Path, block: int 
         by_seed[int(row["seed"])].append(row)
     n = min(len(rows) for rows in by_seed.values())
     block = max(1, min(block, n // 10))  # at least ten points on a short run
-    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6), dpi=150)
+    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6))
     panels = (("total_reward", "episodic return"), ("cost", "episodic cost"),
               ("lagrange_multiplier", "Lagrange multiplier (episode end)"))
     for ax, (key, label) in zip(axes, panels, strict=True):
@@ -144,5 +136,135 @@ def constraint_curves(metrics: list[dict], limit: float, path: Path, block: int 
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
+
+
+def collision_figure(per_density: list[dict], rule: list[dict], aggregate: list[dict], path: Path,
+                     title: str) -> None:
+    """The paper's Fig. 5 with honest intervals, each labelled with what it is.
+
+    Left: collision rate per density, a trained variant's bar being the mean over seeds with its 95 %
+    seed-bootstrap interval, the scripted rule's (hatched) its episode rate with a Wilson interval.
+    Right: every policy over all densities by three estimators: the seed mean and rliable's
+    interquartile mean (IQM), each with a stratified seed-bootstrap interval, and the episode-pooled
+    rate with its Wilson interval (which treats episodes as independent, so it is too narrow for a
+    trained variant).
+    """
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12.0, 4.2), gridspec_kw={"width_ratios": [3, 2]})
+    rows = [*per_density, *({**r, "collision_ci95": list(r["collision_ci95"])} for r in rule)]
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    densities = sorted({int(r["traffic"]) for r in rows})
+    width = 0.8 / max(len(policies), 1)
+    x = np.arange(len(densities))
+    for k, policy in enumerate(policies):
+        sel = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
+        rate = np.array([sel[d]["collision_rate"] if d in sel else np.nan for d in densities])
+        ci = np.array([sel[d]["collision_ci95"] if d in sel and sel[d]["collision_ci95"] else (np.nan, np.nan)
+                       for d in densities], dtype=float)
+        err = None if np.isnan(ci).all() else np.clip(np.vstack([rate - ci[:, 0], ci[:, 1] - rate]), 0, None)
+        is_rule = policy == "rule"
+        left.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, yerr=err, capsize=3,
+                 color=f"C{k}", hatch="//" if is_rule else None, alpha=0.6 if is_rule else 1.0,
+                 label="rule (scripted): episode rate, 95 % Wilson" if is_rule
+                 else f"{policy}: seed mean, 95 % seed bootstrap")
+    left.set_xticks(x, [str(d) for d in densities])
+    left.set_xlabel("traffic vehicles")
+    left.set_ylabel("collision rate")
+    left.set_title("per density", fontsize=9)
+    left.grid(axis="y", alpha=0.3)
+    legend_outside(left, ncol=2)
+    estimators = (("mean", "mean_ci95", "o", "seed mean, stratified seed bootstrap"),
+                  ("iqm", "iqm_ci95", "D", "IQM (rliable), stratified seed bootstrap"),
+                  ("pooled", "pooled_wilson95", "s", "episode-pooled, Wilson (episodes as independent)"))
+    names = [a["policy"] for a in aggregate]
+    for j, (key, ci_key, marker, label) in enumerate(estimators):
+        shown = [(i, a) for i, a in enumerate(aggregate) if a.get(key) is not None]
+        for n, (i, a) in enumerate(shown):
+            lo, hi = a[ci_key] if a.get(ci_key) else (a[key], a[key])
+            right.errorbar([a[key]], [i + (j - 1) * 0.22], xerr=[[a[key] - lo], [hi - a[key]]], fmt=marker,
+                           color=f"C{j + 4}", capsize=3, label=label if n == 0 else None)
+    right.set_yticks(np.arange(len(names)), names)
+    right.invert_yaxis()
+    right.set_xlabel("collision rate over all densities (95 % intervals)")
+    right.set_title("aggregate, by estimator", fontsize=9)
+    right.grid(axis="x", alpha=0.3)
+    legend_outside(right, ncol=1)
+    fig.suptitle(title)
+    save_figure(fig, path)
+
+
+_COUNTED = {"overrides": "overrides", "violations": "flags"}
+"""What a metrics.csv count column counts: a module's replaced actions, or the steps it flagged."""
+
+
+def training_curves(metrics: list[dict], path: Path, block: int = 50) -> None:
+    """Training over episodes from metrics.csv: return, collision rate, shield overrides, loss, epsilon.
+
+    One panel per quantity (each with its own unit), block means per variant (mean over its seeds;
+    thin lines: each seed).
+    """
+    plt = _pyplot()
+    by: dict[tuple[str, int], list[dict]] = defaultdict(list)
+    for row in metrics:
+        by[(row["variant"], int(row["seed"]))].append(row)
+    n = min(len(rows) for rows in by.values())
+    block = max(1, min(block, n // 10))
+    counted = sorted({k for row in metrics for k in row if k.startswith(("overrides_", "violations_"))
+                      and any(float(r.get(k, 0)) for r in metrics)})
+    panels = [("total_reward", "episodic return"), ("collision", "collision rate"),
+              *((k, f"{k.partition('_')[2]} {_COUNTED[k.partition('_')[0]]} / episode") for k in counted),
+              ("mean_loss", "mean TD loss (smooth L1)"), ("epsilon", "exploration epsilon")]
+    cols, rows = 3, int(np.ceil(len(panels) / 3))
+    fig, axes = plt.subplots(rows, cols, figsize=(12.0, 3.2 * rows), squeeze=False)
+    variants = list(dict.fromkeys(v for v, _ in by))
+    for ax, (key, label) in zip(axes.ravel(), panels, strict=False):
+        for c, variant in enumerate(variants):
+            curves = []
+            for (v, _), rows in by.items():
+                if v != variant:
+                    continue
+                rows = sorted(rows, key=lambda r: int(r["episode"]))[: n - n % block]
+                values = np.array([float(r[key]) for r in rows]).reshape(-1, block).mean(axis=1)
+                ends = np.arange(1, len(values) + 1) * block
+                ax.plot(ends, values, color=f"C{c}", alpha=0.2, linewidth=0.7)
+                curves.append(values)
+            ax.plot(ends, np.mean(curves, axis=0), color=f"C{c}", linewidth=1.6,
+                    label=f"{variant} (mean of {len(curves)} seed(s))")
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(panels):]:
+        ax.set_axis_off()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=len(labels),
+               frameon=False)
+    fig.suptitle(f"Training, mean per {block} episodes (thin: each seed)")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def fit_losses(metrics_csv: Path, path: Path) -> Path | None:
+    """Training and validation loss of a fit from Lightning's CSVLogger file (None if it logged none)."""
+    import csv
+
+    with open(metrics_csv, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    series = {name: [(int(r["step"]), float(r[name])) for r in rows if r.get(name) not in (None, "")]
+              for name in ("train_loss", "val_loss")}
+    if not any(series.values()):
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for name, label, marker in (("train_loss", "training (logged every 50 batches)", None),
+                                ("val_loss", "validation (each epoch; EarlyStopping watches it)", "o")):
+        if series[name]:
+            steps, values = zip(*series[name], strict=True)
+            ax.plot(steps, values, marker=marker, markersize=4, label=label)
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("loss (smooth L1 of normalized residuals, + risk BCE)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    legend_outside(ax, ncol=1)
+    ax.set_title("Predictor fit")
+    return save_figure(fig, path)

@@ -109,7 +109,8 @@ def endpoint_claims(seeds: list[int], densities: list[int], tables: dict[str, di
     """
     out: dict[str, Any] = {"seeds": seeds, "primary": [], "secondary": [], "power": None}
     if len(seeds) < 2:
-        out["note"] = f"{len(seeds)} seed: a seed-level interval needs at least 2 seeds; no verdict"
+        out["note"] = (f"{len(seeds)} seed: a seed-level interval needs at least 2 seeds, so this run has no "
+                       "verdict, and any difference in its tables is within the noise between seeds")
         return out
     for a, b in PAIRS:
         out["primary"].append(_compare(COLLISIONS, tables, a, b, "pooled over densities"))

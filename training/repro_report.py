@@ -29,8 +29,8 @@ from safelane.rl.agent.evaluation import wilson_interval
 
 from . import repro_endpoints as ep
 from .pareto import result_lines
-from .plots import collision_bars, seed_curves
-from .seed_stats import CONFIDENCE, N_BOOTSTRAP, mean_interval
+from .plots import collision_figure, seed_curves
+from .seed_stats import CONFIDENCE, N_BOOTSTRAP, iqm, mean_interval, stratified_interval
 from .train_agent import read_metrics
 
 VARIANTS = ep.VARIANTS
@@ -116,11 +116,11 @@ def write_reproduce_report(out: Path, scale, dataset: str,
     seed_curves(series, out / "fig4_learning_curves.png",
                 title=f"Training return per {block} episodes ({len(seeds)} seed(s))",
                 ylabel=f"mean return per {block} episodes")
-    bars = "\nerror bars: 95 % seed-bootstrap interval of the mean" if len(seeds) > 1 else ""
-    collision_bars(claims["per_density"], out / "fig5_collisions.png",
-                   title=f"Collision rate per density ({len(seeds)} seed(s) x "
-                         f"{scale.eval_episodes // len(densities)} episodes){bars}",
-                   ylabel="collision rate, mean of seeds")
+    rule = pooled_collisions([r for r in all_rows if r["policy"] == "rule"])
+    claims["aggregate"] = _aggregate(tables, pooled_collisions(rows) + rule, len(seeds))
+    collision_figure(claims["per_density"], rule, claims["aggregate"], out / "fig5_collisions.png",
+                     title=f"Collision rate ({len(seeds)} seed(s) x {scale.eval_episodes // len(densities)} "
+                           "evaluation episodes per density)")
     artifact = Path(predictor["artifact"])
     shown = artifact.relative_to(out) if artifact.is_relative_to(out) else artifact   # no run-dir prefix
     shown_predictor = {**predictor, "artifact": str(shown)}
@@ -150,6 +150,31 @@ def _per_density(pooled_rows: list[dict], tables: dict, densities: list[int], n_
         ci = [float(x[0]) for x in mean_interval(rates[:, None])] if n_seeds > 1 else None
         out.append({**r, "collision_rate": float(rates.mean()), "collision_ci95": ci,
                     "episode_pooled_wilson95": list(r["collision_ci95"])})
+    return out
+
+
+def _aggregate(tables: dict, pooled_rows: list[dict], n_seeds: int) -> list[dict]:
+    """Per policy, the collision rate over all densities by three estimators, each with its interval.
+
+    ``mean`` and ``iqm`` (rliable's interquartile mean over seed x density values) come with stratified
+    seed-bootstrap intervals (None with one seed); ``pooled`` is collisions / episodes with the Wilson
+    interval, which treats every episode as independent (the only interval the scripted rule has).
+    """
+    out = []
+    for policy in [*VARIANTS, "rule"]:
+        mine = [r for r in pooled_rows if r["policy"] == policy]
+        if not mine:
+            continue
+        n, c = sum(r["episodes"] for r in mine), sum(r["collisions"] for r in mine)
+        row = {"policy": policy, "seeds": n_seeds if policy in tables else None, "pooled": c / n,
+               "pooled_wilson95": list(wilson_interval(c, n))}
+        if policy in tables:
+            rates = tables[policy]["collision_rate"]
+            many = n_seeds > 1
+            row.update(mean=float(rates.mean()), iqm=iqm(rates),
+                       mean_ci95=list(stratified_interval(rates, np.mean)) if many else None,
+                       iqm_ci95=list(stratified_interval(rates, iqm)) if many else None)
+        out.append(row)
     return out
 
 

@@ -262,8 +262,12 @@ def render(stages: dict[str, Any], options: ReproduceOptions) -> str:
     """report.md and where the figures are."""
     out = Path(options.out)
     times = ", ".join(f"{name} {record['wall_s']:.0f} s" for name, record in stages["done"].items())
+    store = out / "store"
+    published = stages["done"].get("collect", {}).get("dataset", "-")
     return (out / "report.md").read_text() + f"\nstage wall times: {times}\n" \
-        f"report: {out}/report.md, claims.json, fig4_learning_curves.png, fig5_collisions.png"
+        f"report: {out}/report.md, claims.json, fig4_learning_curves.png, fig5_collisions.png (and " \
+        "PDFs)\n" \
+        f"store: {store} (published {published}; see it with: safelane datasets list --store {store})"
 
 
 COMMAND = Command(

@@ -161,3 +161,30 @@ def mean_interval(values: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0
     means = values[idx].mean(axis=1)
     lo, hi = np.quantile(means, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2], axis=0)
     return lo, hi
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean (rliable's robust aggregate): the mean of the middle 50 % of all values.
+
+    >>> iqm(np.array([[0.0, 1.0], [2.0, 100.0]]))
+    1.5
+    """
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, dtype=np.float64).ravel(), 0.25))
+
+
+def stratified_interval(values: np.ndarray, statistic, n_boot: int = N_BOOTSTRAP, seed: int = 0
+                        ) -> tuple[float, float]:
+    """Stratified seed-bootstrap interval of ``statistic(values)`` for ``values`` ``(seeds, strata)``.
+
+    As rliable's ``StratifiedBootstrap``: each replicate resamples the seeds independently within every
+    stratum (column). With one seed the interval is the statistic itself.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    n, strata = values.shape
+    rng = np.random.default_rng(seed)
+    cols = np.arange(strata)[None, :]
+    stats = np.array([statistic(values[rng.integers(0, n, size=(n, strata)), cols]) for _ in range(n_boot)])
+    lo, hi = np.quantile(stats, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2])
+    return float(lo), float(hi)

@@ -3,9 +3,11 @@
 A run directory holds ``config.json`` (the resolved run config, checked on resume), ``config.yaml``
 (the effective options of the command, which ``--config`` replays), ``metrics.csv`` (one row per training
 episode per agent), ``evals.csv`` (greedy evaluation every ``eval_every`` episodes on fixed seeds),
-``learning_curve.png`` and a crash-safe checkpoint (``checkpoint.json`` + ``checkpoint-N.safetensors``:
-networks, Adam moments, replay buffers, simulator state, random streams and counters). ``--resume``
-continues an interrupted run exactly, or extends a finished one to more episodes.
+``learning_curve.png``, ``training.png`` (return, collisions, overrides, loss and epsilon over
+training; figures also as PDF), ``tensorboard/`` with ``--logger tensorboard``, and a crash-safe
+checkpoint (``checkpoint.json`` + ``checkpoint-N.safetensors``: networks, Adam moments, replay
+buffers, simulator state, random streams and counters). ``--resume`` continues an interrupted run
+exactly, or extends a finished one to more episodes.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from safelane.rl.agent.trainer import VARIANTS, AgentSpec, DDQNTrainer, EpisodeL
 from safelane.rl.highway.config import HighwayConfig
 
 from .checkpoint import CheckpointError, has_checkpoint, load_checkpoint, save_checkpoint
-from .plots import constraint_curves, learning_curve
+from .plots import constraint_curves, learning_curve, training_curves
 from .shortcuts import traffic_range
 from .tensorboard import BOARD_DIR, AgentBoards, require_tensorboard
 
@@ -49,7 +51,12 @@ EVALS_FILE = "evals.csv"
 CURVE_FILE = "learning_curve.png"
 CONSTRAINT_FILE = "constraint.png"
 """Episodic return, cost against the limit and the multiplier over training (``lagrangian`` runs)."""
-RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE, CURVE_FILE, CONSTRAINT_FILE)
+TRAINING_FILE = "training.png"
+"""Return, collision rate, overrides, loss and epsilon over training (drawn when a run finishes)."""
+FIGURES = (CURVE_FILE, CONSTRAINT_FILE, TRAINING_FILE)
+"""The run's figures (each also as PDF)."""
+RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE,
+             *FIGURES, *(name.removesuffix(".png") + ".pdf" for name in FIGURES))
 """What a run writes before its first checkpoint (a directory holding only these starts over)."""
 MAX_SEEDS = 4096
 """Most agents one run trains together."""
@@ -474,6 +481,8 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
             if run.steps % cfg.checkpoint_every_steps == 0:
                 run.save()
         run.save()
+        if trainer.done and run.episodes:
+            training_curves(run.episodes, run.dir / TRAINING_FILE)
     finally:
         bar.close()
         if run.boards is not None:
@@ -534,12 +543,14 @@ def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
 
 
 COMMAND = Command(
-    config=TrainAgentOptions, run=run_command, render=render,
+    config=TrainAgentOptions, run=run_command, render=render, resume_from="run_dir",
     description="Train DDQN agents (the paper's Table I) on the batched highway. The run directory gets "
                 "config.json, config.yaml (these options; replay them with --config), metrics.csv (per "
                 "episode), evals.csv (greedy evaluation every eval-every episodes on fixed seeds), "
-                "learning_curve.png and a resumable checkpoint. Several num-seeds train together in "
-                "one batched computation.",
+                "learning_curve.png, training.png (return, collision rate, overrides, loss and epsilon; "
+                "figures also as PDF), tensorboard/ with --logger tensorboard, and a resumable "
+                "checkpoint. Several num-seeds train together in one batched computation. --resume "
+                "reads the run's config.yaml: give only what changes (e.g. --episodes to extend).",
     aliases={"--checkpoint-every": "checkpoint_every_steps",
              "--dynamic-penalty": "penalties.dynamic_penalty", "--learned-signal": "learned.signal",
              "--risk-threshold": "learned.risk_threshold", "--risk-penalty": "learned.risk_penalty",

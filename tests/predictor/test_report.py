@@ -34,7 +34,8 @@ def test_constant_velocity_wins_on_constant_velocity_data(tmp_path):
     assert np.isclose(report["methods"]["model"]["displacement"]["ade"], 0.5, atol=1e-4)
     paths = write_report(report, tmp_path)
     assert [p.name for p in paths] == ["report.json", "report.md", "error_vs_horizon.png", "pr_curve.png",
-                                       "feature_errors.png"]
+                                       "feature_errors.png", "trajectories.png", "test_data.png"]
+    assert all(p.stat().st_size > 0 and p.with_suffix(".pdf").stat().st_size > 0 for p in paths[2:])
     assert all(p.stat().st_size > 0 for p in paths)
     loaded = json.loads((tmp_path / "report.json").read_text())     # strict JSON: NaN became null
     assert loaded["methods"]["model"]["groups"]["dx"]["rmse"][0] is not None
