@@ -152,21 +152,27 @@ def build_scene(ego_y_m: float, traffic_dx_m, traffic_y_m, *, lane_width_m: floa
                  collision=bool(collision), label=label, zone_m=zone, zone_violated=violated)
 
 
-def future_positions(predicted: np.ndarray, dt_s: float, range_m: float) -> np.ndarray:
+def future_positions(predicted: np.ndarray, dt_s: float, range_m: float,
+                     current: np.ndarray | None = None) -> np.ndarray:
     """Ego-frame positions ``(P, 2)`` of the ego and the observed vehicles in ``k`` predicted states.
 
     Predicted slot offsets are relative to the future ego, which is ``sum(v_ego) * dt`` ahead of the
-    current one after each step; empty slots are skipped. These are the ghosts of a prediction.
+    current one after each step. A slot is skipped where the prediction puts it at or beyond the
+    sensing range, and altogether when it is empty in ``current`` (the state predicted from: a learned
+    predictor need not reproduce the empty-slot sentinel exactly). These are a prediction's ghosts.
 
     Args:
         predicted: ``(k, 20)`` predicted physical states.
         dt_s: the step [s].
         range_m: sensing range: a slot at or beyond it is empty [m].
+        current: the present state ``(20,)``, if known.
     """
     predicted = np.asarray(predicted, dtype=np.float64)
     advance = np.cumsum(predicted[:, EGO_V]) * dt_s
     points = [np.stack([advance, predicted[:, EGO_Y]], axis=1)]
     for slot in SLOTS:
+        if current is not None and not abs(float(current[slot_index(slot, "dx")])) < range_m:
+            continue
         dx, dy = predicted[:, slot_index(slot, "dx")], predicted[:, slot_index(slot, "dy")]
         seen = np.abs(dx) < range_m
         points.append(np.stack([dx + advance, predicted[:, EGO_Y] + dy], axis=1)[seen])

@@ -248,7 +248,8 @@ def predicted_futures(artifact: str):
         first = np.repeat(start, np.diff(np.r_[start, len(frame)]))
         rows = np.maximum(np.arange(len(frame))[:, None] + np.arange(1 - h, 1)[None, :], first[:, None])
         predicted = predictor.predict(states[rows], actions[rows]) if len(frame) else np.zeros((0, 1, 20))
-        return [future_positions(p, highway.dt_s, highway.sensing_range_m) for p in predicted]
+        return [future_positions(p, highway.dt_s, highway.sensing_range_m, current=s)
+                for p, s in zip(predicted, states, strict=True)]
 
     return futures
 

@@ -153,8 +153,8 @@ def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
             action = np.where(verdict.unsafe, verdict.replacement, action)
         if learned is not None:
             learned.post_action(state[None], action, state[None], np.zeros(1, dtype=bool))
-            env.ghosts_m = future_positions(learned.last_prediction[0].astype(np.float64), highway.dt_s,
-                                            highway.sensing_range_m)
+            env.ghosts_m = future_positions(learned.last_prediction[0], highway.dt_s,
+                                            highway.sensing_range_m, current=state)
         frames.append(env.render())
         obs, _, terminated, truncated, info = env.step(int(action[0]))
         state, steps = info["state"], steps + 1

@@ -97,3 +97,16 @@ def test_a_missing_or_mismatched_starting_predictor_is_refused(tmp_path, capsys,
     assert code == 2 and "sha256" in err
     code, _, err = run(capsys, "iterate", "--run-dir", str(straight), "--replay-fraction", "0.5", *ARGS)
     assert code == 2 and "replay_fraction" in err
+
+
+def test_the_output_names_the_store_and_every_version_published(straight):
+    from safelane.training.iterate import IterateOptions, render
+
+    state = json.loads((straight / "iterate.json").read_text())
+    text = render(state, IterateOptions(run_dir=straight))
+    store = DatasetStore(straight / "store")
+    published = [f"{name}@v{v}" for name in store.names() for v in store.versions(name)]
+    line = text.splitlines()[-1]
+    assert line.startswith(f"store: {straight / 'store'} (published ") and all(v in line for v in published)
+    png = straight / "iterations.png"
+    assert png.is_file() and png.with_suffix(".pdf").is_file()

@@ -37,6 +37,12 @@ def test_tiny_reproduce_runs_end_to_end_and_resumes(tmp_path, capsys):
     assert set(claims["pareto"]["causes"]["rule"]) >= {"all", "responsible", "cut_in"}
     assert "Safety vs speed" in (out / "report.md").read_text()
     assert stages["done"]["collect"]["dataset"] == "rollouts@v1"
+    assert f"store: {out}/store (published rollouts@v1; see it with: safelane datasets list --store " \
+           f"{out}/store)" in stdout
+    claims_aggregate = {a["policy"]: a for a in claims["aggregate"]}
+    assert set(claims_aggregate) == {"none", "handcrafted", "both", "rule"}
+    assert claims_aggregate["rule"]["seeds"] is None and "iqm" in claims_aggregate["none"]
+    assert (out / "fig5_collisions.pdf").is_file()
     report = (out / "report.md").read_text()
     assert "rollouts@v1" in report and "both vs handcrafted" in report
     both_cfg = json.loads((out / "agents" / "both" / "config.json").read_text())
