@@ -113,15 +113,17 @@ def plot_trajectories(report: dict[str, Any], path: Path) -> Path:
 
 
 def plot_test_data(report: dict[str, Any], path: Path) -> Path:
-    """What the test windows hold (``test_data``): gaps and time to collision ahead, actions taken."""
+    """What the test windows hold (``test_data``): gaps, future minimum gaps, TTC ahead, actions."""
     from safelane.core.definitions import ACTION_NAMES
 
     plt = _pyplot()
     d = report["test_data"]
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
-    for ax, key, label, color in ((axes[0], "gap_m", "gap to the vehicle ahead FC dx [m]", "C0"),
-                                  (axes[1], "ttc_s", "time to collision ahead [s] (closing; > 30 s at 30)",
-                                   "C1")):
+    panels = [("gap_m", "gap ahead FC dx, now [m]", "C0"),
+              ("min_gap_m", "minimum gap ahead over the k future steps [m]", "C3"),
+              ("ttc_s", "time to collision ahead [s] (closing; > 30 s at 30)", "C1")]
+    panels = [p for p in panels if p[0] in d]
+    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(4 * (len(panels) + 1), 3.4))
+    for ax, (key, label, color) in zip(axes, panels, strict=False):
         hist = d[key]
         edges = np.asarray(hist["edges"])
         ax.stairs(hist["counts"], edges, fill=True, color=color)
@@ -129,9 +131,9 @@ def plot_test_data(report: dict[str, Any], path: Path) -> Path:
         ax.set_ylabel("windows")
         ax.set_title(f"{hist['share']:.0%} of {d['windows']:,} windows", fontsize=9)
     share = np.asarray(d["actions"], dtype=float) / max(sum(d["actions"]), 1)
-    axes[2].bar(np.arange(len(ACTION_NAMES)), share, color="C2")
-    axes[2].set_xticks(np.arange(len(ACTION_NAMES)), ACTION_NAMES, rotation=45, ha="right")
-    axes[2].set_ylabel("share of executed actions (history)")
+    axes[-1].bar(np.arange(len(ACTION_NAMES)), share, color="C2")
+    axes[-1].set_xticks(np.arange(len(ACTION_NAMES)), ACTION_NAMES, rotation=45, ha="right")
+    axes[-1].set_ylabel("share of executed actions (history)")
     for ax in axes:
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle("Test windows at their last history step")

@@ -90,7 +90,7 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
               "verdicts": verdicts}
     report["summary"] = summary(methods, point, draws)
     report["trajectories"] = sampled_trajectories(predictions, states, targets, cfg.sensing_range_m)
-    report["test_data"] = window_summary(states, actions, cfg.sensing_range_m)
+    report["test_data"] = window_summary(states, actions, cfg.sensing_range_m, targets)
     if "model" in predictions:
         report["model_trajectory"] = mode_metrics(predictions["model"][:, None], np.ones((len(last), 1)),
                                                   last, targets, cfg)
@@ -163,10 +163,15 @@ def sampled_trajectories(predictions: dict[str, np.ndarray], states: np.ndarray,
 
 
 def window_summary(states: np.ndarray, actions: np.ndarray | None, range_m: float,
-                   bins: int = 40) -> dict[str, Any]:
-    """Histograms of the gap and the time to collision ahead at the windows' last step, and the actions."""
+                   targets: np.ndarray | None = None, bins: int = 40) -> dict[str, Any]:
+    """What the windows hold, for test_data.png.
+
+    Histograms of the gap and the time to collision ahead at the windows' last step and of the
+    minimum gap ahead over their k future steps (``targets``), and the executed actions' counts.
+    """
     last = states[:, -1].astype(np.float64)
-    dx, dv = last[:, slot_index("FC", "dx")], last[:, slot_index("FC", "dv")]
+    col = slot_index("FC", "dx")
+    dx, dv = last[:, col], last[:, slot_index("FC", "dv")]
     ahead = np.abs(dx) < range_m
     closing = ahead & (dv < 0)
     ttc = np.clip(dx[closing] / -dv[closing], 0.0, 30.0)
@@ -178,8 +183,13 @@ def window_summary(states: np.ndarray, actions: np.ndarray | None, range_m: floa
     n = max(len(last), 1)
     actions_count = np.bincount(np.asarray(actions, np.int64).ravel(), minlength=8).tolist() \
         if actions is not None else [0] * 8
-    return {"windows": int(len(last)), "gap_m": hist(dx[ahead], 0.0, range_m, ahead.sum() / n),
-            "ttc_s": hist(ttc, 0.0, 30.0, closing.sum() / n), "actions": actions_count}
+    out = {"windows": int(len(last)), "gap_m": hist(dx[ahead], 0.0, range_m, ahead.sum() / n),
+           "ttc_s": hist(ttc, 0.0, 30.0, closing.sum() / n), "actions": actions_count}
+    if targets is not None:
+        future = np.where(np.abs(targets[:, :, col]) < range_m, targets[:, :, col], np.inf).min(axis=1)
+        seen = np.isfinite(future)
+        out["min_gap_m"] = hist(future[seen], 0.0, range_m, seen.sum() / n)
+    return out
 
 
 def pr_curve(labels: np.ndarray, scores: np.ndarray, points: int = PR_POINTS) -> dict[str, list[float]]:
@@ -284,12 +294,13 @@ def markdown(report: dict[str, Any]) -> str:
     if "model_vs_constant_velocity" in s:
         vs = s["model_vs_constant_velocity"]
 
-        def said(v: dict, digits: int = 3) -> str:
+        def said(v: dict, unit: str = "", digits: int = 3) -> str:
             lo, hi = v["ci95"]
-            return (f"{v['difference']:+.{digits}f} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]: "
+            return (f"{v['difference']:+.{digits}f}{unit} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]: "
                     f"**{v['verdict']}**")
 
-        lines.extend(["", f"Model vs constant velocity (model − constant velocity): ADE {said(vs['ade'])} m; "
+        lines.extend(["", "Model vs constant velocity (model − constant velocity): "
+                          f"ADE {said(vs['ade'], ' m')}; "
                           f"violation-within-k AUPRC {said(vs['auprc_within_k'])}; better at every step's "
                           f"gap displacement: **{s['beats_constant_velocity_ade_every_step']}**."])
     if "modes" in report:
