@@ -56,7 +56,8 @@ def test_pickle_payload_is_refused_without_running(tmp_path, name):
     import hashlib
 
     (tmp_path / f"{name}.sha256").write_text(hashlib.sha256(path.read_bytes()).hexdigest())
-    with pytest.raises(ArtifactError, match="not a safetensors"):
+    with pytest.raises(ArtifactError, match="not a safetensors" if name.endswith(".safetensors")
+                       else "not a frozen predictor.*never loaded"):
         FrozenPredictor.load(path)
     assert not marker.exists()
 

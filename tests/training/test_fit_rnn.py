@@ -211,7 +211,7 @@ def test_a_pickle_given_as_init_from_is_refused_without_running(store_dir, tmp_p
     args = ["fit-rnn", "--dataset", "roll", "--run-dir", str(tmp_path / "x"), "--init-from", str(evil),
             "--store", str(store_dir)]
     r = run_cli(*args)
-    assert r.returncode == 2 and "sha256" in r.stderr and not marker.exists()
+    assert r.returncode == 2 and "not a frozen predictor" in r.stderr and not marker.exists()
 
 
 class _Payload:
