@@ -4,7 +4,7 @@ VENV ?= .venv
 # torch must come from this pin first: on these machines it is a local CPU build, while an unpinned
 # torch (pulled in by a dependency) would download a multi-GB CUDA build. Override on other machines.
 TORCH_SPEC ?= torch==2.13.0
-EXTRAS ?= test,bench,scale,video,tensorboard
+EXTRAS ?= test,bench,scale,video,tensorboard,offline
 PY := $(VENV)/bin/python
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))

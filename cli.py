@@ -39,6 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "datasets diff": ("safelane.training.datasets_commands:DIFF", "compare two versions"),
     "datasets export-mcap": ("safelane.training.datasets_commands:EXPORT_MCAP",
                              "write episodes as MCAP for Foxglove (steps + 3D scene)"),
+    "datasets export": ("safelane.training.datasets_commands:EXPORT",
+                        "write a version as a Minari dataset or D4RL-style HDF5"),
     "datasets import-mcap": ("safelane.training.datasets_commands:IMPORT_MCAP",
                              "read an MCAP step channel back into a new version"),
     "datasets push": ("safelane.training.datasets_commands:PUSH",
@@ -67,7 +69,7 @@ def _usage(group: str = "") -> str:
         if not group and short.startswith("datasets "):
             if "datasets" not in shown:
                 shown.add("datasets")
-                lines.append(f"  {'datasets':<{width}}  list, show, validate, diff, export-mcap, "
+                lines.append(f"  {'datasets':<{width}}  list, show, validate, diff, export-mcap, export, "
                              "import-mcap, push, pull and gc dataset versions")
             continue
         lines.append(f"  {short:<{width}}  {COMMANDS[name][1]}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from safelane.core.options import Command, Session, positional
 
@@ -285,6 +285,66 @@ EXPORT_MCAP = Command(config=ExportOptions, run=_export, progress=False, config_
                                   "--predictor also the predictor's futures, with --layout a Foxglove "
                                   "layout (3D scene, speed and gap plots, the step table).")
 """``safelane datasets export-mcap``."""
+
+
+@dataclass(frozen=True)
+class ExportFormatOptions:
+    """Options of ``safelane datasets export``."""
+
+    id: str = positional()
+    """NAME or NAME@vN."""
+    format: Literal["minari", "d4rl-hdf5"]
+    """minari: a Minari dataset under OUT (load it with MINARI_DATASETS_PATH=OUT); d4rl-hdf5: one HDF5
+    file with D4RL's keys."""
+    out: str
+    """A directory (minari) or an .hdf5 file (d4rl-hdf5)."""
+    episodes: tuple[int, ...] | None = None
+    """Episode ids to write, e.g. 0,3 (default: all)."""
+    store: str | None = None
+    """Dataset store root (default $SAFELANE_STORE or ./data)."""
+
+
+def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, Any]:
+    import importlib.util
+
+    from safelane.core.errors import ConfigError
+    from safelane.core.fileio import check_directory, check_file_target
+
+    needs = {"minari": ("minari", "h5py"), "d4rl-hdf5": ("h5py",)}[options.format]
+    missing = [m for m in needs if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ConfigError(f"export to {options.format} needs {', '.join(missing)}: "
+                          "pip install 'safelane[offline]'")
+    episodes = None if options.episodes is None else list(options.episodes)
+    store = _store(options.store)
+    if options.format == "minari":
+        from safelane.training.exports import export_minari
+
+        ident, n = export_minari(store, options.id, check_directory(options.out, "out"), episodes)
+        return {"format": "minari", "dataset_id": ident, "episodes": n, "out": options.out}
+    from safelane.training.exports import export_d4rl
+
+    ident, n = export_d4rl(store, options.id, check_file_target(options.out, "out"), episodes)
+    return {"format": "d4rl-hdf5", "dataset_id": ident, "transitions": n, "out": options.out}
+
+
+def _render_export_format(done: dict[str, Any], options: ExportFormatOptions) -> str:
+    if done["format"] == "minari":
+        return (f"wrote Minari dataset {done['dataset_id']} ({done['episodes']} episodes) under "
+                f"{done['out']}; load it with MINARI_DATASETS_PATH={done['out']} and "
+                f"minari.load_dataset('{done['dataset_id']}')")
+    return f"wrote {done['transitions']} transitions of {done['dataset_id']} to {done['out']} (D4RL keys)"
+
+
+EXPORT = Command(config=ExportFormatOptions, run=_export_format, render=_render_export_format, progress=False,
+                 to_json=lambda done: done,
+                 config_file=False,
+                 description="Write a version (or some episodes) in a format offline-RL code loads: a Minari "
+                             "dataset or a D4RL-style HDF5 file (observations = physical states, actions, "
+                             "rewards, terminals, timeouts, next_observations; cost, override, "
+                             "rule_violation, collision and policy_action as extra fields). Needs the "
+                             "offline extra (h5py, minari).")
+"""``safelane datasets export``."""
 
 
 @dataclass(frozen=True)

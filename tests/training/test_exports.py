@@ -1,0 +1,81 @@
+"""Exports offline-RL code loads: Minari (read back with minari itself) and D4RL-style HDF5."""
+
+import json
+
+import numpy as np
+import pytest
+
+from safelane.datasets.store import DatasetStore
+
+from ..conftest import run_cli
+
+h5py = pytest.importorskip("h5py")
+minari = pytest.importorskip("minari")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exports") / "store"
+    r = run_cli("collect", "--policy", "rule", "--episodes", "5", "--dataset", "roll", "--num-envs", "3",
+                "--epsilon", "0.3", "--store", root)
+    assert r.returncode == 0, r.stderr
+    return DatasetStore(root)
+
+
+def by_episode(frame):
+    return {int(e): g.sort_values("step") for e, g in frame.groupby("episode_id")}
+
+
+def test_minari_loads_the_export_with_the_version_s_episodes(store, tmp_path, monkeypatch):
+    out = tmp_path / "minari"
+    r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--out", out, "--store", store.root,
+                "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["dataset_id"] == "safelane/roll-v1"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out))
+    dataset = minari.load_dataset("safelane/roll-v1")
+    episodes = by_episode(store.read_pandas("roll@v1"))
+    assert dataset.total_episodes == len(episodes) == 5
+    assert dataset.total_steps == sum(len(g) for g in episodes.values())
+    for loaded, (_, rows) in zip(dataset.iterate_episodes(), sorted(episodes.items()), strict=True):
+        assert len(loaded.rewards) == len(rows)
+        np.testing.assert_allclose(loaded.rewards, rows["reward"].to_numpy(), rtol=1e-6)
+        np.testing.assert_array_equal(loaded.actions, rows["action"].to_numpy())
+        states = np.stack(rows["state"].to_numpy())
+        np.testing.assert_array_equal(loaded.observations[:-1], states)
+        np.testing.assert_array_equal(loaded.observations[-1], rows["next_state"].to_numpy()[-1])
+        assert loaded.terminations[-1] or loaded.truncations[-1]
+        np.testing.assert_array_equal(loaded.infos["override"][1:], rows["override"].to_numpy())
+    r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--out", out, "--store", store.root)
+    assert r.returncode == 2 and "already holds" in r.stderr
+
+
+def test_d4rl_hdf5_arrays_equal_the_parquet_columns(store, tmp_path):
+    path = tmp_path / "roll.hdf5"
+    r = run_cli("datasets", "export", "roll", "--format", "d4rl-hdf5", "--out", path, "--store", store.root)
+    assert r.returncode == 0, r.stderr
+    frame = store.read_pandas("roll@v1").sort_values(["episode_id", "step"])
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f["observations"][:], np.stack(frame["state"].to_numpy()))
+        np.testing.assert_array_equal(f["next_observations"][:], np.stack(frame["next_state"].to_numpy()))
+        np.testing.assert_array_equal(f["actions"][:], frame["action"].to_numpy())
+        np.testing.assert_array_equal(f["rewards"][:], frame["reward"].to_numpy())
+        np.testing.assert_array_equal(f["terminals"][:], frame["terminated"].to_numpy())
+        np.testing.assert_array_equal(f["timeouts"][:], frame["truncated"].to_numpy())
+        for name in ("cost", "override", "rule_violation", "collision", "policy_action"):
+            np.testing.assert_array_equal(f["infos"][name][:], frame[name].to_numpy())
+        assert f.attrs["dataset_id"] == "roll@v1"
+        assert json.loads(f.attrs["provenance"])["policy"] == "rule"
+
+
+def test_some_episodes_and_bad_targets(store, tmp_path):
+    path = tmp_path / "two.hdf5"
+    r = run_cli("datasets", "export", "roll", "--format", "d4rl-hdf5", "--episodes", "1,3", "--out", path,
+                "--store", store.root)
+    assert r.returncode == 0, r.stderr
+    with h5py.File(path, "r") as f:
+        assert sorted(set(f["episode_id"][:].tolist())) == [1, 3]
+    r = run_cli("datasets", "export", "roll", "--format", "d4rl-hdf5", "--out", tmp_path,
+                "--store", store.root)
+    assert r.returncode == 2 and "is a directory" in r.stderr
+    assert list(tmp_path.glob(".*.tmp")) == []

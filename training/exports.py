@@ -1,0 +1,173 @@
+"""A version in the formats offline-RL code already loads: Minari datasets and D4RL-style HDF5.
+
+Both carry every transition of the version (or of some episodes), in episode order, with the
+observations as the **physical** state of the rollout schema (m, m/s: what the dataset stores; the
+env's agent sees them normalized), the executed action, the reward, and ``terminated`` / ``truncated``
+as terminals and timeouts. The safety columns travel as extra fields: ``cost``, ``override``,
+``rule_violation``, ``collision``, ``policy_action``.
+
+* :func:`export_minari` writes a Minari dataset ``safelane/NAME-vN`` under a directory (Minari's own
+  layout: ``DIR/safelane/NAME-vN/data/``), which ``minari.load_dataset`` reads with
+  ``MINARI_DATASETS_PATH=DIR``. Each episode's observations are its ``T`` states plus the last
+  ``next_state``; the extra fields are in its ``infos``, whose first entry (the reset) holds zeros.
+* :func:`export_d4rl` writes one HDF5 file with D4RL's keys (``observations``, ``actions``,
+  ``rewards``, ``terminals``, ``timeouts``, ``next_observations``), ``infos/<field>`` for the extra
+  fields, ``episode_id`` and ``step``, and the version id and provenance as file attributes.
+
+Both are written beside their destination and renamed into place, so an interrupted export leaves
+nothing at ``out``. ``h5py`` and ``minari`` are imported inside the functions (the ``offline`` extra).
+This lives in ``training``, not ``datasets``: Minari's spaces are gymnasium's, which the dataset layer
+does not import.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING, Final
+
+import numpy as np
+
+from safelane.core.definitions import N_ACTIONS, STATE_DIM
+from safelane.core.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.datasets.store import DatasetStore
+
+EXTRA_FIELDS: Final = ("cost", "override", "rule_violation", "collision", "policy_action")
+"""Columns exported besides observations, actions, rewards, terminals and timeouts."""
+
+FORMATS: Final = ("minari", "d4rl-hdf5")
+"""The ``datasets export --format`` choices."""
+
+
+def _columns(store: DatasetStore, text: str, episodes: list[int] | None) -> tuple[str, dict, dict]:
+    """The version's id, its columns as numpy arrays in (episode, step) order, and its provenance."""
+    ident = store.resolve(text)
+    table = store.read_table(ident, episodes=episodes)
+    if table.num_rows == 0:
+        raise ConfigError(f"{ident} holds no rows{' for those episodes' if episodes else ''} to export")
+
+    def flat(name: str) -> np.ndarray:
+        return table[name].combine_chunks().flatten().to_numpy().astype(np.float32).reshape(-1, STATE_DIM)
+
+    cols = {name: table[name].to_numpy(zero_copy_only=False) for name in
+            ("episode_id", "step", "action", "reward", "terminated", "truncated", *EXTRA_FIELDS)}
+    cols["state"], cols["next_state"] = flat("state"), flat("next_state")
+    order = np.lexsort((cols["step"], cols["episode_id"]))
+    return str(ident), {k: v[order] for k, v in cols.items()}, store.manifest(ident).provenance
+
+
+def _episode_bounds(episode_id: np.ndarray) -> list[tuple[int, int]]:
+    starts = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
+    ends = np.r_[starts[1:], len(episode_id)]
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _temporary_beside(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+
+
+def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list[int] | None = None
+                ) -> tuple[str, int]:
+    """Write a version as a D4RL-style HDF5 file; returns the version id and the transitions written."""
+    import h5py
+
+    path = Path(path)
+    ident, cols, provenance = _columns(store, text, episodes)
+    tmp = _temporary_beside(path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("observations", data=cols["state"], compression="gzip")
+            f.create_dataset("next_observations", data=cols["next_state"], compression="gzip")
+            f.create_dataset("actions", data=cols["action"].astype(np.int64))
+            f.create_dataset("rewards", data=cols["reward"].astype(np.float32))
+            f.create_dataset("terminals", data=cols["terminated"].astype(bool))
+            f.create_dataset("timeouts", data=cols["truncated"].astype(bool))
+            f.create_dataset("episode_id", data=cols["episode_id"].astype(np.int64))
+            f.create_dataset("step", data=cols["step"].astype(np.int32))
+            infos = f.create_group("infos")
+            for name in EXTRA_FIELDS:
+                infos.create_dataset(name, data=np.asarray(cols[name]))
+            f.attrs["dataset_id"] = ident
+            f.attrs["observation_units"] = "physical state (m, m/s), FEATURE_NAMES order"
+            f.attrs["provenance"] = json.dumps(provenance, sort_keys=True, default=str)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return ident, len(cols["reward"])
+
+
+def minari_id(ident: str) -> str:
+    """The Minari dataset id of a version: ``safelane/NAME-vN``.
+
+    >>> minari_id("rollouts@v3")
+    'safelane/rollouts-v3'
+    """
+    name, _, version = ident.partition("@v")
+    return f"safelane/{name}-v{version}"
+
+
+def export_minari(store: DatasetStore, text: str, out_dir: str | Path, episodes: list[int] | None = None
+                  ) -> tuple[str, int]:
+    """Write a version as a Minari dataset under ``out_dir``; returns the Minari id and the episodes.
+
+    Refuses an ``out_dir`` that already holds that Minari dataset.
+    """
+    out_dir = Path(out_dir)
+    ident, cols, provenance = _columns(store, text, episodes)
+    dataset_id = minari_id(ident)
+    final = out_dir / dataset_id
+    if final.exists():
+        raise ConfigError(f"{final} exists: {out_dir} already holds {dataset_id}")
+    scratch = out_dir / f".safelane-export-{secrets.token_hex(6)}"
+    scratch.mkdir(parents=True)
+    try:
+        _write_minari(scratch, dataset_id, cols, provenance)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        for item in (scratch / "safelane").iterdir():  # the dataset and Minari's namespace metadata
+            target = final.parent / item.name
+            if item.name == final.name or not target.exists():
+                os.replace(item, target)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return dataset_id, len(_episode_bounds(cols["episode_id"]))
+
+
+def _write_minari(root: Path, dataset_id: str, cols: dict, provenance: dict) -> None:
+    import warnings
+
+    import gymnasium as gym
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    buffers = []
+    for start, end in _episode_bounds(cols["episode_id"]):
+        obs = np.concatenate([cols["state"][start:end], cols["next_state"][end - 1:end]])
+        infos = {name: np.concatenate([np.zeros(1, dtype=np.asarray(cols[name]).dtype),
+                                       np.asarray(cols[name][start:end])]) for name in EXTRA_FIELDS}
+        buffers.append(EpisodeBuffer(
+            id=len(buffers), seed=None, observations=obs, actions=cols["action"][start:end].astype(np.int64),
+            rewards=cols["reward"][start:end].astype(np.float64),
+            terminations=cols["terminated"][start:end].astype(bool),
+            truncations=cols["truncated"][start:end].astype(bool), infos=infos))
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # author, permalink and env spec left unset
+            minari.create_dataset_from_buffers(
+                dataset_id, buffers, action_space=gym.spaces.Discrete(N_ACTIONS),
+                observation_space=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                algorithm_name=str(provenance.get("policy", "unknown")),
+                description=f"safelane rollouts {dataset_id}: physical states (m, m/s), extra infos "
+                            f"{', '.join(EXTRA_FIELDS)}. Provenance: "
+                            + json.dumps(provenance, sort_keys=True, default=str)[:4000])
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
