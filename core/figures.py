@@ -2,11 +2,13 @@
 
 Each figure is written twice, ``NAME.png`` at :data:`PNG_DPI` and ``NAME.pdf`` (vector, with no
 creation date, so reruns write the same bytes), cropped to its content so legends placed outside the
-axes are kept.
+axes are kept. Each file is drawn into a temporary sibling and renamed, so a kill never leaves a
+truncated figure.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Final
 
@@ -29,9 +31,17 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    fig.savefig(path, dpi=PNG_DPI, bbox_inches="tight")
-    fig.savefig(path.with_suffix(".pdf"), bbox_inches="tight", metadata={"CreationDate": None})
-    plt.close(fig)
+    try:
+        for target, options in ((path, {"dpi": PNG_DPI}),
+                                (path.with_suffix(".pdf"), {"metadata": {"CreationDate": None}})):
+            tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp{target.suffix}")
+            try:
+                fig.savefig(tmp, bbox_inches="tight", **options)
+                os.replace(tmp, target)
+            finally:
+                tmp.unlink(missing_ok=True)
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -106,6 +106,7 @@ class _HumanWindow:
         self._plt, self._pause_s, self._image = plt, 1.0 / fps, None
 
     def show(self, frame: np.ndarray) -> None:
+        """Draw ``frame`` (opening the window on the first) and wait one frame period."""
         if self._image is None:
             _, ax = self._plt.subplots(figsize=(frame.shape[1] / 100, frame.shape[0] / 100))
             ax.set_axis_off()
@@ -115,6 +116,7 @@ class _HumanWindow:
         self._plt.pause(self._pause_s)
 
     def close(self) -> None:
+        """Close the window."""
         if self._image is not None:
             self._plt.close(self._image.figure)
             self._image = None
@@ -137,6 +139,8 @@ class HighwayEnv(gym.Env):
 
     Args:
         config: a :class:`HighwayConfig` or its ``to_dict()`` form; defaults to :class:`HighwayConfig` ().
+        render_mode: ``"rgb_array"`` (:meth:`render` returns the frame), ``"human"`` (a window; needs
+            a display) or None.
     """
 
     metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 1}
@@ -238,8 +242,9 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
         self.render_mode = render_mode
         self.config = _resolve_config(config)
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s}
-        self._collisions = (np.zeros(num_envs if num_envs > 0 else 1, dtype=bool), None)
         self._sim = HighwaySim(num_envs, self.config, autoreset=True)
+        self._collisions: tuple[np.ndarray, np.ndarray | None] = (
+            np.zeros(self._sim.num_envs, dtype=bool), None)
         self.num_envs = self._sim.num_envs
         self._kinematics = kinematics
         low, high = observation_bounds(self.config)
