@@ -228,18 +228,18 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
         num_envs: number of environments.
         config: a :class:`HighwayConfig` or its ``to_dict()`` form.
         kinematics: add raw ego/traffic kinematics (``(B, N)`` arrays, NaN-padded) to ``infos``.
-        render_mode: ``"rgb_array"`` (``render()`` returns one frame per env) or None.
+        render_mode: ``"rgb_array"`` (``render()`` returns one frame per env), ``"human"`` (a window
+            showing environment 0; needs a display) or None.
     """
 
-    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"],
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": list(RENDER_MODES),
                                 "render_fps": 1}
 
     def __init__(self, num_envs: int = 1, config: HighwayConfig | dict | None = None,
                  kinematics: bool = False, render_mode: str | None = None, **unknown: Any) -> None:
         _refuse_unknown(type(self), unknown, ("num_envs", "config", "kinematics", "render_mode"))
-        if render_mode not in (None, "rgb_array"):
-            raise ConfigError(f"the vector env renders only 'rgb_array', got render_mode={render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = _check_render_mode(render_mode)
+        self._window: _HumanWindow | None = None
         self.config = _resolve_config(config)
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s}
         self._sim = HighwaySim(num_envs, self.config, autoreset=True)
@@ -286,7 +286,7 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
         return r.obs, r.rewards, r.terminations, r.truncations, infos
 
     def render(self) -> tuple[np.ndarray, ...] | None:
-        """One ``(150, 600, 3)`` uint8 frame per env (``rgb_array``), else None."""
+        """One ``(150, 600, 3)`` uint8 frame per env (``rgb_array``); ``human`` shows env 0's."""
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
@@ -294,9 +294,21 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
 
         hit, vehicles = self._collisions
         kin, states = self._sim.kinematics(), self._sim.current()[1]
-        return tuple(render_scene(env_scene(kin, states, self.config, i, bool(hit[i]),
-                                            -1 if vehicles is None else int(vehicles[i])))
-                     for i in range(self.num_envs))
+        shown = range(self.num_envs) if self.render_mode == "rgb_array" else range(1)
+        frames = tuple(render_scene(env_scene(kin, states, self.config, i, bool(hit[i]),
+                                              -1 if vehicles is None else int(vehicles[i]))) for i in shown)
+        if self.render_mode == "rgb_array":
+            return frames
+        if self._window is None:
+            self._window = _HumanWindow(self.metadata["render_fps"])
+        self._window.show(frames[0])
+        return None
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Close the ``human`` window, if any."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
 
 ENV_ID = "safelane/Highway-v0"

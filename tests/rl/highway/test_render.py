@@ -87,3 +87,5 @@ def test_human_mode_needs_a_display(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(ConfigError, match="needs a display"):
         safelane.rl.highway.env.HighwayEnv(render_mode="human")
+    with pytest.raises(ConfigError, match="needs a display"):
+        safelane.rl.highway.env.HighwayVectorEnv(2, render_mode="human")
