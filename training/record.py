@@ -43,7 +43,7 @@ class RecordOptions:
     traffic: int = 15
     """Traffic vehicles in every episode."""
     seed: int = 0
-    """Episode i is seeded seed + i (the episodes `evaluate` runs at this density with the same seed)."""
+    """Episode i is seeded seed + i."""
     out: str | None = None
     """Directory of the videos (default AGENT/videos, or runs/videos-rule)."""
     format: Literal["mp4", "gif"] = "mp4"
@@ -175,7 +175,7 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
     files, steps, collisions = [], [], []
     for i in range(options.episodes):
         frames, n, collided = record_episode(named, learned, options.seed + i, options.traffic)
-        path = out / f"{named.name.replace('/', '-')}-traffic{options.traffic}-seed{options.seed + i}" \
+        path = out / f"{named.name.replace('/', '-')}-traffic{options.traffic}-episode{options.seed + i}" \
                      f".{options.format}"
         write_video(frames, path, options.fps)
         files.append(str(path))
