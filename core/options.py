@@ -76,7 +76,7 @@ class Session:
     """How a command runs beside its config: output and progress, not part of the result."""
 
     progress: bool = False
-    """Show progress bars (on stderr)."""
+    """Show progress on stderr: bars on a terminal, else a line every few seconds (core.progress)."""
     json: bool = False
     """The result is printed as JSON (logs then go to stderr)."""
     command_line: str = ""
@@ -150,7 +150,8 @@ def build_parser(name: str, command: Command) -> Parser:
     if command.to_json is not None:
         parser.add_argument("--json", action="store_true", help="print the result as JSON")
     if command.progress:
-        parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+        parser.add_argument("--no-progress", action="store_true",
+                            help="hide the progress bars (or, off a terminal, the progress lines)")
     return parser
 
 
