@@ -92,12 +92,18 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
                           f"{len(policies)} agent(s)")
     from .train_agent import TrainAgentConfig
 
-    named, predictor = policies[options.seed_index], TrainAgentConfig.read(Path(options.agent)).predictor
-    if predictor is None or not options.ghosts:
+    cfg = TrainAgentConfig.read(Path(options.agent))
+    named = policies[options.seed_index]
+    if cfg.predictor is None or not options.ghosts:
         return named, None
     from .learned_safety import load_learned_safety
 
-    return named, load_learned_safety(predictor, named.highway, 0.0, 1)
+    learned = load_learned_safety(cfg.predictor, named.highway, 0.0, 1)
+    if cfg.predictor_sha256 not in (None, learned.predictor.sha256):
+        raise ConfigError(f"{cfg.predictor} is not the predictor {options.agent} was trained with (sha256 "
+                          f"{learned.predictor.sha256}, the run recorded {cfg.predictor_sha256}); pass "
+                          "--no-ghosts to record without its futures")
+    return named, learned
 
 
 def _check_writer(fmt: str) -> None:

@@ -78,3 +78,17 @@ def test_a_seed_index_beyond_the_run_is_refused(both_agent, tmp_path):
     r = run_cli("record", "--agent", both_agent, "--seed-index", "3", "--out", tmp_path / "v")
     assert r.returncode == 2 and "out of range" in r.stderr
     assert not (tmp_path / "v").exists()
+
+
+def test_a_predictor_other_than_the_run_s_is_refused_for_ghosts(both_agent, tmp_path):
+    import json
+    import shutil
+
+    run = tmp_path / "agent"
+    shutil.copytree(both_agent, run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["predictor_sha256"] = "0" * 64
+    (run / "config.json").write_text(json.dumps(cfg))
+    r = run_cli("record", "--agent", run, "--out", tmp_path / "v")
+    assert r.returncode == 2 and "is not the predictor" in r.stderr and not (tmp_path / "v").exists()
+    assert run_cli("record", "--agent", run, "--out", tmp_path / "v", "--no-ghosts").returncode == 0
