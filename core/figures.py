@@ -8,9 +8,10 @@ truncated figure.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any, Final
+
+from .fileio import replace_atomically
 
 PNG_DPI: Final = 200
 """Resolution of the PNG copies [dots per inch]."""
@@ -34,12 +35,8 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     try:
         for target, options in ((path, {"dpi": PNG_DPI}),
                                 (path.with_suffix(".pdf"), {"metadata": {"CreationDate": None}})):
-            tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp{target.suffix}")
-            try:
-                fig.savefig(tmp, bbox_inches="tight", **options)
-                os.replace(tmp, target)
-            finally:
-                tmp.unlink(missing_ok=True)
+            replace_atomically(target, lambda tmp, options=options: fig.savefig(tmp, bbox_inches="tight",
+                                                                                   **options))
     finally:
         plt.close(fig)
     return path

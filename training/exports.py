@@ -33,6 +33,7 @@ import numpy as np
 
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.errors import ConfigError
+from safelane.core.fileio import replace_atomically
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from safelane.datasets.store import DatasetStore
@@ -67,10 +68,6 @@ def _episode_bounds(episode_id: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
-def _temporary_beside(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-
-
 def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list[int] | None = None
                 ) -> tuple[str, int]:
     """Write a version as a D4RL-style HDF5 file; returns the version id and the transitions written."""
@@ -78,8 +75,7 @@ def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list
 
     path = Path(path)
     ident, cols, provenance = _columns(store, text, episodes)
-    tmp = _temporary_beside(path)
-    try:
+    def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
             f.create_dataset("observations", data=cols["state"], compression="gzip")
             f.create_dataset("next_observations", data=cols["next_state"], compression="gzip")
@@ -95,9 +91,8 @@ def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list
             f.attrs["dataset_id"] = ident
             f.attrs["observation_units"] = "physical state (m, m/s), FEATURE_NAMES order"
             f.attrs["provenance"] = json.dumps(provenance, sort_keys=True, default=str)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+    replace_atomically(path, write)
     return ident, len(cols["reward"])
 
 

@@ -10,7 +10,6 @@ frame shows the state the action is chosen in and what the predictor expects tha
 from __future__ import annotations
 
 import importlib.util
-import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -18,7 +17,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from safelane.core.errors import ConfigError
-from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.fileio import check_directory, replace_atomically, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
 from safelane.core.scene import future_positions
 
@@ -117,18 +116,16 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
     """Write RGB frames to ``path`` (``.mp4`` or ``.gif``) through a temporary sibling and a rename."""
     import imageio.v2 as imageio
 
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
+    def write(tmp: str) -> None:
         if path.suffix == ".gif":
             imageio.mimwrite(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
-        else:
-            with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=2,
-                                    pixelformat="yuv420p", ffmpeg_log_level="error") as writer:
-                for frame in frames:
-                    writer.append_data(frame)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+            return
+        with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=2,
+                                pixelformat="yuv420p", ffmpeg_log_level="error") as writer:
+            for frame in frames:
+                writer.append_data(frame)
+
+    replace_atomically(path, write)
 
 
 def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
