@@ -89,9 +89,15 @@ processes, by up to 1.1e-6 relative, the size of float32 rounding carried throug
 reproducibility mode is now pinned (``safelane.predictor``), this is the margin left for what it does
 not cover. Everything a stage decides (datasets, artifacts' settings, counts, evaluations) is exact."""
 
+METRIC_ABS_TOL = 1e-6
+"""Absolute tolerance beside :data:`METRIC_REL_TOL`, for the paired differences of two metrics (model
+ADE minus constant-velocity ADE, and their intervals). Near a tie the difference is small and the
+operands' rounding is not: CI once saw -2.46962e-4 against -2.46972e-4 after a kill at ``stage:fit``,
+1e-8 m apart: a relative 4e-5 of the difference, float32 rounding of the ADEs themselves."""
+
 
 def assert_same_records(got, want, where: str = "") -> None:
-    """Stage records equal: floats to :data:`METRIC_REL_TOL` (NaN equal to NaN), all else exactly."""
+    """Stage records equal: floats to the metric tolerances (NaN equal to NaN), all else exactly."""
     if isinstance(want, dict):
         assert isinstance(got, dict) and got.keys() == want.keys(), f"{where}: keys differ"
         for k in want:
@@ -102,7 +108,8 @@ def assert_same_records(got, want, where: str = "") -> None:
             assert_same_records(g, w, f"{where}[{i}]")
     elif isinstance(want, float) and not isinstance(got, bool):
         assert isinstance(got, float | int), f"{where}: {got!r} != {want!r}"
-        assert (math.isnan(got) and math.isnan(want)) or math.isclose(got, want, rel_tol=METRIC_REL_TOL), \
+        assert (math.isnan(got) and math.isnan(want)) or math.isclose(
+            got, want, rel_tol=METRIC_REL_TOL, abs_tol=METRIC_ABS_TOL), \
             f"{where}: {got!r} != {want!r}"
     else:
         assert type(got) is type(want) and got == want, f"{where}: {got!r} != {want!r}"
