@@ -49,6 +49,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
                       "copy a version and its ancestors from another store"),
     "datasets gc": ("safelane.training.datasets_commands:GC",
                     "remove unreferenced data files older than a grace period"),
+    "datasets episodes": ("safelane.training.lifecycle_commands:EPISODES",
+                          "the episode index: one row per episode, optionally filtered"),
+    "datasets filter": ("safelane.training.lifecycle_commands:FILTER",
+                        "publish the episodes a predicate keeps as a new version"),
+    "datasets split": ("safelane.training.lifecycle_commands:SPLIT",
+                       "split a version by episode into -train, -val, -test datasets"),
+    "datasets merge": ("safelane.training.lifecycle_commands:MERGE",
+                       "publish two versions' episodes as one new version"),
+    "datasets compact": ("safelane.training.lifecycle_commands:COMPACT",
+                         "rewrite a version's episodes into files of a target size"),
+    "datasets card": ("safelane.training.lifecycle_commands:CARD",
+                      "write a version's dataset card and Croissant metadata again"),
 }
 """Command name -> (``module:attribute`` of its :class:`~safelane.core.options.Command`, one-line help)."""
 

@@ -68,6 +68,49 @@ def statistics(columns: dict[str, Any]) -> dict[str, Any]:
     return stats
 
 
+def table_statistics(table) -> dict[str, Any]:
+    """:func:`statistics` of an Arrow table of the rollout schema (one data file)."""
+    columns: dict[str, Any] = {}
+    for name in ("reward", "action", "override", "collision", "truncated"):
+        columns[name] = table.column(name).to_numpy(zero_copy_only=False)
+    columns["state"] = table.column("state").combine_chunks().flatten().to_numpy(zero_copy_only=False) \
+        .reshape(-1, STATE_DIM)
+    columns["collision_cause"] = np.asarray(table.column("collision_cause").to_pylist(), dtype=object)
+    columns["ego_responsible"] = np.asarray(table.column("ego_responsible").to_pylist(), dtype=object)
+    return statistics(columns)
+
+
+def merge_statistics(parts: list[tuple[int, dict[str, Any]]]) -> dict[str, Any]:
+    """The :func:`statistics` of rows made of several parts, from ``(rows, statistics)`` of each.
+
+    Means are weighted by rows, standard deviations pooled (``E[x^2] - E[x]^2``), counts summed; equal
+    to the statistics of the concatenated rows up to floating-point rounding.
+    """
+    parts = [(n, s) for n, s in parts if n > 0]
+    if len(parts) == 1:
+        return parts[0][1]
+    rows = sum(n for n, _ in parts)
+
+    def moments(get) -> dict[str, float]:
+        mean = sum(n * get(s)["mean"] for n, s in parts) / rows
+        square = sum(n * (get(s)["std"] ** 2 + get(s)["mean"] ** 2) for n, s in parts) / rows
+        return {"mean": mean, "std": float(np.sqrt(max(square - mean ** 2, 0.0))),
+                "min": min(get(s)["min"] for _, s in parts), "max": max(get(s)["max"] for _, s in parts)}
+
+    out: dict[str, Any] = {"features": {name: moments(lambda s, name=name: s["features"][name])
+                                        for name in FEATURE_NAMES},
+                           "reward": moments(lambda s: s["reward"])}
+    out["action_counts"] = np.sum([s["action_counts"] for _, s in parts], axis=0).astype(int).tolist()
+    for key in ("overrides", "collisions", "truncations", "responsible_collisions"):
+        out[key] = int(sum(s.get(key, 0) for _, s in parts))
+    causes: dict[str, int] = {}
+    for _, s in parts:
+        for cause, n in s.get("collision_causes", {}).items():
+            causes[cause] = causes.get(cause, 0) + int(n)
+    out["collision_causes"] = dict(sorted(causes.items()))
+    return out
+
+
 def frame_to_columns(frame) -> tuple[dict[str, Any], list[int]]:
     """Column arrays and episode bounds of a transitions DataFrame (as read or imported)."""
     columns: dict[str, Any] = {}

@@ -86,3 +86,35 @@ the samples, the horizon and the seed."""
 def major(version: str) -> int:
     """Major number of a ``major.minor`` version string."""
     return int(str(version).split(".")[0])
+
+
+COLUMN_DOCS: Final = {
+    "episode_id": ("-", "the episode, unique in the version"),
+    "step": ("-", "the step in the episode, 0..T-1"),
+    "state": ("m, m/s", "the 20 affordance indicators before the action: ego_y, ego_v, then dx, dv, dy of "
+                        "the nearest vehicle in FL, FC, FR, RL, RC, RR (empty slots read the sensing range)"),
+    "policy_action": ("-", "the action the policy chose, 0..7"),
+    "action": ("-", "the action executed (differs from policy_action where the shield overrode it)"),
+    "reward": ("-", "the step's reward"),
+    "next_state": ("m, m/s", "the 20 indicators after the action"),
+    "terminated": ("-", "the episode ended here by a collision or leaving the road"),
+    "truncated": ("-", "the episode ended here by its time limit"),
+    "collision": ("-", "the ego collided at this step"),
+    "override": ("-", "the shield replaced the policy's action"),
+    "rule_violation": ("-", "the state violates the time-gap rule"),
+    "n_traffic": ("vehicles", "traffic vehicles in the episode"),
+    "seed": ("-", "the environment seed of the episode"),
+    "ego_y": ("m", "the ego's lateral position"),
+    "ego_v": ("m/s", "the ego's speed"),
+    "traffic_dx": ("m", "each traffic vehicle's longitudinal offset from the ego (n_traffic values)"),
+    "traffic_y": ("m", "each traffic vehicle's lateral position"),
+    "traffic_v": ("m/s", "each traffic vehicle's speed"),
+    "cost": ("-", "the simulator's per-step cost (1 for a rule violation by default)"),
+    "collision_cause": ("-", "none, or the collision's class: " + ", ".join(COLLISION_CAUSES[1:])),
+    "ego_responsible": ("-", "the ego was responsible for the collision by RSS (null: unknown)"),
+    "collision_vehicle": ("-", "index into traffic_* of the vehicle hit, -1 without a collision"),
+    "oracle_p_within": ("probability", "the simulator oracle's P(rule violation within k steps)"),
+    "oracle_p_step": ("probability", "P(violation at step t+j), j = 1..k"),
+    "oracle_mean_future": ("m, m/s", "the mean future state E[s_{t+j}], row-major over (j, feature)"),
+}
+"""(unit, meaning) of every column, for dataset cards and Croissant metadata."""

@@ -1,9 +1,11 @@
-"""The versioned Parquet store (with :mod:`.objectstore`, the only modules that import pyarrow).
+"""The versioned Parquet store (with a few modules beside it, the only ones that import pyarrow).
 
 Layout under the store root, a local directory or ``s3://bucket/prefix`` (through ``pyarrow.fs``)::
 
     <name>/files/<sha256>.parquet     content-addressed data files (zstd, whole episodes per row group)
+    <name>/index/<sha256>.parquet     the episode index of a data file (:mod:`.episodes`)
     <name>/manifests/v<N>.json        one immutable manifest per version
+    <name>/README-v<N>.md             its dataset card, and croissant-v<N>.json (:mod:`.card`)
     <name>/tmp/                       temporary files of local publishes in progress (pid in the name)
 
 A version is published by writing its new data files first (locally to ``tmp``, then renamed to their
@@ -37,6 +39,15 @@ from safelane.core.failpoints import crash_point
 from safelane.core.fileio import fsync_path, pid_alive
 from safelane.core.records import MAX_JSON_BYTES, parse_record
 
+from .card import card_markdown, card_paths, croissant_metadata
+from .episodes import (
+    SOURCE_COLUMNS,
+    empty_version_index,
+    index_of,
+    index_problems,
+    index_summary,
+    with_file_column,
+)
 from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
 from .objectstore import ObjectStoreError, create_exclusive, open_root
 from .schema import (
@@ -135,11 +146,21 @@ class FileEntry:
     """File size."""
     episodes: int
     """Episodes in the file."""
+    index_sha256: str | None = None
+    """Hex sha256 of the file's episode index ``index/<index_sha256>.parquet``; none for files
+    published before the index existed (their index is computed from the file)."""
 
     def __post_init__(self) -> None:
         for name in ("rows", "bytes", "episodes"):
             if getattr(self, name) < 0:
                 raise StoreError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    def record(self) -> dict[str, Any]:
+        """The entry as manifest JSON (without ``index_sha256`` when it has none, as before it existed)."""
+        data = dict(self.__dict__)
+        if data["index_sha256"] is None:
+            del data["index_sha256"]
+        return data
 
 
 @dataclass(frozen=True)
@@ -161,7 +182,7 @@ class Manifest:
     def to_json(self) -> str:
         """Canonical JSON text."""
         data = dict(self.__dict__)
-        data["files"] = [f.__dict__ for f in self.files]
+        data["files"] = [f.record() for f in self.files]
         return json.dumps(data, indent=1, sort_keys=True)
 
     def __post_init__(self) -> None:
@@ -233,15 +254,15 @@ class DatasetStore:
             for sub in subs:
                 self.fs.create_dir(f"{self._dir(name)}/{sub}", recursive=True)
 
-    @staticmethod
-    def _tmp_beside(path: str) -> str:
+    def _tmp_beside(self, path: str) -> str:
         """A fresh temporary in the ``tmp`` directory of the dataset holding ``path``.
 
         Its name starts with the writer's process id and host (``PID-HOST-RANDOM``), so only the
         host that wrote it judges whether its writer is gone (on a filesystem shared by Ray nodes).
         """
         name = f"{os.getpid()}-{HOST_TAG}-{os.urandom(4).hex()}{Path(path).suffix}"
-        return f"{Path(path).parent.parent}/tmp/{name}"
+        dataset = Path(path).relative_to(self.root).parts[0]
+        return f"{self.root}/{dataset}/tmp/{name}"
 
     @property
     def uri(self) -> str:
@@ -300,17 +321,25 @@ class DatasetStore:
         return Manifest.from_json(text, str(ident))
 
     def lineage(self, text: str | DatasetId) -> list[str]:
-        """The version and its first parents, newest first (stops at a cycle or a missing parent)."""
+        """The version and its first parents, newest first (stops at a cycle or a missing parent).
+
+        A version derived by ``filter``/``split``/``merge``/``compact`` continues with its first source.
+        """
         current = self.manifest(text)
         chain = [current.id]
-        while current.parents and current.parents[0] not in chain:
+        while True:
+            operation = current.provenance.get("operation")
+            sources = operation.get("sources") if isinstance(operation, dict) else None
+            up = current.parents[0] if current.parents else \
+                sources[0] if isinstance(sources, list) and sources and isinstance(sources[0], str) else None
+            if up is None or up in chain:
+                return chain
             try:
-                current = self.manifest(current.parents[0])
+                current = self.manifest(up)
             except SafelaneError:
-                chain.append(f"{current.parents[0]} (unreadable)")
-                break
+                chain.append(f"{up} (unreadable)")
+                return chain
             chain.append(current.id)
-        return chain
 
     def find_published(self, name: str, key: str) -> str | None:
         """The id of the newest version of ``name`` published with provenance ``publish_key == key``."""
@@ -329,23 +358,113 @@ class DatasetStore:
             raise StoreError(f"manifest of {name} names a file outside the dataset's files: {entry.path!r}")
         return f"{self._dir(name)}/{entry.path}"
 
+    def index_path(self, name: str, entry: FileEntry) -> str | None:
+        """Absolute path of a data file's episode index (None if it has none)."""
+        if entry.index_sha256 is None:
+            return None
+        if not re.fullmatch(r"[0-9a-f]{64}", entry.index_sha256):
+            raise StoreError(f"manifest of {name}: index_sha256 of {entry.path} is not a sha256")
+        return f"{self._dir(name)}/index/{entry.index_sha256}.parquet"
+
+    def episodes(self, text: str | DatasetId) -> pa.Table:
+        """The version's episode index (:data:`.episodes.VERSION_SCHEMA`), one row per episode.
+
+        Each file's index is checked against its sha256 and the rows and episodes of its entry; a file
+        without one has its index computed from its data (hash verified).
+        """
+        ident = self.resolve(text)
+        parts = [with_file_column(self.file_index(ident, entry), i)
+                 for i, entry in enumerate(self.manifest(ident).files)]
+        return pa.concat_tables(parts) if parts else empty_version_index()
+
+    def file_index(self, ident: DatasetId, entry: FileEntry) -> pa.Table:
+        """The episode index of one data file of ``ident`` (read and verified, or computed)."""
+        where = f"{ident}: the episode index of {entry.path}"
+        path = self.index_path(ident.name, entry)
+        if path is None:
+            data = self._verified(ident, entry)
+            try:
+                with pq.ParquetFile(pa.BufferReader(data)) as parquet:
+                    table = upgrade_table(parquet.read())
+            except (pa.ArrowException, OSError, ValueError) as exc:
+                raise StoreError(f"{ident}: {entry.path}: not a readable Parquet file ({exc})") from None
+            return index_of(table.select(list(SOURCE_COLUMNS)))
+        data = self.read_bytes(path)
+        if hashlib.sha256(data).hexdigest() != entry.index_sha256:
+            raise StoreError(f"{where} does not match its sha256 (corrupt or tampered); run "
+                             "`datasets validate`")
+        try:
+            with pq.ParquetFile(pa.BufferReader(data)) as parquet:
+                index = parquet.read()
+        except (pa.ArrowException, OSError, ValueError) as exc:
+            raise StoreError(f"{where} is not a readable Parquet file ({exc})") from None
+        problems = index_problems(index, entry.rows, entry.episodes)
+        if problems:
+            raise StoreError(f"{where}: {problems[0]}; run `datasets validate`")
+        return index
+
+    def read_file(self, ident: DatasetId, entry: FileEntry) -> pa.Table:
+        """One data file of ``ident`` as a table of the rollout schema (its sha256 checked first)."""
+        return self.parse_file(self._verified(ident, entry), f"{ident}: {entry.path}")
+
+    def share_file(self, source: str, name: str, entry: FileEntry) -> None:
+        """Make a data file of dataset ``source`` (and its episode index) one of dataset ``name``'s too.
+
+        Nothing is copied within a dataset; into another, a local store hard-links the file (copying
+        it only across filesystems) and S3 copies it server-side. The source file is taken as
+        verified: the caller has read it.
+        """
+        paths = [(self.file_path(source, entry), self.file_path(name, entry))]
+        if entry.index_sha256 is not None:
+            paths.append((self.index_path(source, entry), self.index_path(name, entry)))
+        if source == name:
+            return
+        self._local_dirs(name, "files", "index", "tmp", "manifests")
+        for src, dst in paths:
+            if self.local and Path(dst).is_file():
+                os.utime(dst)       # renewed, like a file written again (gc's grace period)
+            elif self.local:
+                tmp = self._tmp_beside(dst)
+                try:
+                    os.link(src, tmp)
+                except OSError:     # another filesystem: a durable copy
+                    self._write_durably(dst, self.read_bytes(src).to_pybytes())
+                    continue
+                os.replace(tmp, dst)
+                fsync_path(Path(dst).parent)
+            else:
+                try:
+                    self.fs.copy_file(src, dst)
+                except OSError as exc:
+                    raise StoreError(f"store {self.uri}: cannot copy {src} ({first_line(exc)})") from None
+
+    def _verified(self, ident: DatasetId, entry: FileEntry) -> pa.Buffer:
+        """The bytes of a data file, checked against its sha256."""
+        data = self.read_bytes(self.file_path(ident.name, entry))
+        if hashlib.sha256(data).hexdigest() != entry.sha256:
+            raise StoreError(f"{ident}: {entry.path} does not match its sha256 (corrupt or "
+                             "tampered); run `datasets validate`")
+        return data
+
     # --- reading -------------------------------------------------------------------------------
     def read_table(self, text: str | DatasetId, verify: bool = True,
                    episodes: list[int] | None = None) -> pa.Table:
         """The version (or the rows of some of its episodes) as one Arrow table, hashes verified first.
 
-        With ``episodes``, only the row groups whose ``episode_id`` statistics can hold a wanted id
-        are decoded (collect writes whole episodes per row group), then rows are filtered; a wanted
+        With ``episodes``, files whose episode index holds none of them are not read, and only the
+        row groups whose ``episode_id`` statistics can hold a wanted id are decoded (collect writes
+        whole episodes per row group), then rows are filtered; a wanted
         id the version lacks is a StoreError.
         """
         ident = self.resolve(text)
         wanted = None if episodes is None else sorted({int(e) for e in episodes})
         tables = []
         for entry in self.manifest(ident).files:
-            data = self.read_bytes(self.file_path(ident.name, entry))
-            if verify and hashlib.sha256(data).hexdigest() != entry.sha256:
-                raise StoreError(f"{ident}: {entry.path} does not match its sha256 (corrupt or "
-                                 "tampered); run `datasets validate`")
+            if wanted is not None and entry.index_sha256 is not None and not np.isin(
+                    self.file_index(ident, entry).column("episode_id").to_numpy(), wanted).any():
+                continue  # its index says it holds none of them: not read at all
+            data = self._verified(ident, entry) if verify else \
+                self.read_bytes(self.file_path(ident.name, entry))
             tables.append(self.parse_file(data, f"{ident}: {entry.path}", wanted))
         if len({ORACLE_COLUMNS[0] in t.schema.names for t in tables}) > 1:
             raise StoreError(f"{ident} mixes files with and without oracle columns")
@@ -433,15 +552,20 @@ class DatasetStore:
     # --- publishing ----------------------------------------------------------------------------
     def write_file(self, name: str, columns: dict[str, np.ndarray | list], episode_bounds: list[int]
                    ) -> FileEntry:
-        """Write one Parquet data file (content-addressed) and return its entry.
+        """Write one Parquet data file (content-addressed) and its episode index; return its entry.
 
         ``episode_bounds`` are the row indices where episodes start, plus the row count at the end;
         row groups are cut at those boundaries.
         """
-        self._local_dirs(name, "files", "tmp", "manifests")
+        return self.write_table(name, arrow_table(columns), episode_bounds)
+
+    def write_table(self, name: str, table: pa.Table, episode_bounds: list[int]) -> FileEntry:
+        """:meth:`write_file` of a table of the rollout schema (as :meth:`read_table` returns)."""
+        self._local_dirs(name, "files", "index", "tmp", "manifests")
         if self.local:
             self._clean_stale_tmp(self._dir(name))
-        table = arrow_table(columns)
+        schema = arrow_schema(ORACLE_COLUMNS[0] in table.schema.names)
+        table = table.select(schema.names).cast(schema)
         sink = pa.BufferOutputStream()
         # No dictionary encoding: float columns do not repeat, and without it files were both
         # smaller (136 vs 148 bytes per transition) and 1.6x faster to write.
@@ -451,11 +575,24 @@ class DatasetStore:
                 writer.write_table(table.slice(lo, hi - lo), row_group_size=hi - lo)
         data = sink.getvalue().to_pybytes()
         digest = hashlib.sha256(data).hexdigest()
+        index = index_bytes(index_of(table.select(list(SOURCE_COLUMNS))))
         entry = FileEntry(f"files/{digest}.parquet", digest, table.num_rows, len(data),
-                          len(episode_bounds) - 1)
+                          len(episode_bounds) - 1, hashlib.sha256(index).hexdigest())
         self._store_file(name, entry, data)        # its name is the hash of these very bytes
+        self.put_index(name, entry, index)
         crash_point("store:file-written")
         return entry
+
+    def put_index(self, name: str, entry: FileEntry, data: bytes) -> None:
+        """Store the bytes of a data file's episode index (their sha256 must be ``entry.index_sha256``)."""
+        path = self.index_path(name, entry)
+        if path is None or hashlib.sha256(data).hexdigest() != entry.index_sha256:
+            raise StoreError(f"{name}: the bytes of the index of {entry.path} do not match its sha256")
+        self._local_dirs(name, "index", "tmp")
+        if self.local and Path(path).is_file():
+            os.utime(path)
+            return
+        self._write_durably(path, data)
 
     def put_file(self, name: str, entry: FileEntry, data: bytes) -> None:
         """Store the bytes of a content-addressed data file (their sha256 must be ``entry.sha256``).
@@ -498,9 +635,9 @@ class DatasetStore:
                       and NAME_PATTERN.fullmatch(i.base_name))
 
     def stored_files(self, name: str) -> list[tuple[str, str]]:
-        """``(path, path relative to the dataset)`` of its data files and temporaries."""
+        """``(path, path relative to the dataset)`` of its data files, episode indexes and temporaries."""
         out = []
-        for sub in ("files", "tmp"):
+        for sub in ("files", "index", "tmp"):
             where = f"{self._dir(name)}/{sub}"
             if self._exists(where):
                 out += [(i.path, f"{sub}/{i.base_name}") for i in self._list(where)
@@ -559,8 +696,31 @@ class DatasetStore:
                                 provenance)
             if self.commit_manifest(manifest):
                 crash_point("store:after-manifest")
+                self.write_card(manifest.id)
                 return manifest.id
         raise StoreError(f"could not allocate a version of {name} (too much contention)")
+
+    def write_card(self, text: str | DatasetId) -> tuple[str, str]:
+        """Write the version's dataset card and Croissant metadata (:mod:`.card`); returns their paths.
+
+        Idempotent: the files are derived from the manifest and the episode index alone.
+        """
+        ident = self.resolve(text)
+        manifest = self.manifest(ident)
+        files = [e.path for e in manifest.files]
+        summary = index_summary(self.episodes(ident))
+        directory = self._dir(ident.name)
+        readme = card_markdown(manifest, self.lineage(ident), summary, files)
+        description = (f"{manifest.rows} transitions in {manifest.episodes} episodes of a simulated "
+                       f"three-lane highway (policy {manifest.provenance.get('policy', 'unknown')}), "
+                       "recorded by safelane")
+        url = f"{self.uri}/{ident.name}" if self.s3 is not None else Path(self._dir(ident.name)).as_uri()
+        metadata = croissant_metadata(manifest, files, url, description)
+        self._local_dirs(ident.name, "tmp")
+        readme_path, croissant_path = card_paths(directory, ident.version)
+        self._write_durably(readme_path, readme.encode())
+        self._write_durably(croissant_path, json.dumps(metadata, indent=1).encode())
+        return readme_path, croissant_path
 
     def _create_exclusive(self, path: str, text: str) -> bool:
         """Create ``path`` with ``text`` unless it exists; False if another writer got there first."""
@@ -614,6 +774,13 @@ def _read_episodes(parquet: pq.ParquetFile, episodes: list[int]) -> pa.Table:
     if column < 0:
         return table  # the schema check that follows refuses it
     return table.filter(pc.is_in(table.column("episode_id"), value_set=pa.array(episodes, pa.int64())))
+
+
+def index_bytes(index: pa.Table) -> bytes:
+    """A file's episode index as the bytes of a small Parquet file."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(index, sink, compression="zstd")
+    return sink.getvalue().to_pybytes()
 
 
 def arrow_table(columns: dict[str, np.ndarray | list]) -> pa.Table:

@@ -1,12 +1,13 @@
 """Copy versions between stores (``datasets push`` / ``pull``) and collect unreferenced files (``gc``).
 
 A copy takes a version and every version it descends from (its parents, theirs, ...: the destination
-must be able to validate it), oldest first. For each, the data files come first, each verified
-against its sha256 as it arrives (a file the destination already holds with the right bytes is not
-copied again), and the manifest last, created exactly at the source's ``name@vN``. An interrupted
-copy therefore leaves at most content-addressed files no manifest names, and a rerun copies only
-what is missing. A destination whose ``name@vN`` differs from the source's is refused before anything
-is written.
+must be able to validate it), oldest first. For each, the data files come first (each with its
+episode index), each verified against its sha256 as it arrives (a file the destination already
+holds with the right bytes is not copied again), and the manifest last, created exactly at the
+source's ``name@vN``. An interrupted copy therefore leaves at most content-addressed files no
+manifest names, and a rerun copies only what is missing. A destination whose ``name@vN`` differs
+from the source's is refused before anything is written. The destination writes the version's
+dataset card itself.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ def copy_version(src: DatasetStore, dst: DatasetStore, text: str) -> Transfer:
             _copy_file(src, dst, version.name, entry, done)
         if not dst.commit_manifest(manifest) and dst.manifest(version).to_json() != manifest.to_json():
             raise StoreError(f"{version} was created in {dst.uri} by another writer during the copy")
+        dst.write_card(version)
         done.copied.append(str(version))
     return done
 
@@ -82,6 +84,7 @@ def _ancestors(store: DatasetStore, ident: DatasetId) -> list[DatasetId]:
 
 
 def _copy_file(src: DatasetStore, dst: DatasetStore, name: str, entry: FileEntry, done: Transfer) -> None:
+    _copy_index(src, dst, name, entry)
     target = dst.file_path(name, entry)
     if dst.exists(target) and hashlib.sha256(dst.read_bytes(target)).hexdigest() == entry.sha256:
         done.files_present += 1
@@ -94,6 +97,21 @@ def _copy_file(src: DatasetStore, dst: DatasetStore, name: str, entry: FileEntry
     done.files_copied += 1
     done.bytes_copied += entry.bytes
     crash_point("store:copied-file")
+
+
+def _copy_index(src: DatasetStore, dst: DatasetStore, name: str, entry: FileEntry) -> None:
+    """Copy a data file's episode index (verified), unless the destination holds it or it has none."""
+    source = src.index_path(name, entry)
+    if source is None:
+        return
+    target = dst.index_path(name, entry)
+    if dst.exists(target) and hashlib.sha256(dst.read_bytes(target)).hexdigest() == entry.index_sha256:
+        return
+    data = src.read_bytes(source)
+    if hashlib.sha256(data).hexdigest() != entry.index_sha256:
+        raise StoreError(f"{name}: the episode index of {entry.path} in {src.uri} does not match its sha256 "
+                         "(corrupt); nothing more was copied; run `datasets validate`")
+    dst.put_index(name, entry, data.to_pybytes())
 
 
 DURATION = re.compile(r"(\d+(?:\.\d+)?)([smhd])")
@@ -123,8 +141,13 @@ class Collection:
     """Datasets left alone because a manifest could not be read (its references are unknown)."""
 
 
+def _paths(entry: FileEntry) -> list[str]:
+    """The store files an entry names, relative to the dataset: its data and its episode index."""
+    return [entry.path] + ([f"index/{entry.index_sha256}.parquet"] if entry.index_sha256 else [])
+
+
 def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = False) -> Collection:
-    """Remove data files no manifest references and temporaries, if older than ``older_than_s``.
+    """Remove data files and indexes no manifest references and temporaries, older than ``older_than_s``.
 
     Files are listed first, manifests read second, and each candidate's age is checked again just
     before it is removed, so a publish that reuses an old file (which renews its time,
@@ -134,8 +157,8 @@ def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = Fa
     for name in store.dataset_dirs():
         listed = store.stored_files(name)
         try:
-            referenced = {e.path for v in store.versions(name)
-                          for e in store.manifest(DatasetId(name, v)).files}
+            referenced = {path for v in store.versions(name)
+                          for e in store.manifest(DatasetId(name, v)).files for path in _paths(e)}
         except StoreError as exc:
             out.skipped.append(f"{name}: {exc}")
             continue

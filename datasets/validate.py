@@ -9,9 +9,11 @@ import numpy as np
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError
 
+from .episodes import SOURCE_COLUMNS, index_of
 from .ids import DatasetId, parse_id
+from .lifecycle import check_operation, missing_sources, sources_of
 from .schema import CAUSE_NAMES, ORACLE_COLUMNS
-from .store import DatasetStore, Manifest, StoreError, rollout_schema_of
+from .store import DatasetStore, FileEntry, Manifest, StoreError, rollout_schema_of
 
 STATISTICS_KEYS = ("features", "reward", "action_counts", "overrides", "collisions", "truncations")
 """What every manifest's statistics hold."""
@@ -23,8 +25,9 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
     Checks the manifest (readable, its id matching its file name, totals equal to the sums over its
     files, statistics complete), its parents (present, of the same dataset, older, their files
     inherited), each file (named by its sha256, which is recomputed, with its size, the rollout
-    schema, and the rows and episodes the manifest records) and every episode (steps contiguous from
-    0, not repeated, ending with a termination or a truncation at its last step only).
+    schema, the rows and episodes the manifest records, and its episode index), every episode (steps
+    contiguous from 0, not repeated, ending with a termination or a truncation at its last step only)
+    and a derived version's operation record and sources.
     """
     ident = store.resolve(dataset_id)
     try:
@@ -66,9 +69,23 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
             problems.append(f"{entry.path}: {episodes} episodes, manifest says {entry.episodes}")
         problems += episode_problems(entry.path, table, seen)
         problems += attribution_problems(entry.path, table)
+        problems += stored_index_problems(store, ident, entry, table)
     if len(oracle_lengths) > 1:
         problems.append("files differ in their oracle columns (present in some, or of another horizon)")
     return problems
+
+
+def stored_index_problems(store: DatasetStore, ident: DatasetId, entry: FileEntry, table) -> list[str]:
+    """A data file's episode index: present, matching its sha256, and equal to the file's own episodes."""
+    if entry.index_sha256 is None:
+        return []  # published before the index existed: it is computed when asked for
+    try:
+        stored = store.file_index(ident, entry)
+    except StoreError as exc:
+        return [str(exc)]
+    if not stored.equals(index_of(table.select(list(SOURCE_COLUMNS)))):
+        return [f"{entry.path}: its episode index differs from its episodes"]
+    return []
 
 
 def oracle_problems(path: str, table, lengths: set[tuple[int, ...]]) -> list[str]:
@@ -115,6 +132,9 @@ def _manifest_problems(store: DatasetStore, ident: DatasetId, manifest: Manifest
         problems.append(f"manifest statistics lack {', '.join(missing)}")
     for parent in manifest.parents:
         problems += _parent_problems(store, ident, manifest, parent)
+    problems += check_operation(manifest)
+    problems += [f"source {s} of the operation is missing or unreadable"
+                 for s in missing_sources(store, manifest)]
     return problems
 
 
@@ -182,7 +202,7 @@ def episode_problems(path: str, table, seen: set[int]) -> list[str]:
 
 
 def diff(store: DatasetStore, a: str, b: str) -> dict:
-    """What changed between two versions: files, rows, episodes, and statistics."""
+    """What changed between two versions: files, rows, episodes (by id), statistics and how they relate."""
     ma, mb = store.manifest(a), store.manifest(b)
     fa, fb = {f.sha256 for f in ma.files}, {f.sha256 for f in mb.files}
     out = {"a": ma.id, "b": mb.id, "rows": [ma.rows, mb.rows], "episodes": [ma.episodes, mb.episodes],
@@ -196,4 +216,28 @@ def diff(store: DatasetStore, a: str, b: str) -> dict:
             out["feature_mean_change"][name] = sb["mean"] - sa["mean"]
     for key in ("collisions", "overrides"):
         out[key] = [ma.statistics.get(key), mb.statistics.get(key)]
+    ids_a, ids_b = (set(store.episodes(m.id).column("episode_id").to_pylist()) for m in (ma, mb))
+    out.update(episodes_in_both=len(ids_a & ids_b), episodes_only_in_a=len(ids_a - ids_b),
+               episodes_only_in_b=len(ids_b - ids_a), operation=[_operation_name(ma), _operation_name(mb)],
+               relation=relation(ma, mb))
     return out
+
+
+def _operation_name(manifest: Manifest) -> str | None:
+    operation = manifest.provenance.get("operation")
+    return operation.get("name") if isinstance(operation, dict) else None
+
+
+def relation(ma: Manifest, mb: Manifest) -> str:
+    """How two versions are related, in words: one made from the other, a parent, or none known."""
+    for x, y in ((ma, mb), (mb, ma)):
+        operation = y.provenance.get("operation")
+        if x.id in sources_of(y) and isinstance(operation, dict):
+            args = {k: v for k, v in operation.items() if k in ("where", "fractions", "seed", "part",
+                                                                "target_mb", "episode_id_shift")}
+            shown = ", ".join(f"{k}={v}" for k, v in args.items())
+            inputs = ", ".join([*operation["sources"], *([shown] if shown else [])])
+            return f"{y.id} = {operation['name']}({inputs})"
+        if x.id in y.parents:
+            return f"{y.id} extends {x.id}"
+    return "no direct relation"

@@ -50,8 +50,11 @@ class SequenceWindows:
 
     @classmethod
     def build(cls, episode_id: np.ndarray, state: np.ndarray, next_state: np.ndarray, action: np.ndarray,
-              history: int, horizon: int) -> SequenceWindows:
-        """Windows from transition columns sorted by (episode_id, step)."""
+              history: int, horizon: int, allow_empty: bool = False) -> SequenceWindows:
+        """Windows from transition columns sorted by (episode_id, step).
+
+        ConfigError when no episode is long enough for a window, unless ``allow_empty``.
+        """
         if history < 1 or horizon < 1:
             raise ConfigError(f"history and horizon must be >= 1, got {history} and {horizon}")
         starts_tr = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
@@ -70,7 +73,7 @@ class SequenceWindows:
         actions[~is_closing] = action
         first_state = starts_tr + np.arange(n_ep)  # packed row of each episode's first state
         per_ep = np.maximum(lengths - history - horizon + 2, 0)
-        if per_ep.sum() == 0:
+        if per_ep.sum() == 0 and not allow_empty:
             raise ConfigError(f"no episode is long enough for history {history} + horizon {horizon}")
         ep_index = np.repeat(np.arange(n_ep), per_ep)
         offset = np.arange(per_ep.sum()) - np.repeat(np.cumsum(per_ep) - per_ep, per_ep)

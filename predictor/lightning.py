@@ -1,6 +1,7 @@
 """A thin LightningModule and LightningDataModule around :class:`StatePredictor`.
 
-The data module holds the episode-aware windows of :mod:`safelane.datasets.windows` in memory and
+The data module holds the episode-aware windows of :mod:`safelane.datasets.windows` in memory (or,
+for a version larger than memory, :class:`StreamDataModule` reads them from its row groups) and
 serves batches by slicing a seeded permutation (no per-sample collate, ``num_workers=0``: the model is
 tiny and per-step overhead would dominate on a 2-core CPU). The loss is a smooth-L1 (Huber) error of the
 normalized residuals over comparable features only (a slot empty at time t or at t + j is masked out),
@@ -82,6 +83,43 @@ class WindowDataModule(L.LightningDataModule):
     def test_dataloader(self):
         """Test batches in order."""
         return WindowBatches(self.windows, self.split[2], self.batch_size, False, self.seed)
+
+
+class StreamDataModule(L.LightningDataModule):
+    """Train/val windows of a version streamed from its row groups (split by episode; one process).
+
+    Args:
+        stream: a :class:`~safelane.datasets.streaming.StreamingWindows`.
+        split: episode ids of train, val and test.
+    """
+
+    def __init__(self, stream, split: tuple[np.ndarray, np.ndarray, np.ndarray], batch_size: int = 512,
+                 seed: int = 0) -> None:
+        super().__init__()
+        self.stream, self.split, self.batch_size, self.seed = stream, split, batch_size, seed
+
+    def train_dataloader(self):
+        """Batches from a few row groups at a time, the groups and the windows in a seeded order."""
+        return _Tensors(self.stream.batches(self.split[0], self.batch_size, True, self.seed))
+
+    def val_dataloader(self):
+        """Validation batches in file order."""
+        return _Tensors(self.stream.batches(self.split[1], self.batch_size, False, self.seed))
+
+
+class _Tensors:
+    """Batches of numpy windows as ``(states, actions, targets)`` tensors (``len`` kept)."""
+
+    def __init__(self, batches) -> None:
+        self.batches = batches
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __iter__(self):
+        for batch in self.batches:
+            yield torch.from_numpy(batch.states), torch.from_numpy(batch.actions), \
+                torch.from_numpy(batch.targets)
 
 
 class PredictorModule(L.LightningModule):

@@ -181,6 +181,8 @@ def _render_diff(out: dict[str, Any], options: DiffOptions) -> str:
         f"{out['a']} -> {out['b']}: rows {out['rows'][0]} -> {out['rows'][1]}, episodes "
         f"{out['episodes'][0]} -> {out['episodes'][1]}, files shared {out['files_shared']}, only in "
         f"{out['a']} {out['files_only_in_a']}, only in {out['b']} {out['files_only_in_b']}",
+        f"  {out['relation']}; episode ids in both {out['episodes_in_both']}, only in {out['a']} "
+        f"{out['episodes_only_in_a']}, only in {out['b']} {out['episodes_only_in_b']}",
         f"  policy {out['policy'][0]} -> {out['policy'][1]}; collisions {out['collisions'][0]} -> "
         f"{out['collisions'][1]}; overrides {out['overrides'][0]} -> {out['overrides'][1]}",
         "  largest feature mean changes: " + ", ".join(f"{k} {v:+.3f}" for k, v in changed)])

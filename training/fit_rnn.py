@@ -115,6 +115,9 @@ class FitConfig:
     risk_precision: float = 0.8
     """With a risk head: the precision its flag threshold on ``P(violation within k)`` is chosen for, on
     the validation split (the lowest threshold that reaches it; recorded as ``risk_threshold``)."""
+    memory_mb: float | None = None
+    """A memory cap, MB: a version whose windows would exceed it in memory is streamed from its row
+    groups instead (cache and scored sample within the cap; docs/datasets.md). None: in memory."""
 
     def __post_init__(self) -> None:
         PredictorConfig(*self.architecture(), self.history, self.horizon, modes=self.modes)
@@ -144,6 +147,8 @@ class FitConfig:
             raise ConfigError(f"risk_weight must be > 0, got {self.risk_weight}")
         if not 0.0 < self.risk_precision <= 1.0:
             raise ConfigError(f"risk_precision must be in (0, 1], got {self.risk_precision}")
+        if self.memory_mb is not None and not self.memory_mb >= 4:
+            raise ConfigError(f"memory_mb must be >= 4, got {self.memory_mb}")
 
     def architecture(self, parent: PredictorConfig | None = None) -> tuple[str, int, int]:
         """(cell, hidden, layers): the given ones, else ``parent``'s, else gru, 64, 1."""
@@ -174,7 +179,8 @@ class LoadedData:
 
     dataset: str
     manifest_sha256: str
-    windows: SequenceWindows
+    windows: SequenceWindows | None
+    """Every window in memory; None for a streamed version (its windows are read on demand)."""
     highway: HighwayConfig
     oracle: dict[str, Any] | None = None
     """The version's oracle columns by transition row, with its ``samples`` and ``horizon``, if any."""
@@ -264,7 +270,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     import lightning as L
     import torch
 
-    from safelane.predictor.lightning import PredictorModule, WindowDataModule
+    from safelane.predictor.lightning import PredictorModule
 
     parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
         if cfg.init_from else None
@@ -272,26 +278,26 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     cfg = replace(cfg, cell=arch.cell, hidden=arch.hidden, layers=arch.layers)  # recorded resolved
     with _quiet_lightning():
         trainer, best = _trainer(cfg, run_dir, progress, logger)
-    data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
+    from .streamed_fit import should_stream
+
+    if should_stream(store, cfg.dataset, cfg.memory_mb):
+        prepared = _prepare_streamed(cfg, store)
+    else:
+        prepared = _prepare_in_memory(cfg, store)
+    data = prepared.data
     if parent is not None:  # the parent's physics base and presence bits must fit this data
         parent.require(environment_expectations(data.highway))
-    split = data.windows.split(cfg.split, seed=cfg.seed)
-    if cfg.new_from_episode is not None:
-        split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)
-    if min(len(s) for s in split) == 0:
-        raise ConfigError(f"{data.dataset}: too few episodes for a train/val/test split "
-                          f"({len(np.unique(data.windows.window_episode))} with windows)")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     if parent is not None:
         model = parent.model.train()
     else:
-        sample = data.windows.get(split[0][:200_000])
+        sample = prepared.normalizer_sample()
         stats = Normalizer.fit(sample.states, sample.targets, data.highway.dt_s, data.highway.sensing_range_m)
         model = StatePredictor(arch, stats, data.highway.sensing_range_m, data.highway.dt_s)
     rule = risk_rule_of(data.highway)
     module = PredictorModule(model, lr=cfg.lr, risk_weight=cfg.risk_weight,
                              risk_rule=(rule["front_time_s"], rule["front_gap_m"]))
-    datamodule = WindowDataModule(data.windows, split, batch_size=cfg.batch_size, seed=cfg.seed)
+    datamodule = prepared.datamodule
     start = time.perf_counter()
     with _quiet_lightning():
         trainer.fit(module, datamodule=datamodule)
@@ -299,8 +305,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
         raise KeyboardInterrupt
     fit_seconds = time.perf_counter() - start
     if trainer.global_rank != 0:        # a ddp rank other than 0: rank 0 evaluates and writes
-        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch),
-                          {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
+        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch), prepared.sizes,
                           round(fit_seconds, 2), {})
     crash_point("fit:trained")
     if best is not None and best.best_model_path:
@@ -314,11 +319,12 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
                           "written; lower --lr")
     model.eval()
     frozen = FrozenPredictor(model, {"risk_head": cfg.risk_head})
-    info = {"dataset": data.dataset, "split": "test", "predictor": str(run_dir / ARTIFACT_NAME)}
-    report = evaluate_windows(frozen, data, split[2], info)
+    test_data, test_index, test_note = prepared.scored("test")
+    info = {"dataset": data.dataset, "split": "test" + test_note, "predictor": str(run_dir / ARTIFACT_NAME),
+            **prepared.info()}
+    report = evaluate_windows(frozen, test_data, test_index, info)
     if not write:
-        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch),
-                          {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
+        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch), prepared.sizes,
                           round(fit_seconds, 2), report["summary"])
     write_report(report, run_dir)
     logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
@@ -330,14 +336,97 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
             "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
     if cfg.risk_head:
         meta["risk_rule"] = rule
-        meta["risk_threshold"] = risk_threshold(frozen, data, split[1], cfg.risk_precision)
+        meta["risk_threshold"] = risk_threshold(frozen, *prepared.scored("val")[:2], cfg.risk_precision)
     write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
     artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
     return FitSummary(str(artifact), sha256_file(artifact), data.dataset, arch.cell,
-                      int(trainer.current_epoch),
-                      {n: int(len(s)) for n, s in zip(("train", "val", "test"), split, strict=True)},
-                      round(fit_seconds, 2), report["summary"], meta.get("risk_threshold"))
+                      int(trainer.current_epoch), prepared.sizes, round(fit_seconds, 2), report["summary"],
+                      meta.get("risk_threshold"))
+
+
+@dataclass
+class _Prepared:
+    """A fit's data: in memory (``split`` holds window indices) or streamed (``split`` holds episodes)."""
+
+    cfg: FitConfig
+    data: LoadedData
+    """The version; streamed, its ``windows`` are those of the test sample."""
+    split: tuple[np.ndarray, np.ndarray, np.ndarray]
+    datamodule: Any
+    stream: Any = None
+    """The :class:`~safelane.datasets.streaming.StreamingWindows` of a streamed fit."""
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        """Windows of train, val and test."""
+        counts = [len(s) if self.stream is None else self.stream.count(s) for s in self.split]
+        return {n: int(c) for n, c in zip(("train", "val", "test"), counts, strict=True)}
+
+    def normalizer_sample(self):
+        """The first 200,000 training windows (both paths take the same ones)."""
+        if self.stream is None:
+            return self.data.windows.get(self.split[0][:200_000])
+        from .streamed_fit import NORMALIZER_WINDOWS, first_training_windows
+
+        windows = self.stream.materialize(first_training_windows(self.stream, self.split[0]))
+        return windows.get(np.arange(min(len(windows), NORMALIZER_WINDOWS)))
+
+    def scored(self, part: str) -> tuple[LoadedData, np.ndarray, str]:
+        """The data, window indices and a note of what a report scores of split ``part``."""
+        i = ("train", "val", "test").index(part)
+        if self.stream is None:
+            return self.data, self.split[i], ""
+        from .streamed_fit import scored_sample
+
+        sample = scored_sample(self.stream, self.split[i], self.cfg.memory_mb, self.cfg.seed)
+        windows = self.stream.materialize(sample.episodes)
+        loaded = replace(self.data, windows=windows, oracle=None)
+        return loaded, np.arange(len(windows)), f": {sample.note(self.stream.cache_bytes / 1e6)}"
+
+    def info(self) -> dict[str, Any]:
+        """What the report records about how the data was read."""
+        if self.stream is None:
+            return {}
+        from .streamed_fit import stream_info
+
+        return {"streamed": stream_info(self.stream, self.cfg.memory_mb)}
+
+
+def _prepare_in_memory(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+    from safelane.predictor.lightning import WindowDataModule
+
+    data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
+    split = data.windows.split(cfg.split, seed=cfg.seed)
+    if cfg.new_from_episode is not None:
+        split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)
+    if min(len(s) for s in split) == 0:
+        raise ConfigError(f"{data.dataset}: too few episodes for a train/val/test split "
+                          f"({len(np.unique(data.windows.window_episode))} with windows)")
+    return _Prepared(cfg, data, split, WindowDataModule(data.windows, split, batch_size=cfg.batch_size,
+                                                        seed=cfg.seed))
+
+
+def _prepare_streamed(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+    from safelane.predictor.lightning import StreamDataModule
+
+    from .streamed_fit import highway_of, open_stream
+
+    for name, unsupported in (("strategy ddp", cfg.strategy == "ddp"), ("init_from", cfg.init_from),
+                              ("new_from_episode", cfg.new_from_episode is not None)):
+        if unsupported:
+            raise ConfigError(f"a streamed fit (memory_mb {cfg.memory_mb:g} below the version's in-memory "
+                              f"size) does not support {name} yet; raise memory_mb or drop it")
+    stream = open_stream(store, cfg.dataset, cfg.history, cfg.horizon, cfg.memory_mb)
+    split = stream.split(cfg.split, seed=cfg.seed)
+    if min(len(s) for s in split) == 0:
+        raise ConfigError(f"{stream.ident}: too few episodes for a train/val/test split "
+                          f"({len(stream.episode_id)} with windows)")
+    manifest = store.manifest(stream.ident)
+    digest = hashlib.sha256(manifest.to_json().encode()).hexdigest()
+    data = LoadedData(str(stream.ident), digest, None, highway_of(store, str(stream.ident)))
+    datamodule = StreamDataModule(stream, split, batch_size=cfg.batch_size, seed=cfg.seed)
+    return _Prepared(cfg, data, split, datamodule, stream)
 
 
 def risk_threshold(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray, precision: float
@@ -498,33 +587,63 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
-                     out_dir: str | Path | None = None) -> tuple[dict[str, Any], Path]:
+                     out_dir: str | Path | None = None, memory_mb: float | None = None
+                     ) -> tuple[dict[str, Any], Path]:
     """Score an existing artifact on any dataset version and write the report.
 
     On the very version it was trained on (same manifest hash), or on a re-collection of its
     transitions (e.g. with oracle columns: same rows, episodes and statistics as that version, found
     in the same store), only the recorded test split is used, so the figures stay honest; on any
-    other version every window counts.
+    other version every window counts. With ``memory_mb`` below the version's in-memory size, the
+    windows are streamed from its row groups and a seeded sample of whole episodes within the cap is
+    scored (:mod:`.streamed_fit`).
     """
+    from .streamed_fit import should_stream
+
     predictor = FrozenPredictor.load(artifact)
     meta = predictor.metadata
-    data = load_windows(store, dataset, meta["history"], meta["horizon"])
+    if should_stream(store, dataset, memory_mb):
+        data, index, split_name, extra = _streamed_report_data(store, dataset, meta, memory_mb)
+    else:
+        data = load_windows(store, dataset, meta["history"], meta["horizon"])
+        split_name, extra = _report_split(store, meta, data.dataset, data.manifest_sha256), {}
+        index = np.arange(len(data.windows)) if split_name == "all" else \
+            data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
     predictor.require(environment_expectations(data.highway))
-    index, split_name = np.arange(len(data.windows)), "all"
-    if "split_seed" in meta:
-        if meta.get("dataset_manifest_sha256") == data.manifest_sha256:
-            split_name = "test (the version it was trained on)"
-        elif _same_transitions(store, meta.get("dataset"), data.dataset):
-            split_name = f"test (the transitions of {meta['dataset']} it was trained on)"
-    if split_name != "all":
-        index = data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
     info = {"dataset": data.dataset, "split": split_name, "predictor": str(artifact),
-            "lineage": lineage(artifact)}
+            "lineage": lineage(artifact), **extra}
     report = evaluate_windows(predictor, data, index, info)
     name = data.dataset.replace("@", "-")
     out = Path(out_dir) if out_dir is not None else Path(artifact).parent / f"report-{name}"
     write_report(report, out)
     return report, out
+
+
+def _report_split(store: DatasetStore, meta: dict[str, Any], dataset: str, manifest_sha256: str) -> str:
+    """Which windows a report on ``dataset`` scores: the artifact's test split where it applies, else all."""
+    if "split_seed" in meta:
+        if meta.get("dataset_manifest_sha256") == manifest_sha256:
+            return "test (the version it was trained on)"
+        if _same_transitions(store, meta.get("dataset"), dataset):
+            return f"test (the transitions of {meta['dataset']} it was trained on)"
+    return "all"
+
+
+def _streamed_report_data(store: DatasetStore, dataset: str, meta: dict[str, Any], memory_mb: float):
+    """The in-memory sample a streamed report scores, its index, split note and ``streamed`` record."""
+    from .streamed_fit import highway_of, open_stream, scored_sample, stream_info
+
+    stream = open_stream(store, dataset, meta["history"], meta["horizon"], memory_mb)
+    ident = str(stream.ident)
+    digest = hashlib.sha256(store.manifest(ident).to_json().encode()).hexdigest()
+    split_name = _report_split(store, meta, ident, digest)
+    episodes = np.unique(stream.episode_id) if split_name == "all" else \
+        stream.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
+    sample = scored_sample(stream, episodes, memory_mb, seed=int(meta.get("split_seed", 0)))
+    windows = stream.materialize(sample.episodes)
+    data = LoadedData(ident, digest, windows, highway_of(store, ident))
+    return data, np.arange(len(windows)), f"{split_name}: {sample.note(stream.cache_bytes / 1e6)}", \
+        {"streamed": stream_info(stream, memory_mb)}
 
 
 def _same_transitions(store: DatasetStore, trained_on: Any, dataset: str) -> bool:

@@ -22,6 +22,9 @@ class PredictorReportOptions:
     """Report directory (default: beside the artifact, report-NAME-vN)."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
+    memory_mb: float | None = None
+    """A memory cap, MB: a version whose windows would exceed it in memory is streamed from its row
+    groups, and a seeded sample of whole episodes within the cap is scored (the report says how many)."""
 
 
 @dataclass(frozen=True)
@@ -41,7 +44,7 @@ def run_command(options: PredictorReportOptions, session: Session) -> ReportResu
     from .fit_rnn import predictor_report
 
     report, out = predictor_report(options.predictor, DatasetStore(store_root(options.store)),
-                                   options.dataset, options.out)
+                                   options.dataset, options.out, memory_mb=options.memory_mb)
     return ReportResult(report, str(out))
 
 

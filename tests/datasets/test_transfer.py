@@ -105,18 +105,21 @@ def test_gc_removes_only_old_unreferenced_files(tmp_path):
            f"DatasetStore({str(tmp_path)!r}), progress=False)"
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, timeout=300).returncode == -9
     files = sorted((tmp_path / "roll" / "files").iterdir())
-    assert len(files) == 2 and store.versions("roll") == [1]
-    kept = collect_garbage(store, parse_duration("1h"))
-    assert kept.removed == [] and kept.kept_young == 1 and kept.referenced == 1
-    named = {e.path for e in store.manifest("roll@v1").files}
-    orphan = next(p for p in files if f"files/{p.name}" not in named)
+    indexes = sorted((tmp_path / "roll" / "index").iterdir())
+    assert len(files) == 2 and len(indexes) == 2 and store.versions("roll") == [1]
+    kept = collect_garbage(store, parse_duration("1h"))   # a data file and its index each
+    assert kept.removed == [] and kept.kept_young == 2 and kept.referenced == 2
+    entry = store.manifest("roll@v1").files[0]
+    orphans = [next(p for p in files if f"files/{p.name}" != entry.path),
+               next(p for p in indexes if p.stem != entry.index_sha256)]
     old = time.time() - 7200
-    os.utime(orphan, (old, old))
+    for orphan in orphans:
+        os.utime(orphan, (old, old))
     dry = collect_garbage(store, parse_duration("1h"), dry_run=True)
-    assert dry.removed == [str(orphan)] and orphan.exists()
+    assert sorted(dry.removed) == sorted(map(str, orphans)) and all(p.exists() for p in orphans)
     r = cli("datasets", "gc", "--older-than", "1h", "--store", str(tmp_path))
-    assert r.returncode == 0 and "removed 1" in r.stdout and not orphan.exists()
-    assert validate(store, "roll@v1") == []
+    assert r.returncode == 0 and "removed 2" in r.stdout and not any(p.exists() for p in orphans)
+    assert validate(store, "roll@v1") == [] and store.episodes("roll@v1").num_rows == 3
 
 
 def test_a_reused_file_counts_as_new_for_gc(tmp_path):
@@ -140,7 +143,8 @@ def test_gc_on_s3_and_an_unreadable_manifest(bucket, s3_server):
     client.put_object(Bucket=name, Key=f"d/roll/files/{orphan.sha256}.parquet", Body=b"x")
     assert collect_garbage(store, 3600.0).kept_young == 1
     gone = collect_garbage(store, 0.0)
-    assert gone.removed == [f"{name}/d/roll/files/{orphan.sha256}.parquet"] and gone.referenced == 1
+    assert gone.removed == [f"{name}/d/roll/files/{orphan.sha256}.parquet"]
+    assert gone.referenced == 2  # a data file and its index
     client.put_object(Bucket=name, Key="d/roll/manifests/v2.json", Body=b"{not json")
     r = cli("datasets", "gc", "--older-than", "0s", "--store", f"{bucket}/d")
     assert r.returncode == 1 and "skipped roll" in r.stdout

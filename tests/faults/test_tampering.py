@@ -58,6 +58,12 @@ def data_file(w: Path) -> Path:
     return w / "store" / "d" / manifest["files"][0]["path"]
 
 
+def episode_index_file(w: Path) -> Path:
+    """The episode index of d@v1's data file."""
+    manifest = json.loads((w / "store" / "d" / "manifests" / "v1.json").read_text())
+    return w / "store" / "d" / "index" / f"{manifest['files'][0]['index_sha256']}.parquet"
+
+
 def checkpoint_arrays_file(w: Path) -> Path:
     return next((w / "run").glob("checkpoint-*.safetensors"))
 
@@ -65,6 +71,7 @@ def checkpoint_arrays_file(w: Path) -> Path:
 FILES = {  # name -> (path in the world, its format)
     "manifest": (lambda w: w / "store" / "d" / "manifests" / "v2.json", "json"),
     "data_file": (data_file, "parquet"),
+    "episode_index": (episode_index_file, "parquet"),
     "run_config": (lambda w: w / "run" / "config.json", "json"),
     "checkpoint_pointer": (lambda w: w / "run" / "checkpoint.json", "json"),
     "checkpoint_arrays": (checkpoint_arrays_file, "safetensors"),
@@ -85,6 +92,12 @@ READERS = {  # file name -> commands that read it ({w} is the tampered world)
     "data_file": [("datasets", "validate", "d@v2", "--store", "{w}/store"),
                   ("fit-rnn", "--dataset", "d@v1", "--store", "{w}/store", "--run-dir", "{w}/fit2", *FIT),
                   ("datasets", "export-mcap", "d@v1", "--out", "{w}/x.mcap", "--store", "{w}/store")],
+    "episode_index": [("datasets", "validate", "d@v2", "--store", "{w}/store"),
+                      ("datasets", "episodes", "d@v1", "--store", "{w}/store"),
+                      ("datasets", "filter", "d@v2", "--where", "not collision", "--as", "f", "--store",
+                       "{w}/store"),
+                      ("datasets", "export-mcap", "d@v1", "--episodes", "0", "--out", "{w}/x.mcap", "--store",
+                       "{w}/store")],
     "run_config": [(*TRAIN[:4], "4", *TRAIN[5:], "--run-dir", "{w}/run", "--resume"),
                    ("evaluate", "--agent", "{w}/run", "--episodes", "5", "--out", "{w}/ev", "--no-progress"),
                    ("collect", "--agent", "{w}/run", "--episodes", "2", "--dataset", "e", "--store",
@@ -102,7 +115,8 @@ READERS = {  # file name -> commands that read it ({w} is the tampered world)
 READERS["checkpoint_pointer"] = READERS["checkpoint_arrays"] = READERS["run_config"]
 READERS["metrics_csv"] = READERS["run_config"][:1]
 READERS["predictor_sha256"] = READERS["predictor"][:1]
-NEEDS = {"data_file": ["store"], "manifest": ["store"], "predictor": ["pred", "store"],
+NEEDS = {"data_file": ["store"], "episode_index": ["store"], "manifest": ["store"],
+         "predictor": ["pred", "store"],
          "predictor_sha256": ["pred", "store"], "mcap": ["drive.mcap"], "stages_json": ["repro"],
          "iterate_json": ["loop"]}
 
@@ -113,7 +127,12 @@ def _resign(path: Path, data: bytes) -> None:
 
     path.write_bytes(data)
     digest = hashlib.sha256(data).hexdigest()
-    if path.suffix == ".parquet":
+    if path.suffix == ".parquet" and path.parent.name == "index":
+        new = path.with_name(f"{digest}.parquet")
+        path.rename(new)
+        for manifest in (path.parents[1] / "manifests").glob("v*.json"):
+            manifest.write_text(manifest.read_text().replace(path.stem, digest))
+    elif path.suffix == ".parquet":
         new = path.with_name(f"{digest}.parquet")
         path.rename(new)
         for manifest in (path.parents[1] / "manifests").glob("v*.json"):

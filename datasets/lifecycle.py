@@ -1,0 +1,265 @@
+"""``datasets filter / split / merge / compact``: new immutable versions made from existing ones.
+
+Each operation reads the episode index, decides which episodes go where, and publishes versions
+whose provenance records ``operation`` (its name, its arguments and its ``sources``, the versions it
+read) beside the source's own provenance (policy, highway, ...). A data file all of whose episodes
+are kept is shared, not copied: referenced as it is inside its own dataset, hard-linked (a local
+store) or copied server-side (S3) into another; only a file that is cut is rewritten, one source file
+at a time, so memory stays at one file's size. Like every publish, the new data files are written
+first and the manifest last (exclusive create): a crash leaves unreferenced files for ``datasets gc``,
+never a half version.
+
+The manifest's ``parents`` keep their meaning (versions whose files a version extends, first in its
+file list); a derived version has none, and :meth:`DatasetStore.lineage` follows ``sources``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from safelane.core.errors import ConfigError
+
+from .ids import DatasetId, check_name
+from .rollouts import merge_statistics, table_statistics
+from .store import DatasetStore, FileEntry, Manifest, StoreError
+from .where import episode_mask
+
+OPERATIONS = ("filter", "split", "merge", "compact")
+"""Names an ``operation`` record may hold."""
+SPLIT_NAMES = {2: ("train", "test"), 3: ("train", "val", "test")}
+"""Suffixes of the versions a split publishes, by number of parts (else ``part0``, ``part1``, ...)."""
+
+
+@dataclass
+class _Builder:
+    """The files of one version being made, and their statistics."""
+
+    store: DatasetStore
+    name: str
+    files: list[FileEntry]
+    stats: list[tuple[int, dict[str, Any]]]
+
+    def share(self, source: DatasetId, entry: FileEntry, table: pa.Table) -> None:
+        """Reference a whole source file (linked or copied server-side into another dataset)."""
+        self.store.share_file(source.name, self.name, entry)
+        self.add(entry, table)
+
+    def write(self, table: pa.Table) -> None:
+        """Write rows of whole episodes as a new data file."""
+        entry = self.store.write_table(self.name, table, episode_bounds(table))
+        self.add(entry, table)
+
+    def add(self, entry: FileEntry, table: pa.Table) -> None:
+        self.files.append(entry)
+        self.stats.append((table.num_rows, table_statistics(table)))
+
+    def publish(self, provenance: dict[str, Any], operation: dict[str, Any]) -> str:
+        if not self.files:
+            raise ConfigError(f"{operation['name']}: no episode would be left in {self.name}; "
+                              "nothing was published")
+        return self.store.publish(self.name, self.files, [], merge_statistics(self.stats),
+                                  {**_inherited(provenance), "operation": operation},
+                                  datetime.now(UTC).isoformat(timespec="seconds"))
+
+
+def filter_version(store: DatasetStore, text: str, where: str, as_name: str | None = None,
+                   command: str = "") -> str:
+    """Publish the episodes of ``text`` that ``where`` keeps (:mod:`.where`) as a new version.
+
+    Args:
+        store: the store.
+        text: the source version.
+        where: the episode predicate, e.g. ``not collision and n_traffic in 10..20``.
+        as_name: the dataset to publish to (default: the source's, as its next version).
+        command: the command line, recorded in the provenance.
+
+    Returns:
+        The new version's id.
+    """
+    source = store.resolve(text)
+    index = store.episodes(source)
+    kept = index.column("episode_id").to_numpy()[episode_mask(index, where)]
+    operation = {"name": "filter", "sources": [str(source)], "where": where,
+                 "episodes_kept": int(len(kept)), "episodes_of_source": index.num_rows, "command": command}
+    return _select(store, source, kept, as_name or source.name).publish(store.manifest(source).provenance,
+                                                                       operation)
+
+
+def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], seed: int,
+                  prefix: str | None = None, command: str = "") -> list[str]:
+    """Split a version by episode into ``len(fractions)`` versions ``PREFIX-train``, ``-val``, ``-test``.
+
+    The episodes are ordered by a permutation seeded with ``seed`` and cut at the cumulative
+    fractions (rounded), so every episode lands in exactly one part.
+    """
+    if len(fractions) < 2 or min(fractions) <= 0 or abs(sum(fractions) - 1.0) > 1e-9:
+        raise ConfigError(f"fractions must be two or more numbers > 0 summing to 1, got {list(fractions)}")
+    source = store.resolve(text)
+    ids = np.sort(store.episodes(source).column("episode_id").to_numpy())
+    order = np.random.default_rng(seed).permutation(ids)
+    parts = np.split(order, np.round(np.cumsum(fractions)[:-1] * len(order)).astype(int))
+    names = [f"{prefix or source.name}-{suffix}" for suffix in
+             SPLIT_NAMES.get(len(parts), [f"part{i}" for i in range(len(parts))])]
+    for name, part in zip(names, parts, strict=True):
+        check_name(name)
+        if len(part) == 0:
+            raise ConfigError(f"split: {name} would hold no episode ({len(ids)} in {source}); "
+                              "nothing was published")
+    provenance = store.manifest(source).provenance
+    out = []
+    for i, (name, part) in enumerate(zip(names, parts, strict=True)):
+        operation = {"name": "split", "sources": [str(source)], "fractions": list(fractions), "seed": seed,
+                     "part": i, "parts": names, "command": command}
+        out.append(_select(store, source, np.sort(part), name).publish(provenance, operation))
+    return out
+
+
+def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str = "") -> str:
+    """Publish the episodes of ``a`` and then ``b`` as a new version of ``name``.
+
+    Both must hold the same columns (oracle columns in both or neither, of one horizon) and come from
+    the same highway. ``a``'s episode ids are kept; ``b``'s are shifted past ``a``'s largest when the
+    two ranges overlap (its files are then rewritten), else kept and its files shared.
+    """
+    check_name(name)
+    ida, idb = store.resolve(a), store.resolve(b)
+    if ida == idb:
+        raise ConfigError(f"merge: {ida} with itself would repeat every episode")
+    ma, mb = store.manifest(ida), store.manifest(idb)
+    _check_mergeable(ida, ma, idb, mb)
+    ids_a = store.episodes(ida).column("episode_id").to_numpy()
+    ids_b = store.episodes(idb).column("episode_id").to_numpy()
+    shift = 0
+    if len(ids_a) and len(ids_b) and ids_b.min() <= ids_a.max() and ids_a.min() <= ids_b.max():
+        shift = int(ids_a.max()) + 1 - int(ids_b.min())
+    build = _Builder(store, name, [], [])
+    _copy_all(store, ida, ma, build, 0)
+    _copy_all(store, idb, mb, build, shift)
+    operation = {"name": "merge", "sources": [str(ida), str(idb)], "episode_id_shift": [0, shift],
+                 "command": command}
+    provenance = {**ma.provenance, "policy": ma.provenance.get("policy")
+                  if ma.provenance.get("policy") == mb.provenance.get("policy") else "mixed",
+                  "merged_provenance": [ma.provenance, mb.provenance]}
+    return build.publish(provenance, operation)
+
+
+def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: str | None = None,
+                    command: str = "") -> str:
+    """Publish ``text`` again with its episodes in files of about ``target_mb`` MB (whole episodes).
+
+    A source file already between half and twice the target is shared as it is; the others' episodes
+    are gathered in order and cut into files when their estimated size reaches the target.
+    """
+    if not target_mb > 0:
+        raise ConfigError(f"target_mb must be > 0, got {target_mb}")
+    source = store.resolve(text)
+    manifest = store.manifest(source)
+    target = target_mb * 1e6
+    build, pending, pending_bytes = _Builder(store, as_name or source.name, [], []), [], 0.0
+    for entry in manifest.files:
+        table = store.read_file(source, entry)
+        if not pending and target / 2 <= entry.bytes <= 2 * target:
+            build.share(source, entry, table)
+            continue
+        per_row = entry.bytes / max(entry.rows, 1)
+        for start, stop in _episode_ranges(table):
+            pending.append(table.slice(start, stop - start))
+            pending_bytes += (stop - start) * per_row
+            if pending_bytes >= target:
+                build.write(pa.concat_tables(pending))
+                pending, pending_bytes = [], 0.0
+    if pending:
+        build.write(pa.concat_tables(pending))
+    operation = {"name": "compact", "sources": [str(source)], "target_mb": target_mb,
+                 "files_of_source": len(manifest.files), "command": command}
+    return build.publish(manifest.provenance, operation)
+
+
+def _select(store: DatasetStore, source: DatasetId, kept: np.ndarray, name: str) -> _Builder:
+    """A builder holding the episodes ``kept`` of ``source``: whole files shared, cut files rewritten."""
+    check_name(name)
+    build = _Builder(store, name, [], [])
+    wanted = pa.array(np.asarray(kept, dtype=np.int64))
+    for entry in store.manifest(source).files:
+        table = store.read_file(source, entry)
+        keep = pc.is_in(table.column("episode_id"), value_set=wanted)
+        count = pc.sum(keep).as_py() or 0
+        if count == table.num_rows:
+            build.share(source, entry, table)
+        elif count:
+            build.write(table.filter(keep))
+    return build
+
+
+def _copy_all(store: DatasetStore, source: DatasetId, manifest: Manifest, build: _Builder, shift: int
+              ) -> None:
+    for entry in manifest.files:
+        table = store.read_file(source, entry)
+        if shift == 0:
+            build.share(source, entry, table)
+        else:
+            shifted = pc.add(table.column("episode_id"), pa.scalar(shift, pa.int64()))
+            build.write(table.set_column(table.schema.get_field_index("episode_id"), "episode_id", shifted))
+
+
+def _check_mergeable(ida: DatasetId, ma: Manifest, idb: DatasetId, mb: Manifest) -> None:
+    for key, what in (("oracle", "oracle columns"), ("highway", "highway configuration")):
+        if ma.provenance.get(key) != mb.provenance.get(key):
+            raise ConfigError(f"merge: {ida} and {idb} differ in their {what} ({key}: "
+                              f"{ma.provenance.get(key)!r} vs {mb.provenance.get(key)!r}); nothing was "
+                              "published")
+
+
+def _inherited(provenance: dict[str, Any]) -> dict[str, Any]:
+    """The source's provenance a derived version keeps (not its idempotency key or its operation)."""
+    return {k: v for k, v in provenance.items() if k not in ("publish_key", "operation", "command")}
+
+
+def _episode_ranges(table: pa.Table) -> list[tuple[int, int]]:
+    bounds = episode_bounds(table)
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
+def episode_bounds(table: pa.Table) -> list[int]:
+    """Rows where each episode of a table starts, and its row count at the end."""
+    episode = table.column("episode_id").to_numpy()
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]]) if len(episode) else np.zeros(0, int)
+    return [*starts.astype(int).tolist(), int(len(episode))]
+
+
+def sources_of(manifest: Manifest) -> list[str]:
+    """The versions a derived version was made from (empty for a collected or imported one)."""
+    operation = manifest.provenance.get("operation")
+    if not isinstance(operation, dict) or not isinstance(operation.get("sources"), list):
+        return []
+    return [s for s in operation["sources"] if isinstance(s, str)]
+
+
+def check_operation(manifest: Manifest) -> list[str]:
+    """Problems of a derived version's ``operation`` record (for ``datasets validate``)."""
+    operation = manifest.provenance.get("operation")
+    if operation is None:
+        return []
+    if not isinstance(operation, dict) or operation.get("name") not in OPERATIONS:
+        return [f"provenance operation is not one of {', '.join(OPERATIONS)}"]
+    sources = operation.get("sources")
+    if not isinstance(sources, list) or not sources or not all(isinstance(s, str) for s in sources):
+        return ["provenance operation has no list of source versions"]
+    return []
+
+
+def missing_sources(store: DatasetStore, manifest: Manifest) -> list[str]:
+    """Sources of a derived version the store does not hold (an id that does not resolve)."""
+    out = []
+    for text in sources_of(manifest):
+        try:
+            store.manifest(text)
+        except StoreError:
+            out.append(text)
+    return out
