@@ -63,13 +63,15 @@ class _Builder:
         if not self.files:
             raise ConfigError(f"{operation['name']}: no episode would be left in {self.name}; "
                               "nothing was published")
-        return self.store.publish(self.name, self.files, [], merge_statistics(self.stats),
-                                  {**_inherited(provenance), "operation": operation},
+        recorded = {**_inherited(provenance), "operation": operation}
+        if operation.get("code_version"):  # the code that made this version, not the source's
+            recorded["code_version"] = operation["code_version"]
+        return self.store.publish(self.name, self.files, [], merge_statistics(self.stats), recorded,
                                   datetime.now(UTC).isoformat(timespec="seconds"))
 
 
 def filter_version(store: DatasetStore, text: str, where: str, as_name: str | None = None,
-                   command: str = "") -> str:
+                   command: str = "", code_version: str = "") -> str:
     """Publish the episodes of ``text`` that ``where`` keeps (:mod:`.where`) as a new version.
 
     Args:
@@ -78,6 +80,7 @@ def filter_version(store: DatasetStore, text: str, where: str, as_name: str | No
         where: the episode predicate, e.g. ``not collision and n_traffic in 10..20``.
         as_name: the dataset to publish to (default: the source's, as its next version).
         command: the command line, recorded in the provenance.
+        code_version: the code that runs the operation, recorded too.
 
     Returns:
         The new version's id.
@@ -86,13 +89,14 @@ def filter_version(store: DatasetStore, text: str, where: str, as_name: str | No
     index = store.episodes(source)
     kept = index.column("episode_id").to_numpy()[episode_mask(index, where)]
     operation = {"name": "filter", "sources": [str(source)], "where": where,
-                 "episodes_kept": int(len(kept)), "episodes_of_source": index.num_rows, "command": command}
+                 "episodes_kept": int(len(kept)), "episodes_of_source": index.num_rows, "command": command,
+                 "code_version": code_version}
     return _select(store, source, kept, as_name or source.name).publish(store.manifest(source).provenance,
                                                                        operation)
 
 
 def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], seed: int,
-                  prefix: str | None = None, command: str = "") -> list[str]:
+                  prefix: str | None = None, command: str = "", code_version: str = "") -> list[str]:
     """Split a version by episode into ``len(fractions)`` versions ``PREFIX-train``, ``-val``, ``-test``.
 
     The episodes are ordered by a permutation seeded with ``seed`` and cut at the cumulative
@@ -115,12 +119,13 @@ def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], 
     out = []
     for i, (name, part) in enumerate(zip(names, parts, strict=True)):
         operation = {"name": "split", "sources": [str(source)], "fractions": list(fractions), "seed": seed,
-                     "part": i, "parts": names, "command": command}
+                     "part": i, "parts": names, "command": command, "code_version": code_version}
         out.append(_select(store, source, np.sort(part), name).publish(provenance, operation))
     return out
 
 
-def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str = "") -> str:
+def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str = "",
+                   code_version: str = "") -> str:
     """Publish the episodes of ``a`` and then ``b`` as a new version of ``name``.
 
     Both must hold the same columns (oracle columns in both or neither, of one horizon) and come from
@@ -142,7 +147,7 @@ def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str 
     _copy_all(store, ida, ma, build, 0)
     _copy_all(store, idb, mb, build, shift)
     operation = {"name": "merge", "sources": [str(ida), str(idb)], "episode_id_shift": [0, shift],
-                 "command": command}
+                 "command": command, "code_version": code_version}
     provenance = {**ma.provenance, "policy": ma.provenance.get("policy")
                   if ma.provenance.get("policy") == mb.provenance.get("policy") else "mixed",
                   "merged_provenance": [ma.provenance, mb.provenance]}
@@ -150,7 +155,7 @@ def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str 
 
 
 def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: str | None = None,
-                    command: str = "") -> str:
+                    command: str = "", code_version: str = "") -> str:
     """Publish ``text`` again with its episodes in files of about ``target_mb`` MB (whole episodes).
 
     A source file already between half and twice the target is shared as it is; the others' episodes
@@ -177,7 +182,7 @@ def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: s
     if pending:
         build.write(pa.concat_tables(pending))
     operation = {"name": "compact", "sources": [str(source)], "target_mb": target_mb,
-                 "files_of_source": len(manifest.files), "command": command}
+                 "files_of_source": len(manifest.files), "command": command, "code_version": code_version}
     return build.publish(manifest.provenance, operation)
 
 

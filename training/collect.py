@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -19,6 +18,7 @@ from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.options import Command, Session, flatten
 from safelane.core.progress import progress_bar
+from safelane.core.provenance import code_version
 from safelane.datasets.ids import check_name, parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore, FileEntry, StoreError, store_root
@@ -261,21 +261,6 @@ def _check_oracle_matches(cfg: CollectConfig, parent: object, recorded: object) 
     if ours is not None and isinstance(recorded, dict) and recorded.get("horizon") != ours["horizon"]:
         raise ConfigError(f"parent {parent} has oracle horizon {recorded.get('horizon')}, not "
                           f"{ours['horizon']}")
-
-
-def code_version() -> str:
-    """The git commit of the code (with '+dirty' if modified), or the package version."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return sha + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        from importlib.metadata import version
-
-        return f"safelane {version('safelane')}"
 
 
 @dataclass(frozen=True)

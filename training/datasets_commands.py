@@ -108,6 +108,8 @@ def _render_show(shown, options: VersionOptions) -> str:
         f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)",
         f"  created  {m.created_at}; schema {m.schema_version}",
         f"  parents  {', '.join(m.parents) or '-'}  (lineage: {' <- '.join(lineage)})",
+        *([f"  made by  datasets {op.get('name')} of {', '.join(map(str, op.get('sources', [])))}: "
+           f"{op.get('command') or '-'}"] if isinstance(op := prov.get("operation"), dict) else []),
         f"  policy   {prov.get('policy')}  checkpoint sha256 {prov.get('policy_checkpoint_sha256')}",
         f"  command  {prov.get('command')}",
         f"  code     {prov.get('code_version')}; seed {prov.get('seed')}",

@@ -13,7 +13,12 @@ from safelane.core.options import Command, Session, positional
 
 from .datasets_commands import _store
 
-_STORE_HELP = "Dataset store root (default $SAFELANE_STORE or ./data)."
+
+def _recorded(session: Session) -> dict[str, str]:
+    """What a derived version's operation records of the command that made it."""
+    from safelane.core.provenance import code_version
+
+    return {"command": session.command_line, "code_version": code_version()}
 
 
 @dataclass(frozen=True)
@@ -88,7 +93,7 @@ def _filter(options: FilterOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import filter_version
 
     return filter_version(_store(options.store), options.id, options.where, options.as_name,
-                          command=session.command_line)
+                          **_recorded(session))
 
 
 FILTER = Command(config=FilterOptions, run=_filter, render=lambda version, options: version, progress=False,
@@ -119,7 +124,7 @@ def _split(options: SplitOptions, session: Session) -> list[str]:
     from safelane.datasets.lifecycle import split_version
 
     return split_version(_store(options.store), options.id, options.fractions, options.seed, options.as_name,
-                         command=session.command_line)
+                         **_recorded(session))
 
 
 SPLIT = Command(config=SplitOptions, run=_split, render=lambda ids, options: "\n".join(ids), progress=False,
@@ -147,7 +152,7 @@ def _merge(options: MergeOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import merge_versions
 
     return merge_versions(_store(options.store), options.a, options.b, options.as_name,
-                          command=session.command_line)
+                          **_recorded(session))
 
 
 MERGE = Command(config=MergeOptions, run=_merge, render=lambda version, options: version, progress=False,
@@ -175,7 +180,7 @@ def _compact(options: CompactOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import compact_version
 
     return compact_version(_store(options.store), options.id, options.target_mb, options.as_name,
-                           command=session.command_line)
+                           **_recorded(session))
 
 
 COMPACT = Command(config=CompactOptions, run=_compact, render=lambda version, options: version,

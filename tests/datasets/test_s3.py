@@ -175,3 +175,28 @@ def test_wrong_credentials_are_one_line_and_write_nothing(tmp_path):
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_derived_versions_cards_and_streamed_windows_on_s3(bucket):
+    from safelane.datasets.lifecycle import filter_version, merge_versions, split_version
+    from safelane.datasets.streaming import StreamingWindows
+    from safelane.datasets.windows import SequenceWindows
+
+    store = DatasetStore(f"{bucket}/d")
+    v = rule_collect(store, episodes=8)
+    assert store.episodes(v).num_rows == 8
+    kept = filter_version(store, v, "length > 0")                     # every episode: the file shared
+    assert store.manifest(kept).files == store.manifest(v).files
+    train, test = split_version(store, v, (0.5, 0.5), seed=1)
+    merged = merge_versions(store, train, kept, "both")               # kept's files copied server-side
+    for version in (kept, train, test, merged):
+        assert validate(store, version) == [], version
+    assert store.manifest(merged).episodes == 4 + 8
+    card = store.fs.open_input_file(f"{store.root}/roll/README-v2.md").read().decode()
+    assert card.startswith("# roll@v2")
+    stream = StreamingWindows.open(store, v, 4, 2, cache_mb=1)
+    cols = store.read_arrays(v, ("episode_id", "state", "next_state", "action"))
+    whole = SequenceWindows.build(cols["episode_id"], cols["state"], cols["next_state"], cols["action"], 4, 2)
+    got = stream.materialize(np.unique(whole.window_episode)).get(np.arange(len(whole)))
+    for a, b in zip(got, whole.get(np.arange(len(whole))), strict=True):
+        np.testing.assert_array_equal(a, b)
