@@ -5,6 +5,7 @@ Each case runs in its own process (so its peak RSS, ``VmHWM``, is its own) on ve
 
     loader   one pass over the training windows (batches of 512), no model: windows/s and peak RSS
     fit      ``fit-rnn`` for one epoch (GRU 64, h 10, k 5): training windows/s and peak RSS
+    report   ``predictor-report`` of a frozen predictor (``--predictor``): seconds and peak RSS
 
 ``in-memory`` builds every window first (today's path); ``streamed`` gathers them from row groups with
 ``--memory-mb`` as the cap (a quarter of it the cache).
@@ -86,28 +87,55 @@ def fit(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
             "rows": store.manifest(dataset).rows, "model_ade_m": round(summary.summary["model_ade_m"], 4)}
 
 
+def report(store_root: str, dataset: str, mode: str, memory_mb: float, predictor: str) -> dict:
+    """predictor-report on every window (in memory) or on a sample within the cap (streamed)."""
+    from safelane.datasets.store import DatasetStore
+    from safelane.training.fit_rnn import predictor_report
+
+    store = DatasetStore(store_root)
+    imports_mb = peak_rss_mb()
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        result, _ = predictor_report(predictor, store, dataset, out,
+                                     memory_mb=memory_mb if mode == "streamed" else None)
+        total = time.perf_counter() - start
+    return {"total_s": round(total, 1), "windows_scored": result["windows"], "split": result["split"],
+            "peak_rss_mb": round(peak_rss_mb()), "rss_after_imports_mb": round(imports_mb),
+            "rows": store.manifest(dataset).rows, "model_ade_m": round(result["summary"]["model_ade_m"], 4)}
+
+
 ALL = [("loader", "in-memory", "big1m"), ("loader", "streamed", "big1m"), ("loader", "streamed", "big20m"),
-       ("fit", "in-memory", "big1m"), ("fit", "streamed", "big1m"), ("fit", "streamed", "big20m")]
-"""The cases of RESULTS.md."""
+       ("fit", "in-memory", "big1m"), ("fit", "streamed", "big1m"),
+       ("report", "in-memory", "big1m"), ("report", "streamed", "big1m"), ("report", "streamed", "big20m")]
+"""The cases of RESULTS.md (one epoch of a 20 M fit is ~35 min of GRU steps here: not in the set)."""
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--store", required=True)
-    parser.add_argument("--case", choices=("loader", "fit"), default="loader")
+    parser.add_argument("--case", choices=("loader", "fit", "report"), default="loader")
+    parser.add_argument("--predictor", default="runs/paper-a/predictor/predictor.safetensors",
+                        help="the artifact the report case scores (h 10, k 5)")
+    parser.add_argument("--only", default="", help="with --all: run only the cases of this kind")
     parser.add_argument("--mode", choices=("in-memory", "streamed"), default="streamed")
     parser.add_argument("--dataset", default="big1m")
     parser.add_argument("--memory-mb", type=float, default=256.0)
     parser.add_argument("--all", action="store_true", help="run every case of RESULTS.md, one process each")
     args = parser.parse_args()
     if not args.all:
-        run = loader if args.case == "loader" else fit
-        print(json.dumps(run(args.store, args.dataset, args.mode, args.memory_mb)))
+        if args.case == "report":
+            print(json.dumps(report(args.store, args.dataset, args.mode, args.memory_mb, args.predictor)))
+        else:
+            run = loader if args.case == "loader" else fit
+            print(json.dumps(run(args.store, args.dataset, args.mode, args.memory_mb)))
         return
     for case, mode, dataset in ALL:
+        if args.only and case != args.only:
+            continue
         out = subprocess.run([sys.executable, __file__, "--store", args.store, "--case", case, "--mode", mode,
-                              "--dataset", dataset, "--memory-mb", str(args.memory_mb)],
+                              "--dataset", dataset, "--memory-mb", str(args.memory_mb), "--predictor",
+                              str(Path(args.predictor).resolve())],
                              capture_output=True, text=True, cwd=ROOT)
         result = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else \
             {"error": out.stderr.strip().splitlines()[-1:]}

@@ -102,7 +102,7 @@ def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], 
     The episodes are ordered by a permutation seeded with ``seed`` and cut at the cumulative
     fractions (rounded), so every episode lands in exactly one part.
     """
-    if len(fractions) < 2 or min(fractions) <= 0 or abs(sum(fractions) - 1.0) > 1e-9:
+    if len(fractions) < 2 or not all(f > 0 for f in fractions) or not abs(sum(fractions) - 1.0) <= 1e-9:
         raise ConfigError(f"fractions must be two or more numbers > 0 summing to 1, got {list(fractions)}")
     source = store.resolve(text)
     ids = np.sort(store.episodes(source).column("episode_id").to_numpy())

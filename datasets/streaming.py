@@ -29,7 +29,7 @@ from safelane.core.errors import ConfigError
 
 from .ids import DatasetId
 from .store import DatasetStore, StoreError
-from .windows import SequenceWindows, WindowBatch
+from .windows import SequenceWindows, WindowBatch, split_episodes
 
 HASH_CHUNK_BYTES = 1 << 20
 """Bytes read at a time while checking a data file's sha256 (1 MiB: part of the peak memory)."""
@@ -104,11 +104,8 @@ class StreamingWindows:
     def split(self, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Episode ids of train/val/test: those :meth:`SequenceWindows.split` gives on the same version."""
-        if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) < 0:
-            raise ConfigError(f"split fractions must be >= 0 and sum to 1, got {fractions}")
-        order = np.random.default_rng(seed).permutation(np.unique(self.episode_id))
-        cut = np.round(np.cumsum(fractions)[:2] * len(order)).astype(int)
-        return tuple(np.sort(p) for p in np.split(order, cut))  # type: ignore[return-value]
+        parts = split_episodes(np.unique(self.episode_id), fractions, seed)
+        return tuple(np.sort(p) for p in parts)  # type: ignore[return-value]
 
     def count(self, episodes: np.ndarray) -> int:
         """Windows of the episodes ``episodes``."""

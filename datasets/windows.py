@@ -104,10 +104,19 @@ class SequenceWindows:
     def split(self, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Window indices of train/val/test, split by a seeded permutation of episode ids."""
-        if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) < 0:
-            raise ConfigError(f"split fractions must be >= 0 and sum to 1, got {fractions}")
-        episodes = np.unique(self.window_episode)
-        order = np.random.default_rng(seed).permutation(episodes)
-        cut = np.round(np.cumsum(fractions)[:2] * len(order)).astype(int)
-        parts = np.split(order, cut)
+        parts = split_episodes(np.unique(self.window_episode), fractions, seed)
         return tuple(np.flatnonzero(np.isin(self.window_episode, p)) for p in parts)  # type: ignore[return-value]
+
+
+def split_episodes(episodes: np.ndarray, fractions: tuple[float, float, float], seed: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Episode ids (sorted, unique) cut into train/val/test by a seeded permutation (unsorted parts).
+
+    >>> [p.tolist() for p in split_episodes(np.arange(5), (0.6, 0.2, 0.2), seed=0)]
+    [[2, 4, 3], [0], [1]]
+    """
+    if not abs(sum(fractions) - 1.0) <= 1e-9 or not all(f >= 0 for f in fractions):
+        raise ConfigError(f"split fractions must be >= 0 and sum to 1, got {fractions}")
+    order = np.random.default_rng(seed).permutation(episodes)
+    cut = np.round(np.cumsum(fractions)[:2] * len(order)).astype(int)
+    return tuple(np.split(order, cut))  # type: ignore[return-value]
