@@ -211,7 +211,21 @@ def _join(parts: list[WindowBatch]) -> WindowBatch:
 
 
 def _subset(w: SequenceWindows, keep: np.ndarray) -> SequenceWindows:
-    return SequenceWindows(w.states, w.actions, w.starts[keep], w.window_episode[keep], w.history, w.horizon)
+    """The windows ``keep`` of a block, with a copy of only their episodes' packed states.
+
+    An episode's windows start at its first packed state and the last one ends at its closing state,
+    so ``[first start, last start + h + k)`` is exactly the episode; the block itself can then go.
+    """
+    starts, episodes, span = w.starts[keep], w.window_episode[keep], w.history + w.horizon
+    if len(starts) == 0:
+        return SequenceWindows(w.states[:0], w.actions[:0], starts, episodes, w.history, w.horizon)
+    first = np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1]])
+    count = np.diff(np.r_[first, len(starts)])
+    lo, hi = starts[first], starts[first + count - 1] + span
+    rows = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])
+    moved = np.cumsum(np.r_[0, (hi - lo)[:-1]]) - lo
+    return SequenceWindows(w.states[rows], w.actions[rows], starts + np.repeat(moved, count), episodes,
+                           w.history, w.horizon)
 
 
 def _concat(parts: list[SequenceWindows], history: int, horizon: int) -> SequenceWindows:

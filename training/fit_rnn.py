@@ -364,13 +364,14 @@ class _Prepared:
         return {n: int(c) for n, c in zip(("train", "val", "test"), counts, strict=True)}
 
     def normalizer_sample(self):
-        """The first 200,000 training windows (both paths take the same ones)."""
+        """The first 200,000 training windows (streamed: the first of them the cap holds)."""
         if self.stream is None:
             return self.data.windows.get(self.split[0][:200_000])
-        from .streamed_fit import NORMALIZER_WINDOWS, first_training_windows
+        from .streamed_fit import first_training_windows, normalizer_windows
 
-        windows = self.stream.materialize(first_training_windows(self.stream, self.split[0]))
-        return windows.get(np.arange(min(len(windows), NORMALIZER_WINDOWS)))
+        n = normalizer_windows(self.stream, self.cfg.memory_mb)
+        windows = self.stream.materialize(first_training_windows(self.stream, self.split[0], n))
+        return windows.get(np.arange(min(len(windows), n)))
 
     def scored(self, part: str) -> tuple[LoadedData, np.ndarray, str]:
         """The data, window indices and a note of what a report scores of split ``part``."""

@@ -3,8 +3,9 @@
 When the windows of a version would take more memory than the cap (:data:`IN_MEMORY_BYTES_PER_ROW`
 per transition), a fit streams its batches from the version's row groups
 (:class:`safelane.datasets.streaming.StreamingWindows`, with a quarter of the cap as its cache), fits
-the normalization on the first training windows, as the in-memory path does, and scores a seeded
-sample of whole test (and validation) episodes whose windows fit in another quarter of the cap. The
+the normalization on the first training windows, as the in-memory path does (as many as another
+quarter of the cap holds, at most the in-memory path's 200,000), and scores a seeded sample of whole
+test (and validation) episodes whose windows fit in that quarter too. The
 episode split is the in-memory one; the report says how many of the split's windows it scored. When
 the version fits, nothing changes: the in-memory path runs.
 """
@@ -22,7 +23,7 @@ from safelane.datasets.store import DatasetStore
 from safelane.datasets.streaming import StreamingWindows
 from safelane.rl.highway.config import HighwayConfig
 
-IN_MEMORY_BYTES_PER_ROW = 420
+IN_MEMORY_BYTES_PER_ROW = 600
 """Peak bytes per transition of the in-memory path (read columns, packed states, window index), as
 measured by ``benchmarks/bench_windows.py`` (RESULTS.md, "Versions larger than memory")."""
 NORMALIZER_WINDOWS = 200_000
@@ -91,16 +92,28 @@ class Scored:
 
 def scored_sample(stream: StreamingWindows, episodes: np.ndarray, memory_mb: float, seed: int) -> Scored:
     """The episodes of a split a report scores: all, or as many as a quarter of the cap holds."""
-    cap = max(1, int(memory_mb * 1e6 / 4 / window_bytes(stream.history, stream.horizon)))
-    chosen = sample_episodes(stream, episodes, cap, seed)
+    chosen = sample_episodes(stream, episodes, scored_cap(stream, memory_mb), seed)
     return Scored(chosen, stream.count(chosen), stream.count(episodes), len(episodes))
 
 
-def first_training_windows(stream: StreamingWindows, train: np.ndarray) -> np.ndarray:
-    """Training episodes in file order whose windows make up the first :data:`NORMALIZER_WINDOWS`."""
+def normalizer_windows(stream: StreamingWindows, memory_mb: float) -> int:
+    """Training windows the normalization is fitted on: :data:`NORMALIZER_WINDOWS`, or fewer.
+
+    Fewer when a quarter of the cap holds fewer (:func:`scored_cap`).
+    """
+    return min(NORMALIZER_WINDOWS, scored_cap(stream, memory_mb))
+
+
+def scored_cap(stream: StreamingWindows, memory_mb: float) -> int:
+    """Windows a quarter of ``memory_mb`` holds, with their predictions."""
+    return max(1, int(memory_mb * 1e6 / 4 / window_bytes(stream.history, stream.horizon)))
+
+
+def first_training_windows(stream: StreamingWindows, train: np.ndarray, n: int) -> np.ndarray:
+    """Training episodes in file order whose windows make up the first ``n``."""
     ordered = stream.episode_id[np.isin(stream.episode_id, train)]
     counts = stream.windows_per_episode[np.isin(stream.episode_id, train)]
-    take = int(np.searchsorted(np.cumsum(counts), NORMALIZER_WINDOWS, side="left")) + 1
+    take = int(np.searchsorted(np.cumsum(counts), n, side="left")) + 1
     return ordered[:take]
 
 

@@ -45,6 +45,13 @@ def test_the_stream_holds_the_windows_and_split_of_the_in_memory_path(small_grou
     assert np.array_equal(streamed.window_episode, whole.window_episode)
     for a, b in zip(streamed.get(np.arange(len(whole))), whole.get(np.arange(len(whole))), strict=True):
         assert np.array_equal(a, b)
+    some = np.unique(whole.window_episode)[::3]               # a few episodes of many row groups
+    part = stream.materialize(some)
+    index = small_groups.episodes("roll@v1").to_pandas().set_index("episode_id")
+    assert len(part.states) == int((index.loc[some, "length"] + 1).sum())   # only their states kept
+    want = whole.get(np.flatnonzero(np.isin(whole.window_episode, some)))
+    for a, b in zip(part.get(np.arange(len(part))), want, strict=True):
+        assert np.array_equal(a, b)
     episodes = stream.split((0.6, 0.2, 0.2), seed=3)
     windows = whole.split((0.6, 0.2, 0.2), seed=3)
     for eps, idx in zip(episodes, windows, strict=True):
