@@ -23,6 +23,7 @@ import json
 import os
 import re
 import socket
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -696,9 +697,17 @@ class DatasetStore:
                                 provenance)
             if self.commit_manifest(manifest):
                 crash_point("store:after-manifest")
-                self.write_card(manifest.id)
+                self.write_card_or_warn(manifest.id)
                 return manifest.id
         raise StoreError(f"could not allocate a version of {name} (too much contention)")
+
+    def write_card_or_warn(self, ident: str) -> None:
+        """Write a just-published version's card; a failure is a warning (the version is published)."""
+        try:
+            self.write_card(ident)
+        except SafelaneError as exc:
+            sys.stderr.write(f"warning: {ident} is published but its dataset card was not written "
+                             f"({first_line(exc)}); run `datasets card {ident}`\n")
 
     def write_card(self, text: str | DatasetId) -> tuple[str, str]:
         """Write the version's dataset card and Croissant metadata (:mod:`.card`); returns their paths.

@@ -61,7 +61,7 @@ def copy_version(src: DatasetStore, dst: DatasetStore, text: str) -> Transfer:
             _copy_file(src, dst, version.name, entry, done)
         if not dst.commit_manifest(manifest) and dst.manifest(version).to_json() != manifest.to_json():
             raise StoreError(f"{version} was created in {dst.uri} by another writer during the copy")
-        dst.write_card(version)
+        dst.write_card_or_warn(str(version))
         done.copied.append(str(version))
     return done
 

@@ -72,3 +72,23 @@ def test_the_card_command_writes_it_again(store, tmp_path):
     card.unlink()
     r = cli("datasets", "card", "roll@v1", "--store", str(Path(store.root)), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["card"] == str(card) and card.is_file()
+
+
+def test_a_card_that_cannot_be_written_does_not_undo_the_publish(tmp_path, monkeypatch, capsys):
+    from safelane.datasets import store as store_module
+    from safelane.datasets.store import StoreError
+    from safelane.datasets.validate import validate
+
+    def broken(*args, **kwargs):
+        raise StoreError("the card broke")
+
+    monkeypatch.setattr(store_module, "card_markdown", broken)
+    store = DatasetStore(tmp_path)
+    v = collect(CollectConfig("roll", episodes=2, policy="rule", num_envs=2), store, progress=False)
+    assert v == "roll@v1" and validate(store, v) == []
+    assert "warning: roll@v1 is published but its dataset card was not written (the card broke)" \
+        in capsys.readouterr().err
+    assert not (tmp_path / "roll" / "README-v1.md").exists()
+    monkeypatch.undo()
+    store.write_card(v)
+    assert (tmp_path / "roll" / "README-v1.md").is_file()
