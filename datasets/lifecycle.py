@@ -192,6 +192,8 @@ def _select(store: DatasetStore, source: DatasetId, kept: np.ndarray, name: str)
     build = _Builder(store, name, [], [])
     wanted = pa.array(np.asarray(kept, dtype=np.int64))
     for entry in store.manifest(source).files:
+        if not np.isin(store.file_index(source, entry).column("episode_id").to_numpy(), kept).any():
+            continue                              # none of its episodes: not read
         table = store.read_file(source, entry)
         keep = pc.is_in(table.column("episode_id"), value_set=wanted)
         count = pc.sum(keep).as_py() or 0

@@ -351,7 +351,7 @@ class _Prepared:
 
     cfg: FitConfig
     data: LoadedData
-    """The version; streamed, its ``windows`` are those of the test sample."""
+    """The version; streamed, without windows (:meth:`scored` gives those of a sample)."""
     split: tuple[np.ndarray, np.ndarray, np.ndarray]
     datamodule: Any
     stream: Any = None
