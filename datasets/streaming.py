@@ -154,8 +154,8 @@ class StreamingWindows:
 
     def groups_per_buffer(self) -> int:
         """Row groups a training pass draws from at once: as many as half the cache holds (at least 1)."""
-        largest = max(self.windows_per_episode.sum() / max(len(self.groups), 1), 1.0)
-        per_group = largest * (STATE_DIM * 4 + 8 + 16) * 1.5
+        average = max(self.windows_per_episode.sum() / max(len(self.groups), 1), 1.0)
+        per_group = average * (STATE_DIM * 4 + 8 + 16) * 1.5   # a block's bytes per window, with margin
         return max(1, int(self.cache_bytes / 2 / per_group))
 
 
