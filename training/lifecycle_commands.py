@@ -39,6 +39,10 @@ def _episodes(options: EpisodesOptions, session: Session) -> dict[str, Any]:
     from safelane.datasets.episodes import index_summary
     from safelane.datasets.where import episode_mask
 
+    from safelane.core.errors import ConfigError
+
+    if options.limit < 0:
+        raise ConfigError(f"limit must be >= 0, got {options.limit}")
     store = _store(options.store)
     ident = store.resolve(options.id)
     index = store.episodes(ident)
