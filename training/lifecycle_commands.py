@@ -36,10 +36,9 @@ class EpisodesOptions:
 
 
 def _episodes(options: EpisodesOptions, session: Session) -> dict[str, Any]:
+    from safelane.core.errors import ConfigError
     from safelane.datasets.episodes import index_summary
     from safelane.datasets.where import episode_mask
-
-    from safelane.core.errors import ConfigError
 
     if options.limit < 0:
         raise ConfigError(f"limit must be >= 0, got {options.limit}")
