@@ -50,7 +50,7 @@ SOURCE_COLUMNS = ("episode_id", "reward", "collision", "override", "rule_violati
 def index_of(table: pa.Table) -> pa.Table:
     """The index of one data file's rows (whole episodes, contiguous, in file order)."""
     episode = table.column("episode_id").to_numpy()
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]]) if len(episode) else np.zeros(0, int)
+    starts = episode_starts(episode)
     lengths = np.diff(np.r_[starts, len(episode)])
     last = starts + lengths - 1
 
@@ -74,6 +74,17 @@ def index_of(table: pa.Table) -> pa.Table:
     }
     return pa.table({name: pa.array(np.asarray(columns[name]), kind) for name, kind, _ in INDEX_FIELDS},
                     schema=INDEX_SCHEMA)
+
+
+def episode_starts(episode_id: np.ndarray) -> np.ndarray:
+    """Rows where each run of equal episode ids starts (none for no rows).
+
+    >>> episode_starts(np.array([4, 4, 9, 2])).tolist()
+    [0, 2, 3]
+    """
+    if len(episode_id) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
 
 
 def index_problems(index: pa.Table, rows: int, episodes: int) -> list[str]:

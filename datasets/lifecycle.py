@@ -25,6 +25,7 @@ import pyarrow.compute as pc
 
 from safelane.core.errors import ConfigError
 
+from .episodes import episode_starts
 from .ids import DatasetId, check_name
 from .rollouts import merge_statistics, table_statistics
 from .store import DatasetStore, FileEntry, Manifest, StoreError
@@ -236,8 +237,7 @@ def _episode_ranges(table: pa.Table) -> list[tuple[int, int]]:
 def episode_bounds(table: pa.Table) -> list[int]:
     """Rows where each episode of a table starts, and its row count at the end."""
     episode = table.column("episode_id").to_numpy()
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]]) if len(episode) else np.zeros(0, int)
-    return [*starts.astype(int).tolist(), int(len(episode))]
+    return [*episode_starts(episode).astype(int).tolist(), int(len(episode))]
 
 
 def sources_of(manifest: Manifest) -> list[str]:

@@ -383,13 +383,7 @@ class DatasetStore:
         where = f"{ident}: the episode index of {entry.path}"
         path = self.index_path(ident.name, entry)
         if path is None:
-            data = self._verified(ident, entry)
-            try:
-                with pq.ParquetFile(pa.BufferReader(data)) as parquet:
-                    table = upgrade_table(parquet.read())
-            except (pa.ArrowException, OSError, ValueError) as exc:
-                raise StoreError(f"{ident}: {entry.path}: not a readable Parquet file ({exc})") from None
-            return index_of(table.select(list(SOURCE_COLUMNS)))
+            return index_of(self.read_file(ident, entry).select(list(SOURCE_COLUMNS)))
         data = self.read_bytes(path)
         if hashlib.sha256(data).hexdigest() != entry.index_sha256:
             raise StoreError(f"{where} does not match its sha256 (corrupt or tampered); run "
