@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from safelane.cli import main
@@ -148,9 +148,12 @@ def test_any_number_for_lr_is_refused_in_one_line_when_it_cannot_work(tmp_path, 
 
 @FUZZ
 @given(name=st.text(alphabet=st.characters(blacklist_categories=["Cs"]), min_size=1, max_size=30))
+@example(name="/absolute").via("a drawn name that once escaped tmp_path")
 def test_any_path_for_a_run_dir_stays_inside_or_is_refused(tmp_path, capsys, name):
-    if "\x00" in name or name.startswith("-"):
-        name = "x" + name.replace("\x00", "")
+    name = name.replace("\x00", "").lstrip("/")  # a leading "/" would make the target absolute, outside
+    if not name or name.startswith("-"):
+        name = "x" + name
     target = tmp_path / "file" / name
+    assert str(target).startswith(f"{tmp_path / 'file'}/"), target
     (tmp_path / "file").write_text("x")
     assert_refused(capsys, ["reproduce", "--out", target], tmp_path)
