@@ -77,7 +77,8 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
             ax.bar(x + (i - (len(methods) - 1) / 2) * width, values, width, label=name)
         ax.set_xticks(x, [FEATURE_NAMES[c] for c in cols], rotation=60, ha="right")
         ax.set_ylabel(f"RMSE at step {report['horizon']}, {unit}")
-        ax.set_yscale("log")
+        rmse = [m["feature_rmse_last_step"][c] for m in methods.values() for c in cols]
+        ax.set_yscale("log" if any(v is not None and v > 0 for v in rmse) else "linear")  # an exact oracle: 0
         ax.grid(alpha=0.3, axis="y")
     axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
     return _save(fig, path)
