@@ -149,11 +149,12 @@ def test_any_number_for_lr_is_refused_in_one_line_when_it_cannot_work(tmp_path, 
 @FUZZ
 @given(name=st.text(alphabet=st.characters(blacklist_categories=["Cs"]), min_size=1, max_size=30))
 @example(name="/absolute").via("a drawn name that once escaped tmp_path")
+@example(name=".").via("the file itself")
 def test_any_path_for_a_run_dir_stays_inside_or_is_refused(tmp_path, capsys, name):
     name = name.replace("\x00", "").lstrip("/")  # a leading "/" would make the target absolute, outside
     if not name or name.startswith("-"):
         name = "x" + name
     target = tmp_path / "file" / name
-    assert str(target).startswith(f"{tmp_path / 'file'}/"), target
+    assert target.is_relative_to(tmp_path / "file"), target  # "." names the file itself: refused too
     (tmp_path / "file").write_text("x")
     assert_refused(capsys, ["reproduce", "--out", target], tmp_path)
