@@ -79,7 +79,8 @@ def filter_version(store: DatasetStore, text: str, where: str, as_name: str | No
         store: the store.
         text: the source version.
         where: the episode predicate, e.g. ``not collision and n_traffic in 10..20``.
-        as_name: the dataset to publish to (default: the source's, as its next version).
+        as_name: the dataset to publish to (default ``<source>-filtered``: a derived version never
+            becomes the source's latest unless asked, so a bare source name keeps meaning the source).
         command: the command line, recorded in the provenance.
         code_version: the code that runs the operation, recorded too.
 
@@ -92,8 +93,8 @@ def filter_version(store: DatasetStore, text: str, where: str, as_name: str | No
     operation = {"name": "filter", "sources": [str(source)], "where": where,
                  "episodes_kept": int(len(kept)), "episodes_of_source": index.num_rows, "command": command,
                  "code_version": code_version}
-    return _select(store, source, kept, as_name or source.name).publish(store.manifest(source).provenance,
-                                                                       operation)
+    name = as_name or derived_name(source.name, "filtered")
+    return _select(store, source, kept, name).publish(store.manifest(source).provenance, operation)
 
 
 def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], seed: int,
@@ -160,14 +161,16 @@ def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: s
     """Publish ``text`` again with its episodes in files of about ``target_mb`` MB (whole episodes).
 
     A source file already between half and twice the target is shared as it is; the others' episodes
-    are gathered in order and cut into files when their estimated size reaches the target.
+    are gathered in order and cut into files when their estimated size reaches the target. The
+    default dataset is ``<source>-compacted`` (``as_name`` picks another, the source's own included).
     """
     if not target_mb > 0:
         raise ConfigError(f"target_mb must be > 0, got {target_mb}")
     source = store.resolve(text)
     manifest = store.manifest(source)
     target = target_mb * 1e6
-    build, pending, pending_bytes = _Builder(store, as_name or source.name, [], []), [], 0.0
+    name = as_name or derived_name(source.name, "compacted")
+    build, pending, pending_bytes = _Builder(store, name, [], []), [], 0.0
     for entry in manifest.files:
         table = store.read_file(source, entry)
         if not pending and target / 2 <= entry.bytes <= 2 * target:
@@ -185,6 +188,15 @@ def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: s
     operation = {"name": "compact", "sources": [str(source)], "target_mb": target_mb,
                  "files_of_source": len(manifest.files), "command": command, "code_version": code_version}
     return build.publish(manifest.provenance, operation)
+
+
+def derived_name(source: str, suffix: str) -> str:
+    """The dataset a derived version goes to by default: the source's name and ``-suffix``.
+
+    >>> derived_name("rollouts", "filtered")
+    'rollouts-filtered'
+    """
+    return check_name(f"{source}-{suffix}")
 
 
 def _select(store: DatasetStore, source: DatasetId, kept: np.ndarray, name: str) -> _Builder:

@@ -22,8 +22,8 @@ import hashlib
 import json
 import os
 import re
-import socket
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +37,7 @@ import pyarrow.parquet as pq
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError, first_line
 from safelane.core.failpoints import crash_point
-from safelane.core.fileio import fsync_path, pid_alive
+from safelane.core.fileio import fsync_path, pid_alive, sha256_file
 from safelane.core.records import MAX_JSON_BYTES, parse_record
 
 from .card import card_markdown, card_paths, croissant_metadata
@@ -50,6 +50,17 @@ from .episodes import (
     with_file_column,
 )
 from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
+from .intents import (
+    ASIDE_DIR,
+    HOST_TAG,
+    INTENT_DIR,
+    RENEW_S,
+    alive_here,
+    aside_name,
+    is_live,
+    owned_name,
+    set_aside_origin,
+)
 from .objectstore import ObjectStoreError, create_exclusive, open_root
 from .schema import (
     ADDED_IN_2_2,
@@ -80,8 +91,9 @@ def store_root(store: str | None) -> str:
     return store or os.environ.get("SAFELANE_STORE") or DEFAULT_STORE
 
 
-HOST_TAG = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:63] or "host"
-"""This host's name in temporaries (letters and digits only)."""
+_INTENTS: dict[tuple[str, str], tuple[str, float]] = {}
+"""(store location, dataset) -> (this process's intent file, when it was last renewed): one per
+process, whichever store object wrote the files or commits the version (:mod:`.intents`)."""
 
 
 class StoreError(SafelaneError):
@@ -261,7 +273,7 @@ class DatasetStore:
         Its name starts with the writer's process id and host (``PID-HOST-RANDOM``), so only the
         host that wrote it judges whether its writer is gone (on a filesystem shared by Ray nodes).
         """
-        name = f"{os.getpid()}-{HOST_TAG}-{os.urandom(4).hex()}{Path(path).suffix}"
+        name = owned_name(Path(path).suffix)
         dataset = Path(path).relative_to(self.root).parts[0]
         return f"{self.root}/{dataset}/tmp/{name}"
 
@@ -284,11 +296,41 @@ class DatasetStore:
         if not self._exists(path):
             return []
         out = []
-        for info in self._list(path):
-            stem = info.base_name.removesuffix(".json")
-            if info.base_name.endswith(".json") and stem[:1] == "v" and stem[1:].isdigit():
+        for base in self._entry_names(path):
+            stem = base.removesuffix(".json")
+            if base.endswith(".json") and stem[:1] == "v" and stem[1:].isdigit():
                 out.append(int(stem[1:]))
         return sorted(out)
+
+    def _entry_names(self, path: str) -> list[str]:
+        """Names in a directory, of every type.
+
+        On a local store a dangling or looping symlink is listed too (pyarrow's listing leaves it out
+        or calls it missing), so a broken manifest is reported instead of vanishing.
+        """
+        if not self.local:
+            return [info.base_name for info in self._list(path)]
+        try:
+            return os.listdir(path)
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: cannot list {path} ({exc.strerror or exc})") from None
+
+    def _check_regular(self, path: str, what: str) -> None:
+        """Refuse a local store file that is a symbolic link or lies outside the store.
+
+        The store holds regular files only (hard links included): a symlink could point anywhere,
+        and one that dangles or loops would make a version vanish from listings instead of failing.
+        """
+        if not self.local:
+            return
+        if os.path.islink(path):
+            target = os.readlink(path)
+            state = "dangles" if not os.path.exists(path) else "points elsewhere"
+            raise StoreError(f"{what} {path} is a symbolic link (to {target}, which {state}); the store "
+                             "holds only regular files: replace it with the file or remove it")
+        real, root = os.path.realpath(path), os.path.realpath(self.root)
+        if os.path.commonpath([real, root]) != root:
+            raise StoreError(f"{what} {path} resolves to {real}, outside the store {root}")
 
     def resolve(self, text: str | DatasetId) -> DatasetId:
         """The concrete ``name@vN`` of an id (bare names resolve to the latest version)."""
@@ -307,7 +349,8 @@ class DatasetStore:
         """The manifest of a version (parsed and type-checked; :func:`validate` checks the rest)."""
         ident = self.resolve(text)
         path = f"{self._dir(ident.name)}/manifests/v{ident.version}.json"
-        info = self.fs.get_file_info(path)
+        self._check_regular(path, f"{ident}: its manifest")
+        info = self._info(path)
         if info.type != pafs.FileType.File:
             raise StoreError(f"{ident}: its manifest {path} is not a file")
         if info.size > MAX_JSON_BYTES:
@@ -407,31 +450,65 @@ class DatasetStore:
 
         Nothing is copied within a dataset; into another, a local store hard-links the file (copying
         it only across filesystems) and S3 copies it server-side. The source file is taken as
-        verified: the caller has read it.
+        verified: the caller has read it. A file already at the destination is kept only if its bytes
+        match their sha256, else replaced. This publish's intent (:mod:`.intents`) is left first, so
+        ``datasets gc`` leaves the new link alone although it has its source's old time.
         """
-        paths = [(self.file_path(source, entry), self.file_path(name, entry))]
+        paths = [(self.file_path(source, entry), self.file_path(name, entry), entry.sha256)]
         if entry.index_sha256 is not None:
-            paths.append((self.index_path(source, entry), self.index_path(name, entry)))
+            paths.append((self.index_path(source, entry), self.index_path(name, entry), entry.index_sha256))
         if source == name:
             return
         self._local_dirs(name, "files", "index", "tmp", "manifests")
-        for src, dst in paths:
-            if self.local and Path(dst).is_file():
-                os.utime(dst)       # renewed, like a file written again (gc's grace period)
-            elif self.local:
-                tmp = self._tmp_beside(dst)
-                try:
-                    os.link(src, tmp)
-                except OSError:     # another filesystem: a durable copy
-                    self._write_durably(dst, self.read_bytes(src).to_pybytes())
-                    continue
-                os.replace(tmp, dst)
-                fsync_path(Path(dst).parent)
+        self.begin_publish(name)
+        for src, dst, digest in paths:
+            if self.local and self.holds(dst, digest):
+                continue
+            if self.local:
+                self._link_or_copy(src, dst)
             else:
                 try:
                     self.fs.copy_file(src, dst)
                 except OSError as exc:
                     raise StoreError(f"store {self.uri}: cannot copy {src} ({first_line(exc)})") from None
+        crash_point("store:file-shared")
+
+    def _link_or_copy(self, src: str, dst: str) -> None:
+        """Hard-link ``src`` to ``dst`` (a durable copy across filesystems), its time renewed."""
+        tmp = self._tmp_beside(dst)
+        try:
+            os.link(src, tmp)
+        except OSError:     # another filesystem: a durable copy
+            self._write_durably(dst, self.read_bytes(src).to_pybytes())
+            return
+        try:
+            os.utime(tmp)   # the inode's time, which source and link share: young for gc
+            os.replace(tmp, dst)
+            fsync_path(Path(dst).parent)
+        except OSError as exc:
+            Path(tmp).unlink(missing_ok=True)
+            raise StoreError(f"store {self.uri}: cannot link {dst} ({exc.strerror or exc})") from None
+
+    def holds(self, path: str, digest: str) -> bool:
+        """Whether a store file exists with bytes of sha256 ``digest`` (a local one's time then renewed).
+
+        A file with the right name and the wrong bytes (corrupt, truncated, tampered) is not trusted:
+        the caller writes it again.
+        """
+        if not self.local:
+            try:
+                return self._exists(path) and hashlib.sha256(self.read_bytes(path)).hexdigest() == digest
+            except StoreError:
+                return False
+        if not Path(path).is_file() or os.path.islink(path):
+            return False
+        try:
+            if sha256_file(path) != digest:
+                return False
+            os.utime(path)  # counts as just written (gc's grace period)
+        except OSError:
+            return False
+        return True
 
     def _verified(self, ident: DatasetId, entry: FileEntry) -> pa.Buffer:
         """The bytes of a data file, checked against its sha256."""
@@ -536,13 +613,15 @@ class DatasetStore:
         last reference goes, and Arrow's pool threads may drop that reference late, even during
         interpreter shutdown, which aborts the process (see :meth:`parse_file`).
         """
+        what = _kind_of(path)
+        self._check_regular(path, what)
         try:  # a random-access file reads the whole object in one request; S3's input stream
             with self.fs.open_input_file(path) as fh:  # fetches it in small ranges (40 MB: 7 s vs 0.15 s)
                 return fh.read_buffer()
         except FileNotFoundError:
-            raise StoreError(f"data file {path} is missing") from None
+            raise StoreError(f"{what} {path} is missing; run `datasets validate`") from None
         except (OSError, pa.ArrowException) as exc:
-            raise StoreError(f"cannot read data file {path} ({exc})") from None
+            raise StoreError(f"cannot read {what} {path} ({first_line(exc)})") from None
 
     # --- publishing ----------------------------------------------------------------------------
     def write_file(self, name: str, columns: dict[str, np.ndarray | list], episode_bounds: list[int]
@@ -583,39 +662,118 @@ class DatasetStore:
         path = self.index_path(name, entry)
         if path is None or hashlib.sha256(data).hexdigest() != entry.index_sha256:
             raise StoreError(f"{name}: the bytes of the index of {entry.path} do not match its sha256")
-        self._local_dirs(name, "index", "tmp")
-        if self.local and Path(path).is_file():
-            os.utime(path)
-            return
-        self._write_durably(path, data)
+        self._put(name, path, entry.index_sha256, data)
 
     def put_file(self, name: str, entry: FileEntry, data: bytes) -> None:
         """Store the bytes of a content-addressed data file (their sha256 must be ``entry.sha256``).
 
-        A file already there keeps its bytes but counts as just written (its modification time is
-        renewed, by a fresh PUT on S3), so ``datasets gc`` leaves it to the publish that needs it.
+        A file already there with these bytes is kept and counts as just written (its modification
+        time is renewed, by a fresh PUT on S3), so ``datasets gc`` leaves it to the publish that needs
+        it; one with other bytes under the same name (corrupt) is replaced.
         """
         if hashlib.sha256(data).hexdigest() != entry.sha256:
             raise StoreError(f"{name}: the bytes of {entry.path} do not match its sha256")
         self._store_file(name, entry, data)
 
     def _store_file(self, name: str, entry: FileEntry, data: bytes) -> None:
-        final = self.file_path(name, entry)
-        self._local_dirs(name, "files", "tmp")
-        if self.local and Path(final).is_file():
-            os.utime(final)
+        self._put(name, self.file_path(name, entry), entry.sha256, data)
+
+    def _put(self, name: str, path: str, digest: str, data: bytes) -> None:
+        """Write content-addressed bytes under this publish's intent, unless the right bytes are there."""
+        self._local_dirs(name, Path(path).parent.name, "tmp")
+        self.begin_publish(name)
+        if self.local and self.holds(path, digest):
             return
-        self._write_durably(final, data)
+        self._write_durably(path, data)
 
-    def commit_manifest(self, manifest: Manifest) -> bool:
-        """Create the manifest of ``manifest.id`` exactly (exclusive create); False if that version exists.
+    # --- publishes in progress (datasets gc, :mod:`.intents`) ---------------------------------------
+    def begin_publish(self, name: str) -> None:
+        """Leave (or renew) this process's intent to publish in dataset ``name``, before writing a file."""
+        now = time.monotonic()
+        held = _INTENTS.get((self.location, name))
+        if held is not None:
+            path, renewed = held
+            if self.local:
+                try:
+                    os.utime(path)
+                    return
+                except FileNotFoundError:   # removed by hand: leave it again
+                    pass
+            elif now - renewed < RENEW_S:
+                return
+        else:
+            path = f"{self._dir(name)}/{INTENT_DIR}/{owned_name('.json')}"
+        self._local_dirs(name, INTENT_DIR, "tmp")
+        record = {"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time()}
+        self._write_durably(path, json.dumps(record).encode())
+        _INTENTS[(self.location, name)] = (path, now)
 
-        For copies between stores: the data files it names must already be in this store.
+    def end_publish(self, name: str) -> None:
+        """Remove this process's intent in ``name`` (after its commit, or to abandon its files).
+
+        One intent stands for every file this process wrote into ``name`` since it was left: a
+        process that publishes into one dataset from several threads at once must end it only after
+        the last commit.
         """
-        ident = parse_id(manifest.id)
-        self._local_dirs(ident.name, "manifests", "tmp")
-        return self._create_exclusive(f"{self._dir(ident.name)}/manifests/v{ident.version}.json",
-                                      manifest.to_json())
+        held = _INTENTS.pop((self.location, name), None)
+        if held is not None:
+            try:
+                self.remove(held[0])
+            except StoreError as exc:   # a stale intent is harmless: gc drops it once its writer is gone
+                sys.stderr.write(f"warning: {first_line(exc)}\n")
+
+    def live_publishes(self, name: str, grace_s: float) -> list[str]:
+        """Intents in ``name`` that still stand (:func:`.intents.is_live`); stale ones are removed."""
+        where = f"{self._dir(name)}/{INTENT_DIR}"
+        if not self._exists(where):
+            return []
+        live = []
+        for info in self._list(where):
+            age = time.time() - info.mtime.timestamp() if info.mtime is not None else 0.0
+            if is_live(info.base_name, age, grace_s):
+                live.append(info.base_name)
+            elif info.type == pafs.FileType.File:
+                self.remove(info.path)
+        return live
+
+    def set_aside(self, name: str, path: str, relative: str) -> str | None:
+        """Move a file gc would delete into ``<name>/gc/`` (None if it is gone already)."""
+        self._local_dirs(name, ASIDE_DIR)
+        aside = f"{self._dir(name)}/{ASIDE_DIR}/{aside_name(*relative.split('/', 1))}"
+        try:
+            self.fs.move(path, aside)
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: cannot move {path} aside ({first_line(exc)})") from None
+        return aside
+
+    def put_back(self, name: str, aside: str, relative: str) -> None:
+        """Return a set-aside file to ``<name>/<relative>`` (dropped if that place holds a file again)."""
+        target = f"{self._dir(name)}/{relative}"
+        try:
+            if self._exists(target):
+                self.fs.delete_file(aside)
+            else:
+                self.fs.move(aside, target)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            raise StoreError(f"store {self.uri}: cannot put {target} back from {aside} "
+                             f"({first_line(exc)}); move it back by hand") from None
+
+    def put_back_abandoned(self, name: str) -> int:
+        """Put back every file a gc that no longer runs set aside (it died before its second look)."""
+        where = f"{self._dir(name)}/{ASIDE_DIR}"
+        if not self._exists(where):
+            return 0
+        count = 0
+        for info in self._list(where):
+            origin = set_aside_origin(info.base_name)
+            if origin is not None and alive_here(info.base_name) is not True:
+                self.put_back(name, info.path, origin)
+                count += 1
+        return count
 
     # --- housekeeping (gc) ----------------------------------------------------------------------
     def exists(self, path: str) -> bool:
@@ -654,7 +812,11 @@ class DatasetStore:
             raise StoreError(f"store {self.uri}: cannot delete {path} ({first_line(exc)})") from None
 
     def _write_durably(self, final: str, data: bytes) -> None:
-        """Write ``data`` to a temporary and rename it to ``final``, fsyncing both; on S3 one PUT."""
+        """Write ``data`` to a temporary and rename it to ``final``, fsyncing both; on S3 one PUT.
+
+        A failure (a full disk, a read-only directory) removes the temporary and is a StoreError that
+        names ``final``.
+        """
         if not self.local:  # a PUT is atomic: the key holds all of the bytes or none
             try:
                 with self.fs.open_output_stream(final) as fh:
@@ -663,16 +825,26 @@ class DatasetStore:
                 raise StoreError(f"store {self.uri}: cannot write {final} ({first_line(exc)})") from None
             return
         tmp = self._tmp_beside(final)
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-        fsync_path(Path(final).parent)
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, final)
+            fsync_path(Path(final).parent)
+        except OSError as exc:
+            Path(tmp).unlink(missing_ok=True)
+            raise StoreError(f"cannot write {final} ({exc.strerror or first_line(exc)})") from None
 
     def publish(self, name: str, files: list[FileEntry], parents: list[str], statistics: dict,
                 provenance: dict, created_at: str) -> str:
-        """Write the manifest of a new version (exclusive create); returns its id ``name@vN``."""
+        """Write the manifest of a new version (exclusive create); returns its id ``name@vN``.
+
+        ``files`` (the new ones; the parents' are inherited) must all be in the store: a file a
+        concurrent ``datasets gc`` removed is an error, before anything is committed. Once the manifest
+        exists the version is published: nothing after it (its card, the intent's removal) turns into
+        a failure.
+        """
         check_name(name)
         resolved = [self.resolve(p) for p in parents]
         inherited: list[FileEntry] = []
@@ -689,17 +861,40 @@ class DatasetStore:
                                 sum(f.rows for f in all_files), sum(f.episodes for f in all_files),
                                 sum(f.bytes for f in all_files), SCHEMA_VERSION, statistics,
                                 provenance)
-            if self.commit_manifest(manifest):
+            if self._commit(manifest, files):
                 crash_point("store:after-manifest")
                 self.write_card_or_warn(manifest.id)
                 return manifest.id
         raise StoreError(f"could not allocate a version of {name} (too much contention)")
 
+    def commit_manifest(self, manifest: Manifest) -> bool:
+        """Create the manifest of ``manifest.id`` exactly (exclusive create); False if that version exists.
+
+        For copies between stores: the data files it names must already be in this store (checked).
+        """
+        return self._commit(manifest, manifest.files)
+
+    def _commit(self, manifest: Manifest, new_files: list[FileEntry]) -> bool:
+        """Check that ``new_files`` are there, create the manifest exclusively, end this publish."""
+        ident = parse_id(manifest.id)
+        self._local_dirs(ident.name, "manifests", "tmp")
+        for entry in new_files:
+            for path in filter(None, (self.file_path(ident.name, entry), self.index_path(ident.name, entry))):
+                if not self._exists(path):
+                    raise StoreError(f"{path} vanished before {manifest.id} was committed (a concurrent "
+                                     "`datasets gc` with a short --older-than?); nothing was published: "
+                                     "run the command again")
+        created = self._create_exclusive(f"{self._dir(ident.name)}/manifests/v{ident.version}.json",
+                                         manifest.to_json())
+        if created:
+            self.end_publish(ident.name)
+        return created
+
     def write_card_or_warn(self, ident: str) -> None:
         """Write a just-published version's card; a failure is a warning (the version is published)."""
         try:
             self.write_card(ident)
-        except SafelaneError as exc:
+        except (SafelaneError, OSError, pa.ArrowException) as exc:
             sys.stderr.write(f"warning: {ident} is published but its dataset card was not written "
                              f"({first_line(exc)}); run `datasets card {ident}`\n")
 
@@ -734,18 +929,24 @@ class DatasetStore:
                 raise StoreError(str(exc)) from None
 
         tmp = self._tmp_beside(path)
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
         try:
+            with open(tmp, "w") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
             os.link(tmp, path)  # atomic, and fails if the version exists
-            fsync_path(Path(path).parent)
-            return True
         except FileExistsError:
             return False
+        except OSError as exc:
+            raise StoreError(f"cannot write {path} ({exc.strerror or first_line(exc)}); nothing was "
+                             "published") from None
         finally:
             Path(tmp).unlink(missing_ok=True)
+        try:
+            fsync_path(Path(path).parent)
+        except OSError as exc:  # the manifest exists: the version is published
+            sys.stderr.write(f"warning: could not fsync {Path(path).parent} ({exc.strerror})\n")
+        return True
 
     def _clean_stale_tmp(self, directory: str) -> None:
         """Remove temporaries of this host's publishers that are no longer running (crashed or killed).
@@ -762,6 +963,12 @@ class DatasetStore:
                     self.fs.delete_file(info.path)
                 except FileNotFoundError:  # another publisher cleaned it first
                     pass
+
+
+def _kind_of(path: str) -> str:
+    """What a store file is, by its directory: a data file, an episode index or a manifest."""
+    parent = Path(path).parent.name
+    return {"index": "episode index", "manifests": "manifest"}.get(parent, "data file")
 
 
 def _read_episodes(parquet: pq.ParquetFile, episodes: list[int]) -> pa.Table:

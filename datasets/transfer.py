@@ -84,9 +84,9 @@ def _ancestors(store: DatasetStore, ident: DatasetId) -> list[DatasetId]:
 
 
 def _copy_file(src: DatasetStore, dst: DatasetStore, name: str, entry: FileEntry, done: Transfer) -> None:
+    dst.begin_publish(name)          # before anything is written or reused (datasets gc)
     _copy_index(src, dst, name, entry)
-    target = dst.file_path(name, entry)
-    if dst.exists(target) and hashlib.sha256(dst.read_bytes(target)).hexdigest() == entry.sha256:
+    if dst.holds(dst.file_path(name, entry), entry.sha256):
         done.files_present += 1
         return
     data = src.read_bytes(src.file_path(name, entry))
@@ -104,8 +104,7 @@ def _copy_index(src: DatasetStore, dst: DatasetStore, name: str, entry: FileEntr
     source = src.index_path(name, entry)
     if source is None:
         return
-    target = dst.index_path(name, entry)
-    if dst.exists(target) and hashlib.sha256(dst.read_bytes(target)).hexdigest() == entry.index_sha256:
+    if dst.holds(dst.index_path(name, entry), entry.index_sha256):
         return
     data = src.read_bytes(source)
     if hashlib.sha256(data).hexdigest() != entry.index_sha256:
@@ -139,6 +138,12 @@ class Collection:
     """Files some manifest names (never removed)."""
     skipped: list[str] = field(default_factory=list)
     """Datasets left alone because a manifest could not be read (its references are unknown)."""
+    publishing: list[str] = field(default_factory=list)
+    """Datasets left alone because a publish is in progress there (``NAME: its intent``)."""
+    kept_for_publish: int = 0
+    """Unreferenced files kept because a publish in progress may own them (:mod:`.intents`)."""
+    put_back: int = 0
+    """Files set aside by a gc that died, returned to their place first."""
 
 
 def _paths(entry: FileEntry) -> list[str]:
@@ -146,30 +151,66 @@ def _paths(entry: FileEntry) -> list[str]:
     return [entry.path] + ([f"index/{entry.index_sha256}.parquet"] if entry.index_sha256 else [])
 
 
+def _referenced(store: DatasetStore, name: str) -> set[str]:
+    """Every store file (relative to the dataset) a manifest of ``name`` names; StoreError if unreadable."""
+    return {path for v in store.versions(name) for e in store.manifest(DatasetId(name, v)).files
+            for path in _paths(e)}
+
+
 def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = False) -> Collection:
     """Remove data files and indexes no manifest references and temporaries, older than ``older_than_s``.
 
-    Files are listed first, manifests read second, and each candidate's age is checked again just
-    before it is removed, so a publish that reuses an old file (which renews its time,
-    :meth:`DatasetStore.put_file`) and commits within the grace period keeps it.
+    Per dataset: files are listed first, then the intents of publishes in progress (none may be live,
+    else the dataset is left alone), then the manifests. Each file to remove is set aside first; the
+    intents and manifests are read again, and a file that a publish begun meanwhile may own, or that a
+    manifest committed meanwhile names, is put back (:mod:`.intents`). A publisher checks its files
+    just before committing, so a version never names a file gc removed.
     """
     out = Collection()
     for name in store.dataset_dirs():
+        if not dry_run:
+            out.put_back += store.put_back_abandoned(name)
         listed = store.stored_files(name)
+        live = store.live_publishes(name, older_than_s)
         try:
-            referenced = {path for v in store.versions(name)
-                          for e in store.manifest(DatasetId(name, v)).files for path in _paths(e)}
+            referenced = _referenced(store, name)
         except StoreError as exc:
             out.skipped.append(f"{name}: {exc}")
             continue
+        candidates = []
         for path, relative in listed:
             if relative in referenced:
                 out.referenced += 1
+            elif live:
+                out.kept_for_publish += 1
             elif time.time() - store.modified_at(path) < older_than_s:
                 out.kept_young += 1
             else:
-                out.removed.append(path)
-                if not dry_run:
-                    store.remove(path)
+                candidates.append((path, relative))
+        if live:
+            out.publishing.append(f"{name}: {live[0]}")
+        if dry_run:
+            out.removed += [path for path, _ in candidates]
+        elif candidates:
+            _remove_set_aside(store, name, candidates, older_than_s, out)
     return out
 
+
+def _remove_set_aside(store: DatasetStore, name: str, candidates: list[tuple[str, str]], older_than_s: float,
+                      out: Collection) -> None:
+    """Set the candidates aside, look again, then delete them or put them back."""
+    aside = [(path, relative, store.set_aside(name, path, relative)) for path, relative in candidates]
+    live = store.live_publishes(name, older_than_s)
+    try:
+        referenced = _referenced(store, name)
+    except StoreError:
+        referenced, live = set(), ["a manifest became unreadable"]
+    for path, relative, moved in aside:
+        if moved is None:
+            continue                                    # gone meanwhile: nothing to do
+        if live or relative in referenced:
+            store.put_back(name, moved, relative)
+            out.kept_for_publish += 1
+        else:
+            store.remove(moved)
+            out.removed.append(path)

@@ -465,7 +465,12 @@ def _render_gc(out, options: GcOptions) -> str:
     lines = [f"{verb} {len(out.removed)} unreferenced file(s); kept {out.referenced} referenced and "
              f"{out.kept_young} younger than {options.older_than}",
              *(f"  {path}" for path in out.removed),
-             *(f"  skipped {line}" for line in out.skipped)]
+             *(f"  skipped {line}" for line in out.skipped),
+             *(f"  kept {out.kept_for_publish} file(s) a publish in progress may own ({line})"
+               for line in out.publishing[:1]),
+             *(f"  left alone while publishing: {line}" for line in out.publishing[1:]),
+             *([f"  put back {out.put_back} file(s) an interrupted gc had set aside"]
+               if out.put_back else [])]
     return "\n".join(lines)
 
 
@@ -473,5 +478,6 @@ GC = Command(config=GcOptions, run=_gc, render=_render_gc, progress=False, confi
              to_json=lambda out: asdict(out), exit_code=lambda out: 1 if out.skipped else 0,
              description="Remove data files no manifest references and temporaries of interrupted "
                          "publishes, once older than --older-than. Never a referenced file, never a younger "
-                         "one; a dataset with an unreadable manifest is skipped (exit 1).")
+                         "one, nothing of a dataset a running publish writes to; a dataset with an "
+                         "unreadable manifest is skipped (exit 1).")
 """``safelane datasets gc``."""

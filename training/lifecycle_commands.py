@@ -87,7 +87,8 @@ class FilterOptions:
     'n_traffic in 10..20' over the index's columns (episode_id, length, return, collision,
     responsible_collision, overrides, violations, terminated, seed, n_traffic)."""
     as_name: str | None = None
-    """Dataset to publish to (``--as``; default: the source's, as its next version)."""
+    """Dataset to publish to (``--as``; default NAME-filtered, so a bare NAME keeps meaning the source;
+    ``--as NAME`` publishes the subset as the source's next version)."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
 
@@ -174,7 +175,8 @@ class CompactOptions:
     target_mb: float = 128.0
     """Size of each data file, MB (whole episodes; files already within half to twice it are shared)."""
     as_name: str | None = None
-    """Dataset to publish to (``--as``; default: the source's, as its next version)."""
+    """Dataset to publish to (``--as``; default NAME-compacted, so a bare NAME keeps meaning the source;
+    ``--as NAME`` publishes it as the source's next version)."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
 

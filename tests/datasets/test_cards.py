@@ -25,23 +25,23 @@ def store(tmp_path_factory) -> DatasetStore:
     return store
 
 
-@pytest.mark.parametrize("version", ["roll@v1", "roll@v2"])
+@pytest.mark.parametrize("version", ["roll@v1", "roll-filtered@v1"])
 def test_every_publish_writes_a_card_that_tells_the_truth(store, version):
     ident, m = store.resolve(version), store.manifest(version)
-    card = (Path(store.root) / "roll" / f"README-v{ident.version}.md").read_text()
+    card = (Path(store.root) / ident.name / f"README-v{ident.version}.md").read_text()
     assert card.startswith(f"# {version}\n") and f"{m.rows:,} transitions in {m.episodes:,} episodes" in card
     assert "**License:**" in card and "policy: `rule`" in card and "| `state` | float[] | m, m/s |" in card
     assert " <- ".join(f"`{v}`" for v in store.lineage(version)) in card
     for f in m.files:
         assert f.path in card
-    if version == "roll@v2":
+    if version == "roll-filtered@v1":
         assert "made by `datasets filter`" in card and "where=\"not collision\"" in card
 
 
-@pytest.mark.parametrize("version", ["roll@v1", "roll@v2"])
+@pytest.mark.parametrize("version", ["roll@v1", "roll-filtered@v1"])
 def test_croissant_validates_and_loads_the_version(store, version):
     ident, m = store.resolve(version), store.manifest(version)
-    path = Path(store.root) / "roll" / f"croissant-v{ident.version}.json"
+    path = Path(store.root) / ident.name / f"croissant-v{ident.version}.json"
     dataset = mlcroissant.Dataset(jsonld=str(path))      # raises on a validation error
     assert not dataset.metadata.issues.errors, dataset.metadata.issues.report()
     records = list(dataset.records("transitions"))
@@ -52,15 +52,16 @@ def test_croissant_validates_and_loads_the_version(store, version):
 
 
 def test_the_cards_snippets_run(store):
-    card = (Path(store.root) / "roll" / "README-v2.md").read_text()
+    card = (Path(store.root) / "roll-filtered" / "README-v1.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", card, flags=re.S)
     assert len(blocks) == 3
     for block in blocks:
         code = block + "\nresult = frame if 'frame' in dir() else per_episode\nprint(len(result))\n"
-        out = subprocess.run([sys.executable, "-c", code], cwd=Path(store.root) / "roll", capture_output=True,
+        out = subprocess.run([sys.executable, "-c", code], cwd=Path(store.root) / "roll-filtered",
+                             capture_output=True,
                              text=True, timeout=120, env={**os.environ, "PYTHONWARNINGS": "ignore"})
         assert out.returncode == 0, out.stderr
-        m = store.manifest("roll@v2")
+        m = store.manifest("roll-filtered@v1")
         want = m.rows if "per_episode" not in block else m.episodes
         assert int(out.stdout.split()[-1]) == want
 

@@ -49,9 +49,12 @@ def test_filter_keeps_what_the_predicate_says_and_shares_whole_files(store):
     index = store.episodes("roll@v1").to_pandas()
     first_file = set(index.loc[index["file"] == 0, "episode_id"])
     new = filter_version(store, "roll@v1", f"episode_id <= {max(first_file)} and length >= 1")
-    assert new == "roll@v2" and validate(store, new) == []
+    assert new == "roll-filtered@v1" and validate(store, new) == []   # its own name by default
+    assert store.resolve("roll") == store.resolve("roll@v1")           # a bare name keeps meaning the source
     m, src = store.manifest(new), store.manifest("roll@v1")
-    assert m.files == [src.files[0]] and m.parents == []            # shared, nothing written
+    assert m.files == [src.files[0]] and m.parents == []            # shared (linked), nothing written
+    same = filter_version(store, "roll@v1", f"episode_id <= {max(first_file)}", as_name="roll")
+    assert same == "roll@v2" and store.manifest(same).files == [src.files[0]]   # asked for: the next version
     assert m.provenance["operation"]["sources"] == ["roll@v1"] and store.lineage(new) == [new, "roll@v1"]
     assert same_rows(episode_rows(store, new), {k: v for k, v in episode_rows(store, "roll@v1").items()
                                                 if k in first_file})
@@ -155,9 +158,10 @@ def test_merged_statistics_equal_those_of_the_whole(store):
 def test_a_kill_before_the_manifest_leaves_no_version(store):
     r = cli("datasets", "filter", "roll@v1", "--where", "length > 150", "--store", store.root,
             crash="store:before-manifest")
-    assert r.returncode == -9 and store.versions("roll") == [1]
+    assert r.returncode == -9 and store.versions("roll-filtered") == []
     r = cli("datasets", "filter", "roll@v1", "--where", "length > 150", "--store", store.root)
-    assert r.returncode == 0 and r.stdout.strip() == "roll@v2" and validate(store, "roll@v2") == []
+    assert r.returncode == 0 and r.stdout.strip() == "roll-filtered@v1"
+    assert validate(store, "roll-filtered@v1") == [] and store.versions("roll") == [1]
 
 
 def test_commands_refuse_bad_input_in_one_line(store):

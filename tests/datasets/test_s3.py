@@ -192,8 +192,8 @@ def test_derived_versions_cards_and_streamed_windows_on_s3(bucket):
     for version in (kept, train, test, merged):
         assert validate(store, version) == [], version
     assert store.manifest(merged).episodes == 4 + 8
-    card = store.fs.open_input_file(f"{store.root}/roll/README-v2.md").read().decode()
-    assert card.startswith("# roll@v2")
+    card = store.fs.open_input_file(f"{store.root}/roll-filtered/README-v1.md").read().decode()
+    assert card.startswith("# roll-filtered@v1")
     stream = StreamingWindows.open(store, v, 4, 2, cache_mb=1)
     cols = store.read_arrays(v, ("episode_id", "state", "next_state", "action"))
     whole = SequenceWindows.build(cols["episode_id"], cols["state"], cols["next_state"], cols["action"], 4, 2)
