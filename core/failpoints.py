@@ -6,6 +6,10 @@ passes ``crash_point(NAME)``. Names are listed where they are passed (``before-r
 costs one dictionary lookup. The tests use it to prove that a run killed at any of these points
 recovers on its rerun to what an uninterrupted run produces.
 
+``SAFELANE_STOP_AT=NAME[:N]`` stops the process there instead (SIGSTOP), for a test that changes the
+world under a live process (fills its disk, runs ``datasets gc`` beside it) and then lets it go on
+with SIGCONT.
+
 With ``SAFELANE_CRASH_ONCE=FILE`` as well, the kill happens only in the first process to create
 ``FILE``: a Ray worker killed at a crash point is restarted and must then get past it.
 """
@@ -19,16 +23,18 @@ _passes: dict[str, int] = {}
 
 
 def crash_point(name: str) -> None:
-    """SIGKILL this process if ``SAFELANE_CRASH_AT`` names ``name`` and this is the chosen pass."""
-    spec = os.environ.get("SAFELANE_CRASH_AT")
-    if not spec:
-        return
-    target, _, nth = spec.rpartition(":") if spec.rpartition(":")[2].isdigit() else (spec, "", "1")
-    if target != name:
-        return
-    _passes[name] = _passes.get(name, 0) + 1
-    if _passes[name] == int(nth) and _first_to_claim(os.environ.get("SAFELANE_CRASH_ONCE")):
-        os.kill(os.getpid(), signal.SIGKILL)
+    """Kill (or stop) this process if ``SAFELANE_CRASH_AT`` (``SAFELANE_STOP_AT``) names this pass."""
+    for variable, sig in (("SAFELANE_CRASH_AT", signal.SIGKILL), ("SAFELANE_STOP_AT", signal.SIGSTOP)):
+        spec = os.environ.get(variable)
+        if not spec:
+            continue
+        target, _, nth = spec.rpartition(":") if spec.rpartition(":")[2].isdigit() else (spec, "", "1")
+        if target != name:
+            continue
+        key = f"{variable}:{name}"
+        _passes[key] = _passes.get(key, 0) + 1
+        if _passes[key] == int(nth) and _first_to_claim(os.environ.get("SAFELANE_CRASH_ONCE")):
+            os.kill(os.getpid(), sig)
 
 
 def _first_to_claim(marker: str | None) -> bool:

@@ -18,6 +18,8 @@ copying them.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import hashlib
 import json
 import os
@@ -94,6 +96,20 @@ def store_root(store: str | None) -> str:
 _INTENTS: dict[tuple[str, str], tuple[str, float]] = {}
 """(store location, dataset) -> (this process's intent file, when it was last renewed): one per
 process, whichever store object wrote the files or commits the version (:mod:`.intents`)."""
+
+
+@atexit.register
+def _end_abandoned_publishes() -> None:
+    """At exit, remove the intents of publishes this process began and never committed (a failure).
+
+    Local stores only: at interpreter shutdown an object store's client may be gone already, and an
+    intent left there goes stale after the grace period anyway.
+    """
+    for path, _ in list(_INTENTS.values()):
+        if os.path.isabs(path):
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+    _INTENTS.clear()
 
 
 class StoreError(SafelaneError):
@@ -325,7 +341,7 @@ class DatasetStore:
             return
         if os.path.islink(path):
             target = os.readlink(path)
-            state = "dangles" if not os.path.exists(path) else "points elsewhere"
+            state = "does not resolve" if not os.path.exists(path) else "is not the store's own file"
             raise StoreError(f"{what} {path} is a symbolic link (to {target}, which {state}); the store "
                              "holds only regular files: replace it with the file or remove it")
         real, root = os.path.realpath(path), os.path.realpath(self.root)

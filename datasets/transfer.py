@@ -5,7 +5,9 @@ must be able to validate it), oldest first. For each, the data files come first 
 episode index), each verified against its sha256 as it arrives (a file the destination already
 holds with the right bytes is not copied again), and the manifest last, created exactly at the
 source's ``name@vN``. An interrupted copy therefore leaves at most content-addressed files no
-manifest names, and a rerun copies only what is missing. A destination whose ``name@vN`` differs
+manifest names, and a rerun copies only what is missing. A file already at the destination counts
+only if its bytes match its sha256 (a version the destination holds is checked file by file too), so
+a copy repairs a corrupt file instead of keeping it. A destination whose ``name@vN`` differs
 from the source's is refused before anything is written. The destination writes the version's
 dataset card itself.
 """
@@ -54,11 +56,11 @@ def copy_version(src: DatasetStore, dst: DatasetStore, text: str) -> Transfer:
             raise StoreError(f"{version} exists in {dst.uri} with other content; nothing was copied")
     done = Transfer(str(ident))
     for version, manifest in chain:
+        for entry in manifest.files:     # a present version's files too: a corrupt one is repaired
+            _copy_file(src, dst, version.name, entry, done)
         if version in there:
             done.present.append(str(version))
             continue
-        for entry in manifest.files:
-            _copy_file(src, dst, version.name, entry, done)
         if not dst.commit_manifest(manifest) and dst.manifest(version).to_json() != manifest.to_json():
             raise StoreError(f"{version} was created in {dst.uri} by another writer during the copy")
         dst.write_card_or_warn(str(version))

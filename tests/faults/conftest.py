@@ -20,7 +20,7 @@ from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-MATRICES = ("crash", "tamper", "concurrent", "bad_input")
+MATRICES = ("crash", "tamper", "concurrent", "bad_input", "seams")
 _tally: dict[str, Counter] = {m: Counter() for m in MATRICES}
 
 
@@ -121,7 +121,8 @@ def read_json(path: Path):
 
 
 MODULE_MATRIX = {"test_crash_points": "crash", "test_tampering": "tamper",
-                 "test_concurrency": "concurrent", "test_bad_input": "bad_input"}
+                 "test_concurrency": "concurrent", "test_bad_input": "bad_input",
+                 "test_store_seams": "seams", "test_content_seams": "seams", "test_run_seams": "seams"}
 """Which matrix each test module's cases count toward."""
 
 
