@@ -43,6 +43,9 @@ OPTIONS_FILE = "config.yaml"
 """Where a command writes its effective options in its run directory (``--config`` replays them)."""
 MAX_CONFIG_BYTES = 1 << 20
 """Largest ``--config`` file read."""
+MAX_CONFIG_VALUES = 100_000
+"""Most values (scalars, lists and mappings, each alias counted every time it is used) a ``--config``
+file may expand to: a few hundred bytes of nested YAML aliases would otherwise expand to gigabytes."""
 _SEP = "\x1f"
 """Separator of field paths in argparse destinations (never in a field name)."""
 
@@ -272,9 +275,13 @@ def _list_of(parse: Callable[[str], Any]) -> Callable[[str], list[Any]]:
 
 
 def _json_object(text: str) -> dict[str, Any]:
+    from safelane.core.records import DuplicateKeyError, loads_json
+
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError:
+        value = loads_json(text)
+    except DuplicateKeyError as exc:
+        raise argparse.ArgumentTypeError(f"{exc} in {text!r}") from None
+    except (json.JSONDecodeError, RecursionError):
         raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}") from None
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}")
@@ -456,23 +463,77 @@ def _jsonable(value: Any) -> Any:
 # --- config files ----------------------------------------------------------------------------------
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
-    """A ``--config`` file (YAML, of which JSON is a subset) as a mapping; ConfigError if unreadable."""
+    """A ``--config`` file (YAML, of which JSON is a subset) as a mapping; ConfigError if unreadable.
+
+    The file is held to what the command line allows: a key named twice in one mapping, an integer
+    beyond 64 bits, a number that is not finite (``.inf``, ``.nan``) and more than
+    :data:`MAX_CONFIG_VALUES` values once aliases are expanded are each refused, naming the key.
+    """
     import yaml
 
     path = Path(path)
     try:
         if path.stat().st_size > MAX_CONFIG_BYTES:
             raise ConfigError(f"--config {path} is larger than {MAX_CONFIG_BYTES >> 20} MiB")
-        data = yaml.safe_load(path.read_bytes().decode("utf-8"))
+        data = yaml.load(path.read_bytes().decode("utf-8"), Loader=_strict_loader())  # noqa: S506 - safe
     except FileNotFoundError:
         raise ConfigError(f"--config {path} does not exist") from None
     except IsADirectoryError:
         raise ConfigError(f"--config {path} is a directory, not a config file") from None
+    except _DuplicateKey as exc:
+        raise ConfigError(f"--config {path}: {exc}") from None
     except (UnicodeDecodeError, yaml.YAMLError, RecursionError) as exc:
         raise ConfigError(f"--config {path} is not valid YAML ({type(exc).__name__})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"--config {path} must hold a mapping of options, got {type(data).__name__}")
+    problem = _value_problem(data, "", [MAX_CONFIG_VALUES])
+    if problem:
+        raise ConfigError(f"--config {path}: {problem}")
     return data
+
+
+class _DuplicateKey(ValueError):
+    """A mapping of a config file names a key twice."""
+
+
+@cache
+def _strict_loader() -> type:
+    """PyYAML's safe loader, refusing a key named twice in one mapping (merge keys ``<<`` aside)."""
+    import yaml
+
+    class StrictLoader(yaml.SafeLoader):
+        def construct_mapping(self, node, deep=False):  # noqa: ANN001, ANN202 - PyYAML's signature
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                if isinstance(key, typing.Hashable) and key in seen:
+                    raise _DuplicateKey(f"key {key!r} appears twice (line {key_node.start_mark.line + 1})")
+                seen.add(key)
+            return super().construct_mapping(node, deep)
+
+    return StrictLoader
+
+
+def _value_problem(value: Any, where: str, budget: list[int]) -> str | None:
+    """What the command line would refuse in a config file's value (None if nothing)."""
+    budget[0] -= 1
+    if budget[0] < 0:
+        return f"expands to more than {MAX_CONFIG_VALUES:,} values (nested YAML aliases?)"
+    name = where or "(top level)"
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return None
+    if isinstance(value, int):
+        return None if -(2**63) <= value < 2**63 else f"{name}: must fit in 64 bits, got {value}"
+    if isinstance(value, float):
+        return None if math.isfinite(value) else f"{name}: must be a finite number, got {value}"
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = _value_problem(item, f"{where}.{key}" if where else str(key), budget)
+        if found:
+            return found
+    return None
 
 
 def user_to_record(cls: type, data: dict[str, Any], where: str | Path, prefix: str = "") -> dict[str, Any]:

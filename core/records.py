@@ -23,6 +23,52 @@ T = TypeVar("T")
 
 MAX_JSON_BYTES = 64 << 20
 """Largest JSON file read (a bigger one is refused before it is read)."""
+INT64_RANGE = (-(2**63), 2**63)
+"""Integers a record may hold (``low <= n < high``), as on the command line: a bigger one is refused."""
+
+
+class DuplicateKeyError(ValueError):
+    """A JSON object names a key twice (Python's json keeps the last silently)."""
+
+
+def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise DuplicateKeyError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def loads_json(text: str | bytes, **kwargs: Any) -> Any:
+    """``json.loads`` that refuses an object naming a key twice (:class:`DuplicateKeyError`).
+
+    >>> loads_json('{"a": 1, "a": 2}')
+    Traceback (most recent call last):
+    ...
+    safelane.core.records.DuplicateKeyError: duplicate key 'a'
+    """
+    return json.loads(text, object_pairs_hook=_unique_pairs, **kwargs)
+
+
+def out_of_range(value: Any, path: str = "", budget: list[int] | None = None) -> str | None:
+    """The first place in parsed data holding an integer beyond 64 bits (``path: value``), else None.
+
+    >>> out_of_range({"a": [1, 2**70]})
+    'a.1'
+    """
+    budget = [1_000_000] if budget is None else budget
+    budget[0] -= 1
+    if budget[0] < 0:
+        return None  # the caller bounded the data's size already
+    if isinstance(value, int) and not isinstance(value, bool):
+        return path or "(top level)" if not INT64_RANGE[0] <= value < INT64_RANGE[1] else None
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = out_of_range(item, f"{path}.{key}" if path else str(key), budget)
+        if found:
+            return found
+    return None
 
 
 def read_json_file(path: str | Path, error: type[SafelaneError] = SafelaneError,
@@ -33,11 +79,13 @@ def read_json_file(path: str | Path, error: type[SafelaneError] = SafelaneError,
         if path.stat().st_size > MAX_JSON_BYTES:
             raise error(f"{path} is larger than {MAX_JSON_BYTES >> 20} MiB; not a safelane {what}")
         text = path.read_bytes().decode("utf-8")
-        return json.loads(text)
+        return loads_json(text)
     except FileNotFoundError:
         raise error(f"{path} does not exist") from None
     except IsADirectoryError:
         raise error(f"{path} is a directory, not a {what}") from None
+    except DuplicateKeyError as exc:
+        raise error(f"{path} is not a safelane {what}: {exc} (edited by hand?)") from None
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise error(f"{path} is not valid JSON ({type(exc).__name__}: truncated, binary or edited)"
                     ) from None
@@ -61,6 +109,9 @@ def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError]
     unknown = _unknown_keys(cls, data)
     if unknown:
         raise error(f"{where}: unknown field {unknown[0]!r}")
+    huge = out_of_range(data)
+    if huge:
+        raise error(f"{where}: {huge}: must fit in 64 bits")
     try:
         return _adapter(cls).validate_json(json.dumps(data, allow_nan=True), strict=True)
     except ValidationError as exc:

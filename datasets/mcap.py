@@ -28,6 +28,7 @@ are imported inside the functions that use them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -582,6 +583,66 @@ def _one_line(exc: BaseException) -> str:
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 """The bytes every MCAP file starts and ends with (MCAP specification, version 0)."""
+MAX_CHUNK_BYTES = 64 << 20
+"""Largest uncompressed chunk read (the exporter's are about 1 MiB): a chunk that claims more, or that
+decompresses to more, is refused before the memory is allocated."""
+MAX_EXPANSION = 64
+"""Most bytes all chunks together may decompress to, per byte of the file (the exporter's zstd files
+expand about 9x), plus one chunk: a small file cannot make the reader hold gigabytes."""
+CHUNK_COMPRESSIONS = ("", "zstd", "lz4")
+"""Chunk compressions read (the MCAP specification's)."""
+
+
+def _bounded_records(path: Path, stream: Any) -> Any:
+    """The file's records in order, chunks decompressed within :data:`MAX_CHUNK_BYTES` and the budget."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    size = path.stat().st_size
+    budget = MAX_EXPANSION * size + MAX_CHUNK_BYTES
+    reader = StreamReader(stream, validate_crcs=True, emit_chunks=True, record_size_limit=max(size, 1))
+    for number, record in enumerate(reader.records):
+        if not isinstance(record, Chunk):
+            yield record
+            continue
+        raw = _decompress(path, number, record, min(MAX_CHUNK_BYTES, budget))
+        budget -= len(raw)
+        yield from breakup_chunk(dataclasses.replace(record, compression="", data=raw), validate_crc=True)
+
+
+def _decompress(path: Path, number: int, chunk: Any, limit: int) -> bytes:
+    """A chunk's bytes, refused past ``limit`` or unless they are exactly the size its header claims."""
+    where = f"{path}: chunk record {number}"
+    if chunk.compression not in CHUNK_COMPRESSIONS:
+        raise McapFormatError(f"{where} uses compression {chunk.compression!r}, which this reader does not "
+                              f"read ({', '.join(c or 'none' for c in CHUNK_COMPRESSIONS)})")
+    if chunk.uncompressed_size > limit:
+        raise McapFormatError(f"{where} claims {chunk.uncompressed_size:,} bytes uncompressed, more than the "
+                              f"{limit:,} this reader accepts (MAX_CHUNK_BYTES, MAX_EXPANSION x the file)")
+    try:
+        if chunk.compression == "zstd":
+            import zstandard
+
+            reader = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True)
+            raw = bytearray()
+            while len(raw) <= limit:
+                piece = reader.read(1 << 20)
+                if not piece:
+                    break
+                raw += piece
+        elif chunk.compression == "lz4":
+            import lz4.frame
+
+            raw = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=limit + 1)
+        else:
+            raw = chunk.data
+    except Exception as exc:  # noqa: BLE001 - any decoder failure means a corrupt chunk
+        raise McapFormatError(f"{where} does not decompress ({_one_line(exc)})") from None
+    if len(raw) != chunk.uncompressed_size:
+        more = "more than" if len(raw) > chunk.uncompressed_size else ""
+        raise McapFormatError(f"{where} decompresses to {more} {len(raw):,} bytes, not the "
+                              f"{chunk.uncompressed_size:,} its header claims".replace("  ", " "))
+    return bytes(raw)
 
 
 def _read_file(path: Path) -> tuple[dict[int, Any], list[tuple[int, bytes]], dict[str, str] | None]:
@@ -592,7 +653,6 @@ def _read_file(path: Path) -> tuple[dict[int, Any], list[tuple[int, bytes]], dic
         ``(channel_id, data)`` in file order, and the ``safelane`` metadata (``None`` if absent).
     """
     from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
 
     schemas: dict[int, Any] = {}
     channels: dict[int, tuple[Any, Any]] = {}
@@ -601,7 +661,7 @@ def _read_file(path: Path) -> tuple[dict[int, Any], list[tuple[int, bytes]], dic
     metadata: dict[str, str] | None = None
     try:
         with open(path, "rb") as stream:
-            for record in StreamReader(stream, validate_crcs=True).records:
+            for record in _bounded_records(path, stream):
                 if isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):

@@ -40,7 +40,7 @@ from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError, first_line
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import fsync_path, pid_alive, sha256_file
-from safelane.core.records import MAX_JSON_BYTES, parse_record
+from safelane.core.records import MAX_JSON_BYTES, DuplicateKeyError, loads_json, parse_record
 
 from .card import card_markdown, card_paths, croissant_metadata
 from .episodes import (
@@ -226,7 +226,9 @@ class Manifest:
     def from_json(cls, text: str, where: str) -> Manifest:
         """Parse and check a manifest strictly; refuses newer major versions."""
         try:
-            data = json.loads(text)
+            data = loads_json(text)
+        except DuplicateKeyError as exc:
+            raise StoreError(f"{where}: manifest has a {exc} (edited by hand?)") from None
         except (json.JSONDecodeError, RecursionError):
             raise StoreError(f"{where}: manifest is not valid JSON (truncated or edited)") from None
         if isinstance(data, dict):
@@ -539,6 +541,7 @@ class DatasetStore:
                    episodes: list[int] | None = None) -> pa.Table:
         """The version (or the rows of some of its episodes) as one Arrow table, hashes verified first.
 
+        Each data file's episode index is read and verified as well (its sha256, rows and episodes).
         With ``episodes``, files whose episode index holds none of them are not read, and only the
         row groups whose ``episode_id`` statistics can hold a wanted id are decoded (collect writes
         whole episodes per row group), then rows are filtered; a wanted
@@ -548,8 +551,11 @@ class DatasetStore:
         wanted = None if episodes is None else sorted({int(e) for e in episodes})
         tables = []
         for entry in self.manifest(ident).files:
-            if wanted is not None and entry.index_sha256 is not None and not np.isin(
-                    self.file_index(ident, entry).column("episode_id").to_numpy(), wanted).any():
+            # Every file's index is verified too, wanted or not: a version `validate` calls broken is
+            # not read as if it were whole.
+            index = self.file_index(ident, entry) if entry.index_sha256 is not None and verify else None
+            if wanted is not None and index is not None and not np.isin(
+                    index.column("episode_id").to_numpy(), wanted).any():
                 continue  # its index says it holds none of them: not read at all
             data = self._verified(ident, entry) if verify else \
                 self.read_bytes(self.file_path(ident.name, entry))

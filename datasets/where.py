@@ -35,9 +35,11 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 FIELDS = tuple(name for name, _, _ in INDEX_FIELDS if name != "row_start")
 """Columns an expression may name."""
 _NUMBER = r"-?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
-_COMPARE = re.compile(rf"(\w+)\s*(==|!=|<=|>=|<|>)\s*({_NUMBER}|true|false)")
-_RANGE = re.compile(rf"(\w+)\s+in\s+({_NUMBER})\s*\.\.\s*({_NUMBER})")
-_FLAG = re.compile(r"(not\s+)?(\w+)")
+# ASCII only: Python's \d and float() read other scripts' digits (an Arabic-Indic 1 would count as 1,
+# while U+2212 MINUS is refused); an expression is written in the digits the index prints.
+_COMPARE = re.compile(rf"(\w+)\s*(==|!=|<=|>=|<|>)\s*({_NUMBER}|true|false)", re.ASCII)
+_RANGE = re.compile(rf"(\w+)\s+in\s+({_NUMBER})\s*\.\.\s*({_NUMBER})", re.ASCII)
+_FLAG = re.compile(r"(not\s+)?(\w+)", re.ASCII)
 _OPS = {"==": operator.eq, "!=": operator.ne, "<": operator.lt, "<=": operator.le, ">": operator.gt,
         ">=": operator.ge}
 

@@ -23,7 +23,7 @@ import torch
 from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.core.errors import SafelaneError
 from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
-from safelane.core.records import require_type
+from safelane.core.records import DuplicateKeyError, loads_json, out_of_range, require_type
 from safelane.rl.highway.config import HighwayConfig
 
 from .features import Normalizer
@@ -125,6 +125,7 @@ class FrozenPredictor:
         _require(meta, path, expect or {})
         cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"],
                               meta.get("risk_head", False), meta.get("modes", 1))
+        _check_tensors(tensors, cfg, meta, path)
         stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
         model = StatePredictor(cfg, stats, meta["sensing_range_m"], meta["dt_s"])
         try:
@@ -245,7 +246,9 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
     if METADATA_KEY not in header:
         raise ArtifactError(f"{path} has no safelane predictor metadata")
     try:
-        meta = json.loads(header[METADATA_KEY])
+        meta = loads_json(header[METADATA_KEY])
+    except DuplicateKeyError as exc:
+        raise ArtifactError(f"{path}: predictor metadata has a {exc}") from None
     except (json.JSONDecodeError, RecursionError):
         raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
     for name, tensor in tensors.items():
@@ -256,6 +259,46 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
     return meta, tensors, digest
 
 
+FIXED_BUFFERS: Final = ("dx_index", "dv_index", "step_s")
+"""Buffers the architecture alone determines (feature positions, horizon times): an artifact's must
+equal them exactly."""
+POSITIVE_BUFFERS: Final = ("state_std", "delta_std")
+"""Normalization scales: divided by, so each entry must be finite and > 0."""
+
+
+def _check_tensors(tensors: dict[str, torch.Tensor], cfg: PredictorConfig, meta: dict[str, Any],
+                   path: Path) -> None:
+    """Refuse tensors that do not make the recorded architecture, before any inference.
+
+    Names, dtypes and shapes must be those of a freshly built model of the metadata's architecture,
+    the fixed buffers must equal that model's, and the normalization scales must be positive. (The
+    sidecar only proves the file is the one that was written; this proves it is a predictor.)
+    """
+    n = len(FEATURE_NAMES)
+    placeholder = Normalizer(np.zeros(n, np.float32), np.ones(n, np.float32),
+                             np.ones((cfg.horizon, n), np.float32))
+    want = StatePredictor(cfg, placeholder, meta["sensing_range_m"], meta["dt_s"]).state_dict()
+    missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
+    if missing or extra:
+        what = f"lacks tensor {missing[0]!r}" if missing else \
+            f"has a tensor {extra[0]!r} the architecture lacks"
+        raise ArtifactError(f"{path} {what} ({cfg.cell}, hidden {cfg.hidden}, {cfg.layers} layer(s))")
+    for name, ref in want.items():
+        got = tensors[name]
+        if got.dtype != ref.dtype or tuple(got.shape) != tuple(ref.shape):
+            raise ArtifactError(f"{path}: tensor {name!r} is {str(got.dtype).removeprefix('torch.')} "
+                                f"{tuple(got.shape)}; the architecture needs "
+                                f"{str(ref.dtype).removeprefix('torch.')} {tuple(ref.shape)}")
+    for name in FIXED_BUFFERS:
+        if not torch.equal(tensors[name], want[name]):
+            raise ArtifactError(f"{path}: tensor {name!r} differs from the feature positions and horizon "
+                                "times the architecture fixes (edited or corrupt)")
+    for name in POSITIVE_BUFFERS:
+        if not bool((tensors[name] > 0).all()):
+            raise ArtifactError(f"{path}: normalization scale {name!r} has entries <= 0 (predictions "
+                                "would be NaN or infinite)")
+
+
 _REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers": int, "history": int,
                     "horizon": int, "feature_names": list, "action_names": list,
                     "sensing_range_m": (int, float), "dt_s": (int, float)}
@@ -264,6 +307,9 @@ _REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers":
 def _validate(meta: Any, path: Path) -> None:
     if not isinstance(meta, dict):
         raise ArtifactError(f"{path}: predictor metadata must be a JSON object")
+    huge = out_of_range(meta)
+    if huge:
+        raise ArtifactError(f"{path}: metadata {huge} must fit in 64 bits")
     for key, kind in _REQUIRED.items():
         if key not in meta:
             raise ArtifactError(f"{path}: metadata lacks {key!r}")

@@ -10,8 +10,10 @@ driver has every shard.
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 from typing import Any
 
@@ -53,7 +55,34 @@ class _Worker:
 def run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[[Any, Any], Any],
                tasks: Sequence[Any], on_result: Callable[[int, Any], None] | None,
                forward_env: Sequence[str]) -> list[Any]:
-    """Run ``work(state, task)`` for every task on ``backend.workers`` actors; results in task order."""
+    """Run ``work(state, task)`` for every task on ``backend.workers`` actors; results in task order.
+
+    While Ray runs, this process's standard output goes to standard error: Ray prints its own lines
+    (a worker that died, a task retried, a worker's prints) to standard output, where scripts read a
+    command's result (``collect`` prints the version id there, and only it).
+    """
+    with _stdout_to_stderr():
+        return _run_on_ray(backend, setup, work, tasks, on_result, forward_env)
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Send file descriptor 1 and ``sys.stdout`` to standard error (Ray's processes inherit it)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _run_on_ray(backend: BackendConfig, setup: Callable[[], Any], work: Callable[[Any, Any], Any],
+                tasks: Sequence[Any], on_result: Callable[[int, Any], None] | None,
+                forward_env: Sequence[str]) -> list[Any]:
     started = connect(backend)
     env = {**PINNED_THREADS, **{k: os.environ[k] for k in forward_env if k in os.environ}}
     worker = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_Worker)

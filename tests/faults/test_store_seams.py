@@ -348,8 +348,8 @@ def test_a_store_file_linked_outside_the_store_is_refused(store, tmp_path, what)
     r = cli("datasets", "validate", "d@v1", "--store", store)
     assert r.returncode == 1 and ("symbolic link" in r.stdout or "outside the store" in r.stdout), r.stdout
     reader = ("datasets", "episodes", "d@v1") if what == "index-file" else \
-        ("fit-rnn", "--dataset", "d@v1", "--history", "4", "--horizon", "2", "--max-epochs", "1", "--hidden", "8",
-         "--no-progress", "--run-dir", tmp_path / "fit")
+        ("fit-rnn", "--dataset", "d@v1", "--history", "4", "--horizon", "2", "--max-epochs", "1",
+         "--hidden", "8", "--no-progress", "--run-dir", tmp_path / "fit")
     line = assert_one_line_error(cli(*reader, "--store", store))
     assert "symbolic link" in line or "outside the store" in line
 
