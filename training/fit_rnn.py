@@ -588,31 +588,46 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
-                     out_dir: str | Path | None = None, memory_mb: float | None = None
-                     ) -> tuple[dict[str, Any], Path]:
+                     out_dir: str | Path | None = None, memory_mb: float | None = None,
+                     include_seen: bool = False) -> tuple[dict[str, Any], Path]:
     """Score an existing artifact on any dataset version and write the report.
 
     On the very version it was trained on (same manifest hash), or on a re-collection of its
     transitions (e.g. with oracle columns: same rows, episodes and statistics as that version, found
     in the same store), only the recorded test split is used, so the figures stay honest; on any
-    other version every window counts. With ``memory_mb`` below the version's in-memory size, the
+    other version, every episode the artifact did not train or validate on counts (:mod:`safelane.
+    predictor.overlap` finds those it did, in any version derived from its training data), or every
+    episode with ``include_seen``. With ``memory_mb`` below the version's in-memory size, the
     windows are streamed from its row groups and a seeded sample of whole episodes within the cap is
     scored (:mod:`.streamed_fit`).
     """
+    from safelane.predictor.overlap import training_overlap
+
     from .streamed_fit import should_stream
 
     predictor = FrozenPredictor.load(artifact)
     meta = predictor.metadata
+    resolved = str(store.resolve(dataset))
+    overlap = training_overlap(store, meta, resolved)
+    left_out = np.zeros(0, np.int64) if include_seen else overlap.seen
+    unseen = _unseen_note(overlap, include_seen)
     if should_stream(store, dataset, memory_mb):
-        data, index, split_name, extra = _streamed_report_data(store, dataset, meta, memory_mb)
+        data, index, split_name, extra = _streamed_report_data(store, dataset, meta, memory_mb, left_out,
+                                                               unseen)
     else:
         data = load_windows(store, dataset, meta["history"], meta["horizon"])
         split_name, extra = _report_split(store, meta, data.dataset, data.manifest_sha256), {}
-        index = np.arange(len(data.windows)) if split_name == "all" else \
+        index = np.flatnonzero(~np.isin(data.windows.window_episode, left_out)) if split_name == "all" else \
             data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
+    if split_name == "all":
+        split_name = unseen
+    if len(index) == 0 and len(left_out):
+        raise ConfigError(f"every episode of {resolved} with a window is one {artifact} was trained or "
+                          f"validated on (from {overlap.trained_on}); pass --include-seen to score them "
+                          "anyway")
     predictor.require(environment_expectations(data.highway))
     info = {"dataset": data.dataset, "split": split_name, "predictor": str(artifact),
-            "lineage": lineage(artifact), **extra}
+            "lineage": lineage(artifact), "training_overlap": overlap.record(), **extra}
     report = evaluate_windows(predictor, data, index, info)
     name = data.dataset.replace("@", "-")
     out = Path(out_dir) if out_dir is not None else Path(artifact).parent / f"report-{name}"
@@ -630,7 +645,22 @@ def _report_split(store: DatasetStore, meta: dict[str, Any], dataset: str, manif
     return "all"
 
 
-def _streamed_report_data(store: DatasetStore, dataset: str, meta: dict[str, Any], memory_mb: float):
+def _unseen_note(overlap, include_seen: bool) -> str:
+    """The report's ``split`` for a version other than the artifact's own."""
+    if not overlap.known:
+        return f"all (the artifact's training data {overlap.trained_on} is not in this store: its overlap " \
+               "with these episodes is unknown)"
+    if not len(overlap.seen):
+        return "all"  # none of them is one it trained or validated on (report.json's training_overlap)
+    if include_seen:
+        return f"all, including {len(overlap.seen)} of {overlap.episodes} episodes the artifact trained or " \
+               "validated on (--include-seen)"
+    return f"unseen: {overlap.episodes - len(overlap.seen)} of {overlap.episodes} episodes (the " \
+           f"{len(overlap.seen)} the artifact trained or validated on, from {overlap.trained_on}, left out)"
+
+
+def _streamed_report_data(store: DatasetStore, dataset: str, meta: dict[str, Any], memory_mb: float,
+                          left_out: np.ndarray, unseen: str):
     """The in-memory sample a streamed report scores, its index, split note and ``streamed`` record."""
     from .streamed_fit import highway_of, open_stream, scored_sample, stream_info
 
@@ -638,8 +668,12 @@ def _streamed_report_data(store: DatasetStore, dataset: str, meta: dict[str, Any
     ident = str(stream.ident)
     digest = hashlib.sha256(store.manifest(ident).to_json().encode()).hexdigest()
     split_name = _report_split(store, meta, ident, digest)
-    episodes = np.unique(stream.episode_id) if split_name == "all" else \
+    episodes = np.setdiff1d(np.unique(stream.episode_id), left_out) if split_name == "all" else \
         stream.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
+    if split_name == "all":
+        split_name = unseen
+    if len(episodes) == 0:
+        return None, np.zeros(0, np.int64), split_name, {}
     sample = scored_sample(stream, episodes, memory_mb, seed=int(meta.get("split_seed", 0)))
     windows = stream.materialize(sample.episodes)
     data = LoadedData(ident, digest, windows, highway_of(store, ident))

@@ -25,6 +25,9 @@ class PredictorReportOptions:
     memory_mb: float | None = None
     """A memory cap, MB: a version whose windows would exceed it in memory is streamed from its row
     groups, and a seeded sample of whole episodes within the cap is scored (the report says how many)."""
+    include_seen: bool = False
+    """Also score the episodes the artifact was trained or validated on, found in any version derived
+    from its training data (by default they are left out, and the report says how many)."""
 
 
 @dataclass(frozen=True)
@@ -44,7 +47,8 @@ def run_command(options: PredictorReportOptions, session: Session) -> ReportResu
     from .fit_rnn import predictor_report
 
     report, out = predictor_report(options.predictor, DatasetStore(store_root(options.store)),
-                                   options.dataset, options.out, memory_mb=options.memory_mb)
+                                   options.dataset, options.out, memory_mb=options.memory_mb,
+                                   include_seen=options.include_seen)
     return ReportResult(report, str(out))
 
 
@@ -64,6 +68,7 @@ COMMAND = Command(
     description="Evaluate an existing predictor artifact (and the persistence and constant-velocity "
                 "baselines) on a dataset version, e.g. rollouts of a different policy, and write "
                 "report.json, report.md and the PNGs. On the version it was trained on only its test "
-                "split is used.",
+                "split is used; on any other, episodes it trained or validated on (a filter, split or "
+                "merge of its data) are left out unless --include-seen.",
 )
 """``safelane predictor-report``."""
