@@ -571,10 +571,12 @@ def foxglove_layout() -> dict[str, Any]:
 
 def _one_line(exc: BaseException) -> str:
     """A library exception as one short line."""
-    from mcap.exceptions import EndOfFile, InvalidMagic
+    from mcap.exceptions import EndOfFile, InvalidMagic, RecordLengthLimitExceeded
 
     if isinstance(exc, InvalidMagic):
         return "not an MCAP file (bad magic bytes)"
+    if isinstance(exc, RecordLengthLimitExceeded):  # the limit is the file's size
+        return f"corrupt MCAP file ({str(exc).replace('exceeds limit', 'is longer than the file,')} bytes)"
     if isinstance(exc, (EndOfFile, struct.error)):  # struct.error: a short read of a fixed-size field
         return "the file ends early (truncated MCAP file)"
     text = " ".join(str(exc).split())[:200]

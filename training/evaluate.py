@@ -22,9 +22,10 @@ from typing import Literal
 import numpy as np
 
 from safelane.core.errors import ConfigError
-from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.fileio import write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.progress import progress_bar
+from safelane.core.rundirs import claim_run_dir
 from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
 from safelane.rl.agent.qnet import N_PARAMS
 from safelane.rl.agent.safety import HandcraftedSafety
@@ -252,7 +253,13 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     if not policies:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     default_out = Path(options.agent[0]) / "eval" if options.agent else Path("runs/eval-rule")
-    out = check_directory(Path(options.out) if options.out else default_out, "out")
+    with claim_run_dir(Path(options.out) if options.out else default_out, "evaluate", "out") as out:
+        return _evaluate_into(out, policies, options, session)
+
+
+def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOptions, session: Session
+                   ) -> EvaluateResult:
+    """Evaluate ``policies`` and write the report into the claimed directory ``out``."""
     cfg = options.evaluation
     per_density = cfg.episodes // len(cfg.traffic)
     if per_density * len(cfg.traffic) != cfg.episodes:

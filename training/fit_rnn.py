@@ -10,8 +10,10 @@ sibling and renamed, so an interrupted fit leaves the previous artifact of the r
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -27,6 +29,7 @@ from safelane.core.errors import ConfigError, SafelaneError, first_line
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.schema import ORACLE_COLUMNS
 from safelane.datasets.store import DatasetStore, StoreError, store_root
 from safelane.datasets.validate import oracle_value_problems
@@ -262,7 +265,10 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
     if cfg.fast_dev_run:
         with tempfile.TemporaryDirectory(prefix="safelane-smoke-") as scratch:
             return _fit(cfg, store, Path(scratch), progress, write=False, logger=logger)
-    return _fit(cfg, store, run_dir, progress, write=True, logger=logger)
+    # The processes of a ddp fit all run this command; rank 0 holds the directory and writes in it.
+    secondary = os.environ.get("LOCAL_RANK", "0") != "0" or os.environ.get("NODE_RANK", "0") != "0"
+    with contextlib.nullcontext(run_dir) if secondary else claim_run_dir(run_dir, "fit-rnn"):
+        return _fit(cfg, store, run_dir, progress, write=True, logger=logger)
 
 
 def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool,
@@ -631,7 +637,8 @@ def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
     report = evaluate_windows(predictor, data, index, info)
     name = data.dataset.replace("@", "-")
     out = Path(out_dir) if out_dir is not None else Path(artifact).parent / f"report-{name}"
-    write_report(report, out)
+    with claim_run_dir(out, "predictor-report", "out"):
+        write_report(report, out)
     return report, out
 
 

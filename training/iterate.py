@@ -26,6 +26,7 @@ from typing import Any, Literal
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.ids import check_name
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
@@ -102,7 +103,13 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
     highway = HighwayConfig()
     if cfg.from_predictor is not None:  # before anything is created
         FrozenPredictor.load(cfg.from_predictor, expect=environment_expectations(highway))
-    run_dir.mkdir(parents=True, exist_ok=True)
+    with claim_run_dir(run_dir, "iterate", "--run-dir"):
+        return _loop(cfg, run_dir, store, highway, progress, log, options, logger)
+
+
+def _loop(cfg: IterateConfig, run_dir: Path, store: DatasetStore, highway: HighwayConfig, progress: bool,
+          log: Callable[[str], None], options: str | None, logger: str) -> dict[str, Any]:
+    """The loop in its claimed run directory (:func:`iterate`)."""
     key = f"iterate:{run_dir.resolve()}"
     fixed = {k: v for k, v in asdict(cfg).items() if k != "iterations"}
     state = StageRecord(run_dir / STATE_FILE, LoopRecord, "config", fixed,

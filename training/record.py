@@ -17,8 +17,9 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from safelane.core.errors import ConfigError
-from safelane.core.fileio import check_directory, replace_atomically, write_text_atomic
+from safelane.core.fileio import replace_atomically, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
+from safelane.core.rundirs import claim_run_dir
 from safelane.core.scene import future_positions
 
 from .evaluate import NamedPolicy, load_agents, rule_policy
@@ -173,8 +174,12 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
     _check_writer(options.format)
     named, learned = _policy(options)
     default = Path(options.agent) / "videos" if options.policy == "agent" else Path("runs/videos-rule")
-    out = check_directory(Path(options.out) if options.out else default, "out")
-    out.mkdir(parents=True, exist_ok=True)
+    with claim_run_dir(Path(options.out) if options.out else default, "record", "out") as out:
+        return _record_into(out, named, learned, options, session)
+
+
+def _record_into(out: Path, named, learned, options: RecordOptions, session: Session) -> RecordResult:
+    """Render the episodes into the claimed directory ``out``."""
     files, steps, collisions = [], [], []
     for i in range(options.episodes):
         frames, n, collided = record_episode(named, learned, options.seed + i, options.traffic)

@@ -29,6 +29,7 @@ from typing import Any, Literal
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.store import DatasetStore
 
 from .backend import INLINE, BackendConfig, map_shards
@@ -140,8 +141,14 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
     ``agents/VARIANT``. ``OUT`` must then be on a filesystem the workers share.
     """
     out = check_directory(out, "--out")
+    with claim_run_dir(out, "reproduce", "--out"):
+        return _stages(cfg, out, progress, log, options, backend)
+
+
+def _stages(cfg: ReproduceConfig, out: Path, progress: bool, log: Callable[[str], None], options: str | None,
+            backend: BackendConfig) -> dict[str, Any]:
+    """Every stage in the claimed output directory (:func:`reproduce`)."""
     scale = cfg.resolved()
-    out.mkdir(parents=True, exist_ok=True)
     stages = StageRecord(out / STAGES_FILE, StagesRecord, "scale", asdict(scale),
                          "use a new --out, or the scale it was started with", {"done": {}})
     done = stages.data["done"]

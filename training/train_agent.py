@@ -33,6 +33,7 @@ from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.progress import progress_bar
 from safelane.core.records import parse_record, read_json_file
+from safelane.core.rundirs import claim_run_dir
 from safelane.rl.agent.ddqn import DDQNConfig
 from safelane.rl.agent.lagrangian import LagrangianConfig
 from safelane.rl.agent.learned_safety import LearnedSafetyConfig
@@ -456,7 +457,14 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
         options: the effective command options (YAML), written as ``config.yaml``.
         logger: ``csv`` (metrics.csv, evals.csv) or ``tensorboard`` (those and RUN_DIR/tensorboard/).
     """
-    run = Run(cfg, run_dir, resume, swap_predictor, options, logger)
+    if resume and not started(Path(run_dir)):
+        raise ConfigError(f"cannot resume {run_dir}: it does not exist (start the run without --resume)")
+    with claim_run_dir(run_dir, "train-agent"):
+        return _train(Run(cfg, run_dir, resume, swap_predictor, options, logger), cfg, progress, max_steps)
+
+
+def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | None) -> TrainSummary:
+    """Drive a run's trainer until it is done (or ``max_steps``), recording and checkpointing."""
     trainer = run.trainer
     total = cfg.episodes * cfg.num_seeds
     start_steps, start = trainer.counters["env_steps"].sum(), time.perf_counter()
@@ -494,7 +502,7 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
         final[int(row["agent"])] = row
     constraint = constraint_summary(run.episodes, cfg.lagrangian.cost_limit) \
         if cfg.safety == "lagrangian" and run.episodes else None
-    return TrainSummary(str(run_dir), trainer.counters["episodes_done"].tolist(), env_steps.tolist(),
+    return TrainSummary(str(run.dir), trainer.counters["episodes_done"].tolist(), env_steps.tolist(),
                         wall, float(env_steps.sum() - start_steps) / max(wall, 1e-9),
                         [final[k] for k in sorted(final)], constraint)
 

@@ -1,0 +1,112 @@
+"""Run directories have one owner: the command that made them, and one process at a time.
+
+A command that writes a run directory (``train-agent``, ``fit-rnn``, ``evaluate``, ``record``,
+``predictor-report``, ``iterate``, ``reproduce``) claims it with :func:`claim_run_dir` for as long as
+it works there:
+
+- **one process at a time**: an exclusive ``flock`` on ``RUN_DIR/.safelane.lock``. The kernel drops
+  the lock when its process ends, however it ends (a SIGKILL included), so a lock is never stale; a
+  second process is refused in one line naming the holder's process id. (``flock`` holds on local
+  filesystems; on NFS it depends on the mount.)
+- **one command**: ``RUN_DIR/.safelane-run.json`` records the command that made the directory. A
+  directory made by another command is refused (``fit-rnn --run-dir`` of a ``train-agent`` run would
+  overwrite its ``config.json``). A directory made before this record existed is recognised by the
+  files only its command writes (:data:`SIGNATURES`).
+
+A claim that fails, or whose command fails, leaves nothing behind that it made itself: bad input
+never creates a directory or a lock file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+from safelane.core.errors import ConfigError
+from safelane.core.fileio import check_directory, write_text_atomic
+
+LOCK_FILE = ".safelane.lock"
+"""The file whose ``flock`` a working command holds."""
+OWNER_FILE = ".safelane-run.json"
+"""The record of the command that made a run directory."""
+SIGNATURES: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("reproduce", ("stages.json",), ()),
+    ("iterate", ("iterate.json",), ()),
+    ("train-agent", ("checkpoint.json", "metrics.csv", "evals.csv"), ()),
+    ("fit-rnn", ("predictor.safetensors",), ()),
+    ("evaluate", ("evaluation.csv", "evaluation.md"), ()),
+    ("predictor-report", ("report.json",), ("predictor.safetensors",)),
+)
+"""(command, files any of which it alone writes, files whose presence means another command) for
+run directories made before :data:`OWNER_FILE` existed."""
+
+
+def owner_of(run_dir: Path) -> str | None:
+    """The command that made ``run_dir`` (its record, else its files), or None for a fresh directory."""
+    record = run_dir / OWNER_FILE
+    if record.is_file():
+        try:
+            command = json.loads(record.read_text()).get("command")
+        except (OSError, ValueError, AttributeError):
+            command = None
+        if not isinstance(command, str):
+            raise ConfigError(f"{record} is not a run-directory record (edited?); remove it to reclaim "
+                              f"{run_dir}")
+        return command
+    if not run_dir.is_dir():
+        return None
+    for command, signs, unless in SIGNATURES:
+        if any((run_dir / s).exists() for s in signs) and not any((run_dir / u).exists() for u in unless):
+            return command
+    return None
+
+
+@contextlib.contextmanager
+def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run directory") -> Iterator[Path]:
+    """Hold ``run_dir`` for ``command`` for the block; ConfigError (one line) if it cannot be had.
+
+    Refused: a path that is or lies below a file, a directory another process holds, and a directory
+    another command made. The directory is created if needed; if the block raises, what the claim
+    created (the directory, its lock and record) is removed again.
+    """
+    run_dir = check_directory(run_dir, what)
+    owner = owner_of(run_dir)
+    if owner not in (None, command):
+        raise ConfigError(f"{what} {run_dir} holds a run of {owner}; {command} makes its own: pick another "
+                          "directory")
+    created = [p for p in (run_dir, *run_dir.parents) if not p.exists()]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    made = [p for p in (run_dir / LOCK_FILE, run_dir / OWNER_FILE) if not p.exists()]
+    fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        _lock(fd, run_dir, what, command)
+        if owner is None:
+            write_text_atomic(run_dir / OWNER_FILE, json.dumps({"command": command, "format": 1}) + "\n")
+        yield run_dir
+    except BaseException:
+        for path in made:
+            path.unlink(missing_ok=True)
+        for directory in created:           # deepest first; only if nothing else was put there
+            with contextlib.suppress(OSError):
+                directory.rmdir()
+        raise
+    finally:
+        os.close(fd)                        # releases the lock
+
+
+def _lock(fd: int, run_dir: Path, what: str, command: str) -> None:
+    """Take the exclusive lock on ``fd`` without waiting, and write this process's id into it."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 64, 0).decode(errors="replace").split()
+        who = f"process {holder[0]}" if holder else "another process"
+        doing = f"safelane {holder[1]}" if len(holder) > 1 else "safelane"
+        raise ConfigError(f"{what} {run_dir} is in use by {who} ({doing}); wait for it to finish or pick "
+                          "another directory") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
