@@ -486,7 +486,9 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"--config {path} is not valid YAML ({type(exc).__name__})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"--config {path} must hold a mapping of options, got {type(data).__name__}")
-    problem = _value_problem(data, "", [MAX_CONFIG_VALUES])
+    from safelane.core.records import value_problem
+
+    problem = value_problem(data, finite=True, max_values=MAX_CONFIG_VALUES)
     if problem:
         raise ConfigError(f"--config {path}: {problem}")
     return data
@@ -514,26 +516,6 @@ def _strict_loader() -> type:
             return super().construct_mapping(node, deep)
 
     return StrictLoader
-
-
-def _value_problem(value: Any, where: str, budget: list[int]) -> str | None:
-    """What the command line would refuse in a config file's value (None if nothing)."""
-    budget[0] -= 1
-    if budget[0] < 0:
-        return f"expands to more than {MAX_CONFIG_VALUES:,} values (nested YAML aliases?)"
-    name = where or "(top level)"
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return None
-    if isinstance(value, int):
-        return None if -(2**63) <= value < 2**63 else f"{name}: must fit in 64 bits, got {value}"
-    if isinstance(value, float):
-        return None if math.isfinite(value) else f"{name}: must be a finite number, got {value}"
-    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
-    for key, item in items:
-        found = _value_problem(item, f"{where}.{key}" if where else str(key), budget)
-        if found:
-            return found
-    return None
 
 
 def user_to_record(cls: type, data: dict[str, Any], where: str | Path, prefix: str = "") -> dict[str, Any]:

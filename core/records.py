@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from collections.abc import Callable
 from functools import cache
@@ -51,21 +52,41 @@ def loads_json(text: str | bytes, **kwargs: Any) -> Any:
     return json.loads(text, object_pairs_hook=_unique_pairs, **kwargs)
 
 
-def out_of_range(value: Any, path: str = "", budget: list[int] | None = None) -> str | None:
-    """The first place in parsed data holding an integer beyond 64 bits (``path: value``), else None.
+def value_problem(value: Any, finite: bool = False, max_values: int | None = None) -> str | None:
+    """What the command line would refuse in parsed data (``place: problem``), else None.
 
-    >>> out_of_range({"a": [1, 2**70]})
-    'a.1'
+    Every integer must fit in 64 bits; with ``finite``, every float must be finite; with
+    ``max_values``, the data may hold at most that many values, each alias of a YAML file counted
+    every time it is used (so the walk itself stays bounded).
+
+    >>> value_problem({"a": [1, 2**70]})
+    'a.1: must fit in 64 bits, got 1180591620717411303424'
     """
-    budget = [1_000_000] if budget is None else budget
-    budget[0] -= 1
-    if budget[0] < 0:
-        return None  # the caller bounded the data's size already
-    if isinstance(value, int) and not isinstance(value, bool):
-        return path or "(top level)" if not INT64_RANGE[0] <= value < INT64_RANGE[1] else None
+    budget = [max_values] if max_values is not None else None
+    problem = _walk(value, finite, budget, "")
+    if problem is None and budget is not None and budget[0] < 0:
+        return f"expands to more than {max_values:,} values (nested YAML aliases?)"
+    return problem
+
+
+def _walk(value: Any, finite: bool, budget: list[int] | None, where: str) -> str | None:
+    if budget is not None:
+        budget[0] -= 1
+        if budget[0] < 0:
+            return None         # value_problem says so
+    name = where or "(top level)"
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return None
+    if isinstance(value, int):
+        fits = INT64_RANGE[0] <= value < INT64_RANGE[1]
+        return None if fits else f"{name}: must fit in 64 bits, got {value}"
+    if isinstance(value, float):
+        return None if not finite or math.isfinite(value) else f"{name}: must be a finite number, got {value}"
     items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
     for key, item in items:
-        found = out_of_range(item, f"{path}.{key}" if path else str(key), budget)
+        if budget is not None and budget[0] < 0:
+            return None
+        found = _walk(item, finite, budget, f"{where}.{key}" if where else str(key))
         if found:
             return found
     return None
@@ -109,9 +130,9 @@ def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError]
     unknown = _unknown_keys(cls, data)
     if unknown:
         raise error(f"{where}: unknown field {unknown[0]!r}")
-    huge = out_of_range(data)
-    if huge:
-        raise error(f"{where}: {huge}: must fit in 64 bits")
+    problem = value_problem(data)
+    if problem:
+        raise error(f"{where}: {problem}")
     try:
         return _adapter(cls).validate_json(json.dumps(data, allow_nan=True), strict=True)
     except ValidationError as exc:

@@ -23,7 +23,7 @@ import torch
 from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.core.errors import SafelaneError
 from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
-from safelane.core.records import DuplicateKeyError, loads_json, out_of_range, require_type
+from safelane.core.records import DuplicateKeyError, loads_json, require_type, value_problem
 from safelane.rl.highway.config import HighwayConfig
 
 from .features import Normalizer
@@ -307,9 +307,9 @@ _REQUIRED: Final = {"format_version": int, "cell": str, "hidden": int, "layers":
 def _validate(meta: Any, path: Path) -> None:
     if not isinstance(meta, dict):
         raise ArtifactError(f"{path}: predictor metadata must be a JSON object")
-    huge = out_of_range(meta)
-    if huge:
-        raise ArtifactError(f"{path}: metadata {huge} must fit in 64 bits")
+    problem = value_problem(meta)
+    if problem:
+        raise ArtifactError(f"{path}: metadata {problem}")
     for key, kind in _REQUIRED.items():
         if key not in meta:
             raise ArtifactError(f"{path}: metadata lacks {key!r}")
