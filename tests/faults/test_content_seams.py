@@ -235,7 +235,7 @@ def test_a_run_config_json_is_held_to_the_same_checks(tmp_path, edit):
     else:
         text = text.replace('"episodes": 2', '"episodes": 123456789012345678901234567890', 1)
     (run / "config.json").write_text(text)
-    line = assert_one_line_error(cli("evaluate", "--agent", run, "--episodes", "4", "--out", tmp_path / "e",
+    line = assert_one_line_error(cli("evaluate", "--agent", run, "--episodes", "5", "--out", tmp_path / "e",
                                      "--no-progress"))
     assert ("duplicate key 'episodes'" if edit == "duplicate-key" else "must fit in 64 bits") in line
 

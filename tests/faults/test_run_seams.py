@@ -34,7 +34,7 @@ def runs(tmp_path_factory) -> Path:
              ("collect", "--policy", "rule", "--episodes", "8", "--num-envs", "4", "--dataset", "d",
               "--store", w / "store", "--no-progress"),
              ("fit-rnn", "--dataset", "d@v1", "--store", w / "store", "--run-dir", w / "fit", *FIT),
-             ("evaluate", "--agent", w / "agent", "--episodes", "4", "--out", w / "eval", "--no-progress")]
+             ("evaluate", "--agent", w / "agent", "--episodes", "5", "--out", w / "eval", "--no-progress")]
     for args in steps:
         r = cli(*args)
         assert r.returncode == 0, (args, r.stderr)
@@ -66,7 +66,7 @@ def test_a_second_resume_of_a_working_run_is_refused_in_one_line(world):
 
 def evaluates(world: Path) -> bool:
     """Whether the world's agent still evaluates."""
-    r = cli("evaluate", "--agent", world / "agent", "--episodes", "4", "--out", world / "eval2",
+    r = cli("evaluate", "--agent", world / "agent", "--episodes", "5", "--out", world / "eval2",
             "--no-progress")
     assert r.returncode == 0, r.stderr
     return True
@@ -115,9 +115,9 @@ INTRUDERS = {  # name -> (the intruding command line, the directory of the world
                             "{w}/agent", *FIT), "agent"),
     "train-into-fit": ((*TRAIN, "--run-dir", "{w}/fit"), "fit"),
     "train-into-eval": ((*TRAIN, "--run-dir", "{w}/eval"), "eval"),
-    "evaluate-into-agent": (("evaluate", "--policy", "rule", "--episodes", "4", "--out", "{w}/agent",
+    "evaluate-into-agent": (("evaluate", "--policy", "rule", "--episodes", "5", "--out", "{w}/agent",
                              "--no-progress"), "agent"),
-    "evaluate-into-fit": (("evaluate", "--policy", "rule", "--episodes", "4", "--out", "{w}/fit",
+    "evaluate-into-fit": (("evaluate", "--policy", "rule", "--episodes", "5", "--out", "{w}/fit",
                            "--no-progress"), "fit"),
     "report-into-fit": (("predictor-report", "--predictor", "{w}/fit/predictor.safetensors", "--dataset",
                          "d@v1", "--store", "{w}/store", "--out", "{w}/fit"), "fit"),
