@@ -69,8 +69,9 @@ def test_a_push_killed_midway_resumes_copying_only_what_is_missing(bucket, tmp_p
     assert dst.versions("roll") == [1]                 # v1 committed; v2's file arrived, its manifest not
     done = copy_version(src, dst, top)
     assert done.present == ["roll@v1"] and done.copied == ["roll@v2", "roll@v3"]
-    # v2 names files 1-2 (both there: v2's own arrived before the kill), v3 names 1-3: only 3 is sent
-    assert done.files_copied == 1 and done.files_present == 2 + 2
+    # v1's file 1 is verified where it is (a version the destination holds is checked too), v2 names
+    # files 1-2 (both there: v2's own arrived before the kill), v3 names 1-3: only 3 is sent
+    assert done.files_copied == 1 and done.files_present == 1 + 2 + 2
     assert validate(dst, top) == []
 
 

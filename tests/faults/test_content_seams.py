@@ -123,13 +123,19 @@ def run_measured(*args, timeout: float = 300) -> tuple[subprocess.CompletedProce
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), usage.ru_maxrss / 1024
 
 
-BOMB = "".join(f"{chr(97 + i)}: &{chr(97 + i)} [" + ",".join([f"*{chr(96 + i)}"] * 10 if i else ["1"] * 10)
-               + "]\n" for i in range(9))
+def _level(i: int) -> str:
+    return f"&{chr(97 + i)} [" + ",".join([f"*{chr(96 + i)}"] * 10 if i else ["5"] * 10) + "]"
+
+
+BOMB = "".join(f"{chr(97 + i)}: {_level(i)}\n" for i in range(9))
+"""Nine levels of ten aliases each: 10^9 values from 330 bytes, at the top level."""
+BOMB_IN_LIST = "traffic:\n" + "".join(f"  - {_level(i)}\n" for i in range(9))
+"""The same inside a list option the command knows (the code before the fix grew past 1.2 GB in 30 s)."""
 
 
 @pytest.mark.parametrize("where", ["top", "list-option"])
 def test_a_yaml_alias_bomb_is_refused_in_bounded_memory_and_time(tmp_path, where):
-    text = BOMB if where == "top" else BOMB.replace("i: &i", "traffic: &traffic")
+    text = BOMB if where == "top" else BOMB_IN_LIST
     (tmp_path / "bomb.yaml").write_text(text)
     assert len(text) < 500
     r, peak = run_measured("evaluate", "--policy", "rule", "--config", tmp_path / "bomb.yaml", "--out",
