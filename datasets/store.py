@@ -18,14 +18,11 @@ copying them.
 
 from __future__ import annotations
 
-import atexit
-import contextlib
 import hashlib
 import json
 import os
 import re
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,18 +48,9 @@ from .episodes import (
     index_summary,
     with_file_column,
 )
+from .errors import StoreError
 from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
-from .intents import (
-    ASIDE_DIR,
-    HOST_TAG,
-    INTENT_DIR,
-    RENEW_S,
-    alive_here,
-    aside_name,
-    is_live,
-    owned_name,
-    set_aside_origin,
-)
+from .intents import HOST_TAG, PublishIntents, owned_name
 from .objectstore import ObjectStoreError, create_exclusive, open_root
 from .schema import (
     ADDED_IN_2_2,
@@ -91,29 +79,6 @@ DEFAULT_STORE = "data"
 def store_root(store: str | None) -> str:
     """``store``, else $SAFELANE_STORE, else ./data."""
     return store or os.environ.get("SAFELANE_STORE") or DEFAULT_STORE
-
-
-_INTENTS: dict[tuple[str, str], tuple[str, float]] = {}
-"""(store location, dataset) -> (this process's intent file, when it was last renewed): one per
-process, whichever store object wrote the files or commits the version (:mod:`.intents`)."""
-
-
-@atexit.register
-def _end_abandoned_publishes() -> None:
-    """At exit, remove the intents of publishes this process began and never committed (a failure).
-
-    Local stores only: at interpreter shutdown an object store's client may be gone already, and an
-    intent left there goes stale after the grace period anyway.
-    """
-    for path, _ in list(_INTENTS.values()):
-        if os.path.isabs(path):
-            with contextlib.suppress(OSError):
-                os.unlink(path)
-    _INTENTS.clear()
-
-
-class StoreError(SafelaneError):
-    """A dataset is unknown, corrupt, or the store cannot do what was asked."""
 
 
 def arrow_schema(oracle: bool = False) -> pa.Schema:
@@ -241,8 +206,12 @@ class Manifest:
         return parse_record(cls, data, f"{where}: manifest", StoreError)
 
 
-class DatasetStore:
-    """A store of versioned rollout datasets rooted at a local path or a ``pyarrow.fs`` URI."""
+class DatasetStore(PublishIntents):
+    """A store of versioned rollout datasets rooted at a local path or a ``pyarrow.fs`` URI.
+
+    What ``datasets gc`` needs of publishes in progress (intents, files set aside) is inherited
+    from :class:`.intents.PublishIntents`.
+    """
 
     def __init__(self, root: str | os.PathLike) -> None:
         try:
@@ -707,95 +676,6 @@ class DatasetStore:
         if self.local and self.holds(path, digest):
             return
         self._write_durably(path, data)
-
-    # --- publishes in progress (datasets gc, :mod:`.intents`) ---------------------------------------
-    def begin_publish(self, name: str) -> None:
-        """Leave (or renew) this process's intent to publish in dataset ``name``, before writing a file."""
-        now = time.monotonic()
-        held = _INTENTS.get((self.location, name))
-        if held is not None:
-            path, renewed = held
-            if self.local:
-                try:
-                    os.utime(path)
-                    return
-                except FileNotFoundError:   # removed by hand: leave it again
-                    pass
-            elif now - renewed < RENEW_S:
-                return
-        else:
-            path = f"{self._dir(name)}/{INTENT_DIR}/{owned_name('.json')}"
-        self._local_dirs(name, INTENT_DIR, "tmp")
-        record = {"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time()}
-        self._write_durably(path, json.dumps(record).encode())
-        _INTENTS[(self.location, name)] = (path, now)
-
-    def end_publish(self, name: str) -> None:
-        """Remove this process's intent in ``name`` (after its commit, or to abandon its files).
-
-        One intent stands for every file this process wrote into ``name`` since it was left: a
-        process that publishes into one dataset from several threads at once must end it only after
-        the last commit.
-        """
-        held = _INTENTS.pop((self.location, name), None)
-        if held is not None:
-            try:
-                self.remove(held[0])
-            except StoreError as exc:   # a stale intent is harmless: gc drops it once its writer is gone
-                sys.stderr.write(f"warning: {first_line(exc)}\n")
-
-    def live_publishes(self, name: str, grace_s: float) -> list[str]:
-        """Intents in ``name`` that still stand (:func:`.intents.is_live`); stale ones are removed."""
-        where = f"{self._dir(name)}/{INTENT_DIR}"
-        if not self._exists(where):
-            return []
-        live = []
-        for info in self._list(where):
-            age = time.time() - info.mtime.timestamp() if info.mtime is not None else 0.0
-            if is_live(info.base_name, age, grace_s):
-                live.append(info.base_name)
-            elif info.type == pafs.FileType.File:
-                self.remove(info.path)
-        return live
-
-    def set_aside(self, name: str, path: str, relative: str) -> str | None:
-        """Move a file gc would delete into ``<name>/gc/`` (None if it is gone already)."""
-        self._local_dirs(name, ASIDE_DIR)
-        aside = f"{self._dir(name)}/{ASIDE_DIR}/{aside_name(*relative.split('/', 1))}"
-        try:
-            self.fs.move(path, aside)
-        except FileNotFoundError:
-            return None
-        except OSError as exc:
-            raise StoreError(f"store {self.uri}: cannot move {path} aside ({first_line(exc)})") from None
-        return aside
-
-    def put_back(self, name: str, aside: str, relative: str) -> None:
-        """Return a set-aside file to ``<name>/<relative>`` (dropped if that place holds a file again)."""
-        target = f"{self._dir(name)}/{relative}"
-        try:
-            if self._exists(target):
-                self.fs.delete_file(aside)
-            else:
-                self.fs.move(aside, target)
-        except FileNotFoundError:
-            pass
-        except OSError as exc:
-            raise StoreError(f"store {self.uri}: cannot put {target} back from {aside} "
-                             f"({first_line(exc)}); move it back by hand") from None
-
-    def put_back_abandoned(self, name: str) -> int:
-        """Put back every file a gc that no longer runs set aside (it died before its second look)."""
-        where = f"{self._dir(name)}/{ASIDE_DIR}"
-        if not self._exists(where):
-            return 0
-        count = 0
-        for info in self._list(where):
-            origin = set_aside_origin(info.base_name)
-            if origin is not None and alive_here(info.base_name) is not True:
-                self.put_back(name, info.path, origin)
-                count += 1
-        return count
 
     # --- housekeeping (gc) ----------------------------------------------------------------------
     def exists(self, path: str) -> bool:
