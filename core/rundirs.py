@@ -4,9 +4,10 @@ A command that writes a run directory (``train-agent``, ``fit-rnn``, ``evaluate`
 ``predictor-report``, ``iterate``, ``reproduce``) claims it with :func:`claim_run_dir` for as long as
 it works there:
 
-- **one process at a time**: an exclusive ``flock`` on ``RUN_DIR/.safelane.lock``. The kernel drops
-  the lock when its process ends, however it ends (a SIGKILL included), so a lock is never stale; a
-  second process is refused in one line naming the holder's process id. (``flock`` holds on local
+- **one process at a time**: an exclusive ``flock`` on ``RUN_DIR/.safelane.lock`` (an empty file,
+  never written: a refused command changes nothing). The kernel drops the lock when its process
+  ends, however it ends (a SIGKILL included), so a lock is never stale; a second process is refused
+  in one line naming the holder's process id (from ``/proc/locks``). (``flock`` holds on local
   filesystems; on NFS it depends on the mount.)
 - **one command**: ``RUN_DIR/.safelane-run.json`` records the command that made the directory. A
   directory made by another command is refused (``fit-rnn --run-dir`` of a ``train-agent`` run would
@@ -83,7 +84,7 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
     made = [p for p in (run_dir / LOCK_FILE, run_dir / OWNER_FILE) if not p.exists()]
     fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        _lock(fd, run_dir, what, command)
+        _lock(fd, run_dir, what)
         if owner is None:
             write_text_atomic(run_dir / OWNER_FILE, json.dumps({"command": command, "format": 1}) + "\n")
         yield run_dir
@@ -98,15 +99,41 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
         os.close(fd)                        # releases the lock
 
 
-def _lock(fd: int, run_dir: Path, what: str, command: str) -> None:
-    """Take the exclusive lock on ``fd`` without waiting, and write this process's id into it."""
+def _lock(fd: int, run_dir: Path, what: str) -> None:
+    """Take the exclusive lock on ``fd`` without waiting; ConfigError naming the holder if it is taken.
+
+    Nothing is written into the lock file (a refused command changes no file): the holder is found
+    in the kernel's table of locks, ``/proc/locks``.
+    """
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        holder = os.pread(fd, 64, 0).decode(errors="replace").split()
-        who = f"process {holder[0]}" if holder else "another process"
-        doing = f"safelane {holder[1]}" if len(holder) > 1 else "safelane"
-        raise ConfigError(f"{what} {run_dir} is in use by {who} ({doing}); wait for it to finish or pick "
-                          "another directory") from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
+        pid = _flock_holder(os.fstat(fd).st_ino)
+        who = f"process {pid}" if pid is not None else "another process"
+        raise ConfigError(f"{what} {run_dir} is in use by {who}{_command_of(pid)}; wait for it to finish or "
+                          "pick another directory") from None
+
+
+def _flock_holder(inode: int) -> int | None:
+    """The process holding a ``flock`` on the file with this inode (Linux ``/proc/locks``), if found."""
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:  # "1: FLOCK  ADVISORY  WRITE 4242 08:01:1234567 0 EOF"
+        fields = line.split()
+        if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5].rsplit(":", 1)[-1] == str(inode):
+            return int(fields[4]) if fields[4].isdigit() else None
+    return None
+
+
+def _command_of(pid: int | None) -> str:
+    """`` (safelane COMMAND)`` for a safelane process, else ``""``."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except (OSError, TypeError):
+        return ""
+    for i, arg in enumerate(argv):
+        if arg.endswith(("cli.py", "safelane")) and i + 1 < len(argv) and argv[i + 1]:
+            return f" (safelane {argv[i + 1]})"
+    return ""

@@ -71,6 +71,11 @@ MANIFEST_FORMAT = "1.0"
 """Version of the manifest layout; readers refuse a newer major version."""
 ROW_GROUP_ROWS = 65_536
 """Target rows per Parquet row group (groups end on episode boundaries)."""
+PARQUET_MAX_EXPANSION = 64
+"""Most bytes a store file's row groups may claim uncompressed, per byte of the file, plus
+:data:`PARQUET_SLACK_BYTES` (rollout files claim about 3x, indexes less): a crafted file claiming more
+is refused before it is decoded."""
+PARQUET_SLACK_BYTES = 64 << 20
 
 DEFAULT_STORE = "data"
 """Store root when neither --store nor SAFELANE_STORE is given."""
@@ -420,7 +425,10 @@ class DatasetStore(PublishIntents):
                              "`datasets validate`")
         try:
             with pq.ParquetFile(pa.BufferReader(data)) as parquet:
+                _check_claimed_size(parquet, len(data), where)
                 index = parquet.read()
+        except StoreError:
+            raise
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise StoreError(f"{where} is not a readable Parquet file ({exc})") from None
         problems = index_problems(index, entry.rows, entry.episodes)
@@ -573,8 +581,11 @@ class DatasetStore(PublishIntents):
 
         try:
             with pq.ParquetFile(pa.BufferReader(data)) as parquet:
+                _check_claimed_size(parquet, len(data), where)
                 table = parquet.read() if episodes is None else _read_episodes(parquet, episodes)
 
+        except StoreError:
+            raise
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
         table = upgrade_table(table)
@@ -865,6 +876,16 @@ class DatasetStore(PublishIntents):
                     self.fs.delete_file(info.path)
                 except FileNotFoundError:  # another publisher cleaned it first
                     pass
+
+
+def _check_claimed_size(parquet: pq.ParquetFile, size: int, where: str) -> None:
+    """Refuse a Parquet file whose row groups claim more than :data:`PARQUET_MAX_EXPANSION` x its size."""
+    meta = parquet.metadata
+    claimed = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
+    if claimed > PARQUET_MAX_EXPANSION * size + PARQUET_SLACK_BYTES:
+        raise StoreError(f"{where}: its row groups claim {claimed:,} bytes uncompressed, more than "
+                         f"{PARQUET_MAX_EXPANSION}x its {size:,} bytes (crafted or corrupt); refused before "
+                         "decoding")
 
 
 def _kind_of(path: str) -> str:

@@ -42,7 +42,7 @@ def test_a_held_directory_is_refused_naming_its_holder(tmp_path):
         "    print('held', flush=True); time.sleep(60)")], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(ConfigError, match=f"in use by process {holder.pid} \\(safelane train-agent\\)"):
+        with pytest.raises(ConfigError, match=f"in use by process {holder.pid}; wait for it"):
             with claim_run_dir(run, "train-agent"):
                 pass
     finally:
@@ -50,6 +50,7 @@ def test_a_held_directory_is_refused_naming_its_holder(tmp_path):
         holder.wait()
     with claim_run_dir(run, "train-agent"):          # the kernel dropped the dead holder's lock
         pass
+    assert (run / LOCK_FILE).read_bytes() == b""      # never written: a refused claim changes no file
 
 
 def test_a_failed_command_leaves_nothing_it_created(tmp_path):

@@ -201,6 +201,41 @@ def test_a_crafted_mcap_chunk_is_refused_in_bounded_memory(world, tmp_path, dama
     assert not (tmp_path / "s").exists() or not list((tmp_path / "s").rglob("*.json"))
 
 
+@pytest.mark.parametrize("which", ["data-file", "episode-index"])
+def test_a_parquet_file_claiming_a_huge_expansion_is_refused_before_decoding(world, tmp_path, which):
+    """A zstd column of 20 M zeros: a few KB on disk, 160 MB claimed; the manifest made to match."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    store = tmp_path / "store"
+    shutil.copytree(world / "store", store)
+    manifest_path = store / "d" / "manifests" / "v1.json"
+    manifest = json.loads(manifest_path.read_text())
+    sink = pa.BufferOutputStream()
+    pq.write_table(pa.table({"episode_id": np.zeros(20_000_000, np.int64)}), sink, compression="zstd")
+    bomb = sink.getvalue().to_pybytes()
+    digest = hashlib.sha256(bomb).hexdigest()
+    entry = manifest["files"][0]
+    if which == "data-file":
+        (store / "d" / entry["path"]).unlink()
+        entry.update(path=f"files/{digest}.parquet", sha256=digest, bytes=len(bomb))
+        (store / "d" / entry["path"]).write_bytes(bomb)
+        reader = ("fit-rnn", "--dataset", "d@v1", "--run-dir", tmp_path / "fit", *FIT)
+    else:
+        entry["index_sha256"] = digest
+        (store / "d" / "index" / f"{digest}.parquet").write_bytes(bomb)
+        reader = ("datasets", "episodes", "d@v1")
+    manifest_path.write_text(json.dumps(manifest))
+    assert len(bomb) < 1 << 20
+    r, peak = run_measured(*reader, "--store", store)
+    line = assert_one_line_error(r)
+    assert "claim" in line and "uncompressed" in line, line
+    assert peak < 600, peak
+    r = cli("datasets", "validate", "d@v1", "--store", store)
+    assert r.returncode == 1 and "uncompressed" in r.stdout
+
+
 def test_the_exporters_mcap_still_imports(world, tmp_path):
     r = cli("datasets", "import-mcap", world / "drive.mcap", "--dataset", "imp", "--store", tmp_path / "s")
     assert r.returncode == 0, r.stderr

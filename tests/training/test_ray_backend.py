@@ -71,8 +71,9 @@ def test_a_worker_that_keeps_dying_fails_the_collect_and_publishes_nothing(tmp_p
     monkeypatch.setenv("SAFELANE_CRASH_AT", "collect:shard")
     result = run_cli(*COLLECT, "--policy", "rule", "--store", tmp_path / "s", "--backend", "ray",
                      "--workers", "1")
-    assert result.returncode != 0
-    assert "died" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert result.returncode != 0 and result.stdout == ""
+    # Ray's own lines about the deaths come first on stderr (never on stdout); the error is one line
+    assert "Ray worker died" in result.stderr.strip().splitlines()[-1]
     assert DatasetStore(tmp_path / "s").versions("r") == []
 
 
