@@ -72,10 +72,15 @@ MANIFEST_FORMAT = "1.0"
 ROW_GROUP_ROWS = 65_536
 """Target rows per Parquet row group (groups end on episode boundaries)."""
 PARQUET_MAX_EXPANSION = 64
-"""Most bytes a store file's row groups may claim uncompressed, per byte of the file, plus
-:data:`PARQUET_SLACK_BYTES` (rollout files claim about 3x, indexes less): a crafted file claiming more
-is refused before it is decoded."""
+"""Most a store file's row groups may hold per byte of the file, in claimed uncompressed bytes and in
+values (every list element counted), plus the slack below: rollout files hold about 3 bytes
+and 1 value per byte, and a crafted file of a few KB that decodes to gigabytes (run-length encoded
+zeros) is refused before it is decoded."""
 PARQUET_SLACK_BYTES = 64 << 20
+"""Claimed bytes allowed beyond :data:`PARQUET_MAX_EXPANSION` x the file's size."""
+PARQUET_SLACK_VALUES = 1 << 20
+"""Values allowed beyond :data:`PARQUET_MAX_EXPANSION` x the file's size (a value decodes to at most 8
+bytes here, so a file decodes to at most about 512 bytes per byte plus 8 MB)."""
 
 DEFAULT_STORE = "data"
 """Store root when neither --store nor SAFELANE_STORE is given."""
@@ -881,11 +886,14 @@ class DatasetStore(PublishIntents):
 def _check_claimed_size(parquet: pq.ParquetFile, size: int, where: str) -> None:
     """Refuse a Parquet file whose row groups claim more than :data:`PARQUET_MAX_EXPANSION` x its size."""
     meta = parquet.metadata
-    claimed = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
-    if claimed > PARQUET_MAX_EXPANSION * size + PARQUET_SLACK_BYTES:
-        raise StoreError(f"{where}: its row groups claim {claimed:,} bytes uncompressed, more than "
-                         f"{PARQUET_MAX_EXPANSION}x its {size:,} bytes (crafted or corrupt); refused before "
-                         "decoding")
+    groups = [meta.row_group(i) for i in range(meta.num_row_groups)]
+    claimed = sum(g.total_byte_size for g in groups)
+    values = sum(g.column(j).num_values for g in groups for j in range(g.num_columns))
+    if claimed > PARQUET_MAX_EXPANSION * size + PARQUET_SLACK_BYTES or \
+            values > PARQUET_MAX_EXPANSION * size + PARQUET_SLACK_VALUES:
+        raise StoreError(f"{where}: its row groups claim {claimed:,} bytes and {values:,} values "
+                         f"uncompressed, more than {PARQUET_MAX_EXPANSION}x its {size:,} bytes (crafted or "
+                         "corrupt); refused before decoding")
 
 
 def _kind_of(path: str) -> str:
