@@ -141,8 +141,11 @@ class PublishIntents:
             except StoreError as exc:   # a stale intent is harmless: gc drops it once its writer is gone
                 sys.stderr.write(f"warning: {first_line(exc)}\n")
 
-    def live_publishes(self, name: str, grace_s: float) -> list[str]:
-        """Intents in ``name`` that still stand (:func:`.intents.is_live`); stale ones are removed."""
+    def live_publishes(self, name: str, grace_s: float, remove_stale: bool = True) -> list[str]:
+        """Intents in ``name`` that still stand (:func:`is_live`).
+
+        Stale ones are removed, unless ``remove_stale`` is False (a dry run removes nothing).
+        """
         where = f"{self._dir(name)}/{INTENT_DIR}"
         if not self._exists(where):
             return []
@@ -151,7 +154,7 @@ class PublishIntents:
             age = time.time() - info.mtime.timestamp() if info.mtime is not None else 0.0
             if is_live(info.base_name, age, grace_s):
                 live.append(info.base_name)
-            elif info.type == pafs.FileType.File:
+            elif remove_stale and info.type == pafs.FileType.File:
                 self.remove(info.path)
         return live
 

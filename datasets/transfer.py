@@ -173,7 +173,7 @@ def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = Fa
         if not dry_run:
             out.put_back += store.put_back_abandoned(name)
         listed = store.stored_files(name)
-        live = store.live_publishes(name, older_than_s)
+        live = store.live_publishes(name, older_than_s, remove_stale=not dry_run)
         try:
             referenced = _referenced(store, name)
         except StoreError as exc:

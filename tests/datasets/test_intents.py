@@ -39,7 +39,13 @@ def test_gc_keeps_what_a_publish_in_progress_wrote_and_collects_it_once_abandone
     kept = collect_garbage(store, 60.0)
     assert kept.removed == [] and kept.kept_for_publish == 2 and kept.publishing
     store.end_publish("other")                                         # abandoned
+    intent = tmp_path / "other" / INTENT_DIR / "999999999-otherhost-dead.json"
+    intent.write_text("{}")
+    os.utime(intent, (time.time() - 7200,) * 2)                       # stale: another host's, old
+    dry = collect_garbage(store, 60.0, dry_run=True)
+    assert len(dry.removed) == 2 and intent.exists()                  # a dry run removes nothing at all
     gone = collect_garbage(store, 60.0)
+    assert not intent.exists()
     assert sorted(gone.removed) == sorted([store.file_path("other", entry), store.index_path("other", entry)])
     assert not list((tmp_path / "other" / "gc").iterdir()) and validate(store, "roll@v1") == []
 

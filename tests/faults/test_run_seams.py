@@ -142,9 +142,10 @@ def test_a_command_refuses_another_commands_run_directory(world, name, legacy):
     line = assert_one_line_error(cli(*(str(a).format(w=world) for a in args)))
     assert "holds a" in line and "run" in line
     assert tree(world / target) == before
-    assert evaluates(world)
-    r = cli(*EXTEND[:4], "6", *EXTEND[5:], "--run-dir", world / "agent", "--resume")
-    assert r.returncode == 0, r.stderr
+    if not legacy:                  # the run it pointed at still works (the same code for both variants)
+        assert evaluates(world)
+        r = cli(*EXTEND[:4], "6", *EXTEND[5:], "--run-dir", world / "agent", "--resume")
+        assert r.returncode == 0, r.stderr
 
 
 def test_bad_input_into_a_new_directory_leaves_no_directory(world):
