@@ -83,15 +83,19 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
     run_dir.mkdir(parents=True, exist_ok=True)
     made = [p for p in (run_dir / LOCK_FILE, run_dir / OWNER_FILE) if not p.exists()]
     fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    locked = False
     try:
         _lock(fd, run_dir, what)
+        locked = True
         if owner is None:
             write_text_atomic(run_dir / OWNER_FILE, json.dumps({"command": command, "format": 1}) + "\n")
         yield run_dir
     except BaseException:
-        for path in made:
+        # Only a holder undoes what it made: a refused claim may share a new directory with the process
+        # that holds it (both created it at once), whose lock file must stay.
+        for path in made if locked else ():
             path.unlink(missing_ok=True)
-        for directory in created:           # deepest first; only if nothing else was put there
+        for directory in created if locked else ():  # deepest first; only if nothing else is there
             with contextlib.suppress(OSError):
                 directory.rmdir()
         raise
