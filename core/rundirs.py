@@ -14,8 +14,8 @@ it works there:
   overwrite its ``config.json``). A directory made before this record existed is recognised by the
   files only its command writes (:data:`SIGNATURES`).
 
-A claim that fails, or whose command fails, leaves nothing behind that it made itself: bad input
-never creates a directory or a lock file.
+A refused claim changes nothing; a command that fails after its claim leaves nothing behind that the
+claim made (a new directory, its lock and record): bad input never creates a directory or a lock file.
 """
 
 from __future__ import annotations
