@@ -104,23 +104,35 @@ def test_an_artifact_with_nonsense_tensors_is_refused_before_inference(world, tm
 
 # --- 5. inputs that explode ----------------------------------------------------------------------------
 
+_MEASURE = (
+    "import os, subprocess, sys, threading\n"
+    "proc = subprocess.Popen(sys.argv[3:])\n"
+    "threading.Timer(float(sys.argv[2]), proc.kill).start()\n"
+    "_, status, usage = os.wait4(proc.pid, 0)\n"
+    "open(sys.argv[1], 'w').write(str(usage.ru_maxrss))\n"
+    "os._exit(os.waitstatus_to_exitcode(status))\n"
+)
+"""Run a command from a small fresh process and record its peak resident memory (KiB).
+
+``wait4`` straight from pytest would not do: Linux carries the high-water mark of the forking (here
+vfork-sharing) process into the child's ``ru_maxrss``, so a pytest that had grown to 800 MB made every
+child look 800 MB large. A fresh interpreter of ~10 MB keeps that inherited floor negligible."""
+
+
 def run_measured(*args, timeout: float = 300) -> tuple[subprocess.CompletedProcess, float]:
-    """``python cli.py ARGS`` and the peak resident memory of that very process (``wait4``), MB."""
+    """``python cli.py ARGS`` and the peak resident memory of that very process, MB."""
     import os
-    import threading
+    import tempfile
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAFELANE_")}
-    proc = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
-    timer = threading.Timer(timeout, proc.kill)
-    timer.start()
-    try:
-        out, err = proc.stdout.read(), proc.stderr.read()
-        _, status, usage = os.wait4(proc.pid, 0)
-    finally:
-        timer.cancel()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), usage.ru_maxrss / 1024
+    with tempfile.TemporaryDirectory() as tmp:
+        peak_file = os.path.join(tmp, "peak")
+        measure = [sys.executable, "-c", _MEASURE, peak_file, str(timeout)]
+        command = [*measure, sys.executable, str(ROOT / "cli.py")]
+        r = subprocess.run([*command, *map(str, args)], capture_output=True, text=True, env=env,
+                           timeout=timeout + 30)
+        with open(peak_file) as f:
+            return r, int(f.read()) / 1024
 
 
 def _level(i: int) -> str:
