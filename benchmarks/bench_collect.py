@@ -21,10 +21,10 @@ from safelane.datasets.rollouts import episodes_to_columns
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.windows import SequenceWindows
 from safelane.rl.agent import qnet
+from safelane.rl.agent.policy import GreedyQPolicy
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.policies import GreedyQPolicy
 
 
 def main() -> None:

@@ -15,9 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from safelane.datasets.exports import export_d4rl, export_minari
 from safelane.datasets.publishing import export_mcap_version
 from safelane.datasets.store import DatasetStore
-from safelane.training.exports import export_d4rl, export_minari
 
 
 def main() -> None:

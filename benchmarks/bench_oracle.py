@@ -33,7 +33,7 @@ SAMPLES = (64, 256)
 
 def behaviour(agent: str | None):
     """The policy, its shield and its highway: a train-agent run's first seed, or the rule policy."""
-    from safelane.training.evaluate import load_agents, rule_policy
+    from safelane.training.runtime.agent_runs import load_agents, rule_policy
 
     named = load_agents(Path(agent))[0] if agent else rule_policy()
     shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None

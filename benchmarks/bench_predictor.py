@@ -107,7 +107,7 @@ def training_rate(variant: str, steps: int, predictor: str | None) -> float:
     from safelane.rl.agent.ddqn import DDQNConfig
     from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
     from safelane.rl.highway.config import HighwayConfig
-    from safelane.training.learned_safety import load_learned_safety
+    from safelane.training.runtime.learned_safety import load_learned_safety
 
     extra = None
     if predictor:

@@ -42,12 +42,13 @@ import numba  # noqa: E402
 from safelane.datasets.rollouts import episodes_to_columns  # noqa: E402
 from safelane.datasets.store import DatasetStore  # noqa: E402
 from safelane.rl.agent import qnet  # noqa: E402
+from safelane.rl.agent.policy import GreedyQPolicy  # noqa: E402
 from safelane.rl.agent.rollout import record_episodes  # noqa: E402
 from safelane.rl.highway.config import HighwayConfig  # noqa: E402
-from safelane.rl.highway.policies import GreedyQPolicy, RulePolicy  # noqa: E402
-from safelane.training.backend import BackendConfig, map_shards, plan_shards  # noqa: E402
-from safelane.training.collect import CollectConfig, record_shard, shard_recorder  # noqa: E402
-from safelane.training.evaluate import NamedPolicy  # noqa: E402
+from safelane.rl.highway.policies import RulePolicy  # noqa: E402
+from safelane.training.runtime.agent_runs import NamedPolicy  # noqa: E402
+from safelane.training.runtime.backend import BackendConfig, map_shards, plan_shards  # noqa: E402
+from safelane.training.stages.collection import CollectConfig, record_shard, shard_recorder  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_cli import cpu_model  # noqa: E402

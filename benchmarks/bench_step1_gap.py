@@ -19,9 +19,10 @@ import numpy as np
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
 from safelane.predictor.baselines import constant_velocity
+from safelane.predictor.data import load_windows
 from safelane.predictor.features import DX_COLUMNS
 from safelane.predictor.metrics import comparable_mask
-from safelane.training.fit_rnn import load_windows, predict_all
+from safelane.predictor.scoring import predict_all
 
 
 def step1_errors(pred: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> np.ndarray:

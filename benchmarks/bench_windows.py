@@ -41,9 +41,9 @@ def peak_rss_mb() -> float:
 def loader(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
     """One pass over the training windows."""
     from safelane.datasets.store import DatasetStore
+    from safelane.predictor.data import load_windows
     from safelane.predictor.lightning import WindowBatches
-    from safelane.training.fit_rnn import load_windows
-    from safelane.training.streamed_fit import open_stream
+    from safelane.predictor.streamed_fit import open_stream
 
     store = DatasetStore(store_root)
     imports_mb = peak_rss_mb()
@@ -71,7 +71,7 @@ def loader(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
 def fit(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
     """One epoch of fit-rnn."""
     from safelane.datasets.store import DatasetStore
-    from safelane.training.fit_rnn import FitConfig, fit_rnn
+    from safelane.training.stages.fitting import FitConfig, fit_rnn
 
     store = DatasetStore(store_root)
     imports_mb = peak_rss_mb()
@@ -90,7 +90,7 @@ def fit(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
 def report(store_root: str, dataset: str, mode: str, memory_mb: float, predictor: str) -> dict:
     """predictor-report on every window (in memory) or on a sample within the cap (streamed)."""
     from safelane.datasets.store import DatasetStore
-    from safelane.training.fit_rnn import predictor_report
+    from safelane.predictor.scoring import predictor_report
 
     store = DatasetStore(store_root)
     imports_mb = peak_rss_mb()

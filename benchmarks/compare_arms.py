@@ -23,7 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from safelane.training.seed_stats import mean_interval, paired_effect, pooled  # noqa: E402
+from safelane.training.reports.seed_stats import mean_interval, paired_effect, pooled  # noqa: E402
 
 FIELDS = {"collision_rate": "collision rate", "mean_speed_mps": "speed [m/s]", "mean_return": "return"}
 """The evaluation quantities compared, per seed and density."""

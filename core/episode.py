@@ -1,4 +1,4 @@
-"""The recorded episode: what the agent's recorder hands to the dataset writer."""
+"""The recorded episode (what the agent's recorder hands to the dataset writer) and where episodes start."""
 
 from __future__ import annotations
 
@@ -47,3 +47,14 @@ class EpisodeData(NamedTuple):
     """``(T,)`` its ``P(violation within k)``."""
     oracle_mean_future: np.ndarray | None = None
     """``(T, k, 20)`` its mean future states."""
+
+
+def episode_starts(episode_id: np.ndarray) -> np.ndarray:
+    """Rows where each run of equal episode ids starts (none for no rows).
+
+    >>> episode_starts(np.array([4, 4, 9, 2])).tolist()
+    [0, 2, 3]
+    """
+    if len(episode_id) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])

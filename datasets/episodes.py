@@ -23,6 +23,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from safelane.core.episode import episode_starts
+
 INDEX_FIELDS: tuple[tuple[str, pa.DataType, str], ...] = (
     ("episode_id", pa.int64(), "the episode's id in the version"),
     ("row_start", pa.int64(), "its first row in the file"),
@@ -74,17 +76,6 @@ def index_of(table: pa.Table) -> pa.Table:
     }
     return pa.table({name: pa.array(np.asarray(columns[name]), kind) for name, kind, _ in INDEX_FIELDS},
                     schema=INDEX_SCHEMA)
-
-
-def episode_starts(episode_id: np.ndarray) -> np.ndarray:
-    """Rows where each run of equal episode ids starts (none for no rows).
-
-    >>> episode_starts(np.array([4, 4, 9, 2])).tolist()
-    [0, 2, 3]
-    """
-    if len(episode_id) == 0:
-        return np.zeros(0, dtype=np.int64)
-    return np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
 
 
 def index_problems(index: pa.Table, rows: int, episodes: int) -> list[str]:

@@ -23,9 +23,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from safelane.core.checks import check_range
+from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 
-from .episodes import episode_starts
 from .ids import DatasetId, check_name
 from .rollouts import merge_statistics, table_statistics
 from .store import DatasetStore, FileEntry, Manifest, StoreError
@@ -164,8 +165,7 @@ def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: s
     are gathered in order and cut into files when their estimated size reaches the target. The
     default dataset is ``<source>-compacted`` (``as_name`` picks another, the source's own included).
     """
-    if not target_mb > 0:
-        raise ConfigError(f"target_mb must be > 0, got {target_mb}")
+    check_range("target_mb", target_mb, above=0)
     source = store.resolve(text)
     manifest = store.manifest(source)
     target = target_mb * 1e6

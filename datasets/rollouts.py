@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM, collision_cause_names
-from safelane.core.episode import EpisodeData
+from safelane.core.episode import EpisodeData, episode_starts
 
 from .schema import ORACLE_COLUMNS
 
@@ -128,5 +128,4 @@ def frame_to_columns(frame) -> tuple[dict[str, Any], list[int]]:
         else:
             columns[name] = frame[name].to_numpy()
     episode = columns["episode_id"]
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]]) if len(episode) else np.zeros(0)
-    return columns, [*starts.astype(int).tolist(), len(episode)]
+    return columns, [*episode_starts(episode).tolist(), len(episode)]

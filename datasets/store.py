@@ -33,6 +33,7 @@ import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
+from safelane.core.checks import check_fields
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import SafelaneError, first_line
 from safelane.core.failpoints import crash_point
@@ -155,9 +156,7 @@ class FileEntry:
     published before the index existed (their index is computed from the file)."""
 
     def __post_init__(self) -> None:
-        for name in ("rows", "bytes", "episodes"):
-            if getattr(self, name) < 0:
-                raise StoreError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_fields(self, ("rows", "bytes", "episodes"), at_least=0, error=StoreError)
 
     def record(self) -> dict[str, Any]:
         """The entry as manifest JSON (without ``index_sha256`` when it has none, as before it existed)."""
@@ -193,9 +192,7 @@ class Manifest:
         for name in ("format_version", "schema_version"):
             if not re.fullmatch(r"[0-9]+\.[0-9]+", getattr(self, name)):
                 raise StoreError(f"{name} must be MAJOR.MINOR, got {getattr(self, name)!r}")
-        for name in ("rows", "episodes", "bytes"):
-            if getattr(self, name) < 0:
-                raise StoreError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_fields(self, ("rows", "episodes", "bytes"), at_least=0, error=StoreError)
 
     @classmethod
     def from_json(cls, text: str, where: str) -> Manifest:
@@ -966,3 +963,17 @@ def _arrow_columns(columns: dict, oracle: bool) -> dict[str, pa.Array]:
         out[name] = pa.ListArray.from_arrays(pa.array(np.asarray(offsets, dtype=np.int32)),
                                              pa.array(np.asarray(values, dtype=np.float32)))
     return out
+
+
+def open_store(root: str | None, existing: bool = True) -> DatasetStore:
+    """The store at ``root`` (a directory or ``s3://bucket/prefix``; none: $SAFELANE_STORE or ./data).
+
+    With ``existing``, a local store that does not exist is an error: a mistyped path would otherwise
+    read as an empty store.
+    """
+    path = store_root(root)
+    if existing and "://" not in path and not os.path.isdir(path):
+        where = "" if root else " (the default: --store or $SAFELANE_STORE name another)"
+        raise StoreError(f"no dataset store at {path}{where}; collect, reproduce and iterate create one "
+                         "(reproduce and iterate keep theirs in OUT/store and RUN_DIR/store)")
+    return DatasetStore(path)

@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from safelane.core.definitions import STATE_DIM
+from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 
 from .ids import DatasetId
@@ -219,7 +220,7 @@ def _subset(w: SequenceWindows, keep: np.ndarray) -> SequenceWindows:
     starts, episodes, span = w.starts[keep], w.window_episode[keep], w.history + w.horizon
     if len(starts) == 0:
         return SequenceWindows(w.states[:0], w.actions[:0], starts, episodes, w.history, w.horizon)
-    first = np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1]])
+    first = episode_starts(episodes)
     count = np.diff(np.r_[first, len(starts)])
     lo, hi = starts[first], starts[first + count - 1] + span
     rows = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])

@@ -7,6 +7,7 @@ import hashlib
 import numpy as np
 
 from safelane.core.definitions import STATE_DIM
+from safelane.core.episode import episode_starts
 from safelane.core.errors import SafelaneError
 
 from .episodes import SOURCE_COLUMNS, index_of
@@ -187,7 +188,7 @@ def episode_problems(path: str, table, seen: set[int]) -> list[str]:
     step = table.column("step").to_numpy()
     ends = table.column("terminated").to_numpy() | table.column("truncated").to_numpy()
     problems = []
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    starts = episode_starts(episode)
     stops = np.r_[starts[1:], len(episode)]
     for a, b in zip(starts, stops, strict=True):
         e = int(episode[a])

@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 
 
@@ -57,7 +58,7 @@ class SequenceWindows:
         """
         if history < 1 or horizon < 1:
             raise ConfigError(f"history and horizon must be >= 1, got {history} and {horizon}")
-        starts_tr = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
+        starts_tr = episode_starts(episode_id)
         lengths = np.diff(np.r_[starts_tr, len(episode_id)])
         n_ep = len(lengths)
         ends = starts_tr + lengths  # exclusive

@@ -94,7 +94,6 @@ def _recorded_digests(sidecar: Path) -> list[str]:
     return [m.group(1) for m in records]
 
 
-
 class FrozenPredictor:
     """A loaded, validated predictor for batched inference."""
 
@@ -399,3 +398,18 @@ def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) ->
         if meta.get(key) != value:
             raise ArtifactError(f"{path}: {key} is {meta.get(key)!r} in the artifact but the environment "
                                 f"needs {value!r}")
+
+
+def lineage(artifact: str | Path) -> list[dict[str, Any]]:
+    """The chain artifact -> parent artifact -> ..., each with its dataset (stops at a missing file)."""
+    chain, path, seen = [], Path(artifact), set()
+    while path is not None and path.is_file() and str(path.resolve()) not in seen:
+        seen.add(str(path.resolve()))
+        try:
+            meta = FrozenPredictor.load(path).metadata
+        except ArtifactError:
+            break
+        chain.append({"artifact": str(path), "dataset": meta.get("dataset")})
+        parent = meta.get("parent_artifact")
+        path = Path(parent["path"]) if parent else None
+    return chain

@@ -43,6 +43,19 @@ def _imports(path: Path) -> set[str]:
 SIMULATOR = ("gymnasium", "safelane.rl.highway.env", "safelane.rl.highway.sim", "safelane.rl.highway.kernel")
 
 
+INSIDE_FUNCTIONS = {"datasets/exports.py": ("gymnasium",)}
+"""Imports a module may make only inside a function: the Minari export builds gymnasium spaces."""
+
+
+def test_the_imports_allowed_inside_functions_are_made_only_there():
+    for name, modules in INSIDE_FUNCTIONS.items():
+        tree = ast.parse((ROOT / name).read_text())
+        top = {a.name for node in tree.body if isinstance(node, ast.Import) for a in node.names} | \
+            {node.module for node in tree.body if isinstance(node, ast.ImportFrom)}
+        assert not top & set(modules), name
+        assert set(modules) <= _imports(ROOT / name), f"{name} no longer imports {modules}"
+
+
 @pytest.mark.parametrize("package, forbidden", [
     ("rl", ("safelane.predictor", "safelane.training", "safelane.datasets", "safelane.cli", "pyarrow",
             "lightning")),
@@ -54,7 +67,8 @@ SIMULATOR = ("gymnasium", "safelane.rl.highway.env", "safelane.rl.highway.sim", 
 ])
 def test_each_package_imports_only_in_the_intended_direction(package, forbidden):
     for path in sorted((ROOT / package).rglob("*.py")):
-        bad = [m for m in _imports(path) if m.startswith(forbidden)]
+        allowed = INSIDE_FUNCTIONS.get(str(path.relative_to(ROOT)), ())
+        bad = [m for m in _imports(path) if m.startswith(forbidden) and m not in allowed]
         assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
 
 
@@ -91,9 +105,9 @@ def test_ray_is_imported_only_by_the_ray_backend():
     importers = [str(p.relative_to(ROOT)) for package in ("core", "rl", "datasets", "predictor", "training")
                  for p in sorted((ROOT / package).rglob("*.py")) if any(m.split(".")[0] == "ray"
                                                                         for m in _imports(p))]
-    assert importers == ["training/ray_backend.py"]
+    assert importers == ["training/runtime/ray_backend.py"]
     code = ("import sys, safelane.cli, safelane.training.collect, safelane.training.evaluate, "
             "safelane.training.reproduce; bad = [m for m in sys.modules if m.split('.')[0] == 'ray' "
-            "or m == 'safelane.training.ray_backend']; print(bad); assert not bad")
+            "or m == 'safelane.training.runtime.ray_backend']; print(bad); assert not bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -9,8 +9,9 @@ MODULES = ["safelane.core.definitions", "safelane.rl.highway.reward", "safelane.
            "safelane.rl.highway.sim", "safelane.rl.agent.evaluation", "safelane.rl.highway.observation",
            "safelane.rl.agent.qnet", "safelane.rl.highway.rng", "safelane.datasets.ids",
            "safelane.datasets.windows", "safelane.rl.agent.ddqn", "safelane.predictor.features",
-           "safelane.predictor.baselines", "safelane.predictor.metrics", "safelane.training.seed_stats",
-           "safelane.core.records", "safelane.datasets.lifecycle"]
+           "safelane.predictor.baselines", "safelane.predictor.metrics",
+           "safelane.training.reports.seed_stats",
+           "safelane.core.records", "safelane.core.episode", "safelane.core.checks", "safelane.datasets.lifecycle"]
 
 
 @pytest.mark.parametrize("name", MODULES)

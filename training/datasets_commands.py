@@ -14,22 +14,11 @@ from typing import Any, Literal
 from safelane.core.options import Command, Session, positional
 
 
-def _store(root: str | None, existing: bool = True):
-    """The store at ``root``.
+def open_store(root: str | None, existing: bool = True):
+    """The store at ``root`` (:func:`safelane.datasets.store.open_store`, imported when a command runs)."""
+    from safelane.datasets.store import open_store as _open
 
-    With ``existing``, a local store that does not exist is an error: a mistyped path would otherwise
-    read as an empty store.
-    """
-    import os
-
-    from safelane.datasets.store import DatasetStore, StoreError, store_root
-
-    path = store_root(root)
-    if existing and "://" not in path and not os.path.isdir(path):
-        where = "" if root else " (the default: --store or $SAFELANE_STORE name another)"
-        raise StoreError(f"no dataset store at {path}{where}; collect, reproduce and iterate create one "
-                         "(reproduce and iterate keep theirs in OUT/store and RUN_DIR/store)")
-    return DatasetStore(path)
+    return _open(root, existing)
 
 
 @dataclass(frozen=True)
@@ -56,7 +45,7 @@ def _list(options: ListOptions, session: Session) -> Listing:
     from safelane.core.options import one_line
     from safelane.datasets.store import StoreError
 
-    store, listing = _store(options.store), Listing([])
+    store, listing = open_store(options.store), Listing([])
     for name in store.names():
         for v in store.versions(name):
             try:
@@ -93,7 +82,7 @@ class VersionOptions:
 
 
 def _show(options: VersionOptions, session: Session):
-    store = _store(options.store)
+    store = open_store(options.store)
     manifest = store.manifest(options.id)
     return manifest, store.lineage(manifest.id)
 
@@ -139,7 +128,7 @@ class Validation:
 def _validate(options: VersionOptions, session: Session) -> Validation:
     from safelane.datasets.validate import validate
 
-    store = _store(options.store)
+    store = open_store(options.store)
     problems = validate(store, options.id)
     ident = store.resolve(options.id)
     return Validation(str(ident), 0 if problems else store.manifest(ident).rows, problems)
@@ -174,7 +163,7 @@ class DiffOptions:
 def _diff(options: DiffOptions, session: Session) -> dict[str, Any]:
     from safelane.datasets.validate import diff
 
-    return diff(_store(options.store), options.a, options.b)
+    return diff(open_store(options.store), options.a, options.b)
 
 
 def _render_diff(out: dict[str, Any], options: DiffOptions) -> str:
@@ -239,6 +228,7 @@ def predicted_futures(artifact: str):
     """
     import numpy as np
 
+    from safelane.core.episode import episode_starts
     from safelane.core.scene import future_positions
     from safelane.predictor.artifact import FrozenPredictor, environment_expectations
 
@@ -248,7 +238,7 @@ def predicted_futures(artifact: str):
         states = np.stack(frame["state"].to_numpy()).astype(np.float32)
         actions = frame["action"].to_numpy().astype(np.int64)
         episode = frame["episode_id"].to_numpy()
-        start = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+        start = episode_starts(episode)
         first = np.repeat(start, np.diff(np.r_[start, len(frame)]))
         rows = np.maximum(np.arange(len(frame))[:, None] + np.arange(1 - h, 1)[None, :], first[:, None])
         predicted = predictor.predict(states[rows], actions[rows]) if len(frame) else np.zeros((0, 1, 20))
@@ -267,7 +257,7 @@ def _export(options: ExportOptions, session: Session) -> ExportResult:
         check_file_target(options.layout, "layout")
     episodes = None if options.episodes is None else list(options.episodes)
     predicted = None if options.predictor is None else predicted_futures(options.predictor)
-    ident, n = export_mcap_version(_store(options.store), options.id, options.out, episodes,
+    ident, n = export_mcap_version(open_store(options.store), options.id, options.out, episodes,
                                    start_time=options.start_time, predicted=predicted)
     if options.layout is not None:
         from safelane.datasets.mcap import foxglove_layout
@@ -320,13 +310,13 @@ def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, 
         raise ConfigError(f"export to {options.format} needs {', '.join(missing)}: "
                           "pip install 'safelane[offline]'")
     episodes = None if options.episodes is None else list(options.episodes)
-    store = _store(options.store)
+    store = open_store(options.store)
     if options.format == "minari":
-        from safelane.training.exports import export_minari
+        from safelane.datasets.exports import export_minari
 
         ident, n = export_minari(store, options.id, check_directory(options.out, "out"), episodes)
         return {"format": "minari", "dataset_id": ident, "episodes": n, "out": options.out}
-    from safelane.training.exports import export_d4rl
+    from safelane.datasets.exports import export_d4rl
 
     ident, n = export_d4rl(store, options.id, check_file_target(options.out, "out"), episodes)
     return {"format": "d4rl-hdf5", "dataset_id": ident, "transitions": n, "out": options.out}
@@ -366,7 +356,7 @@ class ImportOptions:
 def _import(options: ImportOptions, session: Session) -> str:
     from safelane.datasets.publishing import import_mcap_version
 
-    return import_mcap_version(_store(options.store, existing=False), options.dataset, options.path,
+    return import_mcap_version(open_store(options.store, existing=False), options.dataset, options.path,
                                command=session.command_line)
 
 
@@ -404,13 +394,13 @@ class PullOptions:
 def _push(options: PushOptions, session: Session):
     from safelane.datasets.transfer import copy_version
 
-    return copy_version(_store(options.store), _store(options.to, existing=False), options.id)
+    return copy_version(open_store(options.store), open_store(options.to, existing=False), options.id)
 
 
 def _pull(options: PullOptions, session: Session):
     from safelane.datasets.transfer import copy_version
 
-    return copy_version(_store(options.origin), _store(options.store, existing=False), options.id)
+    return copy_version(open_store(options.origin), open_store(options.store, existing=False), options.id)
 
 
 def _render_transfer(done, options) -> str:
@@ -457,7 +447,7 @@ def _gc(options: GcOptions, session: Session):
         grace = parse_duration(options.older_than)
     except ValueError as exc:
         raise ConfigError(f"older_than: {exc}") from None
-    return collect_garbage(_store(options.store), grace, options.dry_run)
+    return collect_garbage(open_store(options.store), grace, options.dry_run)
 
 
 def _render_gc(out, options: GcOptions) -> str:

@@ -23,20 +23,22 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from safelane.core.errors import ConfigError
+from safelane.core.checks import check_fields, check_range
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.ids import check_name
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
+from safelane.predictor.data import load_windows
+from safelane.predictor.scoring import evaluate_windows
 from safelane.rl.highway.config import HighwayConfig
-
-from .collect import CollectConfig, collect
-from .evaluate import EvaluateConfig, evaluate, load_agents
-from .fit_rnn import FitConfig, evaluate_windows, fit_rnn, load_windows
-from .stages import StageRecord, train_stage
-from .train_agent import TrainAgentConfig
+from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
+from safelane.training.runtime.runner import StageRecord
+from safelane.training.stages.agent import train_stage
+from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.evaluation import EvaluateConfig, evaluate
+from safelane.training.stages.fitting import FitConfig, fit_rnn
 
 STATE_FILE = "iterate.json"
 
@@ -68,14 +70,10 @@ class IterateConfig:
 
     def __post_init__(self) -> None:
         check_name(self.dataset)
-        for name in ("iterations", "episodes_per_iteration", "collect_episodes", "fit_max_epochs",
-                     "bootstrap_max_epochs", "eval_episodes"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.replay_fraction < 1.0:
-            raise ConfigError(f"replay_fraction must be in [0, 1), got {self.replay_fraction}")
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        check_fields(self, ("iterations", "episodes_per_iteration", "collect_episodes", "fit_max_epochs",
+                     "bootstrap_max_epochs", "eval_episodes"), at_least=1)
+        check_range("replay_fraction", self.replay_fraction, at_least=0.0, below=1.0)
+        check_range("seed", self.seed, at_least=0)
 
 
 @dataclass(frozen=True)
@@ -133,7 +131,7 @@ def _loop(cfg: IterateConfig, run_dir: Path, store: DatasetStore, highway: Highw
         log(f"[iteration {k}/{cfg.iterations}] predictor {predictor}")
         _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key, logger)
         predictor = it["fit"]["artifact"]
-    from .iterate_report import write_iterate_report
+    from safelane.training.reports.iterate import write_iterate_report
 
     write_iterate_report(run_dir, state.data)
     return state.data

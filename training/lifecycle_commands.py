@@ -9,9 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from safelane.core.checks import check_range
 from safelane.core.options import Command, Session, positional
-
-from .datasets_commands import _store
 
 
 def _recorded(session: Session) -> dict[str, str]:
@@ -19,6 +18,13 @@ def _recorded(session: Session) -> dict[str, str]:
     from safelane.core.provenance import code_version
 
     return {"command": session.command_line, "code_version": code_version()}
+
+
+def open_store(root: str | None, existing: bool = True):
+    """The store at ``root`` (:func:`safelane.datasets.store.open_store`, imported when a command runs)."""
+    from safelane.datasets.store import open_store as _open
+
+    return _open(root, existing)
 
 
 @dataclass(frozen=True)
@@ -36,13 +42,11 @@ class EpisodesOptions:
 
 
 def _episodes(options: EpisodesOptions, session: Session) -> dict[str, Any]:
-    from safelane.core.errors import ConfigError
     from safelane.datasets.episodes import index_summary
     from safelane.datasets.where import episode_mask
 
-    if options.limit < 0:
-        raise ConfigError(f"limit must be >= 0, got {options.limit}")
-    store = _store(options.store)
+    check_range("limit", options.limit, at_least=0)
+    store = open_store(options.store)
     ident = store.resolve(options.id)
     index = store.episodes(ident)
     if options.where is not None:
@@ -96,7 +100,7 @@ class FilterOptions:
 def _filter(options: FilterOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import filter_version
 
-    return filter_version(_store(options.store), options.id, options.where, options.as_name,
+    return filter_version(open_store(options.store), options.id, options.where, options.as_name,
                           **_recorded(session))
 
 
@@ -127,7 +131,8 @@ class SplitOptions:
 def _split(options: SplitOptions, session: Session) -> list[str]:
     from safelane.datasets.lifecycle import split_version
 
-    return split_version(_store(options.store), options.id, options.fractions, options.seed, options.as_name,
+    return split_version(open_store(options.store), options.id, options.fractions, options.seed,
+                         options.as_name,
                          **_recorded(session))
 
 
@@ -155,7 +160,7 @@ class MergeOptions:
 def _merge(options: MergeOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import merge_versions
 
-    return merge_versions(_store(options.store), options.a, options.b, options.as_name,
+    return merge_versions(open_store(options.store), options.a, options.b, options.as_name,
                           **_recorded(session))
 
 
@@ -184,7 +189,7 @@ class CompactOptions:
 def _compact(options: CompactOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import compact_version
 
-    return compact_version(_store(options.store), options.id, options.target_mb, options.as_name,
+    return compact_version(open_store(options.store), options.id, options.target_mb, options.as_name,
                            **_recorded(session))
 
 
@@ -206,7 +211,7 @@ class CardOptions:
 
 
 def _card(options: CardOptions, session: Session) -> tuple[str, str]:
-    return _store(options.store).write_card(options.id)
+    return open_store(options.store).write_card(options.id)
 
 
 CARD = Command(config=CardOptions, run=_card,

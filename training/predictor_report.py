@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from safelane.core.options import Command, Session
+from safelane.datasets.store import store_root
 
 
 @dataclass(frozen=True)
@@ -42,9 +43,8 @@ class ReportResult:
 
 def run_command(options: PredictorReportOptions, session: Session) -> ReportResult:
     """Score the artifact and write report.json, report.md and the PNGs."""
-    from safelane.datasets.store import DatasetStore, store_root
-
-    from .fit_rnn import predictor_report
+    from safelane.datasets.store import DatasetStore
+    from safelane.predictor.scoring import predictor_report
 
     report, out = predictor_report(options.predictor, DatasetStore(store_root(options.store)),
                                    options.dataset, options.out, memory_mb=options.memory_mb,
@@ -72,3 +72,5 @@ COMMAND = Command(
                 "merge of its data) are left out unless --include-seen.",
 )
 """``safelane predictor-report``."""
+
+

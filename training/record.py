@@ -16,13 +16,13 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import replace_atomically, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
 from safelane.core.rundirs import claim_run_dir
 from safelane.core.scene import future_positions
-
-from .evaluate import NamedPolicy, load_agents, rule_policy
+from safelane.training.runtime.agent_runs import NamedPolicy, load_agents, rule_policy
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from safelane.rl.agent.learned_safety import LearnedSafety
@@ -54,16 +54,11 @@ class RecordOptions:
     """Draw the predictor's k-step futures when the agent uses one (``both``)."""
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.episodes > 1000:
-            raise ConfigError(f"episodes must be in 1..1000, got {self.episodes}")
-        if self.traffic < 0 or self.traffic > 200:
-            raise ConfigError(f"traffic must be in 0..200, got {self.traffic}")
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
-        if self.seed_index < 0:
-            raise ConfigError(f"seed_index must be >= 0, got {self.seed_index}")
-        if not (np.isfinite(self.fps) and 0.1 <= self.fps <= 120):
-            raise ConfigError(f"fps must be in [0.1, 120], got {self.fps}")
+        check_range("episodes", self.episodes, at_least=1, at_most=1000)
+        check_range("traffic", self.traffic, at_least=0, at_most=200)
+        check_range("seed", self.seed, at_least=0)
+        check_range("seed_index", self.seed_index, at_least=0)
+        check_range("fps", self.fps, at_least=0.1, at_most=120.0)
 
 
 @dataclass(frozen=True)
@@ -90,13 +85,13 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
     if options.seed_index >= len(policies):
         raise ConfigError(f"seed_index {options.seed_index} is out of range: {options.agent} holds "
                           f"{len(policies)} agent(s)")
-    from .train_agent import TrainAgentConfig
+    from safelane.training.runtime.agent_runs import TrainAgentConfig
 
     cfg = TrainAgentConfig.read(Path(options.agent))
     named = policies[options.seed_index]
     if cfg.predictor is None or not options.ghosts:
         return named, None
-    from .learned_safety import load_learned_safety
+    from safelane.training.runtime.learned_safety import load_learned_safety
 
     learned = load_learned_safety(cfg.predictor, named.highway, 0.0, 1)
     if cfg.predictor_sha256 not in (None, learned.predictor.sha256):

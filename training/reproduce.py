@@ -31,15 +31,16 @@ from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.store import DatasetStore
-
-from .backend import INLINE, BackendConfig, map_shards
-from .collect import CollectConfig, collect
-from .evaluate import EvaluateConfig, evaluate, load_agents, rule_policy
-from .evaluate import write_report as write_evaluation
-from .fit_rnn import ARTIFACT_NAME, FitConfig, fit_rnn
-from .repro_report import variant_runs
-from .stages import StageRecord, train_stage
-from .train_agent import VARIANTS, TrainAgentConfig, started
+from safelane.rl.agent.trainer import VARIANTS
+from safelane.training.reports.reproduce import variant_runs
+from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents, rule_policy, started
+from safelane.training.runtime.backend import INLINE, BackendConfig, map_shards
+from safelane.training.runtime.runner import StageRecord
+from safelane.training.stages.agent import train_stage
+from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.evaluation import EvaluateConfig, evaluate
+from safelane.training.stages.evaluation import write_report as write_evaluation
+from safelane.training.stages.fitting import ARTIFACT_NAME, FitConfig, fit_rnn
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
@@ -208,7 +209,7 @@ def _stages(cfg: ReproduceConfig, out: Path, progress: bool, log: Callable[[str]
         return {"dir": str(out / "eval"), "policies": len(policies)}
 
     stages.run(done, "evaluate", run_evaluation, log)
-    from .repro_report import write_reproduce_report
+    from safelane.training.reports.reproduce import write_reproduce_report
 
     stages.run(done, "report", lambda: write_reproduce_report(out, scale, dataset,
                                                         predictor), log)

@@ -6,14 +6,13 @@ import platform
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
-from safelane.core.errors import ConfigError
+from safelane.core.checks import check_range
 from safelane.core.options import Command
 from safelane.core.progress import progress_bar
 from safelane.rl.agent.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import make_policy
-
-from .shortcuts import traffic_range
+from safelane.training.runtime.shortcuts import traffic_range
 
 
 @dataclass(frozen=True)
@@ -34,14 +33,10 @@ class SimulateConfig:
     """The simulated highway (its traffic count range is the density range of the summary)."""
 
     def __post_init__(self) -> None:
-        if self.episodes <= 0:
-            raise ConfigError(f"episodes must be > 0, got {self.episodes}")
-        if self.num_envs < 1:
-            raise ConfigError(f"num_envs must be >= 1, got {self.num_envs}")
-        if self.bin_width < 1:
-            raise ConfigError(f"bin_width must be >= 1, got {self.bin_width}")
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        check_range("episodes", self.episodes, above=0)
+        check_range("num_envs", self.num_envs, at_least=1)
+        check_range("bin_width", self.bin_width, at_least=1)
+        check_range("seed", self.seed, at_least=0)
 
 
 

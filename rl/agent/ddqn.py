@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from safelane.core.checks import check_fields, check_range
 from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError
 from safelane.rl.agent import qnet
@@ -54,18 +55,14 @@ class DDQNConfig:
     """Environment steps of the linear decay from epsilon_start to epsilon_end (500 episodes)."""
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.gamma < 1.0:
-            raise ConfigError(f"gamma must be in [0, 1), got {self.gamma}")
-        if not 0 < self.lr <= 1:
-            raise ConfigError(f"lr must be in (0, 1], got {self.lr}")
+        check_range("gamma", self.gamma, at_least=0.0, below=1.0)
+        check_range("lr", self.lr, above=0.0, at_most=1.0)
 
-        if self.batch_size < 2:
-            raise ConfigError(f"batch_size must be >= 2, got {self.batch_size}")
+        check_range("batch_size", self.batch_size, at_least=2)
         if self.loss not in ("mse", "huber"):
             raise ConfigError(f"loss must be mse or huber, got {self.loss!r}")
-        for name in ("buffer_size", "collision_buffer_size", "train_every", "target_sync_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check_fields(self, ("buffer_size", "collision_buffer_size", "train_every", "target_sync_every"),
+                     at_least=1)
         if self.learning_starts < 0 or self.epsilon_decay_steps < 0:
             raise ConfigError("learning_starts and epsilon_decay_steps must be >= 0")
         if not (0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1):

@@ -15,11 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from safelane.core.definitions import COLLISION_CAUSES
-from safelane.core.errors import ConfigError
+from safelane.rl.agent.quota import QuotaRollout
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
-from safelane.rl.highway.sim import HighwaySim
 
 Z_95 = 1.959963984540054
 """Standard normal quantile for a two-sided 95 % interval."""
@@ -155,35 +154,23 @@ def run_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs:
     With a ``shield``, its pre-action check replaces unsafe actions before they are executed (a
     runtime shield, as during training) and the replacements are counted per episode.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
-        raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
-    num_envs = min(num_envs, episodes)
-    sim = HighwaySim(num_envs, config)
-    quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
-    obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
-    n_traffic = sim.n_traffic
-    acc = _Accumulators(num_envs)
+    roll = QuotaRollout(policy, episodes, config, num_envs, seed, shield)
+    acc = _Accumulators(roll.num_envs)
     result = RolloutResult()
     start = time.perf_counter()
-    while (quota > 0).any():
-        actions = policy.act(obs, states)
-        if shield is not None:
-            verdict = shield.pre_action(states, actions)
-            actions = np.where(verdict.unsafe, verdict.replacement, actions)
-            acc.overrides += verdict.unsafe
-        r = sim.step(actions)
-        result.env_steps += num_envs
-        acc.add(r)
-        for b in np.flatnonzero(r.terminations | r.truncations):
-            if quota[b] > 0:
-                quota[b] -= 1
-                record = acc.finish(b, int(n_traffic[b]), bool(r.terminations[b]))
-                result.episodes.append(record)
-                if on_episode is not None:
-                    on_episode(record)
+    while roll.running:
+        act = roll.decide()
+        acc.overrides += act.override
+        out = roll.step(act)
+        result.env_steps += roll.num_envs
+        acc.add(out.result)
+        for b in out.counted:
+            record = acc.finish(b, int(out.n_traffic[b]), bool(out.result.terminations[b]))
+            result.episodes.append(record)
+            if on_episode is not None:
+                on_episode(record)
+        for b in np.flatnonzero(out.ended):
             acc.clear(b)
-        n_traffic = sim.n_traffic
-        obs, states = r.obs, r.states
     result.wall_s = time.perf_counter() - start
     return result
 

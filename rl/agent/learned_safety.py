@@ -23,6 +23,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from safelane.core.checks import check_range
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import PostActionVerdict, PreActionVerdict
@@ -77,8 +78,8 @@ class LearnedSafetyConfig:
         if self.risk_penalty not in RISK_PENALTIES:
             raise ConfigError(f"risk_penalty must be one of {', '.join(RISK_PENALTIES)}, "
                               f"got {self.risk_penalty!r}")
-        if self.risk_threshold is not None and not 0.0 <= self.risk_threshold <= 1.0:
-            raise ConfigError(f"risk_threshold must be in [0, 1], got {self.risk_threshold}")
+        if self.risk_threshold is not None:
+            check_range("risk_threshold", self.risk_threshold, at_least=0.0, at_most=1.0)
         if self.signal == "point" and (self.risk_threshold is not None or self.risk_penalty != "flat"):
             raise ConfigError("risk_threshold and risk_penalty are only used with learned signal 'risk'")
 

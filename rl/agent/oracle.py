@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safelane.core.definitions import N_ACTIONS, STATE_DIM
+from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import ConfigError
+from safelane.rl.agent.quota import behave
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.policies import Policy
 from safelane.rl.highway.safety_rule import static_violation
@@ -109,14 +110,7 @@ class Oracle:
                           ~ended_before_k.reshape(E, N))
 
     def _behaviour(self, obs: np.ndarray, states: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        chosen = np.asarray(self.policy.act(obs, states), dtype=np.int64)
-        if self.epsilon > 0:
-            explore = rng.random(len(chosen)) < self.epsilon
-            chosen = np.where(explore, rng.integers(0, N_ACTIONS, len(chosen)), chosen)
-        if self.shield is None:
-            return chosen
-        verdict = self.shield.pre_action(states, chosen)
-        return np.where(verdict.unsafe, verdict.replacement, chosen)
+        return behave(self.policy, obs, states, self.epsilon, rng, self.shield).executed
 
     def _copies(self, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray) -> HighwaySim:
         """A simulator holding ``samples`` copies of each environment, with fresh random streams."""

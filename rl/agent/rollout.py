@@ -1,8 +1,8 @@
 """Record whole episodes of a policy on the batched simulator (the input of rollout datasets).
 
-Like :func:`safelane.rl.agent.evaluation.run_episodes`, each environment runs a fixed quota of episodes, so
-which episodes are kept does not depend on which end first; episodes come back ordered by
-(environment, episode within it), so the same policy and seed give the same data.
+The loop is :class:`~safelane.rl.agent.quota.QuotaRollout`, the one evaluation runs too: each environment
+runs a fixed quota of episodes, so which episodes are kept does not depend on which end first; episodes
+come back ordered by (environment, episode within it), so the same policy and seed give the same data.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from safelane.core.definitions import N_ACTIONS, STATE_DIM
+from safelane.core.definitions import STATE_DIM
 from safelane.core.episode import EpisodeData
-from safelane.core.errors import ConfigError
 from safelane.rl.agent.oracle import Oracle
+from safelane.rl.agent.quota import QuotaRollout
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
@@ -47,54 +47,38 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
             copies the environments and leaves them as they were, so the recorded transitions are
             those of the same call without it.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
-        raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
-    if not 0.0 <= epsilon <= 1.0:
-        raise ConfigError(f"epsilon must be in [0, 1], got {epsilon}")
-    num_envs = min(num_envs, episodes)
-    sim = HighwaySim(num_envs, config)
-    quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
-    obs, states = sim.reset(seeds=[seed + b for b in range(num_envs)])
-    rng = np.random.default_rng([seed, 0xC011EC7])
+    roll = QuotaRollout(policy, episodes, config, num_envs, seed, shield, epsilon,
+                        np.random.default_rng([seed, 0xC011EC7]))
+    sim, num_envs = roll.sim, roll.num_envs
     buf = _Buffers(num_envs, config.episode_steps, max(1, config.traffic.count_max),
                    None if oracle is None else oracle.horizon)
     t = np.zeros(num_envs, dtype=np.int64)
     recorded = np.zeros(num_envs, dtype=np.int64)  # episodes finished per environment (oracle keys)
     rows = np.arange(num_envs)
     done: list[list[EpisodeData]] = [[] for _ in range(num_envs)]
-    while (quota > 0).any():
-        kin = sim.kinematics()
-        chosen = policy.act(obs, states)
-        if epsilon > 0:
-            explore = rng.random(num_envs) < epsilon
-            chosen = np.where(explore, rng.integers(0, N_ACTIONS, num_envs), chosen)
-        executed, override = chosen, np.zeros(num_envs, dtype=bool)
-        if shield is not None:
-            verdict = shield.pre_action(states, chosen)
-            override = verdict.unsafe
-            executed = np.where(override, verdict.replacement, chosen)
+    while roll.running:
+        kin, states = sim.kinematics(), roll.states
+        act = roll.decide()
         if oracle is not None:
-            _estimate(oracle, sim, buf, quota, t, executed, (seed + rows) * ORACLE_KEY_STRIDE + recorded)
-        n_traffic = sim.n_traffic
-        r = sim.step(executed)
-        ended = r.terminations | r.truncations
-        next_states = np.where(ended[:, None], r.final_states, r.states)
-        buf.write(rows, t, state=states, next_state=next_states, policy_action=chosen, action=executed,
-                  reward=r.rewards, terminated=r.terminations, truncated=r.truncations,
-                  collision=r.collisions, override=override, rule_violation=r.rule_violations,
+            _estimate(oracle, sim, buf, roll.quota, t, act.executed,
+                      (seed + rows) * ORACLE_KEY_STRIDE + recorded)
+        out = roll.step(act)
+        r = out.result
+        next_states = np.where(out.ended[:, None], r.final_states, r.states)
+        buf.write(rows, t, state=states, next_state=next_states, policy_action=act.chosen,
+                  action=act.executed, reward=r.rewards, terminated=r.terminations, truncated=r.truncations,
+                  collision=r.collisions, override=act.override, rule_violation=r.rule_violations,
                   ego_y=kin.ego_y_m, ego_v=kin.ego_v_mps, traffic_dx=kin.dx_m, traffic_y=kin.y_m,
                   traffic_v=kin.v_mps, cost=r.costs, collision_cause=r.collision_causes,
                   ego_responsible=r.ego_responsible, collision_vehicle=r.collision_vehicles)
         t += 1
-        for b in np.flatnonzero(ended & (quota > 0)):
-            episode = buf.episode(b, int(t[b]), seed + b, int(n_traffic[b]))
+        for b in out.counted:
+            episode = buf.episode(b, int(t[b]), seed + b, int(out.n_traffic[b]))
             done[b].append(episode)
-            quota[b] -= 1
             recorded[b] += 1
             if on_episode is not None:
                 on_episode(episode)
-        t[ended] = 0
-        obs, states = r.obs, r.states
+        t[out.ended] = 0
     return [e for env_episodes in done for e in env_episodes]
 
 

@@ -17,14 +17,15 @@ from typing import NamedTuple
 
 import numpy as np
 
+from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.ddqn import AgentBatch, DDQNConfig, epsilon_at
 from safelane.rl.agent.evaluation import overall, run_episodes
 from safelane.rl.agent.lagrangian import LagrangianConfig, PIDLagrangian
+from safelane.rl.agent.policy import GreedyQPolicy
 from safelane.rl.agent.replay import RingBuffer
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
 from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.policies import GreedyQPolicy
 from safelane.rl.highway.sim import HighwaySim
 
 _NEVER = np.iinfo(np.int64).max
@@ -119,8 +120,7 @@ class DDQNTrainer:
                  eval_seed: int = 1_000_000,
                  extra_modules: dict[str, list[SafetyModule]] | None = None,
                  lagrangian: LagrangianConfig | None = None) -> None:
-        if episodes < 1:
-            raise ConfigError(f"episodes must be >= 1, got {episodes}")
+        check_range("episodes", episodes, at_least=1)
         if not specs:
             raise ConfigError("need at least one agent")
         self.specs, self.highway, self.ddqn, self.episodes = specs, highway, ddqn, episodes

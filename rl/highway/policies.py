@@ -72,19 +72,6 @@ class RulePolicy:
         return np.where(unsafe, brake, cruise)
 
 
-class GreedyQPolicy:
-    """The greedy policy of one DDQN agent's parameter row (see :mod:`safelane.rl.agent.qnet`)."""
-
-    def __init__(self, theta_row: np.ndarray) -> None:
-        self.theta = np.ascontiguousarray(theta_row, dtype=np.float32)[None]
-
-    def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """argmax_a Q(obs, a)."""
-        from safelane.rl.agent.qnet import q_values
-
-        return q_values(self.theta, obs[None])[0].argmax(axis=1)
-
-
 def make_policy(name: str, config: HighwayConfig, seed: int = 0) -> Policy:
     """Build a scripted policy by name (``random`` or ``rule``)."""
     from safelane.core.errors import ConfigError

@@ -16,6 +16,7 @@ from typing import Final
 
 import numpy as np
 
+from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
 from safelane.core.scene import COLLISION_COLOR, GHOST, ZONE_COLORS, Scene
 
@@ -48,8 +49,7 @@ class View:
                               f"{self.width_px}x{self.height_px}")
         if not (np.isfinite(self.scale_px_per_m) and self.scale_px_per_m > 0):
             raise ConfigError(f"scale_px_per_m must be a positive number, got {self.scale_px_per_m}")
-        if not 0 <= self.ego_at <= 1:
-            raise ConfigError(f"ego_at must be in [0, 1], got {self.ego_at}")
+        check_range("ego_at", self.ego_at, at_least=0.0, at_most=1.0)
 
     def to_px(self, x_m, y_m, centre_y_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Pixel column and row of ego-frame points (``y`` up the frame)."""

@@ -11,7 +11,7 @@ import pytest
 
 from safelane.datasets.lifecycle import filter_version
 from safelane.datasets.store import DatasetStore
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 mlcroissant = pytest.importorskip("mlcroissant")
 

@@ -15,7 +15,7 @@ from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.transfer import copy_version
 from safelane.datasets.validate import validate
 from safelane.datasets.where import episode_mask
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from safelane.datasets.intents import INTENT_DIR, aside_name, is_live, owner, se
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import collect_garbage
 from safelane.datasets.validate import validate
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 
 def make_old(root: Path) -> None:

@@ -6,13 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 from safelane.datasets.rollouts import statistics
 from safelane.datasets.schema import ORACLE_COLUMNS, SCHEMA_VERSION
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.validate import validate
-from safelane.training.collect import CollectConfig, collect
-from safelane.training.fit_rnn import load_windows
+from safelane.predictor.data import load_windows
+from safelane.training.stages.collection import CollectConfig, collect
 
 RULE = {"episodes": 6, "policy": "rule", "num_envs": 3}
 
@@ -81,7 +82,7 @@ def test_tampered_oracle_values_are_found_and_refused(store, bad):
     else:
         columns["oracle_mean_future"][0, 0] = np.nan
     episode = columns["episode_id"]
-    bounds = [*np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]]).tolist(), len(episode)]
+    bounds = [*episode_starts(episode).tolist(), len(episode)]
     name = f"tampered-{bad.replace('_', '-')}"
     entry = store.write_file(name, columns, bounds)
     provenance = {**store.manifest("orc@v1").provenance}

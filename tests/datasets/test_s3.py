@@ -13,7 +13,7 @@ import pytest
 
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.validate import validate
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 from ..conftest import run_cli as cli
 

@@ -13,7 +13,7 @@ from safelane.datasets.ids import DatasetIdError, parse_id
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.validate import diff, validate
 from safelane.datasets.windows import SequenceWindows
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 from ..conftest import run_cli as cli
 

@@ -10,7 +10,7 @@ from safelane.datasets.ids import DatasetIdError, check_name
 from safelane.datasets.publishing import import_mcap_version
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.validate import validate
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 
 def rule_collect(store, name="r", episodes=4, **kw):
@@ -105,7 +105,7 @@ def test_names_with_whitespace_are_refused(name):
 
 
 def test_the_parent_is_resolved_once_even_if_a_version_lands_meanwhile(store, monkeypatch):
-    import safelane.training.collect as collect_module
+    import safelane.training.stages.collection as collect_module
 
     real = collect_module.record_episodes
 

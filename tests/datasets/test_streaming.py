@@ -8,7 +8,7 @@ from safelane.datasets import store as store_module
 from safelane.datasets.store import DatasetStore, StoreError
 from safelane.datasets.streaming import StreamingWindows
 from safelane.datasets.windows import SequenceWindows
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import CollectConfig, collect
 
 
 @pytest.fixture(scope="module")
@@ -122,8 +122,8 @@ def traced_peak(run) -> int:
 
 
 def test_peak_memory_of_a_streamed_pass_does_not_grow_with_the_version(growing):
-    from safelane.training.fit_rnn import load_windows
-    from safelane.training.streamed_fit import open_stream, scored_sample, should_stream
+    from safelane.predictor.data import load_windows
+    from safelane.predictor.streamed_fit import open_stream, scored_sample, should_stream
 
     cap_mb = 4.0
 
@@ -167,8 +167,9 @@ def test_fit_and_report_run_streamed_under_the_cap(growing, tmp_path):
 
 
 def test_a_streamed_report_scoring_every_window_equals_the_in_memory_one(growing, tmp_path, monkeypatch):
-    from safelane.training import streamed_fit
-    from safelane.training.fit_rnn import FitConfig, fit_rnn, predictor_report
+    from safelane.predictor import streamed_fit
+    from safelane.predictor.scoring import predictor_report
+    from safelane.training.stages.fitting import FitConfig, fit_rnn
 
     fit_rnn(FitConfig("big@v1", history=6, horizon=3, hidden=8, max_epochs=1), growing, tmp_path / "fit",
             progress=False)

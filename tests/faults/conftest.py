@@ -67,7 +67,7 @@ def csv_rows(path: Path) -> list[dict]:
 
 def checkpoint_arrays(run_dir: Path) -> dict:
     """The verified arrays of a run's final checkpoint."""
-    from safelane.training.checkpoint import load_checkpoint
+    from safelane.training.runtime.checkpoint import load_checkpoint
 
     return load_checkpoint(run_dir, "checkpoint")[0]
 

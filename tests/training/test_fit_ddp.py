@@ -12,8 +12,8 @@ import torch
 
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
+from safelane.predictor.data import load_windows
 from safelane.predictor.lightning import PredictorModule, WindowBatches
-from safelane.training.fit_rnn import load_windows
 
 from ..conftest import run_cli
 from .test_fit_rnn import publish

@@ -16,7 +16,7 @@ from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy
-from safelane.training.fit_rnn import FitConfig, fit_rnn
+from safelane.training.stages.fitting import FitConfig, fit_rnn
 
 from ..conftest import run_cli
 
@@ -246,7 +246,7 @@ def test_learning_rates_outside_0_1_are_refused(store_dir, tmp_path, capsys, lr)
 
 def test_replay_mix_keeps_new_windows_and_a_seeded_share_of_old_ones():
     from safelane.datasets.windows import SequenceWindows
-    from safelane.training.fit_rnn import replay_mix
+    from safelane.training.stages.fitting import replay_mix
 
     episodes = np.repeat(np.arange(10), 20)                       # 10 episodes of 20 steps
     states = np.zeros((len(episodes), 20), np.float32)

@@ -10,7 +10,7 @@ from safelane import cli
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
 from safelane.training import iterate as iterate_module
-from safelane.training.checkpoint import load_checkpoint
+from safelane.training.runtime.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow  # end-to-end loops (minutes); `make test-slow` and CI run them
 

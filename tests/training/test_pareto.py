@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from safelane.training.pareto import front, goals, pareto_points
+from safelane.training.reports.pareto import front, goals, pareto_points
 
 
 def row(policy, traffic, collisions, responsible, speed, ret, episodes=600):

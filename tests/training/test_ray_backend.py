@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from safelane.datasets.store import DatasetStore
-from safelane.training.backend import BackendConfig, check_ray_address, map_shards, plan_shards
+from safelane.training.runtime.backend import BackendConfig, check_ray_address, map_shards, plan_shards
 from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -124,7 +124,7 @@ def test_the_ray_backend_without_ray_installed_is_one_line(tmp_path, monkeypatch
     import sys as _sys
 
     monkeypatch.setitem(_sys.modules, "ray", None)  # import ray now raises ImportError(name="ray")
-    monkeypatch.delitem(_sys.modules, "safelane.training.ray_backend", raising=False)
+    monkeypatch.delitem(_sys.modules, "safelane.training.runtime.ray_backend", raising=False)
     result = run_cli(*COLLECT, "--policy", "rule", "--store", tmp_path / "s", "--backend", "ray")
     assert result.returncode == 2 and "pip install 'safelane[scale]'" in result.stderr
     assert not (tmp_path / "s").exists()

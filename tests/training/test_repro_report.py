@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from safelane.training import repro_endpoints as ep
-from safelane.training.repro_report import block_returns, pooled_collisions, write_reproduce_report
+from safelane.training.reports import endpoints as ep
+from safelane.training.reports.reproduce import block_returns, pooled_collisions, write_reproduce_report
 from safelane.training.reproduce import Scale
 
 
@@ -163,7 +163,7 @@ def test_the_report_states_the_endpoints_and_rewrites_byte_for_byte(tmp_path):
 
 
 def test_a_variants_runs_are_one_run_or_one_per_seed_in_seed_order(tmp_path):
-    from safelane.training.repro_report import variant_runs
+    from safelane.training.reports.reproduce import variant_runs
 
     (tmp_path / "none").mkdir()
     (tmp_path / "none" / "config.json").write_text("{}")

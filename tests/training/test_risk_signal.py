@@ -9,9 +9,10 @@ import pytest
 
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
+from safelane.predictor.data import load_windows
 from safelane.predictor.metrics import threshold_for_precision
 from safelane.rl.highway.safety_rule import static_margin
-from safelane.training.fit_rnn import FitConfig, fit_rnn, load_windows
+from safelane.training.stages.fitting import FitConfig, fit_rnn
 
 from ..conftest import run_cli
 from .test_fit_rnn import publish
@@ -69,7 +70,7 @@ def test_train_agent_flags_by_the_risk_head(fits, tmp_path, threshold, expect):
 def test_the_recorded_threshold_is_used_unless_one_is_given(fits, tmp_path):
     from safelane.rl.agent.learned_safety import LearnedSafetyConfig
     from safelane.rl.highway.config import HighwayConfig
-    from safelane.training.learned_safety import load_learned_safety
+    from safelane.training.runtime.learned_safety import load_learned_safety
 
     _, risk, _ = fits
     module = load_learned_safety(risk.artifact, HighwayConfig(), 10.0, 1, LearnedSafetyConfig(signal="risk"))

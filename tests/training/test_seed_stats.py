@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safelane.training.seed_stats import (
+from safelane.training.reports.seed_stats import (
     episodes_to_threshold,
     normalized_auc,
     paired_effect,

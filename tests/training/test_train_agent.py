@@ -13,9 +13,10 @@ from safetensors.numpy import load_file
 
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.ddqn import DDQNConfig
-from safelane.training.checkpoint import CheckpointError
-from safelane.training.evaluate import EvaluateConfig, evaluate, load_agents
-from safelane.training.train_agent import TrainAgentConfig, train_agent
+from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
+from safelane.training.runtime.checkpoint import CheckpointError
+from safelane.training.stages.agent import train_agent
+from safelane.training.stages.evaluation import EvaluateConfig, evaluate
 
 from ..conftest import run_cli as cli
 
@@ -212,7 +213,7 @@ def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path):
 
 
 def test_checkpoint_write_leaves_one_file_and_cleans_stale_temporaries(tmp_path):
-    from safelane.training.checkpoint import load_checkpoint, save_checkpoint
+    from safelane.training.runtime.checkpoint import load_checkpoint, save_checkpoint
 
     (tmp_path / ".ck-7.safetensors.tmp").write_bytes(b"half-written")
     for k in (1, 2):

@@ -1,4 +1,4 @@
-"""Ray actors for :func:`safelane.training.backend.map_shards` (imported only with ``--backend ray``).
+"""Ray actors for :func:`safelane.training.runtime.backend.map_shards` (imported only with ``--backend ray``).
 
 Each actor builds its worker state once (the policies, a store handle, a simulator per shard) and then
 runs one shard at a time; the driver hands the next shard to whichever actor finishes first and puts
@@ -21,8 +21,7 @@ import ray
 from ray.exceptions import RayActorError, RayError, RayTaskError
 
 from safelane.core.errors import SafelaneError
-
-from .backend import BackendConfig, check_ray_address
+from safelane.training.runtime.backend import BackendConfig, check_ray_address
 
 MAX_RESTARTS = 3
 """Times a dead worker is restarted (and its shard retried) before the command fails."""

@@ -47,9 +47,9 @@ def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, ti
     """Learning curves: every seed faintly, their mean, and a labelled interval band per variant.
 
     ``series`` maps a variant to ``(episodes, values)`` with ``values`` ``(seeds, points)``; the band is
-    the seed-bootstrap interval of the mean (:func:`safelane.training.seed_stats.mean_interval`).
+    the seed-bootstrap interval of the mean (:func:`safelane.training.reports.seed_stats.mean_interval`).
     """
-    from .seed_stats import mean_interval
+    from safelane.training.reports.seed_stats import mean_interval
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))

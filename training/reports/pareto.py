@@ -7,7 +7,7 @@ those the ego was responsible for by RSS), the mean speed and the mean return, e
 interval:
 
 - a family of several seeds is a sample of agents: its intervals come from resampling seeds (the
-  seed-level bootstrap of :mod:`safelane.training.seed_stats`, every density of a resampled seed kept
+  seed-level bootstrap of :mod:`safelane.training.reports.seed_stats`, every density of a resampled seed kept
   together);
 - a single policy (the scripted rule, or one seed) has only its episodes: Wilson intervals for rates,
   the episode-level intervals of ``evaluate`` for speed and return (pooled: their half-widths combined
@@ -34,8 +34,7 @@ import numpy as np
 from safelane.core.definitions import COLLISION_CAUSES
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
-
-from .seed_stats import N_BOOTSTRAP, mean_interval
+from safelane.training.reports.seed_stats import N_BOOTSTRAP, mean_interval
 
 METRICS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return")
 """What every point of the table has, each with an interval."""

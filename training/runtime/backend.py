@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
+from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
 
 T = TypeVar("T")
@@ -40,8 +41,7 @@ class BackendConfig:
     local Ray runtime with ``workers`` CPUs, started for this command and stopped after it."""
 
     def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ConfigError(f"workers must be >= 1, got {self.workers}")
+        check_range("workers", self.workers, at_least=1)
         if self.backend == "inline" and self.ray_address is not None:
             raise ConfigError("ray_address needs backend 'ray'")
 
@@ -67,8 +67,7 @@ class Shard:
 
 def check_shard_size(episodes_per_shard: int) -> None:
     """Refuse a shard size below one episode (the check of every config with ``episodes_per_shard``)."""
-    if episodes_per_shard < 1:
-        raise ConfigError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+    check_range("episodes_per_shard", episodes_per_shard, at_least=1)
 
 
 def plan_shards(episodes: int, episodes_per_shard: int, num_envs: int, seed: int) -> list[Shard]:
@@ -97,7 +96,7 @@ def map_shards(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
     """
     if backend.backend == "ray":
         try:
-            from .ray_backend import run_on_ray
+            from safelane.training.runtime.ray_backend import run_on_ray
         except ImportError as exc:
             if exc.name != "ray":
                 raise

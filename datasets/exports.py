@@ -15,9 +15,8 @@ as terminals and timeouts. The safety columns travel as extra fields: ``cost``, 
   fields, ``episode_id`` and ``step``, and the version id and provenance as file attributes.
 
 Both are written beside their destination and renamed into place, so an interrupted export leaves
-nothing at ``out``. ``h5py`` and ``minari`` are imported inside the functions (the ``offline`` extra).
-This lives in ``training``, not ``datasets``: Minari's spaces are gymnasium's, which the dataset layer
-does not import.
+nothing at ``out``. ``h5py``, ``minari`` and gymnasium (Minari's spaces are gymnasium's) are imported
+inside the functions (the ``offline`` extra): importing :mod:`safelane.datasets` never imports gymnasium.
 """
 
 from __future__ import annotations
@@ -32,11 +31,12 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
+from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import replace_atomically
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
-    from safelane.datasets.store import DatasetStore
+    from .store import DatasetStore
 
 EXTRA_FIELDS: Final = ("cost", "override", "rule_violation", "collision", "policy_action")
 """Columns exported besides observations, actions, rewards, terminals and timeouts."""
@@ -63,7 +63,7 @@ def _columns(store: DatasetStore, text: str, episodes: list[int] | None) -> tupl
 
 
 def _episode_bounds(episode_id: np.ndarray) -> list[tuple[int, int]]:
-    starts = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
+    starts = episode_starts(episode_id)
     ends = np.r_[starts[1:], len(episode_id)]
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 

@@ -1,7 +1,7 @@
 """The endpoints of ``reproduce``, fixed before any run (see docs/reproduce.md), and their verdicts.
 
 Every comparison is paired by seed and decided by a seed-level bootstrap interval
-(:func:`safelane.training.seed_stats.paired_effect`); the verdict words come from that interval only.
+(:func:`safelane.training.reports.seed_stats.paired_effect`); the verdict words come from that interval only.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .seed_stats import (
+from safelane.training.reports.seed_stats import (
     episodes_to_threshold,
     normalized_auc,
     paired_effect,
@@ -104,7 +104,7 @@ def endpoint_claims(seeds: list[int], densities: list[int], tables: dict[str, di
 
     Returns:
         ``seeds``, ``primary`` and ``secondary`` (lists of comparisons: endpoint, a, b, stratum, the
-        :class:`~safelane.training.seed_stats.Effect` fields and ``words``) and ``power``; with fewer
+        :class:`~safelane.training.reports.seed_stats.Effect` fields and ``words``) and ``power``; with fewer
         than two seeds only ``seeds`` and a ``note``.
     """
     out: dict[str, Any] = {"seeds": seeds, "primary": [], "secondary": [], "power": None}

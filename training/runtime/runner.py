@@ -89,13 +89,3 @@ class StageRecord:
         return outputs
 
 
-def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False, logger: str = "csv"):
-    """Train ``run_dir`` to ``cfg.episodes``: start it, or resume it if it was started before.
-
-    A run interrupted before its first checkpoint holds nothing worth keeping and starts over (see
-    :class:`~safelane.training.train_agent.Run`); one with a checkpoint continues exactly.
-    """
-    from .train_agent import started, train_agent
-
-    return train_agent(cfg, run_dir, resume=started(run_dir), progress=progress,
-                       swap_predictor=swap_predictor, logger=logger)

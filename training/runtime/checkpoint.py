@@ -19,6 +19,7 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
+from safelane.core.checks import check_range
 from safelane.core.errors import SafelaneError
 from safelane.core.fileio import (
     remove_stale_temporaries,
@@ -52,12 +53,10 @@ class CheckpointPointer:
     """The caller's JSON state (validated by the caller)."""
 
     def __post_init__(self) -> None:
-        if self.format_version < 1:
-            raise CheckpointError(f"format_version must be >= 1, got {self.format_version}")
+        check_range("format_version", self.format_version, at_least=1, error=CheckpointError)
         if not re.fullmatch(r"[0-9a-f]{64}", self.sha256):
             raise CheckpointError("sha256 must be 64 lowercase hex digits")
-        if self.bytes < 0:
-            raise CheckpointError(f"bytes must be >= 0, got {self.bytes}")
+        check_range("bytes", self.bytes, at_least=0, error=CheckpointError)
 
 
 def save_checkpoint(directory: Path, stem: str, arrays: dict[str, np.ndarray], state: dict[str, Any],

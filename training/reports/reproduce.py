@@ -7,7 +7,7 @@
    interval of the mean), with the final return, the per-density rates (Fig. 5), the evaluation
    return and speed.
 
-The endpoints and the decision rule are in :mod:`safelane.training.repro_endpoints` and
+The endpoints and the decision rule are in :mod:`safelane.training.reports.endpoints` and
 docs/reproduce.md; ``report.md`` and ``claims.json`` hold no wall-clock times, so a rerun on the same
 machine writes them byte for byte.
 """
@@ -26,12 +26,17 @@ import numpy as np
 
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
-
-from . import repro_endpoints as ep
-from .pareto import result_lines
-from .plots import collision_figure, seed_curves
-from .seed_stats import CONFIDENCE, N_BOOTSTRAP, iqm, mean_interval, stratified_interval
-from .train_agent import read_metrics
+from safelane.training.reports import endpoints as ep
+from safelane.training.reports.pareto import result_lines
+from safelane.training.reports.plots import collision_figure, seed_curves
+from safelane.training.reports.seed_stats import (
+    CONFIDENCE,
+    N_BOOTSTRAP,
+    iqm,
+    mean_interval,
+    stratified_interval,
+)
+from safelane.training.runtime.agent_runs import read_metrics
 
 VARIANTS = ep.VARIANTS
 

@@ -1,0 +1,69 @@
+"""One range check for every config: the bound in the message is the bound that is checked.
+
+>>> check_range("episodes", 0, at_least=1)
+Traceback (most recent call last):
+...
+safelane.core.errors.ConfigError: episodes must be >= 1, got 0
+>>> check_range("epsilon", 0.5, at_least=0.0, at_most=1.0)   # in [0, 1]: passes
+>>> check_range("lr", 2.0, above=0.0, at_most=1.0)
+Traceback (most recent call last):
+...
+safelane.core.errors.ConfigError: lr must be in (0, 1], got 2.0
+>>> check_range("fps", float("nan"), at_least=0.1, at_most=120.0)
+Traceback (most recent call last):
+...
+safelane.core.errors.ConfigError: fps must be in [0.1, 120], got nan
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from safelane.core.errors import ConfigError, SafelaneError
+
+Number = int | float
+
+
+def check_range(name: str, value: Number, *, at_least: Number | None = None, above: Number | None = None,
+                at_most: Number | None = None, below: Number | None = None,
+                error: type[SafelaneError] = ConfigError) -> None:
+    """Raise ``error("NAME must be BOUND, got VALUE")`` unless ``value`` is within the bounds given.
+
+    NaN is never within bounds. Integer bounds on both sides read ``in a..b``; others ``>= a``, ``> a``,
+    ``<= b``, ``< b`` or an interval such as ``in [a, b)`` (floats printed with ``%g``).
+    """
+    ok = (at_least is None or value >= at_least) and (above is None or value > above) and \
+        (at_most is None or value <= at_most) and (below is None or value < below)
+    if not ok:
+        raise error(f"{name} must be {bound_text(at_least, above, at_most, below)}, got {value}")
+
+
+def check_fields(obj: object, names: Iterable[str], *, error: type[SafelaneError] = ConfigError,
+                 **bounds: Number) -> None:
+    """:func:`check_range` on the attributes ``names`` of ``obj`` (each named as itself)."""
+    for name in names:
+        check_range(name, getattr(obj, name), error=error, **bounds)
+
+
+def bound_text(at_least: Number | None = None, above: Number | None = None, at_most: Number | None = None,
+               below: Number | None = None) -> str:
+    """The bounds as a message reads them.
+
+    >>> bound_text(at_least=1), bound_text(at_least=0, at_most=200), bound_text(above=0.0, at_most=1.0)
+    ('>= 1', 'in 0..200', 'in (0, 1]')
+    """
+    low, high = (at_least, "[", ">=") if above is None else (above, "(", ">"), \
+        (at_most, "]", "<=") if below is None else (below, ")", "<")
+    if low[0] is None and high[0] is None:
+        raise ValueError("check_range needs a bound")
+    if high[0] is None:
+        return f"{low[2]} {_number(low[0])}"
+    if low[0] is None:
+        return f"{high[2]} {_number(high[0])}"
+    if low[1] == "[" and high[1] == "]" and all(isinstance(v, int) for v in (low[0], high[0])):
+        return f"in {low[0]}..{high[0]}"
+    return f"in {low[1]}{_number(low[0])}, {_number(high[0])}{high[1]}"
+
+
+def _number(value: Number) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)

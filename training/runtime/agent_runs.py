@@ -1,0 +1,337 @@
+"""The agent run directory: its files, its config (``config.json``), its checkpoint state and its rows.
+
+A run directory holds ``config.json`` (the resolved run config, checked on resume), ``config.yaml``
+(the effective options of the command, which ``--config`` replays), ``metrics.csv`` (one row per training
+episode per agent), ``evals.csv`` (greedy evaluation every ``eval_every`` episodes on fixed seeds),
+``learning_curve.png``, ``training.png`` (return, collisions, overrides, loss and epsilon over
+training; figures also as PDF), ``tensorboard/`` with ``--logger tensorboard``, and a crash-safe
+checkpoint (``checkpoint.json`` + ``checkpoint-N.safetensors``: networks, Adam moments, replay
+buffers, simulator state, random streams and counters). Trained agents load back as policies
+(:func:`load_agents`).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+import typing
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from safelane.core.checks import check_fields, check_range
+from safelane.core.errors import ConfigError
+from safelane.core.options import OPTIONS_FILE
+from safelane.core.records import parse_record, read_json_file
+from safelane.rl.agent.ddqn import DDQNConfig
+from safelane.rl.agent.lagrangian import LagrangianConfig
+from safelane.rl.agent.learned_safety import LearnedSafetyConfig
+from safelane.rl.agent.policy import GreedyQPolicy
+from safelane.rl.agent.qnet import N_PARAMS
+from safelane.rl.agent.trainer import (
+    SHIELDED_VARIANTS,
+    VARIANTS,
+    AgentSpec,
+    EpisodeLog,
+    EvalLog,
+    SafetyConfig,
+)
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.policies import Policy, RulePolicy
+from safelane.training.runtime.checkpoint import (
+    CheckpointError,
+    has_checkpoint,
+    load_checkpoint,
+)
+from safelane.training.runtime.tensorboard import BOARD_DIR
+
+CONFIG_FILE = "config.json"
+
+
+CHECKPOINT_STEM = "checkpoint"
+
+
+METRICS_FILE = "metrics.csv"
+
+
+EVALS_FILE = "evals.csv"
+
+
+CURVE_FILE = "learning_curve.png"
+
+
+CONSTRAINT_FILE = "constraint.png"
+"""Episodic return, cost against the limit and the multiplier over training (``lagrangian`` runs)."""
+
+
+TRAINING_FILE = "training.png"
+"""Return, collision rate, overrides, loss and epsilon over training (drawn when a run finishes)."""
+
+
+FIGURES = (CURVE_FILE, CONSTRAINT_FILE, TRAINING_FILE)
+"""The run's figures (each also as PDF)."""
+
+
+RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE,
+             *FIGURES, *(name.removesuffix(".png") + ".pdf" for name in FIGURES))
+"""What a run writes before its first checkpoint (a directory holding only these starts over)."""
+
+
+MAX_SEEDS = 4096
+"""Most agents one run trains together."""
+
+
+REPLAY_BYTES_PER_TRANSITION = 2 * 20 * 4 + 8 + 4 + 1
+"""Bytes of one stored transition (obs, next_obs, action, reward, terminal)."""
+
+
+@dataclass(frozen=True)
+class TrainAgentConfig:
+    """The run: what is trained and how (saved as config.json in the run directory)."""
+
+    safety: Literal["none", "handcrafted", "both", "lagrangian"] = "handcrafted"
+    """Safety variant: none, handcrafted, both (handcrafted + the learned module; needs predictor), or
+    lagrangian (no shield: DDQN on ``r - lambda * cost`` with a PID multiplier on the episodic cost)."""
+    episodes: int = 3500
+    """Training episodes per agent (the paper's Table I)."""
+    seed: int = 0
+    """Seed of the first agent; agent i uses seed + i."""
+    num_seeds: int = 1
+    """Independent agents trained together in one batched computation."""
+    eval_every: int = 100
+    """Greedy evaluation every this many episodes (the paper's Fig. 4)."""
+    eval_episodes: int = 20
+    """Episodes per greedy evaluation (fixed seeds)."""
+    eval_seed: int = 1_000_000
+    """First seed of the evaluation episodes."""
+    checkpoint_every_steps: int = 20_000
+    """Lockstep steps between checkpoints (and one at the end)."""
+    highway: HighwayConfig = field(default_factory=HighwayConfig)
+    """The simulator."""
+    ddqn: DDQNConfig = field(default_factory=DDQNConfig)
+    """Learner hyperparameters."""
+    penalties: SafetyConfig = field(default_factory=SafetyConfig)
+    """Safety module penalties."""
+    predictor: str | None = None
+    """Frozen predictor artifact of the learned module (``both`` only)."""
+    predictor_sha256: str | None = None
+    """Its expected sha256 (none: any); the loaded file's is recorded, and a resume with another file
+    is refused."""
+    learned: LearnedSafetyConfig = field(default_factory=LearnedSafetyConfig)
+    """What the learned module of ``both`` flags (the point prediction, or the risk head)."""
+    lagrangian: LagrangianConfig = field(default_factory=LagrangianConfig)
+    """The cost limit and PID gains of ``lagrangian`` (the cost itself is ``highway.cost``)."""
+
+    def __post_init__(self) -> None:
+        if self.safety not in VARIANTS:
+            raise ConfigError(f"unknown safety variant {self.safety!r} (choose {', '.join(VARIANTS)})")
+        if self.safety == "both" and self.predictor is None:
+            raise ConfigError("safety 'both' needs predictor (a fit-rnn predictor.safetensors)")
+        if self.safety != "both" and self.predictor is not None:
+            raise ConfigError(f"predictor is only used with safety 'both' (not {self.safety!r})")
+        if self.safety != "both" and self.learned != LearnedSafetyConfig():
+            raise ConfigError(f"the learned options are only used with safety 'both' (not {self.safety!r})")
+        if self.safety != "lagrangian" and self.lagrangian != LagrangianConfig():
+            raise ConfigError("the cost limit and PID gains are only used with safety 'lagrangian' "
+                              f"(not {self.safety!r})")
+        check_fields(self, ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"),
+                     at_least=1)
+        check_range("num_seeds", self.num_seeds, at_most=MAX_SEEDS)
+        check_fields(self, ("seed", "eval_seed"), at_least=0)
+
+    def to_dict(self) -> dict:
+        """JSON form (nested configs as dicts)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "run config") -> TrainAgentConfig:
+        """Inverse of :meth:`to_dict`, validated strictly; unknown keys are an error."""
+        return parse_record(cls, data, where, ConfigError)
+
+    @classmethod
+    def read(cls, run_dir: Path) -> TrainAgentConfig:
+        """The config.json of a run directory."""
+        path = Path(run_dir) / CONFIG_FILE
+        if not path.exists():
+            raise ConfigError(f"{run_dir} is not a train-agent run ({CONFIG_FILE} missing)")
+        return cls.from_dict(read_json_file(path, CheckpointError, "run config"), str(path))
+
+    def replay_bytes(self) -> int:
+        """Memory of the replay buffers of every agent."""
+        capacity = self.ddqn.buffer_size + self.ddqn.collision_buffer_size
+        return self.num_seeds * capacity * REPLAY_BYTES_PER_TRANSITION
+
+    def specs(self) -> list[AgentSpec]:
+        """The agents of this run."""
+        return [AgentSpec(self.seed + i, self.safety) for i in range(self.num_seeds)]
+
+
+@dataclass(frozen=True)
+class RunState:
+    """The train-agent state recorded in each checkpoint."""
+
+    steps: int
+    """Lockstep steps taken."""
+    saves: int
+    """Checkpoints written."""
+    metrics_rows: int
+    """Rows of metrics.csv that belong to this checkpoint."""
+    eval_rows: int
+    """Rows of evals.csv that belong to this checkpoint."""
+    episodes: int | None = None
+    """The episode target the run had when it was saved (None in checkpoints of older versions)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self, ("steps", "saves", "metrics_rows", "eval_rows"), at_least=0, error=CheckpointError)
+
+
+def _episode_row(log: EpisodeLog) -> dict:
+    row = log._asdict()
+    for kind in ("overrides", "violations"):
+        for name, value in row.pop(kind).items():
+            row[f"{kind}_{name}"] = value
+    return row
+
+
+EPISODE_TYPES = {k: v for k, v in typing.get_type_hints(EpisodeLog).items()
+                 if k not in ("overrides", "violations")}
+"""Column types of metrics.csv (plus an int column per module count)."""
+
+
+EVAL_TYPES = typing.get_type_hints(EvalLog)
+"""Column types of evals.csv."""
+
+
+def typed_row(row: dict[str, str], types: dict[str, type], where: str) -> dict:
+    """A CSV row with each value as its column's type (``int``, ``float``, ``bool``, ``str``)."""
+    out = {}
+    for name, text in row.items():
+        kind = types.get(name, int)
+        try:
+            if kind is bool:
+                if text not in ("True", "False"):
+                    raise ValueError(text)
+                out[name] = text == "True"
+            else:
+                out[name] = kind(text)
+        except (TypeError, ValueError):
+            raise CheckpointError(f"{where}: column {name!r} holds {text!r}, not a {kind.__name__}") from None
+    return out
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """Every row of a run's metrics.csv, typed (for reports)."""
+    with open(path, newline="") as fh:
+        return [typed_row(row, EPISODE_TYPES, str(path)) for row in csv.DictReader(fh)]
+
+
+def _csv_text(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _read_csv(path: Path, n_rows: int, fields: dict[str, type]) -> list[dict]:
+    """The first ``n_rows`` rows of a run's CSV, checked to be whole rows of this run's columns."""
+    if n_rows == 0:
+        return []
+    if not path.is_file():
+        raise CheckpointError(f"{path} is missing but the checkpoint recorded {n_rows} rows")
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise CheckpointError(f"{path} is not a readable CSV ({type(exc).__name__})") from None
+    if len(rows) < n_rows:
+        raise CheckpointError(f"{path} has {len(rows)} rows but the checkpoint recorded {n_rows}")
+    rows = rows[:n_rows]  # rows written after the checkpoint are replayed by the resumed run
+    if set(rows[0]) != set(fields) or any(None in row or None in row.values() for row in rows):
+        raise CheckpointError(f"{path} has other columns than this run writes, or rows with missing or "
+                              "extra fields (edited or truncated)")
+    return [typed_row(row, fields, str(path)) for row in rows]
+
+
+def started(run_dir: Path) -> bool:
+    """Whether a run was started in ``run_dir`` (checkpointed or not): resume it, else start it."""
+    return Path(run_dir).is_dir()
+
+
+def _check_new(run_dir: Path) -> None:
+    """Refuse a directory that holds anything but the files of a run that never checkpointed."""
+    if not run_dir.exists():
+        return
+    if has_checkpoint(run_dir, CHECKPOINT_STEM):
+        raise ConfigError(f"run directory {run_dir} already exists and holds a run "
+                          "(use --resume to continue it, or pick a new --run-dir)")
+    foreign = [p.name for p in run_dir.iterdir() if not _run_file(p.name)]
+    if foreign:
+        raise ConfigError(f"run directory {run_dir} already exists and holds other files "
+                          f"({', '.join(sorted(foreign)[:3])}); pick a new --run-dir")
+
+
+def _run_file(name: str) -> bool:
+    """Whether a file name is one a run writes (arrays of an unfinished checkpoint and temporaries too)."""
+    return name in RUN_FILES or name == BOARD_DIR or name.startswith(".") or \
+        re.fullmatch(rf"{CHECKPOINT_STEM}-[0-9]+\.safetensors", name) is not None
+
+
+def config_differences(a: TrainAgentConfig, b: TrainAgentConfig) -> list[str]:
+    """Names of the fields (dotted for nested ones) that differ, ignoring ``episodes``."""
+    da, db = _flatten(a.to_dict()), _flatten(b.to_dict())
+    return sorted(k for k in da.keys() | db.keys() if k != "episodes" and da.get(k) != db.get(k))
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flatten(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def with_traffic(cfg: TrainAgentConfig, lo: int, hi: int) -> TrainAgentConfig:
+    """The config with another traffic range."""
+    highway = replace(cfg.highway, traffic=replace(cfg.highway.traffic, count_min=lo, count_max=hi))
+    return replace(cfg, highway=highway)
+
+
+@dataclass(frozen=True)
+class NamedPolicy:
+    """A policy to evaluate, with its shield and the highway it was trained on."""
+
+    name: str
+    policy: Policy
+    shielded: bool
+    highway: HighwayConfig
+
+
+def load_agents(run_dir: Path) -> list[NamedPolicy]:
+    """The greedy policies of every agent of a train-agent run (final checkpoint)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"agent run {run_dir} is not a directory")
+    cfg = TrainAgentConfig.read(run_dir)
+    arrays, _ = load_checkpoint(run_dir, CHECKPOINT_STEM)
+
+    theta = arrays.get("agents.theta")
+    if theta is None or theta.shape != (cfg.num_seeds, N_PARAMS) or theta.dtype != np.float32:
+        shape = None if theta is None else list(theta.shape)
+        raise CheckpointError(f"checkpoint of {run_dir} has wrong shapes: agents.theta is {shape}, "
+                              f"expected {[cfg.num_seeds, N_PARAMS]}")
+    return [NamedPolicy(f"{spec.variant}/seed{spec.seed}", GreedyQPolicy(theta[i]),
+                        spec.variant in SHIELDED_VARIANTS, cfg.highway) for i, spec in enumerate(cfg.specs())]
+
+
+def rule_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
+    """The scripted ``rule`` baseline as a policy to evaluate."""
+    highway = highway if highway is not None else HighwayConfig()
+    return NamedPolicy("rule", RulePolicy(highway), False, highway)

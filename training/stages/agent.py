@@ -1,0 +1,295 @@
+"""Train DDQN agents (one or several seeds) in a resumable run directory.
+
+The directory's format is :mod:`safelane.training.runtime.agent_runs`.
+
+``--resume`` continues an interrupted run exactly, or extends a finished one to more episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from safelane.core.errors import ConfigError
+from safelane.core.failpoints import crash_point
+from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.options import OPTIONS_FILE
+from safelane.core.progress import progress_bar
+from safelane.core.records import parse_record
+from safelane.core.rundirs import claim_run_dir
+from safelane.rl.agent.trainer import DDQNTrainer, EpisodeLog, EvalLog
+from safelane.training.reports.plots import constraint_curves, learning_curve, training_curves
+from safelane.training.runtime.agent_runs import (
+    CHECKPOINT_STEM,
+    CONFIG_FILE,
+    CONSTRAINT_FILE,
+    CURVE_FILE,
+    EPISODE_TYPES,
+    EVAL_TYPES,
+    EVALS_FILE,
+    METRICS_FILE,
+    RUN_FILES,
+    TRAINING_FILE,
+    RunState,
+    TrainAgentConfig,
+    _check_new,
+    _csv_text,
+    _episode_row,
+    _read_csv,
+    config_differences,
+    started,
+)
+from safelane.training.runtime.checkpoint import (
+    CheckpointError,
+    has_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from safelane.training.runtime.tensorboard import BOARD_DIR, AgentBoards, require_tensorboard
+
+
+@dataclass
+class TrainSummary:
+    """What a finished (or interrupted) ``train-agent`` reports."""
+
+    run_dir: str
+    episodes_done: list[int]
+    env_steps: list[int]
+    wall_s: float
+    env_steps_per_s: float
+    final_eval: list[dict]
+    constraint: dict | None = None
+    """``lagrangian`` runs: OmniSafe's report - the episodic return and cost of the last 100 episodes
+    (mean over agents), the cost limit, and the cost rate over all of training (cost per step)."""
+
+
+def constraint_summary(episodes: list[dict], limit: float, last: int = 100) -> dict:
+    """The constrained run's figures (see :attr:`TrainSummary.constraint`) from its metrics rows."""
+    by_agent: dict[int, list[dict]] = {}
+    for row in episodes:
+        by_agent.setdefault(int(row["agent"]), []).append(row)
+    tails = [sorted(rows, key=lambda r: int(r["episode"]))[-last:] for rows in by_agent.values()]
+    return {"episodic_return": float(np.mean([np.mean([r["total_reward"] for r in t]) for t in tails])),
+            "episodic_cost": float(np.mean([np.mean([r["cost"] for r in t]) for t in tails])),
+            "cost_limit": limit, "last_episodes": min(len(t) for t in tails),
+            "cost_rate": float(sum(r["cost"] for r in episodes) / max(1, sum(r["length"] for r in episodes)))}
+
+
+class Run:
+    """A run directory and the trainer it drives."""
+
+    def __init__(self, cfg: TrainAgentConfig, run_dir: Path, resume: bool, swap_predictor: bool = False,
+                 options: str | None = None, logger: str = "csv") -> None:
+        run_dir = check_directory(run_dir, "run directory")
+        if logger == "tensorboard":
+            require_tensorboard()
+        _check_memory(cfg)
+        if resume and not started(run_dir):
+            raise ConfigError(f"cannot resume {run_dir}: it does not exist (start the run without --resume)")
+        if not (resume and has_checkpoint(run_dir, CHECKPOINT_STEM)):
+            _check_new(run_dir)
+
+        modules = learned_modules(cfg)
+        if modules is not None:  # the digest as verified when it was loaded
+            digest = modules["both"][0].predictor.sha256
+            if cfg.predictor_sha256 not in (None, digest):
+                raise ConfigError(f"predictor {cfg.predictor} has sha256 {digest}, not the predictor_sha256 "
+                                  f"asked for ({cfg.predictor_sha256})")
+            cfg = replace(cfg, predictor_sha256=digest)
+        self.cfg, self.dir, self.swap_predictor, self.options = cfg, Path(run_dir), swap_predictor, options
+        self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
+                                   cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules,
+                                   lagrangian=cfg.lagrangian)
+        self.episodes: list[dict] = []
+        self.evals: list[dict] = []
+        self.steps = 0
+        self.saves = 0
+        if resume and has_checkpoint(self.dir, CHECKPOINT_STEM):
+            self._resume()
+        else:
+            self._create(resume)
+        self.boards = None if logger != "tensorboard" else AgentBoards(
+            self.dir, [f"{s.variant}-seed{s.seed}" for s in cfg.specs()],
+            [int(n) for n in self.trainer.counters["episodes_done"]])
+        self.boarded = (len(self.episodes), len(self.evals))
+
+    def _create(self, resume: bool) -> None:
+        """Start the run from its beginning (a run that never checkpointed has nothing to keep)."""
+        if resume and (self.dir / CONFIG_FILE).exists():
+            self._check_compatible(TrainAgentConfig.read(self.dir))
+        for name in RUN_FILES:
+            (self.dir / name).unlink(missing_ok=True)
+        shutil.rmtree(self.dir / BOARD_DIR, ignore_errors=True)
+        for orphan in self.dir.glob(f"{CHECKPOINT_STEM}-*.safetensors"):  # arrays without a pointer
+            orphan.unlink()
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
+        self._write_options()
+
+    def _write_options(self) -> None:
+        if self.options is not None:
+            write_text_atomic(self.dir / OPTIONS_FILE, self.options)
+
+    def _check_compatible(self, stored: TrainAgentConfig) -> None:
+        differ = config_differences(stored, self.cfg)
+        if self.swap_predictor:  # iterate: the same agent continues with a retrained predictor
+            differ = [d for d in differ if d not in ("predictor", "predictor_sha256")]
+        if differ:
+            raise ConfigError(f"cannot resume {self.dir}: config differs in {', '.join(differ)}")
+        if self.cfg.episodes < stored.episodes:
+            raise ConfigError(f"cannot resume with fewer episodes ({self.cfg.episodes}) than the run "
+                              f"was started with ({stored.episodes})")
+
+    def _resume(self) -> None:
+        stored = TrainAgentConfig.read(self.dir)
+        self._check_compatible(stored)
+        arrays, raw_state = load_checkpoint(self.dir, CHECKPOINT_STEM)
+        state = parse_record(RunState, raw_state, str(self.dir / f"{CHECKPOINT_STEM}.json"), CheckpointError)
+        self.trainer.load(arrays)
+        self.steps, self.saves = state.steps, state.saves
+        episode_fields = EPISODE_TYPES | dict.fromkeys(self.trainer.module_counts, int)
+        self.episodes = _read_csv(self.dir / METRICS_FILE, state.metrics_rows, episode_fields)
+        self.evals = _read_csv(self.dir / EVALS_FILE, state.eval_rows, EVAL_TYPES)
+
+        saved_target = stored.episodes if state.episodes is None else state.episodes
+        if self.cfg.episodes > saved_target:  # extending: agents that had finished evaluate again
+            self.trainer.counters["next_eval"][...] = _next_evals(self.trainer, self.cfg.eval_every)
+        if self.cfg != stored:
+            write_text_atomic(self.dir / CONFIG_FILE, json.dumps(self.cfg.to_dict(), indent=2))
+        self._write_options()
+
+    def save(self) -> None:
+        """Write metrics, the learning curve and a checkpoint (in that order: the checkpoint last)."""
+        write_text_atomic(self.dir / METRICS_FILE, _csv_text(self.episodes))
+        write_text_atomic(self.dir / EVALS_FILE, _csv_text(self.evals))
+        if self.evals:
+            learning_curve(self.evals, self.dir / CURVE_FILE,
+                           title=f"{self.cfg.safety}: greedy evaluation every {self.cfg.eval_every} episodes")
+        if self.cfg.safety == "lagrangian" and self.episodes:
+            constraint_curves(self.episodes, self.cfg.lagrangian.cost_limit, self.dir / CONSTRAINT_FILE)
+        if self.boards is not None:  # before the checkpoint: a resume purges what it does not keep
+            self.boards.write(self.episodes[self.boarded[0]:], self.evals[self.boarded[1]:])
+            self.boarded = (len(self.episodes), len(self.evals))
+        self.saves += 1
+        state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
+                 "eval_rows": len(self.evals), "episodes": self.cfg.episodes}
+        save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(), state, self.saves)
+
+    def record(self, episodes: list[EpisodeLog], evals: list[EvalLog]) -> None:
+        """Keep the logs of one step as typed rows (the CSV's text parses back to equal values)."""
+        self.episodes += [_episode_row(e) for e in episodes]
+        self.evals += [e._asdict() for e in evals]
+
+
+def _check_memory(cfg: TrainAgentConfig) -> None:
+    """Refuse a run whose replay buffers (and their checkpoint copy) cannot fit in memory."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    need = 2 * cfg.replay_bytes()
+    if need > total:
+        raise ConfigError(f"{cfg.num_seeds} agent(s) with replay buffers of "
+                          f"{cfg.ddqn.buffer_size + cfg.ddqn.collision_buffer_size:,} transitions need about "
+                          f"{math.ceil(need / 2**30):,} GiB; this machine has {total / 2**30:.0f} GiB")
+
+
+def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
+    """The learned safety module of ``both`` (its predictor must match the highway), else None."""
+    if cfg.safety != "both":
+        return None
+    from safelane.training.runtime.learned_safety import load_learned_safety
+
+    module = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty, cfg.num_seeds,
+                                 cfg.learned)
+    return {"both": [module]}
+
+
+def _next_evals(trainer: DDQNTrainer, every: int):
+    done = trainer.counters["episodes_done"]
+    return (done // every + 1) * every
+
+
+def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
+                max_steps: int | None = None, swap_predictor: bool = False,
+                options: str | None = None, logger: str = "csv") -> TrainSummary:
+    """Train (or resume) a run.
+
+    Args:
+        cfg: the run's configuration.
+        run_dir: its directory.
+        resume: continue the checkpoint in ``run_dir`` (or extend it to more episodes).
+        progress: show a progress bar.
+        max_steps: stop early after that many lockstep steps (tests).
+        swap_predictor: on resume, accept a different predictor (``iterate``).
+        options: the effective command options (YAML), written as ``config.yaml``.
+        logger: ``csv`` (metrics.csv, evals.csv) or ``tensorboard`` (those and RUN_DIR/tensorboard/).
+    """
+    if resume and not started(Path(run_dir)):
+        raise ConfigError(f"cannot resume {run_dir}: it does not exist (start the run without --resume)")
+    with claim_run_dir(run_dir, "train-agent"):
+        return _train(Run(cfg, run_dir, resume, swap_predictor, options, logger), cfg, progress, max_steps)
+
+
+def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | None) -> TrainSummary:
+    """Drive a run's trainer until it is done (or ``max_steps``), recording and checkpointing."""
+    trainer = run.trainer
+    total = cfg.episodes * cfg.num_seeds
+    start_steps, start = trainer.counters["env_steps"].sum(), time.perf_counter()
+    steps_here = 0
+    bar = progress_bar(total, f"train {cfg.safety}", "ep", disable=not progress,
+                       initial=int(trainer.counters["episodes_done"].sum()), leave=False)
+    collisions = sum(r["collision"] for r in run.episodes)
+    try:
+        while not trainer.done and (max_steps is None or steps_here < max_steps):
+            episodes, evals = trainer.step()
+            run.steps += 1
+            steps_here += 1
+            run.record(episodes, evals)
+            crash_point("train:step")
+
+            if episodes:
+                collisions += sum(e.collision for e in episodes)
+                rate = (trainer.counters["env_steps"].sum() - start_steps) / (time.perf_counter() - start)
+                bar.update(len(episodes))
+                bar.set_postfix(ret=f"{episodes[-1].total_reward:.1f}", coll=collisions,
+                                steps_s=f"{rate:,.0f}", refresh=False)
+            if run.steps % cfg.checkpoint_every_steps == 0:
+                run.save()
+        run.save()
+        if trainer.done and run.episodes:
+            training_curves(run.episodes, run.dir / TRAINING_FILE)
+    finally:
+        bar.close()
+        if run.boards is not None:
+            run.boards.close()
+    wall = time.perf_counter() - start
+    env_steps = trainer.counters["env_steps"]
+    final = {}
+    for row in run.evals:
+        final[int(row["agent"])] = row
+    constraint = constraint_summary(run.episodes, cfg.lagrangian.cost_limit) \
+        if cfg.safety == "lagrangian" and run.episodes else None
+    return TrainSummary(str(run.dir), trainer.counters["episodes_done"].tolist(), env_steps.tolist(),
+                        wall, float(env_steps.sum() - start_steps) / max(wall, 1e-9),
+                        [final[k] for k in sorted(final)], constraint)
+
+
+def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False, logger: str = "csv"):
+    """Train ``run_dir`` to ``cfg.episodes``: start it, or resume it if it was started before.
+
+    A run interrupted before its first checkpoint holds nothing worth keeping and starts over (see
+    :class:`~safelane.training.train_agent.Run`); one with a checkpoint continues exactly.
+    """
+    from safelane.training.runtime.agent_runs import started
+    from safelane.training.stages.agent import train_agent
+
+    return train_agent(cfg, run_dir, resume=started(run_dir), progress=progress,
+                       swap_predictor=swap_predictor, logger=logger)

@@ -1,0 +1,256 @@
+"""Collect: roll a policy out in shards and publish the rollouts as a new immutable dataset version."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from functools import partial
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from safelane.core.checks import check_range
+from safelane.core.episode import EpisodeData
+from safelane.core.errors import ConfigError
+from safelane.core.failpoints import crash_point
+from safelane.core.progress import progress_bar
+from safelane.core.provenance import code_version
+from safelane.datasets.ids import check_name, parse_id
+from safelane.datasets.rollouts import episodes_to_columns, statistics
+from safelane.datasets.store import DatasetStore, FileEntry, StoreError
+from safelane.rl.agent.oracle import Oracle
+from safelane.rl.agent.rollout import record_episodes
+from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents, rule_policy
+from safelane.training.runtime.backend import (
+    DEFAULT_EPISODES_PER_SHARD,
+    INLINE,
+    BackendConfig,
+    Shard,
+    check_shard_size,
+    map_shards,
+    plan_shards,
+)
+from safelane.training.runtime.checkpoint import checkpoint_sha256
+
+MAX_ORACLE_SAMPLES = 4096
+"""Most oracle copies per recorded step."""
+
+
+MAX_ORACLE_HORIZON = 50
+"""Longest oracle horizon (steps)."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What is recorded, and into which dataset."""
+
+    dataset: str
+    """Dataset name to publish a new version of."""
+    episodes: int = 1000
+    """Episodes to record."""
+    agent: str | None = None
+    """train-agent run directory of the behaviour policy (its first seed), or None with policy=rule."""
+    policy: Literal["agent", "rule"] = "agent"
+    """``agent`` (greedy, shield active for safe variants) or ``rule``."""
+    parent: str | None = None
+    """A version of the same dataset this one extends (its files are referenced, not copied)."""
+    epsilon: float = 0.0
+    """Probability of a random action per step (exploration in the data)."""
+    seed: int = 0
+    """Environment b is seeded seed + b."""
+    num_envs: int = 256
+    """Environments per batch (per shard)."""
+    episodes_per_shard: int = DEFAULT_EPISODES_PER_SHARD
+    """Episodes per shard: one batched simulator and one data file each; shard i's environments are
+    seeded ``seed + i x num_envs + b``. The version's bytes depend on this, not on the backend or the
+    number of workers."""
+    oracle_samples: int = 0
+    """Simulator copies per recorded step for the oracle columns (``oracle_p_within``, ``oracle_p_step``,
+    ``oracle_mean_future``; docs/datasets.md); 0 records none. Each step then costs ``samples x
+    horizon`` extra simulator steps: 64 is the usual choice (its Monte-Carlo error in RESULTS.md)."""
+    oracle_horizon: int = 5
+    """Steps ahead k of the oracle columns (match the predictor's horizon to score it)."""
+    new_lineage: bool = False
+    """Allow a version without a parent whose policy differs from the dataset's latest version (by
+    default that is refused: ``--dataset NAME`` would then silently resolve to another policy's data)."""
+    publish_key: str | None = None
+    """Idempotency key of a pipeline stage: if a version of the dataset was already published with
+    this key, it is returned instead of collecting again (a stage killed after publishing but before
+    recording it does not publish twice)."""
+
+    def __post_init__(self) -> None:
+        check_name(self.dataset)
+        check_range("seed", self.seed, at_least=0)
+        check_range("num_envs", self.num_envs, at_least=1)
+        check_range("episodes", self.episodes, above=0)
+        check_shard_size(self.episodes_per_shard)
+        if self.policy == "agent" and self.agent is None:
+            raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
+        check_range("epsilon", self.epsilon, at_least=0.0, at_most=1.0)
+        check_range("oracle_samples", self.oracle_samples, at_least=0, at_most=MAX_ORACLE_SAMPLES)
+        check_range("oracle_horizon", self.oracle_horizon, at_least=1, at_most=MAX_ORACLE_HORIZON)
+
+    def oracle_provenance(self) -> dict[str, int] | None:
+        """What the manifest records of the oracle columns (None without them)."""
+        if self.oracle_samples == 0:
+            return None
+        return {"samples": self.oracle_samples, "horizon": self.oracle_horizon, "seed": self.seed}
+
+
+def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True,
+            backend: BackendConfig = INLINE) -> str:
+    """Record the episodes shard by shard and publish them; returns the new version id.
+
+    The parent (a bare name means its latest version) is resolved once, at the start: the new
+    version's episode ids, statistics and parent link all refer to that exact version, whatever is
+    published meanwhile. Each shard (:func:`~safelane.training.runtime.backend.plan_shards`) is written as
+    one data file as soon as it is recorded, inline or by a Ray worker; the manifest naming them all
+    is written last, by this process, so the version's bytes do not depend on the backend.
+    """
+    if cfg.publish_key is not None:
+        done = store.find_published(cfg.dataset, cfg.publish_key)
+        if done is not None:
+            return done
+    parent_id, parent_manifest = None, None
+    if cfg.parent is not None:
+        if parse_id(cfg.parent).name != cfg.dataset:
+            raise StoreError(f"parent {cfg.parent} is not a version of {cfg.dataset}")
+        parent_id = store.resolve(cfg.parent)
+        parent_manifest = store.manifest(parent_id)
+        _check_oracle_matches(cfg, parent_id, parent_manifest.provenance.get("oracle"))
+    if cfg.policy == "rule":
+        named, checkpoint_sha = rule_policy(), None
+    else:
+        named = load_agents(Path(cfg.agent))[0]
+        checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
+    if parent_id is None and not cfg.new_lineage:
+        _check_same_policy(store, cfg.dataset, named.name, checkpoint_sha)
+    first_id = parent_manifest.episodes if parent_manifest is not None else 0
+    parts = _record_shards(cfg, named, store, first_id, backend, progress)
+    crash_point("collect:recorded")
+    provenance = {
+        "command": command, "config": asdict(cfg), "policy": named.name, "seed": cfg.seed,
+        "policy_checkpoint_sha256": checkpoint_sha, "highway": named.highway.to_dict(),
+        "code_version": code_version(),
+    }
+    if cfg.oracle_samples:
+        provenance["oracle"] = cfg.oracle_provenance()
+    if cfg.publish_key is not None:
+        provenance["publish_key"] = cfg.publish_key
+    created = datetime.now(UTC).isoformat(timespec="seconds")
+    parents = [str(parent_id)] if parent_id is not None else []
+    # statistics describe the whole version, inherited rows included
+    blocks = [store.read_arrays(parent_id, STATS_COLUMNS)] if parent_id is not None else []
+    blocks += [part.stats_columns for part in parts]
+    stats_columns = {n: np.concatenate([np.asarray(b[n]) for b in blocks]) for n in STATS_COLUMNS}
+    return store.publish(cfg.dataset, [part.entry for part in parts], parents, statistics(stats_columns),
+                         provenance, created)
+
+
+STATS_COLUMNS = ("state", "reward", "action", "override", "collision", "truncated", "collision_cause",
+                 "ego_responsible")
+"""The columns a version's statistics are computed from."""
+
+
+@dataclass(frozen=True)
+class ShardPart:
+    """What recording one shard returns to the publisher."""
+
+    entry: FileEntry
+    """Its data file, already in the store."""
+    stats_columns: dict[str, np.ndarray]
+    """Its :data:`STATS_COLUMNS`."""
+
+
+@dataclass(frozen=True)
+class _Recorder:
+    """A worker's state for recording shards (built once per worker)."""
+
+    cfg: CollectConfig
+    named: NamedPolicy
+    store: DatasetStore
+    first_id: int
+    shield: HandcraftedSafety | None
+    oracle: Oracle | None
+    on_episode: Callable[[EpisodeData], None] | None
+
+
+def shard_recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_id: int,
+                   on_episode: Callable[[EpisodeData], None] | None = None) -> _Recorder:
+    """The state a worker records shards with; opens the store at ``location`` itself."""
+    shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None
+    oracle = None if cfg.oracle_samples == 0 else Oracle(
+        named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.epsilon)
+    return _Recorder(cfg, named, DatasetStore(location), first_id, shield, oracle, on_episode)
+
+
+def record_shard(rec: _Recorder, shard: Shard) -> ShardPart:
+    """Record one shard's episodes and write them as one data file."""
+    cfg = rec.cfg
+    episodes = record_episodes(rec.named.policy, shard.episodes, rec.named.highway, cfg.num_envs,
+                               shard.seed, shield=rec.shield, epsilon=cfg.epsilon,
+                               on_episode=rec.on_episode, oracle=rec.oracle)
+    crash_point("collect:shard")
+    columns, bounds = episodes_to_columns(episodes, rec.first_id + shard.first_episode)
+    entry = rec.store.write_file(cfg.dataset, columns, bounds)
+    return ShardPart(entry, {n: np.asarray(columns[n]) for n in STATS_COLUMNS})
+
+
+def _record_shards(cfg: CollectConfig, named: NamedPolicy, store: DatasetStore, first_id: int,
+                   backend: BackendConfig, progress: bool) -> list[ShardPart]:
+    """Every shard's part, in shard order, with a progress bar of episodes and transitions/s."""
+    shards = plan_shards(cfg.episodes, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
+    with progress_bar(cfg.episodes, f"collect {cfg.dataset}", "ep", disable=not progress,
+                      leave=False) as bar:
+        start, transitions = time.perf_counter(), 0
+
+        def advance(episodes: int, steps: int) -> None:
+            nonlocal transitions
+            transitions += steps
+            bar.update(episodes)
+            rate = transitions / max(time.perf_counter() - start, 1e-9)
+            bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
+
+        inline = backend.backend == "inline"
+        setup = partial(shard_recorder, store.location, named, cfg, first_id,
+                        (lambda e: advance(1, len(e.reward))) if inline else None)
+        on_result = None if inline else lambda i, part: advance(shards[i].episodes, part.entry.rows)
+        return map_shards(backend, setup, record_shard, shards, on_result, forward_env=FORWARDED_ENV)
+
+
+FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN",
+                 "AWS_REGION", "AWS_DEFAULT_REGION", "AWS_PROFILE", "SAFELANE_CRASH_AT",
+                 "SAFELANE_CRASH_ONCE")
+"""Environment variables a Ray worker gets from the command that started it (if set there): where
+the store is and how to sign in to it, and the fault suite's crash points."""
+
+
+def _check_same_policy(store: DatasetStore, dataset: str, policy: str, checkpoint_sha: str | None) -> None:
+    """Refuse a parentless version of another policy than the dataset's latest (see ``new_lineage``)."""
+    versions = store.versions(dataset)
+    if not versions:
+        return
+    latest = f"{dataset}@v{versions[-1]}"
+    recorded = store.manifest(latest).provenance
+    theirs = (recorded.get("policy"), recorded.get("policy_checkpoint_sha256"))
+    if theirs != (policy, checkpoint_sha):
+        which = policy if theirs[0] != policy else f"{policy} of another checkpoint"
+        raise ConfigError(f"{latest}, the latest version of {dataset}, holds rollouts of {theirs[0]}, "
+                          f"these would be of {which}: pass --parent {latest} to extend it, "
+                          "--new-lineage for an unrelated version, or another --dataset name")
+
+
+def _check_oracle_matches(cfg: CollectConfig, parent: object, recorded: object) -> None:
+    """A child version has the oracle columns of its parent: both or neither, of one horizon."""
+    ours = cfg.oracle_provenance()
+    if (ours is None) != (recorded is None):
+        has = "has" if recorded is not None else "has no"
+        raise ConfigError(f"parent {parent} {has} oracle columns; collect its child "
+                          f"{'with' if recorded is not None else 'without'} --oracle-samples")
+    if ours is not None and isinstance(recorded, dict) and recorded.get("horizon") != ours["horizon"]:
+        raise ConfigError(f"parent {parent} has oracle horizon {recorded.get('horizon')}, not "
+                          f"{ours['horizon']}")

@@ -1,0 +1,165 @@
+"""Evaluate policies: collision rates per traffic density on fixed seeds, sharded over a backend."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from functools import partial
+from pathlib import Path
+
+from safelane.core.checks import check_range
+from safelane.core.errors import ConfigError
+from safelane.core.fileio import write_text_atomic
+from safelane.core.progress import progress_bar
+from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
+from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.training.reports.pareto import write_pareto
+from safelane.training.reports.plots import collision_bars
+from safelane.training.runtime.agent_runs import NamedPolicy
+from safelane.training.runtime.backend import (
+    DEFAULT_EPISODES_PER_SHARD,
+    INLINE,
+    BackendConfig,
+    Shard,
+    check_shard_size,
+    map_shards,
+    plan_shards,
+)
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """How policies are evaluated."""
+
+    episodes: int = 3000
+    """Episodes per policy in total, split evenly over the traffic densities."""
+    traffic: tuple[int, ...] = (5, 10, 15, 20, 25)
+    """Traffic vehicle counts to evaluate at (each episode has exactly that many)."""
+    seed: int = 0
+    """Episode b at a density is seeded seed + b (the same traffic for every policy)."""
+    num_envs: int = 256
+    """Environments per batch (per shard)."""
+    episodes_per_shard: int = DEFAULT_EPISODES_PER_SHARD
+    """Episodes per shard of each density: shard i's environments are seeded ``seed + i x num_envs
+    + b``. The rows depend on this, not on the backend or the number of workers."""
+
+    def __post_init__(self) -> None:
+        check_shard_size(self.episodes_per_shard)
+        if self.episodes < len(self.traffic) or self.episodes <= 0:
+            raise ConfigError(f"episodes must be >= the number of densities ({len(self.traffic)}), "
+                              f"got {self.episodes}")
+        if not self.traffic or min(self.traffic) < 0:
+            raise ConfigError("traffic needs non-negative vehicle counts")
+        check_range("num_envs", self.num_envs, at_least=1)
+        check_range("seed", self.seed, at_least=0)
+
+
+def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,
+             backend: BackendConfig = INLINE) -> list[dict]:
+    """One row per (policy, density).
+
+    Each density's episodes are cut into fixed shards (:func:`~safelane.training.runtime.backend.plan_shards`)
+    run inline or on Ray workers; a row merges its shards' episodes in shard order, so the rows are
+    the same for every backend and number of workers.
+    """
+    per_density = cfg.episodes // len(cfg.traffic)
+    shards = plan_shards(per_density, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
+    tasks = [EvalTask(p, n, shard) for p in range(len(policies)) for n in cfg.traffic for shard in shards]
+    bar = progress_bar(per_density * len(cfg.traffic) * len(policies), "evaluate", "ep",
+                       disable=not progress, leave=False)
+    inline = backend.backend == "inline"
+    setup = partial(_Evaluator, policies, cfg.num_envs, (lambda _: bar.update(1)) if inline else None)
+    on_result = None if inline else lambda i, records: bar.update(len(records))
+    results = map_shards(backend, setup, evaluate_shard, tasks, on_result)
+    bar.close()
+    merged: dict[tuple[int, int], list[EpisodeRecord]] = {}
+    for task, records in zip(tasks, results, strict=True):
+        merged.setdefault((task.policy, task.traffic), []).extend(records)
+    rows = []
+    for (p, n), records in merged.items():
+        named = policies[p]
+        stats = overall(records)
+        rows.append({"policy": named.name, "traffic": n, "shield": named.shielded,
+                     **{k: v for k, v in stats.to_dict().items() if k != "label"}})
+    return rows
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    """One shard of one policy's episodes at one density."""
+
+    policy: int
+    """Index of the policy."""
+    traffic: int
+    """Traffic vehicles of every episode."""
+    shard: Shard
+    """Which of the density's episodes."""
+
+
+class _Evaluator:
+    """A worker's state for evaluation: the policies to evaluate."""
+
+    def __init__(self, policies: list[NamedPolicy], num_envs: int,
+                 on_episode: Callable[[EpisodeRecord], None] | None = None) -> None:
+        self.policies, self.num_envs, self.on_episode = policies, num_envs, on_episode
+
+
+def evaluate_shard(ev: _Evaluator, task: EvalTask) -> list[EpisodeRecord]:
+    """The episodes of one shard (the handcrafted shield active for shielded policies)."""
+    named = ev.policies[task.policy]
+    n = task.traffic
+    highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=n, count_max=n))
+    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    return run_episodes(named.policy, task.shard.episodes, highway, ev.num_envs, task.shard.seed,
+                        on_episode=ev.on_episode, shield=shield).episodes
+
+
+def write_report(rows: list[dict], out_dir: Path, cfg: EvaluateConfig) -> None:
+    """evaluation.csv, evaluation.md and collisions.png in ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows({k: _csv_cell(v) for k, v in r.items()} for r in rows)
+    write_text_atomic(out_dir / "evaluation.csv", buf.getvalue())
+    write_text_atomic(out_dir / "evaluation.md", markdown_table(rows, cfg))
+    collision_bars(rows, out_dir / "collisions.png",
+                   title=f"Collision rate per density ({cfg.episodes // len(cfg.traffic)} episodes each)")
+    write_pareto(rows, out_dir)
+
+
+def _csv_cell(value):
+    """A CSV cell: an interval as ``lo;hi``, the cause counts as ``cause=n;...``."""
+    if isinstance(value, list | tuple):
+        return ";".join(f"{v:.4f}" for v in value)
+    if isinstance(value, dict):
+        return ";".join(f"{k}={v}" for k, v in value.items())
+    return value
+
+
+def markdown_table(rows: list[dict], cfg: EvaluateConfig) -> str:
+    """The report as a Markdown table, with a note on the shield."""
+    lines = [f"Evaluation: {cfg.episodes // len(cfg.traffic)} episodes per density, seeds {cfg.seed}+, "
+             "greedy policies.", "",
+             "| policy | traffic | episodes | collisions | rate [95 % CI] | ego responsible [95 % CI] "
+             "| causes | speed m/s | overrides/ep | lane changes/ep | cost/ep | return |",
+             "|---|---:|---:|---:|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lo, hi = r["collision_ci95"]
+        rlo, rhi = r["responsible_ci95"]
+        causes = ", ".join(f"{k} {v}" for k, v in r["collision_causes"].items() if v) or "-"
+        lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
+                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | "
+                     f"{r['responsible_rate']:.3f} [{rlo:.3f}, {rhi:.3f}] | {causes} | "
+                     f"{r['mean_speed_mps']:.2f} | "
+                     f"{r['overrides_per_episode']:.2f} | {r['lane_changes_per_episode']:.2f} | "
+                     f"{r['cost_per_episode']:.2f} | {r['mean_return']:.1f} |")
+    lines += ["", "Intervals are over the episodes of one policy (Wilson for rates). `ego responsible`: "
+                  "collisions the ego was responsible for by RSS (docs/simulator.md); causes: "
+                  "ego_rear_end, ego_lane_change, cut_in, rear_ended."]
+    if any(r["shield"] for r in rows):
+        lines += ["", "The handcrafted shield was active for the safe variants (a runtime shield: it "
+                      "replaces unsafe actions at execution time, so `overrides/ep` counts them)."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,468 @@
+"""Fit the k-step predictor on a dataset version, report it and freeze it.
+
+A fit reads one version of the store, builds its episode-aware windows, splits them by episode,
+fits the normalization on the training split, trains with Lightning (ModelCheckpoint and
+EarlyStopping on the validation loss, CSVLogger), reloads the best checkpoint (as weights only),
+scores model and baselines on the test split and writes, in this order, the accuracy report,
+``config.json`` and the frozen artifact ``predictor.safetensors``. Every file is written to a temporary
+sibling and renamed, so an interrupted fit leaves the previous artifact of the run directory intact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import os
+import sys
+import tempfile
+import time
+import warnings
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from safelane.core.checks import check_fields, check_range
+from safelane.core.errors import ConfigError, first_line
+from safelane.core.failpoints import crash_point
+from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
+from safelane.core.rundirs import claim_run_dir
+from safelane.datasets.store import DatasetStore
+from safelane.datasets.windows import SequenceWindows
+from safelane.predictor.artifact import (
+    ArtifactError,
+    FrozenPredictor,
+    environment_expectations,
+    risk_rule_of,
+    save_artifact,
+)
+from safelane.predictor.data import LoadedData, load_windows
+from safelane.predictor.features import Normalizer
+from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.report import write_report
+from safelane.predictor.scoring import evaluate_windows, risk_threshold
+from safelane.training.reports.plots import fit_losses
+from safelane.training.runtime.tensorboard import require_tensorboard
+
+ARTIFACT_NAME = "predictor.safetensors"
+"""File name of the frozen predictor inside a fit's run directory."""
+
+
+ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
+"""Lightning accelerators a fit accepts."""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """A fit: data, architecture and training settings (recorded in the artifact's metadata)."""
+
+    dataset: str
+    """Dataset version to train on (``NAME`` means its latest version)."""
+    cell: Literal["gru", "lstm"] | None = None
+    """Recurrent cell; none means gru, or the init-from artifact's."""
+    hidden: int | None = None
+    """Hidden units per recurrent layer; none means 64, or the init-from artifact's."""
+    layers: int | None = None
+    """Stacked recurrent layers; none means 1, or the init-from artifact's."""
+    history: int = 10
+    """History steps h."""
+    horizon: int = 5
+    """Predicted steps k."""
+    max_epochs: int = 10
+    """Most training epochs at a constant learning rate (EarlyStopping usually ends sooner)."""
+    patience: int = 3
+    """Epochs without a better validation loss before stopping."""
+    batch_size: int = 512
+    """Windows per optimizer step."""
+    lr: float = 2e-3
+    """Adam learning rate."""
+    seed: int = 0
+    """Seed of the episode split, the weight initialisation and the batch order."""
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    """Train/validation/test fractions of the episodes."""
+    init_from: str | None = None
+    """An artifact to fine-tune from (its architecture and normalization are kept)."""
+    accelerator: Literal["cpu", "gpu", "cuda", "mps", "auto"] = "cpu"
+    """Lightning accelerator (``cpu``, ``gpu``, ``cuda``, ``mps``, ``auto``)."""
+    strategy: Literal["auto", "ddp"] = "auto"
+    """auto: one process; ddp: DistributedDataParallel over devices x num_nodes processes (gloo on CPU,
+    NCCL on GPU), the training windows sharded by episode; only rank 0 writes (docs/scale.md)."""
+    devices: int = 1
+    """Processes (CPU) or GPUs per node; more than 1 needs strategy ddp."""
+    num_nodes: int = 1
+    """Machines of a ddp fit (each runs the same command; Lightning's MASTER_ADDR/NODE_RANK)."""
+    fast_dev_run: bool = False
+    """One batch of training and validation only: a smoke test that writes nothing to the run dir."""
+    extra_metadata: dict[str, Any] = field(default_factory=dict)
+    """Written into the artifact's metadata as well (lineage from ``iterate``)."""
+    new_from_episode: int | None = None
+    """Fine-tuning on fresh data: episodes with ids >= this are new; older ones are replayed."""
+    replay_fraction: float = 0.3
+    """With ``new_from_episode``: share of the training windows drawn from the older episodes."""
+    risk_head: bool = False
+    """Also train a risk head: ``P(rule violation at step j)`` and ``P(violation within k)`` from the
+    encoder, on the labels of the true future (docs/predictor.md)."""
+    risk_weight: float = 1.0
+    """Weight of the risk head's cross-entropy beside the state loss."""
+    modes: int = 1
+    """Future trajectories K: with K > 1 the head predicts K trajectories with probabilities and gap
+    scales (winner-takes-all training); the report adds minADE@K, minFDE@K, brier-minFDE, the miss
+    rate and the NLL per step. The point prediction is the most probable trajectory."""
+    risk_precision: float = 0.8
+    """With a risk head: the precision its flag threshold on ``P(violation within k)`` is chosen for, on
+    the validation split (the lowest threshold that reaches it; recorded as ``risk_threshold``)."""
+    memory_mb: float | None = None
+    """A memory cap, MB: a version whose windows would exceed it in memory is streamed from its row
+    groups instead (cache and scored sample within the cap; docs/datasets.md). None: in memory."""
+
+    def __post_init__(self) -> None:
+        PredictorConfig(*self.architecture(), self.history, self.horizon, modes=self.modes)
+        check_fields(self, ("max_epochs", "patience", "batch_size"), at_least=1)
+        check_range("lr", self.lr, above=0.0, at_most=1.0)
+        check_range("seed", self.seed, at_least=0)
+        if self.accelerator not in ACCELERATORS:
+            raise ConfigError(f"accelerator must be one of {', '.join(ACCELERATORS)}, got "
+                              f"{self.accelerator!r}")
+        if len(self.split) != 3 or not all(0 <= f <= 1 for f in self.split) \
+                or abs(sum(self.split) - 1) > 1e-6:
+
+            raise ConfigError(f"split must be three fractions summing to 1, got {self.split}")
+        if self.devices < 1 or self.num_nodes < 1:
+            raise ConfigError(f"devices and num_nodes must be >= 1, got {self.devices} and {self.num_nodes}")
+        if self.strategy not in ("auto", "ddp"):
+            raise ConfigError(f"strategy must be auto or ddp, got {self.strategy!r}")
+        if self.strategy == "auto" and (self.devices > 1 or self.num_nodes > 1):
+            raise ConfigError("several devices or nodes need strategy ddp (--strategy ddp)")
+        check_range("replay_fraction", self.replay_fraction, at_least=0.0, below=1.0)
+        if not 0.0 < self.risk_weight < float("inf"):
+            raise ConfigError(f"risk_weight must be > 0 and finite, got {self.risk_weight}")
+        check_range("risk_precision", self.risk_precision, above=0.0, at_most=1.0)
+        if self.memory_mb is not None:
+            check_range("memory_mb", self.memory_mb, at_least=4)
+
+    def architecture(self, parent: PredictorConfig | None = None) -> tuple[str, int, int]:
+        """(cell, hidden, layers): the given ones, else ``parent``'s, else gru, 64, 1."""
+        base = (parent.cell, parent.hidden, parent.layers) if parent is not None else ("gru", 64, 1)
+        return tuple(b if v is None else v for v, b in zip((self.cell, self.hidden, self.layers), base,
+                                                            strict=True))  # type: ignore[return-value]
+
+
+@dataclass
+class FitSummary:
+    """What a fit produced."""
+
+    artifact: str
+    sha256: str
+    dataset: str
+    cell: str
+    epochs: int
+    windows: dict[str, int]
+    fit_seconds: float
+    summary: dict[str, Any]
+    risk_threshold: dict[str, Any] | None = None
+    """The risk head's flag threshold and what it gave on the validation split (risk heads only)."""
+
+
+def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
+            replace: bool = False, logger: str = "csv") -> FitSummary:
+    """Train, report and freeze one predictor (see the module docstring).
+
+    Args:
+        cfg: the fit.
+        store: the dataset store.
+        run_dir: the fit's directory.
+        progress: show Lightning's progress bar (a line every few seconds when not on a terminal).
+        replace: replace the finished fit ``run_dir`` already holds (refused otherwise).
+        logger: ``csv`` (Lightning's CSVLogger in ``logs/``) or ``tensorboard`` (also a
+            TensorBoardLogger in ``tensorboard/``).
+
+    A ``fast_dev_run`` trains one batch in a temporary directory and writes nothing to ``run_dir``.
+    """
+    run_dir = check_directory(run_dir, "run directory")
+    if (run_dir / ARTIFACT_NAME).exists() and not replace and not cfg.fast_dev_run:
+        raise ConfigError(f"{run_dir} already holds a fitted predictor; pick a new run_dir or pass "
+                          "replace (--replace) to overwrite it")
+    if cfg.fast_dev_run:
+        with tempfile.TemporaryDirectory(prefix="safelane-smoke-") as scratch:
+            return _fit(cfg, store, Path(scratch), progress, write=False, logger=logger)
+    # The processes of a ddp fit all run this command; rank 0 holds the directory and writes in it.
+    secondary = os.environ.get("LOCAL_RANK", "0") != "0" or os.environ.get("NODE_RANK", "0") != "0"
+    with contextlib.nullcontext(run_dir) if secondary else claim_run_dir(run_dir, "fit-rnn"):
+        return _fit(cfg, store, run_dir, progress, write=True, logger=logger)
+
+
+def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool,
+         logger: str = "csv") -> FitSummary:
+    import lightning as L
+    import torch
+
+    from safelane.predictor.lightning import PredictorModule
+
+    parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
+        if cfg.init_from else None
+    arch = _architecture(cfg, parent)
+    cfg = replace(cfg, cell=arch.cell, hidden=arch.hidden, layers=arch.layers)  # recorded resolved
+    with _quiet_lightning():
+        trainer, best = _trainer(cfg, run_dir, progress, logger)
+    from safelane.predictor.streamed_fit import should_stream
+
+    if should_stream(store, cfg.dataset, cfg.memory_mb):
+        prepared = _prepare_streamed(cfg, store)
+    else:
+        prepared = _prepare_in_memory(cfg, store)
+    data = prepared.data
+    if parent is not None:  # the parent's physics base and presence bits must fit this data
+        parent.require(environment_expectations(data.highway))
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    if parent is not None:
+        model = parent.model.train()
+    else:
+        sample = prepared.normalizer_sample()
+        stats = Normalizer.fit(sample.states, sample.targets, data.highway.dt_s, data.highway.sensing_range_m)
+        model = StatePredictor(arch, stats, data.highway.sensing_range_m, data.highway.dt_s)
+    rule = risk_rule_of(data.highway)
+    module = PredictorModule(model, lr=cfg.lr, risk_weight=cfg.risk_weight,
+                             risk_rule=(rule["front_time_s"], rule["front_gap_m"]))
+    datamodule = prepared.datamodule
+    start = time.perf_counter()
+    with _quiet_lightning():
+        trainer.fit(module, datamodule=datamodule)
+    if trainer.interrupted:
+        raise KeyboardInterrupt
+    fit_seconds = time.perf_counter() - start
+    if trainer.global_rank != 0:        # a ddp rank other than 0: rank 0 evaluates and writes
+        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch), prepared.sizes,
+                          round(fit_seconds, 2), {})
+    crash_point("fit:trained")
+    if best is not None and best.best_model_path:
+        state = torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
+        module.load_state_dict(state)
+    score = best.best_model_score if best is not None else trainer.callback_metrics.get("val_loss")
+    if score is None or not torch.isfinite(torch.as_tensor(score)) \
+            or not all(torch.isfinite(v).all() for v in model.state_dict().values()):
+
+        raise ConfigError(f"the fit on {data.dataset} diverged (non-finite loss or weights); nothing was "
+                          "written; lower --lr")
+    model.eval()
+    frozen = FrozenPredictor(model, {"risk_head": cfg.risk_head})
+    test_data, test_index, test_note = prepared.scored("test")
+    info = {"dataset": data.dataset, "split": "test" + test_note, "predictor": str(run_dir / ARTIFACT_NAME),
+            **prepared.info()}
+    report = evaluate_windows(frozen, test_data, test_index, info)
+    if not write:
+        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch), prepared.sizes,
+                          round(fit_seconds, 2), report["summary"])
+    write_report(report, run_dir)
+    logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
+    if logged.is_file():
+        fit_losses(logged, run_dir / "loss.png")
+    meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
+            "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
+            "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
+            "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
+    if cfg.risk_head:
+        meta["risk_rule"] = rule
+        meta["risk_threshold"] = risk_threshold(frozen, *prepared.scored("val")[:2], cfg.risk_precision)
+    write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
+                                                       "dataset_manifest_sha256": data.manifest_sha256}))
+    artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
+    return FitSummary(str(artifact), sha256_file(artifact), data.dataset, arch.cell,
+                      int(trainer.current_epoch), prepared.sizes, round(fit_seconds, 2), report["summary"],
+                      meta.get("risk_threshold"))
+
+
+@dataclass
+class _Prepared:
+    """A fit's data: in memory (``split`` holds window indices) or streamed (``split`` holds episodes)."""
+
+    cfg: FitConfig
+    data: LoadedData
+    """The version; streamed, without windows (:meth:`scored` gives those of a sample)."""
+    split: tuple[np.ndarray, np.ndarray, np.ndarray]
+    datamodule: Any
+    stream: Any = None
+    """The :class:`~safelane.datasets.streaming.StreamingWindows` of a streamed fit."""
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        """Windows of train, val and test."""
+        counts = [len(s) if self.stream is None else self.stream.count(s) for s in self.split]
+        return {n: int(c) for n, c in zip(("train", "val", "test"), counts, strict=True)}
+
+    def normalizer_sample(self):
+        """The first 200,000 training windows (streamed: the first of them the cap holds)."""
+        if self.stream is None:
+            return self.data.windows.get(self.split[0][:200_000])
+        from safelane.predictor.streamed_fit import first_training_windows, normalizer_windows
+
+        n = normalizer_windows(self.stream, self.cfg.memory_mb)
+        windows = self.stream.materialize(first_training_windows(self.stream, self.split[0], n))
+        return windows.get(np.arange(min(len(windows), n)))
+
+    def scored(self, part: str) -> tuple[LoadedData, np.ndarray, str]:
+        """The data, window indices and a note of what a report scores of split ``part``."""
+        i = ("train", "val", "test").index(part)
+        if self.stream is None:
+            return self.data, self.split[i], ""
+        from safelane.predictor.streamed_fit import scored_sample
+
+        sample = scored_sample(self.stream, self.split[i], self.cfg.memory_mb, self.cfg.seed)
+        windows = self.stream.materialize(sample.episodes)
+        loaded = replace(self.data, windows=windows, oracle=None)
+        return loaded, np.arange(len(windows)), f": {sample.note(self.stream.cache_bytes / 1e6)}"
+
+    def info(self) -> dict[str, Any]:
+        """What the report records about how the data was read."""
+        if self.stream is None:
+            return {}
+        from safelane.predictor.streamed_fit import stream_info
+
+        return {"streamed": stream_info(self.stream, self.cfg.memory_mb)}
+
+
+def _prepare_in_memory(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+    from safelane.predictor.lightning import WindowDataModule
+
+    data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
+    split = data.windows.split(cfg.split, seed=cfg.seed)
+    if cfg.new_from_episode is not None:
+        split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)
+    if min(len(s) for s in split) == 0:
+        raise ConfigError(f"{data.dataset}: too few episodes for a train/val/test split "
+                          f"({len(np.unique(data.windows.window_episode))} with windows)")
+    return _Prepared(cfg, data, split, WindowDataModule(data.windows, split, batch_size=cfg.batch_size,
+                                                        seed=cfg.seed))
+
+
+def _prepare_streamed(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+    from safelane.predictor.lightning import StreamDataModule
+    from safelane.predictor.streamed_fit import highway_of, open_stream
+
+    for name, unsupported in (("strategy ddp", cfg.strategy == "ddp"), ("init_from", cfg.init_from),
+                              ("new_from_episode", cfg.new_from_episode is not None)):
+        if unsupported:
+            raise ConfigError(f"a streamed fit (memory_mb {cfg.memory_mb:g} below the version's in-memory "
+                              f"size) does not support {name} yet; raise memory_mb or drop it")
+    stream = open_stream(store, cfg.dataset, cfg.history, cfg.horizon, cfg.memory_mb)
+    split = stream.split(cfg.split, seed=cfg.seed)
+    if min(len(s) for s in split) == 0:
+        raise ConfigError(f"{stream.ident}: too few episodes for a train/val/test split "
+                          f"({len(stream.episode_id)} with windows)")
+    manifest = store.manifest(stream.ident)
+    digest = hashlib.sha256(manifest.to_json().encode()).hexdigest()
+    data = LoadedData(str(stream.ident), digest, None, highway_of(store, str(stream.ident)))
+    datamodule = StreamDataModule(stream, split, batch_size=cfg.batch_size, seed=cfg.seed)
+    return _Prepared(cfg, data, split, datamodule, stream)
+
+
+def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from: int, fraction: float,
+               seed: int) -> tuple[np.ndarray, ...]:
+    """Keep every window of the new episodes and a seeded sample of older ones.
+
+    In each split part the older windows make up ``fraction`` of the result (fewer if there are not
+    enough), so a fine-tune learns the newest policy's data without forgetting the earlier one.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for part in split:
+        new = part[windows.window_episode[part] >= new_from]
+        old = part[windows.window_episode[part] < new_from]
+        want = int(round(len(new) * fraction / (1.0 - fraction)))
+        keep = rng.choice(old, size=min(want, len(old)), replace=False) if len(old) else old
+        out.append(np.sort(np.concatenate([new, keep])))
+    return tuple(out)
+
+
+def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorConfig:
+    own = PredictorConfig(*cfg.architecture(parent.model.config if parent else None), cfg.history,
+                          cfg.horizon, cfg.risk_head, cfg.modes)
+    if parent is None:
+        return own
+    theirs = parent.model.config
+    for name in ("cell", "hidden", "layers", "risk_head", "modes"):
+        if getattr(own, name) != getattr(theirs, name):
+            raise ArtifactError(f"init_from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
+                                f"fit asks for {getattr(own, name)!r}")
+    return theirs
+
+
+def _parent_ref(parent: FrozenPredictor | None) -> dict[str, Any] | None:
+    if parent is None:
+        return None
+    return {"path": str(parent.path), "sha256": parent.sha256, "dataset": parent.metadata.get("dataset")}
+
+
+def _loggers(run_dir: Path, logger: str) -> list:
+    """Lightning's CSVLogger in ``logs/`` (always), and a TensorBoardLogger in ``tensorboard/`` if asked."""
+    from lightning.pytorch.loggers import CSVLogger
+
+    loggers = [CSVLogger(run_dir, name="logs")]
+    if logger == "tensorboard":
+        require_tensorboard()
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(run_dir, name="tensorboard", default_hp_metric=False))
+    return loggers
+
+
+def _trainer(cfg: FitConfig, run_dir: Path, progress: bool, logger: str = "csv"):
+    import lightning as L
+    from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+
+    from safelane.predictor.lightning import LineProgressCallback
+
+    best = None if cfg.fast_dev_run else ModelCheckpoint(
+        dirpath=run_dir / "checkpoints", filename="best", monitor="val_loss", mode="min", save_top_k=1,
+        enable_version_counter=False)
+    callbacks = [] if best is None else [best, EarlyStopping(monitor="val_loss", mode="min",
+                                                             patience=cfg.patience)]
+    bar = progress and sys.stderr.isatty()
+    if progress and not bar:  # not a terminal: a line every few seconds instead of a bar
+        callbacks.append(LineProgressCallback())
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    strategy = "auto"
+    if cfg.strategy == "ddp":
+        from lightning.pytorch.strategies import DDPStrategy
+
+        strategy = DDPStrategy(process_group_backend="gloo" if cfg.accelerator == "cpu" else None)
+    try:
+        trainer = L.Trainer(
+            max_epochs=cfg.max_epochs, accelerator=cfg.accelerator, devices=cfg.devices,
+            num_nodes=cfg.num_nodes, strategy=strategy, deterministic=True,
+            callbacks=callbacks, logger=_loggers(run_dir, logger), fast_dev_run=cfg.fast_dev_run,
+            enable_progress_bar=bar, enable_model_summary=False, num_sanity_val_steps=0,
+            log_every_n_steps=50)
+    except MisconfigurationException as exc:
+
+        raise ConfigError(f"accelerator {cfg.accelerator}: {first_line(exc)}") from None
+    return trainer, best
+
+
+class _quiet_lightning:
+    """Silence Lightning's banner lines (GPU available, tips) for the duration of a fit."""
+
+    def __enter__(self):
+        self.loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric")]
+        self.levels = [lg.level for lg in self.loggers]
+        for lg in self.loggers:
+            lg.setLevel(logging.WARNING)
+        self.warnings = warnings.catch_warnings()
+        self.warnings.__enter__()
+        warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+        for pattern in ("LitLogger", "exists and is not empty", "LeafSpec", "logging interval"):
+            warnings.filterwarnings("ignore", message=f".*{pattern}.*")
+        return self
+
+    def __exit__(self, *exc):
+        self.warnings.__exit__(*exc)
+        for lg, level in zip(self.loggers, self.levels, strict=True):
+            lg.setLevel(level)
+
+
+def _dumps(obj: Any) -> str:
+    import json
+
+    return json.dumps(obj, indent=2, default=str) + "\n"
