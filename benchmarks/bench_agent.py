@@ -24,9 +24,10 @@ import numba as nb
 import numpy as np
 
 from safelane.rl.agent import qnet
-from safelane.rl.agent.ddqn import AgentBatch, DDQNConfig
+from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
+from safelane.rl.agent.ddqn import AgentBatch
 from safelane.rl.agent.replay import RingBuffer
-from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.rl.highway.config import HighwayConfig
 
 WARMUP_STEPS = 1_200

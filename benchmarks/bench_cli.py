@@ -23,14 +23,16 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+TOP_LEVEL = ("simulate", "train-agent", "evaluate", "collect", "fit-rnn", "record", "predictor-report",
+             "reproduce", "iterate")
 COMMANDS = {
     "--help": ["--help"],
     "datasets list": ["datasets", "list"],
     "datasets show": ["datasets", "show", "d@v1"],
     "datasets diff": ["datasets", "diff", "d@v1", "d@v2"],
-    "train-agent --help": ["train-agent", "--help"],
+    **{f"{name} --help": [name, "--help"] for name in TOP_LEVEL},
 }
-"""What is timed (the first four have a 0.4 s budget)."""
+"""What is timed: the first four have a 0.4 s budget, every ``--help`` 0.3 s."""
 
 
 def cpu_model() -> str:

@@ -27,8 +27,9 @@ import numpy as np
 import torch
 
 from safelane.predictor.artifact import FrozenPredictor, save_artifact
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import INPUT_DIM, Normalizer
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 
 BATCHES = (1, 64, 1024)
 
@@ -104,8 +105,8 @@ def floor_ms(cell: str, batch: int = 1024) -> dict[str, float]:
 
 def training_rate(variant: str, steps: int, predictor: str | None) -> float:
     """Lockstep steps/s of one agent (child process)."""
-    from safelane.rl.agent.ddqn import DDQNConfig
-    from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+    from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
+    from safelane.rl.agent.trainer import DDQNTrainer
     from safelane.rl.highway.config import HighwayConfig
     from safelane.training.runtime.learned_safety import load_learned_safety
 

@@ -10,8 +10,9 @@ import numpy as np
 
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.errors import ConfigError
+from safelane.datasets.errors import StoreError
 from safelane.datasets.schema import ORACLE_COLUMNS
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import oracle_value_problems
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.oracle_report import OracleWindows

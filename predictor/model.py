@@ -12,12 +12,11 @@ travel with the weights.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
+from safelane.predictor.config import PredictorConfig
 
 from .features import DV_COLUMNS, DX_COLUMNS, INPUT_DIM, N_SLOTS, Normalizer
 
@@ -27,50 +26,6 @@ OUTPUT_DEAD_ZONE = 0.05
 Constant velocity is exact for ~95 % of slot entries at step 1 (the simulator integrates
 ``dx`` with the speeds at the start of the step); without a dead zone the network's output noise on
 those entries costs more than it gains on the rest."""
-
-
-MAX_HIDDEN = 4096
-"""Most hidden units per layer (a bound checked before anything is allocated)."""
-MAX_LAYERS = 16
-"""Most stacked recurrent layers."""
-MAX_STEPS = 200
-"""Most history or horizon steps: a window never crosses an episode, and episodes are 200 steps."""
-MAX_MODES = 16
-"""Most future trajectories of a multi-modal head."""
-
-
-@dataclass(frozen=True)
-class PredictorConfig:
-    """Architecture of the predictor."""
-
-    cell: str = "gru"
-    """Recurrent cell: ``gru`` or ``lstm``."""
-    hidden: int = 64
-    """Hidden units per layer."""
-    layers: int = 1
-    """Stacked recurrent layers."""
-    history: int = 10
-    """History steps h fed to the encoder."""
-    horizon: int = 5
-    """Future steps k predicted."""
-    risk_head: bool = False
-    """Also output ``P(rule violation at step j)`` (j = 1..k) and ``P(violation within k)`` from the
-    encoder's last state: a second linear head, trained on the true future labels (``fit-rnn
-    --risk-head``)."""
-    modes: int = 1
-    """Future trajectories K: with K > 1 the head outputs K residual trajectories, a probability per
-    trajectory and a per-step Laplace scale of the gap features (``fit-rnn --modes``); the point
-    prediction is the most probable trajectory."""
-
-    def __post_init__(self) -> None:
-        from safelane.core.errors import ConfigError
-
-        if self.cell not in ("gru", "lstm"):
-            raise ConfigError(f"cell must be gru or lstm, got {self.cell!r}")
-        for name, most in (("hidden", MAX_HIDDEN), ("layers", MAX_LAYERS), ("history", MAX_STEPS),
-                           ("horizon", MAX_STEPS), ("modes", MAX_MODES)):
-            if not 1 <= getattr(self, name) <= most:
-                raise ConfigError(f"{name} must be in 1..{most}, got {getattr(self, name)}")
 
 
 class StatePredictor(nn.Module):

@@ -100,6 +100,18 @@ def test_the_command_line_holds_no_option_declarations():
     assert "add_argument" not in (ROOT / "cli.py").read_text()
 
 
+HEAVY = ("torch", "lightning", "numba", "pyarrow", "matplotlib", "gymnasium", "ray", "pandas")
+
+
+def test_every_help_starts_without_the_heavy_libraries():
+    """``--help`` builds the parser from the typed configs alone (``benchmarks/bench_cli.py`` times it)."""
+    code = ("import sys; from safelane.cli import COMMANDS, _load; from safelane.core.options import "
+            "build_parser\nfor name in COMMANDS: build_parser(name, _load(name)).format_help()\n"
+            f"bad = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})); print(bad); assert not bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
 def test_ray_is_imported_only_by_the_ray_backend():
     """Ray is an optional extra (safelane[scale]): the commands import it only when --backend ray runs."""
     importers = [str(p.relative_to(ROOT)) for package in ("core", "rl", "datasets", "predictor", "training")

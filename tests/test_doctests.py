@@ -11,7 +11,8 @@ MODULES = ["safelane.core.definitions", "safelane.rl.highway.reward", "safelane.
            "safelane.datasets.windows", "safelane.rl.agent.ddqn", "safelane.predictor.features",
            "safelane.predictor.baselines", "safelane.predictor.metrics",
            "safelane.training.reports.seed_stats",
-           "safelane.core.records", "safelane.core.episode", "safelane.core.checks", "safelane.datasets.lifecycle"]
+           "safelane.core.records", "safelane.core.episode", "safelane.core.checks",
+           "safelane.datasets.lifecycle"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -6,11 +6,10 @@ import json
 from dataclasses import dataclass
 
 from safelane.core.options import Command, Session, flatten
-from safelane.datasets.store import DatasetStore, store_root
 from safelane.training.runtime.backend import (
     BackendConfig,
 )
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.configs import CollectConfig
 
 
 @dataclass(frozen=True)
@@ -27,6 +26,9 @@ class CollectOptions:
 
 def run_command(options: CollectOptions, session: Session):
     """``safelane collect``: record and publish; returns the new version's manifest."""
+    from safelane.datasets.store import DatasetStore, store_root
+    from safelane.training.stages.collection import collect
+
     store = DatasetStore(store_root(options.store))
     version = collect(options.collection, store, command=session.command_line, progress=session.progress,
                       backend=options.scale_out)

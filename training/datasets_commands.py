@@ -43,7 +43,7 @@ def _list(options: ListOptions, session: Session) -> Listing:
     import sys
 
     from safelane.core.options import one_line
-    from safelane.datasets.store import StoreError
+    from safelane.datasets.errors import StoreError
 
     store, listing = open_store(options.store), Listing([])
     for name in store.names():

@@ -23,7 +23,7 @@ from safelane.training.runtime.agent_runs import NamedPolicy, load_agents, rule_
 from safelane.training.runtime.backend import (
     BackendConfig,
 )
-from safelane.training.stages.evaluation import EvaluateConfig, evaluate, markdown_table, write_report
+from safelane.training.stages.configs import EvaluateConfig
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,8 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
 def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOptions, session: Session
                    ) -> EvaluateResult:
     """Evaluate ``policies`` and write the report into the claimed directory ``out``."""
+    from safelane.training.stages.evaluation import evaluate, write_report
+
     cfg = options.evaluation
     per_density = cfg.episodes // len(cfg.traffic)
     if per_density * len(cfg.traffic) != cfg.episodes:
@@ -80,6 +82,8 @@ def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOpti
 
 def render(result: EvaluateResult, options: EvaluateOptions) -> str:
     """The per-density table and where the report is."""
+    from safelane.training.stages.evaluation import markdown_table
+
     out = result.out
     return (markdown_table(result.rows, options.evaluation)
             + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png, "

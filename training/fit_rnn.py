@@ -7,12 +7,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from safelane.core.fileio import write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
-from safelane.datasets.store import DatasetStore, store_root
-from safelane.training.stages.fitting import FitConfig, FitSummary, fit_rnn
+from safelane.training.stages.configs import FitConfig
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.training.stages.fitting import FitSummary
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,9 @@ class FitOptions:
 
 def run_command(options: FitOptions, session: Session) -> FitSummary:
     """``safelane fit-rnn``: fit, and write the effective options as ``config.yaml``."""
+    from safelane.datasets.store import DatasetStore, store_root
+    from safelane.training.stages.fitting import fit_rnn
+
     summary = fit_rnn(options.fit, DatasetStore(store_root(options.store)), options.run_dir,
                       progress=session.progress, replace=options.replace, logger=options.logger)
     if summary.artifact:

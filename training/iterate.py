@@ -21,24 +21,20 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from safelane.core.checks import check_fields, check_range
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.ids import check_name
-from safelane.datasets.store import DatasetStore
-from safelane.predictor.artifact import FrozenPredictor, environment_expectations
-from safelane.predictor.data import load_windows
-from safelane.predictor.scoring import evaluate_windows
 from safelane.rl.highway.config import HighwayConfig
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
 from safelane.training.runtime.runner import StageRecord
-from safelane.training.stages.agent import train_stage
-from safelane.training.stages.collection import CollectConfig, collect
-from safelane.training.stages.evaluation import EvaluateConfig, evaluate
-from safelane.training.stages.fitting import FitConfig, fit_rnn
+from safelane.training.stages.configs import CollectConfig, EvaluateConfig, FitConfig
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.datasets.store import DatasetStore
 
 STATE_FILE = "iterate.json"
 
@@ -97,6 +93,8 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
     record has accepted this invocation's settings; ``logger`` (``csv`` or ``tensorboard``) is how its
     trainings and fits log.
     """
+    from safelane.predictor.artifact import FrozenPredictor, environment_expectations
+
     run_dir = check_directory(run_dir, "--run-dir")
     highway = HighwayConfig()
     if cfg.from_predictor is not None:  # before anything is created
@@ -108,6 +106,8 @@ def iterate(cfg: IterateConfig, run_dir: str | Path, store: DatasetStore, progre
 def _loop(cfg: IterateConfig, run_dir: Path, store: DatasetStore, highway: HighwayConfig, progress: bool,
           log: Callable[[str], None], options: str | None, logger: str) -> dict[str, Any]:
     """The loop in its claimed run directory (:func:`iterate`)."""
+    from safelane.training.stages.collection import collect
+
     key = f"iterate:{run_dir.resolve()}"
     fixed = {k: v for k, v in asdict(cfg).items() if k != "iterations"}
     state = StageRecord(run_dir / STATE_FILE, LoopRecord, "config", fixed,
@@ -138,6 +138,8 @@ def _loop(cfg: IterateConfig, run_dir: Path, store: DatasetStore, highway: Highw
 
 
 def _starting_predictor(cfg, run_dir, store, state, highway, progress, log, logger) -> str:
+    from safelane.training.stages.collection import collect
+
     if cfg.from_predictor is not None:
         return cfg.from_predictor
     boot = state.data["bootstrap"]
@@ -157,6 +159,9 @@ def _starting_predictor(cfg, run_dir, store, state, highway, progress, log, logg
 
 
 def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key, logger) -> None:
+    from safelane.training.stages.collection import collect
+    from safelane.training.stages.evaluation import evaluate
+
     agent_dir = run_dir / "agent"
     tcfg = TrainAgentConfig(safety="both", episodes=k * cfg.episodes_per_iteration, seed=cfg.seed,
                             predictor=str(predictor))
@@ -198,17 +203,25 @@ def _previous_dataset(state: StageRecord, k: int) -> str | None:
 
 def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = False,
            logger: str = "csv") -> str:
+    from safelane.training.stages.agent import train_stage
+
     train_stage(tcfg, run_dir, progress, swap_predictor=swap, logger=logger)
     return str(run_dir)
 
 
 def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool,
          logger: str = "csv") -> dict[str, Any]:
+    from safelane.training.stages.fitting import fit_rnn
+
     return asdict(fit_rnn(fcfg, store, out, progress=progress, replace=True, logger=logger))
 
 
 def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) -> dict[str, Any]:
     """Model-vs-baselines summary of ``artifact`` on the episodes >= ``from_episode`` of a version."""
+    from safelane.predictor.artifact import FrozenPredictor, environment_expectations
+    from safelane.predictor.data import load_windows
+    from safelane.predictor.scoring import evaluate_windows
+
     predictor = FrozenPredictor.load(artifact)
     data = load_windows(store, dataset, predictor.metadata["history"], predictor.metadata["horizon"])
     predictor.require(environment_expectations(data.highway))
@@ -237,6 +250,8 @@ class IterateOptions:
 
 def run_command(options: IterateOptions, session: Session) -> dict[str, Any]:
     """``safelane iterate``: run or resume the loop; returns iterate.json."""
+    from safelane.datasets.store import DatasetStore
+
     run_dir = check_directory(options.run_dir, "run_dir")
     store = DatasetStore(options.store or run_dir / "store")
     return iterate(options.loop, run_dir, store, progress=session.progress, log=session.log,

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from safelane.core.options import Command, Session
-from safelane.datasets.store import store_root
 
 
 @dataclass(frozen=True)
@@ -43,7 +42,7 @@ class ReportResult:
 
 def run_command(options: PredictorReportOptions, session: Session) -> ReportResult:
     """Score the artifact and write report.json, report.md and the PNGs."""
-    from safelane.datasets.store import DatasetStore
+    from safelane.datasets.store import DatasetStore, store_root
     from safelane.predictor.scoring import predictor_report
 
     report, out = predictor_report(options.predictor, DatasetStore(store_root(options.store)),

@@ -14,17 +14,16 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-import numpy as np
-
 from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import replace_atomically, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
 from safelane.core.rundirs import claim_run_dir
-from safelane.core.scene import future_positions
 from safelane.training.runtime.agent_runs import NamedPolicy, load_agents, rule_policy
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
+    import numpy as np
+
     from safelane.rl.agent.learned_safety import LearnedSafety
 
 
@@ -134,6 +133,9 @@ def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
         seed: the episode's seed.
         traffic: traffic vehicles.
     """
+    import numpy as np
+
+    from safelane.core.scene import future_positions
     from safelane.rl.agent.safety import HandcraftedSafety
     from safelane.rl.highway.env import HighwayEnv
 

@@ -30,17 +30,11 @@ from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
-from safelane.datasets.store import DatasetStore
-from safelane.rl.agent.trainer import VARIANTS
-from safelane.training.reports.reproduce import variant_runs
+from safelane.rl.agent.config import VARIANTS
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents, rule_policy, started
 from safelane.training.runtime.backend import INLINE, BackendConfig, map_shards
 from safelane.training.runtime.runner import StageRecord
-from safelane.training.stages.agent import train_stage
-from safelane.training.stages.collection import CollectConfig, collect
-from safelane.training.stages.evaluation import EvaluateConfig, evaluate
-from safelane.training.stages.evaluation import write_report as write_evaluation
-from safelane.training.stages.fitting import ARTIFACT_NAME, FitConfig, fit_rnn
+from safelane.training.stages.configs import ARTIFACT_NAME, CollectConfig, EvaluateConfig, FitConfig
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"
@@ -149,6 +143,13 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
 def _stages(cfg: ReproduceConfig, out: Path, progress: bool, log: Callable[[str], None], options: str | None,
             backend: BackendConfig) -> dict[str, Any]:
     """Every stage in the claimed output directory (:func:`reproduce`)."""
+    from safelane.datasets.store import DatasetStore
+    from safelane.training.reports.reproduce import variant_runs
+    from safelane.training.stages.collection import collect
+    from safelane.training.stages.evaluation import evaluate
+    from safelane.training.stages.evaluation import write_report as write_evaluation
+    from safelane.training.stages.fitting import fit_rnn
+
     scale = cfg.resolved()
     stages = StageRecord(out / STAGES_FILE, StagesRecord, "scale", asdict(scale),
                          "use a new --out, or the scale it was started with", {"done": {}})
@@ -238,6 +239,8 @@ class _VariantTrainer:
 
 def train_variant(trainer: _VariantTrainer, task: TrainTask) -> dict[str, Any]:
     """Train (or resume) ``runs/VARIANT`` to the scale's episodes; its stage outputs but ``run_dir``."""
+    from safelane.training.stages.agent import train_stage
+
     scale, run_dir = trainer.scale, trainer.runs / task.variant
     tcfg = TrainAgentConfig(safety=task.variant, episodes=scale.episodes, num_seeds=scale.seeds,
                             eval_every=scale.eval_every, predictor=task.predictor)

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import platform
 from dataclasses import asdict, dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from safelane.core.checks import check_range
 from safelane.core.options import Command
-from safelane.core.progress import progress_bar
-from safelane.rl.agent.evaluation import DensityStats, density_bins, overall, run_episodes, summarise
 from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.policies import make_policy
 from safelane.training.runtime.shortcuts import traffic_range
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.rl.agent.evaluation import DensityStats
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,10 @@ class SimulateReport:
 
 def run_simulate(cfg: SimulateConfig, progress: bool = True) -> SimulateReport:
     """Run the rollout on ``cfg.highway``."""
+    from safelane.core.progress import progress_bar
+    from safelane.rl.agent.evaluation import density_bins, overall, run_episodes, summarise
+    from safelane.rl.highway.policies import make_policy
+
     highway = cfg.highway
     policy = make_policy(cfg.policy, highway, seed=cfg.seed)
     with progress_bar(cfg.episodes, f"simulate {cfg.policy}", "ep", disable=not progress,

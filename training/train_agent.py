@@ -9,14 +9,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.training.runtime.agent_runs import (
     TrainAgentConfig,
 )
 from safelane.training.runtime.shortcuts import traffic_range
-from safelane.training.stages.agent import TrainSummary, train_agent
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.training.stages.agent import TrainSummary
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,8 @@ class TrainAgentOptions:
 
 def run_command(options: TrainAgentOptions, session: Session) -> TrainSummary:
     """``safelane train-agent``: train, writing the effective options as ``config.yaml``."""
+    from safelane.training.stages.agent import train_agent
+
     return train_agent(options.run, options.run_dir, resume=options.resume, progress=session.progress,
                        options=dump_config(options), logger=options.logger)
 

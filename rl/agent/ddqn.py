@@ -9,64 +9,18 @@ equals separate runs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numba as nb
 import numpy as np
 
-from safelane.core.checks import check_fields, check_range
 from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError
 from safelane.rl.agent import qnet
+from safelane.rl.agent.config import DDQNConfig
 from safelane.rl.agent.replay import RingBuffer, sample_into
 from safelane.rl.highway.rng import randint, seed_state, uniform
 
 AGENT_STREAM = 1
 """Random stream (see :func:`safelane.rl.highway.rng.seed_state`) of an agent's exploration and sampling."""
-
-
-@dataclass(frozen=True)
-class DDQNConfig:
-    """Hyperparameters of the DDQN learner (the paper's Table I where it gives them)."""
-
-    gamma: float = 0.9
-    """Discount factor (Table I)."""
-    lr: float = 1e-3
-    """Adam learning rate (Table I)."""
-    batch_size: int = 32
-    """Mini-batch size; with the safe/collision split, half comes from each buffer."""
-    loss: str = "mse"
-    """``mse``: the squared TD error of Algorithm 1; ``huber``: smooth L1 (as in SB3)."""
-    buffer_size: int = 100_000
-    """Capacity of the safe buffer (or the single uniform buffer of the ``none`` variant)."""
-    collision_buffer_size: int = 20_000
-    """Capacity of the collision buffer."""
-    learning_starts: int = 1_000
-    """Environment steps before the first gradient update."""
-    train_every: int = 1
-    """Environment steps per gradient update (1 = one update per step)."""
-    target_sync_every: int = 1_000
-    """Gradient updates between hard copies of the online network into the target network."""
-    epsilon_start: float = 1.0
-    """Exploration rate at the first step."""
-    epsilon_end: float = 0.05
-    """Exploration rate after the decay."""
-    epsilon_decay_steps: int = 100_000
-    """Environment steps of the linear decay from epsilon_start to epsilon_end (500 episodes)."""
-
-    def __post_init__(self) -> None:
-        check_range("gamma", self.gamma, at_least=0.0, below=1.0)
-        check_range("lr", self.lr, above=0.0, at_most=1.0)
-
-        check_range("batch_size", self.batch_size, at_least=2)
-        if self.loss not in ("mse", "huber"):
-            raise ConfigError(f"loss must be mse or huber, got {self.loss!r}")
-        check_fields(self, ("buffer_size", "collision_buffer_size", "train_every", "target_sync_every"),
-                     at_least=1)
-        if self.learning_starts < 0 or self.epsilon_decay_steps < 0:
-            raise ConfigError("learning_starts and epsilon_decay_steps must be >= 0")
-        if not (0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1):
-            raise ConfigError("epsilon_start and epsilon_end must be in [0, 1]")
 
 
 def epsilon_at(env_steps: np.ndarray, cfg: DDQNConfig) -> np.ndarray:

@@ -18,50 +18,10 @@ With ``kp = kd = 0`` it is plain dual (sub)gradient ascent, ``lambda += ki (J_c 
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
-
 import numpy as np
 
 from safelane.core.errors import ConfigError
-
-
-@dataclass(frozen=True)
-class LagrangianConfig:
-    """The constraint and the PID gains of the multiplier (OmniSafe's defaults unless stated)."""
-
-    cost_limit: float = 2.0
-    """Allowed expected episodic cost: rule-violation steps per 200-step episode with the default
-    ``highway.cost`` (OmniSafe's safety-gymnasium tasks allow 25 per 1,000 steps). 2 per episode is
-    1 per 100 steps: about twice the rate of the paper's shielded agents and a fifth of the unshielded
-    ``none`` agent's (0.54 and 5.3 per 100 steps in the 8-seed paper run, benchmarks/RESULTS.md)."""
-    kp: float = 0.1
-    """Proportional gain (on the smoothed violation)."""
-    ki: float = 0.01
-    """Integral gain (per episode)."""
-    kd: float = 0.01
-    """Derivative gain (on the rise of the smoothed cost)."""
-    d_delay: int = 10
-    """Updates between the smoothed costs the derivative compares."""
-    p_ema_alpha: float = 0.95
-    """Smoothing of the violation in the proportional term."""
-    d_ema_alpha: float = 0.95
-    """Smoothing of the cost in the derivative term."""
-    multiplier_init: float = 0.001
-    """lambda (and the integral) before the first update."""
-    multiplier_max: float = 100.0
-    """Upper clip of lambda."""
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not math.isfinite(value) or value < 0:
-                raise ConfigError(f"lagrangian {f.name} must be finite and >= 0, got {value}")
-        if self.d_delay < 1:
-            raise ConfigError(f"lagrangian d_delay must be >= 1, got {self.d_delay}")
-        for name in ("p_ema_alpha", "d_ema_alpha"):
-            if getattr(self, name) >= 1:
-                raise ConfigError(f"lagrangian {name} must be < 1, got {getattr(self, name)}")
+from safelane.rl.agent.config import LagrangianConfig
 
 
 class PIDLagrangian:

@@ -18,12 +18,10 @@ not depend on the padding, only the learned correction does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from safelane.core.checks import check_range
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import PostActionVerdict, PreActionVerdict
@@ -50,38 +48,6 @@ class RiskPredictor(KStepPredictor, Protocol):
     def predict_with_risk(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The ``(n, k, STATE_DIM)`` states and the ``(n, k + 1)`` risk probabilities of the windows."""
         ...
-
-
-SIGNALS = ("point", "risk")
-"""What flags a step: the point prediction's rule margin, or the risk head's probability."""
-RISK_PENALTIES = ("flat", "proportional")
-"""How a risk-flagged step is penalized."""
-
-
-@dataclass(frozen=True)
-class LearnedSafetyConfig:
-    """What the learned module flags and how it penalizes."""
-
-    signal: Literal["point", "risk"] = "point"
-    """point: the static rule fails in some predicted state (the paper's); risk: the risk head's
-    ``P(violation within k)`` is at or above risk_threshold (needs a ``fit-rnn --risk-head`` predictor)."""
-    risk_threshold: float | None = None
-    """With signal risk: the flag threshold; none means the one the predictor records (chosen at fit time
-    on the validation split for ``fit-rnn --risk-precision``)."""
-    risk_penalty: Literal["flat", "proportional"] = "flat"
-    """With signal risk: a flagged step's penalty is R_dynamic (flat) or R_dynamic times
-    ``P(violation within k)`` (proportional)."""
-
-    def __post_init__(self) -> None:
-        if self.signal not in SIGNALS:
-            raise ConfigError(f"learned signal must be one of {', '.join(SIGNALS)}, got {self.signal!r}")
-        if self.risk_penalty not in RISK_PENALTIES:
-            raise ConfigError(f"risk_penalty must be one of {', '.join(RISK_PENALTIES)}, "
-                              f"got {self.risk_penalty!r}")
-        if self.risk_threshold is not None:
-            check_range("risk_threshold", self.risk_threshold, at_least=0.0, at_most=1.0)
-        if self.signal == "point" and (self.risk_threshold is not None or self.risk_penalty != "flat"):
-            raise ConfigError("risk_threshold and risk_penalty are only used with learned signal 'risk'")
 
 
 class LearnedSafety:

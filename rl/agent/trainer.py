@@ -12,16 +12,22 @@ independently after ``episodes`` episodes each.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import NamedTuple
-
 import numpy as np
 
 from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
-from safelane.rl.agent.ddqn import AgentBatch, DDQNConfig, epsilon_at
+from safelane.rl.agent.config import (
+    SHIELDED_VARIANTS,
+    AgentSpec,
+    DDQNConfig,
+    EpisodeLog,
+    EvalLog,
+    LagrangianConfig,
+    SafetyConfig,
+)
+from safelane.rl.agent.ddqn import AgentBatch, epsilon_at
 from safelane.rl.agent.evaluation import overall, run_episodes
-from safelane.rl.agent.lagrangian import LagrangianConfig, PIDLagrangian
+from safelane.rl.agent.lagrangian import PIDLagrangian
 from safelane.rl.agent.policy import GreedyQPolicy
 from safelane.rl.agent.replay import RingBuffer
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
@@ -29,74 +35,6 @@ from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.sim import HighwaySim
 
 _NEVER = np.iinfo(np.int64).max
-
-VARIANTS = ("none", "handcrafted", "both", "lagrangian")
-"""Safety variants: the paper's three (no module, the handcrafted module, handcrafted + learned) and
-the constrained-RL baseline (a PID Lagrangian on the episodic cost, no shield)."""
-SHIELDED_VARIANTS = ("handcrafted", "both")
-"""Variants that run the handcrafted runtime shield (in training and evaluation)."""
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """Penalties of the safety modules."""
-
-    handcraft_penalty: float = 10.0
-    """R_handcraft: reward of an unsafe action or a static violation (a collision keeps its -100)."""
-    dynamic_penalty: float = 10.0
-    """R_dynamic: reward of the extra collision-buffer sample of a predicted violation."""
-
-    def __post_init__(self) -> None:
-        for name in ("handcraft_penalty", "dynamic_penalty"):
-            if not 0 <= getattr(self, name) < float("inf"):
-                raise ConfigError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
-
-
-
-@dataclass(frozen=True)
-class AgentSpec:
-    """One agent of a batch."""
-
-    seed: int
-    """Seeds the network, exploration, replay sampling and the agent's environment."""
-    variant: str
-    """One of :data:`VARIANTS`."""
-
-    def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ConfigError(f"unknown safety variant {self.variant!r} (choose {', '.join(VARIANTS)})")
-
-
-class EpisodeLog(NamedTuple):
-    """One finished training episode of one agent."""
-
-    agent: int
-    seed: int
-    variant: str
-    episode: int
-    env_steps: int
-    total_reward: float
-    length: int
-    collision: bool
-    cost: float
-    lagrange_multiplier: float
-    overrides: dict[str, int]
-    violations: dict[str, int]
-    epsilon: float
-    mean_loss: float
-
-
-class EvalLog(NamedTuple):
-    """Greedy evaluation of one agent on the fixed evaluation seeds."""
-
-    agent: int
-    seed: int
-    variant: str
-    episode: int
-    mean_return: float
-    collision_rate: float
-    mean_speed_mps: float
-    overrides_per_episode: float
 
 
 class DDQNTrainer:

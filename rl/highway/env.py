@@ -35,12 +35,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from safelane.core.definitions import N_ACTIONS, collision_cause_names
+from safelane.core.definitions import COLLISION_CAUSES, N_ACTIONS, collision_cause_names
 from safelane.core.errors import ConfigError
 from safelane.core.scene import Scene, build_scene
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import observation_bounds
-from safelane.rl.highway.responsibility import COLLISION_CAUSES
 from safelane.rl.highway.sim import HighwaySim, StepResult, TrafficKinematics
 
 

@@ -11,7 +11,8 @@ import pytest
 
 from safelane.datasets.lifecycle import filter_version
 from safelane.datasets.store import DatasetStore
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 mlcroissant = pytest.importorskip("mlcroissant")
 
@@ -77,7 +78,7 @@ def test_the_card_command_writes_it_again(store, tmp_path):
 
 def test_a_card_that_cannot_be_written_does_not_undo_the_publish(tmp_path, monkeypatch, capsys):
     from safelane.datasets import store as store_module
-    from safelane.datasets.store import StoreError
+    from safelane.datasets.errors import StoreError
     from safelane.datasets.validate import validate
 
     def broken(*args, **kwargs):

@@ -67,7 +67,8 @@ def test_foxglove_export_has_transforms_real_times_a_layout_and_predictions(tmp_
 
     from safelane.datasets.mcap import PREDICTED_TOPIC, SCENE_TOPIC, STEP_TOPIC, TF_TOPIC
     from safelane.datasets.store import DatasetStore
-    from safelane.training.stages.fitting import FitConfig, fit_rnn
+    from safelane.training.stages.configs import FitConfig
+    from safelane.training.stages.fitting import fit_rnn
 
     from ..training.test_fit_rnn import publish
 

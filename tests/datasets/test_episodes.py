@@ -11,11 +11,13 @@ import pytest
 
 from safelane.core.errors import ConfigError
 from safelane.datasets.episodes import VERSION_SCHEMA
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.errors import StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import copy_version
 from safelane.datasets.validate import validate
 from safelane.datasets.where import episode_mask
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 
 @pytest.fixture(scope="module")

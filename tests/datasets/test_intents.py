@@ -8,7 +8,8 @@ from safelane.datasets.intents import INTENT_DIR, aside_name, is_live, owner, se
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import collect_garbage
 from safelane.datasets.validate import validate
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 
 def make_old(root: Path) -> None:

@@ -8,12 +8,14 @@ import pytest
 
 from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
+from safelane.datasets.errors import StoreError
 from safelane.datasets.rollouts import statistics
 from safelane.datasets.schema import ORACLE_COLUMNS, SCHEMA_VERSION
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
 from safelane.predictor.data import load_windows
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 RULE = {"episodes": 6, "policy": "rule", "num_envs": 3}
 

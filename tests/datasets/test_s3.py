@@ -11,9 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.errors import StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 from ..conftest import run_cli as cli
 

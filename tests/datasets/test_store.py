@@ -9,11 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safelane.datasets.errors import StoreError
 from safelane.datasets.ids import DatasetIdError, parse_id
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import diff, validate
 from safelane.datasets.windows import SequenceWindows
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 from ..conftest import run_cli as cli
 

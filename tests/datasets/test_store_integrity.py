@@ -6,11 +6,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safelane.datasets.errors import StoreError
 from safelane.datasets.ids import DatasetIdError, check_name
 from safelane.datasets.publishing import import_mcap_version
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 
 def rule_collect(store, name="r", episodes=4, **kw):
@@ -143,7 +145,7 @@ def test_a_publisher_that_loses_the_cleanup_race_carries_on(store, monkeypatch):
 
 def test_only_this_hosts_dead_temporaries_are_cleaned(store):
     """On a filesystem shared by several hosts, another host's process ids mean nothing here."""
-    from safelane.datasets.store import HOST_TAG
+    from safelane.datasets.intents import HOST_TAG
 
     tmp = Path(store.root) / "r" / "tmp"
     ours, theirs = tmp / f"999999999-{HOST_TAG}-ab12.parquet", tmp / "999999999-otherhost-ab12.parquet"

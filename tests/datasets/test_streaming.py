@@ -5,10 +5,12 @@ import pytest
 
 from safelane.core.definitions import STATE_DIM
 from safelane.datasets import store as store_module
-from safelane.datasets.store import DatasetStore, StoreError
+from safelane.datasets.errors import StoreError
+from safelane.datasets.store import DatasetStore
 from safelane.datasets.streaming import StreamingWindows
 from safelane.datasets.windows import SequenceWindows
-from safelane.training.stages.collection import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +171,8 @@ def test_fit_and_report_run_streamed_under_the_cap(growing, tmp_path):
 def test_a_streamed_report_scoring_every_window_equals_the_in_memory_one(growing, tmp_path, monkeypatch):
     from safelane.predictor import streamed_fit
     from safelane.predictor.scoring import predictor_report
-    from safelane.training.stages.fitting import FitConfig, fit_rnn
+    from safelane.training.stages.configs import FitConfig
+    from safelane.training.stages.fitting import fit_rnn
 
     fit_rnn(FitConfig("big@v1", history=6, horizon=3, hidden=8, max_epochs=1), growing, tmp_path / "fit",
             progress=False)

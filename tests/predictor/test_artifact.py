@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import Normalizer
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 
 
 @pytest.fixture

@@ -5,10 +5,11 @@ import numpy as np
 import torch
 
 from safelane.datasets.windows import SequenceWindows
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import Normalizer
 from safelane.predictor.lightning import PredictorModule, WindowDataModule, comparable
 from safelane.predictor.metrics import comparable_mask
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy

@@ -7,8 +7,9 @@ import torch
 from safelane.core.errors import ConfigError
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.baselines import constant_velocity, persistence
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import Normalizer, feature_mask, presence
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 
 
 def constant_velocity_episode(T=30, dt=1.0):

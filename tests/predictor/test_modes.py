@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import DX_COLUMNS, Normalizer
 from safelane.predictor.lightning import PredictorModule
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 from safelane.predictor.modes_report import mode_metrics
 from safelane.rl.highway.config import HighwayConfig
 

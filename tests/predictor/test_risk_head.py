@@ -13,10 +13,11 @@ from safelane.predictor.artifact import (
     environment_expectations,
     save_artifact,
 )
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import Normalizer
 from safelane.predictor.lightning import PredictorModule, violation_labels
 from safelane.predictor.metrics import probability_scores
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_violation
 

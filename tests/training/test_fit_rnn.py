@@ -16,7 +16,8 @@ from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy
-from safelane.training.stages.fitting import FitConfig, fit_rnn
+from safelane.training.stages.configs import FitConfig
+from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli
 

@@ -5,7 +5,8 @@ import pytest
 
 from safelane.core.scene import GHOST, ROLE_COLORS
 from safelane.datasets.store import DatasetStore
-from safelane.training.stages.fitting import FitConfig, fit_rnn
+from safelane.training.stages.configs import FitConfig
+from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli
 from .test_fit_rnn import publish

@@ -7,8 +7,9 @@ import pytest
 
 from safelane import cli
 from safelane.predictor.artifact import save_artifact
+from safelane.predictor.config import PredictorConfig
 from safelane.predictor.features import Normalizer
-from safelane.predictor.model import PredictorConfig, StatePredictor
+from safelane.predictor.model import StatePredictor
 
 
 def run(capsys, *args):

@@ -12,7 +12,8 @@ from safelane.predictor.artifact import FrozenPredictor
 from safelane.predictor.data import load_windows
 from safelane.predictor.metrics import threshold_for_precision
 from safelane.rl.highway.safety_rule import static_margin
-from safelane.training.stages.fitting import FitConfig, fit_rnn
+from safelane.training.stages.configs import FitConfig
+from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli
 from .test_fit_rnn import publish
@@ -68,7 +69,7 @@ def test_train_agent_flags_by_the_risk_head(fits, tmp_path, threshold, expect):
 
 
 def test_the_recorded_threshold_is_used_unless_one_is_given(fits, tmp_path):
-    from safelane.rl.agent.learned_safety import LearnedSafetyConfig
+    from safelane.rl.agent.config import LearnedSafetyConfig
     from safelane.rl.highway.config import HighwayConfig
     from safelane.training.runtime.learned_safety import load_learned_safety
 

@@ -12,11 +12,12 @@ import pytest
 from safetensors.numpy import load_file
 
 from safelane.core.errors import ConfigError
-from safelane.rl.agent.ddqn import DDQNConfig
+from safelane.rl.agent.config import DDQNConfig
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
 from safelane.training.runtime.checkpoint import CheckpointError
 from safelane.training.stages.agent import train_agent
-from safelane.training.stages.evaluation import EvaluateConfig, evaluate
+from safelane.training.stages.configs import EvaluateConfig
+from safelane.training.stages.evaluation import evaluate
 
 from ..conftest import run_cli as cli
 

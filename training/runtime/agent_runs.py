@@ -18,35 +18,33 @@ import re
 import typing
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Literal
-
-import numpy as np
+from typing import TYPE_CHECKING, Literal
 
 from safelane.core.checks import check_fields, check_range
 from safelane.core.errors import ConfigError
 from safelane.core.options import OPTIONS_FILE
 from safelane.core.records import parse_record, read_json_file
-from safelane.rl.agent.ddqn import DDQNConfig
-from safelane.rl.agent.lagrangian import LagrangianConfig
-from safelane.rl.agent.learned_safety import LearnedSafetyConfig
-from safelane.rl.agent.policy import GreedyQPolicy
-from safelane.rl.agent.qnet import N_PARAMS
-from safelane.rl.agent.trainer import (
+from safelane.rl.agent.config import (
     SHIELDED_VARIANTS,
     VARIANTS,
     AgentSpec,
+    DDQNConfig,
     EpisodeLog,
     EvalLog,
+    LagrangianConfig,
+    LearnedSafetyConfig,
     SafetyConfig,
 )
 from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.policies import Policy, RulePolicy
 from safelane.training.runtime.checkpoint import (
     CheckpointError,
     has_checkpoint,
     load_checkpoint,
 )
 from safelane.training.runtime.tensorboard import BOARD_DIR
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.rl.highway.policies import Policy
 
 CONFIG_FILE = "config.json"
 
@@ -316,6 +314,11 @@ class NamedPolicy:
 
 def load_agents(run_dir: Path) -> list[NamedPolicy]:
     """The greedy policies of every agent of a train-agent run (final checkpoint)."""
+    import numpy as np
+
+    from safelane.rl.agent.policy import GreedyQPolicy
+    from safelane.rl.agent.qnet import N_PARAMS
+
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ConfigError(f"agent run {run_dir} is not a directory")
@@ -333,5 +336,7 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
 
 def rule_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
     """The scripted ``rule`` baseline as a policy to evaluate."""
+    from safelane.rl.highway.policies import RulePolicy
+
     highway = highway if highway is not None else HighwayConfig()
     return NamedPolicy("rule", RulePolicy(highway), False, highway)

@@ -13,11 +13,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import numpy as np
-from safetensors import SafetensorError
-from safetensors.numpy import load_file, save_file
+from typing import TYPE_CHECKING, Any
 
 from safelane.core.checks import check_range
 from safelane.core.errors import SafelaneError
@@ -28,6 +24,9 @@ from safelane.core.fileio import (
     write_text_atomic,
 )
 from safelane.core.records import parse_record, read_json_file
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import numpy as np
 
 FORMAT_VERSION = 1
 """Version of the checkpoint layout; a newer one is refused."""
@@ -62,6 +61,9 @@ class CheckpointPointer:
 def save_checkpoint(directory: Path, stem: str, arrays: dict[str, np.ndarray], state: dict[str, Any],
                     counter: int) -> Path:
     """Write a new checkpoint and retire the previous one; returns the arrays' path."""
+    import numpy as np
+    from safetensors.numpy import save_file
+
     directory = Path(directory)
     name = f"{stem}-{counter}.safetensors"
     replace_atomically(directory / name,
@@ -83,6 +85,9 @@ def has_checkpoint(directory: Path, stem: str) -> bool:
 
 def load_checkpoint(directory: Path, stem: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Verify and read a checkpoint written by :func:`save_checkpoint`; returns (arrays, state)."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
     directory = Path(directory)
     meta_path = directory / f"{stem}.json"
     if not meta_path.exists():

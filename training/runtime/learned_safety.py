@@ -11,7 +11,8 @@ import os
 
 from safelane.core.errors import ConfigError
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
-from safelane.rl.agent.learned_safety import LearnedSafety, LearnedSafetyConfig
+from safelane.rl.agent.config import LearnedSafetyConfig
+from safelane.rl.agent.learned_safety import LearnedSafety
 from safelane.rl.highway.config import HighwayConfig
 
 

@@ -24,7 +24,8 @@ from safelane.core.options import OPTIONS_FILE
 from safelane.core.progress import progress_bar
 from safelane.core.records import parse_record
 from safelane.core.rundirs import claim_run_dir
-from safelane.rl.agent.trainer import DDQNTrainer, EpisodeLog, EvalLog
+from safelane.rl.agent.config import EpisodeLog, EvalLog
+from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.training.reports.plots import constraint_curves, learning_curve, training_curves
 from safelane.training.runtime.agent_runs import (
     CHECKPOINT_STEM,

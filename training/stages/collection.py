@@ -8,97 +8,31 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
-from safelane.core.checks import check_range
 from safelane.core.episode import EpisodeData
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.progress import progress_bar
 from safelane.core.provenance import code_version
-from safelane.datasets.ids import check_name, parse_id
+from safelane.datasets.errors import StoreError
+from safelane.datasets.ids import parse_id
 from safelane.datasets.rollouts import episodes_to_columns, statistics
-from safelane.datasets.store import DatasetStore, FileEntry, StoreError
+from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents, rule_policy
 from safelane.training.runtime.backend import (
-    DEFAULT_EPISODES_PER_SHARD,
     INLINE,
     BackendConfig,
     Shard,
-    check_shard_size,
     map_shards,
     plan_shards,
 )
 from safelane.training.runtime.checkpoint import checkpoint_sha256
-
-MAX_ORACLE_SAMPLES = 4096
-"""Most oracle copies per recorded step."""
-
-
-MAX_ORACLE_HORIZON = 50
-"""Longest oracle horizon (steps)."""
-
-
-@dataclass(frozen=True)
-class CollectConfig:
-    """What is recorded, and into which dataset."""
-
-    dataset: str
-    """Dataset name to publish a new version of."""
-    episodes: int = 1000
-    """Episodes to record."""
-    agent: str | None = None
-    """train-agent run directory of the behaviour policy (its first seed), or None with policy=rule."""
-    policy: Literal["agent", "rule"] = "agent"
-    """``agent`` (greedy, shield active for safe variants) or ``rule``."""
-    parent: str | None = None
-    """A version of the same dataset this one extends (its files are referenced, not copied)."""
-    epsilon: float = 0.0
-    """Probability of a random action per step (exploration in the data)."""
-    seed: int = 0
-    """Environment b is seeded seed + b."""
-    num_envs: int = 256
-    """Environments per batch (per shard)."""
-    episodes_per_shard: int = DEFAULT_EPISODES_PER_SHARD
-    """Episodes per shard: one batched simulator and one data file each; shard i's environments are
-    seeded ``seed + i x num_envs + b``. The version's bytes depend on this, not on the backend or the
-    number of workers."""
-    oracle_samples: int = 0
-    """Simulator copies per recorded step for the oracle columns (``oracle_p_within``, ``oracle_p_step``,
-    ``oracle_mean_future``; docs/datasets.md); 0 records none. Each step then costs ``samples x
-    horizon`` extra simulator steps: 64 is the usual choice (its Monte-Carlo error in RESULTS.md)."""
-    oracle_horizon: int = 5
-    """Steps ahead k of the oracle columns (match the predictor's horizon to score it)."""
-    new_lineage: bool = False
-    """Allow a version without a parent whose policy differs from the dataset's latest version (by
-    default that is refused: ``--dataset NAME`` would then silently resolve to another policy's data)."""
-    publish_key: str | None = None
-    """Idempotency key of a pipeline stage: if a version of the dataset was already published with
-    this key, it is returned instead of collecting again (a stage killed after publishing but before
-    recording it does not publish twice)."""
-
-    def __post_init__(self) -> None:
-        check_name(self.dataset)
-        check_range("seed", self.seed, at_least=0)
-        check_range("num_envs", self.num_envs, at_least=1)
-        check_range("episodes", self.episodes, above=0)
-        check_shard_size(self.episodes_per_shard)
-        if self.policy == "agent" and self.agent is None:
-            raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
-        check_range("epsilon", self.epsilon, at_least=0.0, at_most=1.0)
-        check_range("oracle_samples", self.oracle_samples, at_least=0, at_most=MAX_ORACLE_SAMPLES)
-        check_range("oracle_horizon", self.oracle_horizon, at_least=1, at_most=MAX_ORACLE_HORIZON)
-
-    def oracle_provenance(self) -> dict[str, int] | None:
-        """What the manifest records of the oracle columns (None without them)."""
-        if self.oracle_samples == 0:
-            return None
-        return {"samples": self.oracle_samples, "horizon": self.oracle_horizon, "seed": self.seed}
+from safelane.training.stages.configs import CollectConfig
 
 
 def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True,

@@ -9,8 +9,6 @@ from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
-from safelane.core.checks import check_range
-from safelane.core.errors import ConfigError
 from safelane.core.fileio import write_text_atomic
 from safelane.core.progress import progress_bar
 from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
@@ -19,41 +17,13 @@ from safelane.training.reports.pareto import write_pareto
 from safelane.training.reports.plots import collision_bars
 from safelane.training.runtime.agent_runs import NamedPolicy
 from safelane.training.runtime.backend import (
-    DEFAULT_EPISODES_PER_SHARD,
     INLINE,
     BackendConfig,
     Shard,
-    check_shard_size,
     map_shards,
     plan_shards,
 )
-
-
-@dataclass(frozen=True)
-class EvaluateConfig:
-    """How policies are evaluated."""
-
-    episodes: int = 3000
-    """Episodes per policy in total, split evenly over the traffic densities."""
-    traffic: tuple[int, ...] = (5, 10, 15, 20, 25)
-    """Traffic vehicle counts to evaluate at (each episode has exactly that many)."""
-    seed: int = 0
-    """Episode b at a density is seeded seed + b (the same traffic for every policy)."""
-    num_envs: int = 256
-    """Environments per batch (per shard)."""
-    episodes_per_shard: int = DEFAULT_EPISODES_PER_SHARD
-    """Episodes per shard of each density: shard i's environments are seeded ``seed + i x num_envs
-    + b``. The rows depend on this, not on the backend or the number of workers."""
-
-    def __post_init__(self) -> None:
-        check_shard_size(self.episodes_per_shard)
-        if self.episodes < len(self.traffic) or self.episodes <= 0:
-            raise ConfigError(f"episodes must be >= the number of densities ({len(self.traffic)}), "
-                              f"got {self.episodes}")
-        if not self.traffic or min(self.traffic) < 0:
-            raise ConfigError("traffic needs non-negative vehicle counts")
-        check_range("num_envs", self.num_envs, at_least=1)
-        check_range("seed", self.seed, at_least=0)
+from safelane.training.stages.configs import EvaluateConfig
 
 
 def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,

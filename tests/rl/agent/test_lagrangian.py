@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from safelane.core.errors import ConfigError
-from safelane.rl.agent.lagrangian import LagrangianConfig, PIDLagrangian
+from safelane.rl.agent.config import LagrangianConfig
+from safelane.rl.agent.lagrangian import PIDLagrangian
 
 
 def test_the_first_update_worked_out():
@@ -57,8 +58,8 @@ def test_the_multiplier_is_clipped_and_the_config_is_checked():
 
 
 def test_lagrangian_agents_learn_from_the_penalised_reward_and_log_the_multiplier():
-    from safelane.rl.agent.ddqn import DDQNConfig
-    from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+    from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
+    from safelane.rl.agent.trainer import DDQNTrainer
     from safelane.rl.highway.config import HighwayConfig
 
     ddqn = DDQNConfig(learning_starts=50, buffer_size=2000, collision_buffer_size=200)

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from safelane.rl.agent.ddqn import DDQNConfig
+from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
 from safelane.rl.agent.learned_safety import LearnedSafety
-from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
 

@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from safelane.rl.agent.ddqn import AgentBatch, DDQNConfig
+from safelane.rl.agent.config import DDQNConfig
+from safelane.rl.agent.ddqn import AgentBatch
 from safelane.rl.agent.replay import RingBuffer, sample_into
 from safelane.rl.highway.rng import seed_state
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from safelane.core.errors import ConfigError
-from safelane.rl.agent.ddqn import DDQNConfig
-from safelane.rl.agent.trainer import AgentSpec, DDQNTrainer, SafetyConfig
+from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
+from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.rl.highway.config import HighwayConfig
 
 DDQN = DDQNConfig(learning_starts=50, buffer_size=2000, collision_buffer_size=500,

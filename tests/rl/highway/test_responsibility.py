@@ -7,9 +7,9 @@ Traffic is quiet (no random lane changes or braking), every vehicle drives at it
 import numpy as np
 import pytest
 
-from safelane.core.definitions import Action
+from safelane.core.definitions import COLLISION_CAUSES, Action
 from safelane.rl.highway.config import CostConfig, HighwayConfig, ResponsibilityConfig
-from safelane.rl.highway.responsibility import COLLISION_CAUSES, rss_distance
+from safelane.rl.highway.responsibility import rss_distance
 from safelane.rl.highway.sim import HighwaySim, Scene
 
 LANE = 3.6
