@@ -107,7 +107,8 @@ def test_every_help_starts_without_the_heavy_libraries():
     """``--help`` builds the parser from the typed configs alone (``benchmarks/bench_cli.py`` times it)."""
     code = ("import sys; from safelane.cli import COMMANDS, _load; from safelane.core.options import "
             "build_parser\nfor name in COMMANDS: build_parser(name, _load(name)).format_help()\n"
-            f"bad = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})); print(bad); assert not bad")
+            f"bad = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))\n"
+            "print(bad); assert not bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
 

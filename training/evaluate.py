@@ -23,6 +23,7 @@ from safelane.training.runtime.agent_runs import NamedPolicy, load_agents, rule_
 from safelane.training.runtime.backend import (
     BackendConfig,
 )
+from safelane.training.runtime.records import EvaluationRow
 from safelane.training.stages.configs import EvaluateConfig
 
 
@@ -46,7 +47,7 @@ class EvaluateOptions:
 class EvaluateResult:
     """The rows of an evaluation and where its report is."""
 
-    rows: list[dict]
+    rows: list[EvaluationRow]
     """One row per policy and density."""
     out: str
     """The report directory."""
@@ -91,7 +92,8 @@ def render(result: EvaluateResult, options: EvaluateOptions) -> str:
 
 
 COMMAND = Command(
-    config=EvaluateOptions, run=run_command, render=render, to_json=lambda result: result.rows,
+    config=EvaluateOptions, run=run_command, render=render,
+    to_json=lambda result: [r.to_dict() for r in result.rows],
     description="Evaluate the greedy policies of a train-agent run (every seed in it), or the scripted "
                 "rule baseline, over a grid of traffic densities. Writes evaluation.csv, evaluation.md, "
                 "collisions.png, the safety-speed Pareto front (pareto.md, pareto.csv, pareto.png) "

@@ -185,12 +185,12 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
     def agent_eval() -> dict[str, Any]:
         ecfg = EvaluateConfig(episodes=cfg.eval_episodes)
         rows = evaluate(load_agents(agent_dir), ecfg, progress=progress)
-        n = sum(r["episodes"] for r in rows)
-        return {"episodes": n, "collisions": sum(r["collisions"] for r in rows),
-                "collision_rate": sum(r["collisions"] for r in rows) / n,
-                "mean_return": sum(r["mean_return"] * r["episodes"] for r in rows) / n,
-                "per_density": [{"traffic": r["traffic"], "episodes": r["episodes"],
-                                 "collisions": r["collisions"]} for r in rows]}
+        n = sum(r.episodes for r in rows)
+        return {"episodes": n, "collisions": sum(r.collisions for r in rows),
+                "collision_rate": sum(r.collisions for r in rows) / n,
+                "mean_return": sum(r.mean_return * r.episodes for r in rows) / n,
+                "per_density": [{"traffic": r.traffic, "episodes": r.episodes, "collisions": r.collisions}
+                                for r in rows]}
 
     state.run(it, "evaluate", agent_eval, log)
 

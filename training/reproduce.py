@@ -19,7 +19,6 @@ the finished ones and resumes an interrupted training run from its checkpoint):
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from functools import partial
@@ -33,6 +32,7 @@ from safelane.core.rundirs import claim_run_dir
 from safelane.rl.agent.config import VARIANTS
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents, rule_policy, started
 from safelane.training.runtime.backend import INLINE, BackendConfig, map_shards
+from safelane.training.runtime.records import rows_json
 from safelane.training.runtime.runner import StageRecord
 from safelane.training.stages.configs import ARTIFACT_NAME, CollectConfig, EvaluateConfig, FitConfig
 
@@ -206,7 +206,7 @@ def _stages(cfg: ReproduceConfig, out: Path, progress: bool, log: Callable[[str]
         policies.append(rule_policy())
         rows = evaluate(policies, ecfg, progress=progress, backend=backend)
         write_evaluation(rows, out / "eval", ecfg)
-        write_text_atomic(out / "eval" / "rows.json", json.dumps(rows, indent=1))
+        write_text_atomic(out / "eval" / "rows.json", rows_json(rows))
         return {"dir": str(out / "eval"), "policies": len(policies)}
 
     stages.run(done, "evaluate", run_evaluation, log)

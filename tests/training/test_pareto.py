@@ -5,15 +5,27 @@ import json
 import pytest
 
 from safelane.training.reports.pareto import front, goals, pareto_points
+from safelane.training.runtime.records import EvaluationRow
+
+
+def evaluation_row(**fields) -> EvaluationRow:
+    """A row with the fields given and neutral values for the rest."""
+    neutral = {"policy": "rule", "traffic": 10, "shield": False, "episodes": 100, "collisions": 0,
+               "collision_rate": 0.0, "collision_ci95": (0.0, 0.0), "responsible_collisions": 0,
+               "responsible_rate": 0.0, "responsible_ci95": (0.0, 0.0), "collision_causes": {},
+               "mean_speed_mps": 25.0, "mean_speed_ci95": (25.0, 25.0), "lane_changes_per_episode": 0.0,
+               "rule_violations_per_100_steps": 0.0, "mean_return": 0.0, "mean_return_ci95": (0.0, 0.0),
+               "cost_per_episode": 0.0, "overrides_per_episode": 0.0}
+    return EvaluationRow(**(neutral | fields))
 
 
 def row(policy, traffic, collisions, responsible, speed, ret, episodes=600):
     half_speed, half_ret = 0.05, 1.0
-    return {"policy": policy, "traffic": traffic, "episodes": episodes, "collisions": collisions,
-            "collision_rate": collisions / episodes, "responsible_collisions": responsible,
-            "responsible_rate": responsible / episodes, "mean_speed_mps": speed,
-            "mean_speed_ci95": [speed - half_speed, speed + half_speed], "mean_return": ret,
-            "mean_return_ci95": [ret - half_ret, ret + half_ret]}
+    return evaluation_row(policy=policy, traffic=traffic, episodes=episodes, collisions=collisions,
+                          collision_rate=collisions / episodes, responsible_collisions=responsible,
+                          responsible_rate=responsible / episodes, mean_speed_mps=speed,
+                          mean_speed_ci95=(speed - half_speed, speed + half_speed), mean_return=ret,
+                          mean_return_ci95=(ret - half_ret, ret + half_ret))
 
 
 DENSITIES = (5, 10, 15, 20, 25)

@@ -11,10 +11,12 @@ from safelane.training.reports import endpoints as ep
 from safelane.training.reports.reproduce import block_returns, pooled_collisions, write_reproduce_report
 from safelane.training.reproduce import Scale
 
+from .test_pareto import evaluation_row
+
 
 def row(policy, traffic, episodes, collisions, ret=0.0):
-    return {"policy": policy, "traffic": traffic, "episodes": episodes, "collisions": collisions,
-            "mean_return": ret, "mean_speed_mps": 25.0, "lane_changes_per_episode": 1.0}
+    return evaluation_row(policy=policy, traffic=traffic, episodes=episodes, collisions=collisions,
+                          mean_return=ret, mean_speed_mps=25.0, lane_changes_per_episode=1.0)
 
 
 def test_pooling_adds_seeds_and_weights_means_by_episodes():
@@ -123,7 +125,7 @@ def test_one_seed_gives_no_verdict_and_a_missing_cell_is_refused():
 def write_run(out, seeds, rate, blocks=3):
     rows, _ = _rows_and_curves(seeds, rate, blocks)
     (out / "eval").mkdir(parents=True)
-    (out / "eval" / "rows.json").write_text(json.dumps(rows))
+    (out / "eval" / "rows.json").write_text(json.dumps([r.to_dict() for r in rows]))
     for v in ep.VARIANTS:
         (out / "agents" / v).mkdir(parents=True)
         with open(out / "agents" / v / "metrics.csv", "w", newline="") as fh:

@@ -20,6 +20,7 @@ from safelane.training.reports.seed_stats import (
     power,
     seeds_for_power,
 )
+from safelane.training.runtime.records import EvaluationRow
 
 VARIANTS = ("none", "handcrafted", "both")
 """The paper's three variants, in its order."""
@@ -60,7 +61,7 @@ SECONDARY = (
 """The secondary endpoints, besides the collision rate at each density."""
 
 
-def seed_tables(rows: list[dict], curves: dict[str, list[dict]], episodes: int, block: int
+def seed_tables(rows: list[EvaluationRow], curves: dict[str, list[dict]], episodes: int, block: int
                 ) -> tuple[list[int], list[int], dict[str, dict[str, np.ndarray]]]:
     """Per variant and endpoint, the ``(seeds, strata)`` values the comparisons resample.
 
@@ -71,16 +72,16 @@ def seed_tables(rows: list[dict], curves: dict[str, list[dict]], episodes: int, 
         The seeds, the densities and the tables (every variant must have the same seeds).
     """
     seeds = sorted({_seed(r) for r in rows})
-    densities = sorted({int(r["traffic"]) for r in rows})
+    densities = sorted({int(r.traffic) for r in rows})
     tables: dict[str, dict[str, np.ndarray]] = {}
     for v in VARIANTS:
-        by = {(_seed(r), int(r["traffic"])): r for r in rows if r["policy"].split("/")[0] == v}
+        by = {(_seed(r), int(r.traffic)): r for r in rows if r.policy.split("/")[0] == v}
         missing = [(s, d) for s in seeds for d in densities if (s, d) not in by]
         if missing:
             raise ValueError(f"{v} has no evaluation of seed {missing[0][0]} at {missing[0][1]} vehicles")
 
         def grid(field: str, by: dict = by) -> np.ndarray:
-            return np.array([[float(by[(s, d)][field]) for d in densities] for s in seeds])
+            return np.array([[float(getattr(by[(s, d)], field)) for d in densities] for s in seeds])
 
         per_block = curve_grid(curves[v], seeds)
         ends = np.array(sorted({r["episode"] for r in curves[v]}), dtype=np.float64)
@@ -147,8 +148,8 @@ def _power(both: np.ndarray, handcrafted: np.ndarray) -> dict[str, Any]:
             "seeds_for_80_percent": seeds_for_power(target, sd) if able else None}
 
 
-def _seed(row: dict) -> int:
-    return int(row["policy"].split("seed")[-1])
+def _seed(row: EvaluationRow) -> int:
+    return int(row.policy.split("seed")[-1])
 
 
 def curve_grid(curve: list[dict], seeds: list[int]) -> np.ndarray:

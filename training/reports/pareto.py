@@ -35,6 +35,7 @@ from safelane.core.definitions import COLLISION_CAUSES
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
 from safelane.training.reports.seed_stats import N_BOOTSTRAP, mean_interval
+from safelane.training.runtime.records import EvaluationRow
 
 METRICS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return")
 """What every point of the table has, each with an interval."""
@@ -65,11 +66,11 @@ def family_of(policy: str) -> str:
     return policy.split("/", 1)[0]
 
 
-def pareto_points(rows: list[dict]) -> list[Point]:
+def pareto_points(rows: list[EvaluationRow]) -> list[Point]:
     """Every family's points: one per density, then the pooled one."""
-    by_family: dict[str, dict[str, dict[int, dict]]] = defaultdict(lambda: defaultdict(dict))
+    by_family: dict[str, dict[str, dict[int, EvaluationRow]]] = defaultdict(lambda: defaultdict(dict))
     for r in rows:
-        by_family[family_of(r["policy"])][r["policy"]][int(r["traffic"])] = r
+        by_family[family_of(r.policy)][r.policy][int(r.traffic)] = r
     points = []
     for family, policies in by_family.items():
         densities = sorted(set.intersection(*(set(p) for p in policies.values())))
@@ -78,10 +79,10 @@ def pareto_points(rows: list[dict]) -> list[Point]:
     return points
 
 
-def _family_points(family: str, grid: list[list[dict]], densities: list[int]) -> list[Point]:
+def _family_points(family: str, grid: list[list[EvaluationRow]], densities: list[int]) -> list[Point]:
     seeds = len(grid)
-    values = {m: np.array([[float(r[m]) for r in row] for row in grid]) for m in METRICS}
-    episodes = np.array([[r["episodes"] for r in row] for row in grid])
+    values = {m: np.array([[float(getattr(r, m)) for r in row] for row in grid]) for m in METRICS}
+    episodes = np.array([[r.episodes for r in row] for row in grid])
     points = []
     for j, d in enumerate(densities):
         column = [row[j] for row in grid]
@@ -94,7 +95,7 @@ def _family_points(family: str, grid: list[list[dict]], densities: list[int]) ->
     return points
 
 
-def _interval(values: np.ndarray, rows: list[dict], metric: str) -> tuple[float, float]:
+def _interval(values: np.ndarray, rows: list[EvaluationRow], metric: str) -> tuple[float, float]:
     """The 95 % interval of the mean of ``values`` ``(seeds, densities)`` (see the module docstring)."""
     if values.shape[0] > 1:  # seeds: resample whole agents, pool over densities in each replicate
         lo, hi = mean_interval(values.mean(axis=1, keepdims=True), n_boot=N_BOOTSTRAP)
@@ -102,10 +103,10 @@ def _interval(values: np.ndarray, rows: list[dict], metric: str) -> tuple[float,
     if metric in ("collision_rate", "responsible_rate"):
         count = "collisions" if metric == "collision_rate" else "responsible_collisions"
         # equal episodes per density, so the pooled rate is the rate over all episodes
-        return wilson_interval(sum(r[count] for r in rows), sum(r["episodes"] for r in rows))
+        return wilson_interval(sum(getattr(r, count) for r in rows), sum(r.episodes for r in rows))
     key = "mean_speed_ci95" if metric == "mean_speed_mps" else "mean_return_ci95"
-    half = np.array([(r[key][1] - r[key][0]) / 2 for r in rows])
-    centre = float(np.mean([r[metric] for r in rows]))
+    half = np.array([(getattr(r, key)[1] - getattr(r, key)[0]) / 2 for r in rows])
+    centre = float(np.mean([getattr(r, metric) for r in rows]))
     width = float(np.sqrt((half ** 2).sum()) / len(rows))
     return (centre - width, centre + width)
 
@@ -120,7 +121,7 @@ def front(points: list[Point], objective: str) -> set[str]:
     return {p.family for p in pooled if not any(dominates(q, p) for q in pooled if q is not p)}
 
 
-def goals(points: list[Point], rows: list[dict]) -> dict:
+def goals(points: list[Point], rows: list[EvaluationRow]) -> dict:
     """The issue's two goals, judged from intervals, with what blocks them where they are not met."""
     by = {(p.family, p.traffic): p for p in points}
     families = sorted({p.family for p in points})
@@ -138,13 +139,13 @@ def goals(points: list[Point], rows: list[dict]) -> dict:
         out["dominance"][family] = {
             "fewer_collisions_at": fewer, "return_not_lower": return_ok,
             "met": len(fewer) >= DOMINANCE_DENSITIES and return_ok}
-    rule_speed = {int(r["traffic"]): r["mean_speed_mps"] for r in rows if r["policy"] == "rule"}
-    for policy in sorted({r["policy"] for r in rows if r["policy"] != "rule"}):
-        mine = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
-        responsible = sum(mine[d]["responsible_collisions"] for d in MOONSHOT_DENSITIES if d in mine)
-        others = sum(mine[d]["collisions"] - mine[d]["responsible_collisions"]
+    rule_speed = {int(r.traffic): r.mean_speed_mps for r in rows if r.policy == "rule"}
+    for policy in sorted({r.policy for r in rows if r.policy != "rule"}):
+        mine = {int(r.traffic): r for r in rows if r.policy == policy}
+        responsible = sum(mine[d].responsible_collisions for d in MOONSHOT_DENSITIES if d in mine)
+        others = sum(mine[d].collisions - mine[d].responsible_collisions
                      for d in MOONSHOT_DENSITIES if d in mine)
-        shares = {d: mine[d]["mean_speed_mps"] / rule_speed[d] for d in mine if d in rule_speed}
+        shares = {d: mine[d].mean_speed_mps / rule_speed[d] for d in mine if d in rule_speed}
         out["moonshot"][policy] = {
             "responsible_at_5_15": responsible, "not_responsible_at_5_15": others,
             "lowest_speed_share": min(shares.values()) if shares else float("nan"),
@@ -153,7 +154,7 @@ def goals(points: list[Point], rows: list[dict]) -> dict:
     return out
 
 
-def write_pareto(rows: list[dict], out_dir: Path) -> dict:
+def write_pareto(rows: list[EvaluationRow], out_dir: Path) -> dict:
     """``pareto.csv``, ``pareto.md``, ``pareto.json`` and ``pareto.png`` in ``out_dir``; returns the JSON."""
     points = pareto_points(rows)
     fronts = {objective: sorted(front(points, objective)) for objective in ("mean_speed_mps", "mean_return")}
@@ -177,14 +178,14 @@ def _csv(points: list[Point]) -> str:
     return buf.getvalue()
 
 
-def collision_causes(rows: list[dict]) -> dict[str, dict[str, int]]:
+def collision_causes(rows: list[EvaluationRow]) -> dict[str, dict[str, int]]:
     """Per policy family, its collisions by cause and how many the ego was responsible for."""
     out: dict[str, dict[str, int]] = {}
     for r in rows:
-        counts = out.setdefault(family_of(r["policy"]), {"responsible": 0, "all": 0})
-        counts["all"] += r["collisions"]
-        counts["responsible"] += r["responsible_collisions"]
-        for cause, n in r["collision_causes"].items():
+        counts = out.setdefault(family_of(r.policy), {"responsible": 0, "all": 0})
+        counts["all"] += r.collisions
+        counts["responsible"] += r.responsible_collisions
+        for cause, n in r.collision_causes.items():
             counts[cause] = counts.get(cause, 0) + n
     return out
 

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from safelane.core.figures import integer_ticks, legend_outside, save_figure
 from safelane.core.figures import pyplot as _pyplot
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.training.runtime.records import EvaluationRow
 
 
 def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluation during training",
@@ -71,24 +75,22 @@ def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, ti
     save_figure(fig, path)
 
 
-def collision_bars(rows: list[dict], path: Path, title: str = "Collisions per traffic density",
+def collision_bars(rows: list[EvaluationRow], path: Path, title: str = "Collisions per traffic density",
                    ylabel: str = "collision rate (95 % Wilson interval)") -> None:
     """Grouped bars of collision rate per density and policy, with 95 % intervals.
 
-    ``rows`` need ``policy``, ``traffic``, ``collision_rate`` and ``collision_ci95`` (lo, hi; ``None``
-    draws no error bar); ``ylabel`` says what the interval is.
+    ``ylabel`` says what the interval is.
     """
     plt = _pyplot()
-    policies = sorted({r["policy"] for r in rows})
-    densities = sorted({int(r["traffic"]) for r in rows})
+    policies = sorted({r.policy for r in rows})
+    densities = sorted({int(r.traffic) for r in rows})
     width = 0.8 / max(len(policies), 1)
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     x = np.arange(len(densities))
     for k, policy in enumerate(policies):
-        sel = {int(r["traffic"]): r for r in rows if r["policy"] == policy}
-        rate = np.array([sel[d]["collision_rate"] if d in sel else np.nan for d in densities])
-        ci = [sel[d]["collision_ci95"] if d in sel and sel[d]["collision_ci95"] else (np.nan, np.nan)
-              for d in densities]
+        sel = {int(r.traffic): r for r in rows if r.policy == policy}
+        rate = np.array([sel[d].collision_rate if d in sel else np.nan for d in densities])
+        ci = [sel[d].collision_ci95 if d in sel else (np.nan, np.nan) for d in densities]
         lo, hi = np.array([c[0] for c in ci]), np.array([c[1] for c in ci])
         err = None if np.isnan(lo).all() else np.clip(np.vstack([rate - lo, hi - rate]), 0.0, None)
         ax.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, label=policy, yerr=err, capsize=3)

@@ -37,6 +37,7 @@ from safelane.training.reports.seed_stats import (
     stratified_interval,
 )
 from safelane.training.runtime.agent_runs import read_metrics
+from safelane.training.runtime.records import EvaluationRow, read_rows
 
 VARIANTS = ep.VARIANTS
 
@@ -76,16 +77,16 @@ def block_returns(metrics_csv: Path | list[Path], block: int) -> list[dict]:
     return rows
 
 
-def pooled_collisions(rows: list[dict]) -> list[dict]:
+def pooled_collisions(rows: list[EvaluationRow]) -> list[dict]:
     """Evaluation rows pooled over seeds: one row per (variant, density) with a Wilson interval."""
     weighted = ("mean_return", "mean_speed_mps", "lane_changes_per_episode")
     acc: dict[tuple[str, int], dict[str, float]] = defaultdict(lambda: defaultdict(float))
     for r in rows:
-        a = acc[(r["policy"].split("/")[0], int(r["traffic"]))]
-        a["episodes"] += int(r["episodes"])
-        a["collisions"] += int(r["collisions"])
+        a = acc[(r.policy.split("/")[0], int(r.traffic))]
+        a["episodes"] += int(r.episodes)
+        a["collisions"] += int(r.collisions)
         for name in weighted:
-            a[name] += float(r[name]) * int(r["episodes"])
+            a[name] += float(getattr(r, name)) * int(r.episodes)
 
     def order(key: tuple[str, int]) -> tuple[int, int]:
         return (VARIANTS.index(key[0]) if key[0] in VARIANTS else len(VARIANTS), key[1])
@@ -106,22 +107,22 @@ def write_reproduce_report(out: Path, scale, dataset: str,
     block = min(scale.block, scale.episodes)
     curves = {v: block_returns([r / "metrics.csv" for r in variant_runs(out / "agents", v)], block)
               for v in VARIANTS}
-    all_rows = json.loads((out / "eval" / "rows.json").read_text())
-    rows = [r for r in all_rows if r["policy"].split("/")[0] in VARIANTS]  # the paper's comparison
+    all_rows = read_rows(out / "eval" / "rows.json")
+    rows = [r for r in all_rows if r.policy.split("/")[0] in VARIANTS]  # the paper's comparison
     seeds, densities, tables = ep.seed_tables(rows, curves, scale.episodes, block)
     claims = {"protocol": _protocol(block), "scale": asdict(scale),
               **ep.endpoint_claims(seeds, densities, tables),
               "per_density": _per_density(pooled_collisions(rows), tables, densities, len(seeds)),
               "learning": _learning(curves, tables, scale.episodes)}
     pareto = out / "eval" / "pareto.json"  # written by the evaluation stage (with the rule)
-    if any(r["policy"] == "rule" for r in all_rows) and pareto.is_file():
+    if any(r.policy == "rule" for r in all_rows) and pareto.is_file():
         claims["pareto"] = json.loads(pareto.read_text())
     series = {v: (np.array(sorted({r["episode"] for r in curves[v]})), ep.curve_grid(curves[v], seeds))
               for v in VARIANTS}
     seed_curves(series, out / "fig4_learning_curves.png",
                 title=f"Training return per {block} episodes ({len(seeds)} seed(s))",
                 ylabel=f"mean return per {block} episodes")
-    rule = pooled_collisions([r for r in all_rows if r["policy"] == "rule"])
+    rule = pooled_collisions([r for r in all_rows if r.policy == "rule"])
     claims["aggregate"] = _aggregate(tables, pooled_collisions(rows) + rule, len(seeds))
     collision_figure(claims["per_density"], rule, claims["aggregate"], out / "fig5_collisions.png",
                      title=f"Collision rate ({len(seeds)} seed(s) x {scale.eval_episodes // len(densities)} "

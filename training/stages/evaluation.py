@@ -23,11 +23,12 @@ from safelane.training.runtime.backend import (
     map_shards,
     plan_shards,
 )
+from safelane.training.runtime.records import EvaluationRow
 from safelane.training.stages.configs import EvaluateConfig
 
 
 def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,
-             backend: BackendConfig = INLINE) -> list[dict]:
+             backend: BackendConfig = INLINE) -> list[EvaluationRow]:
     """One row per (policy, density).
 
     Each density's episodes are cut into fixed shards (:func:`~safelane.training.runtime.backend.plan_shards`)
@@ -50,9 +51,7 @@ def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = 
     rows = []
     for (p, n), records in merged.items():
         named = policies[p]
-        stats = overall(records)
-        rows.append({"policy": named.name, "traffic": n, "shield": named.shielded,
-                     **{k: v for k, v in stats.to_dict().items() if k != "label"}})
+        rows.append(EvaluationRow.from_stats(named.name, n, named.shielded, overall(records)))
     return rows
 
 
@@ -86,13 +85,14 @@ def evaluate_shard(ev: _Evaluator, task: EvalTask) -> list[EpisodeRecord]:
                         on_episode=ev.on_episode, shield=shield).episodes
 
 
-def write_report(rows: list[dict], out_dir: Path, cfg: EvaluateConfig) -> None:
+def write_report(rows: list[EvaluationRow], out_dir: Path, cfg: EvaluateConfig) -> None:
     """evaluation.csv, evaluation.md and collisions.png in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    records = [r.to_dict() for r in rows]
+    writer = csv.DictWriter(buf, fieldnames=list(records[0]))
     writer.writeheader()
-    writer.writerows({k: _csv_cell(v) for k, v in r.items()} for r in rows)
+    writer.writerows({k: _csv_cell(v) for k, v in r.items()} for r in records)
     write_text_atomic(out_dir / "evaluation.csv", buf.getvalue())
     write_text_atomic(out_dir / "evaluation.md", markdown_table(rows, cfg))
     collision_bars(rows, out_dir / "collisions.png",
@@ -109,7 +109,7 @@ def _csv_cell(value):
     return value
 
 
-def markdown_table(rows: list[dict], cfg: EvaluateConfig) -> str:
+def markdown_table(rows: list[EvaluationRow], cfg: EvaluateConfig) -> str:
     """The report as a Markdown table, with a note on the shield."""
     lines = [f"Evaluation: {cfg.episodes // len(cfg.traffic)} episodes per density, seeds {cfg.seed}+, "
              "greedy policies.", "",
@@ -117,19 +117,19 @@ def markdown_table(rows: list[dict], cfg: EvaluateConfig) -> str:
              "| causes | speed m/s | overrides/ep | lane changes/ep | cost/ep | return |",
              "|---|---:|---:|---:|---|---|---|---:|---:|---:|---:|---:|"]
     for r in rows:
-        lo, hi = r["collision_ci95"]
-        rlo, rhi = r["responsible_ci95"]
-        causes = ", ".join(f"{k} {v}" for k, v in r["collision_causes"].items() if v) or "-"
-        lines.append(f"| {r['policy']} | {r['traffic']} | {r['episodes']} | {r['collisions']} | "
-                     f"{r['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] | "
-                     f"{r['responsible_rate']:.3f} [{rlo:.3f}, {rhi:.3f}] | {causes} | "
-                     f"{r['mean_speed_mps']:.2f} | "
-                     f"{r['overrides_per_episode']:.2f} | {r['lane_changes_per_episode']:.2f} | "
-                     f"{r['cost_per_episode']:.2f} | {r['mean_return']:.1f} |")
+        lo, hi = r.collision_ci95
+        rlo, rhi = r.responsible_ci95
+        causes = ", ".join(f"{k} {v}" for k, v in r.collision_causes.items() if v) or "-"
+        lines.append(f"| {r.policy} | {r.traffic} | {r.episodes} | {r.collisions} | "
+                     f"{r.collision_rate:.3f} [{lo:.3f}, {hi:.3f}] | "
+                     f"{r.responsible_rate:.3f} [{rlo:.3f}, {rhi:.3f}] | {causes} | "
+                     f"{r.mean_speed_mps:.2f} | "
+                     f"{r.overrides_per_episode:.2f} | {r.lane_changes_per_episode:.2f} | "
+                     f"{r.cost_per_episode:.2f} | {r.mean_return:.1f} |")
     lines += ["", "Intervals are over the episodes of one policy (Wilson for rates). `ego responsible`: "
                   "collisions the ego was responsible for by RSS (docs/simulator.md); causes: "
                   "ego_rear_end, ego_lane_change, cut_in, rear_ended."]
-    if any(r["shield"] for r in rows):
+    if any(r.shield for r in rows):
         lines += ["", "The handcrafted shield was active for the safe variants (a runtime shield: it "
                       "replaces unsafe actions at execution time, so `overrides/ep` counts them)."]
     return "\n".join(lines) + "\n"
