@@ -104,14 +104,12 @@ def export_mcap_version(store: DatasetStore, text: str, path: str | Path, episod
     Returns:
         The resolved version id and the number of steps written.
     """
-    from safelane.rl.highway.config import HighwayConfig
-
     from .mcap import ExportSettings, export_mcap
 
     ident = store.resolve(text)
     manifest = store.manifest(ident)
     table = store.read_table(ident, episodes=episodes)
-    highway = HighwayConfig.from_dict(manifest.provenance.get("highway", {}), f"{ident} provenance highway")
+    highway = manifest.highway()
     settings = ExportSettings(lane_width_m=highway.lane_width_m, n_lanes=highway.n_lanes,
                               start_time_ns=parse_start_time(start_time or manifest.created_at),
                               step_ns=int(round(highway.dt_s * 1e9)), provenance=manifest.provenance)

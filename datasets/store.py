@@ -25,7 +25,7 @@ import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -67,6 +67,9 @@ from .schema import (
     is_missing,
     major,
 )
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from safelane.rl.highway.config import HighwayConfig
 
 MANIFEST_FORMAT = "1.0"
 """Version of the manifest layout; readers refuse a newer major version."""
@@ -188,6 +191,16 @@ class Manifest:
         data["files"] = [f.record() for f in self.files]
         return json.dumps(data, indent=1, sort_keys=True)
 
+    def digest(self) -> str:
+        """sha256 of :meth:`to_json`: what an artifact records as the version it was fitted on."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()
+
+    def highway(self) -> HighwayConfig:
+        """The simulator the version was collected on (its provenance; the defaults if it records none)."""
+        from safelane.rl.highway.config import HighwayConfig
+
+        return HighwayConfig.from_dict(self.provenance.get("highway", {}), f"{self.id} provenance highway")
+
     def __post_init__(self) -> None:
         for name in ("format_version", "schema_version"):
             if not re.fullmatch(r"[0-9]+\.[0-9]+", getattr(self, name)):
@@ -211,6 +224,24 @@ class Manifest:
                     raise StoreError(f"{where} has {key.replace('_', ' ')} {value}; this safelane "
                                      f"reads up to {newest} (upgrade safelane)")
         return parse_record(cls, data, f"{where}: manifest", StoreError)
+
+
+@dataclass(frozen=True)
+class Version:
+    """A version resolved once: its concrete id and its manifest, read once.
+
+    Every method of :class:`DatasetStore` that takes an id takes a ``Version`` too and then neither
+    lists the dataset's versions nor reads the manifest again (each is a remote call on S3).
+    """
+
+    ident: DatasetId
+    """The concrete ``name@vN``."""
+    manifest: Manifest
+    """Its manifest."""
+
+    def __str__(self) -> str:
+        return str(self.ident)
+
 
 
 class DatasetStore(PublishIntents):
@@ -326,8 +357,10 @@ class DatasetStore(PublishIntents):
         if os.path.commonpath([real, root]) != root:
             raise StoreError(f"{what} {path} resolves to {real}, outside the store {root}")
 
-    def resolve(self, text: str | DatasetId) -> DatasetId:
+    def resolve(self, text: str | DatasetId | Version) -> DatasetId:
         """The concrete ``name@vN`` of an id (bare names resolve to the latest version)."""
+        if isinstance(text, Version):
+            return text.ident
         ident = parse_id(text) if isinstance(text, str) else text
         versions = self.versions(ident.name)
         if not versions:
@@ -339,9 +372,21 @@ class DatasetStore(PublishIntents):
                              f"{', '.join(f'v{v}' for v in versions)})")
         return ident
 
-    def manifest(self, text: str | DatasetId) -> Manifest:
-        """The manifest of a version (parsed and type-checked; :func:`validate` checks the rest)."""
+    def version(self, text: str | DatasetId | Version) -> Version:
+        """The version an id names, resolved and its manifest read (once: pass it on instead of the id)."""
+        if isinstance(text, Version):
+            return text
         ident = self.resolve(text)
+        return Version(ident, self._read_manifest(ident))
+
+    def manifest(self, text: str | DatasetId | Version) -> Manifest:
+        """The manifest of a version (parsed and type-checked; :func:`validate` checks the rest)."""
+        if isinstance(text, Version):
+            return text.manifest
+        return self._read_manifest(self.resolve(text))
+
+    def _read_manifest(self, ident: DatasetId) -> Manifest:
+        """The manifest file of the resolved version ``ident``, read and checked."""
         path = f"{self._dir(ident.name)}/manifests/v{ident.version}.json"
         self._check_regular(path, f"{ident}: its manifest")
         info = self._info(path)
@@ -404,15 +449,15 @@ class DatasetStore(PublishIntents):
             raise StoreError(f"manifest of {name}: index_sha256 of {entry.path} is not a sha256")
         return f"{self._dir(name)}/index/{entry.index_sha256}.parquet"
 
-    def episodes(self, text: str | DatasetId) -> pa.Table:
+    def episodes(self, text: str | DatasetId | Version) -> pa.Table:
         """The version's episode index (:data:`.episodes.VERSION_SCHEMA`), one row per episode.
 
         Each file's index is checked against its sha256 and the rows and episodes of its entry; a file
         without one has its index computed from its data (hash verified).
         """
-        ident = self.resolve(text)
-        parts = [with_file_column(self.file_index(ident, entry), i)
-                 for i, entry in enumerate(self.manifest(ident).files)]
+        version = self.version(text)
+        parts = [with_file_column(self.file_index(version.ident, entry), i)
+                 for i, entry in enumerate(version.manifest.files)]
         return pa.concat_tables(parts) if parts else empty_version_index()
 
     def file_index(self, ident: DatasetId, entry: FileEntry) -> pa.Table:
@@ -516,7 +561,7 @@ class DatasetStore(PublishIntents):
         return data
 
     # --- reading -------------------------------------------------------------------------------
-    def read_table(self, text: str | DatasetId, verify: bool = True,
+    def read_table(self, text: str | DatasetId | Version, verify: bool = True,
                    episodes: list[int] | None = None) -> pa.Table:
         """The version (or the rows of some of its episodes) as one Arrow table, hashes verified first.
 
@@ -526,10 +571,11 @@ class DatasetStore(PublishIntents):
         whole episodes per row group), then rows are filtered; a wanted
         id the version lacks is a StoreError.
         """
-        ident = self.resolve(text)
+        version = self.version(text)
+        ident = version.ident
         wanted = None if episodes is None else sorted({int(e) for e in episodes})
         tables = []
-        for entry in self.manifest(ident).files:
+        for entry in version.manifest.files:
             # Every file's index is verified too, wanted or not: a version `validate` calls broken is
             # not read as if it were whole.
             index = self.file_index(ident, entry) if entry.index_sha256 is not None and verify else None
@@ -548,7 +594,8 @@ class DatasetStore(PublishIntents):
                 raise StoreError(f"{ident} has no episode {missing[0]}")
         return table
 
-    def read_arrays(self, text: str | DatasetId, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+    def read_arrays(self, text: str | DatasetId | Version, columns: tuple[str, ...]
+                    ) -> dict[str, np.ndarray]:
         """Chosen columns of a version as numpy arrays (``state``/``next_state`` as ``(N, 20)`` float32)."""
         table = self.read_table(text).select(list(columns))
         out = {}

@@ -29,7 +29,7 @@ from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 
 from .ids import DatasetId
-from .store import DatasetStore, StoreError
+from .store import DatasetStore, StoreError, Version
 from .windows import SequenceWindows, WindowBatch, split_episodes
 
 HASH_CHUNK_BYTES = 1 << 20
@@ -69,14 +69,14 @@ class StreamingWindows:
     _cache: OrderedDict = field(default_factory=OrderedDict)
 
     @classmethod
-    def open(cls, store: DatasetStore, text: str, history: int, horizon: int, cache_mb: float
+    def open(cls, store: DatasetStore, text: str | Version, history: int, horizon: int, cache_mb: float
              ) -> StreamingWindows:
         """Index a version: its episode index, each file's row groups, each file's sha256 checked."""
         if history < 1 or horizon < 1:
             raise ConfigError(f"history and horizon must be >= 1, got {history} and {horizon}")
-        ident = store.resolve(text)
-        manifest = store.manifest(ident)
-        index = store.episodes(ident)
+        version = store.version(text)
+        ident, manifest = version.ident, version.manifest
+        index = store.episodes(version)
         groups: list[tuple[str, int]] = []
         group_of = np.zeros(index.num_rows, dtype=np.int64)
         file_of = index.column("file").to_numpy()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -12,7 +11,7 @@ from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.errors import ConfigError
 from safelane.datasets.errors import StoreError
 from safelane.datasets.schema import ORACLE_COLUMNS
-from safelane.datasets.store import DatasetStore
+from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.validate import oracle_value_problems
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.oracle_report import OracleWindows
@@ -41,11 +40,11 @@ class LoadedData:
                              future, int(self.oracle["samples"]))
 
 
-def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) -> LoadedData:
+def load_windows(store: DatasetStore, dataset: str | Version, history: int, horizon: int) -> LoadedData:
     """Read a version and build its windows; bad data ends in one clear error."""
-    ident = store.resolve(dataset)
-    manifest = store.manifest(ident)
-    cols = store.read_arrays(ident, ("episode_id", "state", "next_state", "action"))
+    version = store.version(dataset)
+    ident, manifest = version.ident, version.manifest
+    cols = store.read_arrays(version, ("episode_id", "state", "next_state", "action"))
     for name in ("state", "next_state"):
         bad = ~np.isfinite(cols[name]).all(axis=1)
         if bad.any():
@@ -63,20 +62,20 @@ def load_windows(store: DatasetStore, dataset: str, history: int, horizon: int) 
         raise ConfigError(f"{ident}: {exc} (longest episode has "
                           f"{int(np.bincount(cols['episode_id'] - cols['episode_id'].min()).max())} steps)"
                           ) from None
-    highway = HighwayConfig.from_dict(manifest.provenance.get("highway", {}))
-    digest = hashlib.sha256(manifest.to_json().encode()).hexdigest()
-    return LoadedData(str(ident), digest, windows, highway, _oracle_columns(store, ident, manifest))
+    return LoadedData(str(ident), manifest.digest(), windows, manifest.highway(),
+                      _oracle_columns(store, version))
 
 
-def _oracle_columns(store: DatasetStore, ident, manifest) -> dict[str, Any] | None:
+def _oracle_columns(store: DatasetStore, version: Version) -> dict[str, Any] | None:
     """The oracle columns of a version collected with them (checked), else None."""
-    recorded = manifest.provenance.get("oracle")
+    ident = version.ident
+    recorded = version.manifest.provenance.get("oracle")
     if recorded is None:
         return None
     if not (isinstance(recorded, dict) and all(isinstance(recorded.get(k), int) and recorded[k] >= 1
                                                for k in ("samples", "horizon"))):
         raise StoreError(f"{ident}: provenance 'oracle' must hold positive integer samples and horizon")
-    cols = store.read_arrays(ident, ORACLE_COLUMNS)
+    cols = store.read_arrays(version, ORACLE_COLUMNS)
     k = recorded["horizon"]
     if cols["oracle_p_step"].shape[1] != k or cols["oracle_mean_future"].shape[1] != k * STATE_DIM:
         raise StoreError(f"{ident}: oracle columns do not have the recorded horizon {k}")

@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
 from safelane.core.rundirs import claim_run_dir
-from safelane.datasets.store import DatasetStore
+from safelane.datasets.store import DatasetStore, Version
 from safelane.predictor.artifact import (
     FrozenPredictor,
     environment_expectations,
@@ -99,16 +98,17 @@ def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
 
     predictor = FrozenPredictor.load(artifact)
     meta = predictor.metadata
-    resolved = str(store.resolve(dataset))
+    version = store.version(dataset)   # resolved once: every read below gets the version itself
+    resolved = str(version)
     overlap = training_overlap(store, meta, resolved)
     left_out = np.zeros(0, np.int64) if include_seen else overlap.seen
     unseen = _unseen_note(overlap, include_seen)
-    if should_stream(store, dataset, memory_mb):
-        data, index, split_name, extra = _streamed_report_data(store, dataset, meta, memory_mb, left_out,
+    if should_stream(store, version, memory_mb):
+        data, index, split_name, extra = _streamed_report_data(store, version, meta, memory_mb, left_out,
                                                                unseen)
     else:
-        data = load_windows(store, dataset, meta["history"], meta["horizon"])
-        split_name, extra = _report_split(store, meta, data.dataset, data.manifest_sha256), {}
+        data = load_windows(store, version, meta["history"], meta["horizon"])
+        split_name, extra = _report_split(store, meta, version), {}
         index = np.flatnonzero(~np.isin(data.windows.window_episode, left_out)) if split_name == "all" else \
             data.windows.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
     if split_name == "all":
@@ -128,12 +128,12 @@ def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
     return report, out
 
 
-def _report_split(store: DatasetStore, meta: dict[str, Any], dataset: str, manifest_sha256: str) -> str:
-    """Which windows a report on ``dataset`` scores: the artifact's test split where it applies, else all."""
+def _report_split(store: DatasetStore, meta: dict[str, Any], version: Version) -> str:
+    """Which windows a report on ``version`` scores: the artifact's test split where it applies, else all."""
     if "split_seed" in meta:
-        if meta.get("dataset_manifest_sha256") == manifest_sha256:
+        if meta.get("dataset_manifest_sha256") == version.manifest.digest():
             return "test (the version it was trained on)"
-        if _same_transitions(store, meta.get("dataset"), dataset):
+        if _same_transitions(store, meta.get("dataset"), version):
             return f"test (the transitions of {meta['dataset']} it was trained on)"
     return "all"
 
@@ -152,15 +152,14 @@ def _unseen_note(overlap, include_seen: bool) -> str:
            f"{len(overlap.seen)} the artifact trained or validated on, from {overlap.trained_on}, left out)"
 
 
-def _streamed_report_data(store: DatasetStore, dataset: str, meta: dict[str, Any], memory_mb: float,
+def _streamed_report_data(store: DatasetStore, version: Version, meta: dict[str, Any], memory_mb: float,
                           left_out: np.ndarray, unseen: str):
     """The in-memory sample a streamed report scores, its index, split note and ``streamed`` record."""
-    from safelane.predictor.streamed_fit import highway_of, open_stream, scored_sample, stream_info
+    from safelane.predictor.streamed_fit import open_stream, scored_sample, stream_info
 
-    stream = open_stream(store, dataset, meta["history"], meta["horizon"], memory_mb)
-    ident = str(stream.ident)
-    digest = hashlib.sha256(store.manifest(ident).to_json().encode()).hexdigest()
-    split_name = _report_split(store, meta, ident, digest)
+    stream = open_stream(store, version, meta["history"], meta["horizon"], memory_mb)
+    ident = str(version)
+    split_name = _report_split(store, meta, version)
     episodes = np.setdiff1d(np.unique(stream.episode_id), left_out) if split_name == "all" else \
         stream.split(tuple(meta["split"]), seed=meta["split_seed"])[2]
     if split_name == "all":
@@ -169,12 +168,12 @@ def _streamed_report_data(store: DatasetStore, dataset: str, meta: dict[str, Any
         return None, np.zeros(0, np.int64), split_name, {}
     sample = scored_sample(stream, episodes, memory_mb, seed=int(meta.get("split_seed", 0)))
     windows = stream.materialize(sample.episodes)
-    data = LoadedData(ident, digest, windows, highway_of(store, ident))
+    data = LoadedData(ident, version.manifest.digest(), windows, version.manifest.highway())
     return data, np.arange(len(windows)), f"{split_name}: {sample.note(stream.cache_bytes / 1e6)}", \
         {"streamed": stream_info(stream, memory_mb)}
 
 
-def _same_transitions(store: DatasetStore, trained_on: Any, dataset: str) -> bool:
+def _same_transitions(store: DatasetStore, trained_on: Any, dataset: Version) -> bool:
     """Whether ``dataset`` re-holds the transitions of the version ``trained_on``.
 
     Equal rows, episodes and statistics: the artifact's recorded split then names the same windows.
@@ -182,7 +181,7 @@ def _same_transitions(store: DatasetStore, trained_on: Any, dataset: str) -> boo
     if not isinstance(trained_on, str):
         return False
     try:
-        a, b = store.manifest(store.resolve(trained_on)), store.manifest(store.resolve(dataset))
+        a, b = store.manifest(trained_on), dataset.manifest
     except SafelaneError:  # a malformed or missing id: not the same transitions
         return False
     return (a.rows, a.episodes, a.statistics) == (b.rows, b.episodes, b.statistics)

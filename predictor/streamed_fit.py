@@ -19,7 +19,7 @@ import numpy as np
 
 from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import ConfigError
-from safelane.datasets.store import DatasetStore
+from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.streaming import StreamingWindows
 from safelane.rl.highway.config import HighwayConfig
 
@@ -30,17 +30,17 @@ NORMALIZER_WINDOWS = 200_000
 """Training windows the normalization is fitted on (the in-memory path's first 200,000 too)."""
 
 
-def in_memory_bytes(store: DatasetStore, dataset: str) -> int:
+def in_memory_bytes(store: DatasetStore, dataset: str | Version) -> int:
     """Estimated peak bytes of building a version's windows in memory."""
     return store.manifest(dataset).rows * IN_MEMORY_BYTES_PER_ROW
 
 
-def should_stream(store: DatasetStore, dataset: str, memory_mb: float | None) -> bool:
+def should_stream(store: DatasetStore, dataset: str | Version, memory_mb: float | None) -> bool:
     """Whether a version's in-memory windows would exceed ``memory_mb`` (never without a cap)."""
     return memory_mb is not None and in_memory_bytes(store, dataset) > memory_mb * 1e6
 
 
-def open_stream(store: DatasetStore, dataset: str, history: int, horizon: int, memory_mb: float
+def open_stream(store: DatasetStore, dataset: str | Version, history: int, horizon: int, memory_mb: float
                 ) -> StreamingWindows:
     """The version's streamed windows, a quarter of ``memory_mb`` as their cache."""
     if memory_mb < 4:
@@ -123,6 +123,6 @@ def stream_info(stream: StreamingWindows, memory_mb: float) -> dict[str, Any]:
             "peak_cache_mb": round(stream.peak_cache_bytes / 1e6, 2)}
 
 
-def highway_of(store: DatasetStore, dataset: str) -> HighwayConfig:
+def highway_of(store: DatasetStore, dataset: str | Version) -> HighwayConfig:
     """The highway a version was collected on (its provenance)."""
-    return HighwayConfig.from_dict(store.manifest(dataset).provenance.get("highway", {}))
+    return store.manifest(dataset).highway()

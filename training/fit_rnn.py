@@ -14,7 +14,7 @@ from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, f
 from safelane.training.stages.configs import FitConfig
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
-    from safelane.training.stages.fitting import FitSummary
+    from safelane.training.runtime.records import FitSummary
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,14 @@ from safelane.core.rundirs import claim_run_dir
 from safelane.rl.agent.config import VARIANTS
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents, rule_policy, started
 from safelane.training.runtime.backend import INLINE, BackendConfig, map_shards
-from safelane.training.runtime.records import rows_json
+from safelane.training.runtime.records import (
+    CollectOutput,
+    EvaluationOutput,
+    FitSummary,
+    ReportOutput,
+    TrainOutput,
+    rows_json,
+)
 from safelane.training.runtime.runner import StageRecord
 from safelane.training.stages.configs import ARTIFACT_NAME, CollectConfig, EvaluateConfig, FitConfig
 
@@ -142,79 +149,118 @@ def reproduce(cfg: ReproduceConfig, out: str | Path, progress: bool = True,
 
 def _stages(cfg: ReproduceConfig, out: Path, progress: bool, log: Callable[[str], None], options: str | None,
             backend: BackendConfig) -> dict[str, Any]:
-    """Every stage in the claimed output directory (:func:`reproduce`)."""
-    from safelane.datasets.store import DatasetStore
-    from safelane.training.reports.reproduce import variant_runs
-    from safelane.training.stages.collection import collect
-    from safelane.training.stages.evaluation import evaluate
-    from safelane.training.stages.evaluation import write_report as write_evaluation
-    from safelane.training.stages.fitting import fit_rnn
-
+    """Every stage in the claimed output directory (:func:`reproduce`), in the order of the docstring."""
     scale = cfg.resolved()
     stages = StageRecord(out / STAGES_FILE, StagesRecord, "scale", asdict(scale),
                          "use a new --out, or the scale it was started with", {"done": {}})
-    done = stages.data["done"]
     if options is not None:
         write_text_atomic(out / OPTIONS_FILE, options)
-    store = DatasetStore(out / "store")
-    runs = out / "agents"
+    run = _Reproduction(scale, out, progress, backend, stages.data["done"])
+    done = stages.data["done"]
 
-    on_ray = backend.backend == "ray"
-    trainer = partial(_VariantTrainer, scale, runs, progress and not on_ray)
-    beside: dict[str, dict[str, Any]] = {}  # none, trained on Ray beside handcrafted
+    def stage(name: str, kind: type, work: Callable[[], Any]) -> Any:
+        return stages.run_typed(done, name, kind, work, log)
 
-    def tasks_of(variant: str, predictor: str | None = None) -> list[TrainTask]:
+    stage("handcrafted", TrainOutput, lambda: run.train("handcrafted"))
+    dataset = stage("collect", CollectOutput, run.collect).dataset
+    predictor = stage("fit", FitSummary, lambda: run.fit(dataset))
+    stage("none", TrainOutput, lambda: run.train("none"))
+    stage("both", TrainOutput, lambda: run.train("both", str(out / "predictor" / ARTIFACT_NAME)))
+    for extra in scale.variants[len(PAPER_VARIANTS):]:
+        stage(extra, TrainOutput, lambda extra=extra: run.train(extra))
+    stage("evaluate", EvaluationOutput, run.evaluate)
+    stage("report", ReportOutput, lambda: run.report(dataset, predictor))
+    return stages.data
+
+
+class _Reproduction:
+    """The stages of one reproduction, each a method returning its typed outputs.
+
+    On Ray, ``none`` trains beside ``handcrafted`` (it needs no predictor either); its outputs wait in
+    :attr:`trained_beside` until its own stage asks for them.
+    """
+
+    def __init__(self, scale: Scale, out: Path, progress: bool, backend: BackendConfig,
+                 done: dict[str, Any]) -> None:
+        from safelane.datasets.store import DatasetStore
+
+        self.scale, self.out, self.progress, self.backend, self.done = scale, out, progress, backend, done
+        self.store = DatasetStore(out / "store")
+        self.runs = out / "agents"
+        self.on_ray = backend.backend == "ray"
+        self.trained_beside: dict[str, TrainOutput] = {}
+
+    def _tasks(self, variant: str, predictor: str | None = None) -> list[TrainTask]:
         """One task for all seeds, or one per seed on Ray (a started run keeps its layout)."""
-        apart = variant_runs(runs, variant) != [runs / variant] or (on_ray and not started(runs / variant))
-        seeds = range(scale.seeds) if apart else [None]
+        from safelane.training.reports.reproduce import variant_runs
+
+        runs = self.runs
+        apart = variant_runs(runs, variant) != [runs / variant] or \
+            (self.on_ray and not started(runs / variant))
+        seeds = range(self.scale.seeds) if apart else [None]
         return [TrainTask(variant, predictor, seed) for seed in seeds]
 
-    def train(variant: str, predictor: str | None = None) -> dict[str, Any]:
-        if variant in beside:
-            return beside.pop(variant)
-        tasks = tasks_of(variant, predictor)
-        if on_ray and variant == "handcrafted" and "none" not in done:  # needs no predictor either
-            tasks += tasks_of("none")
-        results = map_shards(backend, trainer, train_variant, tasks)
-        outputs: dict[str, dict[str, Any]] = {}
+    def train(self, variant: str, predictor: str | None = None) -> TrainOutput:
+        """Train (or resume) every seed of ``variant``."""
+        if variant in self.trained_beside:
+            return self.trained_beside.pop(variant)
+        tasks = self._tasks(variant, predictor)
+        if self.on_ray and variant == "handcrafted" and "none" not in self.done:
+            tasks += self._tasks("none")
+        trainer = partial(_VariantTrainer, self.scale, self.runs, self.progress and not self.on_ray)
+        results = map_shards(self.backend, trainer, train_variant, tasks)
+        steps: dict[str, list[tuple[int, float]]] = {}
         for task, result in zip(tasks, results, strict=True):
-            total = outputs.setdefault(task.variant, {"run_dir": str(runs / task.variant), "env_steps": 0,
-                                                      "env_steps_per_s": 0.0})
-            total["env_steps"] += result["env_steps"]
-            total["env_steps_per_s"] = round(total["env_steps_per_s"] + result["env_steps_per_s"], 1)
-        beside.update({v: o for v, o in outputs.items() if v != variant})
+            steps.setdefault(task.variant, []).append(result)
+        outputs = {v: _train_output(self.runs / v, r) for v, r in steps.items()}
+        self.trained_beside.update({v: o for v, o in outputs.items() if v != variant})
         return outputs[variant]
 
-    stages.run(done, "handcrafted", lambda: train("handcrafted"), log)
-    dataset = stages.run(done, "collect", lambda: {"dataset": collect(
-        CollectConfig(dataset=DATASET_NAME, episodes=scale.collect_episodes,
-                      agent=str(variant_runs(runs, "handcrafted")[0]),
-                      seed=10_000_000, publish_key="reproduce:collect"), store, command="reproduce",
-        progress=progress, backend=backend)}, log)["dataset"]
+    def collect(self) -> CollectOutput:
+        """Roll the first handcrafted seed's greedy, shielded policy out into ``rollouts``."""
+        from safelane.training.reports.reproduce import variant_runs
+        from safelane.training.stages.collection import collect
 
-    predictor = stages.run(done, "fit", lambda: asdict(fit_rnn(
-        FitConfig(dataset=dataset, max_epochs=scale.fit_max_epochs), store, out / "predictor",
-        progress=progress, replace=True)), log)
-    stages.run(done, "none", lambda: train("none"), log)
-    stages.run(done, "both", lambda: train("both", str(out / "predictor" / ARTIFACT_NAME)), log)
-    for extra in scale.variants[len(PAPER_VARIANTS):]:
-        stages.run(done, extra, lambda extra=extra: train(extra), log)
+        cfg = CollectConfig(dataset=DATASET_NAME, episodes=self.scale.collect_episodes,
+                            agent=str(variant_runs(self.runs, "handcrafted")[0]), seed=10_000_000,
+                            publish_key="reproduce:collect")
+        return CollectOutput(collect(cfg, self.store, command="reproduce", progress=self.progress,
+                                     backend=self.backend))
 
-    def run_evaluation() -> dict[str, Any]:
-        ecfg = EvaluateConfig(episodes=scale.eval_episodes)
-        policies = [p for v in scale.variants for run in variant_runs(runs, v) for p in load_agents(run)]
+    def fit(self, dataset: str) -> FitSummary:
+        """Fit and freeze the k-step predictor on ``dataset``."""
+        from safelane.training.stages.fitting import fit_rnn
+
+        return fit_rnn(FitConfig(dataset=dataset, max_epochs=self.scale.fit_max_epochs), self.store,
+                       self.out / "predictor", progress=self.progress, replace=True)
+
+    def evaluate(self) -> EvaluationOutput:
+        """Every trained policy and the rule over the density grid, into ``eval/``."""
+        from safelane.training.reports.reproduce import variant_runs
+        from safelane.training.stages.evaluation import evaluate, write_report
+
+        ecfg = EvaluateConfig(episodes=self.scale.eval_episodes)
+        policies = [p for v in self.scale.variants for run in variant_runs(self.runs, v)
+                    for p in load_agents(run)]
         policies.append(rule_policy())
-        rows = evaluate(policies, ecfg, progress=progress, backend=backend)
-        write_evaluation(rows, out / "eval", ecfg)
-        write_text_atomic(out / "eval" / "rows.json", rows_json(rows))
-        return {"dir": str(out / "eval"), "policies": len(policies)}
+        rows = evaluate(policies, ecfg, progress=self.progress, backend=self.backend)
+        write_report(rows, self.out / "eval", ecfg)
+        write_text_atomic(self.out / "eval" / "rows.json", rows_json(rows))
+        return EvaluationOutput(str(self.out / "eval"), len(policies))
 
-    stages.run(done, "evaluate", run_evaluation, log)
-    from safelane.training.reports.reproduce import write_reproduce_report
+    def report(self, dataset: str, predictor: FitSummary) -> ReportOutput:
+        """report.md, claims.json and the figures."""
+        from safelane.training.reports.reproduce import write_reproduce_report
 
-    stages.run(done, "report", lambda: write_reproduce_report(out, scale, dataset,
-                                                        predictor), log)
-    return stages.data
+        return ReportOutput(**write_reproduce_report(self.out, self.scale, dataset, asdict(predictor)))
+
+
+def _train_output(run_dir: Path, results: list[tuple[int, float]]) -> TrainOutput:
+    """A variant's outputs from its tasks' (env_steps, env_steps_per_s), summed over seeds trained apart."""
+    rate = 0.0
+    for _, per_s in results:
+        rate = round(rate + per_s, 1)
+    return TrainOutput(str(run_dir), sum(steps for steps, _ in results), rate)
 
 
 @dataclass(frozen=True)
@@ -237,8 +283,8 @@ class _VariantTrainer:
         self.scale, self.runs, self.progress = scale, runs, progress
 
 
-def train_variant(trainer: _VariantTrainer, task: TrainTask) -> dict[str, Any]:
-    """Train (or resume) ``runs/VARIANT`` to the scale's episodes; its stage outputs but ``run_dir``."""
+def train_variant(trainer: _VariantTrainer, task: TrainTask) -> tuple[int, float]:
+    """Train (or resume) ``runs/VARIANT`` to the scale's episodes; its env steps and their rate."""
     from safelane.training.stages.agent import train_stage
 
     scale, run_dir = trainer.scale, trainer.runs / task.variant
@@ -247,8 +293,7 @@ def train_variant(trainer: _VariantTrainer, task: TrainTask) -> dict[str, Any]:
     if task.seed is not None:
         tcfg, run_dir = replace(tcfg, seed=task.seed, num_seeds=1), run_dir / f"seed{task.seed}"
     summary = train_stage(tcfg, run_dir, trainer.progress)
-    return {"env_steps": sum(summary.env_steps),
-            "env_steps_per_s": round(summary.env_steps_per_s, 1)}
+    return sum(summary.env_steps), round(summary.env_steps_per_s, 1)
 
 
 @dataclass(frozen=True)

@@ -64,7 +64,8 @@ def test_readers_open_the_published_files_directly(bucket, s3_server):
 PUBLISHER = """
 import sys
 from safelane.datasets.store import DatasetStore
-from safelane.training.collect import CollectConfig, collect
+from safelane.training.stages.collection import collect
+from safelane.training.stages.configs import CollectConfig
 store = DatasetStore(sys.argv[1])
 for i in range(int(sys.argv[3])):
     print(collect(CollectConfig("shared", episodes=2, policy="rule", num_envs=2, seed=int(sys.argv[2]) + i),

@@ -144,7 +144,8 @@ def test_sigkilled_collector_leaves_no_version_and_the_next_collect_works(tmp_pa
             "def slow(self, *a, **k):\n"
             "    open(sys.argv[2], 'w').close(); time.sleep(60)\n"   # files written, manifest not yet
             "s.DatasetStore.publish = slow\n"
-            "from safelane.training.collect import CollectConfig, collect\n"
+            "from safelane.training.stages.collection import collect\n"
+            "from safelane.training.stages.configs import CollectConfig\n"
             "collect(CollectConfig('rollouts', episodes=6, policy='rule', num_envs=6, seed=5),"
             " s.DatasetStore(sys.argv[1]), progress=False)\n")
     flag = tmp_path / "files-written"

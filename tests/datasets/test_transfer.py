@@ -103,7 +103,9 @@ def test_gc_removes_only_old_unreferenced_files(tmp_path):
     store = DatasetStore(tmp_path)
     chain(store, versions=1)
     env = dict(os.environ, SAFELANE_CRASH_AT="store:before-manifest")
-    code = "from safelane.datasets.store import DatasetStore; from safelane.training.collect import *; " \
+    code = "from safelane.datasets.store import DatasetStore; " \
+           "from safelane.training.stages.collection import collect; " \
+           "from safelane.training.stages.configs import CollectConfig; " \
            "collect(CollectConfig('roll', episodes=2, policy='rule', num_envs=2, seed=5), " \
            f"DatasetStore({str(tmp_path)!r}), progress=False)"
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, timeout=300).returncode == -9

@@ -281,3 +281,28 @@ def test_a_multi_modal_fit_reports_its_trajectories(store_dir, tmp_path, capsys)
                        str(run_dir / "predictor.safetensors"), "--run-dir", str(tmp_path / "n"),
                        "--max-epochs", "1", "--store", str(store_dir))
     assert code == 2 and "modes" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("dataset", ["roll", "roll@v1"])
+def test_a_fit_resolves_its_version_once_and_reads_its_manifest_once(store_dir, tmp_path, monkeypatch,
+                                                                    dataset):
+    """Each listing and each manifest read is a remote call on S3: ``fit-rnn`` makes one of each."""
+    from safelane.training.stages.configs import FitConfig
+    from safelane.training.stages.fitting import fit_rnn
+
+    calls = {"versions": 0, "manifest": 0}
+    real_versions, real_read = DatasetStore.versions, DatasetStore._read_manifest
+
+    def versions(self, name):
+        calls["versions"] += 1
+        return real_versions(self, name)
+
+    def read_manifest(self, ident):   # every manifest read goes through here
+        calls["manifest"] += 1
+        return real_read(self, ident)
+
+    monkeypatch.setattr(DatasetStore, "versions", versions)
+    monkeypatch.setattr(DatasetStore, "_read_manifest", read_manifest)
+    fit_rnn(FitConfig(dataset=dataset, hidden=8, max_epochs=1), DatasetStore(store_dir), tmp_path / "p",
+            progress=False)
+    assert calls == {"versions": 1, "manifest": 1}

@@ -1,5 +1,9 @@
 """The typed records that pass between the stages and the reports.
 
+Stage outputs (:class:`TrainOutput`, :class:`CollectOutput`, :class:`EvaluationOutput`,
+:class:`ReportOutput`; a fit's is its :class:`FitSummary`) are frozen
+dataclasses: the stage runner records them as JSON beside their wall time and hands them back typed.
+
 An evaluation row is built once, from the episodes' statistics, and read by the evaluation report, the
 Pareto front, the reproduce report and the iterate loop as attributes, never as loose keys. On disk it
 is its :meth:`EvaluationRow.to_dict` (``rows.json``, ``evaluation.csv``, ``--json``), read back with
@@ -95,3 +99,61 @@ def read_rows(path: Path) -> list[EvaluationRow]:
     if not isinstance(data, list):
         raise SafelaneError(f"{path}: must hold a list of evaluation rows, got {type(data).__name__}")
     return [EvaluationRow.from_dict(row, f"{path}: row {i}") for i, row in enumerate(data)]
+
+
+@dataclass(frozen=True)
+class TrainOutput:
+    """A training stage: one variant's run directory and its throughput."""
+
+    run_dir: str
+    """The variant's run directory (its seeds in lockstep, or one sub-directory per seed)."""
+    env_steps: int
+    """Environment steps of every seed together."""
+    env_steps_per_s: float
+    """Their rate in the last session (summed over seeds trained apart)."""
+
+
+@dataclass(frozen=True)
+class CollectOutput:
+    """A collect stage: the version it published."""
+
+    dataset: str
+    """Its id (``NAME@vN``)."""
+
+
+@dataclass(frozen=True)
+class EvaluationOutput:
+    """An evaluation stage: where its report is and how many policies it judged."""
+
+    dir: str
+    """The report directory (``evaluation.*``, ``rows.json``, ``pareto.*``)."""
+    policies: int
+    """Policies evaluated."""
+
+
+@dataclass(frozen=True)
+class ReportOutput:
+    """The reproduce report stage: its files."""
+
+    report: str
+    """``report.md``."""
+    claims: str
+    """``claims.json``."""
+    figures: list[str]
+    """The figures beside them."""
+
+
+@dataclass(frozen=True)
+class FitSummary:
+    """What a fit produced (the fit stage's outputs, and ``fit-rnn --json``)."""
+
+    artifact: str
+    sha256: str
+    dataset: str
+    cell: str
+    epochs: int
+    windows: dict[str, int]
+    fit_seconds: float
+    summary: dict[str, Any]
+    risk_threshold: dict[str, Any] | None = None
+    """The risk head's flag threshold and what it gave on the validation split (risk heads only)."""

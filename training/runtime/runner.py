@@ -16,16 +16,19 @@ every chained command:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from safelane.core.errors import ConfigError
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import write_text_atomic
 from safelane.core.records import parse_record, read_json_file
+
+T = TypeVar("T")
 
 
 class StageRecord:
@@ -87,5 +90,16 @@ class StageRecord:
         write_text_atomic(self.path, json.dumps(self.data, indent=2) + "\n")
         log(f"[{label}] finished in {wall:.0f} s")
         return outputs
+
+    def run_typed(self, section: dict[str, Any], name: str, kind: type[T], work: Callable[[], T],
+                  log: Callable[[str], None], label: str | None = None) -> T:
+        """:meth:`run` for a stage whose outputs are the frozen dataclass ``kind``.
+
+        The record holds its fields and ``wall_s``; a recorded stage's outputs come back as a ``kind``,
+        validated strictly (a tampered record is one clear error).
+        """
+        recorded = self.run(section, name, lambda: {**dataclasses.asdict(work())}, log, label)
+        fields = {k: v for k, v in recorded.items() if k != "wall_s"}
+        return parse_record(kind, fields, f"{self.path}: stage {name}", ConfigError)
 
 

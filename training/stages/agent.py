@@ -287,7 +287,7 @@ def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False
     """Train ``run_dir`` to ``cfg.episodes``: start it, or resume it if it was started before.
 
     A run interrupted before its first checkpoint holds nothing worth keeping and starts over (see
-    :class:`~safelane.training.train_agent.Run`); one with a checkpoint continues exactly.
+    :class:`Run`); one with a checkpoint continues exactly.
     """
     from safelane.training.runtime.agent_runs import started
     from safelane.training.stages.agent import train_agent

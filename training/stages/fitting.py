@@ -11,7 +11,6 @@ sibling and renamed, so an interrupted fit leaves the previous artifact of the r
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import os
 import sys
@@ -28,7 +27,7 @@ from safelane.core.errors import ConfigError, first_line
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
 from safelane.core.rundirs import claim_run_dir
-from safelane.datasets.store import DatasetStore
+from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
     ArtifactError,
@@ -44,24 +43,9 @@ from safelane.predictor.model import StatePredictor
 from safelane.predictor.report import write_report
 from safelane.predictor.scoring import evaluate_windows, risk_threshold
 from safelane.training.reports.plots import fit_losses
+from safelane.training.runtime.records import FitSummary
 from safelane.training.runtime.tensorboard import require_tensorboard
 from safelane.training.stages.configs import ARTIFACT_NAME, FitConfig
-
-
-@dataclass
-class FitSummary:
-    """What a fit produced."""
-
-    artifact: str
-    sha256: str
-    dataset: str
-    cell: str
-    epochs: int
-    windows: dict[str, int]
-    fit_seconds: float
-    summary: dict[str, Any]
-    risk_threshold: dict[str, Any] | None = None
-    """The risk head's flag threshold and what it gave on the validation split (risk heads only)."""
 
 
 def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
@@ -94,65 +78,105 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
 
 def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool,
          logger: str = "csv") -> FitSummary:
-    import lightning as L
-    import torch
-
-    from safelane.predictor.lightning import PredictorModule
-
+    """Build, train, score and (with ``write``) freeze: the steps of a fit, in order."""
     parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
         if cfg.init_from else None
     arch = _architecture(cfg, parent)
     cfg = replace(cfg, cell=arch.cell, hidden=arch.hidden, layers=arch.layers)  # recorded resolved
     with _quiet_lightning():
         trainer, best = _trainer(cfg, run_dir, progress, logger)
+    prepared = _prepare(cfg, store)
+    model, module = _build(cfg, arch, prepared, parent)
+    fit_seconds = _train(trainer, module, prepared)
+
+    def summary(metrics: dict[str, Any], artifact: Path | None = None,
+                threshold: dict[str, Any] | None = None) -> FitSummary:
+        return FitSummary(artifact=str(artifact or ""), sha256=sha256_file(artifact) if artifact else "",
+                          dataset=prepared.data.dataset, cell=arch.cell, epochs=int(trainer.current_epoch),
+                          windows=prepared.sizes, fit_seconds=round(fit_seconds, 2), summary=metrics,
+                          risk_threshold=threshold)
+
+    if trainer.global_rank != 0:        # a ddp rank other than 0: rank 0 evaluates and writes
+        return summary({})
+    crash_point("fit:trained")
+    frozen = _best(trainer, best, module, model, prepared.data.dataset, cfg.risk_head)
+    report = _score(frozen, prepared, run_dir)
+    if not write:
+        return summary(report["summary"])
+    meta = _freeze(cfg, run_dir, trainer, prepared, frozen, report, parent, fit_seconds)
+    return summary(report["summary"], run_dir / ARTIFACT_NAME, meta.get("risk_threshold"))
+
+
+def _prepare(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+    """The fit's data, its version resolved once: in memory, or streamed under ``memory_mb``."""
     from safelane.predictor.streamed_fit import should_stream
 
-    if should_stream(store, cfg.dataset, cfg.memory_mb):
-        prepared = _prepare_streamed(cfg, store)
-    else:
-        prepared = _prepare_in_memory(cfg, store)
-    data = prepared.data
+    version = store.version(cfg.dataset)
+    if should_stream(store, version, cfg.memory_mb):
+        return _prepare_streamed(cfg, store, version)
+    return _prepare_in_memory(cfg, store, version)
+
+
+def _build(cfg: FitConfig, arch: PredictorConfig, prepared: _Prepared, parent: FrozenPredictor | None):
+    """The model (the parent's, or a new one normalized on the training windows) and its Lightning module."""
+    import lightning as L
+
+    from safelane.predictor.lightning import PredictorModule
+
+    highway = prepared.data.highway
     if parent is not None:  # the parent's physics base and presence bits must fit this data
-        parent.require(environment_expectations(data.highway))
+        parent.require(environment_expectations(highway))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     if parent is not None:
         model = parent.model.train()
     else:
         sample = prepared.normalizer_sample()
-        stats = Normalizer.fit(sample.states, sample.targets, data.highway.dt_s, data.highway.sensing_range_m)
-        model = StatePredictor(arch, stats, data.highway.sensing_range_m, data.highway.dt_s)
-    rule = risk_rule_of(data.highway)
+        stats = Normalizer.fit(sample.states, sample.targets, highway.dt_s, highway.sensing_range_m)
+        model = StatePredictor(arch, stats, highway.sensing_range_m, highway.dt_s)
+    rule = risk_rule_of(highway)
     module = PredictorModule(model, lr=cfg.lr, risk_weight=cfg.risk_weight,
                              risk_rule=(rule["front_time_s"], rule["front_gap_m"]))
-    datamodule = prepared.datamodule
+    return model, module
+
+
+def _train(trainer, module, prepared: _Prepared) -> float:
+    """Lightning's fit; its wall seconds (Ctrl-C ends the command as an interrupt)."""
     start = time.perf_counter()
     with _quiet_lightning():
-        trainer.fit(module, datamodule=datamodule)
+        trainer.fit(module, datamodule=prepared.datamodule)
     if trainer.interrupted:
         raise KeyboardInterrupt
-    fit_seconds = time.perf_counter() - start
-    if trainer.global_rank != 0:        # a ddp rank other than 0: rank 0 evaluates and writes
-        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch), prepared.sizes,
-                          round(fit_seconds, 2), {})
-    crash_point("fit:trained")
+    return time.perf_counter() - start
+
+
+def _best(trainer, best, module, model, dataset: str, risk_head: bool) -> FrozenPredictor:
+    """The best checkpoint's weights (as weights only), refused if the fit diverged."""
+    import torch
+
     if best is not None and best.best_model_path:
         state = torch.load(best.best_model_path, map_location="cpu", weights_only=True)["state_dict"]
         module.load_state_dict(state)
     score = best.best_model_score if best is not None else trainer.callback_metrics.get("val_loss")
     if score is None or not torch.isfinite(torch.as_tensor(score)) \
             or not all(torch.isfinite(v).all() for v in model.state_dict().values()):
-
-        raise ConfigError(f"the fit on {data.dataset} diverged (non-finite loss or weights); nothing was "
+        raise ConfigError(f"the fit on {dataset} diverged (non-finite loss or weights); nothing was "
                           "written; lower --lr")
     model.eval()
-    frozen = FrozenPredictor(model, {"risk_head": cfg.risk_head})
+    return FrozenPredictor(model, {"risk_head": risk_head})
+
+
+def _score(frozen: FrozenPredictor, prepared: _Prepared, run_dir: Path) -> dict[str, Any]:
+    """The horizon report of the model and the baselines on the test split."""
     test_data, test_index, test_note = prepared.scored("test")
-    info = {"dataset": data.dataset, "split": "test" + test_note, "predictor": str(run_dir / ARTIFACT_NAME),
-            **prepared.info()}
-    report = evaluate_windows(frozen, test_data, test_index, info)
-    if not write:
-        return FitSummary("", "", data.dataset, arch.cell, int(trainer.current_epoch), prepared.sizes,
-                          round(fit_seconds, 2), report["summary"])
+    info = {"dataset": prepared.data.dataset, "split": "test" + test_note,
+            "predictor": str(run_dir / ARTIFACT_NAME), **prepared.info()}
+    return evaluate_windows(frozen, test_data, test_index, info)
+
+
+def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen: FrozenPredictor,
+            report: dict[str, Any], parent: FrozenPredictor | None, fit_seconds: float) -> dict[str, Any]:
+    """Write the report, the loss figure, config.json and last the artifact; returns its metadata."""
+    data = prepared.data
     write_report(report, run_dir)
     logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
     if logged.is_file():
@@ -162,14 +186,12 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
             "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
     if cfg.risk_head:
-        meta["risk_rule"] = rule
+        meta["risk_rule"] = risk_rule_of(data.highway)
         meta["risk_threshold"] = risk_threshold(frozen, *prepared.scored("val")[:2], cfg.risk_precision)
     write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
-    artifact = save_artifact(run_dir / ARTIFACT_NAME, model, meta)
-    return FitSummary(str(artifact), sha256_file(artifact), data.dataset, arch.cell,
-                      int(trainer.current_epoch), prepared.sizes, round(fit_seconds, 2), report["summary"],
-                      meta.get("risk_threshold"))
+    save_artifact(run_dir / ARTIFACT_NAME, frozen.model, meta)
+    return meta
 
 
 @dataclass
@@ -221,10 +243,10 @@ class _Prepared:
         return {"streamed": stream_info(self.stream, self.cfg.memory_mb)}
 
 
-def _prepare_in_memory(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+def _prepare_in_memory(cfg: FitConfig, store: DatasetStore, version: Version) -> _Prepared:
     from safelane.predictor.lightning import WindowDataModule
 
-    data = load_windows(store, cfg.dataset, cfg.history, cfg.horizon)
+    data = load_windows(store, version, cfg.history, cfg.horizon)
     split = data.windows.split(cfg.split, seed=cfg.seed)
     if cfg.new_from_episode is not None:
         split = replay_mix(data.windows, split, cfg.new_from_episode, cfg.replay_fraction, cfg.seed)
@@ -235,23 +257,21 @@ def _prepare_in_memory(cfg: FitConfig, store: DatasetStore) -> _Prepared:
                                                         seed=cfg.seed))
 
 
-def _prepare_streamed(cfg: FitConfig, store: DatasetStore) -> _Prepared:
+def _prepare_streamed(cfg: FitConfig, store: DatasetStore, version: Version) -> _Prepared:
     from safelane.predictor.lightning import StreamDataModule
-    from safelane.predictor.streamed_fit import highway_of, open_stream
+    from safelane.predictor.streamed_fit import open_stream
 
     for name, unsupported in (("strategy ddp", cfg.strategy == "ddp"), ("init_from", cfg.init_from),
                               ("new_from_episode", cfg.new_from_episode is not None)):
         if unsupported:
             raise ConfigError(f"a streamed fit (memory_mb {cfg.memory_mb:g} below the version's in-memory "
                               f"size) does not support {name} yet; raise memory_mb or drop it")
-    stream = open_stream(store, cfg.dataset, cfg.history, cfg.horizon, cfg.memory_mb)
+    stream = open_stream(store, version, cfg.history, cfg.horizon, cfg.memory_mb)
     split = stream.split(cfg.split, seed=cfg.seed)
     if min(len(s) for s in split) == 0:
         raise ConfigError(f"{stream.ident}: too few episodes for a train/val/test split "
                           f"({len(stream.episode_id)} with windows)")
-    manifest = store.manifest(stream.ident)
-    digest = hashlib.sha256(manifest.to_json().encode()).hexdigest()
-    data = LoadedData(str(stream.ident), digest, None, highway_of(store, str(stream.ident)))
+    data = LoadedData(str(version.ident), version.manifest.digest(), None, version.manifest.highway())
     datamodule = StreamDataModule(stream, split, batch_size=cfg.batch_size, seed=cfg.seed)
     return _Prepared(cfg, data, split, datamodule, stream)
 
