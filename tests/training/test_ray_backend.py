@@ -9,7 +9,13 @@ from pathlib import Path
 import pytest
 
 from safelane.datasets.store import DatasetStore
-from safelane.training.runtime.backend import BackendConfig, check_ray_address, map_shards, plan_shards
+from safelane.training.runtime.backend import (
+    BackendConfig,
+    ShardProgress,
+    check_ray_address,
+    map_shards,
+    plan_shards,
+)
 from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,6 +46,35 @@ def test_shards_do_not_depend_on_anything_but_their_plan():
     assert [(s.index, s.first_episode, s.episodes, s.seed) for s in shards] == \
         [(0, 0, 4, 100), (1, 4, 4, 102), (2, 8, 2, 104)]
     assert map_shards(BackendConfig(), lambda: 10, lambda base, s: base + s.index, shards) == [10, 11, 12]
+
+
+class _Counting:
+    """A worker state whose work reports one "episode" per unit of its shard."""
+
+    def __init__(self, on_episode) -> None:
+        self.on_episode = on_episode
+
+    def work(self, shard):
+        for _ in range(shard.episodes):
+            if self.on_episode is not None:
+                self.on_episode(shard.index)
+        return shard.episodes
+
+
+def _count(state: _Counting, shard):
+    return state.work(shard)
+
+
+@pytest.mark.parametrize("backend", ["inline", "ray"])
+def test_progress_counts_every_episode_once_on_either_backend(backend, request):
+    """Inline, each episode reports as it ends; on Ray, each shard when it returns: never both."""
+    if backend == "ray":
+        request.getfixturevalue("ray_runtime")
+    shards = plan_shards(10, 4, 2, 100)
+    episodes, shard_episodes = [], []
+    hooks = ShardProgress(on_episode=episodes.append, on_shard=lambda s, n: shard_episodes.append(n))
+    assert map_shards(BackendConfig(backend=backend), _Counting, _count, shards, progress=hooks) == [4, 4, 2]
+    assert (len(episodes), sum(shard_episodes)) == ((10, 0) if backend == "inline" else (0, 10))
 
 
 def test_a_collected_version_has_the_same_bytes_inline_and_on_1_or_2_ray_workers(tmp_path, agent,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import socket
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal, TypeVar
 
 from safelane.core.checks import check_range
@@ -81,19 +82,42 @@ def plan_shards(episodes: int, episodes_per_shard: int, num_envs: int, seed: int
             for i, lo in enumerate(range(0, episodes, episodes_per_shard))]
 
 
-def map_shards(backend: BackendConfig, setup: Callable[[], Any], work: Callable[[Any, T], R],
+@dataclass(frozen=True)
+class ShardProgress:
+    """How a sharded run reports progress: per episode inline, per finished shard on Ray workers."""
+
+    on_episode: Callable[[Any], None]
+    """Called in this process with each episode as it ends (inline: the worker state's hook)."""
+    on_shard: Callable[[Any, Any], None]
+    """Called with ``(task, result)`` as each remote shard returns (Ray: no per-episode hook there)."""
+
+
+def map_shards(backend: BackendConfig, setup: Callable[..., Any], work: Callable[[Any, T], R],
                tasks: Sequence[T], on_result: Callable[[int, R], None] | None = None,
-               forward_env: Sequence[str] = ()) -> list[R]:
+               forward_env: Sequence[str] = (), progress: ShardProgress | None = None) -> list[R]:
     """``[work(setup(), task) for task in tasks]``, inline or on Ray, in task order.
 
     Args:
         backend: where to run.
-        setup: builds a worker's state (the policies, a store handle), once per worker.
+        setup: builds a worker's state (the policies, a store handle), once per worker. With
+            ``progress`` it takes one argument: the per-episode hook (inline) or None (Ray workers).
         work: runs one task with that state; must not depend on which worker runs it.
         tasks: the tasks (shards).
-        on_result: called with ``(task index, result)`` as each finishes (progress bars).
+        on_result: called with ``(task index, result)`` as each shard finishes, on either backend.
         forward_env: names of environment variables the Ray workers get from this process (those set).
+        progress: the progress hooks, if any (the one place that knows which backend reports how).
     """
+    inline_setup = remote_setup = setup
+    per_shard = [on_result] if on_result is not None else []
+    if progress is not None:
+        inline_setup, remote_setup = partial(setup, progress.on_episode), partial(setup, None)
+        if backend.backend == "ray":
+            per_shard.append(lambda i, result: progress.on_shard(tasks[i], result))
+
+    def finished(i: int, result: R) -> None:
+        for hook in per_shard:
+            hook(i, result)
+
     if backend.backend == "ray":
         try:
             from safelane.training.runtime.ray_backend import run_on_ray
@@ -101,12 +125,11 @@ def map_shards(backend: BackendConfig, setup: Callable[[], Any], work: Callable[
             if exc.name != "ray":
                 raise
             raise ConfigError("--backend ray needs Ray: pip install 'safelane[scale]'") from None
-        return run_on_ray(backend, setup, work, tasks, on_result, forward_env)
-    state, results = setup(), []
+        return run_on_ray(backend, remote_setup, work, tasks, finished if per_shard else None, forward_env)
+    state, results = inline_setup(), []
     for i, task in enumerate(tasks):
         results.append(work(state, task))
-        if on_result is not None:
-            on_result(i, results[-1])
+        finished(i, results[-1])
     return results
 
 

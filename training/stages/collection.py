@@ -28,6 +28,7 @@ from safelane.training.runtime.backend import (
     INLINE,
     BackendConfig,
     Shard,
+    ShardProgress,
     map_shards,
     plan_shards,
 )
@@ -149,11 +150,10 @@ def _record_shards(cfg: CollectConfig, named: NamedPolicy, store: DatasetStore, 
             rate = transitions / max(time.perf_counter() - start, 1e-9)
             bar.set_postfix(transitions_s=f"{rate:,.0f}", refresh=False)
 
-        inline = backend.backend == "inline"
-        setup = partial(shard_recorder, store.location, named, cfg, first_id,
-                        (lambda e: advance(1, len(e.reward))) if inline else None)
-        on_result = None if inline else lambda i, part: advance(shards[i].episodes, part.entry.rows)
-        return map_shards(backend, setup, record_shard, shards, on_result, forward_env=FORWARDED_ENV)
+        hooks = ShardProgress(on_episode=lambda e: advance(1, len(e.reward)),
+                              on_shard=lambda shard, part: advance(shard.episodes, part.entry.rows))
+        setup = partial(shard_recorder, store.location, named, cfg, first_id)
+        return map_shards(backend, setup, record_shard, shards, forward_env=FORWARDED_ENV, progress=hooks)
 
 
 FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN",

@@ -20,6 +20,7 @@ from safelane.training.runtime.backend import (
     INLINE,
     BackendConfig,
     Shard,
+    ShardProgress,
     map_shards,
     plan_shards,
 )
@@ -40,10 +41,10 @@ def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = 
     tasks = [EvalTask(p, n, shard) for p in range(len(policies)) for n in cfg.traffic for shard in shards]
     bar = progress_bar(per_density * len(cfg.traffic) * len(policies), "evaluate", "ep",
                        disable=not progress, leave=False)
-    inline = backend.backend == "inline"
-    setup = partial(_Evaluator, policies, cfg.num_envs, (lambda _: bar.update(1)) if inline else None)
-    on_result = None if inline else lambda i, records: bar.update(len(records))
-    results = map_shards(backend, setup, evaluate_shard, tasks, on_result)
+    hooks = ShardProgress(on_episode=lambda _: bar.update(1),
+                          on_shard=lambda _, records: bar.update(len(records)))
+    results = map_shards(backend, partial(_Evaluator, policies, cfg.num_envs), evaluate_shard, tasks,
+                         progress=hooks)
     bar.close()
     merged: dict[tuple[int, int], list[EpisodeRecord]] = {}
     for task, records in zip(tasks, results, strict=True):
