@@ -28,8 +28,9 @@ import torch
 
 from safelane.predictor.artifact import FrozenPredictor, save_artifact
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import INPUT_DIM, Normalizer
+from safelane.predictor.features import INPUT_DIM
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 
 BATCHES = (1, 64, 1024)
 

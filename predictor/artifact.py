@@ -26,8 +26,8 @@ from safelane.core.fileio import replace_atomically, sha256_file, write_text_ato
 from safelane.core.records import DuplicateKeyError, loads_json, require_type, value_problem
 from safelane.rl.highway.config import HighwayConfig
 
-from .features import Normalizer
 from .model import PredictorConfig, StatePredictor
+from .normalizer import Normalizer
 
 FORMAT_VERSION: Final = 1
 """Version of the artifact layout; a newer one is refused."""

@@ -18,7 +18,8 @@ from torch import nn
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.predictor.config import PredictorConfig
 
-from .features import DV_COLUMNS, DX_COLUMNS, INPUT_DIM, N_SLOTS, Normalizer
+from .features import DV_COLUMNS, DX_COLUMNS, INPUT_DIM, N_SLOTS
+from .normalizer import Normalizer
 
 OUTPUT_DEAD_ZONE = 0.05
 """Head outputs within this many output units of zero are exactly zero (``softshrink``).

@@ -22,11 +22,26 @@ TRAINING = ROOT / "training"
 COMMAND_MODULES = sorted(p.stem for p in TRAINING.glob("*.py") if p.stem != "__init__")
 
 
-def imported_modules(path: Path, root: Path = ROOT) -> set[str]:
-    """Every ``safelane`` module a file imports, relative imports resolved, anywhere in the file."""
+def _typing_only(tree: ast.Module) -> set[int]:
+    """The ids of the nodes inside ``if TYPE_CHECKING:`` blocks (imports never run)."""
+    return {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and
+            isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
+            for stmt in node.body for n in ast.walk(stmt)}
+
+
+def imported_modules(path: Path, root: Path = ROOT, at_run_time: bool = False) -> set[str]:
+    """Every ``safelane`` module a file imports, relative imports resolved, anywhere in the file.
+
+    With ``at_run_time``, not those under ``if TYPE_CHECKING:`` (for import cycles, which only run-time
+    imports can make).
+    """
     package = ["safelane", *path.relative_to(root).parent.parts]
     names: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    skip = _typing_only(tree) if at_run_time else set()
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.Import):
             names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
@@ -87,6 +102,69 @@ def test_the_simulator_does_not_know_the_learner():
     for path in sorted((ROOT / "rl" / "highway").rglob("*.py")):
         bad = [m for m in imported_modules(path) if _inside(m, "safelane.rl.agent")]
         assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+def _modules() -> dict[str, Path]:
+    """Every module of the package (not tests, benchmarks or cli.py), by dotted name."""
+    skip = {".venv", "build", "tests", "benchmarks", "__pycache__"}
+    paths = [p for p in ROOT.rglob("*.py")
+             if not skip & set(p.relative_to(ROOT).parts) and p.name != "cli.py"]
+    return {"safelane." + ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): p
+            for p in paths}
+
+
+def import_cycles(modules: dict[str, Path], root: Path = ROOT) -> list[list[str]]:
+    """The groups of modules that import one another at run time, in a circle (Tarjan's algorithm)."""
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets = set()
+        for imported in imported_modules(path, root, at_run_time=True):
+            while imported and imported not in modules:   # `from pkg.mod import name` -> pkg.mod
+                imported = imported.rpartition(".")[0]
+            if imported and imported != name and not modules[imported].name == "__init__.py":
+                targets.add(imported)
+        graph[name] = targets
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while group[-1:] != [v]:
+                group.append(stack.pop())
+            if len(group) > 1:
+                cycles.append(sorted(group))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_no_modules_import_one_another_in_a_circle():
+    """An import hidden inside a function still closes a circle (the predictor's features, baselines
+    and metrics did, through ``Normalizer.fit``): the normalization now sits above all three."""
+    assert import_cycles(_modules()) == []
+
+
+def test_the_cycle_finder_finds_a_circle_hidden_in_a_function(tmp_path):
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("from safelane.pkg.b import x\n")
+    (tmp_path / "pkg" / "b.py").write_text("x = 1\ndef f():\n    from safelane.pkg import a\n")
+    (tmp_path / "pkg" / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                           "    from safelane.pkg import a\n")
+    modules = {f"safelane.pkg.{n}": tmp_path / "pkg" / f"{n}.py" for n in "abc"}
+    assert import_cycles(modules, tmp_path) == [["safelane.pkg.a", "safelane.pkg.b"]]
 
 
 def test_the_reader_sees_relative_absolute_and_in_function_imports(tmp_path):

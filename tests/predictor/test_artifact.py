@@ -9,8 +9,8 @@ import torch
 
 from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import Normalizer
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 
 
 @pytest.fixture

@@ -7,8 +7,8 @@ import torch
 from safelane.predictor.artifact import COMPILED_MAX_BATCH, FrozenPredictor
 from safelane.predictor.config import PredictorConfig
 from safelane.predictor.fast import CompiledPredictor
-from safelane.predictor.features import Normalizer
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 
 
 @pytest.mark.parametrize("cell, layers", [("gru", 1), ("lstm", 1), ("gru", 2), ("lstm", 2)])

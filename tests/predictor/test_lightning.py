@@ -6,10 +6,10 @@ import torch
 
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import Normalizer
 from safelane.predictor.lightning import PredictorModule, WindowDataModule, comparable
 from safelane.predictor.metrics import comparable_mask
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy

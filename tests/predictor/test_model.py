@@ -8,8 +8,9 @@ from safelane.core.errors import ConfigError
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.baselines import constant_velocity, persistence
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import Normalizer, feature_mask, presence
+from safelane.predictor.features import feature_mask, presence
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 
 
 def constant_velocity_episode(T=30, dt=1.0):

@@ -9,10 +9,11 @@ import torch
 
 from safelane.predictor.artifact import ArtifactError, FrozenPredictor, save_artifact
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import DX_COLUMNS, Normalizer
+from safelane.predictor.features import DX_COLUMNS
 from safelane.predictor.lightning import PredictorModule
 from safelane.predictor.model import StatePredictor
 from safelane.predictor.modes_report import mode_metrics
+from safelane.predictor.normalizer import Normalizer
 from safelane.rl.highway.config import HighwayConfig
 
 from .conftest import train_plainly

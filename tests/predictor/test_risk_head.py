@@ -14,10 +14,10 @@ from safelane.predictor.artifact import (
     save_artifact,
 )
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import Normalizer
 from safelane.predictor.lightning import PredictorModule, violation_labels
 from safelane.predictor.metrics import probability_scores
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import static_violation
 

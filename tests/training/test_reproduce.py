@@ -8,8 +8,8 @@ import pytest
 from safelane import cli
 from safelane.predictor.artifact import save_artifact
 from safelane.predictor.config import PredictorConfig
-from safelane.predictor.features import Normalizer
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 
 
 def run(capsys, *args):

@@ -119,6 +119,8 @@ def map_shards(backend: BackendConfig, setup: Callable[..., Any], work: Callable
             hook(i, result)
 
     if backend.backend == "ray":
+        if backend.ray_address is not None:
+            check_ray_address(backend.ray_address)   # before importing Ray: it would wait minutes
         try:
             from safelane.training.runtime.ray_backend import run_on_ray
         except ImportError as exc:

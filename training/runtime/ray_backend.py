@@ -15,13 +15,15 @@ import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import ray
 from ray.exceptions import RayActorError, RayError, RayTaskError
 
 from safelane.core.errors import SafelaneError
-from safelane.training.runtime.backend import BackendConfig, check_ray_address
+
+if TYPE_CHECKING:  # pragma: no cover - typing only (backend imports this module, not the reverse)
+    from safelane.training.runtime.backend import BackendConfig
 
 MAX_RESTARTS = 3
 """Times a dead worker is restarted (and its shard retried) before the command fails."""
@@ -148,10 +150,9 @@ def connect(backend: BackendConfig) -> bool:
     """Join the configured Ray cluster, or start a local runtime; True if this call started it.
 
     A runtime already initialised in this process (a test session's, a notebook's) is used as it is.
+    The address was checked to answer before (:func:`~safelane.training.runtime.backend.map_shards`).
     """
     address = backend.ray_address
-    if address is not None:
-        check_ray_address(address)
     if ray.is_initialized():
         current = ray.get_runtime_context().gcs_address
         if address not in (None, "auto", current, f"ray://{current}"):

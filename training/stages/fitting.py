@@ -38,8 +38,8 @@ from safelane.predictor.artifact import (
 )
 from safelane.predictor.config import PredictorConfig
 from safelane.predictor.data import LoadedData, load_windows
-from safelane.predictor.features import Normalizer
 from safelane.predictor.model import StatePredictor
+from safelane.predictor.normalizer import Normalizer
 from safelane.predictor.report import write_report
 from safelane.predictor.scoring import evaluate_windows, risk_threshold
 from safelane.training.reports.plots import fit_losses
