@@ -73,6 +73,7 @@ for i in range(int(sys.argv[3])):
 """
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_concurrent_publishers_never_share_a_version(bucket):
     root = f"{bucket}/data"
     procs = [subprocess.Popen([sys.executable, "-c", PUBLISHER, root, str(1000 * w), "3"], cwd=ROOT,

@@ -147,6 +147,7 @@ def test_peak_memory_of_a_streamed_pass_does_not_grow_with_the_version(growing):
     assert in_memory > large, (in_memory, large)         # even counting numpy's share of it only
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_fit_and_report_run_streamed_under_the_cap(growing, tmp_path):
     import json
 
@@ -168,6 +169,7 @@ def test_fit_and_report_run_streamed_under_the_cap(growing, tmp_path):
     assert r.returncode == 2 and "does not support strategy ddp" in r.stderr
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_streamed_report_scoring_every_window_equals_the_in_memory_one(growing, tmp_path, monkeypatch):
     from safelane.predictor import streamed_fit
     from safelane.predictor.scoring import predictor_report

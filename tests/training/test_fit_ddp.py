@@ -21,6 +21,7 @@ from .test_fit_rnn import publish
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_two_process_fit_trains_one_artifact_that_beats_its_physics_start(tmp_path):
     store = DatasetStore(tmp_path / "store")
     publish(store, "roll", 48, seed=3)

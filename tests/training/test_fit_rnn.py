@@ -9,43 +9,22 @@ import pytest
 
 from safelane import cli
 from safelane.core.errors import ConfigError
-from safelane.datasets.rollouts import episodes_to_columns, statistics
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
-from safelane.rl.agent.oracle import Oracle
-from safelane.rl.agent.rollout import record_episodes
-from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.policies import RulePolicy
 from safelane.training.stages.configs import FitConfig
 from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli
+from .conftest import publish
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png")
 
 
-def publish(store: DatasetStore, name: str, episodes: int, seed: int, mutate=None, oracle_samples=0) -> str:
-    cfg = HighwayConfig()
-    oracle = Oracle(RulePolicy(cfg), oracle_samples, horizon=5, seed=seed) if oracle_samples else None
-    eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=seed, oracle=oracle)
-    columns, bounds = episodes_to_columns(eps, 0)
-    if mutate is not None:
-        mutate(columns)
-    entry = store.write_file(name, columns, bounds)
-    provenance = {"highway": cfg.to_dict()}
-    if oracle_samples:
-        provenance["oracle"] = {"samples": oracle_samples, "horizon": 5, "seed": seed}
-    return store.publish(name, [entry], [], statistics(columns), provenance, "2026-01-01T00:00:00+00:00")
-
-
-@pytest.fixture(scope="module")
-def store_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("store")
-    store = DatasetStore(root)
-    publish(store, "roll", 24, seed=0)
-    publish(store, "other", 12, seed=500)
-    return root
+@pytest.fixture
+def store_dir(rollout_store):
+    """roll@v1 and other@v1 (the session's store: tests only read it)."""
+    return rollout_store
 
 
 def run(capsys, *args):
@@ -58,15 +37,15 @@ def run(capsys, *args):
     return code, out.out, out.err
 
 
-def test_fast_dev_run_writes_nothing_and_keeps_a_trained_artifact(store_dir, tmp_path, capsys):
+def test_fast_dev_run_writes_nothing_and_keeps_a_trained_artifact(store_dir, point_fit, tmp_path, capsys):
+    import shutil
+
     run_dir = tmp_path / "p"
     code, out, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir",
                          str(run_dir), "--fast-dev-run", "--store", str(store_dir))
     assert code == 0, err
     assert "nothing was written" in out and not run_dir.exists()
-    code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir", str(run_dir),
-                       "--max-epochs", "1", "--store", str(store_dir))
-    assert code == 0, err
+    shutil.copytree(Path(point_fit.artifact).parent, run_dir)   # the same fit (hidden 8, one epoch)
     before = (run_dir / "predictor.safetensors").read_bytes()
     code, _, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--run-dir", str(run_dir),
                        "--fast-dev-run", "--store", str(store_dir))
@@ -109,6 +88,7 @@ def test_short_fit_through_the_cli_writes_artifact_and_report(store_dir, tmp_pat
     assert other["dataset"] == "other@v1" and other["split"] == "all"
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_the_oracle_row_on_a_recollection_scores_the_same_test_windows(store_dir, tmp_path, capsys):
     store = DatasetStore(tmp_path / "store")
     publish(store, "roll", 24, seed=0)
@@ -127,6 +107,7 @@ def test_the_oracle_row_on_a_recollection_scores_the_same_test_windows(store_dir
     assert (tmp_path / "r" / "reliability.png").is_file() and "## The limit" in out
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_short_fit_keeps_the_best_checkpoint_and_fine_tunes(store_dir, tmp_path, capsys):
     first = tmp_path / "a"
     summary = fit_rnn(FitConfig("roll", hidden=8, max_epochs=2, batch_size=256), DatasetStore(store_dir),
@@ -148,10 +129,11 @@ def test_short_fit_keeps_the_best_checkpoint_and_fine_tunes(store_dir, tmp_path,
     assert code == 2 and "hidden 8" in err
 
 
-def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, tmp_path, monkeypatch):
+def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, point_fit, tmp_path, monkeypatch):
+    import shutil
+
     run_dir = tmp_path / "p"
-    cfg = FitConfig("roll", hidden=8, max_epochs=1)
-    fit_rnn(cfg, DatasetStore(store_dir), run_dir, progress=False)
+    shutil.copytree(Path(point_fit.artifact).parent, run_dir)   # a finished fit (seed 0)
     before = (run_dir / "predictor.safetensors").read_bytes()
     import safelane.core.fileio
 
@@ -265,6 +247,7 @@ def test_replay_mix_keeps_new_windows_and_a_seeded_share_of_old_ones():
     assert len(mixed[1]) == 0 and len(mixed[2]) == 0              # no new windows there: none kept
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_multi_modal_fit_reports_its_trajectories(store_dir, tmp_path, capsys):
     run_dir = tmp_path / "m"
     code, out, err = run(capsys, "fit-rnn", "--dataset", "roll@v1", "--hidden", "8", "--modes", "3",
@@ -303,6 +286,6 @@ def test_a_fit_resolves_its_version_once_and_reads_its_manifest_once(store_dir, 
 
     monkeypatch.setattr(DatasetStore, "versions", versions)
     monkeypatch.setattr(DatasetStore, "_read_manifest", read_manifest)
-    fit_rnn(FitConfig(dataset=dataset, hidden=8, max_epochs=1), DatasetStore(store_dir), tmp_path / "p",
+    fit_rnn(FitConfig(dataset=dataset, hidden=8, fast_dev_run=True), DatasetStore(store_dir), tmp_path / "p",
             progress=False)
     assert calls == {"versions": 1, "manifest": 1}

@@ -49,6 +49,7 @@ def test_train_agent_logs_every_episode_and_evaluation_per_agent(tmp_path):
     assert steps == [1, 2, 3, 4, 5]
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_fit_rnn_writes_lightning_s_tensorboard_events_beside_the_csv(tmp_path):
     store = DatasetStore(tmp_path / "store")
     publish(store, "roll", 16, seed=0)

@@ -65,7 +65,7 @@ def _count(state: _Counting, shard):
     return state.work(shard)
 
 
-@pytest.mark.parametrize("backend", ["inline", "ray"])
+@pytest.mark.parametrize("backend", ["inline", pytest.param("ray", marks=pytest.mark.slow)])
 def test_progress_counts_every_episode_once_on_either_backend(backend, request):
     """Inline, each episode reports as it ends; on Ray, each shard when it returns: never both."""
     if backend == "ray":
@@ -77,6 +77,7 @@ def test_progress_counts_every_episode_once_on_either_backend(backend, request):
     assert (len(episodes), sum(shard_episodes)) == ((10, 0) if backend == "inline" else (0, 10))
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_collected_version_has_the_same_bytes_inline_and_on_1_or_2_ray_workers(tmp_path, agent,
                                                                                   ray_runtime):
     inline = collected(tmp_path / "inline", "--agent", agent)
@@ -86,11 +87,13 @@ def test_a_collected_version_has_the_same_bytes_inline_and_on_1_or_2_ray_workers
                          "--workers", workers) == inline
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_ray_workers_write_to_an_s3_store_the_bytes_of_a_local_inline_collect(tmp_path, bucket, ray_runtime):
     local = collected(tmp_path / "local", "--policy", "rule")
     assert collected(f"{bucket}/team", "--policy", "rule", "--backend", "ray", "--workers", "2") == local
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_worker_killed_mid_shard_is_restarted_and_its_shard_rerun(tmp_path, monkeypatch, ray_runtime):
     inline = collected(tmp_path / "inline", "--policy", "rule")
     marker = tmp_path / "killed-once"
@@ -112,6 +115,7 @@ def test_a_worker_that_keeps_dying_fails_the_collect_and_publishes_nothing(tmp_p
     assert DatasetStore(tmp_path / "s").versions("r") == []
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_evaluation_rows_are_the_same_inline_and_on_ray(tmp_path, agent, ray_runtime):
     args = ("evaluate", "--agent", agent, "--policy", "rule", "--episodes", "14", "--traffic", "5",
             "--traffic", "20", "--num-envs", "2", "--episodes-per-shard", "3", "--no-progress", "--json")
@@ -126,6 +130,7 @@ def test_evaluation_rows_are_the_same_inline_and_on_ray(tmp_path, agent, ray_run
     assert reports[0] == reports[1]
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_command_joins_a_running_cluster_with_ray_address(tmp_path, ray_runtime):
     inline = collected(tmp_path / "inline", "--policy", "rule")
     proc = subprocess.run([sys.executable, "cli.py", *COLLECT, "--policy", "rule", "--store",

@@ -4,12 +4,8 @@ import imageio.v2 as imageio
 import pytest
 
 from safelane.core.scene import GHOST, ROLE_COLORS
-from safelane.datasets.store import DatasetStore
-from safelane.training.stages.configs import FitConfig
-from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli
-from .test_fit_rnn import publish
 
 
 def frames_of(path):
@@ -33,13 +29,9 @@ def test_rule_episodes_become_one_video_each(tmp_path, fmt):
 
 
 @pytest.fixture(scope="module")
-def both_agent(tmp_path_factory):
-    root = tmp_path_factory.mktemp("both")
-    store = DatasetStore(root / "store")
-    publish(store, "roll", 16, seed=0)
-    fit = fit_rnn(FitConfig("roll", hidden=8, max_epochs=1), store, root / "fit", progress=False)
-    run = root / "agent"
-    r = run_cli("train-agent", "--safety", "both", "--predictor", fit.artifact, "--episodes", "1",
+def both_agent(tmp_path_factory, point_fit):
+    run = tmp_path_factory.mktemp("both") / "agent"
+    r = run_cli("train-agent", "--safety", "both", "--predictor", point_fit.artifact, "--episodes", "1",
                 "--eval-every", "1", "--eval-episodes", "1", "--run-dir", run)
     assert r.returncode == 0, r.stderr
     return run

@@ -145,6 +145,7 @@ PREDICTOR = {"artifact": "p.safetensors", "sha256": "0" * 64, "epochs": 1, "wind
                          "constant_velocity_auprc_within_k": 0.2}}
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_the_report_states_the_endpoints_and_rewrites_byte_for_byte(tmp_path):
     write_run(tmp_path, 4, {"none": 0.12, "handcrafted": 0.06, "both": 0.03})
     scale = Scale(episodes=300, seeds=4, collect_episodes=1, fit_max_epochs=1, eval_episodes=600)

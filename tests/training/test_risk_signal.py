@@ -16,20 +16,16 @@ from safelane.training.stages.configs import FitConfig
 from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli
-from .test_fit_rnn import publish
 
 TRAIN = ("--episodes", "2", "--eval-every", "2", "--eval-episodes", "1", "--ddqn.learning-starts", "50")
 
 
 @pytest.fixture(scope="module")
-def fits(tmp_path_factory):
-    root = tmp_path_factory.mktemp("risk")
-    store = DatasetStore(root / "store")
-    publish(store, "roll", 24, seed=0)
+def fits(tmp_path_factory, rollout_store, point_fit):
+    store = DatasetStore(rollout_store)
     risk = fit_rnn(FitConfig("roll", hidden=8, max_epochs=1, risk_head=True, risk_precision=0.5), store,
-                   root / "risk", progress=False)
-    point = fit_rnn(FitConfig("roll", hidden=8, max_epochs=1), store, root / "point", progress=False)
-    return store, risk, point
+                   tmp_path_factory.mktemp("risk"), progress=False)
+    return store, risk, point_fit
 
 
 def test_the_recorded_threshold_is_the_validation_split_s_own(fits):

@@ -76,6 +76,7 @@ def test_train_and_evaluate_through_the_cli(tmp_path):
     assert "| rule | 10 |" in r.stdout
 
 
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_resume_extension_equals_one_long_run(tmp_path):
     long_run = train_agent(small_cfg(episodes=6), tmp_path / "long", progress=False)
     train_agent(small_cfg(episodes=3), tmp_path / "split", progress=False)
