@@ -27,6 +27,15 @@ def store_dir(rollout_store):
     return rollout_store
 
 
+def run_cli_process(*args):
+    """``python cli.py ARGS`` in a fresh process (what a user sees on stderr)."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *map(str, args)], capture_output=True,
+                          text=True, timeout=300)
+
+
 def run(capsys, *args):
     try:
         code = cli.main(list(args))
@@ -185,6 +194,9 @@ def test_nan_in_the_data_is_refused(tmp_path, capsys):
     code, _, err = run(capsys, "fit-rnn", "--dataset", "bad", "--run-dir", str(tmp_path / "x"),
                        "--fast-dev-run", "--store", str(tmp_path / "s"))
     assert code == 2 and "NaN" in err and "row 7" in err
+    # a real process: Lightning's banner (configured when it is first imported) must stay quiet too
+    r = run_cli_process("fit-rnn", "--dataset", "bad", "--run-dir", tmp_path / "x", "--store", tmp_path / "s")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "NaN" in r.stderr, r.stderr
 
 
 def test_a_pickle_given_as_init_from_is_refused_without_running(store_dir, tmp_path):

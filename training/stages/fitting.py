@@ -364,6 +364,8 @@ class _quiet_lightning:
     """Silence Lightning's banner lines (GPU available, tips) for the duration of a fit."""
 
     def __enter__(self):
+        import lightning  # noqa: F401 - first: importing it configures these loggers, after which we quiet them
+
         self.loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric")]
         self.levels = [lg.level for lg in self.loggers]
         for lg in self.loggers:
