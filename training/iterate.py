@@ -30,6 +30,7 @@ from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.ids import check_name
 from safelane.rl.highway.config import HighwayConfig
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
+from safelane.training.runtime.records import AgentEvaluation, FitSummary, IterationTrainOutput
 from safelane.training.runtime.runner import StageRecord
 from safelane.training.stages.configs import CollectConfig, EvaluateConfig, FitConfig
 
@@ -154,8 +155,8 @@ def _starting_predictor(cfg, run_dir, store, state, highway, progress, log, logg
         store, command="iterate bootstrap", progress=progress), log)
     fcfg = FitConfig(dataset=dataset, max_epochs=cfg.bootstrap_max_epochs, seed=cfg.seed)
     out = run_dir / "bootstrap" / "predictor"
-    fit = state.run(boot, "fit", lambda: _fit(fcfg, store, out, progress, logger), log)
-    return fit["artifact"]
+    fit = state.run_typed(boot, "fit", FitSummary, lambda: _fit(fcfg, store, out, progress, logger), log)
+    return fit.artifact
 
 
 def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, log, key, logger) -> None:
@@ -165,8 +166,8 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
     agent_dir = run_dir / "agent"
     tcfg = TrainAgentConfig(safety="both", episodes=k * cfg.episodes_per_iteration, seed=cfg.seed,
                             predictor=str(predictor))
-    state.run(it, "train", lambda: {"run_dir": _train(tcfg, agent_dir, progress, swap=True, logger=logger),
-                                     "predictor": str(predictor)}, log)
+    state.run_typed(it, "train", IterationTrainOutput, lambda: IterationTrainOutput(
+        _train(tcfg, agent_dir, progress, swap=True, logger=logger), str(predictor)), log)
     previous = _previous_dataset(state, k)
     parent_rows = store.manifest(previous).episodes if previous else 0
     dataset = state.run(it, "dataset", lambda: collect(
@@ -178,21 +179,12 @@ def _iteration(cfg, k, it, predictor, run_dir, store, state, holdout, progress, 
     fcfg = FitConfig(dataset=dataset, init_from=str(predictor), max_epochs=cfg.fit_max_epochs, seed=cfg.seed,
                      new_from_episode=parent_rows, replay_fraction=cfg.replay_fraction,
                      extra_metadata={"iteration": k, "parent_dataset": previous})
-    fit = state.run(it, "fit", lambda: _fit(fcfg, store, run_dir / f"iter-{k}" / "predictor", progress,
-                                                    logger), log)
-    state.run(it, "holdout_metrics", lambda: _score(fit["artifact"], store, holdout, 0), log)
-
-    def agent_eval() -> dict[str, Any]:
-        ecfg = EvaluateConfig(episodes=cfg.eval_episodes)
-        rows = evaluate(load_agents(agent_dir), ecfg, progress=progress)
-        n = sum(r.episodes for r in rows)
-        return {"episodes": n, "collisions": sum(r.collisions for r in rows),
-                "collision_rate": sum(r.collisions for r in rows) / n,
-                "mean_return": sum(r.mean_return * r.episodes for r in rows) / n,
-                "per_density": [{"traffic": r.traffic, "episodes": r.episodes, "collisions": r.collisions}
-                                for r in rows]}
-
-    state.run(it, "evaluate", agent_eval, log)
+    fit_dir = run_dir / f"iter-{k}" / "predictor"
+    fit = state.run_typed(it, "fit", FitSummary, lambda: _fit(fcfg, store, fit_dir, progress, logger), log)
+    state.run(it, "holdout_metrics", lambda: _score(fit.artifact, store, holdout, 0), log)
+    ecfg = EvaluateConfig(episodes=cfg.eval_episodes)
+    state.run_typed(it, "evaluate", AgentEvaluation, lambda: AgentEvaluation.of(
+        evaluate(load_agents(agent_dir), ecfg, progress=progress)), log)
 
 
 def _previous_dataset(state: StageRecord, k: int) -> str | None:
@@ -209,15 +201,18 @@ def _train(tcfg: TrainAgentConfig, run_dir: Path, progress: bool, swap: bool = F
     return str(run_dir)
 
 
-def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool,
-         logger: str = "csv") -> dict[str, Any]:
+def _fit(fcfg: FitConfig, store: DatasetStore, out: Path, progress: bool, logger: str = "csv") -> FitSummary:
     from safelane.training.stages.fitting import fit_rnn
 
-    return asdict(fit_rnn(fcfg, store, out, progress=progress, replace=True, logger=logger))
+    return fit_rnn(fcfg, store, out, progress=progress, replace=True, logger=logger)
 
 
 def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) -> dict[str, Any]:
-    """Model-vs-baselines summary of ``artifact`` on the episodes >= ``from_episode`` of a version."""
+    """Model-vs-baselines summary of ``artifact`` on the episodes >= ``from_episode`` of a version.
+
+    A dict, not a record: its keys are the horizon report's summary (they grow with the report's
+    sections), flat beside ``dataset`` and ``windows`` as ``iterate.json`` has always held them.
+    """
     from safelane.predictor.artifact import FrozenPredictor, environment_expectations
     from safelane.predictor.data import load_windows
     from safelane.predictor.scoring import evaluate_windows

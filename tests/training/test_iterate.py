@@ -9,8 +9,8 @@ import pytest
 from safelane import cli
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
-from safelane.training import iterate as iterate_module
 from safelane.training.runtime.checkpoint import load_checkpoint
+from safelane.training.stages import fitting as fitting_module  # iterate imports its fit when it runs
 
 pytestmark = pytest.mark.slow  # end-to-end loops (minutes); `make test-slow` and CI run them
 
@@ -57,7 +57,7 @@ def test_versions_and_artifacts_chain_and_the_agent_carries_over(straight):
 
 def test_resume_after_an_interruption_gives_the_same_final_state(straight, tmp_path, monkeypatch, capsys):
     run_dir = tmp_path / "interrupted"
-    real_fit, calls = iterate_module.fit_rnn, []
+    real_fit, calls = fitting_module.fit_rnn, []
 
     def flaky_fit(cfg, *a, **kw):
         calls.append(cfg.dataset)
@@ -65,10 +65,10 @@ def test_resume_after_an_interruption_gives_the_same_final_state(straight, tmp_p
             raise KeyboardInterrupt
         return real_fit(cfg, *a, **kw)
 
-    monkeypatch.setattr(iterate_module, "fit_rnn", flaky_fit)
+    monkeypatch.setattr(fitting_module, "fit_rnn", flaky_fit)
     code, _, err = run(capsys, "iterate", "--run-dir", str(run_dir), *ARGS)
     assert code == 130 and "interrupted" in err
-    monkeypatch.setattr(iterate_module, "fit_rnn", real_fit)
+    monkeypatch.setattr(fitting_module, "fit_rnn", real_fit)
     code, _, err = run(capsys, "iterate", "--run-dir", str(run_dir), *ARGS)
     assert code == 0, err
     a, _ = load_checkpoint(straight / "agent", "checkpoint")

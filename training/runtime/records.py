@@ -157,3 +157,49 @@ class FitSummary:
     summary: dict[str, Any]
     risk_threshold: dict[str, Any] | None = None
     """The risk head's flag threshold and what it gave on the validation split (risk heads only)."""
+
+
+@dataclass(frozen=True)
+class IterationTrainOutput:
+    """An ``iterate`` training stage: the agent's run directory and the predictor it trained beside."""
+
+    run_dir: str
+    """The agent's run directory (one agent carried through every iteration)."""
+    predictor: str
+    """The artifact of its learned module in this iteration."""
+
+
+@dataclass(frozen=True)
+class DensityCollisions:
+    """One density of an agent's evaluation."""
+
+    traffic: int
+    """Traffic vehicles."""
+    episodes: int
+    """Episodes evaluated."""
+    collisions: int
+    """Episodes that ended in a collision."""
+
+
+@dataclass(frozen=True)
+class AgentEvaluation:
+    """An ``iterate`` evaluation stage: the agent over the density grid, pooled and per density."""
+
+    episodes: int
+    """Episodes over every density."""
+    collisions: int
+    """Of them, those that ended in a collision."""
+    collision_rate: float
+    """collisions / episodes."""
+    mean_return: float
+    """Episode-weighted mean return."""
+    per_density: list[DensityCollisions]
+    """Each density's counts."""
+
+    @classmethod
+    def of(cls, rows: list[EvaluationRow]) -> AgentEvaluation:
+        """The pooled figures of one agent's evaluation rows."""
+        n = sum(r.episodes for r in rows)
+        return cls(n, sum(r.collisions for r in rows), sum(r.collisions for r in rows) / n,
+                   sum(r.mean_return * r.episodes for r in rows) / n,
+                   [DensityCollisions(r.traffic, r.episodes, r.collisions) for r in rows])
