@@ -243,7 +243,6 @@ class Version:
         return str(self.ident)
 
 
-
 class DatasetStore(PublishIntents):
     """A store of versioned rollout datasets rooted at a local path or a ``pyarrow.fs`` URI.
 

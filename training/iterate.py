@@ -227,7 +227,6 @@ def _score(artifact: str, store: DatasetStore, dataset: str, from_episode: int) 
             "model_fde_m": model["displacement"]["fde"], "model_brier": model["rule"]["within_k"]["brier"]}
 
 
-
 @dataclass(frozen=True)
 class IterateOptions:
     """Options of ``safelane iterate``."""

@@ -39,7 +39,6 @@ class SimulateConfig:
         check_range("seed", self.seed, at_least=0)
 
 
-
 @dataclass(frozen=True)
 class SimulateReport:
     """What ``simulate`` prints: per-density rows, the overall row and throughput."""

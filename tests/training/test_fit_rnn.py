@@ -169,7 +169,6 @@ def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, point_fit, t
     assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
 
 
-
 @pytest.mark.parametrize("args, message", [
     (("--dataset", "nope@v1"), "nope"),
     (("--dataset", "roll@v7"), "v7"),
@@ -236,7 +235,6 @@ def test_learning_rates_outside_0_1_are_refused(store_dir, tmp_path, capsys, lr)
                        "--store", str(store_dir))
     assert code == 2 and ("lr must be" in err or "--lr" in err) and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "p").exists()
-
 
 
 def test_replay_mix_keeps_new_windows_and_a_seeded_share_of_old_ones():

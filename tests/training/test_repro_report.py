@@ -48,8 +48,6 @@ def test_block_returns_average_whole_blocks_per_seed(tmp_path):
         (0, 2, 1.5, 1), (0, 4, 3.5, 0), (1, 2, 11.5, 1), (1, 4, 13.5, 0)]
 
 
-
-
 def _rows_and_curves(seeds, rate, blocks=3, slow=()):
     """Evaluation rows and block curves: rates scale with the seed (pairing), ``both`` learns faster."""
     rows, curves = [], {v: [] for v in ep.VARIANTS}

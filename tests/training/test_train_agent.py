@@ -32,8 +32,6 @@ def small_cfg(**kw):
     return TrainAgentConfig(**(base | kw))
 
 
-
-
 def rows(path):
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
