@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from safelane.core.errors import SafelaneError
-from safelane.datasets.store import DatasetStore
+from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.windows import split_episodes
 
 FINGERPRINT = ("seed", "length", "return", "n_traffic")
@@ -49,7 +49,7 @@ def _fingerprints(index: Any, rows: np.ndarray | None = None) -> list[tuple]:
     return [tuple(c[i].item() for c in columns) for i in picked]
 
 
-def training_overlap(store: DatasetStore, meta: dict[str, Any], scored: str) -> TrainingOverlap:
+def training_overlap(store: DatasetStore, meta: dict[str, Any], scored: str | Version) -> TrainingOverlap:
     """The episodes of version ``scored`` that the artifact with metadata ``meta`` has seen."""
     index = store.episodes(scored)
     trained_on = meta.get("dataset") if isinstance(meta.get("dataset"), str) else None

@@ -100,7 +100,7 @@ def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,
     meta = predictor.metadata
     version = store.version(dataset)   # resolved once: every read below gets the version itself
     resolved = str(version)
-    overlap = training_overlap(store, meta, resolved)
+    overlap = training_overlap(store, meta, version)
     left_out = np.zeros(0, np.int64) if include_seen else overlap.seen
     unseen = _unseen_note(overlap, include_seen)
     if should_stream(store, version, memory_mb):

@@ -12,13 +12,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 from safelane.core.options import Command, Session, positional
-
-
-def open_store(root: str | None, existing: bool = True):
-    """The store at ``root`` (:func:`safelane.datasets.store.open_store`, imported when a command runs)."""
-    from safelane.datasets.store import open_store as _open
-
-    return _open(root, existing)
+from safelane.training.runtime.stores import open_store
 
 
 @dataclass(frozen=True)

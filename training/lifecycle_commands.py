@@ -11,6 +11,7 @@ from typing import Any
 
 from safelane.core.checks import check_range
 from safelane.core.options import Command, Session, positional
+from safelane.training.runtime.stores import open_store
 
 
 def _recorded(session: Session) -> dict[str, str]:
@@ -18,13 +19,6 @@ def _recorded(session: Session) -> dict[str, str]:
     from safelane.core.provenance import code_version
 
     return {"command": session.command_line, "code_version": code_version()}
-
-
-def open_store(root: str | None, existing: bool = True):
-    """The store at ``root`` (:func:`safelane.datasets.store.open_store`, imported when a command runs)."""
-    from safelane.datasets.store import open_store as _open
-
-    return _open(root, existing)
 
 
 @dataclass(frozen=True)
