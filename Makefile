@@ -22,12 +22,13 @@ install: $(STAMP)
 run: $(STAMP)
 	$(PY) cli.py reproduce --scale quick --out runs/repro-quick
 
+# pytest-xdist runs the tests on one worker per core; tests/conftest.py pins each worker's threads.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto
 
 # The fault suite (crash points, tampering, concurrent publishers, bad input) and other long checks.
 test-slow: $(STAMP)
-	$(PY) -m pytest -m slow
+	$(PY) -m pytest -n auto -m slow
 
 
 bench: $(STAMP)

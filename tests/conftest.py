@@ -1,6 +1,37 @@
+"""Fixtures and settings every test package shares.
+
+``make test`` runs the suite on pytest-xdist workers, one per core (``-n auto``). A worker's numba,
+torch and BLAS threads are then pinned to its share of the cores: on 2 cores, two workers with two
+threads each oversubscribed them (the warm suite took 3 min 35 s and 411 CPU-seconds, against 2 min
+21 s and 266 pinned; 2026-12-21). The variables are set before anything imports numba or torch, and a
+test's subprocesses inherit them; a variable the caller set is kept.
+"""
+
+import os
+from collections import Counter
+from pathlib import Path
+
 import pytest
 
-from safelane.rl.highway.config import HighwayConfig, TrafficConfig
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+"""The thread counts of torch (OpenMP), MKL, OpenBLAS and numba."""
+
+
+CALLER_SET = frozenset(name for name in THREAD_VARIABLES if name in os.environ)
+"""The thread variables the caller had set (kept as they are)."""
+
+
+def _share_the_cores_between_workers() -> None:
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        threads = str(max(1, len(os.sched_getaffinity(0)) // workers))
+        for name in THREAD_VARIABLES:
+            os.environ.setdefault(name, threads)
+
+
+_share_the_cores_between_workers()
+
+from safelane.rl.highway.config import HighwayConfig, TrafficConfig  # noqa: E402
 
 QUIET_TRAFFIC = TrafficConfig(lane_change_rate_per_s=0.0, blocked_lane_change_rate_per_s=0.0,
                               hard_brake_rate_per_s=0.0)
@@ -89,3 +120,35 @@ def ray_runtime():
         yield ray.get_runtime_context().gcs_address
     finally:
         ray.shutdown()
+
+
+# --- the fault suite's tally (here so that pytest-xdist's controller, which collects nothing, has it) ---
+FAULT_MATRICES = ("crash", "tamper", "concurrent", "bad_input", "seams")
+"""The matrices of the fault suite (``tests/faults``), in the order the summary prints them."""
+
+MODULE_MATRIX = {"test_crash_points": "crash", "test_tampering": "tamper",
+                 "test_concurrency": "concurrent", "test_bad_input": "bad_input",
+                 "test_store_seams": "seams", "test_content_seams": "seams", "test_run_seams": "seams"}
+"""Which matrix each test module of ``tests/faults`` counts toward."""
+
+_tally: dict[str, Counter] = {m: Counter() for m in FAULT_MATRICES}
+
+
+def pytest_runtest_logreport(report):
+    """Count each case of a fault matrix once: tried, and held if it passed."""
+    module = Path(report.nodeid.split("::")[0]).stem
+    matrix = MODULE_MATRIX.get(module)
+    if matrix is None or (report.when != "call" and not (report.when == "setup" and report.failed)):
+        return
+    _tally[matrix]["tried"] += 1
+    _tally[matrix]["held"] += report.passed
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Print the fault-matrix counts."""
+    if not any(_tally[m]["tried"] for m in FAULT_MATRICES):
+        return
+    terminalreporter.section("fault suite")
+    for m in FAULT_MATRICES:
+        if _tally[m]["tried"]:
+            terminalreporter.write_line(f"{m}: {_tally[m]['held']} of {_tally[m]['tried']} cases held")

@@ -3,7 +3,8 @@
 Every test here drives the real command line in real subprocesses. Kills are exact: the environment
 variable ``SAFELANE_CRASH_AT`` names a crash point (see ``safelane.core.failpoints``) at which the
 process SIGKILLs itself. At the end of a session the suite prints how many cases of each matrix it
-tried and how many held (the counts quoted in benchmarks/RESULTS.md).
+tried and how many held (the counts quoted in benchmarks/RESULTS.md; the tally lives in
+``tests/conftest.py``, which pytest-xdist's controller loads).
 """
 
 from __future__ import annotations
@@ -16,12 +17,9 @@ import os
 import signal
 import subprocess
 import sys
-from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-MATRICES = ("crash", "tamper", "concurrent", "bad_input", "seams")
-_tally: dict[str, Counter] = {m: Counter() for m in MATRICES}
 
 
 def cli(*args, crash: str | None = None, cwd: Path | None = None, timeout: float = 600,
@@ -118,29 +116,3 @@ def assert_same_records(got, want, where: str = "") -> None:
 def read_json(path: Path):
     """Parsed JSON of a file."""
     return json.loads(Path(path).read_text())
-
-
-MODULE_MATRIX = {"test_crash_points": "crash", "test_tampering": "tamper",
-                 "test_concurrency": "concurrent", "test_bad_input": "bad_input",
-                 "test_store_seams": "seams", "test_content_seams": "seams", "test_run_seams": "seams"}
-"""Which matrix each test module's cases count toward."""
-
-
-def pytest_runtest_logreport(report):
-    """Count each case of a matrix once: tried, and held if it passed."""
-    module = Path(report.nodeid.split("::")[0]).stem
-    matrix = MODULE_MATRIX.get(module)
-    if matrix is None or (report.when != "call" and not (report.when == "setup" and report.failed)):
-        return
-    _tally[matrix]["tried"] += 1
-    _tally[matrix]["held"] += report.passed
-
-
-def pytest_terminal_summary(terminalreporter):
-    """Print the fault-matrix counts."""
-    if not any(_tally[m]["tried"] for m in MATRICES):
-        return
-    terminalreporter.section("fault suite")
-    for m in MATRICES:
-        if _tally[m]["tried"]:
-            terminalreporter.write_line(f"{m}: {_tally[m]['held']} of {_tally[m]['tried']} cases held")
