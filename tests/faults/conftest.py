@@ -14,10 +14,14 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+
+from filelock import FileLock
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -116,3 +120,23 @@ def assert_same_records(got, want, where: str = "") -> None:
 def read_json(path: Path):
     """Parsed JSON of a file."""
     return json.loads(Path(path).read_text())
+
+
+def built_once(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:
+    """A directory ``shared-NAME`` filled by ``build(DIR)`` once per test session, for every xdist worker.
+
+    For the uninterrupted reference runs that the cases of a matrix compare with: they are only read,
+    so the workers of one session share them (the first to ask builds while the others wait on a file
+    lock). A build that failed is started again, from an empty directory, by the next worker that asks.
+    """
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # this session's directory, above each worker's own
+    path, built = base / f"shared-{name}", base / f"shared-{name}.built"
+    with FileLock(f"{path}.lock"):
+        if not built.exists():
+            shutil.rmtree(path, ignore_errors=True)
+            path.mkdir()
+            build(path)
+            built.touch()
+    return path

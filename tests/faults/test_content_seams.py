@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import ROOT, assert_one_line_error, cli
+from .conftest import ROOT, assert_one_line_error, built_once, cli
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +27,10 @@ FIT = ("--history", "4", "--horizon", "2", "--max-epochs", "1", "--hidden", "8",
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
     """A store with ``d@v1``, a predictor fitted on it, and an MCAP of two episodes."""
-    w = tmp_path_factory.mktemp("content")
+    return built_once(tmp_path_factory, "content-world", make_world)
+
+
+def make_world(w: Path) -> None:
     for args in (("collect", "--policy", "rule", "--episodes", "16", "--num-envs", "4", "--dataset", "d",
                   "--store", w / "store", "--no-progress"),
                  ("fit-rnn", "--dataset", "d@v1", "--store", w / "store", "--run-dir", w / "fit", *FIT),
@@ -35,7 +38,6 @@ def world(tmp_path_factory) -> Path:
                   "--store", w / "store")):
         r = cli(*args)
         assert r.returncode == 0, (args, r.stderr)
-    return w
 
 
 # --- 4. artifacts consistent with their sidecar, wrong in content ------------------------------------

@@ -17,7 +17,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .conftest import assert_same_records, checkpoint_arrays, cli, csv_rows, killed, read_json, without_timing
+from .conftest import (
+    assert_same_records,
+    built_once,
+    checkpoint_arrays,
+    cli,
+    csv_rows,
+    killed,
+    read_json,
+    without_timing,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -34,12 +43,16 @@ def assert_same_run(a: Path, b: Path) -> None:
         np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
 
 
+def run_to_the_end(args: list, flag: str, path: Path) -> None:
+    """Run ``args FLAG PATH`` uninterrupted, asserting it succeeds."""
+    r = cli(*args, flag, path, timeout=900)
+    assert r.returncode == 0, r.stderr
+
+
 @pytest.fixture(scope="module")
 def whole_run(tmp_path_factory) -> Path:
-    run = tmp_path_factory.mktemp("train") / "whole"
-    r = cli(*TRAIN, "--run-dir", run)
-    assert r.returncode == 0, r.stderr
-    return run
+    shared = built_once(tmp_path_factory, "train", lambda d: run_to_the_end(TRAIN, "--run-dir", d / "whole"))
+    return shared / "whole"
 
 
 @pytest.mark.parametrize("point", ["train:step:3", "before-replace:config.json",
@@ -60,31 +73,48 @@ def test_train_agent_recovers(whole_run, tmp_path, point, rerun):
     assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]
 
 
+SHORT = [*TRAIN[:4], "3", *TRAIN[5:]]
+
+
+def extend_once(d: Path) -> None:
+    """A 3-episode run (``short``) and a copy of it extended to 6 episodes (``whole``)."""
+    run_to_the_end(SHORT, "--run-dir", d / "short")
+    shutil.copytree(d / "short", d / "whole")
+    run_to_the_end([*TRAIN, "--resume"], "--run-dir", d / "whole")
+
+
+@pytest.fixture(scope="module")
+def extension(tmp_path_factory) -> Path:
+    return built_once(tmp_path_factory, "extension", extend_once)
+
+
 @pytest.mark.parametrize("point", ["train:step:3", "before-replace:config.json",
                                    "before-replace:checkpoint.json:1", "train:step:400"])
-def test_killed_extension_keeps_every_evaluation(tmp_path, point):
-    short = [*TRAIN[:4], "3", *TRAIN[5:]]
-    for name in ("whole", "run"):
-        assert cli(*short, "--run-dir", tmp_path / name).returncode == 0
-    r = cli(*TRAIN, "--run-dir", tmp_path / "whole", "--resume")
+def test_killed_extension_keeps_every_evaluation(extension, tmp_path, point):
+    run = tmp_path / "run"
+    shutil.copytree(extension / "short", run)
+    assert killed(cli(*TRAIN, "--run-dir", run, "--resume", crash=point))
+    r = cli(*TRAIN, "--run-dir", run, "--resume")
     assert r.returncode == 0, r.stderr
-    assert killed(cli(*TRAIN, "--run-dir", tmp_path / "run", "--resume", crash=point))
-    r = cli(*TRAIN, "--run-dir", tmp_path / "run", "--resume")
-    assert r.returncode == 0, r.stderr
-    assert_same_run(tmp_path / "whole", tmp_path / "run")
-    assert [int(e["episode"]) for e in csv_rows(tmp_path / "run" / "evals.csv")] == [0, 2, 3, 4, 6]
+    assert_same_run(extension / "whole", run)
+    assert [int(e["episode"]) for e in csv_rows(run / "evals.csv")] == [0, 2, 3, 4, 6]
 
 
 COLLECT = ["collect", "--policy", "rule", "--episodes", "8", "--num-envs", "4", "--dataset", "d",
            "--no-progress"]
 
 
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory) -> Path:
+    """The store of an uninterrupted ``collect``."""
+    return built_once(tmp_path_factory, "collect", lambda d: run_to_the_end(COLLECT, "--store", d / "ref")
+                      ) / "ref"
+
+
 @pytest.mark.parametrize("point", ["collect:recorded", "store:file-written", "store:before-manifest",
                                    "store:after-manifest"])
-def test_collect_leaves_no_half_version(tmp_path, point):
+def test_collect_leaves_no_half_version(collected, tmp_path, point):
     store = tmp_path / "store"
-    ref = cli(*COLLECT, "--store", tmp_path / "ref")
-    assert ref.returncode == 0, ref.stderr
     assert killed(cli(*COLLECT, "--store", store, crash=point))
     listed = cli("datasets", "list", "--store", store)
     assert listed.returncode == 0, listed.stderr
@@ -97,20 +127,26 @@ def test_collect_leaves_no_half_version(tmp_path, point):
     assert cli("datasets", "validate", newest, "--store", store).returncode == 0
     from safelane.datasets.store import DatasetStore
 
-    a, b = DatasetStore(tmp_path / "ref").manifest("d@v1"), DatasetStore(store).manifest(newest)
+    a, b = DatasetStore(collected).manifest("d@v1"), DatasetStore(store).manifest(newest)
     assert [f.sha256 for f in a.files] == [f.sha256 for f in b.files]
     assert not list((store / "d" / "tmp").iterdir()) or point != "store:after-manifest"
 
 
+def fit_args(store: Path) -> list:
+    return ["fit-rnn", "--dataset", "d", "--store", store, "--history", "4", "--horizon", "2",
+            "--max-epochs", "2", "--hidden", "16", "--no-progress"]
+
+
+def fit_once(base: Path) -> None:
+    """A store of 30 rule episodes under ``base`` and an uninterrupted fit on it."""
+    run_to_the_end([*COLLECT[:4], "30", *COLLECT[5:]], "--store", base / "store")
+    run_to_the_end(fit_args(base / "store"), "--run-dir", base / "whole")
+
+
 @pytest.fixture(scope="module")
 def fit_inputs(tmp_path_factory):
-    base = tmp_path_factory.mktemp("fit")
-    assert cli(*COLLECT[:4], "30", *COLLECT[5:], "--store", base / "store").returncode == 0
-    fit = ["fit-rnn", "--dataset", "d", "--store", base / "store", "--history", "4", "--horizon", "2",
-           "--max-epochs", "2", "--hidden", "16", "--no-progress"]
-    r = cli(*fit, "--run-dir", base / "whole")
-    assert r.returncode == 0, r.stderr
-    return fit, base / "whole" / "predictor.safetensors"
+    base = built_once(tmp_path_factory, "fit", fit_once)
+    return fit_args(base / "store"), base / "whole" / "predictor.safetensors"
 
 
 def tensors(path: Path) -> dict:
@@ -177,15 +213,15 @@ def kill_then_rerun(args: list, flag: str, path: Path, point: str | None) -> Pat
     """Run ``args FLAG PATH`` (killed at ``point`` first, if given) to the end; returns PATH."""
     if point is not None:
         assert killed(cli(*args, flag, path, crash=point, timeout=900))
-    r = cli(*args, flag, path, timeout=900)
-    assert r.returncode == 0, r.stderr
+    run_to_the_end(args, flag, path)
     return path
 
 
 @pytest.fixture(scope="module")
 def whole_loop(tmp_path_factory):
-    run = tmp_path_factory.mktemp("it") / "loop"
-    return iterate_outputs(kill_then_rerun(ITERATE, "--run-dir", run, None))
+    shared = built_once(tmp_path_factory, "iterate",
+                        lambda d: run_to_the_end(ITERATE, "--run-dir", d / "loop"))
+    return iterate_outputs(shared / "loop")
 
 
 @pytest.mark.parametrize("point", ["train:step:3", "stage:agent", "store:after-manifest:1", "stage:fit",
@@ -214,8 +250,9 @@ def reproduce_outputs(out: Path):
 
 @pytest.fixture(scope="module")
 def whole_reproduction(tmp_path_factory):
-    out = tmp_path_factory.mktemp("repro") / "out"
-    return reproduce_outputs(kill_then_rerun(REPRODUCE, "--out", out, None))
+    shared = built_once(tmp_path_factory, "reproduce",
+                        lambda d: run_to_the_end(REPRODUCE, "--out", d / "out"))
+    return reproduce_outputs(shared / "out")
 
 
 @pytest.mark.parametrize("point", ["train:step:3", "store:after-manifest", "stage:collect", "stage:fit",

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import ROOT, assert_one_line_error, cli, tree
+from .conftest import ROOT, assert_one_line_error, built_once, cli, tree
 from .test_store_seams import resume, start_stopped
 
 pytestmark = pytest.mark.slow
@@ -29,7 +29,10 @@ FIT = ("--history", "4", "--horizon", "2", "--max-epochs", "1", "--hidden", "8",
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Path:
     """A finished train-agent run, a store, a fit-rnn run and an evaluation, made once."""
-    w = tmp_path_factory.mktemp("runs")
+    return built_once(tmp_path_factory, "runs", make_runs)
+
+
+def make_runs(w: Path) -> None:
     steps = [(*TRAIN, "--run-dir", w / "agent"),
              ("collect", "--policy", "rule", "--episodes", "8", "--num-envs", "4", "--dataset", "d",
               "--store", w / "store", "--no-progress"),
@@ -38,7 +41,6 @@ def runs(tmp_path_factory) -> Path:
     for args in steps:
         r = cli(*args)
         assert r.returncode == 0, (args, r.stderr)
-    return w
 
 
 @pytest.fixture

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import ROOT, assert_one_line_error, cli
+from .conftest import ROOT, assert_one_line_error, built_once, cli
 
 pytestmark = pytest.mark.slow
 
@@ -30,13 +30,16 @@ TWO_HOURS_S = 7200
 @pytest.fixture(scope="module")
 def source(tmp_path_factory) -> Path:
     """A store with ``d@v1`` (three data files) and ``e@v1`` (one), made once for the module."""
-    store = tmp_path_factory.mktemp("seams") / "store"
+    return built_once(tmp_path_factory, "seams-source", make_source) / "store"
+
+
+def make_source(base: Path) -> None:
+    store = base / "store"
     for name, episodes, seed in (("d", 12, 0), ("e", 4, 500)):
         r = cli("collect", "--policy", "rule", "--episodes", episodes, "--num-envs", "4",
                 "--episodes-per-shard", "4", "--dataset", name, "--seed", seed, "--store", store,
                 "--no-progress")
         assert r.returncode == 0, r.stderr
-    return store
 
 
 @pytest.fixture

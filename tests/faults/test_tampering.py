@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import ROOT, cli, killed, tree
+from .conftest import ROOT, built_once, cli, killed, tree
 
 pytestmark = pytest.mark.slow
 
@@ -33,7 +33,10 @@ FIT = ["--history", "4", "--horizon", "2", "--max-epochs", "1", "--hidden", "8",
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
     """A store with a version and its child, a trained run, a predictor, an MCAP and two stage records."""
-    w = tmp_path_factory.mktemp("world")
+    return built_once(tmp_path_factory, "tamper-world", make_world)
+
+
+def make_world(w: Path) -> None:
     steps = [
         ("collect", "--policy", "rule", "--episodes", "20", "--num-envs", "4", "--dataset", "d", "--store",
          w / "store", "--no-progress"),
@@ -49,7 +52,6 @@ def world(tmp_path_factory) -> Path:
         assert r.returncode == 0, (args, r.stderr)
     assert killed(cli(*REPRODUCE, "--out", w / "repro", crash="stage:collect"))
     assert killed(cli(*ITERATE, "--run-dir", w / "loop", crash="stage:dataset"))
-    return w
 
 
 def data_file(w: Path) -> Path:
