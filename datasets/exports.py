@@ -1,22 +1,29 @@
 """A version in the formats offline-RL code already loads: Minari datasets and D4RL-style HDF5.
 
-Both carry every transition of the version (or of some episodes), in episode order, with the
-observations as the **physical** state of the rollout schema (m, m/s: what the dataset stores; the
-env's agent sees them normalized), the executed action, the reward, and ``terminated`` / ``truncated``
-as terminals and timeouts. The safety columns travel as extra fields: ``cost``, ``override``,
-``rule_violation``, ``collision``, ``policy_action``.
+Both carry every transition of the version (or of some episodes), in episode order. The
+**observations are what the env's agent sees**: the state normalized as ``safelane/Highway-v0``
+normalizes it (:func:`~safelane.rl.highway.observation.normalize_states`, with the version's highway
+config), so a policy trained on an export drives the env as it is. The **physical** state the store
+holds (m, m/s) travels beside them as the extra field ``state`` (and ``next_state`` in D4RL's file),
+with the executed action, the reward, ``terminated`` / ``truncated`` as terminals and timeouts, and
+the safety columns ``cost``, ``override``, ``rule_violation``, ``collision``, ``policy_action``.
 
 * :func:`export_minari` writes a Minari dataset ``safelane/NAME-vN`` under a directory (Minari's own
   layout: ``DIR/safelane/NAME-vN/data/``), which ``minari.load_dataset`` reads with
   ``MINARI_DATASETS_PATH=DIR``. Each episode's observations are its ``T`` states plus the last
-  ``next_state``; the extra fields are in its ``infos``, whose first entry (the reset) holds zeros.
+  ``next_state``; the extra fields are in its ``infos``, whose first entry (the reset) holds zeros
+  (``state`` holds the reset's state). Its ``env_spec`` is ``safelane/Highway-v0`` with the version's
+  highway config, so ``dataset.recover_environment()`` makes the env the data came from, and each
+  episode records the simulator seed it was recorded from.
 * :func:`export_d4rl` writes one HDF5 file with D4RL's keys (``observations``, ``actions``,
   ``rewards``, ``terminals``, ``timeouts``, ``next_observations``), ``infos/<field>`` for the extra
-  fields, ``episode_id`` and ``step``, and the version id and provenance as file attributes.
+  fields, ``episode_id``, ``step`` and ``seed``, and the version id, the observations' units, the
+  highway config and the provenance as file attributes.
 
-Both are written beside their destination and renamed into place, so an interrupted export leaves
-nothing at ``out``. ``h5py``, ``minari`` and gymnasium (Minari's spaces are gymnasium's) are imported
-inside the functions (the ``offline`` extra): importing :mod:`safelane.datasets` never imports gymnasium.
+Both are written beside their destination and renamed into place, so an interrupted or failed export
+leaves nothing at ``out`` (nor a directory it created). ``h5py``, ``minari`` and gymnasium (Minari's
+spaces are gymnasium's) are imported inside the functions (the ``offline`` extra): importing
+:mod:`safelane.datasets` never imports gymnasium.
 """
 
 from __future__ import annotations
@@ -41,14 +48,24 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 EXTRA_FIELDS: Final = ("cost", "override", "rule_violation", "collision", "policy_action")
 """Columns exported besides observations, actions, rewards, terminals and timeouts."""
 
+OBSERVATION_UNITS: Final = ("normalized as safelane/Highway-v0's agent sees them (FEATURE_NAMES order); "
+                            "the physical state (m, m/s) is the extra field 'state'")
+"""What an export's observations are (written into each export)."""
+
 FORMATS: Final = ("minari", "d4rl-hdf5")
 """The ``datasets export --format`` choices."""
 
 
 def _columns(store: DatasetStore, text: str, episodes: list[int] | None) -> tuple[str, dict, dict]:
-    """The version's id, its columns as numpy arrays in (episode, step) order, and its provenance."""
-    ident = store.resolve(text)
-    table = store.read_table(ident, episodes=episodes)
+    """The version's id, its columns as numpy arrays in (episode, step) order, and its manifest.
+
+    ``observation`` / ``next_observation`` are the normalized states of the version's highway.
+    """
+    from safelane.rl.highway.observation import normalize_states
+
+    version = store.version(text)
+    ident = version.ident
+    table = store.read_table(version, episodes=episodes)
     if table.num_rows == 0:
         raise ConfigError(f"{ident} holds no rows{' for those episodes' if episodes else ''} to export")
 
@@ -56,10 +73,13 @@ def _columns(store: DatasetStore, text: str, episodes: list[int] | None) -> tupl
         return table[name].combine_chunks().flatten().to_numpy().astype(np.float32).reshape(-1, STATE_DIM)
 
     cols = {name: table[name].to_numpy(zero_copy_only=False) for name in
-            ("episode_id", "step", "action", "reward", "terminated", "truncated", *EXTRA_FIELDS)}
+            ("episode_id", "step", "seed", "action", "reward", "terminated", "truncated", *EXTRA_FIELDS)}
     cols["state"], cols["next_state"] = flat("state"), flat("next_state")
+    highway = version.manifest.highway()
+    for name in ("state", "next_state"):
+        cols[name.replace("state", "observation")] = normalize_states(cols[name], highway).astype(np.float32)
     order = np.lexsort((cols["step"], cols["episode_id"]))
-    return str(ident), {k: v[order] for k, v in cols.items()}, store.manifest(ident).provenance
+    return str(ident), {k: v[order] for k, v in cols.items()}, version.manifest
 
 
 def _episode_bounds(episode_id: np.ndarray) -> list[tuple[int, int]]:
@@ -73,24 +93,27 @@ def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list
     """Write a version as a D4RL-style HDF5 file; returns the version id and the transitions written."""
     import h5py
 
-    path = Path(path)
-    ident, cols, provenance = _columns(store, text, episodes)
+    path = Path(path).resolve()
+    ident, cols, manifest = _columns(store, text, episodes)
+
     def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
-            f.create_dataset("observations", data=cols["state"], compression="gzip")
-            f.create_dataset("next_observations", data=cols["next_state"], compression="gzip")
+            f.create_dataset("observations", data=cols["observation"], compression="gzip")
+            f.create_dataset("next_observations", data=cols["next_observation"], compression="gzip")
             f.create_dataset("actions", data=cols["action"].astype(np.int64))
             f.create_dataset("rewards", data=cols["reward"].astype(np.float32))
             f.create_dataset("terminals", data=cols["terminated"].astype(bool))
             f.create_dataset("timeouts", data=cols["truncated"].astype(bool))
             f.create_dataset("episode_id", data=cols["episode_id"].astype(np.int64))
             f.create_dataset("step", data=cols["step"].astype(np.int32))
+            f.create_dataset("seed", data=cols["seed"].astype(np.int64))
             infos = f.create_group("infos")
-            for name in EXTRA_FIELDS:
+            for name in (*EXTRA_FIELDS, "state", "next_state"):
                 infos.create_dataset(name, data=np.asarray(cols[name]))
             f.attrs["dataset_id"] = ident
-            f.attrs["observation_units"] = "physical state (m, m/s), FEATURE_NAMES order"
-            f.attrs["provenance"] = json.dumps(provenance, sort_keys=True, default=str)
+            f.attrs["observation_units"] = OBSERVATION_UNITS
+            f.attrs["highway"] = json.dumps(manifest.highway().to_dict(), sort_keys=True)
+            f.attrs["provenance"] = json.dumps(manifest.provenance, sort_keys=True, default=str)
 
     replace_atomically(path, write)
     return ident, len(cols["reward"])
@@ -112,40 +135,64 @@ def export_minari(store: DatasetStore, text: str, out_dir: str | Path, episodes:
 
     Refuses an ``out_dir`` that already holds that Minari dataset.
     """
-    out_dir = Path(out_dir)
-    ident, cols, provenance = _columns(store, text, episodes)
+    out_dir = Path(out_dir).resolve()  # Minari joins a relative path onto itself
+    ident, cols, manifest = _columns(store, text, episodes)
     dataset_id = minari_id(ident)
     final = out_dir / dataset_id
     if final.exists():
         raise ConfigError(f"{final} exists: {out_dir} already holds {dataset_id}")
+    created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]
     scratch = out_dir / f".safelane-export-{secrets.token_hex(6)}"
     scratch.mkdir(parents=True)
+    done = False
     try:
-        _write_minari(scratch, dataset_id, cols, provenance)
+        _write_minari(scratch, dataset_id, cols, manifest)
         final.parent.mkdir(parents=True, exist_ok=True)
         for item in (scratch / "safelane").iterdir():  # the dataset and Minari's namespace metadata
             target = final.parent / item.name
             if item.name == final.name or not target.exists():
                 os.replace(item, target)
+        done = True
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+        if not done:
+            for directory in created:  # innermost first: a failed export leaves no directory it made
+                shutil.rmtree(directory, ignore_errors=True)
     return dataset_id, len(_episode_bounds(cols["episode_id"]))
 
 
-def _write_minari(root: Path, dataset_id: str, cols: dict, provenance: dict) -> None:
+def env_spec(manifest):
+    """``safelane/Highway-v0`` with the version's highway config, as a gymnasium ``EnvSpec``."""
+    import gymnasium as gym
+
+    from safelane.core.registration import ENV_ID, ENV_MODULE, MAX_EPISODE_STEPS
+
+    highway = manifest.highway()
+    return gym.envs.registration.EnvSpec(
+        ENV_ID, entry_point=f"{ENV_MODULE}:HighwayEnv", kwargs={"config": highway.to_dict()},
+        max_episode_steps=max(MAX_EPISODE_STEPS, highway.episode_steps),
+        vector_entry_point=f"{ENV_MODULE}:HighwayVectorEnv")
+
+
+def _write_minari(root: Path, dataset_id: str, cols: dict, manifest) -> None:
     import warnings
 
     import gymnasium as gym
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
+    from safelane.rl.highway.observation import observation_bounds
+
+    provenance = manifest.provenance
     buffers = []
     for start, end in _episode_bounds(cols["episode_id"]):
-        obs = np.concatenate([cols["state"][start:end], cols["next_state"][end - 1:end]])
+        obs = np.concatenate([cols["observation"][start:end], cols["next_observation"][end - 1:end]])
         infos = {name: np.concatenate([np.zeros(1, dtype=np.asarray(cols[name]).dtype),
                                        np.asarray(cols[name][start:end])]) for name in EXTRA_FIELDS}
+        infos["state"] = np.concatenate([cols["state"][start:end], cols["next_state"][end - 1:end]])
         buffers.append(EpisodeBuffer(
-            id=len(buffers), seed=None, observations=obs, actions=cols["action"][start:end].astype(np.int64),
+            id=len(buffers), seed=int(cols["seed"][start]), observations=obs,
+            actions=cols["action"][start:end].astype(np.int64),
             rewards=cols["reward"][start:end].astype(np.float64),
             terminations=cols["terminated"][start:end].astype(bool),
             truncations=cols["truncated"][start:end].astype(bool), infos=infos))
@@ -153,13 +200,14 @@ def _write_minari(root: Path, dataset_id: str, cols: dict, provenance: dict) -> 
     os.environ["MINARI_DATASETS_PATH"] = str(root)
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # author, permalink and env spec left unset
+            warnings.simplefilter("ignore", UserWarning)  # author and permalink left unset
+            low, high = observation_bounds(manifest.highway())
             minari.create_dataset_from_buffers(
-                dataset_id, buffers, action_space=gym.spaces.Discrete(N_ACTIONS),
-                observation_space=gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+                dataset_id, buffers, env=env_spec(manifest), action_space=gym.spaces.Discrete(N_ACTIONS),
+                observation_space=gym.spaces.Box(low, high, (STATE_DIM,), np.float32),
                 algorithm_name=str(provenance.get("policy", "unknown")),
-                description=f"safelane rollouts {dataset_id}: physical states (m, m/s), extra infos "
-                            f"{', '.join(EXTRA_FIELDS)}. Provenance: "
+                description=f"safelane rollouts {dataset_id}: observations {OBSERVATION_UNITS}; extra "
+                            f"infos {', '.join(EXTRA_FIELDS)}. Provenance: "
                             + json.dumps(provenance, sort_keys=True, default=str)[:4000])
     finally:
         if previous is None:

@@ -215,6 +215,11 @@ class FrozenPredictor:
         _require(self.metadata, self.path, expect)
 
 
+def load_predictor(path: str | os.PathLike) -> FrozenPredictor:
+    """A frozen predictor (``fit-rnn``'s ``predictor.safetensors``), verified against its sidecar."""
+    return FrozenPredictor.load(path)
+
+
 def _tensors(states: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
     return (torch.as_tensor(np.asarray(states, dtype=np.float32)),
             torch.as_tensor(np.asarray(actions, dtype=np.int64)))

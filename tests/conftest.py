@@ -63,6 +63,45 @@ def run_cli(*args) -> CliResult:
     return CliResult(code, out.getvalue(), err.getvalue())
 
 
+def publish(store, name: str, episodes: int, seed: int, mutate=None, oracle_samples=0) -> str:
+    """Record ``episodes`` rule-policy episodes (``seed``) into ``store`` and publish them as ``name``.
+
+    One data file; ``mutate(columns)`` may alter the columns first; ``oracle_samples`` adds the oracle
+    columns (horizon 5).
+    """
+    from safelane.datasets.rollouts import episodes_to_columns, statistics
+    from safelane.rl.agent.oracle import Oracle
+    from safelane.rl.agent.rollout import record_episodes
+    from safelane.rl.highway.policies import RulePolicy
+
+    cfg = HighwayConfig()
+    oracle = Oracle(RulePolicy(cfg), oracle_samples, horizon=5, seed=seed) if oracle_samples else None
+    eps = record_episodes(RulePolicy(cfg), episodes, cfg, num_envs=episodes, seed=seed, oracle=oracle)
+    columns, bounds = episodes_to_columns(eps, 0)
+    if mutate is not None:
+        mutate(columns)
+    entry = store.write_file(name, columns, bounds)
+    provenance = {"highway": cfg.to_dict()}
+    if oracle_samples:
+        provenance["oracle"] = {"samples": oracle_samples, "horizon": 5, "seed": seed}
+    return store.publish(name, [entry], [], statistics(columns), provenance, "2026-01-01T00:00:00+00:00")
+
+
+@pytest.fixture(scope="session")
+def rollout_store(tmp_path_factory):
+    """A store holding ``roll@v1`` (24 rule episodes, seed 0) and ``other@v1`` (12, seed 500).
+
+    Built once per session (per xdist worker); tests only read it.
+    """
+    from safelane.datasets.store import DatasetStore
+
+    root = tmp_path_factory.mktemp("rollouts")
+    store = DatasetStore(root)
+    publish(store, "roll", 24, seed=0)
+    publish(store, "other", 12, seed=500)
+    return root
+
+
 @pytest.fixture(scope="session")
 def s3_server():
     """A real S3-compatible server (moto's server mode) on 127.0.0.1 for the session, stopped after.

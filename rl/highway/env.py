@@ -1,6 +1,7 @@
 """Gymnasium wrappers of the batched simulator: a single env and a vector env.
 
-Both are registered as ``safelane/Highway-v0`` (:data:`ENV_ID`) when this module is imported::
+Both are registered as ``safelane/Highway-v0`` (:data:`ENV_ID`) by ``import safelane``
+(:mod:`safelane.core.registration`; importing this module registers them too)::
 
     env = gymnasium.make("safelane/Highway-v0")
     envs = gymnasium.make_vec("safelane/Highway-v0", num_envs=1024,
@@ -29,14 +30,16 @@ from __future__ import annotations
 
 import difflib
 import os
+from dataclasses import replace
 from typing import Any, Final
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from safelane.core.definitions import COLLISION_CAUSES, N_ACTIONS, collision_cause_names
+from safelane.core.definitions import ACTION_NAMES, COLLISION_CAUSES, N_ACTIONS, collision_cause_names
 from safelane.core.errors import ConfigError
+from safelane.core.registration import ENV_ID, register  # noqa: F401  (ENV_ID: re-exported)
 from safelane.core.scene import Scene, build_scene
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import observation_bounds
@@ -54,7 +57,19 @@ def _resolve_config(config: HighwayConfig | dict | None) -> HighwayConfig:
 
 
 RENDER_MODES: Final = ("rgb_array", "human")
-"""The render modes of both envs."""
+"""The render modes of both envs (``human`` needs a display)."""
+
+
+def _has_display() -> bool:
+    return os.name == "nt" or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def available_render_modes() -> list[str]:
+    """The render modes this machine can use: ``rgb_array``, and ``human`` where there is a display.
+
+    An env's ``metadata["render_modes"]`` lists these, so gymnasium's ``check_env`` passes headless.
+    """
+    return [m for m in RENDER_MODES if m != "human" or _has_display()]
 
 
 def _refuse_unknown(cls: type, unknown: dict[str, Any], known: tuple[str, ...]) -> None:
@@ -70,8 +85,7 @@ def _refuse_unknown(cls: type, unknown: dict[str, Any], known: tuple[str, ...]) 
 def _check_render_mode(mode: str | None) -> str | None:
     if mode is not None and mode not in RENDER_MODES:
         raise ConfigError(f"render_mode must be one of {', '.join(RENDER_MODES)} or None, got {mode!r}")
-    if mode == "human" and os.name != "nt" and not (os.environ.get("DISPLAY") or
-                                                     os.environ.get("WAYLAND_DISPLAY")):
+    if mode == "human" and not _has_display():
         raise ConfigError("render_mode='human' needs a display (DISPLAY is not set); use 'rgb_array' "
                           "and gymnasium.wrappers.RecordVideo, or `safelane record`")
     return mode
@@ -142,14 +156,16 @@ class HighwayEnv(gym.Env):
             a display) or None.
     """
 
-    metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 1}
+    metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 1,
+                                "action_names": list(ACTION_NAMES)}
 
     def __init__(self, config: HighwayConfig | dict | None = None, render_mode: str | None = None,
                  **unknown: Any) -> None:
         _refuse_unknown(type(self), unknown, ("config", "render_mode"))
         self.render_mode = _check_render_mode(render_mode)
         self.config = _resolve_config(config)
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s,
+                         "render_modes": available_render_modes()}
         self._window: _HumanWindow | None = None
         self._collision = (False, -1)
         self.ghosts_m: np.ndarray | None = None
@@ -159,6 +175,10 @@ class HighwayEnv(gym.Env):
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
         self._seeded = False
+
+    def get_action_meanings(self) -> list[str]:
+        """The name of each action, by index (as Atari envs name theirs): ``ACTION_NAMES``."""
+        return list(ACTION_NAMES)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; a seed restarts this env's random stream, None continues it."""
@@ -229,18 +249,27 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
         kinematics: add raw ego/traffic kinematics (``(B, N)`` arrays, NaN-padded) to ``infos``.
         render_mode: ``"rgb_array"`` (``render()`` returns one frame per env), ``"human"`` (a window
             showing environment 0; needs a display) or None.
+        max_episode_steps: truncate episodes at this many steps if that is fewer than the config's
+            (``make_vec`` passes the spec's, 200, as gymnasium's ``TimeLimit`` does for the single env).
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": list(RENDER_MODES),
-                                "render_fps": 1}
+                                "render_fps": 1, "action_names": list(ACTION_NAMES)}
 
     def __init__(self, num_envs: int = 1, config: HighwayConfig | dict | None = None,
-                 kinematics: bool = False, render_mode: str | None = None, **unknown: Any) -> None:
-        _refuse_unknown(type(self), unknown, ("num_envs", "config", "kinematics", "render_mode"))
+                 kinematics: bool = False, render_mode: str | None = None,
+                 max_episode_steps: int | None = None, **unknown: Any) -> None:
+        _refuse_unknown(type(self), unknown, ("num_envs", "config", "kinematics", "render_mode",
+                                              "max_episode_steps"))
         self.render_mode = _check_render_mode(render_mode)
         self._window: _HumanWindow | None = None
         self.config = _resolve_config(config)
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s}
+        if max_episode_steps is not None and max_episode_steps < self.config.episode_steps:
+            # gymnasium's make_vec passes the spec's limit here (there is no TimeLimit wrapper around
+            # a vector entry point): it truncates episodes as TimeLimit does the single env's
+            self.config = replace(self.config, episode_steps=int(max_episode_steps))
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.dt_s,
+                         "render_modes": available_render_modes()}
         self._sim = HighwaySim(num_envs, self.config, autoreset=True)
         self._collisions: tuple[np.ndarray, np.ndarray | None] = (
             np.zeros(self._sim.num_envs, dtype=bool), None)
@@ -310,15 +339,9 @@ class HighwayVectorEnv(gym.vector.VectorEnv):
             self._window = None
 
 
-ENV_ID = "safelane/Highway-v0"
-"""The gymnasium id of the highway (single env and ``vector_entry_point``)."""
-
-
 def register_envs() -> None:
     """Register :data:`ENV_ID` with gymnasium (idempotent; runs when this module is imported)."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point=f"{__name__}:HighwayEnv",
-                     vector_entry_point=f"{__name__}:HighwayVectorEnv", disable_env_checker=False)
+    register(gym)
 
 
 register_envs()

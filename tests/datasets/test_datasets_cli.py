@@ -70,7 +70,7 @@ def test_foxglove_export_has_transforms_real_times_a_layout_and_predictions(tmp_
     from safelane.training.stages.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
-    from ..training.conftest import publish
+    from ..conftest import publish
 
     store = DatasetStore(tmp_path / "store")
     publish(store, "roll", 12, seed=0)             # created 2026-01-01T00:00:00+00:00
@@ -119,7 +119,7 @@ def test_foxglove_export_has_transforms_real_times_a_layout_and_predictions(tmp_
 def test_export_start_time_must_be_iso_8601(tmp_path):
     from safelane.datasets.store import DatasetStore
 
-    from ..training.conftest import publish
+    from ..conftest import publish
 
     publish(DatasetStore(tmp_path / "store"), "roll", 2, seed=0)
     r = cli("datasets", "export-mcap", "roll", "--out", tmp_path / "x.mcap", "--start-time", "yesterday",

@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from safelane.datasets.store import DatasetStore
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.observation import normalize_states
 
 from ..conftest import run_cli
 
@@ -41,13 +43,41 @@ def test_minari_loads_the_export_with_the_version_s_episodes(store, tmp_path, mo
         assert len(loaded.rewards) == len(rows)
         np.testing.assert_allclose(loaded.rewards, rows["reward"].to_numpy(), rtol=1e-6)
         np.testing.assert_array_equal(loaded.actions, rows["action"].to_numpy())
-        states = np.stack(rows["state"].to_numpy())
-        np.testing.assert_array_equal(loaded.observations[:-1], states)
-        np.testing.assert_array_equal(loaded.observations[-1], rows["next_state"].to_numpy()[-1])
+        states = np.stack([*rows["state"].to_numpy(), rows["next_state"].to_numpy()[-1]])
+        np.testing.assert_array_equal(loaded.infos["state"], states)  # physical, beside the observations
+        np.testing.assert_array_equal(loaded.observations, normalize_states(states, HighwayConfig())
+                                      .astype(np.float32))
         assert loaded.terminations[-1] or loaded.truncations[-1]
         np.testing.assert_array_equal(loaded.infos["override"][1:], rows["override"].to_numpy())
+        assert next(iter(dataset.storage.get_episode_metadata([loaded.id])))["seed"] == rows["seed"].iloc[0]
+        assert dataset.observation_space.contains(loaded.observations[0])
     r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--out", out, "--store", store.root)
     assert r.returncode == 2 and "already holds" in r.stderr
+
+
+def test_the_minari_export_recovers_the_env_it_came_from(store, tmp_path, monkeypatch):
+    """A relative --out works (the README's form), and recover_environment() makes the data's env."""
+    monkeypatch.chdir(tmp_path)
+    r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--out", "runs/minari", "--store",
+                store.root)
+    assert r.returncode == 0, r.stderr
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "runs" / "minari"))
+    dataset = minari.load_dataset("safelane/roll-v1")
+    env = dataset.recover_environment()
+    assert env.spec.id == "safelane/Highway-v0" and env.spec.max_episode_steps == 200
+    assert env.unwrapped.config == store.manifest("roll@v1").highway()
+    first = next(dataset.iterate_episodes())
+    seed = next(iter(dataset.storage.get_episode_metadata([first.id])))["seed"]
+    obs, _ = env.reset(seed=int(seed))
+    np.testing.assert_allclose(obs, first.observations[0], rtol=1e-6, atol=1e-6)  # the recorded start
+
+
+def test_a_failed_export_leaves_no_directory(store, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--episodes", "99", "--out",
+                "runs/minari", "--store", store.root)
+    assert r.returncode == 2 and "no episode 99" in r.stderr
+    assert not (tmp_path / "runs").exists()
 
 
 def test_d4rl_hdf5_arrays_equal_the_parquet_columns(store, tmp_path):
@@ -56,8 +86,14 @@ def test_d4rl_hdf5_arrays_equal_the_parquet_columns(store, tmp_path):
     assert r.returncode == 0, r.stderr
     frame = store.read_pandas("roll@v1").sort_values(["episode_id", "step"])
     with h5py.File(path, "r") as f:
-        np.testing.assert_array_equal(f["observations"][:], np.stack(frame["state"].to_numpy()))
-        np.testing.assert_array_equal(f["next_observations"][:], np.stack(frame["next_state"].to_numpy()))
+        for key, column in (("observations", "state"), ("next_observations", "next_state")):
+            physical = np.stack(frame[column].to_numpy())
+            np.testing.assert_array_equal(f["infos"][column][:], physical)
+            normalized = normalize_states(physical, HighwayConfig()).astype(np.float32)
+            np.testing.assert_array_equal(f[key][:], normalized)
+        np.testing.assert_array_equal(f["seed"][:], frame["seed"].to_numpy())
+        assert "normalized" in f.attrs["observation_units"]
+        assert HighwayConfig.from_dict(json.loads(f.attrs["highway"])) == HighwayConfig()
         np.testing.assert_array_equal(f["actions"][:], frame["action"].to_numpy())
         np.testing.assert_array_equal(f["rewards"][:], frame["reward"].to_numpy())
         np.testing.assert_array_equal(f["terminals"][:], frame["terminated"].to_numpy())

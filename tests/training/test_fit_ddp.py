@@ -15,8 +15,7 @@ from safelane.predictor.artifact import FrozenPredictor
 from safelane.predictor.data import load_windows
 from safelane.predictor.lightning import PredictorModule, WindowBatches
 
-from ..conftest import run_cli
-from .test_fit_rnn import publish
+from ..conftest import publish, run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 

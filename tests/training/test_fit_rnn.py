@@ -14,8 +14,7 @@ from safelane.predictor.artifact import FrozenPredictor
 from safelane.training.stages.configs import FitConfig
 from safelane.training.stages.fitting import fit_rnn
 
-from ..conftest import run_cli
-from .conftest import publish
+from ..conftest import publish, run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 REPORT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png")

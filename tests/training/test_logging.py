@@ -13,8 +13,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from safelane.core.progress import LineProgress
 from safelane.datasets.store import DatasetStore
 
-from ..conftest import run_cli
-from .test_fit_rnn import publish
+from ..conftest import publish, run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 TRAIN = ("--episodes", "3", "--eval-every", "2", "--eval-episodes", "1", "--ddqn.learning-starts", "50",

@@ -14,7 +14,7 @@ from safetensors.numpy import load_file
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.config import DDQNConfig
 from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
-from safelane.training.runtime.checkpoint import CheckpointError
+from safelane.training.runtime.checkpoint import CheckpointError, load_checkpoint
 from safelane.training.stages.agent import train_agent
 from safelane.training.stages.configs import EvaluateConfig
 from safelane.training.stages.evaluation import evaluate
@@ -284,3 +284,23 @@ def test_a_seed_trained_alone_learns_what_it_learns_beside_other_seeds(tmp_path)
         return load_file(str(next((tmp_path / run).glob("checkpoint-*.safetensors"))))["agents.theta"]
 
     assert theta("alone")[0].tobytes() == theta("both")[1].tobytes()
+
+
+def test_load_agent_predicts_as_sb3_models_do(finished_run):
+    import safelane
+    from safelane.rl.agent.qnet import q_values
+
+    agent = safelane.load_agent(finished_run)
+    obs = np.random.default_rng(0).uniform(-1, 1, (5, 20)).astype(np.float32)
+    actions, state = agent.predict(obs, deterministic=True)
+    assert state is None and actions.shape == (5,)
+    theta = load_checkpoint(finished_run, "checkpoint")[0]["agents.theta"][:1]
+    np.testing.assert_array_equal(actions, q_values(theta, obs[None])[0].argmax(axis=1))
+    single, _ = agent.predict(obs[2])
+    assert isinstance(single, int) and single == actions[2]
+    assert agent.shielded and repr(agent) == "Agent('handcrafted/seed0', shielded=True)"
+    assert safelane.load_agent(finished_run, name="handcrafted/seed0").name == agent.name
+    with pytest.raises(ConfigError, match=r"observation must be \(20,\) or \(n, 20\), got shape \(19,\)"):
+        agent.predict(obs[0, :19])
+    with pytest.raises(ConfigError, match="has no agent 'none/seed0'; it has handcrafted/seed0"):
+        safelane.load_agent(finished_run, name="none/seed0")

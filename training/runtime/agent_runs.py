@@ -334,6 +334,46 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
                         spec.variant in SHIELDED_VARIANTS, cfg.highway) for i, spec in enumerate(cfg.specs())]
 
 
+class Agent:
+    """A trained agent of a run directory, acting as Stable-Baselines3's models do (``predict``).
+
+    Its action is the greedy one of its Q-network for the normalized observation the env returns; the
+    shield it was trained behind (``shielded``) is not applied here, since it needs the physical state.
+    """
+
+    def __init__(self, named: NamedPolicy) -> None:
+        self.name, self.shielded, self.highway = named.name, named.shielded, named.highway
+        self._policy = named.policy
+
+    def __repr__(self) -> str:
+        return f"Agent({self.name!r}, shielded={self.shielded})"
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """``(action, None)`` for one observation ``(20,)``, or ``(actions (n,), None)`` for ``(n, 20)``.
+
+        ``state``, ``episode_start`` and ``deterministic`` are accepted for SB3's signature; the policy
+        is greedy and keeps no state.
+        """
+        import numpy as np
+
+        obs = np.asarray(observation, dtype=np.float32)
+        if obs.shape[-1:] != (20,) or obs.ndim not in (1, 2):
+            raise ConfigError(f"observation must be (20,) or (n, 20), got shape {obs.shape}")
+        actions = self._policy.act(np.atleast_2d(obs), None)
+        return (int(actions[0]) if obs.ndim == 1 else actions), None
+
+
+def load_agent(run_dir: str | Path, name: str | None = None) -> Agent:
+    """An agent of a train-agent run (its first, or the one named ``VARIANT/seedN``), final checkpoint."""
+    agents = load_agents(Path(run_dir))
+    if name is None:
+        return Agent(agents[0])
+    by_name = {a.name: a for a in agents}
+    if name not in by_name:
+        raise ConfigError(f"{run_dir} has no agent {name!r}; it has {', '.join(by_name)}")
+    return Agent(by_name[name])
+
+
 def rule_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
     """The scripted ``rule`` baseline as a policy to evaluate."""
     from safelane.rl.highway.policies import RulePolicy

@@ -10,8 +10,43 @@ from safelane.rl.highway.env import ENV_ID, HighwayEnv, HighwayVectorEnv
 from safelane.rl.highway.sim import HighwaySim
 
 
-def test_single_env_passes_check_env():
-    check_env(gym.make(ENV_ID).unwrapped, skip_render_check=True)
+def test_single_env_passes_check_env_headless_with_its_render_check(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = gym.make(ENV_ID)
+    assert env.metadata["render_modes"] == ["rgb_array"]
+    check_env(env.unwrapped)
+    monkeypatch.setenv("DISPLAY", ":0")  # where there is a display, a window is offered too
+    assert gym.make(ENV_ID).metadata["render_modes"] == ["rgb_array", "human"]
+
+
+def test_actions_have_names_in_the_metadata_and_the_atari_method():
+    from safelane.core.definitions import ACTION_NAMES, Action
+
+    env = gym.make(ENV_ID)
+    assert env.unwrapped.get_action_meanings() == env.metadata["action_names"] == list(ACTION_NAMES)
+    assert ACTION_NAMES[Action.HARD_BRAKE] == "hard_brake" and len(ACTION_NAMES) == env.action_space.n
+
+
+def test_the_spec_s_time_limit_and_configs_of_other_lengths():
+    def length(env) -> int:
+        env.reset(seed=0)
+        steps, ended = 0, False
+        while not ended:
+            _, _, terminated, truncated, _ = env.step(0)
+            steps, ended = steps + 1, terminated or truncated
+        assert not terminated  # maintain on this seed's road never collides: the length is the limit
+        return steps
+
+    assert gym.make(ENV_ID).spec.max_episode_steps == 200
+    assert length(gym.make(ENV_ID, config={"episode_steps": 300}, max_episode_steps=300)) == 300
+    assert length(gym.make(ENV_ID, config={"episode_steps": 300})) == 200  # gymnasium's TimeLimit
+    assert length(gym.make(ENV_ID, config={"episode_steps": 5})) == 5  # shorter ones end by themselves
+    for limit, want in ((None, 200), (300, 300)):  # the vector entry point truncates as TimeLimit does
+        kwargs = {} if limit is None else {"max_episode_steps": limit}
+        envs = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                            config={"episode_steps": 300}, **kwargs)
+        assert envs.unwrapped.config.episode_steps == want
 
 
 def test_make_vec_returns_batched_simulator():

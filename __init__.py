@@ -1,0 +1,55 @@
+"""safelane: safe reinforcement learning for highway driving, from rollouts to a predictive shield.
+
+The names below are the toolkit's entry points from Python (``docs/api.md`` shows each in use). They
+are imported when first used, so ``import safelane`` stays light: it imports neither torch, numpy nor
+the simulator. ``gymnasium.make("safelane/Highway-v0")`` works once ``safelane`` has been imported,
+before or after gymnasium (the id is registered with a string entry point when gymnasium is imported).
+
+>>> import safelane
+>>> sorted(safelane.__all__)[:3]
+['DatasetVersion', 'ENV_ID', 'Episode']
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib import metadata
+from typing import Any
+
+_EXPORTS = {
+    "open_store": "safelane.datasets.store:open_store",
+    "open_dataset": "safelane.datasets.access:open_dataset",
+    "DatasetVersion": "safelane.datasets.access:DatasetVersion",
+    "Episode": "safelane.datasets.access:Episode",
+    "WindowDataset": "safelane.predictor.torch_data:WindowDataset",
+    "StreamingWindowDataset": "safelane.predictor.torch_data:StreamingWindowDataset",
+    "load_agent": "safelane.training.runtime.agent_runs:load_agent",
+    "load_predictor": "safelane.predictor.artifact:load_predictor",
+    "HighwayConfig": "safelane.rl.highway.config:HighwayConfig",
+    "ENV_ID": "safelane.core.registration:ENV_ID",
+}
+"""Public name -> ``module:attribute`` it is imported from on first use."""
+
+__all__ = ["__version__", *_EXPORTS]
+
+try:
+    __version__ = metadata.version("safelane")
+except metadata.PackageNotFoundError:  # pragma: no cover - running from a source tree never installed
+    __version__ = "0+unknown"
+
+
+def __getattr__(name: str) -> Any:
+    target = _EXPORTS.get(name)
+    if target is None:
+        raise AttributeError(f"module 'safelane' has no attribute {name!r}")
+    module, attribute = target.split(":")
+    value = getattr(importlib.import_module(module), attribute)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
+
+importlib.import_module("safelane.core.registration").register_when_gymnasium_is_imported()
