@@ -25,6 +25,7 @@ _EXPORTS = {
     "StreamingWindowDataset": "safelane.predictor.torch_data:StreamingWindowDataset",
     "load_agent": "safelane.training.runtime.agent_runs:load_agent",
     "load_predictor": "safelane.predictor.artifact:load_predictor",
+    "SafetyShield": "safelane.rl.agent.wrappers:SafetyShield",
     "HighwayConfig": "safelane.rl.highway.config:HighwayConfig",
     "ENV_ID": "safelane.core.registration:ENV_ID",
 }
