@@ -30,3 +30,7 @@ class ActionError(SafelaneError):
 
 class EnvStateError(SafelaneError):
     """The environment was used out of order (for example stepped after its episode ended)."""
+
+
+class UserCodeError(SafelaneError):
+    """A user's own component (named ``module:attribute``) failed or broke its protocol."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import write_text_atomic
@@ -33,10 +32,17 @@ class EvaluateOptions:
 
     agent: tuple[str, ...] = ()
     """train-agent run directories (every seed in each is evaluated; repeat to compare runs)."""
-    policy: Literal["agent", "rule"] = "agent"
-    """``rule`` adds the scripted baseline (alone, or beside the agent runs)."""
+    policy: str = "agent"
+    """``rule`` adds the scripted baseline (alone, or beside the agent runs); ``module:attribute`` adds
+    your own policy (an object with ``act(obs, states) -> actions``, or a class or factory that makes
+    one from the HighwayConfig), named by it in the report."""
     out: str | None = None
-    """Report directory (default AGENT/eval, or runs/eval-rule)."""
+    """Report directory (default AGENT/eval, or runs/eval-rule; runs/eval-NAME for your own policy)."""
+
+    def __post_init__(self) -> None:
+        from safelane.training.stages.configs import check_policy
+
+        check_policy(self.policy)
     evaluation: EvaluateConfig = flatten(default_factory=EvaluateConfig)
     """The density grid and episodes."""
     scale_out: BackendConfig = flatten(default_factory=BackendConfig)
@@ -58,9 +64,15 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     policies = [p for run in options.agent for p in load_agents(Path(run))]
     if options.policy == "rule":
         policies.append(rule_policy())
+    elif options.policy != "agent":
+        from safelane.rl.highway.config import HighwayConfig
+        from safelane.training.runtime.user_code import user_policy
+
+        policies.append(user_policy(options.policy, HighwayConfig())[0])
     if not policies:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
-    default_out = Path(options.agent[0]) / "eval" if options.agent else Path("runs/eval-rule")
+    own = options.policy.replace(":", "-") if options.policy != "agent" else "rule"
+    default_out = Path(options.agent[0]) / "eval" if options.agent else Path(f"runs/eval-{own}")
     with claim_run_dir(Path(options.out) if options.out else default_out, "evaluate", "out") as out:
         return _evaluate_into(out, policies, options, session)
 

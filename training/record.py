@@ -33,8 +33,10 @@ class RecordOptions:
 
     agent: str | None = None
     """A train-agent run directory (its final checkpoint)."""
-    policy: Literal["agent", "rule"] = "agent"
-    """``rule`` records the scripted baseline instead of an agent."""
+    policy: str = "agent"
+    """``rule`` records the scripted baseline instead of an agent; ``module:attribute`` your own policy
+    (an object with ``act(obs, states) -> actions``, or a class or factory that makes one from the
+    HighwayConfig)."""
     seed_index: int = 0
     """Which agent of a multi-seed run (0 = the first)."""
     episodes: int = 2
@@ -44,7 +46,8 @@ class RecordOptions:
     seed: int = 0
     """Episode i is seeded seed + i."""
     out: str | None = None
-    """Directory of the videos (default AGENT/videos, or runs/videos-rule)."""
+    """Directory of the videos (default AGENT/videos, runs/videos-rule, or runs/videos-NAME for your own
+    policy)."""
     format: Literal["mp4", "gif"] = "mp4"
     """Video format."""
     fps: float = 4.0
@@ -53,6 +56,9 @@ class RecordOptions:
     """Draw the predictor's k-step futures when the agent uses one (``both``)."""
 
     def __post_init__(self) -> None:
+        from safelane.training.stages.configs import check_policy
+
+        check_policy(self.policy)
         check_range("episodes", self.episodes, at_least=1, at_most=1000)
         check_range("traffic", self.traffic, at_least=0, at_most=200)
         check_range("seed", self.seed, at_least=0)
@@ -78,6 +84,11 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
     """The policy to record and, to draw ghosts, its learned module (``both`` agents), else None."""
     if options.policy == "rule":
         return rule_policy(), None
+    if options.policy != "agent":
+        from safelane.rl.highway.config import HighwayConfig
+        from safelane.training.runtime.user_code import user_policy
+
+        return user_policy(options.policy, HighwayConfig())[0], None
     if options.agent is None:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     policies = load_agents(Path(options.agent))
@@ -170,7 +181,8 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
     """``safelane record``: render and write the episodes."""
     _check_writer(options.format)
     named, learned = _policy(options)
-    default = Path(options.agent) / "videos" if options.policy == "agent" else Path("runs/videos-rule")
+    own = options.policy.replace(":", "-")
+    default = Path(options.agent) / "videos" if options.policy == "agent" else Path(f"runs/videos-{own}")
     with claim_run_dir(Path(options.out) if options.out else default, "record", "out") as out:
         return _record_into(out, named, learned, options, session)
 

@@ -23,6 +23,7 @@ from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.rl.highway.config import HighwayConfig
 from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents, rule_policy
 from safelane.training.runtime.backend import (
     INLINE,
@@ -33,6 +34,7 @@ from safelane.training.runtime.backend import (
     plan_shards,
 )
 from safelane.training.runtime.checkpoint import checkpoint_sha256
+from safelane.training.runtime.user_code import user_policy
 from safelane.training.stages.configs import CollectConfig
 
 
@@ -57,13 +59,17 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         parent_id = store.resolve(cfg.parent)
         parent_manifest = store.manifest(parent_id)
         _check_oracle_matches(cfg, parent_id, parent_manifest.provenance.get("oracle"))
+    code_sha = None
     if cfg.policy == "rule":
         named, checkpoint_sha = rule_policy(), None
-    else:
+    elif cfg.policy == "agent":
         named = load_agents(Path(cfg.agent))[0]
         checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
+    else:
+        named, code_sha = user_policy(cfg.policy, HighwayConfig())
+        checkpoint_sha = None
     if parent_id is None and not cfg.new_lineage:
-        _check_same_policy(store, cfg.dataset, named.name, checkpoint_sha)
+        _check_same_policy(store, cfg.dataset, named.name, checkpoint_sha, code_sha)
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
     parts = _record_shards(cfg, named, store, first_id, backend, progress)
     crash_point("collect:recorded")
@@ -72,6 +78,8 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         "policy_checkpoint_sha256": checkpoint_sha, "highway": named.highway.to_dict(),
         "code_version": code_version(),
     }
+    if code_sha is not None or cfg.policy not in ("agent", "rule"):
+        provenance["policy_code_sha256"] = code_sha  # a user's policy: its module's source
     if cfg.oracle_samples:
         provenance["oracle"] = cfg.oracle_provenance()
     if cfg.publish_key is not None:
@@ -163,16 +171,22 @@ FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY
 the store is and how to sign in to it, and the fault suite's crash points."""
 
 
-def _check_same_policy(store: DatasetStore, dataset: str, policy: str, checkpoint_sha: str | None) -> None:
-    """Refuse a parentless version of another policy than the dataset's latest (see ``new_lineage``)."""
+def _check_same_policy(store: DatasetStore, dataset: str, policy: str, checkpoint_sha: str | None,
+                       code_sha: str | None = None) -> None:
+    """Refuse a parentless version of another policy than the dataset's latest (see ``new_lineage``).
+
+    The same policy is the same name and the same checkpoint (an agent) or source (a user's policy).
+    """
     versions = store.versions(dataset)
     if not versions:
         return
     latest = f"{dataset}@v{versions[-1]}"
     recorded = store.manifest(latest).provenance
-    theirs = (recorded.get("policy"), recorded.get("policy_checkpoint_sha256"))
-    if theirs != (policy, checkpoint_sha):
-        which = policy if theirs[0] != policy else f"{policy} of another checkpoint"
+    theirs = (recorded.get("policy"), recorded.get("policy_checkpoint_sha256"),
+              recorded.get("policy_code_sha256"))
+    if theirs != (policy, checkpoint_sha, code_sha):
+        other = "checkpoint" if checkpoint_sha is not None else "source"
+        which = policy if theirs[0] != policy else f"{policy} of another {other}"
         raise ConfigError(f"{latest}, the latest version of {dataset}, holds rollouts of {theirs[0]}, "
                           f"these would be of {which}: pass --parent {latest} to extend it, "
                           "--new-lineage for an unrelated version, or another --dataset name")

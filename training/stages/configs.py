@@ -26,6 +26,17 @@ MAX_ORACLE_HORIZON = 50
 """Longest oracle horizon (steps)."""
 
 
+BUILTIN_POLICIES = ("agent", "rule")
+"""The policies safelane ships; any other is a user's ``module:attribute``."""
+
+
+def check_policy(policy: str) -> None:
+    """ConfigError unless ``policy`` is built in or a ``module:attribute``."""
+    from safelane.training.runtime.user_code import check_spec
+
+    check_spec(policy, "policy", BUILTIN_POLICIES)
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """What is recorded, and into which dataset."""
@@ -36,8 +47,10 @@ class CollectConfig:
     """Episodes to record."""
     agent: str | None = None
     """train-agent run directory of the behaviour policy (its first seed), or None with policy=rule."""
-    policy: Literal["agent", "rule"] = "agent"
-    """``agent`` (greedy, shield active for safe variants) or ``rule``."""
+    policy: str = "agent"
+    """``agent`` (greedy, shield active for safe variants), ``rule``, or ``module:attribute`` of your
+    own policy: an object with ``act(obs, states) -> actions`` (normalized observations and physical
+    states, ``(B, 20)`` each), or a class or factory that makes one from the HighwayConfig."""
     parent: str | None = None
     """A version of the same dataset this one extends (its files are referenced, not copied)."""
     epsilon: float = 0.0
@@ -70,6 +83,7 @@ class CollectConfig:
         check_range("num_envs", self.num_envs, at_least=1)
         check_range("episodes", self.episodes, above=0)
         check_shard_size(self.episodes_per_shard)
+        check_policy(self.policy)
         if self.policy == "agent" and self.agent is None:
             raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
         check_range("epsilon", self.epsilon, at_least=0.0, at_most=1.0)

@@ -1,0 +1,94 @@
+"""Your own policy on the command line (``module:attribute``): collected, evaluated, recorded, checked."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safelane.datasets.store import DatasetStore
+from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.observation import normalize_states
+
+from ..conftest import run_cli
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = "examples.policies:TimeGap"
+
+
+def example_commands() -> list[list[str]]:
+    """The commands in examples/policies.py's docstring."""
+    text = (ROOT / "examples" / "policies.py").read_text()
+    return [line.split()[1:] for line in text.splitlines() if line.strip().startswith("safelane ")]
+
+
+def test_the_example_policy_is_collected_and_evaluated_as_its_docstring_says(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)  # `examples` imports from the working directory, as in the docstring
+    collect, evaluate = example_commands()
+    store, out = tmp_path / "store", tmp_path / "eval"
+    r = run_cli(*[str(store) if a == "runs/store" else a for a in collect], "--no-progress")
+    assert r.returncode == 0, r.stderr
+    provenance = DatasetStore(store).manifest("timegap@v1").provenance
+    source = hashlib.sha256((ROOT / "examples" / "policies.py").read_bytes()).hexdigest()
+    assert provenance["policy"] == EXAMPLE and provenance["policy_code_sha256"] == source
+    frame = DatasetStore(store).read_pandas("timegap@v1")
+    states = np.stack(frame["state"].to_numpy())
+    from examples.policies import TimeGap
+
+    chosen = TimeGap(HighwayConfig()).act(normalize_states(states, HighwayConfig()), states)
+    np.testing.assert_array_equal(frame["policy_action"].to_numpy(), chosen)  # the rows are its choices
+    r = run_cli(*[str(out) if a == "runs/eval-timegap" else a for a in evaluate], "--no-progress", "--json")
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)
+    assert {row["policy"] for row in rows} == {EXAMPLE} and sum(row["episodes"] for row in rows) == 30
+
+
+def test_the_example_policy_is_recorded(tmp_path, monkeypatch):
+    pytest.importorskip("imageio")
+    monkeypatch.chdir(ROOT)
+    r = run_cli("record", "--policy", EXAMPLE, "--episodes", "1", "--format", "gif", "--out", tmp_path / "v")
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "v").glob("*.gif"))) == 1
+
+
+BROKEN = '''
+import numpy as np
+
+class Raises:
+    def act(self, obs, states):
+        raise RuntimeError("no idea what to do")
+
+class Floats:
+    def act(self, obs, states):
+        return np.zeros(len(obs))
+
+def make_bad_factory(config):
+    raise ValueError("wants another config")
+
+not_a_policy = 3
+'''
+
+
+@pytest.mark.parametrize("policy, message", [
+    ("brokenpolicies:Raises", "policy brokenpolicies:Raises failed: RuntimeError: no idea what to do"),
+    ("brokenpolicies:Floats", "brokenpolicies:Floats must return 4 integer actions in 0..7, got float64"),
+    ("brokenpolicies:make_bad_factory", "failed: ValueError: wants another config"),
+    ("brokenpolicies:not_a_policy", "has no act(obs, states) method and cannot be called"),
+    ("brokenpolicies:Missing", "brokenpolicies has no attribute Missing"),
+    ("nosuchmodule:Policy", "cannot import nosuchmodule"),
+    ("just-a-name", "policy must be agent, rule or module:attribute of your own, got 'just-a-name'"),
+])
+def test_a_broken_policy_is_one_line_and_publishes_nothing(tmp_path, monkeypatch, policy, message):
+    (tmp_path / "brokenpolicies.py").write_text(textwrap.dedent(BROKEN))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    r = run_cli("collect", "--policy", policy, "--episodes", "4", "--num-envs", "4", "--dataset", "b",
+                "--store", "store", "--no-progress")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+    assert not (tmp_path / "store" / "b" / "manifests").exists() or \
+        not list((tmp_path / "store" / "b" / "manifests").iterdir())
