@@ -92,3 +92,54 @@ def test_a_broken_policy_is_one_line_and_publishes_nothing(tmp_path, monkeypatch
     assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
     assert not (tmp_path / "store" / "b" / "manifests").exists() or \
         not list((tmp_path / "store" / "b" / "manifests").iterdir())
+
+
+def test_the_example_predictor_drives_the_learned_module_as_its_docstring_says(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    text = (ROOT / "examples" / "predictors.py").read_text()
+    (command,) = [line.split()[1:] for line in text.splitlines() if line.strip().startswith("safelane ")]
+    run = tmp_path / "cv"
+    r = run_cli(*[str(run) if a == "runs/cv" else a for a in command], "--no-progress")
+    assert r.returncode == 0, r.stderr
+    config = json.loads((run / "config.json").read_text())
+    source = hashlib.sha256((ROOT / "examples" / "predictors.py").read_bytes()).hexdigest()
+    assert config["predictor"] == "examples.predictors:Physics" and config["predictor_sha256"] == source
+    import csv
+
+    with open(run / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 3 and sum(int(row["violations_dynamic"]) for row in rows) > 0  # it flags steps
+
+
+PREDICTORS = '''
+import numpy as np
+
+class NoMetadata:
+    def predict(self, states, actions):
+        return states[:, -1:]
+
+class WrongShape:
+    metadata = {"history": 2, "horizon": 3}
+    def predict(self, states, actions):
+        return states[:, -1:]
+
+class Raises:
+    metadata = {"history": 1, "horizon": 2}
+    def predict(self, states, actions):
+        raise KeyError("lane")
+'''
+
+
+@pytest.mark.parametrize("predictor, message", [
+    ("brokenpredictors:NoMetadata", "needs metadata with positive integers 'history' and 'horizon'"),
+    ("brokenpredictors:WrongShape", "must return finite states of shape (1, 3, 20), got shape (1, 1, 20)"),
+    ("brokenpredictors:Raises", "predictor brokenpredictors:Raises failed: KeyError: 'lane'"),
+])
+def test_a_broken_predictor_is_one_line(tmp_path, monkeypatch, predictor, message):
+    (tmp_path / "brokenpredictors.py").write_text(textwrap.dedent(PREDICTORS))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    r = run_cli("train-agent", "--safety", "both", "--predictor", predictor, "--episodes", "1",
+                "--run-dir", "run", "--no-progress")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr

@@ -114,7 +114,10 @@ class TrainAgentConfig:
     penalties: SafetyConfig = field(default_factory=SafetyConfig)
     """Safety module penalties."""
     predictor: str | None = None
-    """Frozen predictor artifact of the learned module (``both`` only)."""
+    """Frozen predictor artifact of the learned module (``both`` only), or ``module:attribute`` of your
+    own k-step predictor: ``predict(states (n, h, 20), actions (n, h)) -> (n, k, 20)`` physical states
+    and ``metadata`` with ``history`` and ``horizon`` (or a class or factory that makes one). Its
+    source's sha256 is recorded as ``predictor_sha256``."""
     predictor_sha256: str | None = None
     """Its expected sha256 (none: any); the loaded file's is recorded, and a resume with another file
     is refused."""

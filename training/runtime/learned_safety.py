@@ -15,13 +15,16 @@ from safelane.rl.agent.config import LearnedSafetyConfig
 from safelane.rl.agent.learned_safety import LearnedSafety
 from safelane.rl.highway.config import HighwayConfig
 
+from .user_code import is_spec, user_predictor
+
 
 def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty: float,
                         num_envs: int, learned: LearnedSafetyConfig | None = None) -> LearnedSafety:
     """Load a predictor artifact that must match ``config`` (features, actions, dt, sensing range).
 
     Args:
-        path: the artifact (``predictor.safetensors``).
+        path: the artifact (``predictor.safetensors``), or ``module:attribute`` of your own k-step
+            predictor (``predict(states, actions)`` and ``metadata`` with ``history`` and ``horizon``).
         config: the highway the agent drives.
         penalty: R_dynamic.
         num_envs: environments (one history each).
@@ -31,6 +34,11 @@ def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty:
         The module, with the verified predictor.
     """
     learned = learned or LearnedSafetyConfig()
+    if is_spec(str(path)):  # a user's own predictor, module:attribute
+        if learned.signal != "point":
+            raise ConfigError(f"the {learned.signal} signal needs a fit-rnn artifact with a risk head; "
+                              f"{path} is your own predictor (use the point signal)")
+        return LearnedSafety(user_predictor(str(path), config), config, penalty, num_envs)
     predictor = FrozenPredictor.load(path, expect=environment_expectations(config))
     if learned.signal == "point":
         return LearnedSafety(predictor, config, penalty, num_envs)

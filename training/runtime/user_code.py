@@ -107,19 +107,8 @@ def user_policy(spec: str, highway: HighwayConfig) -> tuple[NamedPolicy, str | N
     if it takes an argument, else from nothing.
     """
     obj = load_object(spec, "policy")
-    factory = obj
-    if isinstance(obj, type) or not callable(getattr(obj, "act", None)):
-        if not callable(obj):
-            raise ConfigError(f"policy {spec} has no act(obs, states) method and cannot be called")
-        args = (highway,) if _accepts(obj, highway) else ()
-        try:
-            obj = obj(*args)
-        except Exception as exc:  # the user's code: its failure is reported in one line
-            raise UserCodeError(f"policy {spec}({type(highway).__name__}) failed: "
-                                f"{type(exc).__name__}: {exc}") from None
-        if not callable(getattr(obj, "act", None)):
-            raise ConfigError(f"policy {spec} made a {type(obj).__name__}, which has no act(obs, states)")
-    return NamedPolicy(spec, CheckedPolicy(spec, obj), False, highway), source_sha256(factory)
+    policy = _made(spec, "policy", obj, "act", highway, "act(obs, states)")
+    return NamedPolicy(spec, CheckedPolicy(spec, policy), False, highway), source_sha256(obj)
 
 
 def _accepts(factory: Any, argument: Any) -> bool:
@@ -131,3 +120,63 @@ def _accepts(factory: Any, argument: Any) -> bool:
     except ValueError:  # no signature to inspect (some built-ins)
         return True
     return True
+
+
+def _made(spec: str, what: str, obj: Any, needs: str, highway: HighwayConfig, signature: str) -> Any:
+    """``obj``, or what the class / factory ``obj`` makes (from ``highway`` if it takes an argument)."""
+    if not isinstance(obj, type) and callable(getattr(obj, needs, None)):
+        return obj
+    if not callable(obj):
+        raise ConfigError(f"{what} {spec} has no {signature} method and cannot be called")
+    args = (highway,) if _accepts(obj, highway) else ()
+    try:
+        made = obj(*args)
+    except Exception as exc:  # the user's code: reported in one line
+        raise UserCodeError(f"{what} {spec}({'HighwayConfig' if args else ''}) failed: "
+                            f"{type(exc).__name__}: {exc}") from None
+    if not callable(getattr(made, needs, None)):
+        raise ConfigError(f"{what} {spec} made a {type(made).__name__}, which has no {signature}")
+    return made
+
+
+class CheckedPredictor:
+    """A user's k-step predictor held to :class:`~safelane.rl.agent.learned_safety.KStepPredictor`.
+
+    Its ``metadata`` must give ``history`` and ``horizon`` (positive integers); each ``predict`` must
+    return finite ``(n, horizon, 20)`` states. ``sha256`` is its source file's, what a run records as
+    ``predictor_sha256``.
+
+    Args:
+        spec: its ``module:attribute``.
+        predictor: the object with ``predict(states, actions)`` and ``metadata``.
+        sha256: its source's digest.
+    """
+
+    def __init__(self, spec: str, predictor: Any, sha256: str | None) -> None:
+        meta = getattr(predictor, "metadata", None)
+        ok = isinstance(meta, dict) and all(isinstance(meta.get(k), int) and not isinstance(meta.get(k), bool)
+                                            and meta[k] >= 1 for k in ("history", "horizon"))
+        if not ok:
+            raise ConfigError(f"predictor {spec} needs metadata with positive integers 'history' and "
+                              "'horizon'")
+        self.spec, self.predictor, self.sha256, self.path = spec, predictor, sha256, spec
+        self.metadata = {"history": meta["history"], "horizon": meta["horizon"], "source": spec}
+
+    def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The predictor's ``(n, k, 20)`` states, checked."""
+        try:
+            out = np.asarray(self.predictor.predict(states, actions), dtype=np.float32)
+        except Exception as exc:  # the user's code
+            raise UserCodeError(f"predictor {self.spec} failed: {type(exc).__name__}: {exc}") from None
+        want = (len(states), self.metadata["horizon"], states.shape[-1])
+        if out.shape != want or not np.isfinite(out).all():
+            raise UserCodeError(f"predictor {self.spec} must return finite states of shape {want}, "
+                                f"got shape {out.shape}")
+        return out
+
+
+def user_predictor(spec: str, highway: HighwayConfig) -> CheckedPredictor:
+    """A user's k-step predictor (``predict(states, actions)`` and ``metadata``), checked."""
+    obj = load_object(spec, "predictor")
+    made = _made(spec, "predictor", obj, "predict", highway, "predict(states, actions)")
+    return CheckedPredictor(spec, made, source_sha256(obj))
