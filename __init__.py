@@ -13,7 +13,6 @@ before or after gymnasium (the id is registered with a string entry point when g
 from __future__ import annotations
 
 import importlib
-from importlib import metadata
 from typing import Any
 
 _EXPORTS = {
@@ -33,13 +32,20 @@ _EXPORTS = {
 
 __all__ = ["__version__", *_EXPORTS]
 
-try:
-    __version__ = metadata.version("safelane")
-except metadata.PackageNotFoundError:  # pragma: no cover - running from a source tree never installed
-    __version__ = "0+unknown"
+
+def _version() -> str:
+    from importlib import metadata  # ~0.05 s: read on first use, not by every command's start
+
+    try:
+        return metadata.version("safelane")
+    except metadata.PackageNotFoundError:  # pragma: no cover - a source tree never installed
+        return "0+unknown"
 
 
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        globals()[name] = _version()
+        return globals()[name]
     target = _EXPORTS.get(name)
     if target is None:
         raise AttributeError(f"module 'safelane' has no attribute {name!r}")
@@ -50,7 +56,7 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted(set(globals()) | set(__all__))
 
 
 importlib.import_module("safelane.core.registration").register_when_gymnasium_is_imported()

@@ -17,6 +17,7 @@ safelane.core.errors.ConfigError: fps must be in [0.1, 120], got nan
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 
 from safelane.core.errors import ConfigError, SafelaneError
@@ -67,3 +68,23 @@ def bound_text(at_least: Number | None = None, above: Number | None = None, at_m
 
 def _number(value: Number) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+OBJECT_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
+"""What ``module:attribute`` (a user's own object) looks like: dotted names on both sides."""
+
+
+def is_object_spec(text: str) -> bool:
+    """Whether ``text`` names a user's object (``module:attribute``).
+
+    >>> is_object_spec("examples.policies:TimeGap"), is_object_spec("rule"), is_object_spec("a:b:c")
+    (True, False, False)
+    """
+    return OBJECT_SPEC.fullmatch(text) is not None
+
+
+def check_object_spec(text: str, what: str, builtin: tuple[str, ...]) -> None:
+    """ConfigError unless ``text`` is one of ``builtin`` or a ``module:attribute``."""
+    if text not in builtin and not is_object_spec(text):
+        raise ConfigError(f"{what} must be {', '.join(builtin)} or module:attribute of your own, "
+                          f"got {text!r}")

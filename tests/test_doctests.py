@@ -12,7 +12,7 @@ MODULES = ["safelane.core.definitions", "safelane.rl.highway.reward", "safelane.
            "safelane.predictor.baselines", "safelane.predictor.metrics",
            "safelane.training.reports.seed_stats",
            "safelane.core.records", "safelane.core.episode", "safelane.core.checks",
-           "safelane.datasets.lifecycle", "safelane.training.runtime.user_code"]
+           "safelane.datasets.lifecycle"]
 
 
 @pytest.mark.parametrize("name", MODULES)

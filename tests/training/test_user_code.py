@@ -55,6 +55,16 @@ def test_the_example_policy_is_recorded(tmp_path, monkeypatch):
     assert len(list((tmp_path / "v").glob("*.gif"))) == 1
 
 
+def refused_in_one_line(tmp_path, monkeypatch, module: str, source: str, message: str, *args) -> None:
+    """Write ``module.py`` into the working directory ``tmp_path``, run ARGS, expect one error line."""
+    (tmp_path / f"{module}.py").write_text(textwrap.dedent(source))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    r = run_cli(*args)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+
+
 BROKEN = '''
 import numpy as np
 
@@ -83,13 +93,9 @@ not_a_policy = 3
     ("just-a-name", "policy must be agent, rule or module:attribute of your own, got 'just-a-name'"),
 ])
 def test_a_broken_policy_is_one_line_and_publishes_nothing(tmp_path, monkeypatch, policy, message):
-    (tmp_path / "brokenpolicies.py").write_text(textwrap.dedent(BROKEN))
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    r = run_cli("collect", "--policy", policy, "--episodes", "4", "--num-envs", "4", "--dataset", "b",
-                "--store", "store", "--no-progress")
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+    refused_in_one_line(tmp_path, monkeypatch, "brokenpolicies", BROKEN, message,
+                        "collect", "--policy", policy, "--episodes", "4", "--num-envs", "4", "--dataset", "b",
+                        "--store", "store", "--no-progress")
     assert not (tmp_path / "store" / "b" / "manifests").exists() or \
         not list((tmp_path / "store" / "b" / "manifests").iterdir())
 
@@ -136,10 +142,6 @@ class Raises:
     ("brokenpredictors:Raises", "predictor brokenpredictors:Raises failed: KeyError: 'lane'"),
 ])
 def test_a_broken_predictor_is_one_line(tmp_path, monkeypatch, predictor, message):
-    (tmp_path / "brokenpredictors.py").write_text(textwrap.dedent(PREDICTORS))
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    r = run_cli("train-agent", "--safety", "both", "--predictor", predictor, "--episodes", "1",
-                "--run-dir", "run", "--no-progress")
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+    refused_in_one_line(tmp_path, monkeypatch, "brokenpredictors", PREDICTORS, message,
+                        "train-agent", "--safety", "both", "--predictor", predictor, "--episodes", "1",
+                        "--run-dir", "run", "--no-progress")

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import os
 
+from safelane.core.checks import is_object_spec
 from safelane.core.errors import ConfigError
 from safelane.predictor.artifact import FrozenPredictor, environment_expectations
 from safelane.rl.agent.config import LearnedSafetyConfig
 from safelane.rl.agent.learned_safety import LearnedSafety
 from safelane.rl.highway.config import HighwayConfig
 
-from .user_code import is_spec, user_predictor
+from .user_code import user_predictor
 
 
 def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty: float,
@@ -34,7 +35,7 @@ def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty:
         The module, with the verified predictor.
     """
     learned = learned or LearnedSafetyConfig()
-    if is_spec(str(path)):  # a user's own predictor, module:attribute
+    if is_object_spec(str(path)):  # a user's own predictor, module:attribute
         if learned.signal != "point":
             raise ConfigError(f"the {learned.signal} signal needs a fit-rnn artifact with a risk head; "
                               f"{path} is your own predictor (use the point signal)")

@@ -12,41 +12,22 @@ import hashlib
 import importlib
 import inspect
 import os
-import re
 import sys
 from typing import Any
 
 import numpy as np
 
+from safelane.core.checks import is_object_spec
 from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError, UserCodeError
 from safelane.rl.highway.config import HighwayConfig
 
 from .agent_runs import NamedPolicy
 
-SPEC = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*")
-"""What ``module:attribute`` looks like (dotted names on both sides)."""
-
-
-def is_spec(text: str) -> bool:
-    """Whether ``text`` names a user object (``module:attribute``).
-
-    >>> is_spec("examples.policies:Cautious"), is_spec("rule"), is_spec("a:b:c")
-    (True, False, False)
-    """
-    return SPEC.fullmatch(text) is not None
-
-
-def check_spec(text: str, what: str, builtin: tuple[str, ...]) -> None:
-    """ConfigError unless ``text`` is one of ``builtin`` or a ``module:attribute``."""
-    if text not in builtin and not is_spec(text):
-        raise ConfigError(f"{what} must be {', '.join(builtin)} or module:attribute of your own, "
-                          f"got {text!r}")
-
 
 def load_object(spec: str, what: str) -> Any:
     """The object ``module:attribute`` names (its module imported, the working directory on the path)."""
-    if not is_spec(spec):
+    if not is_object_spec(spec):
         raise ConfigError(f"{what} {spec!r} is not module:attribute")
     module_name, attribute = spec.split(":")
     cwd = os.getcwd()

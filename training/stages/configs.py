@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from safelane.core.checks import check_fields, check_range
+from safelane.core.checks import check_fields, check_object_spec, check_range
 from safelane.core.errors import ConfigError
 from safelane.datasets.ids import check_name
 from safelane.predictor.config import PredictorConfig
@@ -32,9 +32,7 @@ BUILTIN_POLICIES = ("agent", "rule")
 
 def check_policy(policy: str) -> None:
     """ConfigError unless ``policy`` is built in or a ``module:attribute``."""
-    from safelane.training.runtime.user_code import check_spec
-
-    check_spec(policy, "policy", BUILTIN_POLICIES)
+    check_object_spec(policy, "policy", BUILTIN_POLICIES)
 
 
 @dataclass(frozen=True)
