@@ -162,16 +162,17 @@ def export_minari(store: DatasetStore, text: str, out_dir: str | Path, episodes:
 
 
 def env_spec(manifest):
-    """``safelane/Highway-v0`` with the version's highway config, as a gymnasium ``EnvSpec``."""
+    """The registered ``safelane/Highway-v0`` spec with the version's highway config as its kwargs."""
+    import dataclasses
+
     import gymnasium as gym
 
-    from safelane.core.registration import ENV_ID, ENV_MODULE, MAX_EPISODE_STEPS
+    from safelane.core.registration import ENV_ID, register
 
-    highway = manifest.highway()
-    return gym.envs.registration.EnvSpec(
-        ENV_ID, entry_point=f"{ENV_MODULE}:HighwayEnv", kwargs={"config": highway.to_dict()},
-        max_episode_steps=max(MAX_EPISODE_STEPS, highway.episode_steps),
-        vector_entry_point=f"{ENV_MODULE}:HighwayVectorEnv")
+    register(gym)
+    highway, spec = manifest.highway(), gym.spec(ENV_ID)
+    return dataclasses.replace(spec, kwargs={"config": highway.to_dict()},
+                               max_episode_steps=max(spec.max_episode_steps, highway.episode_steps))
 
 
 def _write_minari(root: Path, dataset_id: str, cols: dict, manifest) -> None:

@@ -18,7 +18,7 @@ from safelane.core.errors import ConfigError
 from safelane.core.fileio import write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
-from safelane.training.runtime.agent_runs import NamedPolicy, load_agents, rule_policy
+from safelane.training.runtime.agent_runs import NamedPolicy, load_agents
 from safelane.training.runtime.backend import (
     BackendConfig,
 )
@@ -61,17 +61,15 @@ class EvaluateResult:
 
 def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     """``safelane evaluate``: evaluate, write the report and the effective options."""
-    policies = [p for run in options.agent for p in load_agents(Path(run))]
-    if options.policy == "rule":
-        policies.append(rule_policy())
-    elif options.policy != "agent":
-        from safelane.rl.highway.config import HighwayConfig
-        from safelane.training.runtime.user_code import user_policy
+    from safelane.training.runtime.user_code import named_policy
 
-        policies.append(user_policy(options.policy, HighwayConfig())[0])
+    policies = [p for run in options.agent for p in load_agents(Path(run))]
+    chosen = named_policy(options.policy)
+    if chosen is not None:
+        policies.append(chosen[0])
     if not policies:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
-    own = options.policy.replace(":", "-") if options.policy != "agent" else "rule"
+    own = options.policy.replace(":", "-")  # rule, or a user's module-attribute
     default_out = Path(options.agent[0]) / "eval" if options.agent else Path(f"runs/eval-{own}")
     with claim_run_dir(Path(options.out) if options.out else default_out, "evaluate", "out") as out:
         return _evaluate_into(out, policies, options, session)

@@ -19,7 +19,7 @@ from safelane.core.errors import ConfigError
 from safelane.core.fileio import replace_atomically, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
 from safelane.core.rundirs import claim_run_dir
-from safelane.training.runtime.agent_runs import NamedPolicy, load_agents, rule_policy
+from safelane.training.runtime.agent_runs import NamedPolicy, load_agents
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import numpy as np
@@ -82,13 +82,11 @@ class RecordResult:
 
 def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
     """The policy to record and, to draw ghosts, its learned module (``both`` agents), else None."""
-    if options.policy == "rule":
-        return rule_policy(), None
-    if options.policy != "agent":
-        from safelane.rl.highway.config import HighwayConfig
-        from safelane.training.runtime.user_code import user_policy
+    from safelane.training.runtime.user_code import named_policy
 
-        return user_policy(options.policy, HighwayConfig())[0], None
+    chosen = named_policy(options.policy)
+    if chosen is not None:
+        return chosen[0], None
     if options.agent is None:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     policies = load_agents(Path(options.agent))

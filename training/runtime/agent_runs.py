@@ -359,9 +359,12 @@ class Agent:
         """
         import numpy as np
 
+        from safelane.core.definitions import STATE_DIM
+
         obs = np.asarray(observation, dtype=np.float32)
-        if obs.shape[-1:] != (20,) or obs.ndim not in (1, 2):
-            raise ConfigError(f"observation must be (20,) or (n, 20), got shape {obs.shape}")
+        if obs.shape[-1:] != (STATE_DIM,) or obs.ndim not in (1, 2):
+            raise ConfigError(f"observation must be ({STATE_DIM},) or (n, {STATE_DIM}), "
+                              f"got shape {obs.shape}")
         actions = self._policy.act(np.atleast_2d(obs), None)
         return (int(actions[0]) if obs.ndim == 1 else actions), None
 

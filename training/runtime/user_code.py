@@ -22,7 +22,7 @@ from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError, UserCodeError
 from safelane.rl.highway.config import HighwayConfig
 
-from .agent_runs import NamedPolicy
+from .agent_runs import NamedPolicy, rule_policy
 
 
 def load_object(spec: str, what: str) -> Any:
@@ -161,3 +161,16 @@ def user_predictor(spec: str, highway: HighwayConfig) -> CheckedPredictor:
     obj = load_object(spec, "predictor")
     made = _made(spec, "predictor", obj, "predict", highway, "predict(states, actions)")
     return CheckedPredictor(spec, made, source_sha256(obj))
+
+
+def named_policy(policy: str) -> tuple[NamedPolicy, str | None] | None:
+    """What a command's ``policy`` option names, unless it is ``agent`` (None then).
+
+    The ``rule`` baseline, or a user's ``module:attribute`` on the default highway; with the sha256 of
+    the user's source (None for ``rule``).
+    """
+    if policy == "agent":
+        return None
+    if policy == "rule":
+        return rule_policy(), None
+    return user_policy(policy, HighwayConfig())

@@ -23,8 +23,7 @@ from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
-from safelane.rl.highway.config import HighwayConfig
-from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents, rule_policy
+from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents
 from safelane.training.runtime.backend import (
     INLINE,
     BackendConfig,
@@ -34,8 +33,8 @@ from safelane.training.runtime.backend import (
     plan_shards,
 )
 from safelane.training.runtime.checkpoint import checkpoint_sha256
-from safelane.training.runtime.user_code import user_policy
-from safelane.training.stages.configs import CollectConfig
+from safelane.training.runtime.user_code import named_policy
+from safelane.training.stages.configs import BUILTIN_POLICIES, CollectConfig
 
 
 def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True,
@@ -59,15 +58,12 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         parent_id = store.resolve(cfg.parent)
         parent_manifest = store.manifest(parent_id)
         _check_oracle_matches(cfg, parent_id, parent_manifest.provenance.get("oracle"))
-    code_sha = None
-    if cfg.policy == "rule":
-        named, checkpoint_sha = rule_policy(), None
-    elif cfg.policy == "agent":
-        named = load_agents(Path(cfg.agent))[0]
+    chosen = named_policy(cfg.policy)
+    if chosen is None:  # the agent of a train-agent run
+        named, code_sha = load_agents(Path(cfg.agent))[0], None
         checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
-    else:
-        named, code_sha = user_policy(cfg.policy, HighwayConfig())
-        checkpoint_sha = None
+    else:  # the rule, or a user's policy (with its source's sha256)
+        (named, code_sha), checkpoint_sha = chosen, None
     if parent_id is None and not cfg.new_lineage:
         _check_same_policy(store, cfg.dataset, named.name, checkpoint_sha, code_sha)
     first_id = parent_manifest.episodes if parent_manifest is not None else 0
@@ -78,7 +74,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         "policy_checkpoint_sha256": checkpoint_sha, "highway": named.highway.to_dict(),
         "code_version": code_version(),
     }
-    if code_sha is not None or cfg.policy not in ("agent", "rule"):
+    if cfg.policy not in BUILTIN_POLICIES:
         provenance["policy_code_sha256"] = code_sha  # a user's policy: its module's source
     if cfg.oracle_samples:
         provenance["oracle"] = cfg.oracle_provenance()
