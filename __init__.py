@@ -22,6 +22,8 @@ _EXPORTS = {
     "Episode": "safelane.datasets.access:Episode",
     "WindowDataset": "safelane.predictor.torch_data:WindowDataset",
     "StreamingWindowDataset": "safelane.predictor.torch_data:StreamingWindowDataset",
+    "TrainAgentConfig": "safelane.training.runtime.agent_runs:TrainAgentConfig",
+    "train_agent": "safelane.training.train_agent:train_agent",
     "load_agent": "safelane.training.runtime.agent_runs:load_agent",
     "load_predictor": "safelane.predictor.artifact:load_predictor",
     "SafetyShield": "safelane.rl.agent.wrappers:SafetyShield",

@@ -86,5 +86,5 @@ def is_object_spec(text: str) -> bool:
 def check_object_spec(text: str, what: str, builtin: tuple[str, ...]) -> None:
     """ConfigError unless ``text`` is one of ``builtin`` or a ``module:attribute``."""
     if text not in builtin and not is_object_spec(text):
-        raise ConfigError(f"{what} must be {', '.join(builtin)} or module:attribute of your own, "
-                          f"got {text!r}")
+        choices = f"{', '.join(builtin)} or module:attribute of your own" if builtin else "module:attribute"
+        raise ConfigError(f"{what} must be {choices}, got {text!r}")

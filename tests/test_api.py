@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +25,7 @@ def fenced(text: str, kind: str) -> list[str]:
 
 def test_the_api_page_runs_as_written(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the page's relative paths (runs/store, runs/agent) land here
+    shutil.copytree(ROOT / "examples", tmp_path / "examples")  # as in the repository's root
     text = API_PAGE.read_text()
     for line in fenced(text, "console")[0].strip().splitlines():
         args = shlex.split(line)
@@ -37,6 +39,9 @@ def test_the_api_page_runs_as_written(tmp_path, monkeypatch):
     assert np.isfinite(scope["ret"]) and scope["done"]
     assert scope["predictor"].predict(scope["states"], scope["actions"]).shape == (3, 2, 20)
     assert len(scope["frame"]) == scope["version"].to_arrow().num_rows
+    assert scope["summary"].episodes_done == [2] and (tmp_path / "runs" / "limited" / "config.yaml").is_file()
+    r = run_cli("train-agent", "--resume", "--run-dir", "runs/limited", "--episodes", "3", "--no-progress")
+    assert r.returncode == 0, r.stderr  # the page's promise: the command line continues it
 
 
 def python(code: str) -> str:

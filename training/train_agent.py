@@ -44,6 +44,29 @@ def run_command(options: TrainAgentOptions, session: Session) -> TrainSummary:
                        options=dump_config(options), logger=options.logger)
 
 
+def train_agent(config: TrainAgentConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
+                logger: Literal["csv", "tensorboard"] = "csv") -> TrainSummary:
+    """Train from Python exactly as ``safelane train-agent`` does (``safelane.train_agent``).
+
+    The run directory gets the same files: ``config.json``, ``config.yaml`` (so ``safelane train-agent
+    --resume --run-dir RUN_DIR`` continues it from the command line), metrics, evaluations, figures and
+    a resumable checkpoint. Your own predictor and safety module are named in ``config`` as
+    ``module:attribute`` (``predictor``, ``safety_module``), so a resume finds them again.
+
+    Args:
+        config: the run (``safelane.TrainAgentConfig``).
+        run_dir: its directory (new, unless ``resume``).
+        resume: continue an interrupted run, or extend a finished one to ``config.episodes``.
+        progress: show a progress bar.
+        logger: ``csv``, or ``tensorboard`` too.
+
+    Returns:
+        What the session trained, with each agent's last greedy evaluation.
+    """
+    options = TrainAgentOptions(Path(run_dir), resume, config, logger)
+    return run_command(options, Session(progress=progress))
+
+
 def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
     """The text summary of a training session."""
     lines = [f"trained {len(summary.episodes_done)} agent(s) to {summary.episodes_done} episodes, "

@@ -145,3 +145,155 @@ def test_a_broken_predictor_is_one_line(tmp_path, monkeypatch, predictor, messag
     refused_in_one_line(tmp_path, monkeypatch, "brokenpredictors", PREDICTORS, message,
                         "train-agent", "--safety", "both", "--predictor", predictor, "--episodes", "1",
                         "--run-dir", "run", "--no-progress")
+
+
+def docstring_command(example: str) -> list[str]:
+    """The one ``safelane`` command in the docstring of ``examples/EXAMPLE.py``."""
+    text = (ROOT / "examples" / f"{example}.py").read_text()
+    (command,) = [line.split()[1:] for line in text.splitlines() if line.strip().startswith("safelane ")]
+    return command
+
+
+def test_the_example_safety_module_trains_as_its_docstring_says(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    run = tmp_path / "limit"
+    r = run_cli(*[str(run) if a == "runs/limit" else a for a in docstring_command("safety")],
+                "--no-progress")
+    assert r.returncode == 0, r.stderr
+    config = json.loads((run / "config.json").read_text())
+    source = hashlib.sha256((ROOT / "examples" / "safety.py").read_bytes()).hexdigest()
+    assert (config["safety_module"], config["safety_module_sha256"]) == ("examples.safety:SpeedLimit", source)
+    import csv
+
+    with open(run / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 3 and {"overrides_speed_limit", "violations_speed_limit"} <= set(rows[0])
+
+
+def test_the_example_safety_module_replaces_acceleration_past_its_limit(monkeypatch):
+    import gymnasium as gym
+
+    import safelane
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    from examples.safety import SpeedLimit
+
+    env = safelane.SafetyShield(gym.make(safelane.ENV_ID), module=SpeedLimit(HighwayConfig(), limit_mps=22.0),
+                                penalty=0.5)
+    env.reset(seed=3)
+    _, reward, *_, info = env.step(1)  # accelerate at the ego's (>= 22 m/s) speed
+    assert info["override"] and info["policy_action"] == 1 and reward <= -0.5 and env.overrides == 1
+
+
+COUNTING = '''
+import numpy as np
+from safelane.rl.agent.safety import PreActionVerdict
+
+class Counting:
+    """Overrides nothing; counts the steps it saw in its checkpointed state."""
+    name = "counting"
+    penalty = 1.0
+    loaded = None
+
+    def __init__(self, config):
+        self.seen = np.zeros(1, dtype=np.int64)
+
+    def pre_action(self, states, actions):
+        self.seen += len(actions)
+        n = len(actions)
+        return PreActionVerdict(np.zeros(n, bool), actions, np.ones(n))
+
+    def post_action(self, states, actions, next_states, collisions):
+        return None
+
+    def episode_start(self, mask):
+        pass
+
+    def arrays(self):
+        return {"seen": self.seen.copy()}
+
+    def load(self, arrays):
+        Counting.loaded = int(arrays["seen"][0])
+        self.seen = arrays["seen"].copy()
+'''
+
+
+def test_a_safety_module_s_state_is_checkpointed_and_a_changed_source_is_refused_on_resume(tmp_path,
+                                                                                            monkeypatch):
+    import safelane
+    from safelane.core.options import dump_config
+    from safelane.training.stages import agent
+    from safelane.training.train_agent import TrainAgentOptions
+
+    (tmp_path / "countingmodule.py").write_text(COUNTING)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg = safelane.TrainAgentConfig(episodes=2, checkpoint_every_steps=50, eval_episodes=1,
+                                    safety_module="countingmodule:Counting")
+    options = dump_config(TrainAgentOptions(Path("run"), run=cfg))
+    agent.train_agent(cfg, Path("run"), progress=False, max_steps=120, options=options)  # "killed" at 120
+    safelane.train_agent(cfg, "run", resume=True, progress=False)
+    import countingmodule
+
+    assert countingmodule.Counting.loaded == 120  # the state its checkpoint held
+    (tmp_path / "countingmodule.py").write_text(COUNTING + "\n# edited\n")
+    r = run_cli("train-agent", "--resume", "--run-dir", "run", "--episodes", "3", "--no-progress")
+    assert r.returncode == 2 and "config differs in safety_module_sha256" in r.stderr, r.stderr
+
+
+MODULES = '''
+import numpy as np
+from safelane.rl.agent.safety import PreActionVerdict
+
+class Base:
+    name = "mine"
+    penalty = 1.0
+    def pre_action(self, states, actions):
+        n = len(actions)
+        return PreActionVerdict(np.zeros(n, bool), actions, np.ones(n))
+    def post_action(self, states, actions, next_states, collisions):
+        return None
+    def episode_start(self, mask):
+        pass
+    def arrays(self):
+        return {}
+    def load(self, arrays):
+        pass
+
+class Nameless(Base):
+    name = None
+
+class Handcrafted(Base):
+    name = "handcrafted"
+
+class NegativePenalty(Base):
+    penalty = -1.0
+
+class Raises(Base):
+    def pre_action(self, states, actions):
+        raise IndexError("slot 7")
+
+class BadReplacement(Base):
+    def pre_action(self, states, actions):
+        n = len(actions)
+        return PreActionVerdict(np.ones(n, bool), np.full(n, 9), np.ones(n))
+
+class NoLoad(Base):
+    load = None
+'''
+
+
+@pytest.mark.parametrize("module, safety, message", [
+    ("mods:Nameless", "handcrafted", "needs a name: a lower-case identifier other than handcrafted"),
+    ("mods:Handcrafted", "handcrafted", "got 'handcrafted'"),
+    ("mods:NegativePenalty", "handcrafted", "needs a penalty R >= 0 (a number), got -1.0"),
+    ("mods:NoLoad", "handcrafted", "safety module mods:NoLoad has no load method"),
+    ("mods:Raises", "handcrafted", "safety module mods:Raises failed in pre_action: IndexError: slot 7"),
+    ("mods:BadReplacement", "handcrafted", "replacement must be 1 integer actions in 0..7, got int64"),
+    ("mods:Base", "none", "a safety module needs a shielded variant (handcrafted or both), not 'none'"),
+    ("mods", "handcrafted", "safety module must be module:attribute, got 'mods'"),
+])
+def test_a_broken_safety_module_is_one_line(tmp_path, monkeypatch, module, safety, message):
+    refused_in_one_line(tmp_path, monkeypatch, "mods", MODULES, message,
+                        "train-agent", "--safety", safety, "--safety-module", module, "--episodes", "1",
+                        "--run-dir", "run", "--no-progress")

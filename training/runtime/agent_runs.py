@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from safelane.core.checks import check_fields, check_range
+from safelane.core.checks import check_fields, check_object_spec, check_range
 from safelane.core.errors import ConfigError
 from safelane.core.options import OPTIONS_FILE
 from safelane.core.records import parse_record, read_json_file
@@ -125,6 +125,14 @@ class TrainAgentConfig:
     """What the learned module of ``both`` flags (the point prediction, or the risk head)."""
     lagrangian: LagrangianConfig = field(default_factory=LagrangianConfig)
     """The cost limit and PID gains of ``lagrangian`` (the cost itself is ``highway.cost``)."""
+    safety_module: str | None = None
+    """``module:attribute`` of your own safety module, applied in training beside the variant's modules
+    (handcrafted and both only): an object with ``name``, ``penalty`` and the methods of
+    ``safelane.rl.agent.safety.SafetyModule`` (docs/agent.md, examples/safety.py), or a class or factory
+    that makes one from the highway config. Its source's sha256 is recorded as ``safety_module_sha256``."""
+    safety_module_sha256: str | None = None
+    """Its expected sha256 (none: any); the loaded source's is recorded, and a resume with another source
+    is refused."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
@@ -138,6 +146,12 @@ class TrainAgentConfig:
         if self.safety != "lagrangian" and self.lagrangian != LagrangianConfig():
             raise ConfigError("the cost limit and PID gains are only used with safety 'lagrangian' "
                               f"(not {self.safety!r})")
+        if self.safety_module is not None:
+            check_object_spec(self.safety_module, "safety module", ())
+            if self.safety not in SHIELDED_VARIANTS:
+                shielded = " or ".join(SHIELDED_VARIANTS)
+                raise ConfigError(f"a safety module needs a shielded variant ({shielded}), "
+                                  f"not {self.safety!r}")
         check_fields(self, ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"),
                      at_least=1)
         check_range("num_seeds", self.num_seeds, at_most=MAX_SEEDS)

@@ -97,13 +97,7 @@ class Run:
         if not (resume and has_checkpoint(run_dir, CHECKPOINT_STEM)):
             _check_new(run_dir)
 
-        modules = learned_modules(cfg)
-        if modules is not None:  # the digest as verified when it was loaded
-            digest = modules["both"][0].predictor.sha256
-            if cfg.predictor_sha256 not in (None, digest):
-                raise ConfigError(f"predictor {cfg.predictor} has sha256 {digest}, not the predictor_sha256 "
-                                  f"asked for ({cfg.predictor_sha256})")
-            cfg = replace(cfg, predictor_sha256=digest)
+        modules, cfg = extra_modules(cfg)
         self.cfg, self.dir, self.swap_predictor, self.options = cfg, Path(run_dir), swap_predictor, options
         self.trainer = DDQNTrainer(cfg.specs(), cfg.highway, cfg.ddqn, cfg.penalties, cfg.episodes,
                                    cfg.eval_every, cfg.eval_episodes, cfg.eval_seed, extra_modules=modules,
@@ -202,15 +196,36 @@ def _check_memory(cfg: TrainAgentConfig) -> None:
                           f"{math.ceil(need / 2**30):,} GiB; this machine has {total / 2**30:.0f} GiB")
 
 
-def learned_modules(cfg: TrainAgentConfig) -> dict[str, list] | None:
-    """The learned safety module of ``both`` (its predictor must match the highway), else None."""
-    if cfg.safety != "both":
-        return None
-    from safelane.training.runtime.learned_safety import load_learned_safety
+def extra_modules(cfg: TrainAgentConfig) -> tuple[dict[str, list] | None, TrainAgentConfig]:
+    """The modules beside the handcrafted one, and ``cfg`` with the digests of what they loaded.
 
-    module = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty, cfg.num_seeds,
-                                 cfg.learned)
-    return {"both": [module]}
+    The learned module of ``both`` (its predictor must match the highway) and the user's own
+    ``safety_module``; a digest that differs from one the config asks for is refused.
+    """
+    modules: dict[str, list] = {}
+    if cfg.safety == "both":
+        from safelane.training.runtime.learned_safety import load_learned_safety
+
+        learned = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty,
+                                      cfg.num_seeds, cfg.learned)
+        cfg = _recorded(cfg, "predictor", learned.predictor.sha256)
+        modules["both"] = [learned]
+    if cfg.safety_module is not None:
+        from safelane.training.runtime.user_code import user_safety_module
+
+        user = user_safety_module(cfg.safety_module, cfg.highway)
+        cfg = _recorded(cfg, "safety_module", user.sha256)
+        modules.setdefault(cfg.safety, []).append(user)
+    return modules or None, cfg
+
+
+def _recorded(cfg: TrainAgentConfig, what: str, digest: str | None) -> TrainAgentConfig:
+    """``cfg`` with ``<what>_sha256`` set to the loaded ``digest`` (refused if it asked for another)."""
+    asked = getattr(cfg, f"{what}_sha256")
+    if asked not in (None, digest):
+        raise ConfigError(f"{what.replace('_', ' ')} {getattr(cfg, what)} has sha256 {digest}, not the "
+                          f"{what}_sha256 asked for ({asked})")
+    return replace(cfg, **{f"{what}_sha256": digest})
 
 
 def _next_evals(trainer: DDQNTrainer, every: int):
