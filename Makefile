@@ -5,6 +5,9 @@ VENV ?= .venv
 # torch (pulled in by a dependency) would download a multi-GB CUDA build. Override on other machines.
 TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= test,bench,scale,video,tensorboard,offline
+# d3rlpy (benchmarks/offline_bc.py) pins gymnasium==1.0.0, which would replace ours; it runs on ours, so it
+# is installed without its dependencies, which the bench extra lists.
+D3RLPY_SPEC ?= d3rlpy==2.8.1
 PY := $(VENV)/bin/python
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
@@ -15,6 +18,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
 	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
+	$(if $(findstring bench,$(EXTRAS)),$(PY) -m pip install --quiet --no-deps "$(D3RLPY_SPEC)")
 	touch $@
 
 install: $(STAMP)

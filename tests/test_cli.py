@@ -49,3 +49,12 @@ def test_help_explains_commands():
     r = cli("simulate", "--help")
     assert r.returncode == 0
     assert "--traffic" in r.stdout and "Wilson" in r.stdout
+
+
+def test_iterate_refuses_too_few_evaluation_episodes_before_any_work(tmp_path):
+    from .conftest import run_cli
+
+    r = run_cli("iterate", "--run-dir", tmp_path / "it", "--eval-episodes", "2", "--no-progress")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "safelane iterate: error: eval_episodes must be >= the number of densities (5), got 2"]
+    assert not (tmp_path / "it").exists()

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from safelane.core.checks import check_fields, check_range
+from safelane.core.errors import ConfigError
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
@@ -69,6 +70,10 @@ class IterateConfig:
         check_name(self.dataset)
         check_fields(self, ("iterations", "episodes_per_iteration", "collect_episodes", "fit_max_epochs",
                      "bootstrap_max_epochs", "eval_episodes"), at_least=1)
+        densities = len(EvaluateConfig().traffic)  # checked now, not after the first iteration's work
+        if self.eval_episodes < densities:
+            raise ConfigError(f"eval_episodes must be >= the number of densities ({densities}), "
+                              f"got {self.eval_episodes}")
         check_range("replay_fraction", self.replay_fraction, at_least=0.0, below=1.0)
         check_range("seed", self.seed, at_least=0)
 
