@@ -61,9 +61,10 @@ class EvaluateResult:
 
 def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     """``safelane evaluate``: evaluate, write the report and the effective options."""
-    from safelane.training.runtime.user_code import named_policy
+    from safelane.training.runtime.user_code import named_policy, write_policies
 
-    policies = [p for run in options.agent for p in load_agents(Path(run))]
+    agents = [(p, run) for run in options.agent for p in load_agents(Path(run))]
+    policies = [p for p, _ in agents]
     chosen = named_policy(options.policy)
     if chosen is not None:
         policies.append(chosen[0])
@@ -72,7 +73,10 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     own = options.policy.replace(":", "-")  # rule, or a user's module-attribute
     default_out = Path(options.agent[0]) / "eval" if options.agent else Path(f"runs/eval-{own}")
     with claim_run_dir(Path(options.out) if options.out else default_out, "evaluate", "out") as out:
-        return _evaluate_into(out, policies, options, session)
+        result = _evaluate_into(out, policies, options, session)
+        write_policies(out, [(p.name, str(run)) for p, run in agents], options.policy,
+                       chosen[1] if chosen else None)
+        return result
 
 
 def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOptions, session: Session

@@ -80,13 +80,16 @@ class RecordResult:
     """Whether each episode ended in a collision."""
 
 
-def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
-    """The policy to record and, to draw ghosts, its learned module (``both`` agents), else None."""
+def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None, str | None]:
+    """The policy to record, its learned module (to draw ghosts) and a user policy's source sha256.
+
+    The learned module is that of ``both`` agents (else None); the digest None but for a user's policy.
+    """
     from safelane.training.runtime.user_code import named_policy
 
     chosen = named_policy(options.policy)
     if chosen is not None:
-        return chosen[0], None
+        return chosen[0], None, chosen[1]
     if options.agent is None:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     policies = load_agents(Path(options.agent))
@@ -98,7 +101,7 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
     cfg = TrainAgentConfig.read(Path(options.agent))
     named = policies[options.seed_index]
     if cfg.predictor is None or not options.ghosts:
-        return named, None
+        return named, None, None
     from safelane.training.runtime.learned_safety import load_learned_safety
 
     learned = load_learned_safety(cfg.predictor, named.highway, 0.0, 1)
@@ -106,7 +109,7 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None]:
         raise ConfigError(f"{cfg.predictor} is not the predictor {options.agent} was trained with (sha256 "
                           f"{learned.predictor.sha256}, the run recorded {cfg.predictor_sha256}); pass "
                           "--no-ghosts to record without its futures")
-    return named, learned
+    return named, learned, None
 
 
 def _check_writer(fmt: str) -> None:
@@ -178,11 +181,16 @@ def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
 def run_command(options: RecordOptions, session: Session) -> RecordResult:
     """``safelane record``: render and write the episodes."""
     _check_writer(options.format)
-    named, learned = _policy(options)
+    named, learned, sha256 = _policy(options)
     own = options.policy.replace(":", "-")
     default = Path(options.agent) / "videos" if options.policy == "agent" else Path(f"runs/videos-{own}")
     with claim_run_dir(Path(options.out) if options.out else default, "record", "out") as out:
-        return _record_into(out, named, learned, options, session)
+        result = _record_into(out, named, learned, options, session)
+        from safelane.training.runtime.user_code import write_policies
+
+        agents = [(named.name, str(options.agent))] if options.policy == "agent" else []
+        write_policies(out, agents, options.policy, sha256)
+        return result
 
 
 def _record_into(out: Path, named, learned, options: RecordOptions, session: Session) -> RecordResult:

@@ -45,6 +45,7 @@ def test_the_example_policy_is_collected_and_evaluated_as_its_docstring_says(tmp
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout)
     assert {row["policy"] for row in rows} == {EXAMPLE} and sum(row["episodes"] for row in rows) == 30
+    assert json.loads((out / "policies.json").read_text()) == [{"policy": EXAMPLE, "source_sha256": source}]
 
 
 def test_the_example_policy_is_recorded(tmp_path, monkeypatch):
@@ -53,6 +54,9 @@ def test_the_example_policy_is_recorded(tmp_path, monkeypatch):
     r = run_cli("record", "--policy", EXAMPLE, "--episodes", "1", "--format", "gif", "--out", tmp_path / "v")
     assert r.returncode == 0, r.stderr
     assert len(list((tmp_path / "v").glob("*.gif"))) == 1
+    source = hashlib.sha256((ROOT / "examples" / "policies.py").read_bytes()).hexdigest()
+    assert json.loads((tmp_path / "v" / "policies.json").read_text()) == [
+        {"policy": EXAMPLE, "source_sha256": source}]
 
 
 def refused_in_one_line(tmp_path, monkeypatch, module: str, source: str, message: str, *args) -> None:

@@ -13,6 +13,7 @@ import importlib
 import inspect
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -161,6 +162,27 @@ def user_predictor(spec: str, highway: HighwayConfig) -> CheckedPredictor:
     obj = load_object(spec, "predictor")
     made = _made(spec, "predictor", obj, "predict", highway, "predict(states, actions)")
     return CheckedPredictor(spec, made, source_sha256(obj))
+
+
+POLICIES_FILE = "policies.json"
+"""What an ``evaluate`` or ``record`` report's policies were, beside its ``config.yaml``."""
+
+
+def write_policies(out: os.PathLike, agents: list[tuple[str, str]], policy: str, sha256: str | None) -> None:
+    """Write ``POLICIES_FILE`` into ``out``: what each policy of a report was.
+
+    Each agent's name and run directory, and the ``policy`` option's policy: ``rule``, or a user's
+    ``module:attribute`` with its source's sha256.
+    """
+    import json
+
+    from safelane.core.fileio import write_text_atomic
+
+    entries = [{"policy": name, "run": run} for name, run in agents]
+    if policy != "agent":
+        own = {"policy": policy, "source_sha256": sha256}
+        entries.append({"policy": "rule"} if policy == "rule" else own)
+    write_text_atomic(Path(out) / POLICIES_FILE, json.dumps(entries, indent=2) + "\n")
 
 
 def named_policy(policy: str) -> tuple[NamedPolicy, str | None] | None:
