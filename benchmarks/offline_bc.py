@@ -1,6 +1,6 @@
 """Do the exports deploy? Behaviour cloning by d3rlpy on rule-policy data, driven back in the env.
 
-    python benchmarks/offline_bc.py --out runs/offline-bc [--episodes 500] [--bc-steps 5000] [--bc-seeds 3]
+    python benchmarks/offline_bc.py --out runs/offline-bc [--episodes 500] [--bc-steps 20000] [--bc-seeds 3]
 
 The pipeline a user of an offline-RL library runs, each step through safelane's own command line:
 ``collect --policy rule`` publishes a version (training seeds 0 .. episodes-1), ``datasets export
@@ -122,7 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, type=Path, help="working directory (store, exports, JSON)")
     parser.add_argument("--episodes", type=int, default=500, help="rule-policy episodes to clone")
-    parser.add_argument("--bc-steps", type=int, default=5000, help="gradient steps of DiscreteBC")
+    parser.add_argument("--bc-steps", type=int, default=20000, help="gradient steps of DiscreteBC")
     parser.add_argument("--bc-seeds", type=int, default=3, help="independent clones (seeds 0..N-1)")
     parser.add_argument("--beta", type=float, default=0.5, help="DiscreteBC's logit penalty (its default)")
     parser.add_argument("--eval-episodes", type=int, default=200, help="unseen seeds on the simulator")

@@ -1,6 +1,9 @@
 """Exports offline-RL code loads: Minari (read back with minari itself) and D4RL-style HDF5."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,3 +118,19 @@ def test_some_episodes_and_bad_targets(store, tmp_path):
                 "--store", store.root)
     assert r.returncode == 2 and "is a directory" in r.stderr
     assert list(tmp_path.glob(".*.tmp")) == []
+
+
+@pytest.mark.slow  # a d3rlpy fit of 20,000 steps: one to three minutes
+def test_a_policy_cloned_offline_from_the_export_drives_like_the_rule_policy(tmp_path):
+    """The issue's deployment figure, by benchmarks/offline_bc.py as RESULTS.md runs it (one clone)."""
+    pytest.importorskip("d3rlpy")
+    root = Path(__file__).resolve().parents[2]
+    command = [sys.executable, str(root / "benchmarks" / "offline_bc.py"), "--out", str(tmp_path),
+               "--bc-seeds", "1", "--gym-episodes", "5"]
+    r = subprocess.run(command, capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads((tmp_path / "offline_bc.json").read_text())
+    (clone,) = report["clones"]
+    assert report["rule"]["episodes"] == clone["episodes"] == 200
+    assert clone["return_within_10pct"] and clone["collision_intervals_overlap"], (report["rule"], clone)
+    assert clone["recovered_env"]["env"] == "safelane/Highway-v0"
