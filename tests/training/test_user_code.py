@@ -189,37 +189,6 @@ def test_the_example_safety_module_replaces_acceleration_past_its_limit(monkeypa
     assert info["override"] and info["policy_action"] == 1 and reward <= -0.5 and env.overrides == 1
 
 
-COUNTING = '''
-import numpy as np
-from safelane.rl.agent.safety import PreActionVerdict
-
-class Counting:
-    """Overrides nothing; counts the steps it saw in its checkpointed state."""
-    name = "counting"
-    penalty = 1.0
-    loaded = None
-
-    def __init__(self, config):
-        self.seen = np.zeros(1, dtype=np.int64)
-
-    def pre_action(self, states, actions):
-        self.seen += len(actions)
-        n = len(actions)
-        return PreActionVerdict(np.zeros(n, bool), actions, np.ones(n))
-
-    def post_action(self, states, actions, next_states, collisions):
-        return None
-
-    def episode_start(self, mask):
-        pass
-
-    def arrays(self):
-        return {"seen": self.seen.copy()}
-
-    def load(self, arrays):
-        Counting.loaded = int(arrays["seen"][0])
-        self.seen = arrays["seen"].copy()
-'''
 
 
 def test_a_safety_module_s_state_is_checkpointed_and_a_changed_source_is_refused_on_resume(tmp_path,
@@ -229,7 +198,7 @@ def test_a_safety_module_s_state_is_checkpointed_and_a_changed_source_is_refused
     from safelane.training.stages import agent
     from safelane.training.train_agent import TrainAgentOptions
 
-    (tmp_path / "countingmodule.py").write_text(COUNTING)
+    (tmp_path / "countingmodule.py").write_text(MODULES)
     monkeypatch.chdir(tmp_path)
     monkeypatch.syspath_prepend(str(tmp_path))
     cfg = safelane.TrainAgentConfig(episodes=2, checkpoint_every_steps=50, eval_episodes=1,
@@ -240,7 +209,7 @@ def test_a_safety_module_s_state_is_checkpointed_and_a_changed_source_is_refused
     import countingmodule
 
     assert countingmodule.Counting.loaded == 120  # the state its checkpoint held
-    (tmp_path / "countingmodule.py").write_text(COUNTING + "\n# edited\n")
+    (tmp_path / "countingmodule.py").write_text(MODULES + "\n# edited\n")
     r = run_cli("train-agent", "--resume", "--run-dir", "run", "--episodes", "3", "--no-progress")
     assert r.returncode == 2 and "config differs in safety_module_sha256" in r.stderr, r.stderr
 
@@ -284,6 +253,21 @@ class BadReplacement(Base):
 
 class NoLoad(Base):
     load = None
+
+class Counting(Base):
+    """Overrides nothing; counts the steps it saw in its checkpointed state."""
+    name = "counting"
+    loaded = None
+    def __init__(self, config):
+        self.seen = np.zeros(1, dtype=np.int64)
+    def pre_action(self, states, actions):
+        self.seen += len(actions)
+        return super().pre_action(states, actions)
+    def arrays(self):
+        return {"seen": self.seen.copy()}
+    def load(self, arrays):
+        Counting.loaded = int(arrays["seen"][0])
+        self.seen = arrays["seen"].copy()
 '''
 
 
