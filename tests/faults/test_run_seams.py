@@ -127,7 +127,7 @@ INTRUDERS = {  # name -> (the intruding command line, the directory of the world
                            "d@v1", "--store", "{w}/store", "--out", "{w}/agent"), "agent"),
     "record-into-agent": (("record", "--policy", "rule", "--episodes", "1", "--out", "{w}/agent"), "agent"),
     "iterate-into-agent": (("iterate", "--iterations", "1", "--episodes-per-iteration", "2",
-                            "--collect-episodes", "4", "--fit-epochs", "1", "--eval-episodes", "2",
+                            "--collect-episodes", "4", "--fit-epochs", "1", "--eval-episodes", "5",
                             "--no-progress", "--run-dir", "{w}/agent"), "agent"),
     "reproduce-into-fit": (("reproduce", "--episodes", "2", "--collect-episodes", "4", "--eval-episodes", "2",
                             "--seeds", "1", "--no-progress", "--out", "{w}/fit"), "fit"),
