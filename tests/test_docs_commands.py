@@ -151,7 +151,8 @@ def walk_through() -> list[list[str]]:
     """
     runs = []
     for _, line in (x for x in documented_lines() if x[0] == "README.md"):
-        bare, full = variants(line)[0], variants(line)[-1]
+        expanded = variants(line)
+        bare, full = expanded[0], expanded[-1]
         both = [bare] if full == bare or bare[0] in ONE_RUN_DIR else [bare, full]
         runs += [v for v in both if not any(skip in " ".join(v) for skip in NOT_RUN_HERE)]
     rank = lambda args: next((i for i, key in enumerate(ORDER) if " ".join(args).startswith(key)),  # noqa: E731

@@ -58,6 +58,20 @@ def source_sha256(obj: Any) -> str | None:
         return hashlib.sha256(fh.read()).hexdigest()
 
 
+def _user_call(who: str, function: Any, *args: Any, where: str = "") -> Any:
+    """``function(*args)`` of a user's object; an exception becomes one line, ``WHO failed[ WHERE]: …``."""
+    try:
+        return function(*args)
+    except Exception as exc:  # the user's code: reported in one line, not as our traceback
+        raise UserCodeError(f"{who} failed{where}: {type(exc).__name__}: {exc}") from None
+
+
+def _are_actions(arr: np.ndarray, n: int) -> bool:
+    """Whether ``arr`` is ``n`` integer actions in 0..N_ACTIONS-1."""
+    return arr.shape == (n,) and np.issubdtype(arr.dtype, np.integer) and \
+        (arr.size == 0 or 0 <= arr.min() <= arr.max() < N_ACTIONS)
+
+
 class CheckedPolicy:
     """A user's policy held to the protocol: its failures and bad actions end in one line.
 
@@ -71,12 +85,8 @@ class CheckedPolicy:
 
     def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
         """The policy's actions, checked: ``(B,)`` integers in 0..7."""
-        try:
-            actions = np.asarray(self.policy.act(obs, states))
-        except Exception as exc:  # the user's code: reported in one line, not as our traceback
-            raise UserCodeError(f"policy {self.spec} failed: {type(exc).__name__}: {exc}") from None
-        if actions.shape != (len(obs),) or not np.issubdtype(actions.dtype, np.integer) or \
-                (len(actions) and (actions.min() < 0 or actions.max() >= N_ACTIONS)):
+        actions = np.asarray(_user_call(f"policy {self.spec}", self.policy.act, obs, states))
+        if not _are_actions(actions, len(obs)):
             raise UserCodeError(f"policy {self.spec} must return {len(obs)} integer actions in "
                                 f"0..{N_ACTIONS - 1}, got {actions.dtype} of shape {actions.shape}")
         return actions.astype(np.int64)
@@ -146,10 +156,8 @@ class CheckedPredictor:
 
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """The predictor's ``(n, k, 20)`` states, checked."""
-        try:
-            out = np.asarray(self.predictor.predict(states, actions), dtype=np.float32)
-        except Exception as exc:  # the user's code
-            raise UserCodeError(f"predictor {self.spec} failed: {type(exc).__name__}: {exc}") from None
+        out = np.asarray(_user_call(f"predictor {self.spec}", self.predictor.predict, states, actions),
+                         dtype=np.float32)
         want = (len(states), self.metadata["horizon"], states.shape[-1])
         if out.shape != want or not np.isfinite(out).all():
             raise UserCodeError(f"predictor {self.spec} must return finite states of shape {want}, "
@@ -231,11 +239,8 @@ class CheckedSafetyModule:
         self.name, self.penalty = name, float(penalty)
 
     def _call(self, method: str, *args: Any) -> Any:
-        try:
-            return getattr(self.module, method)(*args)
-        except Exception as exc:  # the user's code: reported in one line
-            raise UserCodeError(f"safety module {self.spec} failed in {method}: "
-                                f"{type(exc).__name__}: {exc}") from None
+        return _user_call(f"safety module {self.spec}", getattr(self.module, method), *args,
+                          where=f" in {method}")
 
     def _rows(self, method: str, field: str, value: Any, n: int, kind: str) -> np.ndarray:
         """``value`` as ``(n,)`` of ``kind`` (``bool``, ``action`` or ``float``), or a one-line error."""
@@ -243,8 +248,7 @@ class CheckedSafetyModule:
         if kind == "bool":
             ok, want = arr.dtype == np.bool_, "booleans"
         elif kind == "action":
-            ok = np.issubdtype(arr.dtype, np.integer) and \
-                (arr.size == 0 or 0 <= arr.min() <= arr.max() < N_ACTIONS)
+            ok = _are_actions(arr, n)
             want = f"integer actions in 0..{N_ACTIONS - 1}"
         else:
             ok = np.issubdtype(arr.dtype, np.number) and not np.isnan(arr).any()
