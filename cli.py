@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                "videos (MP4/GIF) of greedy episodes of a trained agent or the rule baseline"),
     "predictor-report": ("safelane.training.predictor_report:COMMAND",
                          "score a frozen predictor on any dataset version"),
+    "shield-report": ("safelane.training.shield_report:COMMAND",
+                      "what each risk source buys behind the shield: the paired dose-response curve"),
     "reproduce": ("safelane.training.reproduce:COMMAND",
                   "the paper end to end: baseline, data, predictor, three variants, evaluation"),
     "iterate": ("safelane.training.iterate:COMMAND",

@@ -11,7 +11,7 @@ the policy being evaluated.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from safelane.core.errors import ConfigError
@@ -38,11 +38,25 @@ class EvaluateOptions:
     one from the HighwayConfig), named by it in the report."""
     out: str | None = None
     """Report directory (default AGENT/eval, or runs/eval-rule; runs/eval-NAME for your own policy)."""
+    shield: tuple[str, ...] = ()
+    """Runtime shields to drive every policy behind instead of its own: none, handcrafted, SOURCE@TAU (a
+    predictive shield alone) or handcrafted+SOURCE@TAU (stacked), SOURCE being persistence, cv, idm,
+    risk:PATH, margin:PATH, oracle:N or module:attribute (docs/agent.md). With two or more, every policy
+    drives the same episodes behind each and shields.md compares each with the first, paired by agent."""
+    risk_horizon: int = 5
+    """k of the predictive shields' risk sources (an artifact must predict this many steps)."""
 
     def __post_init__(self) -> None:
+        from safelane.training.runtime.shield_specs import parse_shield
         from safelane.training.stages.configs import check_policy
 
         check_policy(self.policy)
+        for spec in self.shield:
+            parse_shield(spec)
+        if len(set(self.shield)) != len(self.shield):
+            raise ConfigError(f"shield names a shield twice: {', '.join(self.shield)}")
+        if self.risk_horizon < 1:
+            raise ConfigError(f"risk_horizon must be >= 1, got {self.risk_horizon}")
     evaluation: EvaluateConfig = flatten(default_factory=EvaluateConfig)
     """The density grid and episodes."""
     scale_out: BackendConfig = flatten(default_factory=BackendConfig)
@@ -70,6 +84,13 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
         policies.append(chosen[0])
     if not policies:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
+    if options.shield:
+        from safelane.training.runtime.risk_sources import build_source, parse_shield
+
+        for spec in {parse_shield(s).source for s in options.shield} - {None}:  # refused before any work
+            build_source(spec, policies[0].highway, options.risk_horizon, policies[0].policy)
+        policies = [replace(p, name=f"{p.name} [{s}]", shield=s, horizon=options.risk_horizon)
+                    for p in policies for s in options.shield]
     own = options.policy.replace(":", "-")  # rule, or a user's module-attribute
     default_out = Path(options.agent[0]) / "eval" if options.agent else Path(f"runs/eval-{own}")
     with claim_run_dir(Path(options.out) if options.out else default_out, "evaluate", "out") as out:
@@ -91,6 +112,10 @@ def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOpti
                     f"density, {per_density * len(cfg.traffic)} in all")
     rows = evaluate(policies, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
+    if len(options.shield) >= 2:
+        from safelane.training.reports.shields import write_comparison
+
+        write_comparison(rows, out, options.shield[0], options.evaluation.episodes)
     write_text_atomic(out / OPTIONS_FILE, dump_config(options))
     return EvaluateResult(rows, str(out))
 
@@ -100,9 +125,11 @@ def render(result: EvaluateResult, options: EvaluateOptions) -> str:
     from safelane.training.stages.evaluation import markdown_table
 
     out = result.out
+    written = [name for name in ("shields.md", "fronts.png") if (Path(out) / name).exists()]
+    shields = "".join(f", {out}/{name}" for name in written)
     return (markdown_table(result.rows, options.evaluation)
             + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png, "
-              f"{out}/pareto.md, {out}/pareto.png")
+              f"{out}/pareto.md, {out}/pareto.png{shields}")
 
 
 COMMAND = Command(

@@ -54,6 +54,11 @@ class RecordOptions:
     """Frames per second of the video (one frame per simulator step; 1/dt_s is real time)."""
     ghosts: bool = True
     """Draw the predictor's k-step futures when the agent uses one (``both``)."""
+    shield: str | None = None
+    """Runtime shield instead of the policy's own: none, handcrafted, SOURCE@TAU or handcrafted+SOURCE@TAU
+    (a predictive shield; docs/agent.md)."""
+    risk_horizon: int = 5
+    """k of a predictive shield's risk source."""
 
     def __post_init__(self) -> None:
         from safelane.training.stages.configs import check_policy
@@ -64,6 +69,11 @@ class RecordOptions:
         check_range("seed", self.seed, at_least=0)
         check_range("seed_index", self.seed_index, at_least=0)
         check_range("fps", self.fps, at_least=0.1, at_most=120.0)
+        check_range("risk_horizon", self.risk_horizon, at_least=1)
+        if self.shield is not None:
+            from safelane.training.runtime.shield_specs import parse_shield
+
+            parse_shield(self.shield)
 
 
 @dataclass(frozen=True)
@@ -148,16 +158,18 @@ def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
     import numpy as np
 
     from safelane.core.scene import future_positions
-    from safelane.rl.agent.safety import HandcraftedSafety
     from safelane.rl.highway.env import HighwayEnv
+    from safelane.training.stages.evaluation import runtime_shield
 
     highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=traffic,
                                                      count_max=traffic))
     env = HighwayEnv(highway, render_mode="rgb_array")
-    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    shield = runtime_shield(named, highway, 1, seed)
     if learned is not None:
         learned.episode_start(np.ones(1, dtype=bool))
     obs, info = env.reset(seed=seed)
+    if hasattr(shield, "attach"):  # a predictive shield: the oracle clones the env's simulator
+        shield.attach(env.sim, np.array([seed]))
     state, frames, steps, collided = info["state"], [], 0, False
     while True:
         action = named.policy.act(obs[None], state[None])
@@ -182,6 +194,13 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
     """``safelane record``: render and write the episodes."""
     _check_writer(options.format)
     named, learned, sha256 = _policy(options)
+    if options.shield is not None:
+        from safelane.training.runtime.risk_sources import build_source, parse_shield
+
+        source = parse_shield(options.shield).source
+        if source is not None:  # refused before anything is recorded
+            build_source(source, named.highway, options.risk_horizon, named.policy)
+        named = replace(named, shield=options.shield, horizon=options.risk_horizon)
     own = options.policy.replace(":", "-")
     default = Path(options.agent) / "videos" if options.policy == "agent" else Path(f"runs/videos-{own}")
     with claim_run_dir(Path(options.out) if options.out else default, "record", "out") as out:

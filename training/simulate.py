@@ -31,8 +31,18 @@ class SimulateConfig:
     """Width of the traffic-density bins of the summary [vehicles]."""
     highway: HighwayConfig = field(default_factory=HighwayConfig)
     """The simulated highway (its traffic count range is the density range of the summary)."""
+    shield: str = "none"
+    """Runtime shield the policy drives behind: none, handcrafted, SOURCE@TAU or handcrafted+SOURCE@TAU
+    (a predictive shield: SOURCE is persistence, cv, idm, risk:PATH, margin:PATH, oracle:N or
+    module:attribute; docs/agent.md)."""
+    risk_horizon: int = 5
+    """k of a predictive shield's risk source."""
 
     def __post_init__(self) -> None:
+        from safelane.training.runtime.shield_specs import parse_shield
+
+        parse_shield(self.shield)
+        check_range("risk_horizon", self.risk_horizon, at_least=1)
         check_range("episodes", self.episodes, above=0)
         check_range("num_envs", self.num_envs, at_least=1)
         check_range("bin_width", self.bin_width, at_least=1)
@@ -82,10 +92,19 @@ def run_simulate(cfg: SimulateConfig, progress: bool = True) -> SimulateReport:
             bar.update(1)
             bar.set_postfix(collisions=collisions, refresh=False)
 
-        result = run_episodes(policy, cfg.episodes, highway, cfg.num_envs, cfg.seed, on_episode)
+        result = run_episodes(policy, cfg.episodes, highway, cfg.num_envs, cfg.seed, on_episode,
+                              shield=_shield(cfg, policy))
     bins = density_bins(highway.traffic.count_min, highway.traffic.count_max, cfg.bin_width)
     return SimulateReport(cfg, summarise(result.episodes, bins), overall(result.episodes),
                           result.env_steps, result.wall_s)
+
+
+def _shield(cfg: SimulateConfig, policy):
+    """The runtime shield of ``cfg.shield`` for the rollout's environments (None for none)."""
+    from safelane.training.runtime.risk_sources import build_shield, parse_shield
+
+    envs = min(cfg.num_envs, cfg.episodes)
+    return build_shield(parse_shield(cfg.shield), cfg.highway, envs, cfg.risk_horizon, policy, cfg.seed)
 
 
 def format_table(report: SimulateReport) -> str:
@@ -106,6 +125,9 @@ def format_table(report: SimulateReport) -> str:
         )
     causes = ", ".join(f"{k} {v}" for k, v in report.overall.collision_causes.items() if v) or "none"
     rows.append(f"collision causes: {causes}; responsible = the ego's fault by RSS (docs/simulator.md)")
+    if report.config.shield != "none":
+        rows.append(f"shield {report.config.shield}: {report.overall.overrides_per_episode:.2f} actions "
+                    "replaced per episode")
     rate = report.env_steps / max(report.wall_s, 1e-9)
     c = report.config
     traffic = c.highway.traffic

@@ -95,6 +95,7 @@ COMMAND = Command(
     aliases={"--checkpoint-every": "checkpoint_every_steps",
              "--dynamic-penalty": "penalties.dynamic_penalty", "--learned-signal": "learned.signal",
              "--risk-threshold": "learned.risk_threshold", "--risk-penalty": "learned.risk_penalty",
+             "--oracle-horizon": "learned.horizon",
              "--cost-limit": "lagrangian.cost_limit"},
     shortcuts={"--traffic": traffic_range("highway.traffic")},
 )

@@ -129,7 +129,23 @@ class DDQNConfig:
 
 
 SIGNALS = ("point", "risk")
-"""What flags a step: the point prediction's rule margin, or the risk head's probability."""
+"""Learned signals from a predictor (besides ``oracle:N``)."""
+MAX_SIGNAL_SAMPLES = 4096
+"""Most oracle samples of the ``oracle:N`` signal."""
+ORACLE_SIGNAL_THRESHOLD = 0.3
+"""Flag threshold of the ``oracle:N`` signal when none is given."""
+
+
+def oracle_samples(signal: str) -> int | None:
+    """N of an ``oracle:N`` signal, else None.
+
+    >>> oracle_samples("oracle:16"), oracle_samples("risk"), oracle_samples("oracle:0")
+    (16, None, None)
+    """
+    prefix, _, value = str(signal).partition(":")
+    if prefix != "oracle" or not value.isdigit() or not 1 <= int(value) <= MAX_SIGNAL_SAMPLES:
+        return None
+    return int(value)
 
 
 RISK_PENALTIES = ("flat", "proportional")
@@ -140,19 +156,24 @@ RISK_PENALTIES = ("flat", "proportional")
 class LearnedSafetyConfig:
     """What the learned module flags and how it penalizes."""
 
-    signal: Literal["point", "risk"] = "point"
+    signal: str = "point"
     """point: the static rule fails in some predicted state (the paper's); risk: the risk head's
-    ``P(violation within k)`` is at or above risk_threshold (needs a ``fit-rnn --risk-head`` predictor)."""
+    ``P(violation within k)`` is at or above risk_threshold (needs a ``fit-rnn --risk-head`` predictor);
+    oracle:N: the simulator oracle's probability with N samples instead of a predictor (the ceiling of
+    the mechanism: a perfect predictor; its threshold is risk_threshold, 0.3 if none)."""
     risk_threshold: float | None = None
-    """With signal risk: the flag threshold; none means the one the predictor records (chosen at fit time
-    on the validation split for ``fit-rnn --risk-precision``)."""
+    """With signal risk or oracle:N: the flag threshold; none means the one the predictor records (chosen
+    at fit time on the validation split for ``fit-rnn --risk-precision``), or 0.3 for the oracle."""
     risk_penalty: Literal["flat", "proportional"] = "flat"
     """With signal risk: a flagged step's penalty is R_dynamic (flat) or R_dynamic times
     ``P(violation within k)`` (proportional)."""
+    horizon: int = 5
+    """With signal oracle:N: k, the steps the oracle's copies look ahead (a predictor brings its own)."""
 
     def __post_init__(self) -> None:
-        if self.signal not in SIGNALS:
-            raise ConfigError(f"learned signal must be one of {', '.join(SIGNALS)}, got {self.signal!r}")
+        if self.signal not in SIGNALS and oracle_samples(self.signal) is None:
+            raise ConfigError(f"learned signal must be one of {', '.join(SIGNALS)} or oracle:N "
+                              f"(N samples in 1..{MAX_SIGNAL_SAMPLES}), got {self.signal!r}")
         if self.risk_penalty not in RISK_PENALTIES:
             raise ConfigError(f"risk_penalty must be one of {', '.join(RISK_PENALTIES)}, "
                               f"got {self.risk_penalty!r}")
@@ -160,6 +181,11 @@ class LearnedSafetyConfig:
             check_range("risk_threshold", self.risk_threshold, at_least=0.0, at_most=1.0)
         if self.signal == "point" and (self.risk_threshold is not None or self.risk_penalty != "flat"):
             raise ConfigError("risk_threshold and risk_penalty are only used with learned signal 'risk'")
+        if self.horizon != 5 and oracle_samples(self.signal) is None:
+            raise ConfigError("horizon is only used with learned signal oracle:N (a predictor has its own)")
+        check_range("horizon", self.horizon, at_least=1)
+        if self.risk_penalty != "flat" and self.signal != "risk":
+            raise ConfigError("risk_penalty proportional is only used with learned signal 'risk'")
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,8 @@ from safelane.rl.highway.sim import HighwaySim
 
 ORACLE_STREAM = 0x0AC1E
 """Random-stream number of the oracle's copies (independent of the simulator's and the agents')."""
+MAX_CACHED_SIMS = 8
+"""Simulators of distinct sizes the oracle keeps for its copies (each is loaded anew every call)."""
 
 
 @dataclass(frozen=True)
@@ -44,10 +46,18 @@ class OracleEstimate:
     """Mean future indicators ``E[s_{t+j}]`` over the same copies, ``(E, k, 20)``."""
     survivors: np.ndarray
     """Copies whose episode lasted to step ``k`` (the conditioning event), ``(E,)``."""
+    p_any: np.ndarray
+    """``P(violation or collision within k)`` over all copies (no conditioning: what a shield needs),
+    ``(E,)``."""
+    p_collision: np.ndarray
+    """``P(collision within k)`` over all copies, ``(E,)``."""
 
 
 class Oracle:
     """Roll ``samples`` copies of environments forward with a behaviour policy.
+
+    A policy with ``for_rows(envs)`` (one agent per environment, as in lockstep training) is bound to
+    the environment of each copy: ``policy.for_rows(envs_of_copies).act(obs, states)``.
 
     Args:
         policy: the behaviour policy (as collected: greedy for a trained agent).
@@ -89,9 +99,11 @@ class Oracle:
         future = np.zeros((E * N, k, STATE_DIM))
         ended = np.zeros(E * N, dtype=bool)
         ended_before_k = np.zeros(E * N, dtype=bool)
+        collided = np.zeros(E * N, dtype=bool)
         obs, states = copies.current()
+        policy = self.policy.for_rows(np.repeat(envs, N)) if hasattr(self.policy, "for_rows") else self.policy
         for j in range(k):
-            actions = self._behaviour(obs, states, rng)
+            actions = behave(policy, obs, states, self.epsilon, rng, self.shield).executed
             if j == 0 and first_actions is not None:
                 actions = np.repeat(np.asarray(first_actions, dtype=np.int64), N)
             r = copies.step(actions)
@@ -102,23 +114,22 @@ class Oracle:
             viol[live, j] = static_violation(next_states[live], sim.config)
             future[ended, j] = future[ended, j - 1]
             viol[ended, j] = viol[ended, j - 1]
+            collided |= live & r.collisions
             if j < k - 1:
                 ended_before_k |= live & stop
             ended |= stop
             obs, states = r.obs, r.states
         return _summarize(viol.reshape(E, N, k), future.reshape(E, N, k, STATE_DIM),
-                          ~ended_before_k.reshape(E, N))
-
-    def _behaviour(self, obs: np.ndarray, states: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return behave(self.policy, obs, states, self.epsilon, rng, self.shield).executed
+                          ~ended_before_k.reshape(E, N), collided.reshape(E, N))
 
     def _copies(self, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray) -> HighwaySim:
         """A simulator holding ``samples`` copies of each environment, with fresh random streams."""
         n = len(envs) * self.samples
         copies = self._sims.get(n)
-        if copies is None or copies.config != sim.config:  # keep one: sizes shrink as collection ends
-            self._sims = {n: HighwaySim(n, sim.config, autoreset=True)}
-            copies = self._sims[n]
+        if copies is None or copies.config != sim.config:
+            if len(self._sims) >= MAX_CACHED_SIMS or any(s.config != sim.config for s in self._sims.values()):
+                self._sims = {}  # sizes shrink as a collection ends; a shield asks for a few sizes
+            copies = self._sims[n] = HighwaySim(n, sim.config, autoreset=True)
         state = {name: np.repeat(value[envs], self.samples, axis=0) for name, value in sim.arrays().items()}
         copy_index = np.tile(np.arange(self.samples, dtype=np.uint64), len(envs))
         base = np.repeat(_mix(_mix(np.asarray(keys, np.uint64) ^ np.uint64(self.seed))
@@ -128,14 +139,19 @@ class Oracle:
         return copies
 
 
-def _summarize(viol: np.ndarray, future: np.ndarray, survived: np.ndarray) -> OracleEstimate:
-    """Average over the surviving copies, or over all of them where none survived."""
+def _summarize(viol: np.ndarray, future: np.ndarray, survived: np.ndarray, collided: np.ndarray
+               ) -> OracleEstimate:
+    """Average over the surviving copies, or over all of them where none survived.
+
+    ``p_any`` and ``p_collision`` average over all copies.
+    """
     weight = np.where(survived.any(axis=1, keepdims=True), survived, True).astype(np.float64)
     weight /= weight.sum(axis=1, keepdims=True)
     p_at = np.einsum("en,enk->ek", weight, viol)
     p_within = np.einsum("en,en->e", weight, viol.any(axis=2))
     mean_future = np.einsum("en,enkd->ekd", weight, future)
-    return OracleEstimate(p_at, p_within, mean_future, survived.sum(axis=1))
+    p_any = (viol.any(axis=2) | collided).mean(axis=1)
+    return OracleEstimate(p_at, p_within, mean_future, survived.sum(axis=1), p_any, collided.mean(axis=1))
 
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)

@@ -17,6 +17,10 @@ class GreedyQPolicy:
 
     def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
         """argmax_a Q(obs, a)."""
+        return self.q(obs).argmax(axis=1)
+
+    def q(self, obs: np.ndarray) -> np.ndarray:
+        """Q-values ``(n, 8)`` of observations ``(n, 20)`` (a predictive shield breaks ties by them)."""
         from safelane.rl.agent.qnet import q_values  # numba's kernels load only when an agent acts
 
-        return q_values(self.theta, obs[None])[0].argmax(axis=1)
+        return q_values(self.theta, obs[None])[0]

@@ -90,6 +90,8 @@ class QuotaRollout:
         n = self.num_envs
         self.quota = np.full(n, episodes // n) + (np.arange(n) < episodes % n)
         self.obs, self.states = self.sim.reset(seeds=[seed + b for b in range(n)])
+        if hasattr(shield, "attach"):  # a predictive shield keys the oracle's streams by episode
+            shield.attach(self.sim, np.arange(n, dtype=np.int64) + seed)
 
     @property
     def running(self) -> bool:
@@ -107,5 +109,7 @@ class QuotaRollout:
         ended = r.terminations | r.truncations
         counted = np.flatnonzero(ended & (self.quota > 0))
         self.quota[counted] -= 1
+        if self.shield is not None:
+            self.shield.episode_start(ended)
         self.obs, self.states = r.obs, r.states
         return Outcome(r, n_traffic, ended, counted)

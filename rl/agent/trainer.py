@@ -78,6 +78,9 @@ class DDQNTrainer:
         self.collision = RingBuffer(n, ddqn.collision_buffer_size)
         self.sim = HighwaySim(n, highway)
         self.obs, self.states = self.sim.reset(seeds=[s.seed for s in specs])
+        for m, _ in self.modules:  # modules that look at the simulator (the oracle signal)
+            if hasattr(m, "attach"):
+                m.attach(self.sim, np.array([s.seed for s in specs], dtype=np.int64), self.agents)
         self.counters = {name: np.zeros(n, dtype=np.int64) for name in
                          ("episodes_done", "env_steps", "length", "next_eval", "loss_count")}
         self.sums = {"reward": np.zeros(n), "loss": np.zeros(n), "cost": np.zeros(n)}

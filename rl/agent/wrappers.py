@@ -8,6 +8,9 @@ wrapper can do: the learner records the action it chose, so an overridden step r
 ``-penalty`` (the trainer stores that pair as a ``-R`` sample), and a step whose next state breaks
 the module's rule (or collides) returns at most ``-penalty`` too. ``penalty=None`` only shields.
 
+A :class:`~safelane.rl.agent.predictive_shield.PredictiveShield` works here too (any risk source; the
+oracle clones the env's own simulator).
+
 ``info`` gains ``override`` (the action was replaced), ``policy_action`` (what the learner chose),
 ``shield_margin_m`` (the rule margin of the chosen action's predicted outcome) and
 ``shield_violation`` (the module's post-action verdict).
@@ -26,7 +29,7 @@ from .config import SafetyConfig
 from .safety import HandcraftedSafety, SafetyModule
 
 
-class SafetyShield(gym.Wrapper):
+class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Shield ``safelane/Highway-v0`` (the single env) with a safety module.
 
     Args:
@@ -38,6 +41,7 @@ class SafetyShield(gym.Wrapper):
 
     def __init__(self, env: gym.Env, module: SafetyModule | None = None,
                  penalty: float | None = SafetyConfig().handcraft_penalty) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, module=module, penalty=penalty)
         super().__init__(env)
         config = getattr(env.unwrapped, "config", None)
         if module is None and config is None:
@@ -55,6 +59,8 @@ class SafetyShield(gym.Wrapper):
         obs, info = self.env.reset(**kwargs)
         self._state = np.asarray(info["state"], dtype=np.float64)[None]
         self.module.episode_start(np.ones(1, dtype=bool))
+        if hasattr(self.module, "attach") and hasattr(self.env.unwrapped, "sim"):  # a predictive shield
+            self.module.attach(self.env.unwrapped.sim, np.zeros(1, dtype=np.int64))
         return obs, info
 
     def step(self, action):

@@ -176,6 +176,11 @@ class HighwayEnv(gym.Env):
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
         self._seeded = False
 
+    @property
+    def sim(self) -> HighwaySim:
+        """The one-environment simulator behind this env (the oracle clones it; step the env, not it)."""
+        return self._sim
+
     def get_action_meanings(self) -> list[str]:
         """The name of each action, by index (as Atari envs name theirs): ``ACTION_NAMES``."""
         return list(ACTION_NAMES)

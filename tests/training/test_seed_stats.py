@@ -11,6 +11,7 @@ from safelane.training.reports.seed_stats import (
     normalized_auc,
     paired_effect,
     paired_sd,
+    paired_t,
     power,
     seeds_for_power,
     verdict,
@@ -78,3 +79,36 @@ def test_learning_speed_measures():
     curves = np.array([[-100.0, -50.0, 0.0], [-100.0, -100.0, -60.0]])
     assert normalized_auc(curves, -100.0, 0.0).tolist() == pytest.approx([0.5, 40 / 300])
     assert episodes_to_threshold(curves, np.array([100, 200, 300]), -55.0).tolist() == [200.0, np.inf]
+
+
+@pytest.mark.parametrize("seeds", [2, 4, 8, 16])
+def test_the_paired_t_interval_has_its_stated_coverage_at_few_seeds(seeds):
+    """Simulated paired experiments with a known mean difference: the 95 % interval holds it ~95 % of the
+    time at every n (a percentile bootstrap over 4 seeds holds it far less often)."""
+    rng = np.random.default_rng(seeds)
+    trials, truth = 4000, 0.3
+    covered = 0
+    for _ in range(trials):
+        base = rng.normal(1.0, 1.0, seeds)                    # per-seed variance, shared by the pair
+        other = base + truth + rng.normal(0.0, 0.5, seeds)    # the paired difference ~ N(0.3, 0.5^2)
+        lo, hi = paired_t(other, base).ci95
+        covered += lo <= truth <= hi
+    assert abs(covered / trials - 0.95) < 0.015, covered / trials
+
+
+def test_the_percentile_bootstrap_undercovers_at_four_seeds_where_the_t_interval_does_not():
+    rng = np.random.default_rng(7)
+    boot = t = 0
+    for _ in range(400):
+        base = rng.normal(1.0, 1.0, 4)
+        other = base + 0.3 + rng.normal(0.0, 0.5, 4)
+        lo, hi = paired_effect(other[:, None], base[:, None], n_boot=500).difference_ci95
+        boot += lo <= 0.3 <= hi
+        lo, hi = paired_t(other, base).ci95
+        t += lo <= 0.3 <= hi
+    assert boot / 400 < 0.90 < 0.93 < t / 400
+
+
+def test_one_seed_decides_nothing():
+    d = paired_t(np.array([0.1]), np.array([0.2]))
+    assert d.verdict == "undecided" and np.isnan(d.ci95[0])

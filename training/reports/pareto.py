@@ -62,8 +62,13 @@ class Point:
 
 
 def family_of(policy: str) -> str:
-    """``handcrafted/seed3`` -> ``handcrafted``; ``rule`` -> ``rule``."""
-    return policy.split("/", 1)[0]
+    """``handcrafted/seed3`` -> ``handcrafted``; ``rule`` -> ``rule``; a named shield stays with it.
+
+    >>> family_of("handcrafted/seed3 [handcrafted+oracle:16@0.3]")
+    'handcrafted [handcrafted+oracle:16@0.3]'
+    """
+    name, bracket, shield = policy.partition(" [")
+    return name.split("/", 1)[0] + (f" [{shield}" if bracket else "")
 
 
 def pareto_points(rows: list[EvaluationRow]) -> list[Point]:
@@ -272,7 +277,9 @@ def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
                        color=colors[f], alpha=0.25, s=12)
             x, y = pooled.values["collision_rate"], pooled.values[objective]
             (xlo, xhi), (ylo, yhi) = pooled.intervals["collision_rate"], pooled.intervals[objective]
-            ax.errorbar([x], [y], xerr=[[x - xlo], [xhi - x]], yerr=[[y - ylo], [yhi - y]], fmt="o",
+            # a bootstrap bound can sit a rounding error past the estimate (identical resamples)
+            ax.errorbar([x], [y], xerr=[[max(x - xlo, 0)], [max(xhi - x, 0)]],
+                        yerr=[[max(y - ylo, 0)], [max(yhi - y, 0)]], fmt="o",
                         color=colors[f], capsize=3, label=f)
             ax.scatter([pooled.values["responsible_rate"]], [y], facecolors="none", edgecolors=colors[f],
                        s=40)

@@ -270,3 +270,57 @@ def fit_losses(metrics_csv: Path, path: Path) -> Path | None:
     legend_outside(ax, ncol=1)
     ax.set_title("Predictor fit")
     return save_figure(fig, path)
+
+
+def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
+    """Collisions avoided per 1,000 episodes against the source's AUPRC, one point per shield.
+
+    ``lines`` are :class:`~safelane.training.reports.shields.ShieldLine` of one τ; both axes carry their
+    95 % t-intervals over agents (a point without open-loop scores is left out).
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    scored = [ln for ln in lines if "auprc" in ln.open_loop]
+    for ln in sorted(scored, key=lambda ln: ln.open_loop["auprc"].mean):
+        x, y = ln.open_loop["auprc"], ln.avoided_per_1000
+        xerr, yerr = (_error_bar(d) if agents > 1 else None for d in (x, y))
+        ax.errorbar([x.mean], [y.mean], xerr=xerr, yerr=yerr, fmt="o", capsize=3, label=ln.source)
+    ax.axhline(0.0, color="grey", linewidth=0.8, linestyle="--")
+    ax.set_xlabel("AUPRC of violation within k on the visited states")
+    ax.set_ylabel(f"collisions avoided per 1,000 episodes\n(vs {base})")
+    tau = {ln.threshold for ln in scored}
+    ax.set_title(f"What prediction buys behind the shield (τ = {', '.join(f'{t:g}' for t in tau)}; "
+                 f"{agents} agents, 95 % t-intervals)", fontsize=9)
+    legend_outside(ax)
+    save_figure(fig, path)
+
+
+def _error_bar(d) -> list[list[float]] | None:
+    """The ``[[below], [above]]`` error bar of a difference's interval (None where it is undefined)."""
+    lo, hi = d.ci95
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return None
+    return [[max(d.mean - lo, 0.0)], [max(hi - d.mean, 0.0)]]
+
+
+def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: str) -> None:
+    """Each source's safety-speed front over τ: collisions per 1,000 episodes against mean speed."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    by_source: dict[str, list] = defaultdict(list)
+    for ln in lines:
+        by_source[ln.source].append(ln)
+    for source, own in sorted(by_source.items(), key=lambda kv: str(kv[0])):
+        own = sorted(own, key=lambda ln: ln.threshold)
+        speeds = [ln.values["mean_speed_mps"] for ln in own]
+        rates = [ln.values["collision_rate"] * 1000 for ln in own]
+        ax.plot(speeds, rates, marker="o", markersize=4, label=str(source))
+        for ln, x, y in zip(own, speeds, rates, strict=True):
+            ax.annotate(f"τ={ln.threshold:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    ax.plot([base_values["mean_speed_mps"]], [base_values["collision_rate"] * 1000], marker="*",
+            markersize=12, color="black", linestyle="none", label=f"{base} (base)")
+    ax.set_xlabel("mean speed (m/s)")
+    ax.set_ylabel("collisions per 1,000 episodes")
+    ax.set_title("Safety-speed front of each risk source over τ (means over agents)", fontsize=9)
+    legend_outside(ax)
+    save_figure(fig, path)

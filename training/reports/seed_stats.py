@@ -188,3 +188,62 @@ def stratified_interval(values: np.ndarray, statistic, n_boot: int = N_BOOTSTRAP
     stats = np.array([statistic(values[rng.integers(0, n, size=(n, strata)), cols]) for _ in range(n_boot)])
     lo, hi = np.quantile(stats, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2])
     return float(lo), float(hi)
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Paired per-seed differences ``a - b`` summarized with a t-interval (correct coverage at few seeds)."""
+
+    mean: float
+    """Mean over seeds of ``a_i - b_i``."""
+    ci95: tuple[float, float]
+    """Student-t 95 % interval of that mean (n - 1 degrees of freedom); NaN with one seed."""
+    base: float
+    """Mean of ``b`` over seeds."""
+    seeds: int
+    """Pairs."""
+    verdict: str
+    """``lower``, ``higher`` or ``tie`` (:func:`verdict`); ``undecided`` with fewer than 2 seeds."""
+
+    @property
+    def relative(self) -> float:
+        """``mean / base`` (-0.3: a is 30 % below b); NaN when b is 0."""
+        return self.mean / self.base if self.base else math.nan
+
+    @property
+    def relative_ci95(self) -> tuple[float, float]:
+        """The interval divided by ``base`` (the baseline's mean taken as known)."""
+        if not self.base:
+            return (math.nan, math.nan)
+        return (self.ci95[0] / self.base, self.ci95[1] / self.base)
+
+    def to_dict(self) -> dict:
+        """JSON form."""
+        return {"mean": self.mean, "ci95": list(self.ci95), "base": self.base, "seeds": self.seeds,
+                "verdict": self.verdict, "relative": self.relative, "relative_ci95": list(self.relative_ci95)}
+
+
+def paired_t(a: np.ndarray, b: np.ndarray) -> PairedDifference:
+    """The paired t-interval of ``mean(a - b)`` over seeds ``(seeds,)``.
+
+    A percentile bootstrap over few seeds has few distinct resamples and undercovers; the t-interval
+    has its stated coverage for normal differences at any n (``tests/training/test_seed_stats.py``
+    checks it by simulation at 2, 4, 8 and 16 seeds).
+
+    >>> d = paired_t(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.0, 0.0]))
+    >>> round(d.mean, 3), [round(x, 3) for x in d.ci95], d.verdict
+    (2.0, [-0.484, 4.484], 'tie')
+    """
+    from scipy.stats import t
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"need two (seeds,) arrays of one shape, got {a.shape} and {b.shape}")
+    d = a - b
+    n, mean = len(d), float(d.mean()) if len(d) else math.nan
+    if n < 2:
+        base = float(b.mean()) if n else math.nan
+        return PairedDifference(mean, (math.nan, math.nan), base, n, "undecided")
+    half = float(t.ppf(0.5 + CONFIDENCE / 2, n - 1) * d.std(ddof=1) / math.sqrt(n))
+    lo, hi = mean - half, mean + half
+    return PairedDifference(mean, (lo, hi), float(b.mean()), n, verdict(lo, hi))

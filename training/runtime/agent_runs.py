@@ -34,6 +34,7 @@ from safelane.rl.agent.config import (
     LagrangianConfig,
     LearnedSafetyConfig,
     SafetyConfig,
+    oracle_samples,
 )
 from safelane.rl.highway.config import HighwayConfig
 from safelane.training.runtime.checkpoint import (
@@ -133,12 +134,22 @@ class TrainAgentConfig:
     safety_module_sha256: str | None = None
     """Its expected sha256 (none: any); the loaded source's is recorded, and a resume with another source
     is refused."""
+    shield: str | None = None
+    """A predictive shield during training, ``SOURCE@TAU`` (e.g. ``oracle:16@0.3``, ``risk:PATH@0.5``;
+    docs/agent.md): after the handcrafted module of the shielded variants, an action whose risk is at or
+    above τ is replaced by the allowed one of least risk and stored as a ``-R_handcraft`` sample, as the
+    handcrafted module's are (Algorithm 1). Greedy evaluations keep the handcrafted shield only."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
             raise ConfigError(f"unknown safety variant {self.safety!r} (choose {', '.join(VARIANTS)})")
-        if self.safety == "both" and self.predictor is None:
-            raise ConfigError("safety 'both' needs predictor (a fit-rnn predictor.safetensors)")
+        oracle = oracle_samples(self.learned.signal) is not None
+        if self.safety == "both" and self.predictor is None and not oracle:
+            raise ConfigError("safety 'both' needs predictor (a fit-rnn predictor.safetensors), or learned "
+                              "signal oracle:N")
+        if oracle and self.predictor is not None:
+            raise ConfigError(f"learned signal {self.learned.signal} needs no predictor (the simulator "
+                              "oracle replaces it)")
         if self.safety != "both" and self.predictor is not None:
             raise ConfigError(f"predictor is only used with safety 'both' (not {self.safety!r})")
         if self.safety != "both" and self.learned != LearnedSafetyConfig():
@@ -146,6 +157,17 @@ class TrainAgentConfig:
         if self.safety != "lagrangian" and self.lagrangian != LagrangianConfig():
             raise ConfigError("the cost limit and PID gains are only used with safety 'lagrangian' "
                               f"(not {self.safety!r})")
+        if self.shield is not None:
+            from safelane.training.runtime.shield_specs import parse_shield
+
+            parsed = parse_shield(self.shield)
+            if parsed.source is None or parsed.handcrafted:
+                raise ConfigError(f"shield {self.shield!r} must be SOURCE@TAU (it stacks on the handcrafted "
+                                  "module)")
+            if self.safety not in SHIELDED_VARIANTS:
+                shielded = " or ".join(SHIELDED_VARIANTS)
+                raise ConfigError(f"a training shield needs a shielded variant ({shielded}), "
+                                  f"not {self.safety!r}")
         if self.safety_module is not None:
             check_object_spec(self.safety_module, "safety module", ())
             if self.safety not in SHIELDED_VARIANTS:
@@ -324,9 +346,19 @@ class NamedPolicy:
     """A policy to evaluate, with its shield and the highway it was trained on."""
 
     name: str
+    """The report's name (``VARIANT/seedN``, ``rule``, ``module:attribute``; `` [SHIELD]`` appended
+    when evaluated behind a named shield)."""
     policy: Policy
+    """The policy."""
     shielded: bool
+    """The handcrafted runtime shield is active (the variant's own shield)."""
     highway: HighwayConfig
+    """The highway it was trained on."""
+    shield: str | None = None
+    """A named runtime shield instead of the variant's own (``none``, ``handcrafted``,
+    ``[handcrafted+]SOURCE@TAU``; :mod:`safelane.training.runtime.risk_sources`)."""
+    horizon: int = 5
+    """k of that shield's risk source."""
 
 
 def load_agents(run_dir: Path) -> list[NamedPolicy]:

@@ -24,7 +24,7 @@ from safelane.core.options import OPTIONS_FILE
 from safelane.core.progress import progress_bar
 from safelane.core.records import parse_record
 from safelane.core.rundirs import claim_run_dir
-from safelane.rl.agent.config import EpisodeLog, EvalLog
+from safelane.rl.agent.config import ORACLE_SIGNAL_THRESHOLD, EpisodeLog, EvalLog, oracle_samples
 from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.training.reports.plots import constraint_curves, learning_curve, training_curves
 from safelane.training.runtime.agent_runs import (
@@ -203,13 +203,20 @@ def extra_modules(cfg: TrainAgentConfig) -> tuple[dict[str, list] | None, TrainA
     ``safety_module``; a digest that differs from one the config asks for is refused.
     """
     modules: dict[str, list] = {}
-    if cfg.safety == "both":
+    if cfg.safety == "both" and oracle_samples(cfg.learned.signal) is not None:
+        modules["both"] = [oracle_signal(cfg)]
+    elif cfg.safety == "both":
         from safelane.training.runtime.learned_safety import load_learned_safety
 
         learned = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty,
                                       cfg.num_seeds, cfg.learned)
         cfg = _recorded(cfg, "predictor", learned.predictor.sha256)
         modules["both"] = [learned]
+    if cfg.shield is not None:
+        from safelane.training.runtime.risk_sources import training_shield
+
+        shield = training_shield(cfg.shield, cfg.highway, cfg.num_seeds, cfg.penalties.handcraft_penalty)
+        modules.setdefault(cfg.safety, []).append(shield)
     if cfg.safety_module is not None:
         from safelane.training.runtime.user_code import user_safety_module
 
@@ -217,6 +224,18 @@ def extra_modules(cfg: TrainAgentConfig) -> tuple[dict[str, list] | None, TrainA
         cfg = _recorded(cfg, "safety_module", user.sha256)
         modules.setdefault(cfg.safety, []).append(user)
     return modules or None, cfg
+
+
+def oracle_signal(cfg: TrainAgentConfig):
+    """The learned module of ``--learned-signal oracle:N`` (the simulator oracle as a perfect predictor)."""
+    from safelane.rl.agent.oracle_signal import OracleSignal
+    from safelane.rl.agent.safety import HandcraftedSafety
+
+    learned = cfg.learned
+    threshold = ORACLE_SIGNAL_THRESHOLD if learned.risk_threshold is None else learned.risk_threshold
+    return OracleSignal(oracle_samples(learned.signal), learned.horizon, threshold,
+                        cfg.penalties.dynamic_penalty, cfg.num_seeds, HandcraftedSafety(cfg.highway, 0.0),
+                        seed=cfg.seed)
 
 
 def _recorded(cfg: TrainAgentConfig, what: str, digest: str | None) -> TrainAgentConfig:

@@ -13,6 +13,7 @@ from safelane.core.fileio import write_text_atomic
 from safelane.core.progress import progress_bar
 from safelane.rl.agent.evaluation import EpisodeRecord, overall, run_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
+from safelane.rl.highway.config import HighwayConfig
 from safelane.training.reports.pareto import write_pareto
 from safelane.training.reports.plots import collision_bars
 from safelane.training.runtime.agent_runs import NamedPolicy
@@ -52,7 +53,8 @@ def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = 
     rows = []
     for (p, n), records in merged.items():
         named = policies[p]
-        rows.append(EvaluationRow.from_stats(named.name, n, named.shielded, overall(records)))
+        shielded = named.shielded if named.shield is None else named.shield != "none"
+        rows.append(EvaluationRow.from_stats(named.name, n, shielded, overall(records)))
     return rows
 
 
@@ -81,9 +83,18 @@ def evaluate_shard(ev: _Evaluator, task: EvalTask) -> list[EpisodeRecord]:
     named = ev.policies[task.policy]
     n = task.traffic
     highway = replace(named.highway, traffic=replace(named.highway.traffic, count_min=n, count_max=n))
-    shield = HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    shield = runtime_shield(named, highway, min(ev.num_envs, task.shard.episodes), task.shard.seed)
     return run_episodes(named.policy, task.shard.episodes, highway, ev.num_envs, task.shard.seed,
                         on_episode=ev.on_episode, shield=shield).episodes
+
+
+def runtime_shield(named: NamedPolicy, highway: HighwayConfig, num_envs: int, seed: int):
+    """The policy's runtime shield: the named one, else the handcrafted shield of a shielded variant."""
+    if named.shield is None:
+        return HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
+    from safelane.training.runtime.risk_sources import build_shield, parse_shield
+
+    return build_shield(parse_shield(named.shield), highway, num_envs, named.horizon, named.policy, seed)
 
 
 def write_report(rows: list[EvaluationRow], out_dir: Path, cfg: EvaluateConfig) -> None:

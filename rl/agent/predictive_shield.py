@@ -1,0 +1,171 @@
+"""The runtime predictive shield: a pre-action safety module driven by a risk source (docs/agent.md).
+
+Each step the risk of the action about to be executed is scored (one batched call for every
+environment). Where it is at or above the threshold τ, every allowed action is scored (one batched
+call for the flagged environments) and the one of lowest risk is executed instead, ties broken by the
+agent's preference (its Q-values; without them the action about to be executed, then the lowest
+index). Stacked on a base module (the handcrafted shield), the base checks first, the predictive
+check scores the base's choice, and "allowed" means an action the base would let through; alone,
+every action is allowed.
+
+The shield keeps the last h states and executed actions of every environment (a predictor's window)
+and, attached to the simulator of the rollout, each environment's episode key and step (the oracle's
+streams), so it is one module for ``evaluate``, ``record``, ``simulate``, training and the gymnasium
+wrapper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from safelane.core.checks import check_range
+from safelane.core.definitions import N_ACTIONS
+from safelane.rl.agent.agents_policy import AgentsPolicy
+from safelane.rl.agent.risk import History, OracleRisk, RiskQuery, RiskSource, all_candidates
+from safelane.rl.agent.safety import PreActionVerdict, SafetyModule
+from safelane.rl.highway.observation import normalize_states
+from safelane.rl.highway.sim import HighwaySim
+
+EPISODE_KEY_STRIDE = 1 << 20
+"""Episode key of the oracle's streams: the environment's seed times this, plus its episodes so far
+(as the oracle columns of a collection are keyed)."""
+
+Preference = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""Scores ``(E, 8)`` of every action in physical states ``(E, 20)`` of environments ``rows (E,)``; higher
+is preferred (the agent's Q-values; ``rows`` matters where each environment has its own agent)."""
+
+
+class PredictiveShield:
+    """Replace an action whose predicted risk is at or above ``threshold`` by the allowed one of least risk.
+
+    Args:
+        source: the risk source.
+        threshold: τ in [0, 1].
+        num_envs: environments (one history each).
+        base: the module it stacks on (the handcrafted shield), or None to replace it.
+        preference: the agent's action scores, for ties (None: keep the action about to be executed).
+        penalty: R of a replaced action when the module shields training (0 in evaluation).
+    """
+
+    name = "predictive"
+
+    def __init__(self, source: RiskSource, threshold: float, num_envs: int, base: SafetyModule | None = None,
+                 preference: Preference | None = None, penalty: float = 0.0) -> None:
+        check_range("risk threshold", threshold, at_least=0.0, at_most=1.0)
+        check_range("penalty", penalty, at_least=0.0)
+        self.source, self.threshold, self.base = source, float(threshold), base
+        self.preference, self.penalty = preference, float(penalty)
+        self.history = History(num_envs, int(source.history))
+        self.sim: HighwaySim | None = None
+        self.seeds = np.arange(num_envs, dtype=np.int64)
+        self.episodes = np.zeros(num_envs, dtype=np.int64)
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.last_risk = np.zeros(num_envs)
+        """Risk of the action the base let through, at the last step."""
+        self.last_flagged = np.zeros(num_envs, dtype=bool)
+        """Where that risk was at or above the threshold."""
+        self.flagged = 0
+        """Steps flagged since the shield was made (all environments)."""
+
+    def attach(self, sim: HighwaySim, seeds: np.ndarray, agents=None) -> None:
+        """Run beside ``sim``, whose environment ``b`` was first seeded ``seeds[b]``.
+
+        With ``agents`` (the ``AgentBatch`` of lockstep training, environment ``e`` driven by agent ``e``),
+        an oracle source's copies roll each agent's current greedy policy, and ties are broken by its
+        Q-values (a shield with the handcrafted base, whose config normalizes the observations).
+        """
+        self.sim, self.seeds = sim, np.asarray(seeds, dtype=np.int64)
+        if agents is None:
+            return
+        policy = AgentsPolicy(agents)
+        if isinstance(self.source, OracleRisk):
+            self.source.oracle.policy = policy
+        config = getattr(self.base, "config", None)
+        if self.preference is None and config is not None:
+            self.preference = lambda states, rows: policy.q(normalize_states(states, config), rows)
+
+    def pre_action(self, states: np.ndarray, actions: np.ndarray) -> PreActionVerdict:
+        """The base's verdict, then the predictive check of what it lets through."""
+        actions = np.asarray(actions, dtype=np.int64)
+        self.history.push_state(states)
+        executed, margin = actions, np.full(len(actions), np.nan)
+        if self.base is not None:
+            base = self.base.pre_action(states, actions)
+            executed, margin = np.where(base.unsafe, base.replacement, actions), base.margin_m
+        query = self.query()
+        risk = np.asarray(self.source.risk(query, executed[:, None]), dtype=np.float64)[:, 0]
+        flagged = risk >= self.threshold
+        final = executed.copy()
+        if flagged.any():
+            rows = np.flatnonzero(flagged)
+            final[rows] = self._least_risk(rows, np.asarray(states)[rows], executed[rows], query)
+        self.history.set_action(final)
+        self.steps += 1
+        self.last_risk, self.last_flagged = risk, flagged
+        self.flagged += int(flagged.sum())
+        return PreActionVerdict(final != actions, final, margin)
+
+    def query(self) -> RiskQuery:
+        """What the source may look at now, for every environment."""
+        keys = self.seeds * EPISODE_KEY_STRIDE + self.episodes
+        return RiskQuery(self.history.states, self.history.actions, self.sim,
+                         np.arange(len(self.steps)), keys, self.steps.copy())
+
+    def _least_risk(self, rows: np.ndarray, states: np.ndarray, executed: np.ndarray, query: RiskQuery
+                    ) -> np.ndarray:
+        """The allowed action of least risk for each flagged environment ``rows``."""
+        n = len(states)
+        risk = np.asarray(self.source.risk(_subset(query, rows), all_candidates(n)), dtype=np.float64)
+        risk = np.where(self._allowed(states), np.round(risk, 12), np.inf)
+        if self.preference is not None:
+            pref = np.asarray(self.preference(states, rows), dtype=np.float64)
+        else:  # keep the action about to be executed where it ties, then the lowest index
+            pref = -np.arange(N_ACTIONS, dtype=np.float64)[None].repeat(n, axis=0)
+            pref[np.arange(n), executed] = np.inf
+        order = np.lexsort((-pref, risk), axis=1)  # least risk first, ties by preference
+        return order[:, 0].astype(np.int64)
+
+    def _allowed(self, states: np.ndarray) -> np.ndarray:
+        """``(n, 8)``: the actions the base lets through (all without a base)."""
+        n = len(states)
+        if self.base is None:
+            return np.ones((n, N_ACTIONS), dtype=bool)
+        verdict = self.base.pre_action(np.repeat(states, N_ACTIONS, axis=0),
+                                       np.tile(np.arange(N_ACTIONS, dtype=np.int64), n))
+        return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
+
+    def post_action(self, states, actions, next_states, collisions) -> None:
+        """The shield acts before the step only."""
+        return None
+
+    def episode_start(self, mask: np.ndarray) -> None:
+        """Environments in ``mask`` start a new episode (empty history, next episode key)."""
+        mask = np.asarray(mask, dtype=bool)
+        self.history.reset(mask)
+        self.episodes += mask
+        self.steps[mask] = 0
+        if self.base is not None:
+            self.base.episode_start(mask)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The histories and episode counters (for a checkpoint)."""
+        h = self.history
+        return {"states": h.states.copy(), "actions": h.actions.copy(), "filled": h.filled.copy(),
+                "episodes": self.episodes.copy(), "steps": self.steps.copy()}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`arrays` output."""
+        h = self.history
+        for target, key in ((h.states, "states"), (h.actions, "actions"), (h.filled, "filled"),
+                            (self.episodes, "episodes"), (self.steps, "steps")):
+            target[...] = arrays[key]
+
+
+def _subset(query: RiskQuery, rows: np.ndarray) -> RiskQuery:
+    """The query of environments ``rows`` only."""
+    return RiskQuery(query.states[rows], query.actions[rows], query.sim,
+                     None if query.envs is None else query.envs[rows],
+                     None if query.keys is None else query.keys[rows],
+                     None if query.steps is None else query.steps[rows])

@@ -1,0 +1,184 @@
+"""``shield-report``: what each risk source buys behind the shield, from persistence to the oracle.
+
+Every agent of the given train-agent runs drives the same evaluation episodes behind the base shield
+and behind the predictive shield of every source at every τ (stacked on the handcrafted shield unless
+the base is ``none``). The report pairs each shield with the base by agent (the training variance
+cancels), scores each source open loop on the states the base shield visits, and draws the
+dose-response curve: collisions avoided against the source's AUPRC (docs/agent.md, "The predictive
+shield"; :mod:`safelane.training.reports.shields`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safelane.core.errors import ConfigError
+from safelane.core.fileio import write_text_atomic
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.progress import progress_bar
+from safelane.core.rundirs import claim_run_dir
+from safelane.training.runtime.agent_runs import NamedPolicy, load_agents
+from safelane.training.runtime.backend import BackendConfig
+from safelane.training.stages.configs import EvaluateConfig
+
+
+@dataclass(frozen=True)
+class ShieldReportOptions:
+    """Options of ``safelane shield-report``."""
+
+    agent: tuple[str, ...] = ()
+    """train-agent run directories: every seed in each is one agent of the paired comparison."""
+    source: tuple[str, ...] = ()
+    """Risk sources, one point of the curve each: persistence, cv, idm, risk:PATH (a fit-rnn artifact's
+    risk head), margin:PATH (its point prediction), oracle:N (the simulator oracle, N samples), or
+    module:attribute of your own."""
+    threshold: tuple[float, ...] = (0.3,)
+    """Risk thresholds τ in [0, 1]: every source is evaluated at each; the first is the headline curve's,
+    the others trace each source's safety-speed front. Choose them before looking at these episodes."""
+    base: str = "handcrafted"
+    """The shield every other is compared with: handcrafted (the predictive shields stack on it) or
+    none (they replace it)."""
+    horizon: int = 5
+    """k: every source must estimate a violation within this many steps."""
+    out: str | None = None
+    """Report directory (default AGENT/shields)."""
+    evaluation: EvaluateConfig = flatten(default_factory=lambda: EvaluateConfig(episodes=500))
+    """The evaluation episodes (the same for every shield)."""
+    scale_out: BackendConfig = flatten(default_factory=BackendConfig)
+    """Where the shards run."""
+
+    def __post_init__(self) -> None:
+        from safelane.training.runtime.shield_specs import check_source, parse_shield
+
+        if self.base not in ("handcrafted", "none"):
+            raise ConfigError(f"base must be handcrafted or none, got {self.base!r}")
+        if self.horizon < 1:
+            raise ConfigError(f"horizon must be >= 1, got {self.horizon}")
+        for source in self.source:
+            check_source(source)
+        for spec in self.shields:
+            parse_shield(spec)
+
+    @property
+    def shields(self) -> list[str]:
+        """The base, then every source at every τ."""
+        stack = "handcrafted+" if self.base == "handcrafted" else ""
+        return [self.base] + [f"{stack}{s}@{t:g}" for t in self.threshold for s in self.source]
+
+
+@dataclass(frozen=True)
+class ShieldReportResult:
+    """A written shield report."""
+
+    report: dict[str, Any]
+    """The content of shields.json."""
+    out: str
+    """Its directory."""
+
+
+def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportResult:
+    """Evaluate every shield, score every source on the visited states, write the report."""
+    import json
+
+    if not options.agent:
+        raise ConfigError("agent is required (train-agent run directories)")
+    if not options.source:
+        raise ConfigError("source is required (risk sources: persistence, cv, idm, risk:PATH, "
+                          "margin:PATH, oracle:N or module:attribute)")
+    agents = [p for run in options.agent for p in load_agents(Path(run))]
+    _check_sources(options, agents[0])
+    with claim_run_dir(Path(options.out) if options.out else Path(options.agent[0]) / "shields",
+                       "shield-report", "out") as out:
+        _report_into(out, agents, options, session)
+        write_text_atomic(out / OPTIONS_FILE, dump_config(options))
+        return ShieldReportResult(json.loads((out / "shields.json").read_text()), str(out))
+
+
+def _check_sources(options: ShieldReportOptions, agent: NamedPolicy) -> None:
+    """Build every source once before any work, so a bad one is refused in one line up front."""
+    from safelane.training.runtime.risk_sources import build_source
+
+    for source in options.source:
+        build_source(source, agent.highway, options.horizon, agent.policy)
+
+
+def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOptions, session: Session
+                 ) -> None:
+    from safelane.training.reports.shields import compare_shields, pooled_by_agent, write_shield_report
+    from safelane.training.stages.evaluation import evaluate, write_report
+
+    named = [replace(a, name=f"{a.name} [{s}]", shield=s, horizon=options.horizon)
+             for a in agents for s in options.shields]
+    rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out)
+    write_report(rows, out, options.evaluation)
+    open_loop = visited_scores(agents, options, session.progress)
+    lines = compare_shields(rows, options.base, open_loop)
+    base_rows = list(pooled_by_agent(rows)[options.base].values())
+    base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in base_rows[0]}
+    write_shield_report(lines, out, options.base, base_values, len(agents), options.evaluation.episodes,
+                        options.threshold[0])
+
+
+def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, progress: bool
+                   ) -> dict[str, dict[str, dict[str, float]]]:
+    """``{source: {agent: {"auprc", "brier", "windows", "positives"}}}`` on the base shield's episodes."""
+    from safelane.predictor.metrics import average_precision
+    from safelane.rl.agent.risk_scoring import score_visited
+    from safelane.training.runtime.backend import plan_shards
+    from safelane.training.runtime.risk_sources import build_source, parse_shield
+    from safelane.training.stages.evaluation import runtime_shield
+
+    cfg = options.evaluation
+    per_density = cfg.episodes // len(cfg.traffic)
+    shards = plan_shards(per_density, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
+    bar = progress_bar(len(agents) * len(cfg.traffic) * len(shards), "score sources", "shard",
+                       disable=not progress, leave=False)
+    out: dict[str, dict[str, dict[str, float]]] = {s: {} for s in options.source}
+    for agent in agents:
+        base = replace(agent, shield=parse_shield(options.base).label)
+        scores: dict[str, list[np.ndarray]] = {s: [] for s in options.source}
+        labels: list[np.ndarray] = []
+        for n in cfg.traffic:
+            highway = replace(agent.highway, traffic=replace(agent.highway.traffic, count_min=n, count_max=n))
+            for shard in shards:  # the sources as the shield builds them (the oracle seeded by the shard)
+                sources = [build_source(s, highway, options.horizon, agent.policy, shard.seed)
+                           for s in options.source]
+                envs = min(cfg.num_envs, shard.episodes)
+                visited = score_visited(agent.policy, sources, shard.episodes, highway, cfg.num_envs,
+                                        shard.seed, options.horizon,
+                                        runtime_shield(base, highway, envs, shard.seed))
+                for s, src in zip(options.source, sources, strict=True):
+                    scores[s].append(visited.scores[src.name])
+                labels.append(visited.labels)
+                bar.update(1)
+        y = np.concatenate(labels)
+        for s in options.source:
+            p = np.concatenate(scores[s])
+            out[s][agent.name] = {"auprc": average_precision(y, p) if y.any() else float("nan"),
+                                  "brier": float(np.mean((p - y) ** 2)), "windows": int(len(y)),
+                                  "positives": int(y.sum())}
+    bar.close()
+    return out
+
+
+def render(result: ShieldReportResult, options: ShieldReportOptions) -> str:
+    """shields.md and where the files are."""
+    out = Path(result.out)
+    return (out / "shields.md").read_text() + \
+        f"report: {out}/shields.md, shields.json, curve.png, fronts.png, evaluation.md"
+
+
+COMMAND = Command(
+    config=ShieldReportOptions, run=run_command, render=render,
+    to_json=lambda result: result.report,
+    description="What each risk source buys behind the shield: every agent of the runs drives the same "
+                "evaluation episodes behind the base shield and behind the predictive shield of each "
+                "source at each τ; the report pairs them by agent (t-intervals over agents), scores each "
+                "source's AUPRC and Brier on the visited states, and draws collisions avoided against "
+                "AUPRC (curve.png) and each source's safety-speed front over τ (fronts.png).",
+)
+"""``safelane shield-report``."""
