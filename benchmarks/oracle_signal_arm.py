@@ -65,7 +65,10 @@ def main() -> None:
                 continue
             d = paired_t(a, data[base][e])
             sd = paired_sd(a[:, None], data[base][e][:, None])
-            need = seeds_for_power(abs(d.mean), sd) if d.mean and sd > 0 else math.inf
+            try:
+                need = seeds_for_power(abs(d.mean), sd) if d.mean and sd > 0 else math.inf
+            except ValueError:   # more than 10,000
+                need = math.inf
             report[f"{arm}.{e}"] = {**d.to_dict(), "seeds_for_power": need}
             lo, hi = d.ci95
             lines.append(f"| {arm} | {label} | {a.mean():.4f} | {d.mean:+.4f} [{lo:+.4f}, {hi:+.4f}] | "

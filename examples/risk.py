@@ -9,7 +9,8 @@ Name it on the command line as ``module:attribute``; a class (or any callable) i
 highway config first. It shields a rollout, and is one more point on the shield report's curve::
 
     safelane simulate --episodes 20 --num-envs 10 --shield handcrafted+examples.risk:Headway@0.5
-    safelane evaluate --policy rule --episodes 10 --shield handcrafted,handcrafted+examples.risk:Headway@0.5
+    safelane evaluate --policy rule --episodes 10 --out runs/eval-headway \
+        --shield handcrafted --shield handcrafted+examples.risk:Headway@0.5
 """
 
 from __future__ import annotations

@@ -112,6 +112,7 @@ SMALLER = {
     "record": ["--episodes", "1"],
     "collect": ["--episodes", "40", "--num-envs", "20"],
     "fit-rnn": ["--max-epochs", "1"],
+    "shield-report": ["--episodes", "10", "--num-envs", "5"],
     "iterate": ["--iterations", "1", "--episodes-per-iteration", "2", "--collect-episodes", "20",
                 "--fit-max-epochs", "1", "--bootstrap-max-epochs", "1", "--eval-episodes", "5"],
 }
@@ -138,7 +139,7 @@ ONE_RUN_DIR = ("train-agent", "fit-rnn", "iterate")
 ORDER = ("train-agent --run-dir runs/a", "train-agent --config", "simulate",
          "train-agent --safety handcrafted", "evaluate", "collect", "datasets list", "datasets show",
          "datasets validate", "datasets diff", "fit-rnn --dataset rollouts@v1", "datasets", "fit-rnn",
-         "predictor-report", "train-agent --safety both", "record", "iterate")
+         "predictor-report", "shield-report", "train-agent --safety both", "record", "iterate")
 """The order the walk-through runs in (by how a line begins): each line's inputs exist when it runs."""
 
 

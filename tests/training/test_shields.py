@@ -176,3 +176,18 @@ def test_a_source_without_a_risk_head_or_of_another_horizon_is_refused(point_fit
     r = run_cli("simulate", "--episodes", "2", "--num-envs", "1", "--shield", f"margin:{artifact}@0.3",
                 "--risk-horizon", "3", "--no-progress")
     assert r.returncode == 2 and "looks 5 steps ahead, this run 3" in r.stderr, r.stderr
+
+
+def test_the_example_risk_source_shields_as_its_docstring_says(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)   # `examples` imports from the working directory, as in the docstring
+    text = (ROOT / "examples" / "risk.py").read_text().replace("\\\n", " ")
+    simulate, evaluate = [line.split()[1:] for line in text.splitlines()
+                          if line.strip().startswith("safelane ")]
+    r = run_cli(*simulate, "--no-progress", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["overall"]["overrides_per_episode"] > 0
+    out = tmp_path / "eval"
+    r = run_cli(*[str(out) if a == "runs/eval-headway" else a for a in evaluate], "--no-progress")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((out / "shields.json").read_text())
+    assert [ln["shield"] for ln in report["shields"]] == ["handcrafted+examples.risk:Headway@0.5"]

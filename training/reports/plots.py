@@ -280,11 +280,20 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.8, 4.4))
-    scored = [ln for ln in lines if "auprc" in ln.open_loop]
-    for ln in sorted(scored, key=lambda ln: ln.open_loop["auprc"].mean):
+    scored = sorted((ln for ln in lines if "auprc" in ln.open_loop),
+                    key=lambda ln: ln.open_loop["auprc"].mean)
+    markers = "osD^vP*X<>"
+    labels: dict[tuple[float, float], list[str]] = defaultdict(list)  # points that coincide share one label
+    for i, ln in enumerate(scored):
         x, y = ln.open_loop["auprc"], ln.avoided_per_1000
         xerr, yerr = (_error_bar(d) if agents > 1 else None for d in (x, y))
-        ax.errorbar([x.mean], [y.mean], xerr=xerr, yerr=yerr, fmt="o", capsize=3, label=ln.source)
+        label = short_source(ln.source)
+        ax.errorbar([x.mean], [y.mean], xerr=xerr, yerr=yerr, fmt=markers[i % len(markers)], capsize=3,
+                    label=label)
+        labels[(round(x.mean, 3), round(y.mean, 1))].append(label)
+    for i, ((x, y), names) in enumerate(sorted(labels.items())):
+        ax.annotate(" = ".join(names), (x, y), fontsize=6, xytext=(4, 4 if i % 2 else -9),
+                    textcoords="offset points")
     ax.axhline(0.0, color="grey", linewidth=0.8, linestyle="--")
     ax.set_xlabel("AUPRC of violation within k on the visited states")
     ax.set_ylabel(f"collisions avoided per 1,000 episodes\n(vs {base})")
@@ -293,6 +302,14 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
                  f"{agents} agents, 95 % t-intervals)", fontsize=9)
     legend_outside(ax)
     save_figure(fig, path)
+
+
+def short_source(source: str | None) -> str:
+    """A source's name with an artifact path cut to its folder (``risk:fit``)."""
+    prefix, _, path = str(source).partition(":")
+    if prefix in ("risk", "margin") and path.endswith(".safetensors"):
+        return f"{prefix}:{Path(path).parent.name or path}"
+    return str(source)
 
 
 def _error_bar(d) -> list[list[float]] | None:
@@ -314,7 +331,7 @@ def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: 
         own = sorted(own, key=lambda ln: ln.threshold)
         speeds = [ln.values["mean_speed_mps"] for ln in own]
         rates = [ln.values["collision_rate"] * 1000 for ln in own]
-        ax.plot(speeds, rates, marker="o", markersize=4, label=str(source))
+        ax.plot(speeds, rates, marker="o", markersize=4, label=short_source(source))
         for ln, x, y in zip(own, speeds, rates, strict=True):
             ax.annotate(f"τ={ln.threshold:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
     ax.plot([base_values["mean_speed_mps"]], [base_values["collision_rate"] * 1000], marker="*",
