@@ -159,10 +159,10 @@ def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], 
 
     def row(line: ShieldLine) -> str:
         d = line.differences
-        auprc = _interval(line.open_loop["auprc"], 3) if "auprc" in line.open_loop else "-"
+        auprc = _level(line.open_loop["auprc"]) if "auprc" in line.open_loop else "-"
         brier = f"{line.open_loop['brier'].mean:.4f}" if "brier" in line.open_loop else "-"
         speed = line.values["mean_speed_mps"] / base_values["mean_speed_mps"]
-        share = f"{line.oracle_share:.2f}" if line.oracle_share is not None else "-"
+        share = f"{round(line.oracle_share, 2) + 0.0:.2f}" if line.oracle_share is not None else "-"
         return (f"| `{line.shield}` | {auprc} | {brier} | {_interval(line.avoided_per_1000)} "
                 f"({line.avoided_per_1000.verdict}) | {_relative(d['collision_rate'])} "
                 f"| {_relative(d['responsible_rate'])} | {speed:.1%} | "
@@ -178,6 +178,12 @@ def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], 
             "its mean. `speed`: the shield's mean speed as a share of the base's. `share of oracle's gain`: "
             "collisions avoided over those the oracle with the most samples avoids at the same τ.", ""]
     return "\n".join(out)
+
+
+def _level(d: PairedDifference) -> str:
+    """A mean over agents and its t-interval, unsigned (an AUPRC)."""
+    lo, hi = d.ci95
+    return f"{d.mean:.3f} [{lo:.3f}, {hi:.3f}]" if math.isfinite(d.mean) else "undefined (no violations)"
 
 
 def _relative(d: PairedDifference) -> str:
