@@ -14,13 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from safelane.core.provenance import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 TOP_LEVEL = ("simulate", "train-agent", "evaluate", "collect", "fit-rnn", "record", "predictor-report",
@@ -33,16 +34,6 @@ COMMANDS = {
     **{f"{name} --help": [name, "--help"] for name in TOP_LEVEL},
 }
 """What is timed: the first four have a 0.4 s budget, every ``--help`` 0.3 s."""
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 class Checkout:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -28,6 +27,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import safelane.rl.highway.env  # noqa: E402,F401  (registers safelane/Highway-v0)
+from safelane.core.provenance import cpu_model  # noqa: E402
 
 CONFIG = {"traffic": {"count_min": 10, "count_max": 10}}
 
@@ -110,14 +110,6 @@ def highway_env_render(frames: int) -> float | None:
         env.step(1)
     assert env.render().shape[:2] == (150, 600)
     return ms_per(env.render, frames)
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 def main() -> None:

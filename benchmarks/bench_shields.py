@@ -13,22 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from dataclasses import replace
 from pathlib import Path
 
-
-def cpu_model() -> str:
-    """The CPU model name (``/proc/cpuinfo``), else the platform's processor string."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from safelane.core.provenance import cpu_model
 
 
 def timed(named, spec: str, episodes: int, traffic: int, seed: int) -> tuple[float, int]:

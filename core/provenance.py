@@ -2,8 +2,23 @@
 
 from __future__ import annotations
 
+import platform
 import subprocess
 from pathlib import Path
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else the platform's processor or machine string.
+
+    Benchmarks record it: results differ between CPU kinds (AMD and Intel round sums differently).
+    """
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def code_version() -> str:

@@ -327,13 +327,18 @@ def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: 
     by_source: dict[str, list] = defaultdict(list)
     for ln in lines:
         by_source[ln.source].append(ln)
+    fronts: dict[tuple, list[str]] = defaultdict(list)   # sources with the same front share one line
     for source, own in sorted(by_source.items(), key=lambda kv: str(kv[0])):
         own = sorted(own, key=lambda ln: ln.threshold)
-        speeds = [ln.values["mean_speed_mps"] for ln in own]
-        rates = [ln.values["collision_rate"] * 1000 for ln in own]
-        ax.plot(speeds, rates, marker="o", markersize=4, label=short_source(source))
-        for ln, x, y in zip(own, speeds, rates, strict=True):
-            ax.annotate(f"τ={ln.threshold:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        key = tuple((ln.threshold, round(ln.values["mean_speed_mps"], 6),
+                     round(ln.values["collision_rate"], 6)) for ln in own)
+        fronts[key].append(short_source(source))
+    for key, names in fronts.items():
+        taus, speeds, rates = zip(*key, strict=True)
+        rates = [r * 1000 for r in rates]
+        ax.plot(speeds, rates, marker="o", markersize=4, label=" = ".join(names))
+        for tau, x, y in zip(taus, speeds, rates, strict=True):
+            ax.annotate(f"τ={tau:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
     ax.plot([base_values["mean_speed_mps"]], [base_values["collision_rate"] * 1000], marker="*",
             markersize=12, color="black", linestyle="none", label=f"{base} (base)")
     ax.set_xlabel("mean speed (m/s)")

@@ -56,6 +56,20 @@ def test_a_certain_violation_is_risk_one_and_an_empty_road_zero(source):
     assert risk[1].max() < 1e-6, risk[1]
 
 
+# a vehicle 12 m ahead, 6 m/s slower, a third of the way through its lane change into the ego's lane
+CUT_IN = Scene(3.6, 30.0, ((12.0, 1.2, 24.0, 3.6),))
+
+
+def test_a_certain_cut_in_is_risk_one_for_the_oracle_and_invisible_to_the_indicator_baselines():
+    """The indicators hold the vehicle in the side lane's slot, not its lane-change target: the hidden
+    state a shield's cut-in collisions come down to (benchmarks/RESULTS.md, issue 28)."""
+    sim = scene_sim(CUT_IN)
+    oracle, *baselines = sources()[::-1]
+    assert (oracle.risk(scene_query(sim), all_candidates(1)) == 1.0).all()
+    for source in baselines:
+        assert source.risk(scene_query(sim), all_candidates(1)).max() < 1e-6, source.name
+
+
 def test_a_point_source_turns_the_least_predicted_margin_into_a_probability():
     assert margin_probability(np.array([0.0]))[0] == 0.5
     assert margin_probability(np.array([-4.0]))[0] > 0.85 > margin_probability(np.array([4.0]))[0]
