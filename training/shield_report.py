@@ -42,7 +42,7 @@ class ShieldReportOptions:
     base: str = "handcrafted"
     """The shield every other is compared with: handcrafted (the predictive shields stack on it) or
     none (they replace it)."""
-    horizon: int = 5
+    risk_horizon: int = 5
     """k: every source must estimate a violation within this many steps."""
     out: str | None = None
     """Report directory (default AGENT/shields)."""
@@ -56,8 +56,8 @@ class ShieldReportOptions:
 
         if self.base not in ("handcrafted", "none"):
             raise ConfigError(f"base must be handcrafted or none, got {self.base!r}")
-        if self.horizon < 1:
-            raise ConfigError(f"horizon must be >= 1, got {self.horizon}")
+        if self.risk_horizon < 1:
+            raise ConfigError(f"risk_horizon must be >= 1, got {self.risk_horizon}")
         for source in self.source:
             check_source(source)
         for spec in self.shields:
@@ -103,7 +103,7 @@ def _check_sources(options: ShieldReportOptions, agent: NamedPolicy) -> None:
     from safelane.training.runtime.risk_sources import build_source
 
     for source in options.source:
-        build_source(source, agent.highway, options.horizon, agent.policy)
+        build_source(source, agent.highway, options.risk_horizon, agent.policy)
 
 
 def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOptions, session: Session
@@ -111,7 +111,7 @@ def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOpti
     from safelane.training.reports.shields import compare_shields, pooled_by_agent, write_shield_report
     from safelane.training.stages.evaluation import evaluate, write_report
 
-    named = [replace(a, name=f"{a.name} [{s}]", shield=s, horizon=options.horizon)
+    named = [replace(a, name=f"{a.name} [{s}]", shield=s, horizon=options.risk_horizon)
              for a in agents for s in options.shields]
     rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
@@ -145,11 +145,11 @@ def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, prog
         for n in cfg.traffic:
             highway = replace(agent.highway, traffic=replace(agent.highway.traffic, count_min=n, count_max=n))
             for shard in shards:  # the sources as the shield builds them (the oracle seeded by the shard)
-                sources = [build_source(s, highway, options.horizon, agent.policy, shard.seed)
+                sources = [build_source(s, highway, options.risk_horizon, agent.policy, shard.seed)
                            for s in options.source]
                 envs = min(cfg.num_envs, shard.episodes)
                 visited = score_visited(agent.policy, sources, shard.episodes, highway, cfg.num_envs,
-                                        shard.seed, options.horizon,
+                                        shard.seed, options.risk_horizon,
                                         runtime_shield(base, highway, envs, shard.seed))
                 for s, src in zip(options.source, sources, strict=True):
                     scores[s].append(visited.scores[src.name])

@@ -42,7 +42,7 @@ def build_source(spec: str, highway: HighwayConfig, horizon: int | None, policy:
     source = _built(spec, highway, DEFAULT_HORIZON if horizon is None else horizon, policy, seed)
     if horizon is not None and int(source.horizon) != horizon:
         raise ConfigError(f"risk source {spec} looks {source.horizon} steps ahead, this run {horizon} "
-                          "(--horizon)")
+                          "(--risk-horizon)")
     return source
 
 
