@@ -18,8 +18,6 @@ from safelane.core.errors import ConfigError
 
 BUILTIN_SOURCES = ("persistence", "cv", "idm")
 """Sources named by a word (the physics baselines)."""
-PREFIXED_SOURCES = ("risk", "margin", "oracle")
-"""Sources named ``PREFIX:VALUE`` (an artifact path, or the oracle's samples)."""
 DEFAULT_HORIZON = 5
 """k of the baselines and the oracle where the run names none (the predictor's default)."""
 MAX_ORACLE_SAMPLES = 4096

@@ -15,23 +15,11 @@ from safelane.rl.agent.risk import History, OracleRisk, RiskQuery, all_candidate
 from safelane.rl.agent.risk_scoring import score_visited
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.rl.agent.wrappers import SafetyShield
-from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import RulePolicy
 from safelane.rl.highway.sim import HighwaySim, Scene
 from safelane.training.runtime import point_risk as point
 
-CFG = HighwayConfig()
-EMPTY = Scene(3.6, 27.0)
-# 22 m behind a car 8 m/s slower, both side lanes taken: every action breaks the rule at step 1
-CLOSING = Scene(3.6, 30.0, ((22.0, 3.6, 22.0), (10.0, 0.0, 30.0), (10.0, 7.2, 30.0)))
-
-
-def scene_sim(*scenes: Scene) -> HighwaySim:
-    sim = HighwaySim(len(scenes), CFG)
-    sim.reset(seeds=list(range(len(scenes))))
-    for b, scene in enumerate(scenes):
-        sim.load_scene(b, scene, seed=b)
-    return sim
+from .test_oracle import CFG, CLOSING, EMPTY, scene_sim  # the oracle's hand-built scenes
 
 
 def scene_query(sim: HighwaySim, history: int = 1) -> RiskQuery:
