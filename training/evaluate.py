@@ -85,10 +85,9 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     if not policies:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     if options.shield:
-        from safelane.training.runtime.risk_sources import build_source, parse_shield
+        from safelane.training.runtime.risk_sources import check_shields
 
-        for spec in {parse_shield(s).source for s in options.shield} - {None}:  # refused before any work
-            build_source(spec, policies[0].highway, options.risk_horizon, policies[0].policy)
+        check_shields(options.shield, policies[0].highway, options.risk_horizon, policies[0].policy)
         policies = [replace(p, name=f"{p.name} [{s}]", shield=s, horizon=options.risk_horizon)
                     for p in policies for s in options.shield]
     own = options.policy.replace(":", "-")  # rule, or a user's module-attribute

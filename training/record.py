@@ -195,11 +195,9 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
     _check_writer(options.format)
     named, learned, sha256 = _policy(options)
     if options.shield is not None:
-        from safelane.training.runtime.risk_sources import build_source, parse_shield
+        from safelane.training.runtime.risk_sources import check_shields
 
-        source = parse_shield(options.shield).source
-        if source is not None:  # refused before anything is recorded
-            build_source(source, named.highway, options.risk_horizon, named.policy)
+        check_shields([options.shield], named.highway, options.risk_horizon, named.policy)
         named = replace(named, shield=options.shield, horizon=options.risk_horizon)
     own = options.policy.replace(":", "-")
     default = Path(options.agent) / "videos" if options.policy == "agent" else Path(f"runs/videos-{own}")

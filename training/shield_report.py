@@ -90,20 +90,14 @@ def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportR
         raise ConfigError("source is required (risk sources: persistence, cv, idm, risk:PATH, "
                           "margin:PATH, oracle:N or module:attribute)")
     agents = [p for run in options.agent for p in load_agents(Path(run))]
-    _check_sources(options, agents[0])
+    from safelane.training.runtime.risk_sources import check_shields
+
+    check_shields(options.shields, agents[0].highway, options.risk_horizon, agents[0].policy)
     with claim_run_dir(Path(options.out) if options.out else Path(options.agent[0]) / "shields",
                        "shield-report", "out") as out:
         _report_into(out, agents, options, session)
         write_text_atomic(out / OPTIONS_FILE, dump_config(options))
         return ShieldReportResult(json.loads((out / "shields.json").read_text()), str(out))
-
-
-def _check_sources(options: ShieldReportOptions, agent: NamedPolicy) -> None:
-    """Build every source once before any work, so a bad one is refused in one line up front."""
-    from safelane.training.runtime.risk_sources import build_source
-
-    for source in options.source:
-        build_source(source, agent.highway, options.risk_horizon, agent.policy)
 
 
 def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOptions, session: Session

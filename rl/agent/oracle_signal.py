@@ -19,8 +19,7 @@ import numpy as np
 
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.agents_policy import AgentsPolicy
-from safelane.rl.agent.predictive_shield import EPISODE_KEY_STRIDE
-from safelane.rl.agent.risk import OracleRisk, RiskQuery
+from safelane.rl.agent.risk import EpisodeClock, OracleRisk
 from safelane.rl.agent.safety import PostActionVerdict, SafetyModule
 from safelane.rl.highway.sim import HighwaySim
 
@@ -48,9 +47,7 @@ class OracleSignal:
         self.penalty, self.shield, self.seed = float(penalty), shield, int(seed)
         self.sim: HighwaySim | None = None
         self.source: OracleRisk | None = None
-        self.seeds = np.arange(num_envs, dtype=np.int64)
-        self.episodes = np.zeros(num_envs, dtype=np.int64)
-        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.clock = EpisodeClock(num_envs)
         self.last_risk = np.zeros(num_envs)
         """``P(violation within k)`` of the last transitions' actions."""
 
@@ -58,7 +55,8 @@ class OracleSignal:
         """Run beside the trainer's ``sim``; ``agents`` (an ``AgentBatch``) gives the copies' policy."""
         if agents is None:
             raise ConfigError("the oracle signal needs the agents being trained (it runs inside train-agent)")
-        self.sim, self.seeds = sim, np.asarray(seeds, dtype=np.int64)
+        self.sim = sim
+        self.clock.attach(seeds)
         self.source = OracleRisk(AgentsPolicy(agents), self.samples, self.horizon, self.seed, self.shield)
 
     def pre_action(self, states: np.ndarray, actions: np.ndarray) -> None:
@@ -66,29 +64,26 @@ class OracleSignal:
         if self.source is None:
             raise ConfigError("the oracle signal is not attached to a simulator")
         n = len(actions)
-        query = RiskQuery(np.asarray(states, np.float32)[:, None], np.zeros((n, 1), np.int64), self.sim,
-                          np.arange(n), self.seeds * EPISODE_KEY_STRIDE + self.episodes, self.steps.copy())
+        windows = np.asarray(states, np.float32)[:, None]   # the oracle reads the simulator, not these
+        query = self.clock.query(windows, np.zeros((n, 1), np.int64), self.sim)
         self.last_risk = self.source.risk(query, np.asarray(actions, np.int64)[:, None])[:, 0]
         return None
 
     def post_action(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray,
                     collisions: np.ndarray) -> PostActionVerdict:
         """A violation where the estimate was at or above the threshold (not exclusive)."""
-        self.steps += 1
+        self.clock.tick()
         margin = np.where(self.last_risk >= self.threshold, -1.0, 1.0)
         return PostActionVerdict(self.last_risk >= self.threshold, margin, None, exclusive=False)
 
     def episode_start(self, mask: np.ndarray) -> None:
         """Environments in ``mask`` start their next episode (its key)."""
-        mask = np.asarray(mask, dtype=bool)
-        self.episodes += mask
-        self.steps[mask] = 0
+        self.clock.start(mask)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The episode counters (for a checkpoint)."""
-        return {"episodes": self.episodes.copy(), "steps": self.steps.copy()}
+        return self.clock.arrays()
 
     def load(self, arrays: dict[str, np.ndarray]) -> None:
         """Restore :meth:`arrays` output."""
-        self.episodes[...] = arrays["episodes"]
-        self.steps[...] = arrays["steps"]
+        self.clock.load(arrays)

@@ -23,14 +23,10 @@ import numpy as np
 from safelane.core.checks import check_range
 from safelane.core.definitions import N_ACTIONS
 from safelane.rl.agent.agents_policy import AgentsPolicy
-from safelane.rl.agent.risk import History, OracleRisk, RiskQuery, RiskSource, all_candidates
+from safelane.rl.agent.risk import EpisodeClock, History, OracleRisk, RiskQuery, RiskSource, all_candidates
 from safelane.rl.agent.safety import PreActionVerdict, SafetyModule
 from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.sim import HighwaySim
-
-EPISODE_KEY_STRIDE = 1 << 20
-"""Episode key of the oracle's streams: the environment's seed times this, plus its episodes so far
-(as the oracle columns of a collection are keyed)."""
 
 Preference = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """Scores ``(E, 8)`` of every action in physical states ``(E, 20)`` of environments ``rows (E,)``; higher
@@ -59,9 +55,7 @@ class PredictiveShield:
         self.preference, self.penalty = preference, float(penalty)
         self.history = History(num_envs, int(source.history))
         self.sim: HighwaySim | None = None
-        self.seeds = np.arange(num_envs, dtype=np.int64)
-        self.episodes = np.zeros(num_envs, dtype=np.int64)
-        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.clock = EpisodeClock(num_envs)
         self.last_risk = np.zeros(num_envs)
         """Risk of the action the base let through, at the last step."""
         self.last_flagged = np.zeros(num_envs, dtype=bool)
@@ -76,7 +70,8 @@ class PredictiveShield:
         an oracle source's copies roll each agent's current greedy policy, and ties are broken by its
         Q-values (a shield with the handcrafted base, whose config normalizes the observations).
         """
-        self.sim, self.seeds = sim, np.asarray(seeds, dtype=np.int64)
+        self.sim = sim
+        self.clock.attach(seeds)
         if agents is None:
             return
         policy = AgentsPolicy(agents)
@@ -102,16 +97,14 @@ class PredictiveShield:
             rows = np.flatnonzero(flagged)
             final[rows] = self._least_risk(rows, np.asarray(states)[rows], executed[rows], query)
         self.history.set_action(final)
-        self.steps += 1
+        self.clock.tick()
         self.last_risk, self.last_flagged = risk, flagged
         self.flagged += int(flagged.sum())
         return PreActionVerdict(final != actions, final, margin)
 
     def query(self) -> RiskQuery:
         """What the source may look at now, for every environment."""
-        keys = self.seeds * EPISODE_KEY_STRIDE + self.episodes
-        return RiskQuery(self.history.states, self.history.actions, self.sim,
-                         np.arange(len(self.steps)), keys, self.steps.copy())
+        return self.clock.query(self.history.states, self.history.actions, self.sim)
 
     def _least_risk(self, rows: np.ndarray, states: np.ndarray, executed: np.ndarray, query: RiskQuery
                     ) -> np.ndarray:
@@ -144,8 +137,7 @@ class PredictiveShield:
         """Environments in ``mask`` start a new episode (empty history, next episode key)."""
         mask = np.asarray(mask, dtype=bool)
         self.history.reset(mask)
-        self.episodes += mask
-        self.steps[mask] = 0
+        self.clock.start(mask)
         if self.base is not None:
             self.base.episode_start(mask)
 
@@ -153,14 +145,14 @@ class PredictiveShield:
         """The histories and episode counters (for a checkpoint)."""
         h = self.history
         return {"states": h.states.copy(), "actions": h.actions.copy(), "filled": h.filled.copy(),
-                "episodes": self.episodes.copy(), "steps": self.steps.copy()}
+                **self.clock.arrays()}
 
     def load(self, arrays: dict[str, np.ndarray]) -> None:
         """Restore :meth:`arrays` output."""
         h = self.history
-        for target, key in ((h.states, "states"), (h.actions, "actions"), (h.filled, "filled"),
-                            (self.episodes, "episodes"), (self.steps, "steps")):
+        for target, key in ((h.states, "states"), (h.actions, "actions"), (h.filled, "filled")):
             target[...] = arrays[key]
+        self.clock.load(arrays)
 
 
 def _subset(query: RiskQuery, rows: np.ndarray) -> RiskQuery:

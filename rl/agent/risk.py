@@ -134,6 +134,54 @@ class OracleRisk:
         return p[:e * c].reshape(e, c)
 
 
+EPISODE_KEY_STRIDE = 1 << 20
+"""Episode key of the oracle's streams: the environment's seed times this, plus its episodes so far
+(as the oracle columns of a collection are keyed)."""
+
+
+class EpisodeClock:
+    """Each environment's episode key and step within it: what keys the oracle's streams in a rollout.
+
+    Args:
+        num_envs: environments; environment ``b`` is taken to be seeded ``b`` until :meth:`attach`.
+    """
+
+    def __init__(self, num_envs: int) -> None:
+        self.seeds = np.arange(num_envs, dtype=np.int64)
+        self.episodes = np.zeros(num_envs, dtype=np.int64)
+        """Episodes each environment finished."""
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        """Steps of its current episode."""
+
+    def attach(self, seeds: np.ndarray) -> None:
+        """Environment ``b`` was first seeded ``seeds[b]``."""
+        self.seeds = np.asarray(seeds, dtype=np.int64)
+
+    def query(self, states: np.ndarray, actions: np.ndarray, sim: HighwaySim | None) -> RiskQuery:
+        """A query of every environment's window, keyed by its episode and step."""
+        return RiskQuery(states, actions, sim, np.arange(len(self.steps)),
+                         self.seeds * EPISODE_KEY_STRIDE + self.episodes, self.steps.copy())
+
+    def tick(self) -> None:
+        """Every environment took a step."""
+        self.steps += 1
+
+    def start(self, mask: np.ndarray) -> None:
+        """Environments in ``mask`` start their next episode."""
+        mask = np.asarray(mask, dtype=bool)
+        self.episodes += mask
+        self.steps[mask] = 0
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The counters (for a checkpoint)."""
+        return {"episodes": self.episodes.copy(), "steps": self.steps.copy()}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`arrays` output."""
+        self.episodes[...] = arrays["episodes"]
+        self.steps[...] = arrays["steps"]
+
+
 class History:
     """The last h states and executed actions of every environment, for :class:`RiskQuery`.
 

@@ -13,9 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safelane.rl.agent.predictive_shield import EPISODE_KEY_STRIDE
 from safelane.rl.agent.quota import QuotaRollout
-from safelane.rl.agent.risk import History, RiskQuery, RiskSource
+from safelane.rl.agent.risk import EpisodeClock, History, RiskQuery, RiskSource
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
@@ -52,16 +51,15 @@ def score_visited(policy: Policy, sources: list[RiskSource], episodes: int, conf
     roll = QuotaRollout(policy, episodes, config, num_envs, seed, shield)
     n = roll.num_envs
     history = History(n, max([int(s.history) for s in sources] + [1]))
-    seeds = np.arange(n, dtype=np.int64) + seed
-    done, steps = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    clock = EpisodeClock(n)
+    clock.attach(np.arange(n, dtype=np.int64) + seed)
     open_: list[list[tuple[np.ndarray, bool, bool]]] = [[] for _ in range(n)]
     kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     while roll.running:
         act = roll.decide()
         history.push_state(roll.states)
         history.set_action(act.executed)
-        query = RiskQuery(history.states, history.actions, roll.sim, np.arange(n),
-                          seeds * EPISODE_KEY_STRIDE + done, steps.copy())
+        query = clock.query(history.states, history.actions, roll.sim)
         scores = np.stack([_scored(s, query, act.executed) for s in sources], axis=1)
         out = roll.step(act)
         r = out.result
@@ -73,8 +71,8 @@ def score_visited(policy: Policy, sources: list[RiskSource], episodes: int, conf
             kept.append(_labelled(open_[b], horizon, bool(r.terminations[b])))
         for b in np.flatnonzero(out.ended):
             open_[b] = []
-        done += out.ended
-        steps = np.where(out.ended, 0, steps + 1)
+        clock.tick()
+        clock.start(out.ended)
         history.reset(out.ended)
     return _stacked(kept, [s.name for s in sources])
 

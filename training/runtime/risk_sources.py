@@ -46,6 +46,14 @@ def build_source(spec: str, highway: HighwayConfig, horizon: int | None, policy:
     return source
 
 
+def check_shields(specs: list[str] | tuple[str, ...], highway: HighwayConfig, horizon: int,
+                  policy: Policy | None) -> None:
+    """Build every source the shields ``specs`` name once, so a bad one is refused before any work."""
+    for source in dict.fromkeys(parse_shield(s).source for s in specs):
+        if source is not None:
+            build_source(source, highway, horizon, policy)
+
+
 def _built(spec: str, highway: HighwayConfig, horizon: int, policy: Policy | None, seed: int) -> RiskSource:
     from . import point_risk as point
 
