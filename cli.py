@@ -151,8 +151,13 @@ def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
     try:
         config, ns = parse_command(name, command, rest)
         as_json = bool(getattr(ns, "json", False))
+        threads = getattr(ns, "threads", None)
+        if threads is not None:
+            from safelane.core.threads import apply_threads
+
+            apply_threads(threads)
         session = Session(progress=not (getattr(ns, "no_progress", True) or as_json),
-                          json=as_json, command_line=" ".join(["safelane", *argv]))
+                          json=as_json, command_line=" ".join(["safelane", *argv]), threads=threads)
         result = command.run(config, session)
         _print(command, result, config, as_json)
         return command.exit_code(result)

@@ -84,6 +84,8 @@ class Session:
     """The result is printed as JSON (logs then go to stderr)."""
     command_line: str = ""
     """The command line, recorded as provenance."""
+    threads: int | None = None
+    """Threads for the compiled kernels and torch (``--threads``; none: every core)."""
 
     def log(self, line: str) -> None:
         """Print a progress line (to stderr under ``--json``)."""
@@ -114,6 +116,8 @@ class Command:
     """Options that set several fields."""
     progress: bool = True
     """Whether the command has a progress bar (``--no-progress``)."""
+    threads: bool = False
+    """Whether the command computes on several cores (``--threads N``, core.threads)."""
     config_file: bool = True
     """Whether ``--config FILE`` is offered."""
     resume_from: str | None = None
@@ -155,7 +159,19 @@ def build_parser(name: str, command: Command) -> Parser:
     if command.progress:
         parser.add_argument("--no-progress", action="store_true",
                             help="hide the progress bars (or, off a terminal, the progress lines)")
+    if command.threads:
+        parser.add_argument("--threads", type=_positive_int, metavar="N", default=None,
+                            help="threads for the compiled kernels and torch; results are identical "
+                                 "for every N (default: every core)")
     return parser
+
+
+def _positive_int(text: str) -> int:
+    """An integer >= 1 (for ``--threads``)."""
+    value = parse_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return value
 
 
 def _add_fields(parser: argparse.ArgumentParser, cls: type, default: Any, path: tuple[str, ...],

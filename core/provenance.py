@@ -21,6 +21,21 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def blas_kernels() -> str:
+    """The kernels of the OpenBLAS that numba's ``np.dot`` calls (scipy's), e.g. ``'Haswell'``; loads it.
+
+    OpenBLAS picks them from the CPU unless ``OPENBLAS_CORETYPE`` says otherwise; the Q-network's
+    update runs 1.4x faster on AVX-512 kernels than on AVX2 ones, so benchmarks record which ran.
+    """
+    import scipy.linalg.cython_blas  # noqa: F401  (the library numba calls)
+    from threadpoolctl import threadpool_info
+
+    for lib in threadpool_info():
+        if lib.get("internal_api") == "openblas" and "scipy.libs" in lib.get("filepath", ""):
+            return str(lib.get("architecture"))
+    return "unknown"
+
+
 def code_version() -> str:
     """The git commit of the code (with '+dirty' if modified), or the package version."""
     root = Path(__file__).resolve().parents[1]

@@ -93,6 +93,7 @@ def _threshold_line(t: dict[str, Any]) -> str:
 
 
 COMMAND = Command(
+    threads=True,
     config=FitOptions, run=run_command, render=render,
     description="Train the k-step predictor (history h of states and actions -> the next k states) on a "
                 "dataset version with Lightning: episode-aware windows split by episode, normalization "

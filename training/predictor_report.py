@@ -62,6 +62,7 @@ def render(result: ReportResult, options: PredictorReportOptions) -> str:
 
 
 COMMAND = Command(
+    threads=True,
     config=PredictorReportOptions, run=run_command, render=render, progress=False,
     to_json=lambda result: json.loads((Path(result.out) / "report.json").read_text()),
     description="Evaluate an existing predictor artifact (and the persistence and constant-velocity "

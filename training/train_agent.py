@@ -45,7 +45,7 @@ def run_command(options: TrainAgentOptions, session: Session) -> TrainSummary:
 
 
 def train_agent(config: TrainAgentConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
-                logger: Literal["csv", "tensorboard"] = "csv") -> TrainSummary:
+                logger: Literal["csv", "tensorboard"] = "csv", threads: int | None = None) -> TrainSummary:
     """Train from Python exactly as ``safelane train-agent`` does (``safelane.train_agent``).
 
     The run directory gets the same files: ``config.json``, ``config.yaml`` (so ``safelane train-agent
@@ -59,12 +59,18 @@ def train_agent(config: TrainAgentConfig, run_dir: str | Path, *, resume: bool =
         resume: continue an interrupted run, or extend a finished one to ``config.episodes``.
         progress: show a progress bar.
         logger: ``csv``, or ``tensorboard`` too.
+        threads: threads for the agents' kernels (``--threads``; none: every core). Results are the same
+            for every count.
 
     Returns:
         What the session trained, with each agent's last greedy evaluation.
     """
     options = TrainAgentOptions(Path(run_dir), resume, config, logger)
-    return run_command(options, Session(progress=progress))
+    if threads is not None:
+        from safelane.core.threads import apply_threads
+
+        apply_threads(threads)
+    return run_command(options, Session(progress=progress, threads=threads))
 
 
 def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
@@ -84,6 +90,7 @@ def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
 
 
 COMMAND = Command(
+    threads=True,
     config=TrainAgentOptions, run=run_command, render=render, resume_from="run_dir",
     description="Train DDQN agents (the paper's Table I) on the batched highway. The run directory gets "
                 "config.json, config.yaml (these options; replay them with --config), metrics.csv (per "

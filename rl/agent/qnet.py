@@ -100,16 +100,6 @@ _JIT = {"cache": True, "fastmath": True, "error_model": "numpy"}
 element loops vectorize; the Adam loop ran 4.5x faster with it."""
 
 @nb.njit(inline="always", **_JIT)
-def _leaky_(z):
-    """Leaky ReLU of ``z`` in place; returns ``z``."""
-    flat = z.ravel()
-    for k in range(flat.shape[0]):
-        if flat[k] < 0:
-            flat[k] *= np.float32(LEAKY_SLOPE)
-    return z
-
-
-@nb.njit(inline="always", **_JIT)
 def _leaky_grad_(delta, z):
     """Multiply ``delta`` in place by the leaky ReLU's derivative at ``z``."""
     d, zf = delta.ravel(), z.ravel()
@@ -118,14 +108,37 @@ def _leaky_grad_(delta, z):
             d[k] *= np.float32(LEAKY_SLOPE)
 
 
+@nb.njit(inline="always", **_JIT)
+def _bias_leaky_(z, b, h):
+    """``z += b`` (row-wise) and ``h = leaky_relu(z)``, in one pass."""
+    slope = np.float32(LEAKY_SLOPE)
+    for i in range(z.shape[0]):
+        for j in range(z.shape[1]):
+            zij = z[i, j] + b[j]
+            z[i, j] = zij
+            h[i, j] = zij * slope if zij < 0 else zij
+
+
 @nb.njit(**_JIT)
 def _forward(row, x):
-    """Q-values, pre-activations and activations of one agent for a batch ``x (n, 20)``."""
-    z1 = np.dot(x, row[_W1:_B1].reshape(_I, _H)) + row[_B1:_W2]
-    h1 = _leaky_(z1.copy())
-    z2 = np.dot(h1, row[_W2:_B2].reshape(_H, _H)) + row[_B2:_W3]
-    h2 = _leaky_(z2.copy())
-    q = np.dot(h2, row[_W3:_B3].reshape(_H, _O)) + row[_B3:]
+    """Q-values, pre-activations and activations of one agent for a batch ``x (n, 20)``.
+
+    Each product is written in place (``np.dot``'s ``out``) and its bias and activation added in one
+    pass: no temporary arrays but the outputs.
+    """
+    n = x.shape[0]
+    z1, h1 = np.empty((n, _H), dtype=np.float32), np.empty((n, _H), dtype=np.float32)
+    np.dot(x, row[_W1:_B1].reshape(_I, _H), z1)
+    _bias_leaky_(z1, row[_B1:_W2], h1)
+    z2, h2 = np.empty((n, _H), dtype=np.float32), np.empty((n, _H), dtype=np.float32)
+    np.dot(h1, row[_W2:_B2].reshape(_H, _H), z2)
+    _bias_leaky_(z2, row[_B2:_W3], h2)
+    q = np.empty((n, _O), dtype=np.float32)
+    np.dot(h2, row[_W3:_B3].reshape(_H, _O), q)
+    b3 = row[_B3:]
+    for i in range(n):
+        for j in range(_O):
+            q[i, j] += b3[j]
     return q, z1, h1, z2, h2
 
 
@@ -163,19 +176,31 @@ def _loss_grad(q, actions, targets, huber):
     return loss / n, dq
 
 
+@nb.njit(inline="always", **_JIT)
+def _column_sums(a, out):
+    """``out = a.sum(axis=0)`` for a 2-D ``a``, rows added in order."""
+    out[:] = 0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[j] += a[i, j]
+
+
 @nb.njit(**_JIT)
 def _backward(row, x, z1, h1, z2, h2, dq, grad):
-    """Back-propagate ``dq`` through the network, writing the gradient row into ``grad``."""
-    grad[_W3:_B3] = np.dot(h2.T, dq).ravel()
-    grad[_B3:] = dq.sum(axis=0)
+    """Back-propagate ``dq`` through the network, writing the gradient row into ``grad``.
+
+    The weight gradients are written in place into ``grad`` (``np.dot``'s ``out``).
+    """
+    np.dot(h2.T, dq, grad[_W3:_B3].reshape(_H, _O))
+    _column_sums(dq, grad[_B3:])
     d2 = np.dot(dq, row[_W3:_B3].reshape(_H, _O).T)
     _leaky_grad_(d2, z2)
-    grad[_W2:_B2] = np.dot(h1.T, d2).ravel()
-    grad[_B2:_W3] = d2.sum(axis=0)
+    np.dot(h1.T, d2, grad[_W2:_B2].reshape(_H, _H))
+    _column_sums(d2, grad[_B2:_W3])
     d1 = np.dot(d2, row[_W2:_B2].reshape(_H, _H).T)
     _leaky_grad_(d1, z1)
-    grad[_W1:_B1] = np.dot(x.T, d1).ravel()
-    grad[_B1:_W2] = d1.sum(axis=0)
+    np.dot(x.T, d1, grad[_W1:_B1].reshape(_I, _H))
+    _column_sums(d1, grad[_B1:_W2])
 
 
 @nb.njit(**_JIT)
