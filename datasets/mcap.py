@@ -43,6 +43,15 @@ import numpy as np
 from safelane.core.errors import ConfigError, SafelaneError
 from safelane.core.scene import GHOST, ROLE_COLORS, VEHICLE_SIZE_M, Scene, build_scene, lane_lines
 
+from .mcap_batch import (
+    BATCH_ROWS,
+    Rows,
+    SceneTemplates,
+    rows,
+    scene_messages,
+    step_messages,
+    transform_messages,
+)
 from .schema import ADDED_IN_2_2, CAUSE_NAMES, COLUMN_ORDER, RENAMED_IN_2, is_missing
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -439,6 +448,66 @@ def _metadata(dataset_id: str, n: int, settings: ExportSettings) -> dict[str, st
     return meta
 
 
+@dataclass
+class _Track:
+    """Where the ego is along the road in its episode (the ``world`` -> ``ego`` transform)."""
+
+    x_m: float = 0.0
+    episode: Any = None
+
+    def advance(self, episode: Any, ego_v_mps: float, step_ns: int) -> float:
+        """The ego's position at this row (0 at an episode's first row); then move it on by one step."""
+        if episode != self.episode:
+            self.x_m, self.episode = 0.0, episode
+        x_m = self.x_m
+        self.x_m += ego_v_mps * step_ns / STEP_NS
+        return x_m
+
+
+def _write_row(writer: Any, channels: tuple, pb: Any, lanes: list[Any], columns: dict[str, np.ndarray],
+               i: int, settings: ExportSettings, track: _Track, predicted: list[np.ndarray] | None) -> None:
+    """Check and write row ``i`` message by message (the reference path; it names a bad row)."""
+    step_channel, scene_channel, tf_channel, predicted_channel = channels
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported below
+        record = _row_record(columns, i)
+    try:
+        _check_record(record)
+    except _FieldError as err:
+        raise McapFormatError(f"cannot export row {i}: {err}") from None
+    x_m = track.advance(record["episode_id"], record["ego_v"], settings.step_ns)
+    t = settings.start_time_ns + i * settings.step_ns
+    writer.add_message(step_channel, log_time=t, publish_time=t, sequence=i,
+                       data=json.dumps(record, allow_nan=False, separators=(",", ":")).encode())
+    scene = record_scene(record, settings.lane_width_m, settings.n_lanes)
+    writer.add_message(scene_channel, log_time=t, publish_time=t, sequence=i,
+                       data=_scene_update(pb, scene, record, t, lanes).SerializeToString())
+    writer.add_message(tf_channel, log_time=t, publish_time=t, sequence=i,
+                       data=_frame_transform(pb, x_m, t).SerializeToString())
+    if predicted_channel is not None:
+        writer.add_message(predicted_channel, log_time=t, publish_time=t, sequence=i,
+                           data=_predicted_update(pb, predicted[i], t).SerializeToString())
+
+
+def _write_batch(writer: Any, channels: tuple, pb: Any, templates: SceneTemplates, batch: Rows, lo: int,
+                 settings: ExportSettings, track: _Track, predicted: list[np.ndarray] | None) -> None:
+    """Write the checked rows ``lo ..`` of ``batch``, each channel's messages encoded together."""
+    step_channel, scene_channel, tf_channel, predicted_channel = channels
+    count = len(batch.ego_y)
+    times = [settings.start_time_ns + i * settings.step_ns for i in range(lo, lo + count)]
+    x_m = [track.advance(e, v, settings.step_ns)
+           for e, v in zip(batch.lists["episode_id"], batch.lists["ego_v"], strict=True)]
+    messages = [step_messages(batch), scene_messages(batch, templates, times, pb),
+                transform_messages(templates, x_m, times)]
+    for j, t in enumerate(times):
+        i = lo + j
+        writer.add_message(step_channel, log_time=t, publish_time=t, sequence=i, data=messages[0][j])
+        writer.add_message(scene_channel, log_time=t, publish_time=t, sequence=i, data=messages[1][j])
+        writer.add_message(tf_channel, log_time=t, publish_time=t, sequence=i, data=messages[2][j])
+        if predicted_channel is not None:
+            writer.add_message(predicted_channel, log_time=t, publish_time=t, sequence=i,
+                               data=_predicted_update(pb, predicted[i], t).SerializeToString())
+
+
 def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id: str,
                  settings: ExportSettings, predicted: list[np.ndarray] | None) -> None:
     """Write the MCAP content (the channels and the metadata record) to an open binary stream."""
@@ -459,29 +528,19 @@ def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id
                                          schema_id=register_schema(writer, pb.FrameTransform))
     predicted_channel = None if predicted is None else writer.register_channel(
         topic=PREDICTED_TOPIC, message_encoding="protobuf", schema_id=scene_schema)
+    channels = (step_channel, scene_channel, tf_channel, predicted_channel)
+    templates = SceneTemplates.build(pb, settings.lane_width_m, settings.n_lanes, SCENE_FRAME_ID,
+                                     WORLD_FRAME_ID)
     lanes = _lane_lines(pb, lane_lines(settings.lane_width_m, settings.n_lanes))
-    x_m, episode = 0.0, None
-    for i in range(n):
-        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported below
-            record = _row_record(columns, i)
-        try:
-            _check_record(record)
-        except _FieldError as err:
-            raise McapFormatError(f"cannot export row {i}: {err}") from None
-        if record["episode_id"] != episode:
-            x_m, episode = 0.0, record["episode_id"]
-        t = settings.start_time_ns + i * settings.step_ns
-        writer.add_message(step_channel, log_time=t, publish_time=t, sequence=i,
-                           data=json.dumps(record, allow_nan=False, separators=(",", ":")).encode())
-        scene = record_scene(record, settings.lane_width_m, settings.n_lanes)
-        writer.add_message(scene_channel, log_time=t, publish_time=t, sequence=i,
-                           data=_scene_update(pb, scene, record, t, lanes).SerializeToString())
-        writer.add_message(tf_channel, log_time=t, publish_time=t, sequence=i,
-                           data=_frame_transform(pb, x_m, t).SerializeToString())
-        if predicted_channel is not None:
-            writer.add_message(predicted_channel, log_time=t, publish_time=t, sequence=i,
-                               data=_predicted_update(pb, predicted[i], t).SerializeToString())
-        x_m += record["ego_v"] * settings.step_ns / STEP_NS
+    track = _Track()
+    for lo in range(0, n, BATCH_ROWS):
+        part = {name: values[lo:lo + BATCH_ROWS] for name, values in columns.items()}
+        batch = rows(part)
+        if batch is None:  # a value the batch path cannot vouch for: the per-row checks name it
+            for i in range(lo, min(n, lo + BATCH_ROWS)):
+                _write_row(writer, channels, pb, lanes, columns, i, settings, track, predicted)
+            continue
+        _write_batch(writer, channels, pb, templates, batch, lo, settings, track, predicted)
     writer.add_metadata(METADATA_NAME, _metadata(dataset_id, n, settings))
     writer.finish()
 
