@@ -18,7 +18,7 @@ from safelane.core.progress import progress_bar
 from safelane.core.provenance import code_version
 from safelane.datasets.errors import StoreError
 from safelane.datasets.ids import parse_id
-from safelane.datasets.rollouts import episodes_to_columns, statistics
+from safelane.datasets.rollouts import episodes_to_columns, merge_statistics, statistics
 from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
@@ -82,11 +82,11 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         provenance["publish_key"] = cfg.publish_key
     created = datetime.now(UTC).isoformat(timespec="seconds")
     parents = [str(parent_id)] if parent_id is not None else []
-    # statistics describe the whole version, inherited rows included
-    blocks = [store.read_arrays(parent_id, STATS_COLUMNS)] if parent_id is not None else []
-    blocks += [part.stats_columns for part in parts]
-    stats_columns = {n: np.concatenate([np.asarray(b[n]) for b in blocks]) for n in STATS_COLUMNS}
-    return store.publish(cfg.dataset, [part.entry for part in parts], parents, statistics(stats_columns),
+    # statistics describe the whole version, inherited rows included: merged from each part's, so no
+    # shard's rows are held until the manifest (memory bounded by a shard, whatever the episodes)
+    merged = [(parent_manifest.rows, parent_manifest.statistics)] if parent_manifest is not None else []
+    merged += [(part.entry.rows, part.statistics) for part in parts]
+    return store.publish(cfg.dataset, [part.entry for part in parts], parents, merge_statistics(merged),
                          provenance, created)
 
 
@@ -101,8 +101,8 @@ class ShardPart:
 
     entry: FileEntry
     """Its data file, already in the store."""
-    stats_columns: dict[str, np.ndarray]
-    """Its :data:`STATS_COLUMNS`."""
+    statistics: dict
+    """The statistics of its rows (merged into the version's by the publisher)."""
 
 
 @dataclass(frozen=True)
@@ -136,7 +136,7 @@ def record_shard(rec: _Recorder, shard: Shard) -> ShardPart:
     crash_point("collect:shard")
     columns, bounds = episodes_to_columns(episodes, rec.first_id + shard.first_episode)
     entry = rec.store.write_file(cfg.dataset, columns, bounds)
-    return ShardPart(entry, {n: np.asarray(columns[n]) for n in STATS_COLUMNS})
+    return ShardPart(entry, statistics({n: np.asarray(columns[n]) for n in STATS_COLUMNS}))
 
 
 def _record_shards(cfg: CollectConfig, named: NamedPolicy, store: DatasetStore, first_id: int,
