@@ -12,16 +12,26 @@ PY := $(VENV)/bin/python
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: run test test-slow install bench lint clean
+.PHONY: run test test-slow install compile bench lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
 	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
 	$(if $(findstring bench,$(EXTRAS)),$(PY) -m pip install --quiet --no-deps "$(D3RLPY_SPEC)")
+	$(MAKE) --no-print-directory compile
 	touch $@
 
 install: $(STAMP)
+
+# numba compiles each kernel on its first call and caches it beside its source (__pycache__). A tiny
+# reproduction (past learning_starts, batches of 64+ envs: the paths `make run` takes) compiles them
+# once at install, so the first `make run` and every test worker find them compiled (about 35 s here).
+compile:
+	@echo "compiling the simulator's and learner's kernels ahead (numba cache)"
+	@tmp=$$(mktemp -d) && $(PY) cli.py reproduce --scale quick --episodes 8 --collect-episodes 70 \
+		--eval-episodes 70 --out $$tmp/warm --no-progress > $$tmp/log 2>&1 \
+		|| { cat $$tmp/log; rm -rf $$tmp; exit 1; }; rm -rf $$tmp
 
 run: $(STAMP)
 	$(PY) cli.py reproduce --scale quick --out runs/repro-quick
