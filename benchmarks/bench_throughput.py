@@ -1,4 +1,4 @@
-"""Issue 29's throughput figures for two checkouts side by side, interleaved: lockstep training, MCAP, collect.
+"""Issue 29's throughput figures for two checkouts side by side, interleaved: lockstep, MCAP, collect.
 
 Each measurement runs in a fresh process of one checkout (put first on ``PYTHONPATH`` as ``safelane``);
 the checkouts alternate case by case and round by round (A B A B ...), so a noisy minute hits both
@@ -121,7 +121,8 @@ def main() -> None:
         store = scratch / "store"
         peak_rss_mb(envs[args.checkout[-1]], "collect", "--dataset", "roll", "--episodes", args.mcap_episodes,
                     "--policy", "rule", "--store", store, "--no-progress")
-        cases = [(f"lockstep {a}x{t}", LOCKSTEP, (a, args.steps), t) for t in args.threads for a in args.agents]
+        cases = [(f"lockstep {a}x{t}", LOCKSTEP, (a, args.steps), t)
+                 for t in args.threads for a in args.agents]
         cases.append(("mcap", MCAP, (store, scratch / "x.mcap"), 1))
         runs = {(c, name): [] for c in args.checkout for name, *_ in cases}
         for round_ in range(args.repeats):
@@ -155,7 +156,8 @@ def _print(results: dict, args) -> None:
     for name in names:
         ra, rb = results[a][name], results[b][name]
         print(f"| {name} | {ra['median']:,.0f} [{ra['min']:,.0f}, {ra['max']:,.0f}] | "
-              f"{rb['median']:,.0f} [{rb['min']:,.0f}, {rb['max']:,.0f}] | {rb['median'] / ra['median']:.2f}x |")
+              f"{rb['median']:,.0f} [{rb['min']:,.0f}, {rb['max']:,.0f}] | "
+              f"{rb['median'] / ra['median']:.2f}x |")
     for checkout in args.checkout:
         r = results[checkout]
         for t in args.threads:
