@@ -67,7 +67,7 @@ def profile(n_agents: int, steps: int) -> dict[str, float]:
     out["one evaluation (ms)"] = (time.perf_counter() - start) * 1e3
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
-        save_file(trainer.arrays(), str(Path(folder) / "c.safetensors"))
+        save_file(trainer.arrays(copy=False), str(Path(folder) / "c.safetensors"))
         out["one checkpoint (ms)"] = (time.perf_counter() - start) * 1e3
     return out
 

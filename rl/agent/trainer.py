@@ -224,11 +224,16 @@ class DDQNTrainer:
                        stats.overrides_per_episode)
 
     # --- checkpoints -------------------------------------------------------------------------
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Every array the future of the run depends on (for a checkpoint)."""
-        out = {f"agents.{k}": v.copy() for k, v in self.agents.arrays().items()}
-        out |= {f"main.{k}": v.copy() for k, v in self.main.arrays().items()}
-        out |= {f"collision.{k}": v.copy() for k, v in self.collision.arrays().items()}
+    def arrays(self, copy: bool = True) -> dict[str, np.ndarray]:
+        """Every array the future of the run depends on (for a checkpoint).
+
+        With ``copy=False`` the agents' and buffers' arrays are views, for a caller that writes them out
+        before the next step (the checkpoint: a copy of the replay buffers was 25 % of its time).
+        """
+        keep = (lambda v: v.copy()) if copy else (lambda v: v)  # noqa: E731
+        out = {f"agents.{k}": keep(v) for k, v in self.agents.arrays().items()}
+        out |= {f"main.{k}": keep(v) for k, v in self.main.arrays().items()}
+        out |= {f"collision.{k}": keep(v) for k, v in self.collision.arrays().items()}
         out |= {f"sim.{k}": v for k, v in self.sim.arrays().items()}
         out |= {f"counters.{k}": v.copy() for k, v in self.counters.items()}
         out |= {f"sums.{k}": v.copy() for k, v in self.sums.items()}
@@ -241,7 +246,7 @@ class DDQNTrainer:
 
     def load(self, arrays: dict[str, np.ndarray]) -> None:
         """Restore :meth:`arrays` output; raises ConfigError on a missing or misshapen array."""
-        expected = self.arrays()
+        expected = self.arrays(copy=False)
         missing = sorted(set(expected) - set(arrays))
         if missing:
             raise ConfigError(f"checkpoint lacks {', '.join(missing[:3])}")

@@ -175,7 +175,7 @@ class Run:
         self.saves += 1
         state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
                  "eval_rows": len(self.evals), "episodes": self.cfg.episodes}
-        save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(), state, self.saves)
+        save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(copy=False), state, self.saves)
 
     def record(self, episodes: list[EpisodeLog], evals: list[EvalLog]) -> None:
         """Keep the logs of one step as typed rows (the CSV's text parses back to equal values)."""
@@ -184,7 +184,7 @@ class Run:
 
 
 def _check_memory(cfg: TrainAgentConfig) -> None:
-    """Refuse a run whose replay buffers (and their checkpoint copy) cannot fit in memory."""
+    """Refuse a run whose replay buffers (and, on a resume, the checkpoint read beside them) cannot fit."""
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
