@@ -164,8 +164,11 @@ def main() -> None:
         print(f"{key:>24}: " + ("not installed" if med is None else f"{med:10,.0f} env-steps/s (per agent)"))
     median = {key: results[key]["median"] for key in args.cases}
     one, nine, sb3 = (median.get(k) for k in ("safelane_handcrafted_1", "safelane_handcrafted_9", "sb3_dqn"))
-    if sb3 and one:
-        print(f"safelane handcrafted / SB3 DQN: {one / sb3:.1f}x")
+    if sb3 and one:  # the ratio within each round (the two ran minutes apart at most), then its spread
+        ratios = [a / b for a, b in zip(runs["safelane_handcrafted_1"], runs["sb3_dqn"], strict=True)]
+        results["ratio_sb3_per_round"] = ratios
+        print(f"safelane handcrafted / SB3 DQN: {statistics.median(ratios):.1f}x (median of the rounds' "
+              f"ratios; range {min(ratios):.1f}-{max(ratios):.1f}x; ratio of the medians {one / sb3:.1f}x)")
     if one and nine:
         print(f"9 agents batched: {9 * nine:,.0f} env-steps/s in total; wall time of 9 vs 1 agent for the "
               f"same steps each: {one / nine:.2f}x")
