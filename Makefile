@@ -26,7 +26,7 @@ install: $(STAMP)
 
 # numba compiles each kernel on its first call and caches it beside its source (__pycache__). A tiny
 # reproduction (past learning_starts, batches of 64+ envs: the paths `make run` takes) compiles them
-# once at install, so the first `make run` and every test worker find them compiled (about 35 s here).
+# once at install, so the first `make run` and every test worker find them compiled (about 36 s here).
 compile:
 	@echo "compiling the simulator's and learner's kernels ahead (numba cache)"
 	@tmp=$$(mktemp -d) && $(PY) cli.py reproduce --scale quick --episodes 8 --collect-episodes 70 \
