@@ -108,12 +108,16 @@ class DDQNTrainer:
         actions = self._shield(policy_actions, active)
         r = self.sim.step(actions)
         ended = r.terminations | r.truncations
-        next_obs = np.where(ended[:, None], r.final_obs, r.obs)
-        next_states = np.where(ended[:, None], r.final_states, r.states)
+        if ended.any():  # the stored next state of an ended episode is its last, not the reset's
+            next_obs = np.where(ended[:, None], r.final_obs, r.obs)
+            next_states = np.where(ended[:, None], r.final_states, r.states)
+        else:
+            next_obs, next_states = r.obs, r.states
         self._store(actions, r, next_obs, next_states, active)
         c["env_steps"] += active
         learners = active & (c["env_steps"] > self.ddqn.learning_starts)
-        learners &= c["env_steps"] % self.ddqn.train_every == 0
+        if self.ddqn.train_every > 1:
+            learners &= c["env_steps"] % self.ddqn.train_every == 0
         if learners.any():
             losses = self.agents.learn(learners, self.main, self.collision, self.dual,
                                        self.lagrange.multiplier)
@@ -126,7 +130,9 @@ class DDQNTrainer:
         for m, _ in self.modules:
             m.episode_start(ended)
         self.obs, self.states = r.obs, r.states
-        return episodes, evals + self._due_evaluations(final_only=True)
+        if episodes:  # an agent that just finished its budget is evaluated once more
+            evals += self._due_evaluations(final_only=True)
+        return episodes, evals
 
     # --- the pieces of a step ------------------------------------------------------------------
     def _shield(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
@@ -167,8 +173,10 @@ class DDQNTrainer:
                                    self._all_true)
         self.main.add(active & ~to_collision, self.obs, actions, rewards, next_obs, r.terminations,
                       r.costs)
-        self.collision.add(active & to_collision, self.obs, actions, collision_reward, next_obs,
-                           self._all_true, r.costs)
+        collided = active & to_collision
+        if collided.any():
+            self.collision.add(collided, self.obs, actions, collision_reward, next_obs, self._all_true,
+                               r.costs)
 
     def _finish_episodes(self, finished: np.ndarray, r, eps: np.ndarray) -> list[EpisodeLog]:
         c, logs = self.counters, []
