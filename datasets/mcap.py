@@ -35,16 +35,18 @@ import os
 import secrets
 import struct
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
-from safelane.core.scene import GHOST, ROLE_COLORS, VEHICLE_SIZE_M, Scene, build_scene, lane_lines
+from safelane.core.scene import GHOST, ROLE_COLORS, ROLES, VEHICLE_SIZE_M, Scene, build_scene, lane_lines
 
 from .mcap_batch import (
     BATCH_ROWS,
+    CENTRE_MARKS,
     Rows,
     SceneTemplates,
     rows,
@@ -315,6 +317,19 @@ def record_scene(record: dict[str, Any], lane_width_m: float, n_lanes: int) -> S
                        if collision else "", state=np.asarray(record["state"]))
 
 
+def _label_primitive(pb: Any, label: str, ego_y_m: float) -> Any:
+    """The text above the ego (a collision's cause and responsibility)."""
+    return pb.TextPrimitive(
+        pose=pb.Pose(position=pb.Vector3(x=0.0, y=ego_y_m, z=3.0), orientation=pb.Quaternion(w=1.0)),
+        billboard=True, font_size=14.0, scale_invariant=True, color=pb.Color(r=1.0, g=1.0, b=1.0, a=1.0),
+        text=label)
+
+
+def _label_text(pb: Any, cause: str, responsible: bool | None, ego_y_m: float) -> bytes:
+    """The serialized label of a collision (for the batched path)."""
+    return _label_primitive(pb, collision_label(cause, responsible), ego_y_m).SerializeToString()
+
+
 def _timestamp(pb: Any, log_time: int) -> Any:
     return pb.Timestamp(seconds=log_time // STEP_NS, nanos=log_time % STEP_NS)
 
@@ -326,11 +341,7 @@ def _scene_update(pb: Any, scene: Scene, record: dict[str, Any], log_time: int, 
                                                                           strict=True)]
     info = {k: record[k] for k in ("episode_id", "step", "policy_action", "action", "reward", "override",
                                    "collision_cause", "ego_responsible")}
-    texts = [pb.TextPrimitive(
-        pose=pb.Pose(position=pb.Vector3(x=0.0, y=float(scene.boxes_m[0, 1]), z=3.0),
-                     orientation=pb.Quaternion(w=1.0)),
-        billboard=True, font_size=14.0, scale_invariant=True, color=pb.Color(r=1.0, g=1.0, b=1.0, a=1.0),
-        text=scene.label)] if scene.label else []
+    texts = [_label_primitive(pb, scene.label, float(scene.boxes_m[0, 1]))] if scene.label else []
     entity = pb.SceneEntity(
         timestamp=_timestamp(pb, log_time), frame_id=SCENE_FRAME_ID, id=entity_id, cubes=cubes, lines=lanes,
         texts=texts, metadata=[pb.KeyValuePair(key=k, value=str(v)) for k, v in info.items()])
@@ -496,7 +507,7 @@ def _write_batch(writer: Any, channels: tuple, pb: Any, templates: SceneTemplate
     times = [settings.start_time_ns + i * settings.step_ns for i in range(lo, lo + count)]
     x_m = [track.advance(e, v, settings.step_ns)
            for e, v in zip(batch.lists["episode_id"], batch.lists["ego_v"], strict=True)]
-    messages = [step_messages(batch), scene_messages(batch, templates, times, pb),
+    messages = [step_messages(batch), scene_messages(batch, templates, times, partial(_label_text, pb)),
                 transform_messages(templates, x_m, times)]
     for j, t in enumerate(times):
         i = lo + j
@@ -529,9 +540,12 @@ def _write_steps(stream: Any, columns: dict[str, np.ndarray], n: int, dataset_id
     predicted_channel = None if predicted is None else writer.register_channel(
         topic=PREDICTED_TOPIC, message_encoding="protobuf", schema_id=scene_schema)
     channels = (step_channel, scene_channel, tf_channel, predicted_channel)
-    templates = SceneTemplates.build(pb, settings.lane_width_m, settings.n_lanes, SCENE_FRAME_ID,
-                                     WORLD_FRAME_ID)
     lanes = _lane_lines(pb, lane_lines(settings.lane_width_m, settings.n_lanes))
+    length, width, _ = VEHICLE_SIZE_M
+    role_cubes = [_cube(pb, *CENTRE_MARKS, length, width, ROLE_COLORS[role]).SerializeToString()
+                  for role in range(len(ROLES))]
+    templates = SceneTemplates.build(role_cubes, [line.SerializeToString() for line in lanes], SCENE_FRAME_ID,
+                                     WORLD_FRAME_ID)
     track = _Track()
     for lo in range(0, n, BATCH_ROWS):
         part = {name: values[lo:lo + BATCH_ROWS] for name, values in columns.items()}

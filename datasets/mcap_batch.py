@@ -16,6 +16,7 @@ unusual dtype) is left to the per-row path, which names the first bad row as bef
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -23,7 +24,7 @@ import numpy as np
 import orjson
 
 from safelane.core.definitions import EGO_Y, SLOTS, slot_index
-from safelane.core.scene import EGO, HIT, OBSERVED, ROLE_COLORS, ROLES, TRAFFIC, VEHICLE_SIZE_M, lane_lines
+from safelane.core.scene import EGO, HIT, OBSERVED, TRAFFIC
 
 from .schema import ADDED_IN_2_2, CAUSE_NAMES, is_missing
 
@@ -41,8 +42,8 @@ _FEW_VALUES: Final = ("policy_action", "action", "override", "collision_cause", 
 
 _SLOT_DX = np.array([slot_index(s, "dx") for s in SLOTS])
 _SLOT_DY = np.array([slot_index(s, "dy") for s in SLOTS])
-_X_MARK, _Y_MARK = 1.2345678901234567e-300, 7.654321098765432e-299
-"""Centres of the template cubes: values no real centre has, found again in the template's bytes."""
+CENTRE_MARKS: Final = (1.2345678901234567e-300, 7.654321098765432e-299)
+"""(x, y) centre of the template cubes: values no real centre has, found again in the template's bytes."""
 
 
 # --- protobuf wire format ---------------------------------------------------------------------------
@@ -98,25 +99,27 @@ class SceneTemplates:
     """``parent_frame_id`` and ``child_frame_id`` of a transform."""
 
     @classmethod
-    def build(cls, pb: Any, lane_width_m: float, n_lanes: int, scene_frame: str, world_frame: str,
+    def build(cls, role_cubes: list[bytes], lanes: list[bytes], scene_frame: str, world_frame: str,
               entity_id: str = "road") -> SceneTemplates:
-        """Serialize the constant parts with the protobuf classes ``pb`` (``mcap._protobuf_classes``)."""
-        from .mcap import _cube, _lane_lines
+        """The templates, from the caller's serialized protobuf objects.
 
-        length, width, _ = VEHICLE_SIZE_M
-        blobs = [_delimited(8, _cube(pb, _X_MARK, _Y_MARK, length, width, colour).SerializeToString())
-                 for colour in (ROLE_COLORS[role] for role in range(len(ROLES)))]
-        x_mark, y_mark = struct.pack("<d", _X_MARK), struct.pack("<d", _Y_MARK)
+        Args:
+            role_cubes: each role's ``CubePrimitive`` (in role order), centred at :data:`CENTRE_MARKS`.
+            lanes: the lane boundaries' ``LinePrimitive`` messages.
+            scene_frame: the scene entity's frame (and the transform's child).
+            world_frame: the transform's parent frame.
+            entity_id: the scene entity's id.
+        """
+        blobs = [_delimited(8, cube) for cube in role_cubes]
+        x_mark, y_mark = (struct.pack("<d", mark) for mark in CENTRE_MARKS)
         offsets = {(len(b), b.find(x_mark), b.find(y_mark)) for b in blobs}
         if len(offsets) != 1 or min(next(iter(offsets))) < 0:  # pragma: no cover - a colour with a 0.0
             raise AssertionError("role cubes do not share one wire layout")
         _, x_offset, y_offset = offsets.pop()
-        lanes = b"".join(_delimited(11, line.SerializeToString())
-                         for line in _lane_lines(pb, lane_lines(lane_width_m, n_lanes)))
         return cls(cubes=np.frombuffer(b"".join(blobs), dtype=np.uint8).reshape(len(blobs), -1),
                    x_offset=x_offset, y_offset=y_offset,
                    entity_ids=_delimited(2, scene_frame.encode()) + _delimited(3, entity_id.encode()),
-                   lanes=lanes,
+                   lanes=b"".join(_delimited(11, line) for line in lanes),
                    tf_frames=_delimited(2, world_frame.encode()) + _delimited(3, scene_frame.encode()))
 
 
@@ -299,10 +302,13 @@ def _metadata(batch: Rows) -> list[bytes]:
     return [b"".join(parts) for parts in zip(*columns, strict=True)]
 
 
-def scene_messages(batch: Rows, templates: SceneTemplates, log_times: list[int], pb: Any) -> list[bytes]:
-    """The ``foxglove.SceneUpdate`` of every row."""
-    from .mcap import collision_label
+def scene_messages(batch: Rows, templates: SceneTemplates, log_times: list[int],
+                   label_text: Callable[[str, bool | None, float], bytes]) -> list[bytes]:
+    """The ``foxglove.SceneUpdate`` of every row.
 
+    ``label_text(cause, ego_responsible, ego_y_m)`` is the serialized ``TextPrimitive`` above the ego on
+    a collision (the caller's protobuf objects).
+    """
     x, y, colour, box_starts = _cube_order(batch)
     cubes = templates.cubes[colour]
     cubes[:, templates.x_offset:templates.x_offset + 8] = x.astype("<f8").view(np.uint8).reshape(-1, 8)
@@ -312,12 +318,9 @@ def scene_messages(batch: Rows, templates: SceneTemplates, log_times: list[int],
     for i, t in enumerate(log_times):
         text = b""
         if batch.collision[i]:
-            label = collision_label(batch.lists["collision_cause"][i], batch.lists["ego_responsible"][i])
-            text = _delimited(13, pb.TextPrimitive(
-                pose=pb.Pose(position=pb.Vector3(x=0.0, y=float(batch.ego_y[i]), z=3.0),
-                             orientation=pb.Quaternion(w=1.0)),
-                billboard=True, font_size=14.0, scale_invariant=True,
-                color=pb.Color(r=1.0, g=1.0, b=1.0, a=1.0), text=label).SerializeToString())
+            label = label_text(batch.lists["collision_cause"][i], batch.lists["ego_responsible"][i],
+                               float(batch.ego_y[i]))
+            text = _delimited(13, label)
         entity = b"".join((_timestamp_field(t), templates.entity_ids, metadata[i],
                            blob[box_starts[i] * size:box_starts[i + 1] * size], templates.lanes, text))
         out.append(_delimited(2, entity))
