@@ -161,8 +161,9 @@ def build_parser(name: str, command: Command) -> Parser:
                             help="hide the progress bars (or, off a terminal, the progress lines)")
     if command.threads:
         parser.add_argument("--threads", type=_positive_int, metavar="N", default=None,
-                            help="threads for the compiled kernels and torch; results are identical "
-                                 "for every N (default: every core)")
+                            help="threads for the compiled kernels and torch (default: every core); "
+                                 "simulation and agents give the same results for every N, a torch fit "
+                                 "may round differently")
     return parser
 
 

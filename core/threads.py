@@ -2,9 +2,11 @@
 
 Agents in lockstep spread over numba's threads (``prange`` over agents), batched simulators over
 environments, and torch's intra-op pool runs the predictor. Each agent's and each environment's
-arithmetic is done by one thread with one-thread BLAS whatever the count, so results are identical
-for every ``N`` (``tests/core/test_threads.py`` trains on 1 and 2 threads and compares the bytes);
-only the time changes. By default every core is used (numba's and torch's own default).
+arithmetic is done by one thread with one-thread BLAS whatever the count, so simulation and training
+give identical results for every ``N`` (``tests/core/test_threads.py`` trains on 1 and 2 threads and
+compares the bytes); only the time changes. torch's kernels may split a sum differently across
+threads, so a ``fit-rnn`` on another count can differ in float rounding. By default every core is
+used (numba's and torch's own default).
 """
 
 from __future__ import annotations

@@ -59,8 +59,8 @@ def train_agent(config: TrainAgentConfig, run_dir: str | Path, *, resume: bool =
         resume: continue an interrupted run, or extend a finished one to ``config.episodes``.
         progress: show a progress bar.
         logger: ``csv``, or ``tensorboard`` too.
-        threads: threads for the agents' kernels (``--threads``; none: every core). Results are the same
-            for every count.
+        threads: threads for the agents' kernels (``--threads``; none: every core). The agents trained
+            are the same for every count.
 
     Returns:
         What the session trained, with each agent's last greedy evaluation.
