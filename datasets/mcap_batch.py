@@ -141,13 +141,19 @@ class Rows:
     lists: dict[str, list]
     """Column -> Python values, in the per-row path's record types (ints, bools, float64-widened floats)."""
     ego_y: np.ndarray
+    """``(n,)`` the ego's lateral position [m] (float64 of the stored float32)."""
     state: np.ndarray
+    """``(n, 20)`` the physical states (float64 of the stored float32)."""
     traffic_dx: np.ndarray
+    """Every row's traffic positions relative to the ego, one after another [m]."""
     traffic_y: np.ndarray
+    """Their lateral positions [m]."""
     traffic_offsets: np.ndarray
     """``(n + 1,)`` start of each row's traffic in the flat ``traffic_*`` arrays."""
     collision: np.ndarray
+    """``(n,)`` the step ends in a collision."""
     collision_vehicle: np.ndarray
+    """``(n,)`` index of the traffic vehicle hit in its row (-1: none)."""
 
 
 def _ints(values: np.ndarray, low: int, high: int) -> list[int] | None:
