@@ -80,7 +80,8 @@ def test_resume_after_an_interruption_gives_the_same_final_state(straight, tmp_p
         np.testing.assert_array_equal(value.numpy(), pb.model.state_dict()[key].numpy(), err_msg=key)
     sa = json.loads((straight / "iterate.json").read_text())["iterations"][1]["evaluate"]
     sb = json.loads((run_dir / "iterate.json").read_text())["iterations"][1]["evaluate"]
-    assert sa.pop("wall_s") > 0 and sb.pop("wall_s") > 0   # wall-clock time differs between runs
+    assert sa.pop("wall_s") >= 0 and sb.pop("wall_s") >= 0  # wall-clock time differs between runs
+    # (and rounds to 0.0 for ten episodes once the kernels are compiled ahead)
     assert sa == sb
 
 
