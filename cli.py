@@ -157,7 +157,7 @@ def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
 
             apply_threads(threads)
         session = Session(progress=not (getattr(ns, "no_progress", True) or as_json),
-                          json=as_json, command_line=" ".join(["safelane", *argv]), threads=threads)
+                          json=as_json, command_line=" ".join(["safelane", *argv]))
         result = command.run(config, session)
         _print(command, result, config, as_json)
         return command.exit_code(result)

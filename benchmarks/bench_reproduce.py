@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench_throughput import environments  # benchmarks/ is on sys.path when this runs as a script
 
 MAIN = "import sys; from safelane.cli import main; sys.exit(main(sys.argv[1:]))"
 STAGES = ("handcrafted", "collect", "fit", "none", "both", "evaluate", "report")
@@ -59,12 +60,7 @@ def main() -> None:
     results: dict = {"cpu": cpu_model(), "blas_kernels": blas_kernels(), "runs": []}
     with tempfile.TemporaryDirectory() as folder:
         scratch = Path(folder)
-        envs = {}
-        for i, checkout in enumerate(args.checkout):
-            link = scratch / f"path{i}"
-            link.mkdir()
-            (link / "safelane").symlink_to(Path(checkout).resolve())
-            envs[checkout] = {**os.environ, "PYTHONPATH": str(link)}
+        envs = environments(args.checkout, scratch)
         for scale in args.scale:
             for round_ in range(args.repeats):
                 for checkout in args.checkout:

@@ -84,8 +84,6 @@ class Session:
     """The result is printed as JSON (logs then go to stderr)."""
     command_line: str = ""
     """The command line, recorded as provenance."""
-    threads: int | None = None
-    """Threads for the compiled kernels and torch (``--threads``; none: every core)."""
 
     def log(self, line: str) -> None:
         """Print a progress line (to stderr under ``--json``)."""

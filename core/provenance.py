@@ -24,8 +24,9 @@ def cpu_model() -> str:
 def blas_kernels() -> str:
     """The kernels of the OpenBLAS that numba's ``np.dot`` calls (scipy's), e.g. ``'Haswell'``; loads it.
 
-    OpenBLAS picks them from the CPU unless ``OPENBLAS_CORETYPE`` says otherwise; the Q-network's
-    update runs 1.4x faster on AVX-512 kernels than on AVX2 ones, so benchmarks record which ran.
+    OpenBLAS picks them from the CPU unless ``OPENBLAS_CORETYPE`` says otherwise; one agent's
+    Q-network update took 37 us on AVX-512 kernels against 62 us on AVX2 ones (benchmarks/RESULTS.md),
+    so benchmarks record which ran.
     """
     import scipy.linalg.cython_blas  # noqa: F401  (the library numba calls)
     from threadpoolctl import threadpool_info

@@ -70,7 +70,7 @@ def train_agent(config: TrainAgentConfig, run_dir: str | Path, *, resume: bool =
         from safelane.core.threads import apply_threads
 
         apply_threads(threads)
-    return run_command(options, Session(progress=progress, threads=threads))
+    return run_command(options, Session(progress=progress))
 
 
 def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
