@@ -68,6 +68,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 EXIT_BAD_INPUT = 2
 """Exit status for bad input (invalid arguments, configs, files)."""
+EXIT_CLOSED_PIPE = 141
+"""Exit status when stdout's reader went away (128 + SIGPIPE, what a shell reports for Unix tools)."""
 
 
 def _usage(group: str = "") -> str:
@@ -100,16 +102,20 @@ def _select(argv: list[str]) -> tuple[str | None, list[str], int]:
     if argv[0] in ("-V", "--version"):
         print(f"safelane {version()}")
         return None, [], 0
-    name, rest = argv[0], argv[1:]
+    name, rest = argv[0].replace("_", "-"), argv[1:]
     if name == "datasets":
         if not rest or rest[0] in ("-h", "--help"):
             print(_usage("datasets "))
             return None, [], 0 if rest else EXIT_BAD_INPUT
-        name, rest = f"datasets {rest[0]}", rest[1:]
+        name, rest = f"datasets {rest[0].replace('_', '-')}", rest[1:]
     if name not in COMMANDS:
+        from safelane.core.suggest import did_you_mean
+
         group = "datasets " if name.startswith("datasets ") else ""
-        choices = ", ".join(sorted({n[len(group):].split()[0] for n in COMMANDS if n.startswith(group)}))
-        print(f"safelane: error: unknown command {name!r} (choose from {choices})", file=sys.stderr)
+        names = sorted({n[len(group):].split()[0] for n in COMMANDS if n.startswith(group)})
+        typed = name[len(group):]
+        print(f"safelane: error: unknown {'action' if group else 'command'} {typed!r}"
+              f"{did_you_mean(typed, names)} (choose from {', '.join(names)})", file=sys.stderr)
         return None, [], EXIT_BAD_INPUT
     return name, rest, 0
 
@@ -135,17 +141,30 @@ def _load(name: str):
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    name, rest, status = _select(argv)
-    if name is None:
-        return status
     try:
+        name, rest, status = _select(argv)
+        if name is None:
+            return status
         return _run(name, _load(name), rest, argv)
     except SystemExit as exc:  # argparse: --help (0) or a bad option (2, already printed)
         return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    except BrokenPipeError:  # the reader went away (``| head``): end quietly, as Unix tools do
+        return _closed_pipe()
+    except KeyboardInterrupt:  # while the command's modules load
+        print(f"safelane: interrupted{f' ({argv[0]})' if argv else ''}", file=sys.stderr)
+        return 130
+
+
+def _closed_pipe() -> int:
+    """Point stdout at /dev/null (so the exit's flush cannot fail again); the status of SIGPIPE."""
+    import os
+
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return EXIT_CLOSED_PIPE
 
 
 def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
-    from safelane.core.errors import SafelaneError
+    from safelane.core.errors import Interrupted, SafelaneError
     from safelane.core.options import Session, parse_command
 
     try:
@@ -163,12 +182,15 @@ def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
         return command.exit_code(result)
     except SafelaneError as exc:
         return _refuse(name, str(exc))
+    except BrokenPipeError:
+        raise
     except OSError as exc:  # the file system refused (a path that cannot be read or written)
         return _refuse(name, f"{exc.strerror or exc}{f': {exc.filename}' if exc.filename else ''}")
     except MemoryError:
         return _refuse(name, "out of memory (ask for a smaller run)")
-    except KeyboardInterrupt:
-        print(f"safelane {name}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        detail = str(exc) if isinstance(exc, Interrupted) else ""
+        print(f"safelane {name}: interrupted{f'; {detail}' if detail else ''}", file=sys.stderr)
         return 130
 
 

@@ -34,3 +34,28 @@ class EnvStateError(SafelaneError):
 
 class UserCodeError(SafelaneError):
     """A user's own component (named ``module:attribute``) failed or broke its protocol."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C with a word on what was kept: the CLI prints ``interrupted; <message>`` and exits 130.
+
+    Args:
+        message: what was kept (or that nothing was).
+        kept: whether a checkpoint was kept that a resume continues from.
+    """
+
+    def __init__(self, message: str, kept: bool = False) -> None:
+        super().__init__(message)
+        self.kept = kept
+
+
+def rerun_resumes(exc: KeyboardInterrupt, where: str) -> Interrupted:
+    """An interrupt of a command that resumes by running it again: what was kept and how to go on.
+
+    Args:
+        exc: the interrupt (an :class:`Interrupted` says what its training stage kept).
+        where: the directory whose finished stages are kept.
+    """
+    detail = f"{exc}; " if isinstance(exc, Interrupted) else ""
+    return Interrupted(f"{detail}the finished stages are kept in {where}; run the same command again to "
+                       "go on from there", kept=True)

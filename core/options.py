@@ -26,6 +26,8 @@ import dataclasses
 import inspect
 import json
 import math
+import re
+import sys
 import textwrap
 import typing
 import unicodedata
@@ -124,11 +126,48 @@ class Command:
 
 
 class Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line on stderr and exit status 2."""
+    """An ArgumentParser whose errors are one line on stderr and exit status 2.
+
+    Options are also accepted with underscores for dashes (``--num_seeds``), and a mistyped option or
+    choice gets the closest one suggested.
+    """
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        """Parse, reading ``--some_option`` as ``--some-option`` where that is an option."""
+        args = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args([self._spelled(a) for a in args], namespace)
+
+    def _spelled(self, arg: str) -> str:
+        if not arg.startswith("--") or "_" not in arg:
+            return arg
+        flag, eq, value = arg.partition("=")
+        dashed = flag.replace("_", "-")
+        return dashed + eq + value if flag not in self._option_string_actions \
+            and dashed in self._option_string_actions else arg
 
     def error(self, message: str) -> typing.NoReturn:  # type: ignore[override]
-        """Print ``message`` as one line and exit with status 2."""
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {one_line(message)} (see --help)\n")
+        """Print ``message`` (with a suggestion where one is close) as one line and exit with status 2."""
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {one_line(message)}{self._suggestion(message)} "
+                                  "(see --help)\n")
+
+    def _suggestion(self, message: str) -> str:
+        from safelane.core.suggest import did_you_mean
+
+        unknown = re.match(r"unrecognized arguments: (.*)", message)
+        if unknown:
+            flags = [t.split("=")[0] for t in unknown.group(1).split() if t.startswith("-")]
+            return did_you_mean(flags[0], self._option_string_actions) if flags else ""
+        choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if choice:
+            return did_you_mean(choice.group(1), [c.strip(" '") for c in choice.group(2).split(",")])
+        return ""
+
+
+class _Choices(list):
+    """The choices of an optional Literal field: shown with ``none``, which parses to None."""
+
+    def __contains__(self, item: object) -> bool:
+        return item is None or list.__contains__(self, item)
 
 
 def one_line(text: str) -> str:
@@ -210,7 +249,8 @@ def _leaf(kind: Any) -> dict[str, Any]:
         return {"action": argparse.BooleanOptionalAction}
     if origin is Literal:
         choices = typing.get_args(kind)
-        return {"type": _nullable(str, optional), "choices": (*choices, *([None] if optional else []))}
+        shown = _Choices([*choices, *(["none"] if optional else [])])
+        return {"type": _nullable(str, optional), "choices": shown}
     if origin is tuple:
         args = typing.get_args(kind)
         item = args[0]

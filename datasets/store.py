@@ -363,7 +363,10 @@ class DatasetStore(PublishIntents):
         ident = parse_id(text) if isinstance(text, str) else text
         versions = self.versions(ident.name)
         if not versions:
-            raise StoreError(f"unknown dataset {ident.name!r} in store {self.root}")
+            from safelane.core.suggest import did_you_mean
+
+            raise StoreError(f"unknown dataset {ident.name!r} in store {self.root}"
+                             f"{did_you_mean(ident.name, self.names())}")
         if ident.version is None:
             return DatasetId(ident.name, versions[-1])
         if ident.version not in versions:

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from safelane.core.checks import check_fields, check_range
-from safelane.core.errors import ConfigError
+from safelane.core.errors import ConfigError, rerun_resumes
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
@@ -54,7 +54,7 @@ class IterateConfig:
     replay_fraction: float = 0.3
     """Share of each fine-tune's training windows drawn from older iterations' data."""
     from_predictor: str | None = None
-    """Starting predictor; None bootstraps one (handcrafted agent -> collect -> fit)."""
+    """Starting predictor; none bootstraps one (handcrafted agent -> collect -> fit)."""
     dataset: str = "iterate"
     """Dataset name of the collected versions (the held-out set is NAME-holdout)."""
     fit_max_epochs: int = 3
@@ -253,8 +253,11 @@ def run_command(options: IterateOptions, session: Session) -> dict[str, Any]:
 
     run_dir = check_directory(options.run_dir, "run_dir")
     store = DatasetStore(options.store or run_dir / "store")
-    return iterate(options.loop, run_dir, store, progress=session.progress, log=session.log,
-                   options=dump_config(options), logger=options.logger)
+    try:
+        return iterate(options.loop, run_dir, store, progress=session.progress, log=session.log,
+                       options=dump_config(options), logger=options.logger)
+    except KeyboardInterrupt as exc:
+        raise rerun_resumes(exc, str(run_dir)) from None
 
 
 def render(state: dict[str, Any], options: IterateOptions) -> str:

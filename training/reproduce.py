@@ -25,7 +25,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
-from safelane.core.errors import ConfigError
+from safelane.core.errors import ConfigError, rerun_resumes
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
@@ -310,8 +310,11 @@ class ReproduceOptions:
 
 def run_command(options: ReproduceOptions, session: Session) -> dict[str, Any]:
     """``safelane reproduce``: run or resume every stage; returns stages.json."""
-    return reproduce(options.reproduction, options.out, progress=session.progress, log=session.log,
-                     options=dump_config(options), backend=options.scale_out)
+    try:
+        return reproduce(options.reproduction, options.out, progress=session.progress, log=session.log,
+                         options=dump_config(options), backend=options.scale_out)
+    except KeyboardInterrupt as exc:
+        raise rerun_resumes(exc, options.out) from None
 
 
 def render(stages: dict[str, Any], options: ReproduceOptions) -> str:

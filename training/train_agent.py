@@ -7,10 +7,12 @@ interrupted run exactly, or extends a finished one to more episodes.
 
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from safelane.core.errors import Interrupted
 from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.training.runtime.agent_runs import (
     TrainAgentConfig,
@@ -40,8 +42,14 @@ def run_command(options: TrainAgentOptions, session: Session) -> TrainSummary:
     """``safelane train-agent``: train, writing the effective options as ``config.yaml``."""
     from safelane.training.stages.agent import train_agent
 
-    return train_agent(options.run, options.run_dir, resume=options.resume, progress=session.progress,
-                       options=dump_config(options), logger=options.logger)
+    try:
+        return train_agent(options.run, options.run_dir, resume=options.resume, progress=session.progress,
+                           options=dump_config(options), logger=options.logger)
+    except Interrupted as exc:
+        if not exc.kept:
+            raise
+        raise Interrupted(f"{exc}; resume with: safelane train-agent --run-dir "
+                          f"{shlex.quote(str(options.run_dir))} --resume", kept=True) from None
 
 
 def train_agent(config: TrainAgentConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,

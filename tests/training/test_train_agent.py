@@ -304,3 +304,56 @@ def test_load_agent_predicts_as_sb3_models_do(finished_run):
         agent.predict(obs[0, :19])
     with pytest.raises(ConfigError, match="has no agent 'none/seed0'; it has handcrafted/seed0"):
         safelane.load_agent(finished_run, name="none/seed0")
+
+
+def _interrupt(args, ready, timeout_s=120.0):
+    """Start ``safelane train-agent args``, wait until ``ready()`` holds, send Ctrl-C; its result."""
+    import signal
+    import time
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, str(root / "cli.py"), "train-agent", *args, "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root)
+    deadline = time.monotonic() + timeout_s
+    while not ready() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)  # into the training loop
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=timeout_s)
+    return proc.returncode, err
+
+
+TINY = ("--episodes", "3000", "--eval-every", "3000", "--eval-episodes", "2", "--safety", "handcrafted")
+
+
+def test_ctrl_c_before_the_first_checkpoint_says_nothing_was_saved(tmp_path):
+    run = tmp_path / "run"
+    code, err = _interrupt(["--run-dir", str(run), *TINY], lambda: (run / "config.yaml").exists())
+    assert code == 130, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("safelane train-agent: interrupted; nothing was saved: stopped at lockstep step ")
+    assert "before the first checkpoint (step 20,000, --checkpoint-every-steps)" in line
+    assert not (run / "checkpoint.json").exists()
+
+
+def test_ctrl_c_after_a_checkpoint_says_where_it_resumes(tmp_path):
+    import shlex
+
+    run = tmp_path / "my run"
+    args = ["--run-dir", str(run), *TINY, "--checkpoint-every-steps", "400"]
+    code, err = _interrupt(args, lambda: (run / "checkpoint.json").exists())
+    assert code == 130, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("safelane train-agent: interrupted; kept the checkpoint of lockstep step ")
+    step = int(line.split("lockstep step ")[1].split(" ")[0].replace(",", ""))
+    assert step > 0 and step % 400 == 0
+    assert json.loads((run / "checkpoint.json").read_text())["state"]["steps"] == step
+    resume = line.split("resume with: ")[1]
+    assert resume == f"safelane train-agent --run-dir {shlex.quote(str(run))} --resume"
+    # the command as printed continues the run: interrupted again, it has kept a later checkpoint
+    again = shlex.split(resume)[2:]
+    code, err = _interrupt(again, lambda: json.loads((run / "checkpoint.json").read_text())["state"]["steps"]
+                           > step)
+    assert code == 130 and "kept the checkpoint of lockstep step" in err, err
+    later = int(err.strip().splitlines()[-1].split("lockstep step ")[1].split(" ")[0].replace(",", ""))
+    assert later > step

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from safelane.core.errors import ConfigError
+from safelane.core.errors import ConfigError, Interrupted
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE
@@ -106,6 +106,8 @@ class Run:
         self.evals: list[dict] = []
         self.steps = 0
         self.saves = 0
+        self.kept: tuple[int, list[int]] | None = None
+        """The last checkpoint's lockstep step and episodes done per agent (None: none yet)."""
         if resume and has_checkpoint(self.dir, CHECKPOINT_STEM):
             self._resume()
         else:
@@ -149,6 +151,7 @@ class Run:
         state = parse_record(RunState, raw_state, str(self.dir / f"{CHECKPOINT_STEM}.json"), CheckpointError)
         self.trainer.load(arrays)
         self.steps, self.saves = state.steps, state.saves
+        self.kept = (self.steps, self.trainer.counters["episodes_done"].tolist())
         episode_fields = EPISODE_TYPES | dict.fromkeys(self.trainer.module_counts, int)
         self.episodes = _read_csv(self.dir / METRICS_FILE, state.metrics_rows, episode_fields)
         self.evals = _read_csv(self.dir / EVALS_FILE, state.eval_rows, EVAL_TYPES)
@@ -176,6 +179,7 @@ class Run:
         state = {"steps": self.steps, "saves": self.saves, "metrics_rows": len(self.episodes),
                  "eval_rows": len(self.evals), "episodes": self.cfg.episodes}
         save_checkpoint(self.dir, CHECKPOINT_STEM, self.trainer.arrays(copy=False), state, self.saves)
+        self.kept = (self.steps, self.trainer.counters["episodes_done"].tolist())
 
     def record(self, episodes: list[EpisodeLog], evals: list[EvalLog]) -> None:
         """Keep the logs of one step as typed rows (the CSV's text parses back to equal values)."""
@@ -270,7 +274,15 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
     if resume and not started(Path(run_dir)):
         raise ConfigError(f"cannot resume {run_dir}: it does not exist (start the run without --resume)")
     with claim_run_dir(run_dir, "train-agent"):
-        return _train(Run(cfg, run_dir, resume, swap_predictor, options, logger), cfg, progress, max_steps)
+        run = None
+        try:
+            run = Run(cfg, run_dir, resume, swap_predictor, options, logger)
+            return _train(run, cfg, progress, max_steps)
+        except KeyboardInterrupt:
+            kept = run.kept if run is not None else _checkpoint_steps(Path(run_dir))
+            raise Interrupted(interrupt_note(run.steps if run is not None else None, kept,
+                                             cfg.checkpoint_every_steps, Path(run_dir)),
+                              kept=kept is not None) from None
 
 
 def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | None) -> TrainSummary:
@@ -315,6 +327,34 @@ def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | Non
     return TrainSummary(str(run.dir), trainer.counters["episodes_done"].tolist(), env_steps.tolist(),
                         wall, float(env_steps.sum() - start_steps) / max(wall, 1e-9),
                         [final[k] for k in sorted(final)], constraint)
+
+
+def interrupt_note(steps: int | None, kept: tuple[int, list[int] | None] | None, every: int,
+                   run_dir: Path) -> str:
+    """What an interrupted run kept: its last checkpoint, or nothing.
+
+    Args:
+        steps: the lockstep steps the run had taken (None: stopped while starting).
+        kept: the last checkpoint's lockstep step and episodes done per agent (None: no checkpoint).
+        every: the steps between checkpoints.
+        run_dir: the run directory.
+    """
+    if kept is None:
+        when = f"stopped at lockstep step {steps:,}" if steps is not None else "stopped while starting"
+        return (f"nothing was saved: {when}, before the first checkpoint (step {every:,}, "
+                "--checkpoint-every-steps); running again starts the run over")
+    step, episodes = kept
+    lost = f"; the {steps - step:,} steps after it are lost" if steps is not None and steps > step else ""
+    done = f" (episodes done per agent: {', '.join(map(str, episodes))})" if episodes else ""
+    return f"kept the checkpoint of lockstep step {step:,}{done} in {run_dir}{lost}"
+
+
+def _checkpoint_steps(run_dir: Path) -> tuple[int, None] | None:
+    """The lockstep step of the checkpoint in ``run_dir``, as its pointer says (None: none or unreadable)."""
+    try:
+        return int(json.loads((run_dir / f"{CHECKPOINT_STEM}.json").read_text())["state"]["steps"]), None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def train_stage(cfg, run_dir: Path, progress: bool, swap_predictor: bool = False, logger: str = "csv"):

@@ -44,7 +44,7 @@ class CollectConfig:
     episodes: int = 1000
     """Episodes to record."""
     agent: str | None = None
-    """train-agent run directory of the behaviour policy (its first seed), or None with policy=rule."""
+    """train-agent run directory of the behaviour policy (its first seed); none with policy rule."""
     policy: str = "agent"
     """``agent`` (greedy, shield active for safe variants), ``rule``, or ``module:attribute`` of your
     own policy: an object with ``act(obs, states) -> actions`` (normalized observations and physical
@@ -191,7 +191,7 @@ class FitConfig:
     the validation split (the lowest threshold that reaches it; recorded as ``risk_threshold``)."""
     memory_mb: float | None = None
     """A memory cap, MB: a version whose windows would exceed it in memory is streamed from its row
-    groups instead (cache and scored sample within the cap; docs/datasets.md). None: in memory."""
+    groups instead (cache and scored sample within the cap; docs/datasets.md). none: in memory."""
 
     def __post_init__(self) -> None:
         PredictorConfig(*self.architecture(), self.history, self.horizon, modes=self.modes)
