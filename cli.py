@@ -85,8 +85,9 @@ def _usage(group: str = "") -> str:
         if not group and short.startswith("datasets "):
             if "datasets" not in shown:
                 shown.add("datasets")
-                lines.append(f"  {'datasets':<{width}}  list, show, validate, diff, export-mcap, export, "
-                             "import-mcap, push, pull and gc dataset versions")
+                actions = [n.split()[1] for n in COMMANDS if n.startswith("datasets ")]
+                lines.append(f"  {'datasets':<{width}}  {', '.join(actions[:-1])} and {actions[-1]} "
+                             "dataset versions ('safelane datasets --help')")
             continue
         lines.append(f"  {short:<{width}}  {COMMANDS[name][1]}")
     lines += ["", f"Run 'safelane {group}{'ACTION' if group else 'COMMAND'} --help' for its options."

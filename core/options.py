@@ -156,7 +156,11 @@ class Parser(argparse.ArgumentParser):
         unknown = re.match(r"unrecognized arguments: (.*)", message)
         if unknown:
             flags = [t.split("=")[0] for t in unknown.group(1).split() if t.startswith("-")]
-            return did_you_mean(flags[0], self._option_string_actions) if flags else ""
+            if not flags:
+                return ""
+            nested = [o for o in self._option_string_actions if o.endswith(f".{flags[0].lstrip('-')}")]
+            return f"; did you mean {' or '.join(nested)}?" if 0 < len(nested) <= 3 \
+                else did_you_mean(flags[0], self._option_string_actions)
         choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
         if choice:
             return did_you_mean(choice.group(1), [c.strip(" '") for c in choice.group(2).split(",")])

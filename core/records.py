@@ -139,7 +139,22 @@ def parse_record(cls: type[T], data: Any, where: str, error: type[SafelaneError]
         first = exc.errors()[0]
         loc = (shown_path or _dotted)(tuple(first["loc"]))
         msg = str(first["msg"]).removeprefix("Value error, ")
+        if loc and _names_a_field(cls, tuple(first["loc"]), msg):  # "ddqn" + "lr must be ..."
+            raise error(f"{where}: {loc}.{msg}") from None
         raise error(f"{where}: {loc}: {msg}" if loc else f"{where}: {msg}") from None
+
+
+def _names_a_field(cls: Any, path: tuple, msg: str) -> bool:
+    """Whether ``msg`` starts with a field of the dataclass at record path ``path`` (``lr must …``)."""
+    import dataclasses
+    import typing
+
+    for part in path:
+        if not dataclasses.is_dataclass(cls) or not isinstance(part, str):
+            return False
+        cls = typing.get_type_hints(cls).get(part)
+    word = msg.split(" ", 1)[0]
+    return dataclasses.is_dataclass(cls) and word in {f.name for f in dataclasses.fields(cls)}
 
 
 def _dotted(path: tuple) -> str:

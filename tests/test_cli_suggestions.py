@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
     (("datasets", "shwo"), "did you mean show?"),
     (("train-agent", "--run-dir", "x", "--episods", "5"), "did you mean --episodes?"),
     (("fit-rnn", "--dataset", "d", "--cell", "gur"), "did you mean gru?"),
+    (("train-agent", "--run-dir", "x", "--lr", "5"), "did you mean --ddqn.lr?"),
 ])
 def test_a_mistyped_name_gets_the_closest_one(args, hint):
     r = cli(*args)
@@ -68,3 +69,9 @@ def test_a_closed_pipe_ends_quietly(rollout_store, args):
                           stdout=write, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=120)
     os.close(write)
     assert proc.returncode == 141 and proc.stderr == ""
+
+
+def test_a_bad_value_names_its_field_as_the_option_does():
+    r = cli("train-agent", "--run-dir", "x", "--ddqn.lr", "5")
+    assert r.returncode == 2
+    assert r.stderr.strip() == "safelane train-agent: error: ddqn.lr must be in (0, 1], got 5.0"

@@ -179,3 +179,28 @@ def test_the_readme_walk_through_runs_as_written(tmp_path, monkeypatch):
         quiet = ["--no-progress"] if args[0] in SMALLER and args[0] != "record" else []  # record has no bars
         r = run_cli(*args, *SMALLER.get(args[0], []), *quiet)
         assert r.returncode == 0, (text, r.stdout[-500:], r.stderr[-2000:])
+
+
+MENTION = re.compile(r"`(?:safelane |python cli\.py )?(datasets [a-z][a-z-]*|[a-z][a-z-]+)(?: [^`]*)?`")
+
+
+def test_every_command_and_action_the_pages_name_exists_and_every_one_is_documented():
+    """A code span that starts like a command (``datasets lineage``, ``fit-rnn --x``) names a real one."""
+    from safelane import cli as entry
+
+    commands = set(entry.COMMANDS)
+    named = set()
+    for page in PAGES:
+        for match in MENTION.finditer(page.read_text()):
+            name, span = match.group(1), match.group(0)
+            if name in ("python", "safelane"):  # `python cli.py --help`
+                continue
+            if name.startswith("datasets ") or span.startswith(("`safelane ", "`python cli.py ")):
+                assert name in commands, f"{page.name} names {name!r}, which the command line lacks"
+            named.add(name)
+    for _, line in documented_lines():  # the shell blocks' lines
+        words = line.removeprefix("python cli.py ").removeprefix("safelane ").split()
+        named.add(" ".join(words[:2]) if words[0] == "datasets" else words[0])
+    readme = (ROOT / "README.md").read_text()
+    assert not [c for c in commands if c not in readme], "commands the README never names"
+    assert commands <= named, f"never shown as code: {sorted(commands - named)}"

@@ -63,7 +63,7 @@ def render(result: ReportResult, options: PredictorReportOptions) -> str:
 
 COMMAND = Command(
     threads=True,
-    config=PredictorReportOptions, run=run_command, render=render, progress=False,
+    config=PredictorReportOptions, run=run_command, render=render,
     to_json=lambda result: json.loads((Path(result.out) / "report.json").read_text()),
     description="Evaluate an existing predictor artifact (and the persistence and constant-velocity "
                 "baselines) on a dataset version, e.g. rollouts of a different policy, and write "

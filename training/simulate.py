@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Literal
 
 from safelane.core.checks import check_range
 from safelane.core.options import Command
+from safelane.core.provenance import cpu_model
 from safelane.rl.highway.config import HighwayConfig
 from safelane.training.runtime.shortcuts import traffic_range
 
@@ -70,7 +71,7 @@ class SimulateReport:
             "config": asdict(self.config), "densities": [d.to_dict() for d in self.densities],
             "overall": self.overall.to_dict(), "env_steps": self.env_steps, "wall_s": self.wall_s,
             "env_steps_per_s": self.env_steps / max(self.wall_s, 1e-9),
-            "machine": platform.machine(),
+            "machine": cpu_model(), "architecture": platform.machine(),
         }
 
 

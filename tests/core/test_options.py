@@ -93,7 +93,7 @@ def test_help_shows_every_field_with_its_docstring_and_default():
 
 @pytest.mark.parametrize("argv, message", [
     (("--episodes", "3"), "out is required"),
-    (("--out", "x", "--inner.rate-per-s", "2"), "inner: rate_per_s must be in [0, 1], got 2.0"),
+    (("--out", "x", "--inner.rate-per-s", "2"), "inner.rate_per_s must be in [0, 1], got 2.0"),
 ])
 def test_invalid_values_are_one_config_error_naming_the_field(argv, message):
     with pytest.raises(ConfigError) as info:
