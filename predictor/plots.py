@@ -53,6 +53,11 @@ def plot_pr_curve(report: dict[str, Any], path: Path) -> Path:
         if curve["recall"]:
             ax.step([0.0, *curve["recall"]], [curve["precision"][0], *curve["precision"]], where="pre",
                     label=f"{name} (AUPRC {auprc:.3f})")
+    if not first["positives"]:
+        ax.text(0.5, 0.5, f"undefined: no positive windows\n(none of the {first['n']:,} test windows "
+                "violates the rule within k)", ha="center", va="center", transform=ax.transAxes)
+        _unit_axes(ax, "recall", "precision", "Rule violation within k steps", None, top=1.02)
+        return _save(fig, path)
     ax.axhline(prevalence, color="grey", linestyle=":", linewidth=1,
                label=f"chance (prevalence {prevalence:.3f})")
     _unit_axes(ax, "recall", "precision", "Rule violation within k steps", None, top=1.02)

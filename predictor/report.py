@@ -295,6 +295,8 @@ def markdown(report: dict[str, Any]) -> str:
         vs = s["model_vs_constant_velocity"]
 
         def said(v: dict, unit: str = "", digits: int = 3) -> str:
+            if v["verdict"].startswith("undefined"):
+                return f"**{v['verdict']}**"
             lo, hi = v["ci95"]
             return (f"{v['difference']:+.{digits}f}{unit} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]: "
                     f"**{v['verdict']}**")

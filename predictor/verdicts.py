@@ -172,7 +172,7 @@ def verdict(names: list[str], point: np.ndarray, draws: np.ndarray, higher: bool
     sign = 1.0 if higher else -1.0
     clean = np.where(np.isfinite(point), sign * point, -np.inf)
     if not np.isfinite(clean).any():
-        return {"winner": None, "tied": [], "label": "-", "intervals": {}}
+        return {"winner": None, "tied": [], "label": UNDEFINED_AUPRC if higher else "-", "intervals": {}}
     best = int(np.argmax(clean))
     tied, intervals = [names[best]], {}
     for j, name in enumerate(names):
@@ -192,9 +192,20 @@ def compare(a: str, b: str, point: dict, draws: dict, key: str, step: int) -> di
     higher = key in HIGHER_IS_BETTER
     diff = float(point[a][key][step] - point[b][key][step])
     lo, hi = interval(draws[a][key][:, step] - draws[b][key][:, step])
+    if not np.isfinite(diff):
+        return {"difference": diff, "ci95": [lo, hi], "verdict": undefined(key)}
     good, bad = (lo > 0, hi < 0) if higher else (hi < 0, lo > 0)
     word = "better" if good else "worse" if bad else "tie"
     return {"difference": diff, "ci95": [lo, hi], "verdict": word}
+
+
+def undefined(key: str) -> str:
+    """The verdict of a statistic that is not defined on these windows."""
+    return UNDEFINED_AUPRC if key in HIGHER_IS_BETTER else "undefined (no comparable windows)"
+
+
+UNDEFINED_AUPRC: Final = "undefined (no positive windows)"
+"""The verdict of an AUPRC on windows none of which violates the rule."""
 
 
 def all_verdicts(names: list[str], point: dict, draws: dict,

@@ -59,8 +59,7 @@ def render(summary: FitSummary, options: FitOptions) -> str:
         f"in {summary.epochs} epoch(s), {summary.fit_seconds:.0f} s",
         f"  test ADE: model {s['model_ade_m']:.3f} m, constant velocity "
         f"{s['constant_velocity_ade_m']:.3f} m, persistence {s['persistence_ade_m']:.3f} m",
-        f"  violation-within-k AUPRC: model {s['model_auprc_within_k']:.3f}, constant velocity "
-        f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}",
+        _auprc_line(s),
         *([f"  risk head: AUPRC {s['model_risk_auprc_within_k']:.3f}, ECE {s['model_risk_ece_within_k']:.4f}"]
           if "model_risk_auprc_within_k" in s else []),
         *([_threshold_line(summary.risk_threshold)] if summary.risk_threshold else []),
@@ -75,13 +74,23 @@ def render(summary: FitSummary, options: FitOptions) -> str:
         f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])
 
 
+def _auprc_line(s: dict[str, Any]) -> str:
+    """Violation-within-k AUPRC of the model and the baselines, or why it is undefined."""
+    import math
+
+    if s["model_auprc_within_k"] is None or not math.isfinite(s["model_auprc_within_k"]):
+        return "  violation-within-k AUPRC: undefined (no positive windows in the test split)"
+    return (f"  violation-within-k AUPRC: model {s['model_auprc_within_k']:.3f}, constant velocity "
+            f"{s['constant_velocity_auprc_within_k']:.3f}, persistence {s['persistence_auprc_within_k']:.3f}")
+
+
 def _versus_line(vs: dict[str, Any]) -> str:
     """Model vs constant velocity, each difference with its paired episode-bootstrap interval."""
     ade, auprc = vs["ade"], vs["auprc_within_k"]
+    auprc_text = auprc["verdict"] if auprc["verdict"].startswith("undefined") else \
+        f"{auprc['difference']:+.3f} [{auprc['ci95'][0]:+.3f}, {auprc['ci95'][1]:+.3f}] {auprc['verdict']}"
     return (f"  vs constant velocity (95 % episode bootstrap): ADE {ade['difference']:+.3f} m "
-            f"[{ade['ci95'][0]:+.3f}, {ade['ci95'][1]:+.3f}] {ade['verdict']}; AUPRC "
-            f"{auprc['difference']:+.3f} [{auprc['ci95'][0]:+.3f}, {auprc['ci95'][1]:+.3f}] "
-            f"{auprc['verdict']}")
+            f"[{ade['ci95'][0]:+.3f}, {ade['ci95'][1]:+.3f}] {ade['verdict']}; AUPRC {auprc_text}")
 
 
 def _threshold_line(t: dict[str, Any]) -> str:

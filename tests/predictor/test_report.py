@@ -84,3 +84,26 @@ def test_a_report_without_oracle_columns_has_no_oracle_row():
     states, targets = constant_velocity_windows()
     report = build_report(baseline_predictions(states, 3, cfg), states, targets, cfg, {})
     assert "oracle" not in report and "oracle_auprc_within_k" not in report["summary"]
+
+
+def test_no_positive_windows_make_the_auprc_verdict_undefined_not_a_tie(tmp_path):
+    """Every front vehicle far and opening: no window violates the rule, so no AUPRC is defined."""
+    cfg = HighwayConfig()
+    states, targets = constant_velocity_windows()
+    states, targets = states.copy(), targets.copy()
+    states[:, :, 5], targets[:, :, 5] = 110.0, 110.0
+    states[:, :, 6], targets[:, :, 6] = 0.0, 0.0
+    preds = baseline_predictions(states, 3, cfg)
+    report = build_report({"model": preds["constant_velocity"] + np.float32(0.5), **preds}, states, targets,
+                          cfg, {"dataset": "x@v1"})
+    vs = report["summary"]["model_vs_constant_velocity"]["auprc_within_k"]
+    assert vs["verdict"] == "undefined (no positive windows)"
+    assert report["winners"]["violation_within_k_auprc"] == ["undefined (no positive windows)"]
+    write_report(report, tmp_path)
+    text = (tmp_path / "report.md").read_text()
+    assert "AUPRC **undefined (no positive windows)**" in text and "+nan" not in text
+    from safelane.training.fit_rnn import _auprc_line, _versus_line
+
+    assert _auprc_line(report["summary"]).endswith("undefined (no positive windows in the test split)")
+    assert _versus_line(report["summary"]["model_vs_constant_velocity"]).endswith(
+        "AUPRC undefined (no positive windows)")

@@ -102,11 +102,46 @@ def test_the_percentile_bootstrap_undercovers_at_four_seeds_where_the_t_interval
     for _ in range(400):
         base = rng.normal(1.0, 1.0, 4)
         other = base + 0.3 + rng.normal(0.0, 0.5, 4)
-        lo, hi = paired_effect(other[:, None], base[:, None], n_boot=500).difference_ci95
+        lo, hi = paired_effect(other[:, None], base[:, None], n_boot=500, method="bootstrap").difference_ci95
         boot += lo <= 0.3 <= hi
         lo, hi = paired_t(other, base).ci95
         t += lo <= 0.3 <= hi
     assert boot / 400 < 0.90 < 0.93 < t / 400
+
+
+@pytest.mark.parametrize("seeds", [2, 4, 8, 16])
+def test_the_reports_interval_has_its_stated_coverage_at_few_seeds(seeds):
+    """paired_effect, as the reproduce report calls it, on (seeds, 5 densities) tables with a known pooled
+    difference: its interval holds the truth ~95 % of the time at every n, so a verdict at few seeds is
+    no more confident than the seeds allow."""
+    rng = np.random.default_rng(100 + seeds)
+    trials, truth = 1500, 0.02
+    covered = 0
+    for _ in range(trials):
+        seed_effect = rng.normal(0.0, 0.03, (seeds, 1))                     # a seed's networks
+        base = 0.1 + seed_effect + rng.normal(0.0, 0.01, (seeds, 5))
+        other = base + truth + rng.normal(0.0, 0.02, (seeds, 1)) + rng.normal(0.0, 0.01, (seeds, 5))
+        e = paired_effect(other, base)
+        covered += e.difference_ci95[0] <= truth <= e.difference_ci95[1]
+    assert e.method == "paired t"
+    assert abs(covered / trials - 0.95) < 0.02, covered / trials
+
+
+def test_the_four_seed_example_of_the_issue_is_a_tie():
+    """Per-seed differences -300, -200, 0, -100 in episodes to a return: the bootstrap said "faster"."""
+    both, handcrafted = np.array([[200.0], [300.0], [500.0], [400.0]]), np.array([[500.0]] * 4)
+    assert paired_effect(both, handcrafted, method="bootstrap").verdict == "lower"
+    e = paired_effect(both, handcrafted)
+    assert e.verdict == "tie" and e.method == "paired t"
+    assert e.difference_ci95 == pytest.approx((-355.4, 55.4), abs=0.1)
+
+
+def test_many_seeds_use_the_stratified_bootstrap():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(0.0, 1.0, (24, 3)), rng.normal(0.0, 1.0, (24, 3))
+    assert paired_effect(a, b, n_boot=500).method == "stratified seed bootstrap"
+    with pytest.raises(ValueError, match="method"):
+        paired_effect(a, b, method="z")
 
 
 def test_one_seed_decides_nothing():

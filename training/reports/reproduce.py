@@ -30,6 +30,7 @@ from safelane.training.reports import endpoints as ep
 from safelane.training.reports.pareto import result_lines
 from safelane.training.reports.plots import collision_figure, seed_curves
 from safelane.training.reports.seed_stats import (
+    BOOTSTRAP_MIN_SEEDS,
     CONFIDENCE,
     N_BOOTSTRAP,
     iqm,
@@ -110,7 +111,7 @@ def write_reproduce_report(out: Path, scale, dataset: str,
     all_rows = read_rows(out / "eval" / "rows.json")
     rows = [r for r in all_rows if r.policy.split("/")[0] in VARIANTS]  # the paper's comparison
     seeds, densities, tables = ep.seed_tables(rows, curves, scale.episodes, block)
-    claims = {"protocol": _protocol(block), "scale": asdict(scale),
+    claims = {"protocol": _protocol(block, len(seeds)), "scale": asdict(scale),
               **ep.endpoint_claims(seeds, densities, tables),
               "per_density": _per_density(pooled_collisions(rows), tables, densities, len(seeds)),
               "learning": _learning(curves, tables, scale.episodes)}
@@ -136,13 +137,26 @@ def write_reproduce_report(out: Path, scale, dataset: str,
             "figures": ["fig4_learning_curves.png", "fig5_collisions.png"]}
 
 
-def _protocol(block: int) -> dict[str, Any]:
+FEW_SEEDS = 5
+"""Below this many seeds the report says they decide little (t's 97.5 % point is above 2.7)."""
+
+
+def _interval_text(seeds: int) -> str:
+    """How the verdicts' intervals are made at this many seeds (as ``seed_stats.paired_effect`` does)."""
+    if seeds < BOOTSTRAP_MIN_SEEDS:
+        return (f"{CONFIDENCE:.0%} paired t-interval of the per-seed differences (densities averaged per "
+                f"seed; below {BOOTSTRAP_MIN_SEEDS} seeds a percentile bootstrap has too few distinct "
+                "resamples and undercovers)")
+    return (f"{CONFIDENCE:.0%} percentile, paired seed bootstrap stratified over densities, "
+            f"{N_BOOTSTRAP} replicates")
+
+
+def _protocol(block: int, seeds: int) -> dict[str, Any]:
     return {"unit": "the seed; seed i of every variant shares its initial weights and evaluation episodes",
             "primary": ep.COLLISIONS.label, "comparisons": [f"{a} vs {b}" for a, b in ep.PAIRS],
             "secondary": ["collision rate per density (both vs handcrafted)"]
             + [e.label for e in ep.SECONDARY],
-            "interval": f"{CONFIDENCE:.0%} percentile, paired seed bootstrap stratified over densities, "
-                        f"{N_BOOTSTRAP} replicates",
+            "interval": _interval_text(seeds),
             "verdict": "from the interval of a - b only; tie when it holds 0",
             "block_episodes": block, "return_threshold": ep.RETURN_THRESHOLD,
             "auc_normalization": [ep.AUC_LOW, ep.AUC_HIGH], "power_for_reduction": ep.DETECT_REDUCTION}
@@ -202,10 +216,8 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
              f"Scale: {json.dumps(asdict(scale))}.", "",
              f"Data: `{dataset}` (greedy shielded rollouts of handcrafted/seed0). Predictor: "
              f"`{predictor['artifact']}` ({predictor['epochs']} epochs, "
-             f"{predictor['windows']['train']:,} training windows). Test ADE model "
-             f"{s['model_ade_m']:.2f} m vs constant velocity {s['constant_velocity_ade_m']:.2f} m; "
-             f"violation-within-k AUPRC {s['model_auprc_within_k']:.3f} vs "
-             f"{s['constant_velocity_auprc_within_k']:.3f}.", "", *_protocol_markdown(claims, n)]
+             f"{predictor['windows']['train']:,} training windows). {predictor_headline(s)}", "",
+             *_protocol_markdown(claims, n)]
     if "note" in claims:
         lines += ["", f"**{claims['note']}.** The tables below describe this run only.", ""]
     else:
@@ -224,6 +236,45 @@ def _markdown(scale, dataset: str, predictor: dict[str, Any], claims: dict[str, 
     return "\n".join(lines) + "\n"
 
 
+BASELINES = {"persistence": "persistence", "constant_velocity": "constant velocity", "idm": "IDM"}
+"""The physics baselines of the predictor's report: summary key prefix -> name."""
+
+
+def predictor_headline(summary: dict[str, Any]) -> str:
+    """The predictor's test scores against the strongest baseline on each metric (and the oracle's limit).
+
+    >>> predictor_headline({"model_ade_m": 6.2, "persistence_ade_m": 8.9, "constant_velocity_ade_m": 6.6,
+    ...                     "model_auprc_within_k": 0.787, "persistence_auprc_within_k": 0.769,
+    ...                     "constant_velocity_auprc_within_k": 0.344})
+    'Test ADE model 6.20 m vs 6.60 m for constant velocity, the best baseline; violation-within-k AUPRC \
+model 0.787 vs 0.769 for persistence, the best baseline.'
+    """
+    def best(metric: str, pick) -> str:
+        scores = {name: _number(summary.get(f"{key}_{metric}")) for key, name in BASELINES.items()}
+        scores = {name: value for name, value in scores.items() if math.isfinite(value)}
+        if not scores:
+            return "(no baseline defined)"
+        name = pick(scores, key=scores.get)
+        value = f"{scores[name]:.2f} m" if metric == "ade_m" else f"{scores[name]:.3f}"
+        return f"{value} for {name}, the best baseline"
+
+    model_auprc = _number(summary.get("model_auprc_within_k"))
+    if not math.isfinite(model_auprc):
+        return (f"Test ADE model {summary['model_ade_m']:.2f} m vs {best('ade_m', min)}; violation-within-k "
+                "AUPRC undefined (no positive windows in the test split).")
+    text = (f"Test ADE model {summary['model_ade_m']:.2f} m vs {best('ade_m', min)}; violation-within-k "
+            f"AUPRC model {model_auprc:.3f} vs {best('auprc_within_k', max)}")
+    oracle = _number(summary.get("oracle_auprc_within_k"))
+    if math.isfinite(oracle):
+        text += f"; the oracle's limit {oracle:.3f}"
+    return text + "."
+
+
+def _number(value: Any) -> float:
+    """A summary value as a float (null, as strict JSON writes NaN, is NaN)."""
+    return math.nan if value is None else float(value)
+
+
 def _pareto_markdown(pareto: dict[str, Any]) -> list[str]:
     """Every policy family against the rule: the Pareto table, the causes and the goals (issue 15)."""
     return ["", "## Safety vs speed (every policy and the scripted rule)", "",
@@ -240,7 +291,18 @@ def _protocol_markdown(claims: dict[str, Any], n: int) -> list[str]:
             "- Secondary: " + "; ".join(p["secondary"]) + f" (threshold {p['return_threshold']:.0f}, "
             f"area normalized by returns {p['auc_normalization'][0]:.0f}..{p['auc_normalization'][1]:.0f}, "
             f"{p['block_episodes']}-episode blocks).",
-            f"- Intervals: {p['interval']}; verdict {p['verdict']}."]
+            f"- Intervals: {p['interval']}; verdict {p['verdict']}.", *_few_seeds_line(n)]
+
+
+def _few_seeds_line(n: int) -> list[str]:
+    """A warning that so few seeds can decide only differences far larger than their spread."""
+    if not 2 <= n < FEW_SEEDS:
+        return []
+    from scipy.stats import t
+
+    return [f"- **{n} seeds decide little**: the interval spans ±{t.ppf(0.5 + CONFIDENCE / 2, n - 1):.1f} "
+            "standard errors of the mean difference, so only a difference several times the spread between "
+            "seeds gets a verdict; a tie here says these seeds cannot tell (see the power below)."]
 
 
 def _effect_cells(c: dict[str, Any]) -> tuple[str, str]:

@@ -1,12 +1,13 @@
-"""Seed-level statistics for the paper's claims: paired bootstrap effects, verdicts and power.
+"""Seed-level statistics for the paper's claims: paired effects, verdicts and power.
 
 An RL result is a sample of seeds, not of episodes: the episodes of one seed share its networks, so
 pooling them as if independent (a Wilson interval over all episodes) claims more certainty than the
-experiment has, and such a verdict can flip on another machine. Here every interval comes from
-resampling **seeds** (rliable's stratified bootstrap: seeds are resampled independently within each
-stratum, e.g. each traffic density), **paired**: seed ``i`` of both variants shares its initial
-weights and its evaluation episodes, so the same resampled seeds are used for both. Verdict words
-come only from these intervals.
+experiment has, and such a verdict can flip on another machine. Here every interval is over
+**seeds**, **paired**: seed ``i`` of both variants shares its initial weights and its evaluation
+episodes. Below :data:`BOOTSTRAP_MIN_SEEDS` seeds it is the paired t-interval of the per-seed
+differences (correct coverage at any n for normal differences); from there on rliable's stratified
+bootstrap (seeds resampled independently within each stratum, e.g. each traffic density, the same
+resampled seeds for both variants). Verdict words come only from these intervals.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class Effect:
     estimate: float
     """Relative change ``pooled(a) / pooled(b) - 1`` (-0.2: a is 20 % lower)."""
     ci95: tuple[float, float]
-    """Seed-level bootstrap interval of the estimate."""
+    """Seed-level interval of the estimate (see ``method``)."""
     difference: float
     """``pooled(a) - pooled(b)``, in the endpoint's units."""
     difference_ci95: tuple[float, float]
@@ -38,6 +39,15 @@ class Effect:
     """Paired seeds the comparison rests on."""
     verdict: str
     """``lower``, ``higher`` or ``tie`` (the interval of the difference holds 0)."""
+    method: str = "paired t"
+    """How the intervals were made: ``paired t`` (fewer than :data:`BOOTSTRAP_MIN_SEEDS` seeds) or
+    ``stratified seed bootstrap``."""
+
+
+BOOTSTRAP_MIN_SEEDS = 20
+"""Fewest seeds for the percentile bootstrap. Below it the intervals are the paired t-interval of the
+per-seed differences: a bootstrap over few seeds has few distinct resamples and undercovers (about
+80 % instead of 95 % at 4 seeds, ``tests/training/test_seed_stats.py``)."""
 
 
 def pooled(values: np.ndarray) -> np.ndarray:
@@ -45,7 +55,8 @@ def pooled(values: np.ndarray) -> np.ndarray:
     return values.mean(axis=-2).mean(axis=-1)
 
 
-def paired_effect(a: np.ndarray, b: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0) -> Effect:
+def paired_effect(a: np.ndarray, b: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0,
+                  method: str = "auto") -> Effect:
     """Compare ``a`` with ``b``: per-seed, per-stratum values, ``(seeds, strata)``, row i paired.
 
     Args:
@@ -53,6 +64,8 @@ def paired_effect(a: np.ndarray, b: np.ndarray, n_boot: int = N_BOOTSTRAP, seed:
         b: the same for variant b, with the same seeds in the same rows.
         n_boot: bootstrap replicates.
         seed: seed of the resampling (the interval is reproducible).
+        method: ``auto`` (the t-interval below :data:`BOOTSTRAP_MIN_SEEDS` seeds, else the bootstrap),
+            ``t`` or ``bootstrap``.
 
     Returns:
         The effect, its intervals and the verdict.
@@ -60,6 +73,10 @@ def paired_effect(a: np.ndarray, b: np.ndarray, n_boot: int = N_BOOTSTRAP, seed:
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[0] < 2:
         raise ValueError(f"need two (seeds >= 2, strata) arrays of one shape, got {a.shape} and {b.shape}")
+    if method not in ("auto", "t", "bootstrap"):
+        raise ValueError(f"method must be auto, t or bootstrap, got {method!r}")
+    if method == "t" or method == "auto" and a.shape[0] < BOOTSTRAP_MIN_SEEDS:
+        return _t_effect(a, b)
     n_seeds, n_strata = a.shape
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, n_seeds, size=(n_boot, n_seeds, n_strata))   # seeds resampled per stratum
@@ -74,7 +91,20 @@ def paired_effect(a: np.ndarray, b: np.ndarray, n_boot: int = N_BOOTSTRAP, seed:
     rel_ci = tuple(float(x) for x in np.nanquantile(rel, [lo_q, hi_q])) if np.isfinite(rel).any() \
         else (math.nan, math.nan)
     return Effect(float(pooled(a)) / base - 1.0 if base > 0 else math.nan, rel_ci,
-                  float(pooled(a) - pooled(b)), (d_lo, d_hi), n_seeds, verdict(d_lo, d_hi))
+                  float(pooled(a) - pooled(b)), (d_lo, d_hi), n_seeds, verdict(d_lo, d_hi),
+                  "stratified seed bootstrap")
+
+
+def _t_effect(a: np.ndarray, b: np.ndarray) -> Effect:
+    """The paired t-interval of the per-seed differences of the pooled endpoint (strata averaged per seed).
+
+    The relative interval is the difference's divided by ``pooled(b)`` (the base taken as known).
+    """
+    d = paired_t(a.mean(axis=1), b.mean(axis=1))
+    base = float(pooled(b))
+    rel = (d.ci95[0] / base, d.ci95[1] / base) if base > 0 else (math.nan, math.nan)
+    return Effect(float(pooled(a)) / base - 1.0 if base > 0 else math.nan, rel, d.mean, d.ci95, d.seeds,
+                  verdict(*d.ci95))
 
 
 def verdict(lo: float, hi: float) -> str:
