@@ -67,6 +67,11 @@ def test_train_and_evaluate_through_the_cli(tmp_path):
     for name in ("evaluation.csv", "evaluation.md", "collisions.png"):
         assert (run / "eval" / name).exists()
     assert "runtime shield" in (run / "eval" / "evaluation.md").read_text()
+    table = rows(run / "eval" / "evaluation.csv")   # intervals as numeric _lo / _hi columns
+    assert "collision_ci95" not in table[0] and len(table) == 2
+    for row, got in zip(table, report, strict=True):
+        for name in ("collision_ci95", "mean_speed_ci95", "mean_return_ci95", "responsible_ci95"):
+            assert [float(row[f"{name}_lo"]), float(row[f"{name}_hi"])] == got[name]
 
     r = cli("evaluate", "--policy", "rule", "--episodes", "4", "--traffic", "10,20",
             "--out", str(tmp_path / "rule"))

@@ -101,10 +101,10 @@ def write_report(rows: list[EvaluationRow], out_dir: Path, cfg: EvaluateConfig) 
     """evaluation.csv, evaluation.md and collisions.png in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
-    records = [r.to_dict() for r in rows]
+    records = [csv_record(r.to_dict()) for r in rows]
     writer = csv.DictWriter(buf, fieldnames=list(records[0]))
     writer.writeheader()
-    writer.writerows({k: _csv_cell(v) for k, v in r.items()} for r in records)
+    writer.writerows(records)
     write_text_atomic(out_dir / "evaluation.csv", buf.getvalue())
     write_text_atomic(out_dir / "evaluation.md", markdown_table(rows, cfg))
     collision_bars(rows, out_dir / "collisions.png",
@@ -112,13 +112,24 @@ def write_report(rows: list[EvaluationRow], out_dir: Path, cfg: EvaluateConfig) 
     write_pareto(rows, out_dir)
 
 
-def _csv_cell(value):
-    """A CSV cell: an interval as ``lo;hi``, the cause counts as ``cause=n;...``."""
-    if isinstance(value, list | tuple):
-        return ";".join(f"{v:.4f}" for v in value)
-    if isinstance(value, dict):
-        return ";".join(f"{k}={v}" for k, v in value.items())
-    return value
+def csv_record(record: dict) -> dict:
+    """A row's CSV cells: each interval as two numeric columns, the cause counts as one text cell.
+
+    An interval ``x_ci95`` becomes ``x_ci95_lo`` and ``x_ci95_hi`` (full precision); the cause counts
+    ``cause=n;...``; every other field is as it is.
+
+    >>> csv_record({"collision_rate": 0.1, "collision_ci95": [0.05, 0.2], "collision_causes": {"rear": 2}})
+    {'collision_rate': 0.1, 'collision_ci95_lo': 0.05, 'collision_ci95_hi': 0.2, 'collision_causes': 'rear=2'}
+    """
+    out = {}
+    for key, value in record.items():
+        if isinstance(value, list | tuple):
+            out[f"{key}_lo"], out[f"{key}_hi"] = value
+        elif isinstance(value, dict):
+            out[key] = ";".join(f"{k}={v}" for k, v in value.items())
+        else:
+            out[key] = value
+    return out
 
 
 def markdown_table(rows: list[EvaluationRow], cfg: EvaluateConfig) -> str:
