@@ -209,8 +209,14 @@ class PredictorModule(L.LightningModule):
         return parts["total"]
 
     def training_step(self, batch, batch_idx):
-        """Loss of one training batch (logged as train_loss, and its parts with a risk head)."""
-        return self._log("train", batch, True)
+        """Loss of one training batch (logged as train_loss, and its parts with a risk head).
+
+        Its mean over the epoch is logged too, as ``train_epoch_loss`` (one point per epoch, beside
+        ``val_loss``, however few batches an epoch has).
+        """
+        loss = self._log("train", batch, True)
+        self.log("train_epoch_loss", loss, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        return loss
 
     def validation_step(self, batch, batch_idx):
         """Log val_loss (ModelCheckpoint and EarlyStopping watch it)."""

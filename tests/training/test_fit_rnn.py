@@ -298,3 +298,14 @@ def test_a_fit_resolves_its_version_once_and_reads_its_manifest_once(store_dir, 
     fit_rnn(FitConfig(dataset=dataset, hidden=8, fast_dev_run=True), DatasetStore(store_dir), tmp_path / "p",
             progress=False)
     assert calls == {"versions": 1, "manifest": 1}
+
+
+def test_the_loss_figure_names_the_loss_the_fit_sums():
+    from safelane.training.reports.plots import TD_LOSS_NAMES
+    from safelane.training.stages.configs import FitConfig
+    from safelane.training.stages.fitting import fit_loss_label
+
+    assert fit_loss_label(FitConfig(dataset="d")) == "smooth L1 of normalized residuals"
+    assert fit_loss_label(FitConfig(dataset="d", risk_head=True)).endswith("+ risk BCE")
+    assert "3 trajectories" in fit_loss_label(FitConfig(dataset="d", modes=3))
+    assert TD_LOSS_NAMES["mse"] == "squared TD error"

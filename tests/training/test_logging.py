@@ -40,6 +40,18 @@ def test_train_agent_logs_every_episode_and_evaluation_per_agent(tmp_path):
 
     rows = [r for r in csv.DictReader(open(run / "metrics.csv")) if r["agent"] == "1"]
     assert [v for _, v in logged["train/return"]] == pytest.approx([float(r["total_reward"]) for r in rows])
+    from safelane.training.runtime.tensorboard import EVAL_TAGS, ROW_KEYS, TRAIN_TAGS
+
+    for path, tags, prefix in (("metrics.csv", TRAIN_TAGS, "train"), ("evals.csv", EVAL_TAGS, "eval")):
+        table = [r for r in csv.DictReader(open(run / path)) if r["agent"] == "1"]
+        for column in table[0].keys() - ROW_KEYS:       # every signal of the CSV, each of its values
+            values = [float(r[column] == "True") if r[column] in ("True", "False") else float(r[column])
+                      for r in table]
+            finite = [(int(r["episode"]), v) for r, v in zip(table, values, strict=True) if v == v]
+            got = logged.get(tags.get(column, f"{prefix}/{column}"), [])
+            assert [s for s, _ in got] == [s for s, _ in finite], column
+            assert [v for _, v in got] == pytest.approx([v for _, v in finite], rel=1e-6), column
+    assert "train/violations_handcrafted" in logged
 
     r = run_cli("train-agent", "--safety", "handcrafted", *TRAIN[2:], "--episodes", "5", "--run-dir", run,
                 "--resume", "--logger", "tensorboard")                     # extended: each episode once
@@ -59,6 +71,7 @@ def test_fit_rnn_writes_lightning_s_tensorboard_events_beside_the_csv(tmp_path):
     assert events
     logged = scalars(events[0].parent)
     assert "val_loss" in logged and len(logged["val_loss"]) == 2
+    assert len(logged["train_epoch_loss"]) == 2            # one point per epoch, however few batches
     assert list((tmp_path / "fit" / "logs").rglob("metrics.csv"))
 
 

@@ -200,11 +200,15 @@ _COUNTED = {"overrides": "overrides", "violations": "flags"}
 """What a metrics.csv count column counts: a module's replaced actions, or the steps it flagged."""
 
 
-def training_curves(metrics: list[dict], path: Path, block: int = 50) -> None:
+TD_LOSS_NAMES = {"mse": "squared TD error", "huber": "smooth L1 of the TD error"}
+"""``ddqn.loss`` -> how the training figure names the loss."""
+
+
+def training_curves(metrics: list[dict], path: Path, block: int = 50, loss: str = "mse") -> None:
     """Training over episodes from metrics.csv: return, collision rate, shield overrides, loss, epsilon.
 
     One panel per quantity (each with its own unit), block means per variant (mean over its seeds;
-    thin lines: each seed).
+    thin lines: each seed). ``loss`` is the run's ``ddqn.loss`` (the loss panel's label).
     """
     plt = _pyplot()
     by: dict[tuple[str, int], list[dict]] = defaultdict(list)
@@ -216,7 +220,8 @@ def training_curves(metrics: list[dict], path: Path, block: int = 50) -> None:
                       and any(float(r.get(k, 0)) for r in metrics)})
     panels = [("total_reward", "episodic return"), ("collision", "collision rate"),
               *((k, f"{k.partition('_')[2]} {_COUNTED[k.partition('_')[0]]} / episode") for k in counted),
-              ("mean_loss", "mean TD loss (smooth L1)"), ("epsilon", "exploration epsilon")]
+              ("mean_loss", f"mean TD loss ({TD_LOSS_NAMES.get(loss, loss)})"),
+              ("epsilon", "exploration epsilon")]
     cols, rows = 3, int(np.ceil(len(panels) / 3))
     fig, axes = plt.subplots(rows, cols, figsize=(12.0, 3.2 * rows), squeeze=False)
     variants = list(dict.fromkeys(v for v, _ in by))
@@ -246,25 +251,35 @@ def training_curves(metrics: list[dict], path: Path, block: int = 50) -> None:
     save_figure(fig, path)
 
 
-def fit_losses(metrics_csv: Path, path: Path) -> Path | None:
-    """Training and validation loss of a fit from Lightning's CSVLogger file (None if it logged none)."""
+def fit_losses(metrics_csv: Path, path: Path, loss_label: str = "smooth L1 of normalized residuals"
+               ) -> Path | None:
+    """Training and validation loss of a fit from Lightning's CSVLogger file (None if it logged none).
+
+    Args:
+        metrics_csv: the CSVLogger's file.
+        path: the figure (PNG; a PDF beside it).
+        loss_label: what the loss is (the y label), e.g. with the risk head's cross-entropy.
+    """
     import csv
 
     with open(metrics_csv, newline="") as fh:
         rows = list(csv.DictReader(fh))
     series = {name: [(int(r["step"]), float(r[name])) for r in rows if r.get(name) not in (None, "")]
-              for name in ("train_loss", "val_loss")}
+              for name in ("train_loss", "train_epoch_loss", "val_loss")}
     if not any(series.values()):
         return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
-    for name, label, marker in (("train_loss", "training (logged every 50 batches)", None),
-                                ("val_loss", "validation (each epoch; EarlyStopping watches it)", "o")):
+    for name, label, marker, style in (
+            ("train_loss", "training batches (every 50th)", None, "-"),
+            ("train_epoch_loss", "training (mean of each epoch)", "s", "--"),
+            ("val_loss", "validation (each epoch; EarlyStopping watches it)", "o", "-")):
         if series[name]:
             steps, values = zip(*series[name], strict=True)
-            ax.plot(steps, values, marker=marker, markersize=4, label=label)
+            ax.plot(steps, values, marker=marker, markersize=4, linestyle=style, label=label,
+                    alpha=0.5 if name == "train_loss" else 1.0)
     ax.set_xlabel("optimizer step")
-    ax.set_ylabel("loss (smooth L1 of normalized residuals, + risk BCE)")
+    ax.set_ylabel(f"loss ({loss_label})")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     legend_outside(ax, ncol=1)

@@ -312,7 +312,7 @@ def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | Non
                 run.save()
         run.save()
         if trainer.done and run.episodes:
-            training_curves(run.episodes, run.dir / TRAINING_FILE)
+            training_curves(run.episodes, run.dir / TRAINING_FILE, loss=cfg.ddqn.loss)
     finally:
         bar.close()
         if run.boards is not None:

@@ -180,7 +180,7 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
     write_report(report, run_dir)
     logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
     if logged.is_file():
-        fit_losses(logged, run_dir / "loss.png")
+        fit_losses(logged, run_dir / "loss.png", fit_loss_label(cfg))
     meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
             "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
@@ -192,6 +192,15 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
                                                        "dataset_manifest_sha256": data.manifest_sha256}))
     save_artifact(run_dir / ARTIFACT_NAME, frozen.model, meta)
     return meta
+
+
+def fit_loss_label(cfg: FitConfig) -> str:
+    """What the fit's loss sums, for the loss figure's axis."""
+    parts = ["smooth L1 of normalized residuals" if cfg.modes == 1 else
+             f"best of {cfg.modes} trajectories' smooth L1 + mode cross-entropy + scale NLL"]
+    if cfg.risk_head:
+        parts.append(f"{cfg.risk_weight:g} × risk BCE" if cfg.risk_weight != 1 else "risk BCE")
+    return " + ".join(parts)
 
 
 @dataclass
