@@ -178,6 +178,11 @@ def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
             apply_threads(threads)
         session = Session(progress=not (getattr(ns, "no_progress", True) or as_json),
                           json=as_json, command_line=" ".join(["safelane", *argv]))
+        if command.kernels and session.progress:
+            from safelane.core.kernels import COMPILE_NOTICE, kernels_cached
+
+            if not kernels_cached():
+                print(f"safelane {name}: {COMPILE_NOTICE}", file=sys.stderr)
         result = command.run(config, session)
         _print(command, result, config, as_json)
         return command.exit_code(result)

@@ -118,6 +118,9 @@ class Command:
     """Whether the command has a progress bar (``--no-progress``)."""
     threads: bool = False
     """Whether the command computes on several cores (``--threads N``, core.threads)."""
+    kernels: bool = False
+    """Whether the command runs the simulator's or the learner's numba kernels (a run that finds them not
+    compiled yet says so first: core.kernels)."""
     config_file: bool = True
     """Whether ``--config FILE`` is offered."""
     resume_from: str | None = None

@@ -49,6 +49,9 @@ class LineProgress:
         self.stream = stream if stream is not None else sys.stderr
         self.start = self.last = time.monotonic()
         self.initial, self.postfix, self.closed = initial, "", False
+        self.first: tuple[float, int] | None = None
+        """When the first item finished, and the count then: the rate counts from there, so a slow
+        start (compiling kernels, loading data) does not inflate the ETA."""
 
     def __enter__(self) -> LineProgress:
         return self
@@ -60,6 +63,8 @@ class LineProgress:
         """Count ``n`` more; print a line if :attr:`every_s` has passed since the last."""
         self.n += n
         now = time.monotonic()
+        if self.first is None:
+            self.first = (now, self.n)
         if now - self.last >= self.every_s:
             self.last = now
             self._print(now)
@@ -72,7 +77,9 @@ class LineProgress:
         """The progress line for now."""
         now = time.monotonic() if now is None else now
         elapsed = max(now - self.start, 1e-9)
-        rate = (self.n - self.initial) / elapsed
+        since, counted = self.first if self.first is not None and self.first[1] < self.n \
+            else (self.start, self.initial)   # until a second item finishes, the rate since the start
+        rate = (self.n - counted) / max(now - since, 1e-9)
         parts = [f"{self.desc}: {self.n:,}" + (f"/{self.total:,}" if self.total else "") + f" {self.unit}"]
         if self.total:
             parts[0] += f" ({100 * self.n / self.total:.0f} %)"

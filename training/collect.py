@@ -36,7 +36,7 @@ def run_command(options: CollectOptions, session: Session):
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=CollectOptions, run=run_command, render=lambda manifest, options: manifest.id,
     to_json=lambda manifest: json.loads(manifest.to_json()),
     description="Roll a trained agent (greedy; the handcrafted shield active for safe variants, as in "

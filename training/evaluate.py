@@ -132,7 +132,7 @@ def render(result: EvaluateResult, options: EvaluateOptions) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=EvaluateOptions, run=run_command, render=render,
     to_json=lambda result: [r.to_dict() for r in result.rows],
     description="Evaluate the greedy policies of a train-agent run (every seed in it), or the scripted "

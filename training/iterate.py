@@ -273,7 +273,7 @@ def render(state: dict[str, Any], options: IterateOptions) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=IterateOptions, run=run_command, render=render, to_json=lambda state: state,
     aliases={"--fit-epochs": "fit_max_epochs"},
     description="Each iteration trains the safe agent (both) for M more episodes with the current "

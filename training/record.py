@@ -234,7 +234,7 @@ def render(result: RecordResult, options: RecordOptions) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=RecordOptions, run=run_command, render=render, progress=False,
     description="Record greedy episodes of a train-agent run's agent (with its runtime shield) or of "
                 "the rule baseline as MP4 or GIF videos, one per episode: a top-down view of the three "

@@ -330,7 +330,7 @@ def render(stages: dict[str, Any], options: ReproduceOptions) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=ReproduceOptions, run=run_command, render=render, to_json=lambda stages: stages,
     description="Train the handcrafted DDQN baseline, collect its rollouts, fit the k-step predictor, "
                 "train the none / handcrafted / both variants for every seed, evaluate every policy over "

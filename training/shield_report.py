@@ -167,7 +167,7 @@ def render(result: ShieldReportResult, options: ShieldReportOptions) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=ShieldReportOptions, run=run_command, render=render,
     to_json=lambda result: result.report,
     description="What each risk source buys behind the shield: every agent of the runs drives the same "

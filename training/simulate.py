@@ -139,7 +139,7 @@ def format_table(report: SimulateReport) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=SimulateConfig,
     run=lambda cfg, session: run_simulate(cfg, progress=session.progress),
     render=lambda report, cfg: format_table(report),

@@ -98,7 +98,7 @@ def render(summary: TrainSummary, options: TrainAgentOptions) -> str:
 
 
 COMMAND = Command(
-    threads=True,
+    threads=True, kernels=True,
     config=TrainAgentOptions, run=run_command, render=render, resume_from="run_dir",
     description="Train DDQN agents (the paper's Table I) on the batched highway. The run directory gets "
                 "config.json, config.yaml (these options; replay them with --config), metrics.csv (per "
