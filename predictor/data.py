@@ -30,6 +30,17 @@ class LoadedData:
     oracle: dict[str, Any] | None = None
     """The version's oracle columns by transition row, with its ``samples`` and ``horizon``, if any."""
 
+    def oracle_note(self) -> str | None:
+        """Why a version with oracle columns has no oracle row for these windows.
+
+        None where it has one, has no oracle columns, or holds no windows in memory.
+        """
+        if self.oracle is None or self.windows is None or self.oracle["horizon"] == self.windows.horizon:
+            return None
+        return (f"no oracle row: the version's oracle columns are for a horizon of {self.oracle['horizon']} "
+                f"steps, these windows predict {self.windows.horizon} (fit with --horizon "
+                f"{self.oracle['horizon']}, or collect with --oracle-horizon {self.windows.horizon})")
+
     def oracle_windows(self, index: np.ndarray) -> OracleWindows | None:
         """The oracle columns at windows ``index``; None without them or for another horizon."""
         if self.oracle is None or self.oracle["horizon"] != self.windows.horizon:

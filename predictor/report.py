@@ -311,6 +311,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines.extend(["", *risk_markdown(report["risk_head"], _fmt)[:-1]])
     if "oracle" in report:
         lines.extend(["", *oracle_markdown(report["oracle"], _fmt)[:-1]])
+    elif report.get("oracle_note"):
+        lines.extend(["", f"Oracle: {report['oracle_note']}."])
     if report.get("lineage"):
         chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
         lines.extend(["", f"Lineage: {chain}."])

@@ -71,6 +71,7 @@ def render(summary: FitSummary, options: FitOptions) -> str:
                                             ("model", "model_risk") if f"{n}_gap_closed_within_k" in s)]
           if "oracle_auprc_within_k" in s else []),
         _versus_line(s["model_vs_constant_velocity"]),
+        *(f"  note: {note}" for note in summary.notes),
         f"artifact: {summary.artifact}  report: {options.run_dir}/report.md"])
 
 

@@ -309,3 +309,18 @@ def test_the_loss_figure_names_the_loss_the_fit_sums():
     assert fit_loss_label(FitConfig(dataset="d", risk_head=True)).endswith("+ risk BCE")
     assert "3 trajectories" in fit_loss_label(FitConfig(dataset="d", modes=3))
     assert TD_LOSS_NAMES["mse"] == "squared TD error"
+
+
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
+def test_oracle_columns_for_another_horizon_are_named_not_dropped_silently(tmp_path, capsys):
+    store = DatasetStore(tmp_path / "store")
+    publish(store, "roll-oracle", 24, seed=0, oracle_samples=2)         # oracle columns for k = 5
+    code, out, err = run(capsys, "fit-rnn", "--dataset", "roll-oracle", "--store", str(store.root),
+                         "--hidden", "8", "--max-epochs", "1", "--horizon", "3", "--run-dir", str(tmp_path / "p"))
+    assert code == 0, err
+    note = ("no oracle row: the version's oracle columns are for a horizon of 5 steps, these windows predict 3 "
+            "(fit with --horizon 5, or collect with --oracle-horizon 3)")
+    assert f"  note: {note}" in out.splitlines()
+    report = json.loads((tmp_path / "p" / "report.json").read_text())
+    assert "oracle" not in report and report["oracle_note"] == note
+    assert f"Oracle: {note}." in (tmp_path / "p" / "report.md").read_text()

@@ -157,6 +157,8 @@ class FitSummary:
     summary: dict[str, Any]
     risk_threshold: dict[str, Any] | None = None
     """The risk head's flag threshold and what it gave on the validation split (risk heads only)."""
+    notes: tuple[str, ...] = ()
+    """What the report left out and why (an oracle row for another horizon)."""
 
 
 @dataclass(frozen=True)

@@ -91,10 +91,11 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
 
     def summary(metrics: dict[str, Any], artifact: Path | None = None,
                 threshold: dict[str, Any] | None = None) -> FitSummary:
+        note = prepared.data.oracle_note()
         return FitSummary(artifact=str(artifact or ""), sha256=sha256_file(artifact) if artifact else "",
                           dataset=prepared.data.dataset, cell=arch.cell, epochs=int(trainer.current_epoch),
                           windows=prepared.sizes, fit_seconds=round(fit_seconds, 2), summary=metrics,
-                          risk_threshold=threshold)
+                          risk_threshold=threshold, notes=(note,) if note else ())
 
     if trainer.global_rank != 0:        # a ddp rank other than 0: rank 0 evaluates and writes
         return summary({})
