@@ -81,6 +81,23 @@ class SequenceWindows:
         return cls(states, actions, first_state[ep_index] + offset, episode_id[starts_tr][ep_index],
                    history, horizon)
 
+    @classmethod
+    def concat(cls, parts: list[SequenceWindows]) -> SequenceWindows:
+        """The windows of several sets back to back (their packed rows and transition rows in order).
+
+        >>> ep = np.repeat([0, 1], [5, 3]); state = np.zeros((8, 20), np.float32)
+        >>> w = SequenceWindows.build(ep, state, state, np.zeros(8, np.int64), 2, 2)
+        >>> both = SequenceWindows.concat([w, w])
+        >>> len(both), both.last_rows(np.arange(len(both))).tolist()
+        (8, [1, 2, 3, 6, 9, 10, 11, 14])
+        """
+        if len({(p.history, p.horizon) for p in parts}) != 1:
+            raise ConfigError("windows of different history or horizon cannot be joined")
+        offsets = np.cumsum([0, *(len(p.states) for p in parts[:-1])])
+        return cls(np.concatenate([p.states for p in parts]), np.concatenate([p.actions for p in parts]),
+                   np.concatenate([p.starts + o for p, o in zip(parts, offsets, strict=True)]),
+                   np.concatenate([p.window_episode for p in parts]), parts[0].history, parts[0].horizon)
+
     def __len__(self) -> int:
         return len(self.starts)
 

@@ -344,6 +344,7 @@ def _validate(meta: Any, path: Path) -> None:
 
 
 _OPTIONAL: Final = {"dataset": str, "dataset_manifest_sha256": str, "split_seed": int, "split": list,
+                    "split_datasets": dict,
                     "metrics": dict, "fit": dict, "parent_artifact": (dict, type(None)), "risk_head": bool,
                     "risk_rule": dict, "risk_threshold": dict}
 
@@ -382,6 +383,10 @@ def _validate_optional(meta: dict[str, Any], path: Path) -> None:
             isinstance(f, int | float) and not isinstance(f, bool) and 0 <= f <= 1 for f in split)
             or abs(sum(split) - 1) > 1e-6):
         raise ArtifactError(f"{path}: metadata 'split' must be three fractions summing to 1")
+    given = meta.get("split_datasets")
+    if given is not None and (set(given) != {"train", "val", "test"}
+                              or not all(isinstance(v, str) for v in given.values())):
+        raise ArtifactError(f"{path}: metadata 'split_datasets' must name the train, val and test versions")
     parent = meta.get("parent_artifact")
     if parent is not None:
         for key in ("path", "sha256"):

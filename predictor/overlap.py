@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from safelane.core.errors import SafelaneError
+from safelane.core.errors import ConfigError, SafelaneError
 from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.windows import split_episodes
 
@@ -49,11 +49,49 @@ def _fingerprints(index: Any, rows: np.ndarray | None = None) -> list[tuple]:
     return [tuple(c[i].item() for c in columns) for i in picked]
 
 
+def check_split_versions(store: DatasetStore, versions: dict[str, Version]) -> None:
+    """Refuse train/val/test versions that are not splits of one source.
+
+    They must share an ancestor and a highway, and no episode may be in two of them (by its
+    fingerprint, which survives every derivation).
+
+    Args:
+        store: their store.
+        versions: ``{"train": ..., "val": ..., "test": ...}``.
+    """
+    named = {part: str(v.ident) for part, v in versions.items()}
+    lineages = [set(store.lineage(v.ident)) for v in versions.values()]
+    if not set.intersection(*lineages):
+        raise ConfigError(f"{', '.join(named.values())} share no ancestor (make the three with "
+                          "`datasets split`, or split one version with --split)")
+    highways = {part: v.manifest.highway() for part, v in versions.items()}
+    for part, highway in highways.items():
+        if highway != highways["train"]:
+            raise ConfigError(f"{named[part]} was collected on another highway than {named['train']}")
+    prints = {part: set(_fingerprints(store.episodes(v))) for part, v in versions.items()}
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        shared = prints[a] & prints[b]
+        if shared:
+            raise ConfigError(f"{len(shared)} episode(s) are in both {named[a]} and {named[b]} "
+                              "(an episode in two splits would be scored on what it learned)")
+
+
 def training_overlap(store: DatasetStore, meta: dict[str, Any], scored: str | Version) -> TrainingOverlap:
-    """The episodes of version ``scored`` that the artifact with metadata ``meta`` has seen."""
+    """The episodes of version ``scored`` that the artifact with metadata ``meta`` has seen.
+
+    An artifact fitted on given splits (``split_datasets``) has seen every episode of its train and
+    validation versions; one fitted on a split of one version, those of its train and validation parts.
+    """
     index = store.episodes(scored)
     trained_on = meta.get("dataset") if isinstance(meta.get("dataset"), str) else None
     unknown = TrainingOverlap(trained_on, False, np.zeros(0, np.int64), index.num_rows)
+    given = meta.get("split_datasets")
+    if trained_on is not None and isinstance(given, dict):
+        try:
+            known = {f for part in ("train", "val") for f in _fingerprints(store.episodes(given[part]))}
+        except (SafelaneError, KeyError, TypeError):
+            return unknown
+        return _seen(index, known, trained_on)
     if trained_on is None or "split" not in meta or "split_seed" not in meta:
         return unknown
     try:
@@ -66,7 +104,11 @@ def training_overlap(store: DatasetStore, meta: dict[str, Any], scored: str | Ve
     train, val, _ = split_episodes(np.sort(ids[length >= needed]), tuple(meta["split"]),
                                    int(meta["split_seed"]))
     learned = np.flatnonzero(np.isin(ids, np.concatenate([train, val])))
-    known = set(_fingerprints(source, learned))
+    return _seen(index, set(_fingerprints(source, learned)), trained_on)
+
+
+def _seen(index: Any, known: set[tuple], trained_on: str) -> TrainingOverlap:
+    """The overlap of the episodes of ``index`` whose fingerprints are ``known``."""
     mine = _fingerprints(index)
     episode_ids = index.column("episode_id").to_numpy()
     seen = np.asarray([e for e, f in zip(episode_ids, mine, strict=True) if f in known], dtype=np.int64)

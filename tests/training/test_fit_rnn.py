@@ -316,11 +316,54 @@ def test_oracle_columns_for_another_horizon_are_named_not_dropped_silently(tmp_p
     store = DatasetStore(tmp_path / "store")
     publish(store, "roll-oracle", 24, seed=0, oracle_samples=2)         # oracle columns for k = 5
     code, out, err = run(capsys, "fit-rnn", "--dataset", "roll-oracle", "--store", str(store.root),
-                         "--hidden", "8", "--max-epochs", "1", "--horizon", "3", "--run-dir", str(tmp_path / "p"))
+                         "--hidden", "8", "--max-epochs", "1", "--horizon", "3",
+                         "--run-dir", str(tmp_path / "p"))
     assert code == 0, err
-    note = ("no oracle row: the version's oracle columns are for a horizon of 5 steps, these windows predict 3 "
-            "(fit with --horizon 5, or collect with --oracle-horizon 3)")
+    note = ("no oracle row: the version's oracle columns are for a horizon of 5 steps, these windows "
+            "predict 3 (fit with --horizon 5, or collect with --oracle-horizon 3)")
     assert f"  note: {note}" in out.splitlines()
     report = json.loads((tmp_path / "p" / "report.json").read_text())
     assert "oracle" not in report and report["oracle_note"] == note
     assert f"Oracle: {note}." in (tmp_path / "p" / "report.md").read_text()
+
+
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
+def test_the_versions_datasets_split_made_serve_as_the_fit_s_splits(tmp_path, capsys):
+    store = DatasetStore(tmp_path / "store")
+    publish(store, "roll", 30, seed=0)
+    publish(store, "other", 6, seed=500)
+    root = str(store.root)
+    code, out, err = run(capsys, "datasets", "split", "roll", "--fractions", "0.6,0.2,0.2", "--store", root)
+    assert code == 0, err
+    fit = ("fit-rnn", "--dataset", "roll-train", "--hidden", "8", "--max-epochs", "1", "--store", root)
+    code, out, err = run(capsys, *fit, "--val-dataset", "roll-val", "--test-dataset", "roll-test",
+                         "--run-dir", str(tmp_path / "p"), "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    from safelane.predictor.data import load_windows
+
+    sizes = {part: len(load_windows(store, f"roll-{part}", 10, 5).windows) for part in ("train", "val", "test")}
+    assert summary["windows"] == sizes                          # every window of each version, nothing re-split
+    report = json.loads((tmp_path / "p" / "report.json").read_text())
+    assert report["split"] == "all of roll-test@v1 (the test version)" and report["windows"] == sizes["test"]
+    meta = FrozenPredictor.load(tmp_path / "p" / "predictor.safetensors").metadata
+    assert meta["split_datasets"] == {"train": "roll-train@v1", "val": "roll-val@v1", "test": "roll-test@v1"}
+    assert "split_seed" not in meta
+    # a later report knows what the artifact has seen: all of train and val, none of test
+    artifact = str(tmp_path / "p" / "predictor.safetensors")
+    code, out, err = run(capsys, "predictor-report", "--predictor", artifact, "--dataset", "roll-test",
+                         "--store", root, "--out", str(tmp_path / "r"), "--json")
+    assert code == 0, err
+    assert json.loads(out)["training_overlap"]["seen_episodes"] == 0
+    code, out, err = run(capsys, "predictor-report", "--predictor", artifact, "--dataset", "roll-val",
+                         "--store", root, "--out", str(tmp_path / "r2"))
+    assert code == 2 and "--include-seen" in err
+    # splits that are not one source's: refused in one line, nothing written
+    for val, test, message in (("roll", "roll-test", "are in both roll-train@v1 and roll@v1"),
+                               ("other", "roll-test", "share no ancestor"),
+                               ("roll-val", None, "go together")):
+        args = [*fit, "--val-dataset", val, *(["--test-dataset", test] if test else []),
+                "--run-dir", str(tmp_path / "bad")]
+        code, out, err = run(capsys, *args)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "bad" / "predictor.safetensors").exists()

@@ -158,6 +158,13 @@ class FitConfig:
     """Seed of the episode split, the weight initialisation and the batch order."""
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)
     """Train/validation/test fractions of the episodes."""
+    val_dataset: str | None = None
+    """A validation version (with ``test_dataset``): train on every episode of ``dataset``, select on
+    this one and report on ``test_dataset`` instead of splitting ``dataset`` (e.g. the versions
+    ``datasets split`` made). The three must share an ancestor and the same highway, and no episode
+    may be in two of them."""
+    test_dataset: str | None = None
+    """The test version that goes with ``val_dataset``."""
     init_from: str | None = None
     """An artifact to fine-tune from (its architecture and normalization are kept)."""
     accelerator: Literal["cpu", "gpu", "cuda", "mps", "auto"] = "cpu"
@@ -217,6 +224,11 @@ class FitConfig:
         check_range("risk_precision", self.risk_precision, above=0.0, at_most=1.0)
         if self.memory_mb is not None:
             check_range("memory_mb", self.memory_mb, at_least=4)
+        if (self.val_dataset is None) != (self.test_dataset is None):
+            raise ConfigError("val_dataset and test_dataset go together (--val-dataset and --test-dataset)")
+        if self.val_dataset is not None and self.new_from_episode is not None:
+            raise ConfigError("new_from_episode mixes episodes of one version; with val_dataset and "
+                              "test_dataset the splits are versions of their own")
 
     def architecture(self, parent: PredictorConfig | None = None) -> tuple[str, int, int]:
         """(cell, hidden, layers): the given ones, else ``parent``'s, else gru, 64, 1."""

@@ -113,9 +113,42 @@ def _prepare(cfg: FitConfig, store: DatasetStore) -> _Prepared:
     from safelane.predictor.streamed_fit import should_stream
 
     version = store.version(cfg.dataset)
+    if cfg.val_dataset is not None:
+        return _prepare_given_splits(cfg, store, version)
     if should_stream(store, version, cfg.memory_mb):
         return _prepare_streamed(cfg, store, version)
     return _prepare_in_memory(cfg, store, version)
+
+
+def _prepare_given_splits(cfg: FitConfig, store: DatasetStore, version: Version) -> _Prepared:
+    """Train, validation and test windows from three versions (``--val-dataset``, ``--test-dataset``)."""
+    from safelane.predictor.lightning import WindowDataModule
+    from safelane.predictor.overlap import check_split_versions
+
+    if cfg.memory_mb is not None:
+        raise ConfigError("a fit on given splits (val_dataset, test_dataset) holds them in memory; "
+                          "drop memory_mb")
+    versions = {"train": version, "val": store.version(cfg.val_dataset),
+                "test": store.version(cfg.test_dataset)}
+    check_split_versions(store, versions)
+    parts = [load_windows(store, v, cfg.history, cfg.horizon) for v in versions.values()]
+    windows = SequenceWindows.concat([p.windows for p in parts])
+    ends = np.cumsum([len(p.windows) for p in parts])
+    split = tuple(np.arange(a, b) for a, b in zip((0, *ends[:-1]), ends, strict=True))
+    data = LoadedData(parts[0].dataset, parts[0].manifest_sha256, windows, parts[0].highway,
+                      _joined_oracle(parts))
+    given = {part: str(v.ident) for part, v in versions.items()}
+    return _Prepared(cfg, data, split, WindowDataModule(windows, split, batch_size=cfg.batch_size,
+                                                        seed=cfg.seed), given=given)
+
+
+def _joined_oracle(parts: list[LoadedData]) -> dict[str, Any] | None:
+    """The oracle columns of several versions back to back, where all have them for one horizon."""
+    oracles = [p.oracle for p in parts]
+    if any(o is None for o in oracles) or len({(o["horizon"], o["samples"]) for o in oracles}) != 1:
+        return None
+    return {**oracles[0], **{k: np.concatenate([o[k] for o in oracles]) for k, v in oracles[0].items()
+                             if isinstance(v, np.ndarray)}}
 
 
 def _build(cfg: FitConfig, arch: PredictorConfig, prepared: _Prepared, parent: FrozenPredictor | None):
@@ -169,7 +202,8 @@ def _best(trainer, best, module, model, dataset: str, risk_head: bool) -> Frozen
 def _score(frozen: FrozenPredictor, prepared: _Prepared, run_dir: Path) -> dict[str, Any]:
     """The horizon report of the model and the baselines on the test split."""
     test_data, test_index, test_note = prepared.scored("test")
-    info = {"dataset": prepared.data.dataset, "split": "test" + test_note,
+    split = f"all of {prepared.given['test']} (the test version)" if prepared.given else "test" + test_note
+    info = {"dataset": prepared.given["test"] if prepared.given else prepared.data.dataset, "split": split,
             "predictor": str(run_dir / ARTIFACT_NAME), **prepared.info()}
     return evaluate_windows(frozen, test_data, test_index, info)
 
@@ -182,8 +216,10 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
     logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
     if logged.is_file():
         fit_losses(logged, run_dir / "loss.png", fit_loss_label(cfg))
+    split = {"split_datasets": prepared.given} if prepared.given else \
+        {"split_seed": cfg.seed, "split": list(cfg.split)}
     meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
-            "split_seed": cfg.seed, "split": list(cfg.split), "metrics": report["summary"],
+            **split, "metrics": report["summary"],
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
             "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
     if cfg.risk_head:
@@ -215,6 +251,8 @@ class _Prepared:
     datamodule: Any
     stream: Any = None
     """The :class:`~safelane.datasets.streaming.StreamingWindows` of a streamed fit."""
+    given: dict[str, str] | None = None
+    """The train, val and test versions of a fit on given splits (None: ``data`` is split)."""
 
     @property
     def sizes(self) -> dict[str, int]:
