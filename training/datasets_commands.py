@@ -78,24 +78,41 @@ class VersionOptions:
 def _show(options: VersionOptions, session: Session):
     store = open_store(options.store)
     manifest = store.manifest(options.id)
-    return manifest, store.lineage(manifest.id)
+    operation = manifest.provenance.get("operation")
+    sources = [s for s in operation.get("sources", []) if isinstance(s, str)] \
+        if isinstance(operation, dict) else []
+    if len(sources) > 1:  # a merge: every source's own lineage
+        return manifest, [[manifest.id, *store.lineage(source)] for source in sources]
+    return manifest, [store.lineage(manifest.id)]
+
+
+def _whole_version(prov: dict, key: str) -> object:
+    """A provenance field as it holds for the whole version: ``mixed`` where merged sources differ."""
+    merged = prov.get("merged_provenance")
+    if isinstance(merged, list) and len({json.dumps(p.get(key), sort_keys=True) for p in merged
+                                         if isinstance(p, dict)}) > 1:
+        return "mixed"
+    value = prov.get(key)
+    return "-" if value is None else value
 
 
 def _render_show(shown, options: VersionOptions) -> str:
-    m, lineage = shown
+    m, lineages = shown
     prov, st = m.provenance, m.statistics
     reward = st.get("reward")
     mean = f"{reward['mean']:.3f}" if isinstance(reward, dict) and isinstance(reward.get("mean"),
                                                                                 int | float) else "?"
+    field = lambda key: _whole_version(prov, key)  # noqa: E731
     return "\n".join([
         f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)",
         f"  created  {m.created_at}; schema {m.schema_version}",
-        f"  parents  {', '.join(m.parents) or '-'}  (lineage: {' <- '.join(lineage)})",
+        f"  parents  {', '.join(m.parents) or '-'}  (lineage: "
+        + " and ".join(" <- ".join(chain) for chain in lineages) + ")",
         *([f"  made by  datasets {op.get('name')} of {', '.join(map(str, op.get('sources', [])))}: "
            f"{op.get('command') or '-'}"] if isinstance(op := prov.get("operation"), dict) else []),
-        f"  policy   {prov.get('policy')}  checkpoint sha256 {prov.get('policy_checkpoint_sha256')}",
-        f"  command  {prov.get('command')}",
-        f"  code     {prov.get('code_version')}; seed {prov.get('seed')}",
+        f"  policy   {field('policy')}  checkpoint sha256 {field('policy_checkpoint_sha256')}",
+        f"  command  {field('command')}",
+        f"  code     {field('code_version')}; seed {field('seed')}",
         f"  collisions {st.get('collisions')}, overrides {st.get('overrides')}, "
         f"truncations {st.get('truncations')}; reward mean {mean}"])
 

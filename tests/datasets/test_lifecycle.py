@@ -174,3 +174,16 @@ def test_commands_refuse_bad_input_in_one_line(store):
         lines = [line for line in r.stderr.splitlines() if line.strip()]
         assert r.returncode == 2 and len(lines) == 1 and "error" in lines[0], (args, r.stderr)
     assert store.names() == ["other", "roll"] and store.versions("roll") == [1]
+
+
+def test_show_of_a_merge_names_every_source_and_only_what_holds_for_the_whole_version(store):
+    filtered = filter_version(store, "other@v1", "not collision", as_name="calm")
+    merged = merge_versions(store, "roll@v1", filtered, "both")
+    r = cli("datasets", "show", merged, "--store", str(store.root))
+    assert r.returncode == 0, r.stderr
+    lineage = next(line for line in r.stdout.splitlines() if "lineage:" in line)
+    assert f"{merged} <- roll@v1" in lineage and f"{merged} <- {filtered} <- other@v1" in lineage
+    assert "seed mixed" in r.stdout and "seed 3" not in r.stdout            # roll's seed is not the merge's
+    assert "  command  mixed" in r.stdout
+    r = cli("datasets", "show", "roll@v1", "--store", str(store.root))
+    assert "seed 3" in r.stdout and "mixed" not in r.stdout
