@@ -58,3 +58,21 @@ def integer_ticks(ax: Any, values) -> None:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True, nbins=8))
     if len(set(values)) == 1:
         ax.set_xlim(0, values[0] * 1.1 + 1)
+
+
+def plain_log_ticks(axis) -> None:
+    """Tick labels of a log axis as plain numbers (``1.8``, ``20``), not ``1.8×10⁰``.
+
+    Over a decade or more: ticks at 1, 2 and 5 of each decade; within one: a few evenly spaced ones.
+    """
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter, NullLocator
+
+    lo, hi = sorted(axis.get_view_interval())
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    if lo > 0 and hi / lo < 10:
+        axis.set_major_locator(MaxNLocator(nbins=6))
+        axis.set_minor_locator(NullLocator())
+    else:
+        axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(plain)
+    axis.set_minor_formatter(NullFormatter())

@@ -8,31 +8,47 @@ from typing import Any
 import numpy as np
 
 from safelane.core.definitions import FEATURE_NAMES
-from safelane.core.figures import legend_outside, save_figure
+from safelane.core.figures import legend_outside, plain_log_ticks, save_figure
 from safelane.core.figures import pyplot as _pyplot
+
+TEST_DATA_SHARES = {"gap_m": "have a vehicle ahead in range", "min_gap_m": "have one within the next k steps",
+                    "ttc_s": "close in on the vehicle ahead"}
+"""What the share above each test-data histogram counts (the windows it draws)."""
 
 
 def _save(fig, path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def _values(values) -> np.ndarray:
+    """Floats with None (a NaN in report.json) as NaN."""
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
 def plot_error_vs_horizon(report: dict[str, Any], path: Path) -> Path:
     """Gap displacement error, dv RMSE and violation-at-step AUPRC per horizon step, one line per method."""
     plt = _pyplot()
     steps = np.arange(1, report["horizon"] + 1)
-    panels = (("gap |dx| error [m]", lambda m: m["displacement"]["per_step"]),
-              ("dv RMSE [m/s]", lambda m: m["groups"]["dv"]["rmse"]),
-              ("violation at step j: AUPRC", lambda m: [s["auprc"] for s in m["rule"]["at_step"]]))
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    for ax, (label, get) in zip(axes, panels, strict=True):
-        for name, m in report["methods"].items():
-            ax.plot(steps, [np.nan if v is None else v for v in get(m)], marker="o", label=name)
+    panels = (("gap |dx| error [m]", lambda m: m["displacement"]["per_step"], "gap_displacement"),
+              ("dv RMSE [m/s]", lambda m: m["groups"]["dv"]["rmse"], "dv_rmse"),
+              ("violation at step j: AUPRC", lambda m: [s["auprc"] for s in m["rule"]["at_step"]],
+               "violation_at_step_auprc"))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.9), layout="constrained")
+    for ax, (label, get, key) in zip(axes, panels, strict=True):
+        for c, (name, m) in enumerate(report["methods"].items()):
+            ax.plot(steps, _values(get(m)), marker="o", color=f"C{c}", label=name)
+            bands = m.get("ci95_per_step", {}).get(key)
+            if bands:
+                lo, hi = (_values(b) for b in zip(*bands, strict=True))
+                ax.fill_between(steps, lo, hi, color=f"C{c}", alpha=0.12, linewidth=0)
         ax.set_xlabel("horizon step j")
         ax.set_ylabel(label)
         ax.set_xticks(steps)
         ax.grid(alpha=0.3)
-    legend_outside(axes[1], ncol=len(report["methods"]))
-    fig.suptitle(f"Predictor vs baselines on {report.get('dataset', '?')}")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), frameon=False, fontsize=8)
+    fig.suptitle(f"Predictor vs baselines on {report.get('dataset', '?')} (bands: 95 % episode-bootstrap "
+                 "intervals)")
     return _save(fig, path)
 
 
@@ -72,7 +88,8 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
     speeds = [i for i, name in enumerate(FEATURE_NAMES) if name.endswith(("_v", "_dv"))]
     units = (("position features [m]", [i for i in range(len(FEATURE_NAMES)) if i not in speeds]),
              ("speed features [m/s]", speeds))
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), gridspec_kw={"width_ratios": [2, 1]})
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), gridspec_kw={"width_ratios": [2, 1]},
+                             layout="constrained")
     width = 0.8 / len(methods)
     for ax, (unit, cols) in zip(axes, units, strict=True):
         x = np.arange(len(cols))
@@ -83,7 +100,10 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
         ax.set_xticks(x, [FEATURE_NAMES[c] for c in cols], rotation=60, ha="right")
         ax.set_ylabel(f"RMSE at step {report['horizon']}, {unit}")
         rmse = [m["feature_rmse_last_step"][c] for m in methods.values() for c in cols]
-        ax.set_yscale("log" if any(v is not None and v > 0 for v in rmse) else "linear")  # an exact oracle: 0
+        positive = [v for v in rmse if v is not None and v > 0]
+        if positive and max(positive) >= 10 * min(positive):  # a log axis only where values span decades
+            ax.set_yscale("log")
+            plain_log_ticks(ax.yaxis)
         ax.grid(alpha=0.3, axis="y")
     axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False, fontsize=8)
     return _save(fig, path)
@@ -124,18 +144,18 @@ def plot_test_data(report: dict[str, Any], path: Path) -> Path:
 
     plt = _pyplot()
     d = report["test_data"]
-    panels = [("gap_m", "gap ahead FC dx, now [m]", "C0"),
-              ("min_gap_m", "minimum gap ahead over the k future steps [m]", "C3"),
-              ("ttc_s", "time to collision ahead [s] (closing; > 30 s at 30)", "C1")]
+    panels = [("gap_m", "gap ahead (FC dx) now [m]", "C0"),
+              ("min_gap_m", "least gap ahead, next k steps [m]", "C3"),
+              ("ttc_s", "time to collision ahead [s]\n(> 30 s drawn at 30)", "C1")]
     panels = [p for p in panels if p[0] in d]
-    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(4 * (len(panels) + 1), 3.4))
+    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(4.2 * (len(panels) + 1), 3.8), layout="constrained")
     for ax, (key, label, color) in zip(axes, panels, strict=False):
         hist = d[key]
         edges = np.asarray(hist["edges"])
         ax.stairs(hist["counts"], edges, fill=True, color=color)
         ax.set_xlabel(label)
         ax.set_ylabel("windows")
-        ax.set_title(f"{hist['share']:.0%} of {d['windows']:,} windows", fontsize=9)
+        ax.set_title(f"{hist['share']:.0%} of {d['windows']:,} windows {TEST_DATA_SHARES[key]}", fontsize=8)
     share = np.asarray(d["actions"], dtype=float) / max(sum(d["actions"]), 1)
     axes[-1].bar(np.arange(len(ACTION_NAMES)), share, color="C2")
     axes[-1].set_xticks(np.arange(len(ACTION_NAMES)), ACTION_NAMES, rotation=45, ha="right")

@@ -26,7 +26,7 @@ from .baselines import constant_velocity, idm, persistence
 from .metrics import comparable_mask, evaluate_predictions, ranked_counts
 from .modes_report import mode_metrics, modes_markdown
 from .oracle_report import OracleWindows, oracle_markdown, oracle_section, risk_markdown, risk_section
-from .verdicts import N_BOOT, all_verdicts, bootstrap_statistics, compare
+from .verdicts import N_BOOT, all_verdicts, bootstrap_statistics, compare, interval
 
 BASELINES: Final = ("persistence", "constant_velocity", "idm")
 PR_POINTS: Final = 100
@@ -44,6 +44,11 @@ def baseline_predictions(states: np.ndarray, horizon: int, cfg: HighwayConfig,
     if actions is not None:
         out["idm"] = idm(states, actions, horizon, cfg)
     return out
+
+
+PLOTTED_INTERVALS = ("gap_displacement", "dv_rmse", "violation_at_step_auprc")
+"""Statistics whose per-method, per-step episode-bootstrap intervals the report keeps (the horizon figure
+draws them as bands)."""
 
 
 def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets: np.ndarray,
@@ -80,6 +85,9 @@ def build_report(predictions: dict[str, np.ndarray], states: np.ndarray, targets
         m["pr_curve_within_k"] = pr_curve(labels, -static_margin(pred, cfg).min(axis=1))
         methods[name] = m
     point, draws = bootstrap_statistics(predictions, last, targets, cfg, groups)
+    for name, m in methods.items():  # each method's own 95 % intervals, per step (the figures' bands)
+        m["ci95_per_step"] = {key: [list(interval(column)) for column in draws[name][key].T]
+                              for key in PLOTTED_INTERVALS}
     verdicts = all_verdicts(list(predictions), point, draws)
     report = {**info, "windows": int(len(states)), "history": int(states.shape[1]),
               "horizon": int(targets.shape[1]), "dt_s": cfg.dt_s, "methods": methods,

@@ -342,8 +342,9 @@ def test_the_versions_datasets_split_made_serve_as_the_fit_s_splits(tmp_path, ca
     summary = json.loads(out)
     from safelane.predictor.data import load_windows
 
-    sizes = {part: len(load_windows(store, f"roll-{part}", 10, 5).windows) for part in ("train", "val", "test")}
-    assert summary["windows"] == sizes                          # every window of each version, nothing re-split
+    sizes = {part: len(load_windows(store, f"roll-{part}", 10, 5).windows)
+             for part in ("train", "val", "test")}
+    assert summary["windows"] == sizes                 # every window of each version, nothing re-split
     report = json.loads((tmp_path / "p" / "report.json").read_text())
     assert report["split"] == "all of roll-test@v1 (the test version)" and report["windows"] == sizes["test"]
     meta = FrozenPredictor.load(tmp_path / "p" / "predictor.safetensors").metadata

@@ -6,9 +6,9 @@ over the densities (the mean of the per-density values), the table gives the col
 those the ego was responsible for by RSS), the mean speed and the mean return, each with a 95 %
 interval:
 
-- a family of several seeds is a sample of agents: its intervals come from resampling seeds (the
-  seed-level bootstrap of :mod:`safelane.training.reports.seed_stats`, every density of a resampled seed kept
-  together);
+- a family of several seeds is a sample of agents: its intervals are over seeds
+  (:func:`safelane.training.reports.seed_stats.mean_interval` of each seed's value pooled over the
+  densities: a t-interval below 20 seeds, a seed bootstrap from there on);
 - a single policy (the scripted rule, or one seed) has only its episodes: Wilson intervals for rates,
   the episode-level intervals of ``evaluate`` for speed and return (pooled: their half-widths combined
   as independent).
@@ -102,8 +102,10 @@ def _family_points(family: str, grid: list[list[EvaluationRow]], densities: list
 
 def _interval(values: np.ndarray, rows: list[EvaluationRow], metric: str) -> tuple[float, float]:
     """The 95 % interval of the mean of ``values`` ``(seeds, densities)`` (see the module docstring)."""
-    if values.shape[0] > 1:  # seeds: resample whole agents, pool over densities in each replicate
-        lo, hi = mean_interval(values.mean(axis=1, keepdims=True), n_boot=N_BOOTSTRAP)
+    if values.shape[0] > 1:  # seeds: each agent's value pooled over the densities
+        rate = metric in ("collision_rate", "responsible_rate")
+        lo, hi = mean_interval(values.mean(axis=1, keepdims=True), n_boot=N_BOOTSTRAP,
+                               bounds=(0.0, 1.0) if rate else None)
         return (float(lo[0]), float(hi[0]))
     if metric in ("collision_rate", "responsible_rate"):
         count = "collisions" if metric == "collision_rate" else "responsible_collisions"
@@ -199,7 +201,8 @@ def markdown(result: dict) -> str:
     """``pareto.md``: the table (pooled first, then per density), the causes and the goals in words."""
     lines = ["# Safety vs speed: the Pareto front", "",
              "Collision rates (all, and those the ego was responsible for by RSS), mean speed and return "
-             "with 95 % intervals: over seeds (a seed-level bootstrap) for a family of several seeds, "
+             "with 95 % intervals: over seeds (a t-interval below 20 seeds, else a seed bootstrap) for a "
+             "family of several seeds, "
              "over episodes for a single policy. `front`: not dominated in (collision rate, speed) / "
              "(collision rate, return) by point estimates.", ""]
     return "\n".join([*lines, *result_lines(result)]) + "\n"
@@ -275,6 +278,9 @@ def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
             dens = [p for p in mine if p.traffic != "all"]
             ax.scatter([p.values["collision_rate"] for p in dens], [p.values[objective] for p in dens],
                        color=colors[f], alpha=0.25, s=12)
+            for p in dens:  # each faint point names its density
+                ax.annotate(str(p.traffic), (p.values["collision_rate"], p.values[objective]), fontsize=5,
+                            color=colors[f], alpha=0.6, xytext=(2, 2), textcoords="offset points")
             x, y = pooled.values["collision_rate"], pooled.values[objective]
             (xlo, xhi), (ylo, yhi) = pooled.intervals["collision_rate"], pooled.intervals[objective]
             # a bootstrap bound can sit a rounding error past the estimate (identical resamples)
@@ -290,7 +296,9 @@ def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
         ax.set_xlabel("collision rate (filled: all, open: ego responsible)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].set_title("pooled over densities (faint: each density); 95 % intervals")
+    axes[0].set_title("pooled over densities, 95 % intervals", fontsize=10)
+    axes[1].scatter([], [], color="0.5", alpha=0.35, s=12, label="one density (its vehicles beside it)")
+    axes[1].scatter([], [], facecolors="none", edgecolors="0.3", s=40, label="ego-responsible rate")
     axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)
     fig.tight_layout()
     save_figure(fig, path)

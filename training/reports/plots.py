@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from safelane.core.figures import integer_ticks, legend_outside, save_figure
+from safelane.core.figures import integer_ticks, legend_outside, plain_log_ticks, save_figure
 from safelane.core.figures import pyplot as _pyplot
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -20,8 +20,11 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
     """Average cumulative reward of the greedy policy vs training episode, one line per variant.
 
     ``evals`` rows need ``variant``, ``seed``, ``episode`` and ``mean_return``; with several seeds the
-    line is their mean and the (labelled) band their min-max.
+    line is their mean and the (labelled) band its 95 % interval over seeds
+    (:func:`~safelane.training.reports.seed_stats.mean_interval`).
     """
+    from safelane.training.reports.seed_stats import mean_interval
+
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     by_variant: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
@@ -34,9 +37,9 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
         seeds = max(len(v) for v in values)
         ax.plot(episodes, mean, marker="o", markersize=3,
                 label=variant if seeds == 1 else f"{variant}: mean of {seeds} seeds")
-        if seeds > 1:
-            ax.fill_between(episodes, [min(v) for v in values], [max(v) for v in values], alpha=0.2,
-                            label=f"{variant}: min-max over seeds")
+        if seeds > 1 and all(len(v) == seeds for v in values):
+            lo, hi = mean_interval(np.array(values).T)
+            ax.fill_between(episodes, lo, hi, alpha=0.2, label=f"{variant}: 95 % interval of the seed mean")
     integer_ticks(ax, [int(r["episode"]) for r in evals])
     ax.set_xlabel("training episode")
     ax.set_ylabel(ylabel)
@@ -47,11 +50,11 @@ def learning_curve(evals: list[dict], path: Path, title: str = "Greedy evaluatio
 
 
 def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, ylabel: str,
-                band_label: str = "band: 95 % seed-bootstrap interval of the mean") -> None:
+                band_label: str = "band: 95 % interval of the seed mean") -> None:
     """Learning curves: every seed faintly, their mean, and a labelled interval band per variant.
 
     ``series`` maps a variant to ``(episodes, values)`` with ``values`` ``(seeds, points)``; the band is
-    the seed-bootstrap interval of the mean (:func:`safelane.training.reports.seed_stats.mean_interval`).
+    the interval of the mean over seeds (:func:`safelane.training.reports.seed_stats.mean_interval`).
     """
     from safelane.training.reports.seed_stats import mean_interval
 
@@ -62,7 +65,8 @@ def seed_curves(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, ti
         for seed_curve in values:
             ax.plot(episodes, seed_curve, color=color, alpha=0.18, linewidth=0.7)
         ax.plot(episodes, values.mean(axis=0), color=color, linewidth=1.8,
-                label=f"{variant}: mean of {len(values)} seeds (thin: each seed)")
+                label=f"{variant}: mean of {len(values)} seeds (thin: each seed)" if len(values) > 1
+                else f"{variant} (one seed)")
         if len(values) > 1:
             lo, hi = mean_interval(values)
             ax.fill_between(episodes, lo, hi, color=color, alpha=0.25, linewidth=0,
@@ -169,7 +173,7 @@ def collision_figure(per_density: list[dict], rule: list[dict], aggregate: list[
         left.bar(x + (k - (len(policies) - 1) / 2) * width, rate, width, yerr=err, capsize=3,
                  color=f"C{k}", hatch="//" if is_rule else None, alpha=0.6 if is_rule else 1.0,
                  label="rule (scripted): episode rate, 95 % Wilson" if is_rule
-                 else f"{policy}: seed mean, 95 % seed bootstrap")
+                 else f"{policy}: seed mean, 95 % interval over seeds")
     left.set_xticks(x, [str(d) for d in densities])
     left.set_xlabel("traffic vehicles")
     left.set_ylabel("collision rate")
@@ -281,6 +285,7 @@ def fit_losses(metrics_csv: Path, path: Path, loss_label: str = "smooth L1 of no
     ax.set_xlabel("optimizer step")
     ax.set_ylabel(f"loss ({loss_label})")
     ax.set_yscale("log")
+    plain_log_ticks(ax.yaxis)
     ax.grid(alpha=0.3)
     legend_outside(ax, ncol=1)
     ax.set_title("Predictor fit")

@@ -121,12 +121,12 @@ def write_reproduce_report(out: Path, scale, dataset: str,
     series = {v: (np.array(sorted({r["episode"] for r in curves[v]})), ep.curve_grid(curves[v], seeds))
               for v in VARIANTS}
     seed_curves(series, out / "fig4_learning_curves.png",
-                title=f"Training return per {block} episodes ({len(seeds)} seed(s))",
+                title=f"Training return per {block} episodes ({_seeds(len(seeds))})",
                 ylabel=f"mean return per {block} episodes")
     rule = pooled_collisions([r for r in all_rows if r.policy == "rule"])
     claims["aggregate"] = _aggregate(tables, pooled_collisions(rows) + rule, len(seeds))
     collision_figure(claims["per_density"], rule, claims["aggregate"], out / "fig5_collisions.png",
-                     title=f"Collision rate ({len(seeds)} seed(s) x {scale.eval_episodes // len(densities)} "
+                     title=f"Collision rate ({_seeds(len(seeds))} x {scale.eval_episodes // len(densities)} "
                            "evaluation episodes per density)")
     artifact = Path(predictor["artifact"])
     shown = artifact.relative_to(out) if artifact.is_relative_to(out) else artifact   # no run-dir prefix
@@ -139,6 +139,11 @@ def write_reproduce_report(out: Path, scale, dataset: str,
 
 FEW_SEEDS = 5
 """Below this many seeds the report says they decide little (t's 97.5 % point is above 2.7)."""
+
+
+def _seeds(n: int) -> str:
+    """``one seed`` or ``8 seeds``."""
+    return "one seed" if n == 1 else f"{n} seeds"
 
 
 def _interval_text(seeds: int) -> str:
@@ -167,7 +172,7 @@ def _per_density(pooled_rows: list[dict], tables: dict, densities: list[int], n_
     out = []
     for r in pooled_rows:
         rates = tables[r["policy"]]["collision_rate"][:, densities.index(r["traffic"])]
-        ci = [float(x[0]) for x in mean_interval(rates[:, None])] if n_seeds > 1 else None
+        ci = [float(x[0]) for x in mean_interval(rates[:, None], bounds=(0.0, 1.0))] if n_seeds > 1 else None
         out.append({**r, "collision_rate": float(rates.mean()), "collision_ci95": ci,
                     "episode_pooled_wilson95": list(r["collision_ci95"])})
     return out

@@ -178,14 +178,25 @@ def episodes_to_threshold(curves: np.ndarray, episodes: np.ndarray, threshold: f
     return np.where(first >= 0, ep[np.maximum(first, 0)], np.inf)
 
 
-def mean_interval(values: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Seed-bootstrap interval of the mean over seeds of each column of ``values`` ``(seeds, points)``.
+def mean_interval(values: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0,
+                  bounds: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """95 % interval of the mean over seeds of each column of ``values`` ``(seeds, points)``.
 
-    Used for descriptions (a figure's band, a table's interval), not for verdicts. With one seed the
-    interval is that seed's value.
+    The t-interval below :data:`BOOTSTRAP_MIN_SEEDS` seeds (a bootstrap over few seeds undercovers),
+    the seed bootstrap from there on. Used for descriptions (a figure's band, a table's interval), not
+    for verdicts. With one seed the interval is that seed's value. ``bounds`` clips it to the values
+    the quantity can take (a rate's ``(0, 1)``: a t-interval can reach past them).
     """
     values = np.asarray(values, dtype=np.float64)
+    n = values.shape[0]
+    if n == 1:
+        return values[0].copy(), values[0].copy()
+    if n < BOOTSTRAP_MIN_SEEDS:
+        from scipy.stats import t
+
+        half = t.ppf(0.5 + CONFIDENCE / 2, n - 1) * values.std(axis=0, ddof=1) / math.sqrt(n)
+        lo, hi = values.mean(axis=0) - half, values.mean(axis=0) + half
+        return (lo, hi) if bounds is None else (np.clip(lo, *bounds), np.clip(hi, *bounds))
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, values.shape[0], size=(n_boot, values.shape[0]))
     means = values[idx].mean(axis=1)
