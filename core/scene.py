@@ -58,6 +58,10 @@ class Scene:
     """The rule's required gap ahead of the ego as (start x, end x) [m]; None when not known."""
     zone_violated: bool
     """The front vehicle is inside the zone (the static rule fails)."""
+    ghost_tracks: tuple[np.ndarray, ...] = ()
+    """Predicted futures per vehicle (:func:`future_tracks`): rows ``(x, y, step)``, step 0 = now."""
+    caption: str = ""
+    """One line drawn in a frame's corner (``record``: step, speed, action, shield, predicted risk)."""
 
     def colors(self) -> list[tuple[float, float, float, float]]:
         """RGBA of every box, the ego in :data:`COLLISION_COLOR` on a collision."""
@@ -110,7 +114,8 @@ def rule_zone(state: np.ndarray, front_time_s: float, front_gap_m: float,
 def build_scene(ego_y_m: float, traffic_dx_m, traffic_y_m, *, lane_width_m: float = 3.6, n_lanes: int = 3,
                 collision: bool = False, collision_vehicle: int = -1, label: str = "",
                 state: np.ndarray | None = None, rule: tuple[float, float] | None = None,
-                range_m: float = 100.0, ghosts_m: np.ndarray | None = None) -> Scene:
+                range_m: float = 100.0, ghosts_m: np.ndarray | None = None,
+                ghost_tracks: tuple[np.ndarray, ...] = (), caption: str = "") -> Scene:
     """The scene of one step.
 
     Args:
@@ -127,6 +132,8 @@ def build_scene(ego_y_m: float, traffic_dx_m, traffic_y_m, *, lane_width_m: floa
         rule: (front time [s], front gap [m]) of the static rule, to draw its zone.
         range_m: sensing range: a slot at or beyond it is empty [m].
         ghosts_m: predicted positions ``(P, 2)`` (x, y in this ego frame) drawn as ghosts.
+        ghost_tracks: predicted futures per vehicle (:func:`future_tracks`), drawn as fading trails.
+        caption: a line of text for the frame's corner.
 
     Returns:
         The :class:`Scene`.
@@ -149,7 +156,8 @@ def build_scene(ego_y_m: float, traffic_dx_m, traffic_y_m, *, lane_width_m: floa
     if state is not None and rule is not None:
         zone, violated = rule_zone(np.asarray(state, dtype=np.float64), rule[0], rule[1], range_m)
     return Scene(lane_lines_y_m=lane_lines(lane_width_m, n_lanes), boxes_m=boxes, roles=all_roles,
-                 collision=bool(collision), label=label, zone_m=zone, zone_violated=violated)
+                 collision=bool(collision), label=label, zone_m=zone, zone_violated=violated,
+                 ghost_tracks=tuple(ghost_tracks), caption=caption)
 
 
 def future_positions(predicted: np.ndarray, dt_s: float, range_m: float,
@@ -177,3 +185,35 @@ def future_positions(predicted: np.ndarray, dt_s: float, range_m: float,
         seen = np.abs(dx) < range_m
         points.append(np.stack([dx + advance, predicted[:, EGO_Y] + dy], axis=1)[seen])
     return np.concatenate(points)
+
+
+def future_tracks(predicted: np.ndarray, range_m: float, current: np.ndarray) -> list[np.ndarray]:
+    """Each vehicle's predicted future as a track relative to the ego: rows ``(x, y, step)``, step 0 now.
+
+    Positions are in the ego frame of their own step (the ego's advance taken out), so a track shows how
+    the gap to its vehicle will change and stays beside the vehicle: the ego's track moves only
+    sideways (a lane change); an observed vehicle's starts at its position in ``current`` and continues
+    through the predicted steps where it stays within range.
+
+    >>> state = np.zeros(20); state[EGO_V] = 10.0; state[[slot_index(s, "dx") for s in SLOTS]] = 200.0
+    >>> state[slot_index("FC", "dx")] = 30.0
+    >>> future = np.repeat(state[None], 2, axis=0); future[:, slot_index("FC", "dx")] = [28.0, 26.0]
+    >>> [t[:, 0].tolist() for t in future_tracks(future, 100.0, state)]
+    [[0.0, 0.0, 0.0], [30.0, 28.0, 26.0]]
+    """
+    predicted = np.asarray(predicted, dtype=np.float64)
+    current = np.asarray(current, dtype=np.float64)
+    steps = np.arange(1, len(predicted) + 1, dtype=np.float64)
+    ego_y = float(current[EGO_Y])
+    tracks = [np.vstack([[0.0, ego_y, 0.0], np.stack([np.zeros_like(steps), predicted[:, EGO_Y], steps],
+                                                      axis=1)])]
+    for slot in SLOTS:
+        dx_now = float(current[slot_index(slot, "dx")])
+        if not abs(dx_now) < range_m:
+            continue
+        dx, dy = predicted[:, slot_index(slot, "dx")], predicted[:, slot_index(slot, "dy")]
+        seen = np.abs(dx) < range_m
+        future = np.stack([dx, predicted[:, EGO_Y] + dy, steps], axis=1)[seen]
+        now = [dx_now, ego_y + float(current[slot_index(slot, "dy")]), 0.0]
+        tracks.append(np.vstack([now, future]))
+    return tracks

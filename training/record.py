@@ -3,8 +3,11 @@
 Each episode is driven by the agent's greedy policy with its runtime shield (``handcrafted`` and
 ``both`` agents), rendered by the env's ``rgb_array`` mode (:mod:`safelane.rl.highway.render`) and
 written as one MP4 (H.264 through imageio-ffmpeg) or GIF per episode. For a ``both`` agent the
-predictor's k-step futures of the ego and the six observed vehicles are drawn as amber ghosts: each
-frame shows the state the action is chosen in and what the predictor expects that action to lead to.
+predictor's k-step futures of the ego and the six observed vehicles are drawn as amber tracks: a thin
+line from each vehicle through its predicted positions relative to the ego (small marks that fade with
+the step), so each frame shows the state the action is chosen in and how the predictor expects the
+gaps to change. A caption names the step, the ego's speed, the executed action, what the shield
+refused, and the learned module's verdict (its predicted gap margin or ``P(violation within k)``).
 """
 
 from __future__ import annotations
@@ -157,7 +160,7 @@ def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
     """
     import numpy as np
 
-    from safelane.core.scene import future_positions
+    from safelane.core.scene import future_tracks
     from safelane.rl.highway.env import HighwayEnv
     from safelane.training.stages.evaluation import runtime_shield
 
@@ -172,22 +175,58 @@ def record_episode(named: NamedPolicy, learned: LearnedSafety | None, seed: int,
         shield.attach(env.sim, np.array([seed]))
     state, frames, steps, collided = info["state"], [], 0, False
     while True:
-        action = named.policy.act(obs[None], state[None])
+        wanted = named.policy.act(obs[None], state[None])
+        action, overridden = wanted, False
         if shield is not None:
-            verdict = shield.pre_action(state[None], action)
-            action = np.where(verdict.unsafe, verdict.replacement, action)
+            verdict = shield.pre_action(state[None], wanted)
+            action = np.where(verdict.unsafe, verdict.replacement, wanted)
+            overridden = bool(np.asarray(verdict.unsafe)[0])
+        risk = ""
         if learned is not None:
-            learned.post_action(state[None], action, state[None], np.zeros(1, dtype=bool))
-            env.ghosts_m = future_positions(learned.last_prediction[0], highway.dt_s,
-                                            highway.sensing_range_m, current=state)
+            judged = learned.post_action(state[None], action, state[None], np.zeros(1, dtype=bool))
+            predicted = learned.last_prediction[0]
+            env.ghost_tracks = tuple(future_tracks(predicted, highway.sensing_range_m, state))
+            risk = predicted_risk_text(judged, getattr(learned, "last_risk", None))
+        refused = int(wanted[0]) if overridden else None
+        env.caption = frame_caption(steps, state, int(action[0]), refused, risk)
         frames.append(env.render())
         obs, _, terminated, truncated, info = env.step(int(action[0]))
         state, steps = info["state"], steps + 1
         if terminated or truncated:
-            env.ghosts_m = None
-            frames.append(env.render())
             collided = bool(info["collision"])
+            env.ghost_tracks = ()
+            env.caption = f"step {steps}: {'collision' if collided else 'end of episode'}"
+            frames.append(env.render())
             return frames, steps, collided
+
+
+def frame_caption(step: int, state, action: int, refused: int | None, risk: str) -> str:
+    """A frame's overlay: step, ego speed, the executed action, a shield's override and the predicted risk.
+
+    >>> frame_caption(12, [1.8, 24.3] + [0.0] * 18, 2, 1, "")
+    'step 12  24.3 m/s  brake  (shield refused accelerate)'
+    """
+    from safelane.core.definitions import ACTION_NAMES, EGO_V
+
+    parts = [f"step {step}", f"{float(state[EGO_V]):.1f} m/s", ACTION_NAMES[action]]
+    if refused is not None:
+        parts.append(f"(shield refused {ACTION_NAMES[refused]})")
+    if risk:
+        parts.append(risk)
+    return "  ".join(parts)
+
+
+def predicted_risk_text(judged, risk) -> str:
+    """The learned module's verdict on the step: ``P(violation)`` with a risk head, else the predicted margin.
+
+    Args:
+        judged: its :class:`~safelane.rl.agent.safety.PostActionVerdict` (one environment).
+        risk: its ``last_risk`` (None without the risk signal).
+    """
+    flag = "  PREDICTED VIOLATION" if bool(judged.violation[0]) else ""
+    if risk is not None:
+        return f"P(violation within k) {float(risk[0]):.2f}{flag}"
+    return f"predicted gap margin {float(judged.margin_m[0]):+.1f} m{flag}"
 
 
 def run_command(options: RecordOptions, session: Session) -> RecordResult:
@@ -240,7 +279,8 @@ COMMAND = Command(
                 "the rule baseline as MP4 or GIF videos, one per episode: a top-down view of the three "
                 "lanes, the ego (green), traffic (blue; the six vehicles the agent observes lighter), "
                 "the rule's required gap ahead (faint green, red when violated), and for 'both' agents the "
-                "predictor's k-step futures as amber ghosts. Needs the video extra "
-                "(pip install 'safelane[video]').",
+                "predictor's k-step futures as amber tracks relative to the ego (fading with the step); a "
+                "caption gives the step, speed, action, the shield's refusals and the predicted risk. Needs "
+                "the video extra (pip install 'safelane[video]').",
 )
 """``safelane record``."""

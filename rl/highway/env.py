@@ -92,7 +92,8 @@ def _check_render_mode(mode: str | None) -> str | None:
 
 
 def env_scene(kin: TrafficKinematics, states: np.ndarray, config: HighwayConfig, i: int, collision: bool,
-              vehicle: int, ghosts_m: np.ndarray | None = None) -> Scene:
+              vehicle: int, ghosts_m: np.ndarray | None = None, ghost_tracks: tuple = (),
+              caption: str = "") -> Scene:
     """The :class:`~safelane.core.scene.Scene` of environment ``i``.
 
     Args:
@@ -103,11 +104,14 @@ def env_scene(kin: TrafficKinematics, states: np.ndarray, config: HighwayConfig,
         collision: the step ends in a collision.
         vehicle: the traffic vehicle hit (-1: none).
         ghosts_m: predicted positions ``(P, 2)`` to draw as ghosts.
+        ghost_tracks: predicted futures per vehicle (``core.scene.future_tracks``), drawn as fading trails.
+        caption: a line of text for the frame's corner.
     """
     return build_scene(float(kin.ego_y_m[i]), kin.dx_m[i], kin.y_m[i], lane_width_m=config.lane_width_m,
                        n_lanes=config.n_lanes, collision=collision, collision_vehicle=vehicle,
                        state=states[i], rule=(config.rule.front_time_s, config.rule.front_gap_m),
-                       range_m=config.sensing_range_m, ghosts_m=ghosts_m)
+                       range_m=config.sensing_range_m, ghosts_m=ghosts_m, ghost_tracks=tuple(ghost_tracks),
+                       caption=caption)
 
 
 class _HumanWindow:
@@ -170,6 +174,10 @@ class HighwayEnv(gym.Env):
         self._collision = (False, -1)
         self.ghosts_m: np.ndarray | None = None
         """Predicted positions ``(P, 2)`` in the ego frame drawn as ghosts by :meth:`render` (or None)."""
+        self.ghost_tracks: tuple = ()
+        """Predicted futures per vehicle (``core.scene.future_tracks``) drawn as fading trails."""
+        self.caption = ""
+        """A line of text :meth:`render` draws in the frame's corner ("" for none)."""
         self._sim = HighwaySim(1, self.config, autoreset=False, parallel=False)
         low, high = observation_bounds(self.config)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
@@ -194,7 +202,7 @@ class HighwayEnv(gym.Env):
             self._seeded = True
         else:
             obs, states = self._sim.reset()
-        self._collision, self.ghosts_m = (False, -1), None
+        self._collision, self.ghosts_m, self.ghost_tracks, self.caption = (False, -1), None, (), ""
         if self.render_mode == "human":
             self.render()
         return obs[0], {"state": states[0], "n_traffic": int(self._sim.n_traffic[0])}
@@ -217,7 +225,7 @@ class HighwayEnv(gym.Env):
     def scene(self) -> Scene:
         """What :meth:`render` draws: the current step as a :class:`~safelane.core.scene.Scene`."""
         return env_scene(self._sim.kinematics(), self._sim.current()[1], self.config, 0, *self._collision,
-                         ghosts_m=self.ghosts_m)
+                         ghosts_m=self.ghosts_m, ghost_tracks=self.ghost_tracks, caption=self.caption)
 
     def render(self) -> np.ndarray | None:
         """The current frame (``rgb_array``: a ``(150, 600, 3)`` uint8 array); a window for ``human``."""

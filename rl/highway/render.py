@@ -18,7 +18,7 @@ import numpy as np
 
 from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
-from safelane.core.scene import COLLISION_COLOR, GHOST, ZONE_COLORS, Scene
+from safelane.core.scene import COLLISION_COLOR, GHOST, ROLE_COLORS, ZONE_COLORS, Scene
 
 BACKGROUND: Final = (60, 60, 60)
 """Road colour (RGB 0..255)."""
@@ -114,6 +114,7 @@ def render_scene(scene: Scene, view: View | None = None) -> np.ndarray:
         (c0, c1), (r0, r1) = view.to_px(np.asarray(scene.zone_m), np.asarray([ego_y + 0.9, ego_y - 0.9]),
                                         centre)
         _fill(frame, c0, c1, r0, r1, ZONE_COLORS[scene.zone_violated])
+    _draw_tracks(frame, view, centre, scene.ghost_tracks)  # predicted futures under the vehicles
     colors = scene.colors()
     order = np.argsort(scene.roles != GHOST, kind="stable")  # ghosts under the vehicles
     order = np.concatenate([order[order != 0], [0]])  # the ego on top
@@ -123,6 +124,8 @@ def render_scene(scene: Scene, view: View | None = None) -> np.ndarray:
     for i in order:
         _fill(frame, cols[i] - half_w[i], cols[i] + half_w[i], rows[i] - half_h[i], rows[i] + half_h[i],
               colors[i])
+    if scene.caption:
+        _draw_caption(frame, scene.caption)
     if scene.collision:
         border = COLLISION_COLOR
         _fill(frame, 0, view.width_px, 0, 3, border)
@@ -130,3 +133,51 @@ def render_scene(scene: Scene, view: View | None = None) -> np.ndarray:
         _fill(frame, 0, 3, 0, view.height_px, border)
         _fill(frame, view.width_px - 3, view.width_px, 0, view.height_px, border)
     return frame
+
+
+TRACK_MARK_M: Final = (1.2, 0.8)
+"""(length, width) of a predicted position's marker [m]: a mark, not a car."""
+
+
+def _draw_tracks(frame: np.ndarray, view: View, centre: float, tracks) -> None:
+    """Each vehicle's predicted track: a thin line from the vehicle through its future positions.
+
+    Each position is a small mark that fades with its step (the farther ahead, the fainter).
+    """
+    if not tracks:
+        return
+    color = ROLE_COLORS[GHOST][:3]
+    horizon = max(float(t[:, 2].max()) for t in tracks)
+    half_l, half_w = (m * view.scale_px_per_m / 2 for m in TRACK_MARK_M)
+    for track in tracks:
+        cols, rows = view.to_px(track[:, 0], track[:, 1], centre)
+        for a in range(len(track) - 1):
+            _line(frame, cols[a], rows[a], cols[a + 1], rows[a + 1], (*color, 0.55))
+        for c, r, step in zip(cols[1:], rows[1:], track[1:, 2], strict=True):
+            alpha = 0.9 - 0.65 * (step - 1) / max(horizon - 1, 1)
+            _fill(frame, c - half_l, c + half_l, r - half_w, r + half_w, (*color, alpha))
+
+
+def _line(frame: np.ndarray, c0: float, r0: float, c1: float, r1: float, rgba) -> None:
+    """A one-pixel line from ``(c0, r0)`` to ``(c1, r1)`` (clipped), blended by the colour's alpha."""
+    h, w, _ = frame.shape
+    n = int(max(abs(c1 - c0), abs(r1 - r0))) + 1
+    cols = np.rint(np.linspace(c0, c1, n)).astype(np.int64)
+    rows = np.rint(np.linspace(r0, r1, n)).astype(np.int64)
+    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    cols, rows = cols[inside], rows[inside]
+    rgb, alpha = np.asarray(rgba[:3], dtype=np.float32) * 255.0, float(rgba[3])
+    frame[rows, cols] = (frame[rows, cols] * (1.0 - alpha) + rgb * alpha).astype(np.uint8)
+
+
+def _draw_caption(frame: np.ndarray, text: str) -> None:
+    """``text`` in the frame's top-left corner, light on a dark band (Pillow's built-in font)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    image = Image.fromarray(frame)
+    draw = ImageDraw.Draw(image)
+    font = ImageFont.load_default()
+    left, top, right, bottom = draw.textbbox((4, 2), text, font=font)
+    draw.rectangle((0, 0, right + 4, bottom + 2), fill=(25, 25, 25))
+    draw.text((4, 2), text, fill=(240, 240, 240), font=font)
+    frame[...] = np.asarray(image)

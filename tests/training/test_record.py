@@ -85,3 +85,22 @@ def test_a_predictor_other_than_the_run_s_is_refused_for_ghosts(both_agent, tmp_
     r = run_cli("record", "--agent", run, "--out", tmp_path / "v")
     assert r.returncode == 2 and "is not the predictor" in r.stderr and not (tmp_path / "v").exists()
     assert run_cli("record", "--agent", run, "--out", tmp_path / "v", "--no-ghosts").returncode == 0
+
+
+def test_a_frame_is_readable_without_a_legend(both_agent):
+    """Each frame carries its caption (step, speed, action, the learned module's verdict), and the
+    predicted futures are small marks tied to their vehicles, not car-sized boxes."""
+    from safelane.core.scene import future_tracks
+    from safelane.training.record import RecordOptions, _policy, record_episode
+
+    named, learned, _ = _policy(RecordOptions(agent=str(both_agent)))
+    frames, steps, _ = record_episode(named, learned, seed=0, traffic=15)
+    band = frames[3][2:12, 2:200].astype(int)
+    assert (band > 200).all(axis=-1).sum() > 30              # light text on the caption's dark band
+    assert ((band < 40).all(axis=-1)).sum() > 300
+    state = learned.states[0, -1]
+    tracks = future_tracks(learned.last_prediction[0], named.highway.sensing_range_m, state)
+    from safelane.predictor.features import DX_COLUMNS
+
+    present = sum(abs(state[c]) < named.highway.sensing_range_m for c in DX_COLUMNS)
+    assert len(tracks) == 1 + present and all(t[0, 2] == 0 for t in tracks)   # one per vehicle, from it
