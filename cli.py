@@ -179,7 +179,7 @@ def _run(name: str, command, rest: list[str], argv: list[str]) -> int:
         session = Session(progress=not (getattr(ns, "no_progress", True) or as_json),
                           json=as_json, command_line=" ".join(["safelane", *argv]))
         if command.kernels and session.progress:
-            from safelane.core.kernels import COMPILE_NOTICE, kernels_cached
+            from safelane.rl.kernels import COMPILE_NOTICE, kernels_cached
 
             if not kernels_cached():
                 print(f"safelane {name}: {COMPILE_NOTICE}", file=sys.stderr)

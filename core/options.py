@@ -120,7 +120,7 @@ class Command:
     """Whether the command computes on several cores (``--threads N``, core.threads)."""
     kernels: bool = False
     """Whether the command runs the simulator's or the learner's numba kernels (a run that finds them not
-    compiled yet says so first: core.kernels)."""
+    compiled yet says so first: rl.kernels)."""
     config_file: bool = True
     """Whether ``--config FILE`` is offered."""
     resume_from: str | None = None
