@@ -133,7 +133,7 @@ def constraint_curves(metrics: list[dict], limit: float, path: Path, block: int 
             ends = np.arange(1, len(values) + 1) * block
             ax.plot(ends, values, color="C0", alpha=0.2, linewidth=0.7)
         ax.plot(ends, np.mean(curves, axis=0), color="C0", linewidth=1.8, marker="o", markersize=2,
-                label=f"mean of {len(curves)} seed(s) (thin: each)")
+                label=f"mean of {len(curves)} seeds (thin: each)" if len(curves) > 1 else "one seed")
         if key == "cost":
             ax.axhline(limit, color="C3", linestyle="--", label=f"cost limit {limit:g}")
         ax.set_xlabel("training episode")
@@ -241,7 +241,8 @@ def training_curves(metrics: list[dict], path: Path, block: int = 50, loss: str 
                 ax.plot(ends, values, color=f"C{c}", alpha=0.2, linewidth=0.7)
                 curves.append(values)
             ax.plot(ends, np.mean(curves, axis=0), color=f"C{c}", linewidth=1.6,
-                    label=f"{variant} (mean of {len(curves)} seed(s))")
+                    label=f"{variant} (mean of {len(curves)} seeds)" if len(curves) > 1
+                    else f"{variant} (one seed)")
         ax.set_xlabel("training episode")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -306,7 +307,7 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
     labels: dict[tuple[float, float], list[str]] = defaultdict(list)  # points that coincide share one label
     for i, ln in enumerate(scored):
         x, y = ln.open_loop["auprc"], ln.avoided_per_1000
-        xerr, yerr = (_error_bar(d) if agents > 1 else None for d in (x, y))
+        xerr, yerr = (_error_bar(x, bounds=(0.0, 1.0)), _error_bar(y)) if agents > 1 else (None, None)
         label = short_source(ln.source)
         ax.errorbar([x.mean], [y.mean], xerr=xerr, yerr=yerr, fmt=markers[i % len(markers)], capsize=3,
                     label=label)
@@ -332,11 +333,16 @@ def short_source(source: str | None) -> str:
     return str(source)
 
 
-def _error_bar(d) -> list[list[float]] | None:
-    """The ``[[below], [above]]`` error bar of a difference's interval (None where it is undefined)."""
+def _error_bar(d, bounds: tuple[float, float] | None = None) -> list[list[float]] | None:
+    """The ``[[below], [above]]`` error bar of an interval (None where it is undefined).
+
+    ``bounds`` clips it where the quantity cannot leave them (an AUPRC's [0, 1]).
+    """
     lo, hi = d.ci95
     if not (np.isfinite(lo) and np.isfinite(hi)):
         return None
+    if bounds is not None:
+        lo, hi = max(lo, bounds[0]), min(hi, bounds[1])
     return [[max(d.mean - lo, 0.0)], [max(hi - d.mean, 0.0)]]
 
 
@@ -357,8 +363,9 @@ def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: 
         taus, speeds, rates = zip(*key, strict=True)
         rates = [r * 1000 for r in rates]
         ax.plot(speeds, rates, marker="o", markersize=4, label=" = ".join(names))
-        for tau, x, y in zip(taus, speeds, rates, strict=True):
-            ax.annotate(f"τ={tau:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for j, (tau, x, y) in enumerate(zip(taus, speeds, rates, strict=True)):  # above, below: no overlap
+            ax.annotate(f"τ={tau:g}", (x, y), fontsize=6, xytext=(3, 4 if j % 2 == 0 else -10),
+                        textcoords="offset points")
     ax.plot([base_values["mean_speed_mps"]], [base_values["collision_rate"] * 1000], marker="*",
             markersize=12, color="black", linestyle="none", label=f"{base} (base)")
     ax.set_xlabel("mean speed (m/s)")

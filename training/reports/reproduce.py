@@ -291,7 +291,7 @@ def _pareto_markdown(pareto: dict[str, Any]) -> list[str]:
 def _protocol_markdown(claims: dict[str, Any], n: int) -> list[str]:
     p = claims["protocol"]
     return ["## Endpoints (stated before the run: docs/reproduce.md)", "",
-            f"- Unit of evidence: {p['unit']}; {n} paired seed(s) per variant.",
+            f"- Unit of evidence: {p['unit']}; {_seeds(n)} per variant, paired.",
             f"- **Primary**: {p['primary']}, " + " and ".join(f"`{c}`" for c in p["comparisons"]) + ".",
             "- Secondary: " + "; ".join(p["secondary"]) + f" (threshold {p['return_threshold']:.0f}, "
             f"area normalized by returns {p['auc_normalization'][0]:.0f}..{p['auc_normalization'][1]:.0f}, "
