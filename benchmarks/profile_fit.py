@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 import torch
+from bench_predictor import median_ms  # benchmarks/ is on sys.path when this runs as a script
 
 from safelane.core.provenance import cpu_model
 from safelane.datasets.store import DatasetStore
@@ -43,17 +44,6 @@ def gru_flops(batch: int = BATCH, steps: int = HISTORY, inputs: int = INPUT_DIM,
     projection = 2 * batch * steps * inputs * gates
     recurrent = 2 * batch * hidden * gates * steps
     return projection + recurrent + 2 * recurrent + projection
-
-
-def _median_ms(fn, repeats: int) -> float:
-    for _ in range(5):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
 
 
 def profile(store: str, dataset: str, steps: int) -> dict[str, float]:
@@ -90,9 +80,9 @@ def profile(store: str, dataset: str, steps: int) -> dict[str, float]:
         gru.zero_grad()
         encoded[:, -1].square().sum().backward()
 
-    out["gru_alone_ms"] = _median_ms(gru_step, steps)
+    out["gru_alone_ms"] = median_ms(gru_step, steps)
     a, b = torch.randn(BATCH, HIDDEN), torch.randn(HIDDEN, 3 * HIDDEN)
-    product_ms = _median_ms(lambda: a @ b, 500)
+    product_ms = median_ms(lambda: a @ b, 500)
     out["gemm_gflops"] = 2 * BATCH * HIDDEN * 3 * HIDDEN / (product_ms * 1e-3) / 1e9
     out["gru_floor_ms"] = gru_flops() / (out["gemm_gflops"] * 1e9) * 1e3
     return out
