@@ -177,13 +177,8 @@ def future_positions(predicted: np.ndarray, dt_s: float, range_m: float,
     """
     predicted = np.asarray(predicted, dtype=np.float64)
     advance = np.cumsum(predicted[:, EGO_V]) * dt_s
-    points = [np.stack([advance, predicted[:, EGO_Y]], axis=1)]
-    for slot in SLOTS:
-        if current is not None and not abs(float(current[slot_index(slot, "dx")])) < range_m:
-            continue
-        dx, dy = predicted[:, slot_index(slot, "dx")], predicted[:, slot_index(slot, "dy")]
-        seen = np.abs(dx) < range_m
-        points.append(np.stack([dx + advance, predicted[:, EGO_Y] + dy], axis=1)[seen])
+    points = [rows[:, :2] + np.stack([advance[rows[:, 2].astype(np.int64) - 1], np.zeros(len(rows))], axis=1)
+              for _, rows in _predicted_rows(predicted, range_m, current)]
     return np.concatenate(points)
 
 
@@ -193,7 +188,7 @@ def future_tracks(predicted: np.ndarray, range_m: float, current: np.ndarray) ->
     Positions are in the ego frame of their own step (the ego's advance taken out), so a track shows how
     the gap to its vehicle will change and stays beside the vehicle: the ego's track moves only
     sideways (a lane change); an observed vehicle's starts at its position in ``current`` and continues
-    through the predicted steps where it stays within range.
+    through the predicted steps where it stays within range (the points of :func:`future_positions`).
 
     >>> state = np.zeros(20); state[EGO_V] = 10.0; state[[slot_index(s, "dx") for s in SLOTS]] = 200.0
     >>> state[slot_index("FC", "dx")] = 30.0
@@ -201,19 +196,28 @@ def future_tracks(predicted: np.ndarray, range_m: float, current: np.ndarray) ->
     >>> [t[:, 0].tolist() for t in future_tracks(future, 100.0, state)]
     [[0.0, 0.0, 0.0], [30.0, 28.0, 26.0]]
     """
-    predicted = np.asarray(predicted, dtype=np.float64)
     current = np.asarray(current, dtype=np.float64)
-    steps = np.arange(1, len(predicted) + 1, dtype=np.float64)
     ego_y = float(current[EGO_Y])
-    tracks = [np.vstack([[0.0, ego_y, 0.0], np.stack([np.zeros_like(steps), predicted[:, EGO_Y], steps],
-                                                      axis=1)])]
+    tracks = []
+    for slot, rows in _predicted_rows(np.asarray(predicted, dtype=np.float64), range_m, current):
+        now = [0.0, ego_y, 0.0] if slot is None else \
+            [float(current[slot_index(slot, "dx")]), ego_y + float(current[slot_index(slot, "dy")]), 0.0]
+        tracks.append(np.vstack([now, rows]))
+    return tracks
+
+
+def _predicted_rows(predicted: np.ndarray, range_m: float, current: np.ndarray | None
+                    ) -> list[tuple[str | None, np.ndarray]]:
+    """Each vehicle's predicted points: the ego (as None), then each slot present in ``current``.
+
+    Rows ``(x relative to the ego of that step, y, step)``; points at or beyond the range are left out.
+    """
+    steps = np.arange(1, len(predicted) + 1, dtype=np.float64)
+    out = [(None, np.stack([np.zeros_like(steps), predicted[:, EGO_Y], steps], axis=1))]
     for slot in SLOTS:
-        dx_now = float(current[slot_index(slot, "dx")])
-        if not abs(dx_now) < range_m:
+        if current is not None and not abs(float(current[slot_index(slot, "dx")])) < range_m:
             continue
         dx, dy = predicted[:, slot_index(slot, "dx")], predicted[:, slot_index(slot, "dy")]
         seen = np.abs(dx) < range_m
-        future = np.stack([dx, predicted[:, EGO_Y] + dy, steps], axis=1)[seen]
-        now = [dx_now, ego_y + float(current[slot_index(slot, "dy")]), 0.0]
-        tracks.append(np.vstack([now, future]))
-    return tracks
+        out.append((slot, np.stack([dx, predicted[:, EGO_Y] + dy, steps], axis=1)[seen]))
+    return out
