@@ -74,8 +74,9 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     predictions = {"model": model,
                    **baseline_predictions(batch.states, batch.targets.shape[1], data.highway, batch.actions)}
     modes = predict_modes_all(predictor, batch.states, batch.actions) if predictor.modes > 1 else None
-    if data.oracle_note():
-        info = {**info, "oracle_note": data.oracle_note()}
+    note = data.oracle_note()
+    if note:
+        info = {**info, "oracle_note": note}
     return build_report(predictions, batch.states, batch.targets, data.highway, info,
                         data.oracle_windows(index), risk, modes, groups=data.windows.window_episode[index],
                         actions=batch.actions)

@@ -36,6 +36,7 @@ from safelane.training.reports.seed_stats import (
     iqm,
     mean_interval,
     stratified_interval,
+    t_critical,
 )
 from safelane.training.runtime.agent_runs import read_metrics
 from safelane.training.runtime.records import EvaluationRow, read_rows
@@ -303,9 +304,7 @@ def _few_seeds_line(n: int) -> list[str]:
     """A warning that so few seeds can decide only differences far larger than their spread."""
     if not 2 <= n < FEW_SEEDS:
         return []
-    from scipy.stats import t
-
-    return [f"- **{n} seeds decide little**: the interval spans ±{t.ppf(0.5 + CONFIDENCE / 2, n - 1):.1f} "
+    return [f"- **{n} seeds decide little**: the interval spans ±{t_critical(n):.1f} "
             "standard errors of the mean difference, so only a difference several times the spread between "
             "seeds gets a verdict; a tie here says these seeds cannot tell (see the power below)."]
 

@@ -192,9 +192,7 @@ def mean_interval(values: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = 0,
     if n == 1:
         return values[0].copy(), values[0].copy()
     if n < BOOTSTRAP_MIN_SEEDS:
-        from scipy.stats import t
-
-        half = t.ppf(0.5 + CONFIDENCE / 2, n - 1) * values.std(axis=0, ddof=1) / math.sqrt(n)
+        half = t_half_width(values)
         lo, hi = values.mean(axis=0) - half, values.mean(axis=0) + half
         return (lo, hi) if bounds is None else (np.clip(lo, *bounds), np.clip(hi, *bounds))
     rng = np.random.default_rng(seed)
@@ -264,6 +262,23 @@ class PairedDifference:
                 "verdict": self.verdict, "relative": self.relative, "relative_ci95": list(self.relative_ci95)}
 
 
+def t_critical(n: int) -> float:
+    """The two-sided :data:`CONFIDENCE` point of Student's t for ``n`` seeds (``n - 1`` degrees of freedom).
+
+    >>> round(t_critical(4), 3)
+    3.182
+    """
+    from scipy.stats import t
+
+    return float(t.ppf(0.5 + CONFIDENCE / 2, n - 1))
+
+
+def t_half_width(values: np.ndarray) -> np.ndarray:
+    """Half-width of the t-interval of the mean over axis 0 of ``values`` (n >= 2 rows)."""
+    n = values.shape[0]
+    return t_critical(n) * values.std(axis=0, ddof=1) / math.sqrt(n)
+
+
 def paired_t(a: np.ndarray, b: np.ndarray) -> PairedDifference:
     """The paired t-interval of ``mean(a - b)`` over seeds ``(seeds,)``.
 
@@ -275,8 +290,6 @@ def paired_t(a: np.ndarray, b: np.ndarray) -> PairedDifference:
     >>> round(d.mean, 3), [round(x, 3) for x in d.ci95], d.verdict
     (2.0, [-0.484, 4.484], 'tie')
     """
-    from scipy.stats import t
-
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
         raise ValueError(f"need two (seeds,) arrays of one shape, got {a.shape} and {b.shape}")
@@ -285,6 +298,6 @@ def paired_t(a: np.ndarray, b: np.ndarray) -> PairedDifference:
     if n < 2:
         base = float(b.mean()) if n else math.nan
         return PairedDifference(mean, (math.nan, math.nan), base, n, "undecided")
-    half = float(t.ppf(0.5 + CONFIDENCE / 2, n - 1) * d.std(ddof=1) / math.sqrt(n))
+    half = float(t_half_width(d))
     lo, hi = mean - half, mean + half
     return PairedDifference(mean, (lo, hi), float(b.mean()), n, verdict(lo, hi))
