@@ -94,8 +94,7 @@ def plot_feature_errors(report: dict[str, Any], path: Path) -> Path:
     for ax, (unit, cols) in zip(axes, units, strict=True):
         x = np.arange(len(cols))
         for i, (name, m) in enumerate(methods.items()):
-            values = [np.nan if m["feature_rmse_last_step"][c] is None else m["feature_rmse_last_step"][c]
-                      for c in cols]
+            values = _values(m["feature_rmse_last_step"][c] for c in cols)
             ax.bar(x + (i - (len(methods) - 1) / 2) * width, values, width, label=name)
         ax.set_xticks(x, [FEATURE_NAMES[c] for c in cols], rotation=60, ha="right")
         ax.set_ylabel(f"RMSE at step {report['horizon']}, {unit}")
