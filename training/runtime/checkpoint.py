@@ -83,6 +83,15 @@ def has_checkpoint(directory: Path, stem: str) -> bool:
     return (Path(directory) / f"{stem}.json").exists()
 
 
+def read_pointer(directory: Path, stem: str) -> CheckpointPointer:
+    """The checkpoint's JSON pointer, parsed and checked (its arrays are not read)."""
+    meta_path = Path(directory) / f"{stem}.json"
+    if not meta_path.exists():
+        raise CheckpointError(f"no checkpoint in {directory} ({meta_path.name} is missing)")
+    return parse_record(CheckpointPointer, read_json_file(meta_path, CheckpointError, "checkpoint"),
+                        str(meta_path), CheckpointError)
+
+
 def load_checkpoint(directory: Path, stem: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Verify and read a checkpoint written by :func:`save_checkpoint`; returns (arrays, state)."""
     from safetensors import SafetensorError
@@ -90,10 +99,7 @@ def load_checkpoint(directory: Path, stem: str) -> tuple[dict[str, np.ndarray], 
 
     directory = Path(directory)
     meta_path = directory / f"{stem}.json"
-    if not meta_path.exists():
-        raise CheckpointError(f"no checkpoint in {directory} ({meta_path.name} is missing)")
-    meta = parse_record(CheckpointPointer, read_json_file(meta_path, CheckpointError, "checkpoint"),
-                        str(meta_path), CheckpointError)
+    meta = read_pointer(directory, stem)
     if meta.format_version > FORMAT_VERSION:
         raise CheckpointError(f"{meta_path} has format version {meta.format_version}; this safelane "
                               f"reads up to {FORMAT_VERSION} (upgrade safelane)")

@@ -51,6 +51,7 @@ from safelane.training.runtime.checkpoint import (
     CheckpointError,
     has_checkpoint,
     load_checkpoint,
+    read_pointer,
     save_checkpoint,
 )
 from safelane.training.runtime.tensorboard import BOARD_DIR, AgentBoards, require_tensorboard
@@ -352,8 +353,10 @@ def interrupt_note(steps: int | None, kept: tuple[int, list[int] | None] | None,
 def _checkpoint_steps(run_dir: Path) -> tuple[int, None] | None:
     """The lockstep step of the checkpoint in ``run_dir``, as its pointer says (None: none or unreadable)."""
     try:
-        return int(json.loads((run_dir / f"{CHECKPOINT_STEM}.json").read_text())["state"]["steps"]), None
-    except (OSError, ValueError, KeyError, TypeError):
+        pointer = read_pointer(run_dir, CHECKPOINT_STEM)
+        return parse_record(RunState, pointer.state, str(run_dir / f"{CHECKPOINT_STEM}.json"),
+                            CheckpointError).steps, None
+    except (CheckpointError, OSError):
         return None
 
 
