@@ -76,11 +76,11 @@ class VersionOptions:
 
 
 def _show(options: VersionOptions, session: Session):
+    from safelane.datasets.lifecycle import sources_of
+
     store = open_store(options.store)
     manifest = store.manifest(options.id)
-    operation = manifest.provenance.get("operation")
-    sources = [s for s in operation.get("sources", []) if isinstance(s, str)] \
-        if isinstance(operation, dict) else []
+    sources = sources_of(manifest)
     if len(sources) > 1:  # a merge: every source's own lineage
         return manifest, [[manifest.id, *store.lineage(source)] for source in sources]
     return manifest, [store.lineage(manifest.id)]
