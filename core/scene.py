@@ -177,9 +177,8 @@ def future_positions(predicted: np.ndarray, dt_s: float, range_m: float,
     """
     predicted = np.asarray(predicted, dtype=np.float64)
     advance = np.cumsum(predicted[:, EGO_V]) * dt_s
-    points = [rows[:, :2] + np.stack([advance[rows[:, 2].astype(np.int64) - 1], np.zeros(len(rows))], axis=1)
-              for _, rows in _predicted_rows(predicted, range_m, current)]
-    return np.concatenate(points)
+    return np.concatenate([np.stack([x + advance, y], axis=1)[seen]
+                           for _, x, y, seen in _predicted_columns(predicted, range_m, current)])
 
 
 def future_tracks(predicted: np.ndarray, range_m: float, current: np.ndarray) -> list[np.ndarray]:
@@ -196,28 +195,28 @@ def future_tracks(predicted: np.ndarray, range_m: float, current: np.ndarray) ->
     >>> [t[:, 0].tolist() for t in future_tracks(future, 100.0, state)]
     [[0.0, 0.0, 0.0], [30.0, 28.0, 26.0]]
     """
+    predicted = np.asarray(predicted, dtype=np.float64)
     current = np.asarray(current, dtype=np.float64)
+    steps = np.arange(1, len(predicted) + 1, dtype=np.float64)
     ego_y = float(current[EGO_Y])
     tracks = []
-    for slot, rows in _predicted_rows(np.asarray(predicted, dtype=np.float64), range_m, current):
+    for slot, x, y, seen in _predicted_columns(predicted, range_m, current):
         now = [0.0, ego_y, 0.0] if slot is None else \
             [float(current[slot_index(slot, "dx")]), ego_y + float(current[slot_index(slot, "dy")]), 0.0]
-        tracks.append(np.vstack([now, rows]))
+        tracks.append(np.vstack([now, np.stack([x, y, steps], axis=1)[seen]]))
     return tracks
 
 
-def _predicted_rows(predicted: np.ndarray, range_m: float, current: np.ndarray | None
-                    ) -> list[tuple[str | None, np.ndarray]]:
-    """Each vehicle's predicted points: the ego (as None), then each slot present in ``current``.
+def _predicted_columns(predicted: np.ndarray, range_m: float, current: np.ndarray | None):
+    """Each vehicle's predicted path: the ego (slot None), then each slot present in ``current``.
 
-    Rows ``(x relative to the ego of that step, y, step)``; points at or beyond the range are left out.
+    Yields ``(slot, x, y, seen)`` per vehicle: ``x`` relative to the ego of each step, ``y`` lateral,
+    ``seen`` the steps within range (every step for the ego).
     """
-    steps = np.arange(1, len(predicted) + 1, dtype=np.float64)
-    out = [(None, np.stack([np.zeros_like(steps), predicted[:, EGO_Y], steps], axis=1))]
+    ego_y = predicted[:, EGO_Y]
+    yield None, np.zeros(len(predicted)), ego_y, np.ones(len(predicted), dtype=bool)
     for slot in SLOTS:
         if current is not None and not abs(float(current[slot_index(slot, "dx")])) < range_m:
             continue
-        dx, dy = predicted[:, slot_index(slot, "dx")], predicted[:, slot_index(slot, "dy")]
-        seen = np.abs(dx) < range_m
-        out.append((slot, np.stack([dx, predicted[:, EGO_Y] + dy, steps], axis=1)[seen]))
-    return out
+        dx = predicted[:, slot_index(slot, "dx")]
+        yield slot, dx, ego_y + predicted[:, slot_index(slot, "dy")], np.abs(dx) < range_m
