@@ -39,6 +39,29 @@ def check_range(name: str, value: Number, *, at_least: Number | None = None, abo
         raise error(f"{name} must be {bound_text(at_least, above, at_most, below)}, got {value}")
 
 
+MAX_SEED = 2**63 - 1
+"""The largest seed an episode may have: datasets record seeds as int64, and the simulator's streams
+are seeded from them exactly (a larger one would wrap to a negative seed that no rerun can replay)."""
+
+
+def check_seeds(name: str, first: int, count: int = 1) -> None:
+    """Refuse seeds ``first .. first + count - 1`` unless all lie in ``0..MAX_SEED`` (before any work).
+
+    >>> check_seeds("seed", 2**63 - 8, 8)
+    >>> try:
+    ...     check_seeds("seed", 2**63 - 1, 8)
+    ... except ConfigError as exc:
+    ...     print(str(exc)[:50])
+    seed must be in 0..9223372036854775800 for 8 seeds
+    """
+    count = max(int(count), 1)
+    top = MAX_SEED - (count - 1)
+    if not 0 <= first <= top:
+        plural = f" for {count} seeds (seed + {count - 1} must fit in 64 bits: a dataset records int64 " \
+            "seeds)" if count > 1 else ""
+        raise ConfigError(f"{name} must be in 0..{top}{plural}, got {first}")
+
+
 def check_fields(obj: object, names: Iterable[str], *, error: type[SafelaneError] = ConfigError,
                  **bounds: Number) -> None:
     """:func:`check_range` on the attributes ``names`` of ``obj`` (each named as itself)."""

@@ -27,6 +27,17 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def read_bounded(path: str | os.PathLike, limit: int) -> bytes | None:
+    """The bytes of ``path``, or None if it holds more than ``limit``: bounded by what is read.
+
+    ``stat`` cannot bound a read: ``/dev/zero``, ``/dev/urandom`` and a pipe (``<(cmd)``) report size 0
+    and never end. At most ``limit + 1`` bytes are read, whatever the file is.
+    """
+    with open(path, "rb") as fh:
+        data = fh.read(limit + 1)
+    return None if len(data) > limit else data
+
+
 def fsync_path(path: str | os.PathLike) -> None:
     """Fsync a file or a directory (a directory's fsync makes its entries durable)."""
     fd = os.open(path, os.O_RDONLY)

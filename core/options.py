@@ -38,6 +38,7 @@ from types import NoneType, UnionType
 from typing import Any, Literal
 
 from safelane.core.errors import ConfigError
+from safelane.core.fileio import read_bounded
 
 EXIT_BAD_INPUT = 2
 """Exit status for bad input (invalid arguments, configs, files)."""
@@ -535,9 +536,10 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
 
     path = Path(path)
     try:
-        if path.stat().st_size > MAX_CONFIG_BYTES:
+        raw = read_bounded(path, MAX_CONFIG_BYTES)
+        if raw is None:
             raise ConfigError(f"--config {path} is larger than {MAX_CONFIG_BYTES >> 20} MiB")
-        data = yaml.load(path.read_bytes().decode("utf-8"), Loader=_strict_loader())  # noqa: S506 - safe
+        data = yaml.load(raw.decode("utf-8"), Loader=_strict_loader())  # noqa: S506 - safe
     except FileNotFoundError:
         raise ConfigError(f"--config {path} does not exist") from None
     except IsADirectoryError:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from safelane.core.errors import SafelaneError
+from safelane.core.fileio import read_bounded
 
 T = TypeVar("T")
 
@@ -97,9 +98,10 @@ def read_json_file(path: str | Path, error: type[SafelaneError] = SafelaneError,
     """The parsed JSON of ``path``; ``error`` with one line if it is missing, too big or not JSON."""
     path = Path(path)
     try:
-        if path.stat().st_size > MAX_JSON_BYTES:
+        raw = read_bounded(path, MAX_JSON_BYTES)
+        if raw is None:
             raise error(f"{path} is larger than {MAX_JSON_BYTES >> 20} MiB; not a safelane {what}")
-        text = path.read_bytes().decode("utf-8")
+        text = raw.decode("utf-8")
         return loads_json(text)
     except FileNotFoundError:
         raise error(f"{path} does not exist") from None

@@ -27,8 +27,9 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+from safelane.core.commits import pending, settle
 from safelane.core.errors import ConfigError
-from safelane.core.fileio import check_directory, write_text_atomic
+from safelane.core.fileio import check_directory, read_bounded, write_text_atomic
 
 LOCK_FILE = ".safelane.lock"
 """The file whose ``flock`` a working command holds."""
@@ -51,7 +52,7 @@ def owner_of(run_dir: Path) -> str | None:
     record = run_dir / OWNER_FILE
     if record.is_file():
         try:
-            command = json.loads(record.read_text()).get("command")
+            command = json.loads(read_bounded(record, 4096) or b"").get("command")
         except (OSError, ValueError, AttributeError):
             command = None
         if not isinstance(command, str):
@@ -87,6 +88,7 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
     try:
         _lock(fd, run_dir, what)
         locked = True
+        settle(run_dir)                     # a replace a killed process left half done (core.commits)
         if owner is None:
             write_text_atomic(run_dir / OWNER_FILE, json.dumps({"command": command, "format": 1}) + "\n")
         yield run_dir
@@ -101,6 +103,40 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
         raise
     finally:
         os.close(fd)                        # releases the lock
+
+
+def settle_for_reading(run_dir: str | os.PathLike, wait_s: float = 30.0) -> None:
+    """Before reading a run directory's files, finish a commit a killed process left there.
+
+    Free, the directory is taken for the moment of :func:`~safelane.core.commits.settle`. Held, its
+    holder may be committing right now (a rename or two): the reader waits for the stage to go, up to
+    ``wait_s``. A directory this process cannot lock (read-only) is read as it is: each file of it is
+    whole, only a set of them could disagree.
+    """
+    import time
+
+    run_dir = Path(run_dir)
+    if not pending(run_dir):
+        return
+    try:
+        fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        return
+    try:
+        deadline = time.monotonic() + wait_s
+        while pending(run_dir):
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    return
+                time.sleep(0.05)
+                continue
+            settle(run_dir)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            return
+    finally:
+        os.close(fd)
 
 
 def _lock(fd: int, run_dir: Path, what: str) -> None:

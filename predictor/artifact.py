@@ -22,8 +22,9 @@ import torch
 
 from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.core.errors import SafelaneError
-from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
+from safelane.core.fileio import read_bounded, replace_atomically, sha256_file, write_text_atomic
 from safelane.core.records import DuplicateKeyError, loads_json, require_type, value_problem
+from safelane.core.rundirs import settle_for_reading
 from safelane.rl.highway.config import HighwayConfig
 
 from .model import PredictorConfig, StatePredictor
@@ -56,11 +57,22 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
     The sidecar first records both the old and the new digest, then the file is renamed into place,
     then the sidecar is rewritten with the new digest only. Non-finite weights are refused.
     """
+    path = Path(path)
+    data, digest = artifact_bytes(model, extra, path.name)
+    sidecar = Path(f"{path}.sha256")
+    write_text_atomic(sidecar, sidecar_text(path, digest))
+    replace_atomically(path, lambda tmp: Path(tmp).write_bytes(data))
+    write_text_atomic(sidecar, f"{digest}  {path.name}\n")
+    return path
+
+
+def artifact_bytes(model: StatePredictor, extra: dict[str, Any], name: str = "predictor.safetensors"
+                   ) -> tuple[bytes, str]:
+    """The artifact file of ``model`` with metadata ``extra``, and its sha256 (non-finite weights refused)."""
     from safetensors.torch import save
 
-    path = Path(path)
     if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
-        raise ArtifactError(f"refusing to freeze {path.name}: the model has NaN or infinite weights")
+        raise ArtifactError(f"refusing to freeze {name}: the model has NaN or infinite weights")
     cfg = model.config
     meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
             "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
@@ -70,21 +82,25 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     data = save(tensors, metadata={METADATA_KEY: json.dumps(meta)})
-    digest = hashlib.sha256(data).hexdigest()
-    sidecar = Path(f"{path}.sha256")
-    old = _recorded_digests(sidecar) if path.is_file() else []
-    write_text_atomic(sidecar, "".join(f"{d}  {path.name}\n" for d in [digest, *old[:1]]))
-    replace_atomically(path, lambda tmp: Path(tmp).write_bytes(data))
-    write_text_atomic(sidecar, f"{digest}  {path.name}\n")
-    return path
+    return data, hashlib.sha256(data).hexdigest()
+
+
+def sidecar_text(path: Path, digest: str) -> str:
+    """The sidecar to write before ``path`` is replaced by a file of ``digest``.
+
+    It names both digests, so whichever file a kill leaves at ``path`` verifies.
+    """
+    old = _recorded_digests(Path(f"{path}.sha256")) if path.is_file() else []
+    return "".join(f"{d}  {path.name}\n" for d in [digest, *old[:1]])
 
 
 def _recorded_digests(sidecar: Path) -> list[str]:
     """The hex digests a sidecar records (``sha256sum`` lines); [] unless every line is one."""
     try:
-        if sidecar.stat().st_size > 1024:
+        raw = read_bounded(sidecar, 1024)
+        if raw is None:
             return []
-        lines = sidecar.read_bytes().decode("ascii").splitlines()
+        lines = raw.decode("ascii").splitlines()
     except (OSError, UnicodeDecodeError):
         return []
     records = [re.fullmatch(r"([0-9a-f]{64})(  \S+)?", line) for line in lines]
@@ -119,6 +135,7 @@ class FrozenPredictor:
                 ``horizon``, ``dt_s``); any difference is an error naming the field.
         """
         path = Path(path)
+        settle_for_reading(path.parent)     # a fit-rnn --replace a kill left half done (core.commits)
         meta, tensors, digest = _read_verified(path)
         _validate(meta, path)
         _require(meta, path, expect or {})

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, IterableDataset
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
 from safelane.core.errors import ConfigError
 from safelane.datasets.access import DatasetVersion, open_dataset
@@ -143,7 +143,21 @@ class StreamingWindowDataset(_Normalizing, IterableDataset):
         return (self.stream.count(self.episodes) + self.batch_size - 1) // self.batch_size
 
     def __iter__(self) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """One pass over the windows, each yielded once.
+
+        Under a ``DataLoader`` with workers each worker streams its own share of the row groups
+        (``group % num_workers == id``): not every window once per worker.
+        """
         self.passes += 1
-        for batch in self.stream.batches(self.episodes, self.batch_size, self.shuffle,
+        for batch in self.stream.batches(self._worker_share(), self.batch_size, self.shuffle,
                                          self.seed + self.passes):
             yield self._items(batch)
+
+    def _worker_share(self) -> np.ndarray:
+        """The episodes this process streams: all of them, or a DataLoader worker's row groups."""
+        info = get_worker_info()
+        if info is None or info.num_workers <= 1:
+            return self.episodes
+        s = self.stream
+        mine = s.episode_id[s.group % info.num_workers == info.id]
+        return self.episodes[np.isin(self.episodes, mine)]

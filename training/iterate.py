@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from safelane.core.checks import check_fields, check_range
+from safelane.core.checks import check_fields, check_range, check_seeds
 from safelane.core.errors import ConfigError, rerun_resumes
 from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
@@ -75,7 +75,7 @@ class IterateConfig:
             raise ConfigError(f"eval_episodes must be >= the number of densities ({densities}), "
                               f"got {self.eval_episodes}")
         check_range("replay_fraction", self.replay_fraction, at_least=0.0, below=1.0)
-        check_range("seed", self.seed, at_least=0)
+        check_seeds("seed", self.seed)
 
 
 @dataclass(frozen=True)

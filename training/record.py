@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from safelane.core.checks import check_range
+from safelane.core.checks import check_range, check_seeds
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import replace_atomically, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config
@@ -69,7 +69,7 @@ class RecordOptions:
         check_policy(self.policy)
         check_range("episodes", self.episodes, at_least=1, at_most=1000)
         check_range("traffic", self.traffic, at_least=0, at_most=200)
-        check_range("seed", self.seed, at_least=0)
+        check_seeds("seed", self.seed, self.episodes)
         check_range("seed_index", self.seed_index, at_least=0)
         check_range("fps", self.fps, at_least=0.1, at_most=120.0)
         check_range("risk_horizon", self.risk_horizon, at_least=1)

@@ -13,6 +13,7 @@ actions, not on the batch size or the number of threads. Returned arrays are cop
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -245,6 +246,18 @@ class HighwaySim:
     def arrays(self) -> dict[str, np.ndarray]:
         """Copies of the arrays that determine the future, for a checkpoint."""
         return {name.lstrip("_"): getattr(self, name).copy() for name in self.STATE_ARRAYS}
+
+    def copy(self) -> HighwaySim:
+        """An independent copy of the batch: stepping or writing into it leaves this one as it was.
+
+        What a user's risk source is handed inside a rollout (the plug-in contract): every array the
+        simulator holds is copied (about 20 us for 64 environments), the configs are immutable.
+        """
+        clone = copy.copy(self)
+        for name, value in vars(self).items():
+            if isinstance(value, np.ndarray):
+                setattr(clone, name, value.copy())
+        return clone
 
     def load(self, arrays: dict[str, np.ndarray]) -> None:
         """Restore :meth:`arrays` output (same num_envs and config)."""

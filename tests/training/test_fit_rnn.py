@@ -142,7 +142,7 @@ def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, point_fit, t
 
     run_dir = tmp_path / "p"
     shutil.copytree(Path(point_fit.artifact).parent, run_dir)   # a finished fit (seed 0)
-    before = (run_dir / "predictor.safetensors").read_bytes()
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
     import safelane.core.fileio
 
     real = safelane.core.fileio.replace_atomically
@@ -153,19 +153,17 @@ def test_an_interrupted_fit_leaves_the_previous_artifact(store_dir, point_fit, t
             raise KeyboardInterrupt
         real(path, write)
 
-    monkeypatch.setattr("safelane.predictor.artifact.replace_atomically", half_written)
+    monkeypatch.setattr("safelane.training.stages.fitting.replace_atomically", half_written)
     with pytest.raises(KeyboardInterrupt):
         fit_rnn(FitConfig("roll", hidden=8, max_epochs=1, seed=1), DatasetStore(store_dir), run_dir,
                 progress=False, replace=True)
-    monkeypatch.setattr("safelane.predictor.artifact.replace_atomically", real)
+    monkeypatch.setattr("safelane.training.stages.fitting.replace_atomically", real)
 
-    assert (run_dir / "predictor.safetensors").read_bytes() == before
+    # every file of the previous fit as it was (its report too), and nothing of the new one's stage left
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
+    assert not [p for p in run_dir.iterdir() if ".tmp" in p.name or p.name.startswith(".commit-")]
     loaded = FrozenPredictor.load(run_dir / "predictor.safetensors")
     assert loaded.metadata["fit"]["seed"] == 0
-    from safelane.predictor.artifact import save_artifact
-
-    save_artifact(run_dir / "predictor.safetensors", loaded.model, {})  # cleans the dead writer's temporary
-    assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
 
 
 @pytest.mark.parametrize("args, message", [

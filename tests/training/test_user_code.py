@@ -141,7 +141,7 @@ class Raises:
 
 
 @pytest.mark.parametrize("predictor, message", [
-    ("brokenpredictors:NoMetadata", "needs metadata with positive integers 'history' and 'horizon'"),
+    ("brokenpredictors:NoMetadata", "needs metadata with integers 'history' and 'horizon' in 1..200"),
     ("brokenpredictors:WrongShape", "must return finite states of shape (1, 3, 20), got shape (1, 1, 20)"),
     ("brokenpredictors:Raises", "predictor brokenpredictors:Raises failed: KeyError: 'lane'"),
 ])

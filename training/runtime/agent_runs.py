@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from safelane.core.checks import check_fields, check_object_spec, check_range
+from safelane.core.checks import check_fields, check_object_spec, check_range, check_seeds
 from safelane.core.errors import ConfigError
 from safelane.core.options import OPTIONS_FILE
 from safelane.core.records import parse_record, read_json_file
@@ -139,6 +139,10 @@ class TrainAgentConfig:
     docs/agent.md): after the handcrafted module of the shielded variants, an action whose risk is at or
     above τ is replaced by the allowed one of least risk and stored as a ``-R_handcraft`` sample, as the
     handcrafted module's are (Algorithm 1). Greedy evaluations keep the handcrafted shield only."""
+    shield_sha256: str | None = None
+    """The sha256 of what the shield's source loads (``risk:PATH`` and ``margin:PATH``: the artifact;
+    ``module:attribute``: its source file; none for the sources that load nothing): the loaded file's is
+    recorded, and a resume with another file (swapped at the same path) is refused."""
 
     def __post_init__(self) -> None:
         if self.safety not in VARIANTS:
@@ -177,7 +181,8 @@ class TrainAgentConfig:
         check_fields(self, ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"),
                      at_least=1)
         check_range("num_seeds", self.num_seeds, at_most=MAX_SEEDS)
-        check_fields(self, ("seed", "eval_seed"), at_least=0)
+        check_seeds("seed", self.seed, self.num_seeds)
+        check_seeds("eval_seed", self.eval_seed, self.eval_episodes)
 
     def to_dict(self) -> dict:
         """JSON form (nested configs as dicts)."""

@@ -41,14 +41,15 @@ class PointRisk:
         config: the highway (the rule).
         horizon: k.
         history: h, the states the prediction looks at.
+        sha256: the digest of the artifact it loads (None for the physics baselines).
     """
 
     targets = ("violation",)
 
-    def __init__(self, name: str, predict: Predict, config: HighwayConfig, horizon: int, history: int = 1
-                 ) -> None:
+    def __init__(self, name: str, predict: Predict, config: HighwayConfig, horizon: int, history: int = 1,
+                 sha256: str | None = None) -> None:
         self.name, self.predict, self.config = name, predict, config
-        self.horizon, self.history = int(horizon), int(history)
+        self.horizon, self.history, self.sha256 = int(horizon), int(history), sha256
 
     def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
         """``(E, C)`` probabilities of the windows with each candidate as the last action."""
@@ -81,7 +82,8 @@ def idm(config: HighwayConfig, horizon: int) -> PointRisk:
 def artifact_margin(predictor: FrozenPredictor, config: HighwayConfig, name: str) -> PointRisk:
     """The artifact's point prediction (its least rule margin)."""
     meta = predictor.metadata
-    return PointRisk(name, predictor.predict, config, int(meta["horizon"]), int(meta["history"]))
+    return PointRisk(name, predictor.predict, config, int(meta["horizon"]), int(meta["history"]),
+                     predictor.sha256)
 
 
 class HeadRisk:
@@ -95,7 +97,7 @@ class HeadRisk:
     targets = ("violation",)
 
     def __init__(self, predictor: FrozenPredictor, name: str) -> None:
-        self.predictor, self.name = predictor, name
+        self.predictor, self.name, self.sha256 = predictor, name, predictor.sha256
         self.horizon = int(predictor.metadata["horizon"])
         self.history = int(predictor.metadata["history"])
 

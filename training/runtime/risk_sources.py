@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from safelane.core.errors import ConfigError, UserCodeError
+from safelane.predictor.config import MAX_STEPS
 from safelane.rl.agent.predictive_shield import PredictiveShield
 from safelane.rl.agent.risk import OracleRisk, RiskQuery, RiskSource
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
@@ -23,7 +24,7 @@ from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.policies import Policy
 
 from .shield_specs import BUILTIN_SOURCES, DEFAULT_HORIZON, ShieldSpec, check_source, parse_shield
-from .user_code import _made, _user_call, load_object, source_sha256
+from .user_code import _array, _made, bounded_steps, guarded, load_object, source_sha256
 
 
 def build_source(spec: str, highway: HighwayConfig, horizon: int | None, policy: Policy | None = None,
@@ -95,15 +96,16 @@ class CheckedRiskSource:
     def __init__(self, spec: str, source: Any, sha256: str | None) -> None:
         for key in ("horizon", "history"):
             value = getattr(source, key, None)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"risk source {spec} needs a positive integer {key!r}, got {value!r}")
+            if not bounded_steps(value):
+                raise ConfigError(f"risk source {spec} needs an integer {key!r} in 1..{MAX_STEPS}, got "
+                                  f"{value!r}")
         self.spec, self.source, self.sha256 = spec, source, sha256
-        self.name, self.horizon, self.history = spec, source.horizon, source.history
+        self.name, self.horizon, self.history = spec, int(source.horizon), int(source.history)
 
     def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
         """The source's probabilities, checked."""
-        out = np.asarray(_user_call(f"risk source {self.spec}", self.source.risk, query, candidates),
-                         dtype=np.float64)
+        out = guarded(f"risk source {self.spec}", self.source.risk, query, candidates,
+                      convert=_array(np.float64))
         if out.shape != np.shape(candidates) or not (np.isfinite(out).all() and (out >= 0).all()
                                                        and (out <= 1).all()):
             raise UserCodeError(f"risk source {self.spec} must return probabilities in [0, 1] of shape "

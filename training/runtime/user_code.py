@@ -8,11 +8,12 @@ provenance as its ``module:attribute`` and the sha256 of the module's source fil
 
 from __future__ import annotations
 
-import hashlib
+import contextlib
 import importlib
 import inspect
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,14 +21,22 @@ import numpy as np
 
 from safelane.core.checks import is_object_spec
 from safelane.core.definitions import N_ACTIONS
-from safelane.core.errors import ConfigError, UserCodeError
+from safelane.core.errors import ConfigError, UserCodeError, first_line
+from safelane.core.fileio import sha256_file
+from safelane.predictor.config import MAX_STEPS
+from safelane.rl.agent.risk import RiskQuery
 from safelane.rl.highway.config import HighwayConfig
+from safelane.rl.highway.sim import HighwaySim
 
 from .agent_runs import NamedPolicy, rule_policy
 
 
 def load_object(spec: str, what: str) -> Any:
-    """The object ``module:attribute`` names (its module imported, the working directory on the path)."""
+    """The object ``module:attribute`` names (its module imported, the working directory on the path).
+
+    The import runs inside the guard (:func:`guarded`): a module that does not compile, raises or exits
+    while it is imported ends the command in one line, and what it prints goes to stderr.
+    """
     if not is_object_spec(spec):
         raise ConfigError(f"{what} {spec!r} is not module:attribute")
     module_name, attribute = spec.split(":")
@@ -35,9 +44,12 @@ def load_object(spec: str, what: str) -> Any:
     if cwd not in sys.path:
         sys.path.insert(0, cwd)
     try:
-        obj: Any = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ConfigError(f"{what} {spec}: cannot import {module_name} ({exc})") from None
+        obj: Any = guarded(f"{what} {spec}", importlib.import_module, module_name, where=" to import")
+    except UserCodeError as exc:
+        missing = exc.__cause__.name if isinstance(exc.__cause__, ModuleNotFoundError) else None
+        if missing is not None and (module_name + ".").startswith(missing + "."):  # the named module itself
+            raise ConfigError(f"{what} {spec}: cannot import {module_name} ({exc.__cause__})") from None
+        raise
     for part in attribute.split("."):
         if not hasattr(obj, part):
             raise ConfigError(f"{what} {spec}: {module_name} has no attribute {attribute}")
@@ -54,16 +66,51 @@ def source_sha256(obj: Any) -> str | None:
         path = None
     if path is None or not os.path.isfile(path):
         return None
-    with open(path, "rb") as fh:
-        return hashlib.sha256(fh.read()).hexdigest()
+    return sha256_file(path)
 
 
-def _user_call(who: str, function: Any, *args: Any, where: str = "") -> Any:
-    """``function(*args)`` of a user's object; an exception becomes one line, ``WHO failed[ WHERE]: …``."""
+def handed(value: Any) -> Any:
+    """What a plug-in is handed in place of ``value``: a copy it may change without changing ours.
+
+    Arrays are copied (a policy that writes into its ``states`` must not change the recorded data or
+    blind the shield that reads them next); a :class:`RiskQuery` is copied field by field, its
+    simulator included (:meth:`HighwaySim.copy`). Anything else is passed as it is.
+    """
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, RiskQuery):
+        return RiskQuery(*(handed(v) for v in value))
+    if isinstance(value, HighwaySim):
+        return value.copy()
+    if isinstance(value, dict):
+        return {k: handed(v) for k, v in value.items()}
+    return value
+
+
+def guarded(who: str, function: Callable[..., Any], *args: Any, where: str = "",
+            convert: Callable[[Any], Any] | None = None) -> Any:
+    """``convert(function(*args))`` run as a user's code: behind the plug-in contract (docs/reliability.md).
+
+    ``function`` gets copies of ``args`` (:func:`handed`); what it prints goes to stderr, so a command's
+    stdout (its ``--json``) stays ours; ``convert`` (turning its result into arrays) runs inside the
+    guard. An exception or a ``SystemExit`` becomes a :class:`UserCodeError`, one line
+    ``WHO failed[ WHERE]: …``; a ``KeyboardInterrupt`` stays an interrupt (exit 130).
+    """
     try:
-        return function(*args)
+        with contextlib.redirect_stdout(sys.stderr):
+            out = function(*(handed(a) for a in args))
+            return out if convert is None else convert(out)
+    except SystemExit as exc:
+        raise UserCodeError(f"{who} exited{where} (SystemExit({exc.code!r})); a plug-in returns or "
+                            "raises, it does not end the command") from None
     except Exception as exc:  # the user's code: reported in one line, not as our traceback
-        raise UserCodeError(f"{who} failed{where}: {type(exc).__name__}: {exc}") from None
+        raise UserCodeError(f"{who} failed{where}: {type(exc).__name__}: {first_line(exc)}") from exc
+
+
+
+def _array(dtype: Any = None) -> Callable[[Any], np.ndarray]:
+    """An array converter (of ``dtype``); a ragged list or a failing ``__array__`` raises in the guard."""
+    return lambda out: np.asarray(out, dtype=dtype)
 
 
 def _are_actions(arr: np.ndarray, n: int) -> bool:
@@ -85,7 +132,7 @@ class CheckedPolicy:
 
     def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
         """The policy's actions, checked: ``(B,)`` integers in 0..7."""
-        actions = np.asarray(_user_call(f"policy {self.spec}", self.policy.act, obs, states))
+        actions = guarded(f"policy {self.spec}", self.policy.act, obs, states, convert=_array())
         if not _are_actions(actions, len(obs)):
             raise UserCodeError(f"policy {self.spec} must return {len(obs)} integer actions in "
                                 f"0..{N_ACTIONS - 1}, got {actions.dtype} of shape {actions.shape}")
@@ -121,11 +168,7 @@ def _made(spec: str, what: str, obj: Any, needs: str, highway: HighwayConfig, si
     if not callable(obj):
         raise ConfigError(f"{what} {spec} has no {signature} method and cannot be called")
     args = (highway,) if _accepts(obj, highway) else ()
-    try:
-        made = obj(*args)
-    except Exception as exc:  # the user's code: reported in one line
-        raise UserCodeError(f"{what} {spec}({'HighwayConfig' if args else ''}) failed: "
-                            f"{type(exc).__name__}: {exc}") from None
+    made = guarded(f"{what} {spec}({'HighwayConfig' if args else ''})", obj, *args)
     if not callable(getattr(made, needs, None)):
         raise ConfigError(f"{what} {spec} made a {type(made).__name__}, which has no {signature}")
     return made
@@ -146,23 +189,37 @@ class CheckedPredictor:
 
     def __init__(self, spec: str, predictor: Any, sha256: str | None) -> None:
         meta = getattr(predictor, "metadata", None)
-        ok = isinstance(meta, dict) and all(isinstance(meta.get(k), int) and not isinstance(meta.get(k), bool)
-                                            and meta[k] >= 1 for k in ("history", "horizon"))
+        ok = isinstance(meta, dict) and all(bounded_steps(meta.get(k)) for k in ("history", "horizon"))
         if not ok:
-            raise ConfigError(f"predictor {spec} needs metadata with positive integers 'history' and "
-                              "'horizon'")
+            raise ConfigError(f"predictor {spec} needs metadata with integers 'history' and 'horizon' in "
+                              f"1..{MAX_STEPS}, got {_steps_of(meta)}")
         self.spec, self.predictor, self.sha256, self.path = spec, predictor, sha256, spec
         self.metadata = {"history": meta["history"], "horizon": meta["horizon"], "source": spec}
 
     def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """The predictor's ``(n, k, 20)`` states, checked."""
-        out = np.asarray(_user_call(f"predictor {self.spec}", self.predictor.predict, states, actions),
-                         dtype=np.float32)
+        out = guarded(f"predictor {self.spec}", self.predictor.predict, states, actions,
+                      convert=_array(np.float32))
         want = (len(states), self.metadata["horizon"], states.shape[-1])
         if out.shape != want or not np.isfinite(out).all():
             raise UserCodeError(f"predictor {self.spec} must return finite states of shape {want}, "
                                 f"got shape {out.shape}")
         return out
+
+
+def bounded_steps(value: Any) -> bool:
+    """Whether ``value`` is a history or horizon a run can hold: an integer in 1..MAX_STEPS.
+
+    A plug-in's ``history`` sizes every window the shield keeps (``num_envs x history x 20``): unbounded,
+    ``10**8`` would grow to gigabytes before its first call.
+    """
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and 1 <= value <= MAX_STEPS
+
+
+def _steps_of(meta: Any) -> str:
+    if not isinstance(meta, dict):
+        return f"metadata {type(meta).__name__}"
+    return ", ".join(f"{k} {meta.get(k)!r}" for k in ("history", "horizon"))
 
 
 def user_predictor(spec: str, highway: HighwayConfig) -> CheckedPredictor:
@@ -239,12 +296,12 @@ class CheckedSafetyModule:
         self.name, self.penalty = name, float(penalty)
 
     def _call(self, method: str, *args: Any) -> Any:
-        return _user_call(f"safety module {self.spec}", getattr(self.module, method), *args,
-                          where=f" in {method}")
+        return guarded(f"safety module {self.spec}", getattr(self.module, method), *args,
+                       where=f" in {method}")
 
     def _rows(self, method: str, field: str, value: Any, n: int, kind: str) -> np.ndarray:
         """``value`` as ``(n,)`` of ``kind`` (``bool``, ``action`` or ``float``), or a one-line error."""
-        arr = np.asarray(value)
+        arr = guarded(f"safety module {self.spec}: {method}'s {field}", _array(), value)
         if kind == "bool":
             ok, want = arr.dtype == np.bool_, "booleans"
         elif kind == "action":
@@ -282,7 +339,8 @@ class CheckedSafetyModule:
         n, m = len(actions), "post_action"
         next_obs, penalty = getattr(verdict, "next_obs", None), getattr(verdict, "penalty", None)
         if next_obs is not None:
-            next_obs = np.asarray(next_obs, dtype=np.float32)
+            next_obs = guarded(f"safety module {self.spec}: post_action's next_obs", _array(np.float32),
+                               next_obs)
             if next_obs.shape != next_states.shape or not np.isfinite(next_obs).all():
                 raise UserCodeError(f"safety module {self.spec}: post_action's next_obs must be finite "
                                     f"{next_states.shape}, got shape {next_obs.shape}")

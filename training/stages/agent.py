@@ -221,6 +221,7 @@ def extra_modules(cfg: TrainAgentConfig) -> tuple[dict[str, list] | None, TrainA
         from safelane.training.runtime.risk_sources import training_shield
 
         shield = training_shield(cfg.shield, cfg.highway, cfg.num_seeds, cfg.penalties.handcraft_penalty)
+        cfg = _recorded(cfg, "shield", getattr(shield.source, "sha256", None))
         modules.setdefault(cfg.safety, []).append(shield)
     if cfg.safety_module is not None:
         from safelane.training.runtime.user_code import user_safety_module
@@ -281,9 +282,26 @@ def train_agent(cfg: TrainAgentConfig, run_dir: Path, resume: bool = False, prog
             return _train(run, cfg, progress, max_steps)
         except KeyboardInterrupt:
             kept = run.kept if run is not None else _checkpoint_steps(Path(run_dir))
+            _drop_unkept(Path(run_dir))
             raise Interrupted(interrupt_note(run.steps if run is not None else None, kept,
                                              cfg.checkpoint_every_steps, Path(run_dir)),
                               kept=kept is not None) from None
+        except BaseException:
+            _drop_unkept(Path(run_dir))
+            raise
+
+
+def _drop_unkept(run_dir: Path) -> None:
+    """After a failure, remove what a run that never checkpointed wrote: it has nothing to keep.
+
+    A bad predictor, a failing plug-in or an interrupt before the first checkpoint leaves no
+    ``config.json`` behind that another command (``fit-rnn``) would take for a fresh directory.
+    """
+    if has_checkpoint(run_dir, CHECKPOINT_STEM):
+        return
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(run_dir / BOARD_DIR, ignore_errors=True)
 
 
 def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | None) -> TrainSummary:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from safelane.core.checks import check_fields, check_object_spec, check_range
+from safelane.core.checks import check_fields, check_object_spec, check_range, check_seeds
 from safelane.core.errors import ConfigError
 from safelane.datasets.ids import check_name
 from safelane.predictor.config import PredictorConfig
@@ -77,9 +77,9 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         check_name(self.dataset)
-        check_range("seed", self.seed, at_least=0)
         check_range("num_envs", self.num_envs, at_least=1)
         check_range("episodes", self.episodes, above=0)
+        check_seeds("seed", self.seed, self.episodes)
         check_shard_size(self.episodes_per_shard)
         check_policy(self.policy)
         if self.policy == "agent" and self.agent is None:
@@ -119,7 +119,7 @@ class EvaluateConfig:
         if not self.traffic or min(self.traffic) < 0:
             raise ConfigError("traffic needs non-negative vehicle counts")
         check_range("num_envs", self.num_envs, at_least=1)
-        check_range("seed", self.seed, at_least=0)
+        check_seeds("seed", self.seed, self.episodes)
 
 
 ARTIFACT_NAME = "predictor.safetensors"
@@ -204,7 +204,7 @@ class FitConfig:
         PredictorConfig(*self.architecture(), self.history, self.horizon, modes=self.modes)
         check_fields(self, ("max_epochs", "patience", "batch_size"), at_least=1)
         check_range("lr", self.lr, above=0.0, at_most=1.0)
-        check_range("seed", self.seed, at_least=0)
+        check_seeds("seed", self.seed)
         if self.accelerator not in ACCELERATORS:
             raise ConfigError(f"accelerator must be one of {', '.join(ACCELERATORS)}, got "
                               f"{self.accelerator!r}")

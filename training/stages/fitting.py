@@ -3,9 +3,9 @@
 A fit reads one version of the store, builds its episode-aware windows, splits them by episode,
 fits the normalization on the training split, trains with Lightning (ModelCheckpoint and
 EarlyStopping on the validation loss, CSVLogger), reloads the best checkpoint (as weights only),
-scores model and baselines on the test split and writes, in this order, the accuracy report,
-``config.json`` and the frozen artifact ``predictor.safetensors``. Every file is written to a temporary
-sibling and renamed, so an interrupted fit leaves the previous artifact of the run directory intact.
+scores model and baselines on the test split and writes the accuracy report, ``config.json`` and the
+frozen artifact ``predictor.safetensors`` as one commit (:mod:`safelane.core.commits`): an interrupted
+fit leaves the previous fit's files of the run directory, or all of the new ones.
 """
 
 from __future__ import annotations
@@ -23,18 +23,20 @@ from typing import Any
 
 import numpy as np
 
+from safelane.core.commits import StagedCommit
 from safelane.core.errors import ConfigError, first_line
 from safelane.core.failpoints import crash_point
-from safelane.core.fileio import check_directory, sha256_file, write_text_atomic
+from safelane.core.fileio import check_directory, replace_atomically, sha256_file, write_text_atomic
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.windows import SequenceWindows
 from safelane.predictor.artifact import (
     ArtifactError,
     FrozenPredictor,
+    artifact_bytes,
     environment_expectations,
     risk_rule_of,
-    save_artifact,
+    sidecar_text,
 )
 from safelane.predictor.config import PredictorConfig
 from safelane.predictor.data import LoadedData, load_windows
@@ -208,14 +210,21 @@ def _score(frozen: FrozenPredictor, prepared: _Prepared, run_dir: Path) -> dict[
     return evaluate_windows(frozen, test_data, test_index, info)
 
 
+FIT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png",
+             "trajectories.png", "test_data.png", "reliability.png", "loss.png", "config.json")
+"""What a fit writes into its run directory beside the artifact (an old fit's copy the new one lacks
+is removed when the new fit commits)."""
+
+
 def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen: FrozenPredictor,
             report: dict[str, Any], parent: FrozenPredictor | None, fit_seconds: float) -> dict[str, Any]:
-    """Write the report, the loss figure, config.json and last the artifact; returns its metadata."""
+    """Write the report, the loss figure, config.json and the artifact as one commit; returns its metadata.
+
+    Everything is written into a stage first and committed together (:mod:`safelane.core.commits`): a
+    ``--replace`` killed anywhere leaves the old fit's files or the new fit's, never a report of one
+    beside the artifact of the other. The artifact goes last, behind a sidecar naming both digests.
+    """
     data = prepared.data
-    write_report(report, run_dir)
-    logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
-    if logged.is_file():
-        fit_losses(logged, run_dir / "loss.png", fit_loss_label(cfg))
     split = {"split_datasets": prepared.given} if prepared.given else \
         {"split_seed": cfg.seed, "split": list(cfg.split)}
     meta = {"dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256,
@@ -225,9 +234,22 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
     if cfg.risk_head:
         meta["risk_rule"] = risk_rule_of(data.highway)
         meta["risk_threshold"] = risk_threshold(frozen, *prepared.scored("val")[:2], cfg.risk_precision)
-    write_text_atomic(run_dir / "config.json", _dumps({"fit": asdict(cfg), "dataset": data.dataset,
-                                                       "dataset_manifest_sha256": data.manifest_sha256}))
-    save_artifact(run_dir / ARTIFACT_NAME, frozen.model, meta)
+    with StagedCommit(run_dir) as stage:
+        write_report(report, stage.stage)
+        logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
+        if logged.is_file():
+            fit_losses(logged, stage.path("loss.png"), fit_loss_label(cfg))
+        write_text_atomic(stage.path("config.json"), _dumps({
+            "fit": asdict(cfg), "dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256}))
+        target = run_dir / ARTIFACT_NAME
+        blob, digest = artifact_bytes(frozen.model, meta, ARTIFACT_NAME)
+        write_text_atomic(stage.path("sidecar-both"), sidecar_text(target, digest))
+        replace_atomically(stage.path(ARTIFACT_NAME), lambda tmp: Path(tmp).write_bytes(blob))
+        write_text_atomic(stage.path("sidecar-new"), f"{digest}  {ARTIFACT_NAME}\n")
+        sidecar = f"{ARTIFACT_NAME}.sha256"
+        written = {name for name in FIT_FILES if stage.path(name).exists()}
+        stage.commit([(name if name in written else None, name) for name in FIT_FILES] +
+                     [("sidecar-both", sidecar), (ARTIFACT_NAME, ARTIFACT_NAME), ("sidecar-new", sidecar)])
     return meta
 
 
