@@ -76,6 +76,7 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
     created (the directory, its lock and record) is removed again.
     """
     run_dir = check_directory(run_dir, what)
+    _check_outside_stores(run_dir, what)
     owner = owner_of(run_dir)
     if owner not in (None, command):
         raise ConfigError(f"{what} {run_dir} holds a run of {owner}; {command} makes its own: pick another "
@@ -103,6 +104,18 @@ def claim_run_dir(run_dir: str | os.PathLike, command: str, what: str = "run dir
         raise
     finally:
         os.close(fd)                        # releases the lock
+
+
+def _check_outside_stores(run_dir: Path, what: str) -> None:
+    """Refuse a run directory inside a dataset of a store (a directory holding ``manifests/``).
+
+    ``datasets gc`` owns what lies there: a report written into ``STORE/NAME/files`` would be listed as
+    an unreferenced data file and deleted.
+    """
+    for part in (run_dir.resolve(), *run_dir.resolve().parents):
+        if (part / "manifests").is_dir():
+            raise ConfigError(f"{what} {run_dir} lies inside the dataset {part} of a store (datasets gc would "
+                              "delete what is written there): pick a directory outside the store")
 
 
 def settle_for_reading(run_dir: str | os.PathLike, wait_s: float = 30.0) -> None:

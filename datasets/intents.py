@@ -127,6 +127,52 @@ class PublishIntents:
         self._write_durably(path, json.dumps(record).encode())
         _INTENTS[(self.location, name)] = (path, now)
 
+    def mark_commit(self, name: str, ident: str, content: str) -> None:
+        """Record in this process's intent the version it is about to create and its content key.
+
+        Written just before the manifest's exclusive create (it renews the intent too): a rerun of a
+        publish that died after the create, or whose reply was lost, finds here what it had committed
+        (:meth:`~safelane.datasets.store.DatasetStore.publish`).
+        """
+        self.begin_publish(name)
+        path, _ = _INTENTS[(self.location, name)]
+        record = {"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time(), "commit": ident,
+                  "content": content}
+        self._write_durably(path, json.dumps(record).encode())
+        _INTENTS[(self.location, name)] = (path, time.monotonic())
+
+    def recorded_commits(self, name: str) -> list[tuple[str, str, str]]:
+        """``(intent path, version id, content key)`` of the other intents in ``name`` that record a commit."""
+        where = f"{self._dir(name)}/{INTENT_DIR}"
+        if not self._exists(where):
+            return []
+        ours = {path for path, _ in _INTENTS.values()}
+        found = []
+        for info in self._list(where):
+            if info.type != pafs.FileType.File or info.path in ours or not 0 < (info.size or 0) <= 4096:
+                continue
+            try:
+                with self.fs.open_input_file(info.path) as fh:
+                    record = json.loads(fh.read().decode("utf-8"))
+            except (OSError, ValueError):   # gone meanwhile, or not an intent we wrote: not a commit
+                continue
+            ident, content = (record.get(k) for k in ("commit", "content")) if isinstance(record, dict) \
+                else (None, None)
+            if isinstance(ident, str) and isinstance(content, str) and ident.startswith(f"{name}@v") and \
+                    ident[len(name) + 2:].isdigit() and re.fullmatch(r"[0-9a-f]{64}", content):
+                found.append((info.path, ident, content))
+        return found
+
+    def drop_intent(self, path: str) -> None:
+        """Remove another process's intent whose publish is complete, if its writer ran here and is gone.
+
+        A writer that still runs (here, or on another host: its process id means nothing here) may
+        reuse its intent for a later publish into the same dataset; gc drops it once it is stale.
+        """
+        if alive_here(path.rsplit("/", 1)[-1]) is False:
+            with contextlib.suppress(StoreError):
+                self.remove(path)
+
     def end_publish(self, name: str) -> None:
         """Remove this process's intent in ``name`` (after its commit, or to abandon its files).
 

@@ -108,31 +108,55 @@ def _scheme(endpoint: str | None) -> str:
 
 
 def create_exclusive(location: S3Root, key: str, data: bytes) -> bool:
-    """Put ``data`` at ``key`` (a full ``bucket/...`` path) unless it exists; False if it does.
+    """Put ``data`` at ``key`` (a full ``bucket/...`` path) unless it exists; False if another writer's does.
+
+    Idempotent under retries: the client retries a request whose reply was lost, and the retry of a
+    create that did succeed meets its own object (412). So a refused create reads the object back and
+    counts as done when it holds exactly ``data``; so does a create whose every attempt failed (no reply
+    at all) if the object is there with ``data``.
 
     Raises:
         ObjectStoreError: the store refused for another reason (no bucket, no access, unreachable).
     """
+    client, errors = _client(location)
+    bucket, _, name = key.partition("/")
+    try:
+        client.put_object(Bucket=bucket, Key=name, Body=data, IfNoneMatch="*")
+        return True
+    except errors.ClientError as exc:
+        code = exc.response.get("Error", {}).get("Code", "")
+        if code in ("PreconditionFailed", "ConditionalRequestConflict") or \
+                exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode") == 412:
+            return _holds(client, errors, bucket, name, data) is True
+        raise ObjectStoreError(f"{location.uri}: {code or 'error'}: "
+                               f"{exc.response.get('Error', {}).get('Message', exc)}") from None
+    except errors.BotoCoreError as exc:
+        if _holds(client, errors, bucket, name, data) is True:   # it landed; only the replies were lost
+            return True
+        raise ObjectStoreError(f"{location.uri}: {exc}") from None
+
+
+def _client(location: S3Root):
+    """A boto3 S3 client for ``location`` (bounded timeouts and retries) and botocore's exceptions."""
     try:
         import boto3
+        import botocore.exceptions as errors
         from botocore.config import Config
-        from botocore.exceptions import BotoCoreError, ClientError
     except ImportError:
         raise ObjectStoreError("publishing to an s3:// store needs boto3 (pip install 'safelane[s3]')") \
             from None
     client = boto3.client("s3", endpoint_url=location.endpoint, config=Config(
         connect_timeout=CONNECT_TIMEOUT_S, read_timeout=REQUEST_TIMEOUT_S,
         retries={"max_attempts": RETRIES, "mode": "standard"}))
-    bucket, _, name = key.partition("/")
+    return client, errors
+
+
+def _holds(client, errors, bucket: str, name: str, data: bytes) -> bool | None:
+    """Whether the object holds exactly ``data`` (None: it could not be read)."""
     try:
-        client.put_object(Bucket=bucket, Key=name, Body=data, IfNoneMatch="*")
-        return True
-    except ClientError as exc:
-        code = exc.response.get("Error", {}).get("Code", "")
-        if code in ("PreconditionFailed", "ConditionalRequestConflict") or \
-                exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode") == 412:
-            return False
-        raise ObjectStoreError(f"{location.uri}: {code or 'error'}: "
-                               f"{exc.response.get('Error', {}).get('Message', exc)}") from None
-    except BotoCoreError as exc:
-        raise ObjectStoreError(f"{location.uri}: {exc}") from None
+        body = client.get_object(Bucket=bucket, Key=name)["Body"]
+        return body.read(len(data) + 1) == data
+    except errors.ClientError as exc:
+        return False if exc.response.get("Error", {}).get("Code", "") in ("NoSuchKey", "404") else None
+    except errors.BotoCoreError:
+        return None

@@ -195,6 +195,15 @@ class Manifest:
         """sha256 of :meth:`to_json`: what an artifact records as the version it was fitted on."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
+    def content_key(self) -> str:
+        """sha256 of the manifest less its id and creation time: what a publish puts in the store.
+
+        A rerun of a publish whose outcome was lost (a killed process, an S3 reply that never came)
+        makes the same key, so it finds the version it already published (:meth:`DatasetStore.publish`).
+        """
+        data = {k: v for k, v in json.loads(self.to_json()).items() if k not in ("id", "created_at")}
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
     def highway(self) -> HighwayConfig:
         """The simulator the version was collected on (its provenance; the defaults if it records none)."""
         from safelane.rl.highway.config import HighwayConfig
@@ -817,29 +826,60 @@ class DatasetStore(PublishIntents):
                 raise StoreError(f"parent {parent} belongs to another dataset than {name}")
             inherited += self.manifest(parent).files
         all_files = inherited + files
+
+        def manifest_of(version: int) -> Manifest:
+            return Manifest(MANIFEST_FORMAT, f"{name}@v{version}", created_at, [str(p) for p in resolved],
+                            all_files, sum(f.rows for f in all_files), sum(f.episodes for f in all_files),
+                            sum(f.bytes for f in all_files), SCHEMA_VERSION, statistics, provenance)
+
         crash_point("store:before-manifest")
+        key = manifest_of(0).content_key()
+        published = self._published_before(name, key)
+        if published is not None:   # an earlier run of this publish committed it and died (or lost the reply)
+            self.end_publish(name)
+            self.write_card_or_warn(published)
+            return published
         for _ in range(1000):
-            version = (self.versions(name) or [0])[-1] + 1
-            manifest = Manifest(MANIFEST_FORMAT, f"{name}@v{version}", created_at,
-                                [str(p) for p in resolved], all_files,
-                                sum(f.rows for f in all_files), sum(f.episodes for f in all_files),
-                                sum(f.bytes for f in all_files), SCHEMA_VERSION, statistics,
-                                provenance)
+            manifest = manifest_of((self.versions(name) or [0])[-1] + 1)
             if self._commit(manifest, files):
                 crash_point("store:after-manifest")
                 self.write_card_or_warn(manifest.id)
+                self.end_publish(name)      # last: until the card is written a rerun finds this publish
                 return manifest.id
         raise StoreError(f"could not allocate a version of {name} (too much contention)")
+
+    def _published_before(self, name: str, key: str) -> str | None:
+        """The version an earlier, unfinished publish of the same content committed (None if none did).
+
+        Every publisher records in its intent the version it is about to create and its
+        :meth:`Manifest.content_key` (:meth:`mark_commit`); a publisher that died after the create, or whose
+        create's reply was lost, leaves that intent behind. The version counts only if its manifest is there
+        with the same content: then it is this publish, already done, and its intent is dropped.
+        """
+        for intent, ident, content in self.recorded_commits(name):
+            if content != key:
+                continue
+            try:
+                found = self.manifest(ident)
+            except StoreError:
+                continue
+            if found.content_key() == key:
+                self.drop_intent(intent)
+                return found.id
+        return None
 
     def commit_manifest(self, manifest: Manifest) -> bool:
         """Create the manifest of ``manifest.id`` exactly (exclusive create); False if that version exists.
 
         For copies between stores: the data files it names must already be in this store (checked).
         """
-        return self._commit(manifest, manifest.files)
+        created = self._commit(manifest, manifest.files)
+        if created:
+            self.end_publish(parse_id(manifest.id).name)
+        return created
 
     def _commit(self, manifest: Manifest, new_files: list[FileEntry]) -> bool:
-        """Check that ``new_files`` are there, create the manifest exclusively, end this publish."""
+        """Check that ``new_files`` are there, record the commit in the intent, create the manifest."""
         ident = parse_id(manifest.id)
         self._local_dirs(ident.name, "manifests", "tmp")
         for entry in new_files:
@@ -848,11 +888,9 @@ class DatasetStore(PublishIntents):
                     raise StoreError(f"{path} vanished before {manifest.id} was committed (a concurrent "
                                      "`datasets gc` with a short --older-than?); nothing was published: "
                                      "run the command again")
-        created = self._create_exclusive(f"{self._dir(ident.name)}/manifests/v{ident.version}.json",
-                                         manifest.to_json())
-        if created:
-            self.end_publish(ident.name)
-        return created
+        self.mark_commit(ident.name, manifest.id, manifest.content_key())
+        return self._create_exclusive(f"{self._dir(ident.name)}/manifests/v{ident.version}.json",
+                                      manifest.to_json())
 
     def write_card_or_warn(self, ident: str) -> None:
         """Write a just-published version's card; a failure is a warning (the version is published)."""
@@ -890,7 +928,8 @@ class DatasetStore(PublishIntents):
             try:
                 return create_exclusive(self.s3, path, text.encode())
             except ObjectStoreError as exc:
-                raise StoreError(str(exc)) from None
+                raise StoreError(f"{exc}; the version may be published already: run the command again (it "
+                                 "finds its own version instead of publishing it twice)") from None
 
         tmp = self._tmp_beside(path)
         try:

@@ -22,11 +22,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from safelane.core.definitions import STATE_DIM
 from safelane.core.episode import episode_starts
-from safelane.core.errors import ConfigError
+from safelane.core.errors import ConfigError, first_line
 
 from .ids import DatasetId
 from .store import DatasetStore, StoreError, Version
@@ -252,6 +253,10 @@ def _group_bounds(store: DatasetStore, path: str, sha256: str, where: str) -> np
             rows = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
     except FileNotFoundError:
         raise StoreError(f"{where} is missing") from None
-    except (OSError, ValueError) as exc:
-        raise StoreError(f"{where}: not a readable Parquet file ({exc})") from None
+    except StoreError:
+        raise
+    except (pa.ArrowInvalid, ValueError) as exc:  # the bytes (their sha256 matched) do not parse
+        raise StoreError(f"{where}: not a readable Parquet file ({first_line(exc)})") from None
+    except OSError as exc:  # the store: a dropped connection, a timeout, a refused request
+        raise StoreError(f"{where}: cannot read it from the store ({first_line(exc)})") from None
     return np.r_[0, np.cumsum(rows)]

@@ -18,7 +18,7 @@ import numpy as np
 
 from safelane.core.errors import ConfigError, SafelaneError
 from safelane.datasets.store import DatasetStore, Version
-from safelane.datasets.windows import split_episodes
+from safelane.datasets.windows import SequenceWindows, split_episodes
 
 FINGERPRINT = ("seed", "length", "return", "n_traffic")
 """Episode-index columns that identify an episode across derived versions."""
@@ -74,6 +74,46 @@ def check_split_versions(store: DatasetStore, versions: dict[str, Version]) -> N
         if shared:
             raise ConfigError(f"{len(shared)} episode(s) are in both {named[a]} and {named[b]} "
                               "(an episode in two splits would be scored on what it learned)")
+
+
+def check_shared_windows(windows: dict[str, SequenceWindows], named: dict[str, str]) -> None:
+    """Refuse train/val/test windows of which any two parts share a window, byte for byte.
+
+    The fingerprint of :func:`check_split_versions` names an episode, not its content: two collections
+    from the same seeds with ε = 0 and ε = 0.02 hold different episodes whose first steps (until the
+    first random action) are the same windows. So the windows themselves are compared: each window's
+    states, actions and targets hashed to 64 bits (:func:`window_keys`; a false match has probability
+    about ``W^2 / 2^64``).
+
+    Args:
+        windows: ``{"train": ..., "val": ..., "test": ...}``.
+        named: each part's version id, for the message.
+    """
+    keys = {part: np.unique(window_keys(w)) for part, w in windows.items()}
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        shared = np.intersect1d(keys[a], keys[b], assume_unique=True)
+        if len(shared):
+            raise ConfigError(f"{len(shared)} of the {len(keys[b])} windows of {named[b]} are also windows "
+                              f"of {named[a]} (episodes from the same seeds share their first steps); "
+                              "collect the splits from other seeds, or split one version")
+
+
+def window_keys(windows: SequenceWindows, chunk: int = 1 << 15) -> np.ndarray:
+    """``(W,)`` uint64: a 64-bit hash of each window's bytes (states, actions, targets)."""
+    out = np.empty(len(windows), dtype=np.uint64)
+    weights = None
+    for at in range(0, len(windows), chunk):
+        states, actions, targets = windows.get(np.arange(at, min(at + chunk, len(windows))))
+        words = np.concatenate([states.reshape(len(states), -1).view(np.uint32).astype(np.uint64),
+                                actions.astype(np.uint64), targets.reshape(len(targets), -1)
+                                .view(np.uint32).astype(np.uint64)], axis=1)
+        if weights is None:  # fixed odd multipliers, one per word position
+            weights = np.random.default_rng(0x5AFE).integers(1, 2**63, words.shape[1], dtype=np.uint64) * \
+                np.uint64(2) + np.uint64(1)
+        mixed = (words + np.arange(1, words.shape[1] + 1, dtype=np.uint64)) * weights
+        h = np.bitwise_xor.reduce(mixed ^ (mixed >> np.uint64(29)), axis=1)
+        out[at:at + len(states)] = h * np.uint64(0x9E3779B97F4A7C15)
+    return out
 
 
 def training_overlap(store: DatasetStore, meta: dict[str, Any], scored: str | Version) -> TrainingOverlap:

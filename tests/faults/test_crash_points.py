@@ -123,7 +123,11 @@ def test_collect_leaves_no_half_version(collected, tmp_path, point):
     r = cli(*COLLECT, "--store", store)
     assert r.returncode == 0, r.stderr
     newest = r.stdout.strip()
-    assert newest == ("d@v2" if published else "d@v1")
+    # killed after its create, the publish is found again by its intent, not published twice
+    assert newest == "d@v1" and cli("datasets", "list", "--store", store).stdout.count("d@v") == 1
+    assert (store / "d" / "README-v1.md").is_file()       # the card a kill after the create left unwritten
+    if published:   # the dead publisher's intent, which recorded the commit, is dropped once found
+        assert not list((store / "d" / "publishing").glob("*.json"))
     assert cli("datasets", "validate", newest, "--store", store).returncode == 0
     from safelane.datasets.store import DatasetStore
 

@@ -373,9 +373,15 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
     from safelane.rl.agent.policy import GreedyQPolicy
     from safelane.rl.agent.qnet import N_PARAMS
 
+    from safelane.core.rundirs import owner_of
+
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ConfigError(f"agent run {run_dir} is not a directory")
+    owner = owner_of(run_dir)
+    if owner not in (None, "train-agent"):
+        raise ConfigError(f"{run_dir} holds a run of {owner}, not an agent (give a train-agent run "
+                          "directory)")
     cfg = TrainAgentConfig.read(run_dir)
     arrays, _ = load_checkpoint(run_dir, CHECKPOINT_STEM)
 

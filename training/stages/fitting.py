@@ -125,7 +125,7 @@ def _prepare(cfg: FitConfig, store: DatasetStore) -> _Prepared:
 def _prepare_given_splits(cfg: FitConfig, store: DatasetStore, version: Version) -> _Prepared:
     """Train, validation and test windows from three versions (``--val-dataset``, ``--test-dataset``)."""
     from safelane.predictor.lightning import WindowDataModule
-    from safelane.predictor.overlap import check_split_versions
+    from safelane.predictor.overlap import check_shared_windows, check_split_versions
 
     if cfg.memory_mb is not None:
         raise ConfigError("a fit on given splits (val_dataset, test_dataset) holds them in memory; "
@@ -134,6 +134,8 @@ def _prepare_given_splits(cfg: FitConfig, store: DatasetStore, version: Version)
                 "test": store.version(cfg.test_dataset)}
     check_split_versions(store, versions)
     parts = [load_windows(store, v, cfg.history, cfg.horizon) for v in versions.values()]
+    check_shared_windows({part: p.windows for part, p in zip(versions, parts, strict=True)},
+                         {part: str(v.ident) for part, v in versions.items()})
     windows = SequenceWindows.concat([p.windows for p in parts])
     ends = np.cumsum([len(p.windows) for p in parts])
     split = tuple(np.arange(a, b) for a, b in zip((0, *ends[:-1]), ends, strict=True))
