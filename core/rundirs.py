@@ -114,8 +114,8 @@ def _check_outside_stores(run_dir: Path, what: str) -> None:
     """
     for part in (run_dir.resolve(), *run_dir.resolve().parents):
         if (part / "manifests").is_dir():
-            raise ConfigError(f"{what} {run_dir} lies inside the dataset {part} of a store (datasets gc would "
-                              "delete what is written there): pick a directory outside the store")
+            raise ConfigError(f"{what} {run_dir} lies inside the dataset {part} of a store (datasets gc "
+                              "would delete what is written there): pick a directory outside the store")
 
 
 def settle_for_reading(run_dir: str | os.PathLike, wait_s: float = 30.0) -> None:

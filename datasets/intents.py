@@ -20,12 +20,15 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import hashlib
 import json
 import os
 import re
 import socket
 import sys
+import threading
 import time
+from dataclasses import dataclass, field
 
 import pyarrow.fs as pafs
 
@@ -38,11 +41,33 @@ INTENT_DIR = "publishing"
 """Sub-directory of a dataset holding the intents of publishes in progress."""
 ASIDE_DIR = "gc"
 """Sub-directory of a dataset holding files a running gc has set aside."""
-RENEW_S = 60.0
-"""How often a writer on an object store renews its intent (a local one renews it at every file)."""
+RENEW_S = 20.0
+"""How often a writer renews its intent while it publishes (a thread does, beside the work)."""
+INTENT_TTL_S = 6 * RENEW_S
+"""How long an intent written elsewhere stands after its last renewal, whatever ``gc --older-than``
+says: a shorter grace would let a gc delete the files of a publisher that renews on time."""
 
-HOST_TAG = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:63] or "host"
-"""This host's name in temporaries and intents (letters and digits only)."""
+
+def _identity() -> str:
+    """What tells this process's host and process-id space from others': 8 hex digits.
+
+    The hostname alone does not: containers with host networking share it while each has its own
+    process ids, and so does a publisher in its own pid namespace. So the tag also hashes the boot id
+    (another machine, or this one rebooted) and the pid namespace; writers that differ in either are
+    judged by the age of their intents, not by a process id that means nothing here.
+    """
+    parts = []
+    for read in (lambda: open("/proc/sys/kernel/random/boot_id").read().strip(),
+                 lambda: os.readlink("/proc/self/ns/pid")):
+        try:
+            parts.append(read())
+        except OSError:
+            parts.append("")
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:8]
+
+
+HOST_TAG = (re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:54] or "host") + _identity()
+"""This host's (and pid namespace's) name in temporaries and intents (letters and digits only)."""
 
 
 def owned_name(suffix: str = "") -> str:
@@ -66,9 +91,13 @@ def alive_here(base_name: str) -> bool | None:
 
 
 def is_live(base_name: str, age_s: float, grace_s: float) -> bool:
-    """Whether an intent still stands: its writer runs here, or, written elsewhere, it is young."""
+    """Whether an intent still stands: its writer runs here, or, written elsewhere, it is young.
+
+    Young is younger than the grace period and never less than :data:`INTENT_TTL_S`, the time renewal
+    guarantees; ``age_s`` is measured on the store's clock (:meth:`PublishIntents.store_now`).
+    """
     here = alive_here(base_name)
-    return here if here is not None else age_s < grace_s
+    return here if here is not None else age_s < max(grace_s, INTENT_TTL_S)
 
 
 def aside_name(sub: str, base_name: str) -> str:
@@ -84,48 +113,97 @@ def set_aside_origin(aside: str) -> str | None:
     return f"{parts[1]}/{parts[2]}"
 
 
-_INTENTS: dict[tuple[str, str], tuple[str, float]] = {}
-"""(store location, dataset) -> (this process's intent file, when it was last renewed): one per
-process, whichever store object wrote the files or commits the version (:mod:`.intents`)."""
+@dataclass
+class _Held:
+    """This process's intent in one dataset."""
+
+    path: str
+    """The intent file."""
+    store: PublishIntents
+    """The store it lives in (the renewer writes through it)."""
+    record: bytes
+    """What the file holds (an object store's renewal writes it again)."""
+    renewed: float = field(default_factory=time.monotonic)
+    """When it was last written or touched (monotonic seconds)."""
+
+
+_INTENTS: dict[tuple[str, str], _Held] = {}
+"""(store location, dataset) -> this process's intent there: one per process, whichever store object
+wrote the files or commits the version. Guarded by :data:`_LOCK` (the renewer thread reads it)."""
+_LOCK = threading.RLock()
+_STOP = threading.Event()
+_RENEWER: list[threading.Thread] = []
+
+
+def _renew_held() -> None:
+    """The renewer thread: every ``RENEW_S / 2``, renew each intent not renewed for ``RENEW_S / 2``.
+
+    An intent written on another host stands for :data:`INTENT_TTL_S` after its last renewal, so a
+    publisher that is busy with one long file, or computing statistics before its manifest, keeps it.
+    """
+    while not _STOP.wait(RENEW_S / 2):
+        with _LOCK:
+            for held in list(_INTENTS.values()):
+                if time.monotonic() - held.renewed >= RENEW_S / 2 and not _STOP.is_set():
+                    with contextlib.suppress(OSError, StoreError):
+                        held.store._renew(held)
+
+
+def _start_renewer() -> None:
+    if not any(t.is_alive() for t in _RENEWER):   # a forked child starts its own
+        _RENEWER[:] = [threading.Thread(target=_renew_held, name="safelane-intents", daemon=True)]
+        _RENEWER[0].start()
 
 
 @atexit.register
 def _end_abandoned_publishes() -> None:
-    """At exit, remove the intents of publishes this process began and never committed (a failure).
+    """At exit, stop the renewer and remove the intents of publishes never committed (a failure).
 
     Local stores only: at interpreter shutdown an object store's client may be gone already, and an
-    intent left there goes stale after the grace period anyway.
+    intent left there goes stale after :data:`INTENT_TTL_S` anyway.
     """
-    for path, _ in list(_INTENTS.values()):
-        if os.path.isabs(path):
-            with contextlib.suppress(OSError):
-                os.unlink(path)
-    _INTENTS.clear()
+    _STOP.set()
+    with _LOCK:
+        for held in list(_INTENTS.values()):
+            if os.path.isabs(held.path):
+                with contextlib.suppress(OSError):
+                    os.unlink(held.path)
+        _INTENTS.clear()
 
 
 class PublishIntents:
     """The intent and set-aside operations of :class:`~safelane.datasets.store.DatasetStore`."""
 
     def begin_publish(self, name: str) -> None:
-        """Leave (or renew) this process's intent to publish in dataset ``name``, before writing a file."""
-        now = time.monotonic()
-        held = _INTENTS.get((self.location, name))
-        if held is not None:
-            path, renewed = held
-            if self.local:
-                try:
-                    os.utime(path)
+        """Leave (or renew) this process's intent to publish in dataset ``name``, before writing a file.
+
+        While it is held, a thread renews it every ``RENEW_S / 2`` (:func:`_renew_held`).
+        """
+        with _LOCK:
+            held = _INTENTS.get((self.location, name))
+            if held is not None:
+                if time.monotonic() - held.renewed < RENEW_S / 2 and (not self.local or
+                                                                     os.path.exists(held.path)):
                     return
-                except FileNotFoundError:   # removed by hand: leave it again
-                    pass
-            elif now - renewed < RENEW_S:
+                self._renew(held)
                 return
+            record = json.dumps({"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time()}).encode()
+            held = _Held(f"{self._dir(name)}/{INTENT_DIR}/{owned_name('.json')}", self, record)
+            self._local_dirs(name, INTENT_DIR, "tmp")
+            self._write_durably(held.path, record)
+            _INTENTS[(self.location, name)] = held
+            _start_renewer()
+
+    def _renew(self, held: _Held) -> None:
+        """Renew an intent: touch it (local), or write it again (an object store sets a new time)."""
+        if self.local:
+            try:
+                os.utime(held.path)
+            except FileNotFoundError:   # removed by hand: leave it again
+                self._write_durably(held.path, held.record)
         else:
-            path = f"{self._dir(name)}/{INTENT_DIR}/{owned_name('.json')}"
-        self._local_dirs(name, INTENT_DIR, "tmp")
-        record = {"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time()}
-        self._write_durably(path, json.dumps(record).encode())
-        _INTENTS[(self.location, name)] = (path, now)
+            self._write_durably(held.path, held.record)
+        held.renewed = time.monotonic()
 
     def mark_commit(self, name: str, ident: str, content: str) -> None:
         """Record in this process's intent the version it is about to create and its content key.
@@ -134,19 +212,21 @@ class PublishIntents:
         publish that died after the create, or whose reply was lost, finds here what it had committed
         (:meth:`~safelane.datasets.store.DatasetStore.publish`).
         """
-        self.begin_publish(name)
-        path, _ = _INTENTS[(self.location, name)]
-        record = {"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time(), "commit": ident,
-                  "content": content}
-        self._write_durably(path, json.dumps(record).encode())
-        _INTENTS[(self.location, name)] = (path, time.monotonic())
+        with _LOCK:
+            self.begin_publish(name)
+            held = _INTENTS[(self.location, name)]
+            held.record = json.dumps({"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time(),
+                                      "commit": ident, "content": content}).encode()
+            self._write_durably(held.path, held.record)
+            held.renewed = time.monotonic()
 
     def recorded_commits(self, name: str) -> list[tuple[str, str, str]]:
-        """``(intent path, version id, content key)`` of the other intents in ``name`` that record a commit."""
+        """``(intent path, version id, content key)`` of other intents in ``name`` that record a commit."""
         where = f"{self._dir(name)}/{INTENT_DIR}"
         if not self._exists(where):
             return []
-        ours = {path for path, _ in _INTENTS.values()}
+        with _LOCK:
+            ours = {held.path for held in _INTENTS.values()}
         found = []
         for info in self._list(where):
             if info.type != pafs.FileType.File or info.path in ours or not 0 < (info.size or 0) <= 4096:
@@ -180,12 +260,13 @@ class PublishIntents:
         process that publishes into one dataset from several threads at once must end it only after
         the last commit.
         """
-        held = _INTENTS.pop((self.location, name), None)
-        if held is not None:
-            try:
-                self.remove(held[0])
-            except StoreError as exc:   # a stale intent is harmless: gc drops it once its writer is gone
-                sys.stderr.write(f"warning: {first_line(exc)}\n")
+        with _LOCK:   # not while the renewer writes it again
+            held = _INTENTS.pop((self.location, name), None)
+            if held is not None:
+                try:
+                    self.remove(held.path)
+                except StoreError as exc:   # a stale intent is harmless: gc drops it once its writer is gone
+                    sys.stderr.write(f"warning: {first_line(exc)}\n")
 
     def live_publishes(self, name: str, grace_s: float, remove_stale: bool = True) -> list[str]:
         """Intents in ``name`` that still stand (:func:`is_live`).
@@ -196,13 +277,46 @@ class PublishIntents:
         if not self._exists(where):
             return []
         live = []
+        now = self.store_now()
         for info in self._list(where):
-            age = time.time() - info.mtime.timestamp() if info.mtime is not None else 0.0
+            age = now - info.mtime.timestamp() if info.mtime is not None else 0.0
             if is_live(info.base_name, age, grace_s):
                 live.append(info.base_name)
             elif remove_stale and info.type == pafs.FileType.File:
                 self.remove(info.path)
         return live
+
+    def store_now(self) -> float:
+        """The store's clock now (POSIX seconds): the time it gives a file written at this moment.
+
+        Ages of files and intents are measured on the clock that stamped them, not on this host's,
+        which may run hours off the object store's (or the file server's). The offset is read once per
+        store object, by writing and removing a probe at the root.
+        """
+        if getattr(self, "_clock_offset_s", None) is None:
+            self._clock_offset_s = self._clock_offset()
+        return time.time() + self._clock_offset_s
+
+    def _clock_offset(self) -> float:
+        """Seconds the store's clock runs ahead of this host's (0 where no probe can be written)."""
+        probe = f"{self.root}/.safelane-clock-{owned_name()}"
+        before = time.time()
+        try:
+            if self.local:
+                os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                stamped = os.stat(probe).st_mtime
+            else:
+                with self.fs.open_output_stream(probe) as fh:
+                    fh.write(b"")
+                info = self.fs.get_file_info(probe)
+                stamped = None if info.mtime is None else info.mtime.timestamp()
+        except OSError:   # a read-only store: its files were stamped by the clock of whoever wrote them
+            return 0.0
+        finally:
+            with contextlib.suppress(OSError, StoreError):
+                self.remove(probe)
+        after = time.time()
+        return 0.0 if stamped is None else stamped - (before + after) / 2
 
     def set_aside(self, name: str, path: str, relative: str) -> str | None:
         """Move a file gc would delete into ``<name>/gc/`` (None if it is gone already)."""

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-import time
 from dataclasses import dataclass, field
 
 from safelane.core.failpoints import crash_point
@@ -169,6 +168,7 @@ def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = Fa
     just before committing, so a version never names a file gc removed.
     """
     out = Collection()
+    now = store.store_now   # ages on the store's clock, not this host's
     for name in store.dataset_dirs():
         if not dry_run:
             out.put_back += store.put_back_abandoned(name)
@@ -185,7 +185,7 @@ def collect_garbage(store: DatasetStore, older_than_s: float, dry_run: bool = Fa
                 out.referenced += 1
             elif live:
                 out.kept_for_publish += 1
-            elif time.time() - store.modified_at(path) < older_than_s:
+            elif now() - store.modified_at(path) < older_than_s:
                 out.kept_young += 1
             else:
                 candidates.append((path, relative))

@@ -4,7 +4,7 @@ import os
 import time
 from pathlib import Path
 
-from safelane.datasets.intents import INTENT_DIR, aside_name, is_live, owner, set_aside_origin
+from safelane.datasets.intents import INTENT_DIR, INTENT_TTL_S, aside_name, is_live, owner, set_aside_origin
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import collect_garbage
 from safelane.datasets.validate import validate
@@ -26,7 +26,9 @@ def test_owned_names_and_liveness():
     assert is_live(name, age_s=1e9, grace_s=1.0)                          # this process runs
     assert not is_live(name.replace(f"{os.getpid()}-", "999999999-", 1), age_s=0.0, grace_s=60.0)
     assert is_live("1-otherhost-abcd.json", age_s=10.0, grace_s=60.0)     # elsewhere: by its age
-    assert not is_live("1-otherhost-abcd.json", age_s=100.0, grace_s=60.0)
+    assert not is_live("1-otherhost-abcd.json", age_s=INTENT_TTL_S + 1, grace_s=60.0)
+    assert is_live("1-otherhost-abcd.json", age_s=INTENT_TTL_S - 1, grace_s=1.0)   # never below renewal
+    assert is_live("1-otherhost-abcd.json", age_s=3000.0, grace_s=3600.0)
     assert set_aside_origin("1-h-x~manifests~v1.json") is None and owner("v1.json") == (None, None)
 
 

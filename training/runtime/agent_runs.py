@@ -370,10 +370,9 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
     """The greedy policies of every agent of a train-agent run (final checkpoint)."""
     import numpy as np
 
+    from safelane.core.rundirs import owner_of
     from safelane.rl.agent.policy import GreedyQPolicy
     from safelane.rl.agent.qnet import N_PARAMS
-
-    from safelane.core.rundirs import owner_of
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
