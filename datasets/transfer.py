@@ -8,7 +8,9 @@ source's ``name@vN``. An interrupted copy therefore leaves at most content-addre
 manifest names, and a rerun copies only what is missing. A file already at the destination counts
 only if its bytes match its sha256 (a version the destination holds is checked file by file too), so
 a copy repairs a corrupt file instead of keeping it. A destination whose ``name@vN`` differs
-from the source's is refused before anything is written. The destination writes the version's
+from the source's is refused before anything is written, and so is a source version that does not
+validate (a manifest edited within its schema, ``"rows": 999999``, would be copied as it is and fail
+``datasets validate`` at both ends). The destination writes the version's
 dataset card itself.
 """
 
@@ -22,6 +24,7 @@ from safelane.core.failpoints import crash_point
 
 from .ids import DatasetId
 from .store import DatasetStore, FileEntry, StoreError
+from .validate import validate
 
 
 @dataclass
@@ -53,6 +56,12 @@ def copy_version(src: DatasetStore, dst: DatasetStore, text: str) -> Transfer:
     for version, manifest in chain:                     # refuse a conflict before writing anything
         if version in there and dst.manifest(version).to_json() != manifest.to_json():
             raise StoreError(f"{version} exists in {dst.uri} with other content; nothing was copied")
+    for version, _ in chain:                            # and a version that is not whole: it is copied as is
+        if version not in there:
+            problems = validate(src, str(version))
+            if problems:
+                raise StoreError(f"{version} in {src.uri} does not validate ({problems[0]}); nothing was "
+                                 "copied; run `datasets validate`")
     done = Transfer(str(ident))
     for version, manifest in chain:
         for entry in manifest.files:     # a present version's files too: a corrupt one is repaired

@@ -94,7 +94,7 @@ def test_a_corrupted_source_file_is_not_copied(tmp_path):
     data = bytearray(path.read_bytes())
     data[100] ^= 0xFF
     path.write_bytes(bytes(data))
-    with pytest.raises(StoreError, match="does not match its sha256"):
+    with pytest.raises(StoreError, match="does not validate .*sha256"):
         copy_version(src, dst, top)
     assert dst.versions("roll") == []
 
