@@ -146,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         name, rest, status = _select(argv)
         if name is None:
             return status
-        return _run(name, _load(name), rest, argv)
+        return _stuck_exit(_run(name, _load(name), rest, argv))
     except SystemExit as exc:  # argparse: --help (0) or a bad option (2, already printed)
         return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
     except BrokenPipeError:  # the reader went away (``| head``): end quietly, as Unix tools do
@@ -154,6 +154,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:  # while the command's modules load
         print(f"safelane: interrupted{f' ({argv[0]})' if argv else ''}", file=sys.stderr)
         return 130
+
+
+def _stuck_exit(code: int) -> int:
+    """``code``; or end the process with it now if an object-store call outlived its deadline."""
+    objectstore = sys.modules.get("safelane.datasets.objectstore")
+    if objectstore is not None:
+        objectstore.exit_if_stuck(code)
+    return code
 
 
 def _closed_pipe() -> int:

@@ -232,7 +232,7 @@ class PublishIntents:
             if info.type != pafs.FileType.File or info.path in ours or not 0 < (info.size or 0) <= 4096:
                 continue
             try:
-                with self.fs.open_input_file(info.path) as fh:
+                with self.io.open_input_file(info.path) as fh:
                     record = json.loads(fh.read().decode("utf-8"))
             except (OSError, ValueError):   # gone meanwhile, or not an intent we wrote: not a commit
                 continue
@@ -306,9 +306,9 @@ class PublishIntents:
                 os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
                 stamped = os.stat(probe).st_mtime
             else:
-                with self.fs.open_output_stream(probe) as fh:
+                with self.io.open_output_stream(probe) as fh:
                     fh.write(b"")
-                info = self.fs.get_file_info(probe)
+                info = self.io.get_file_info(probe)
                 stamped = None if info.mtime is None else info.mtime.timestamp()
         except OSError:   # a read-only store: its files were stamped by the clock of whoever wrote them
             return 0.0
@@ -323,7 +323,7 @@ class PublishIntents:
         self._local_dirs(name, ASIDE_DIR)
         aside = f"{self._dir(name)}/{ASIDE_DIR}/{aside_name(*relative.split('/', 1))}"
         try:
-            self.fs.move(path, aside)
+            self.io.move(path, aside)
         except FileNotFoundError:
             return None
         except OSError as exc:
@@ -335,9 +335,9 @@ class PublishIntents:
         target = f"{self._dir(name)}/{relative}"
         try:
             if self._exists(target):
-                self.fs.delete_file(aside)
+                self.io.delete_file(aside)
             else:
-                self.fs.move(aside, target)
+                self.io.move(aside, target)
         except FileNotFoundError:
             pass
         except OSError as exc:

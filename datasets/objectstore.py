@@ -11,11 +11,17 @@ both create one version.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import threading
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import pyarrow as pa
 import pyarrow.fs as pafs
 
 from safelane.core.errors import SafelaneError, first_line
@@ -26,6 +32,17 @@ REQUEST_TIMEOUT_S = 60.0
 """Seconds a single request may take."""
 RETRIES = 3
 """Attempts of a failing request (an unreachable endpoint fails after these, in seconds, not minutes)."""
+DEADLINE_S = 30.0
+"""Most seconds one call to the object store may take in all (a listing, a small read or write), its
+retries included. The client's own timeouts only notice silence: a server that trickles a few bytes a
+second keeps every one of them happy and a 5 KB manifest takes minutes."""
+MIN_RATE_BPS = 256 << 10
+"""Slowest transfer that still counts as one: a read or write of N bytes may take ``DEADLINE_S +
+N / MIN_RATE_BPS`` seconds (a 40 MB data file, three minutes)."""
+
+STUCK = threading.Event()
+"""Set once a call outlived its deadline: its thread is still inside the client, so the command ends
+with ``os._exit`` after its error line (:func:`exit_if_stuck`) rather than wait for it at shutdown."""
 
 
 class ObjectStoreError(SafelaneError):
@@ -68,6 +85,160 @@ def open_root(root: str) -> tuple[pafs.FileSystem, str, S3Root | None]:
                            request_timeout=REQUEST_TIMEOUT_S,
                            retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=RETRIES))
     return fs, f"{location.bucket}/{location.prefix}".rstrip("/"), location
+
+
+def bounded(what: str, call: Callable[[], Any], size_bytes: int = 0) -> Any:
+    """``call()`` within ``DEADLINE_S + size_bytes / MIN_RATE_BPS`` seconds, else ObjectStoreError.
+
+    The call runs on a daemon thread (the client cannot be interrupted); one that outlives its deadline
+    is left there and :data:`STUCK` is set. Its exception, if it ends in time, is raised here.
+    """
+    limit = DEADLINE_S + size_bytes / MIN_RATE_BPS
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            box["value"] = call()
+        except BaseException as exc:  # handed to the caller's thread
+            box["error"] = exc
+
+    thread = threading.Thread(target=run, name="safelane-store-call", daemon=True)
+    thread.start()
+    thread.join(limit)
+    if thread.is_alive():
+        STUCK.set()
+        raise ObjectStoreError(f"{what}: no complete reply within {limit:.0f} s (a stalled or trickling "
+                               "connection to the object store)")
+    if "error" in box:
+        raise box["error"]
+    return box.get("value")
+
+
+def exit_if_stuck(code: int) -> None:
+    """End the process now with ``code`` if a store call outlived its deadline (:data:`STUCK`).
+
+    Its thread is blocked inside the S3 client; interpreter shutdown would wait on it or finalize the
+    client under it. Output is flushed first; nothing is half-written (a version exists only once its
+    manifest does).
+    """
+    if STUCK.is_set():
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(code)
+
+
+class BoundedFileSystem:
+    """A ``pyarrow.fs`` filesystem whose every call ends within its deadline (:func:`bounded`).
+
+    Only the methods the store uses: metadata calls and moves as they are; input files read through a
+    bounded reader (each read within its deadline, sized by the bytes asked for); output streams
+    buffered and written in one bounded upload when closed.
+
+    Args:
+        fs: the S3 filesystem.
+        uri: the store's URI, for messages.
+    """
+
+    def __init__(self, fs: pafs.FileSystem, uri: str) -> None:
+        self.fs, self.uri = fs, uri
+
+    def __getattr__(self, name: str) -> Any:
+        method = getattr(self.fs, name)
+        if not callable(method):
+            return method
+        return lambda *args, **kwargs: bounded(f"{self.uri}: {name}", lambda: method(*args, **kwargs))
+
+    def open_input_file(self, path: str) -> pa.NativeFile:
+        """A reader of ``path`` whose reads are bounded (a ``pyarrow.PythonFile``)."""
+        raw = bounded(f"{self.uri}: open {path}", lambda: self.fs.open_input_file(path))
+        return pa.PythonFile(_BoundedReader(raw, f"{self.uri}: read {path}"), mode="r")
+
+    def open_input_stream(self, path: str) -> pa.NativeFile:
+        """Like :meth:`open_input_file` (the store reads streams sequentially)."""
+        return self.open_input_file(path)
+
+    def open_output_stream(self, path: str) -> pa.NativeFile:
+        """A buffer uploaded to ``path`` in one bounded call when it is closed."""
+        return pa.PythonFile(_BoundedUpload(self, path), mode="w")
+
+
+class _BoundedReader:
+    """A file-like view of an S3 input file; each call bounded by the bytes it moves."""
+
+    def __init__(self, raw: pa.NativeFile, what: str) -> None:
+        self.raw, self.what, self.closed = raw, what, False
+
+    def read(self, n: int = -1) -> bytes:
+        size = self.raw.size() - self.raw.tell() if n is None or n < 0 else n
+        return bounded(self.what, lambda: self.raw.read(None if n is None or n < 0 else n), size)
+
+    def readinto(self, buffer) -> int:
+        data = self.read(len(buffer))
+        buffer[:len(data)] = data
+        return len(data)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.raw.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def size(self) -> int:
+        return self.raw.size()
+
+    def seekable(self) -> bool:
+        return True
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            with contextlib.suppress(Exception):
+                self.raw.close()
+
+
+class _BoundedUpload:
+    """A file-like buffer whose bytes go to the object store in one bounded upload at close."""
+
+    def __init__(self, fs: BoundedFileSystem, path: str) -> None:
+        self.fs, self.path, self.parts, self.closed = fs, path, [], False
+
+    def write(self, data) -> int:
+        self.parts.append(bytes(data))
+        return len(data)
+
+    def flush(self) -> None:
+        pass
+
+    def tell(self) -> int:
+        return sum(map(len, self.parts))
+
+    def seekable(self) -> bool:
+        return False
+
+    def readable(self) -> bool:
+        return False
+
+    def writable(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        data = b"".join(self.parts)
+
+        def upload() -> None:
+            with self.fs.fs.open_output_stream(self.path) as fh:
+                fh.write(data)
+
+        bounded(f"{self.fs.uri}: write {self.path}", upload, len(data))
 
 
 def parse_s3(uri: str) -> S3Root:

@@ -52,7 +52,7 @@ from .episodes import (
 from .errors import StoreError
 from .ids import NAME_PATTERN, DatasetId, check_name, parse_id
 from .intents import HOST_TAG, PublishIntents, owned_name
-from .objectstore import ObjectStoreError, create_exclusive, open_root
+from .objectstore import BoundedFileSystem, ObjectStoreError, create_exclusive, open_root
 from .schema import (
     ADDED_IN_2_2,
     COLUMN_ORDER,
@@ -265,6 +265,10 @@ class DatasetStore(PublishIntents):
         except ObjectStoreError as exc:
             raise StoreError(str(exc)) from None
         self.local = self.s3 is None
+        self.io = self.fs if self.local else BoundedFileSystem(self.fs, self.uri)
+        """What the store itself reads and writes through: ``fs``, each call bounded on an object store
+        (:class:`~.objectstore.BoundedFileSystem`). ``fs`` is the plain ``pyarrow.fs`` filesystem, for
+        readers (``pyarrow.dataset``, DuckDB, polars)."""
         self.location = self.root if self.local else str(root)
         """What opens this very store in another process: the absolute path, or the URI as given."""
         if self.s3 is not None and not self._exists(self.s3.bucket):
@@ -284,7 +288,7 @@ class DatasetStore(PublishIntents):
     def _info(self, what: str | pafs.FileSelector):
         """``fs.get_file_info`` of a path (or of a directory's entries), its errors as StoreError."""
         try:
-            return self.fs.get_file_info(what)
+            return self.io.get_file_info(what)
         except OSError as exc:
             raise StoreError(f"store {self.uri}: {first_line(exc)}") from None
 
@@ -298,7 +302,7 @@ class DatasetStore(PublishIntents):
         """Create the dataset's ``subs`` directories on a local store (S3 has no directories)."""
         if self.local:
             for sub in subs:
-                self.fs.create_dir(f"{self._dir(name)}/{sub}", recursive=True)
+                self.io.create_dir(f"{self._dir(name)}/{sub}", recursive=True)
 
     def _tmp_beside(self, path: str) -> str:
         """A fresh temporary in the ``tmp`` directory of the dataset holding ``path``.
@@ -406,7 +410,7 @@ class DatasetStore(PublishIntents):
         if info.size > MAX_JSON_BYTES:
             raise StoreError(f"{ident}: manifest is larger than {MAX_JSON_BYTES >> 20} MiB")
         try:
-            with self.fs.open_input_file(path) as fh:
+            with self.io.open_input_file(path) as fh:
                 text = fh.read().decode("utf-8")
         except UnicodeDecodeError:
             raise StoreError(f"{ident}: manifest is not UTF-8 text (corrupt)") from None
@@ -521,7 +525,7 @@ class DatasetStore(PublishIntents):
                 self._link_or_copy(src, dst)
             else:
                 try:
-                    self.fs.copy_file(src, dst)
+                    self.io.copy_file(src, dst)
                 except OSError as exc:
                     raise StoreError(f"store {self.uri}: cannot copy {src} ({first_line(exc)})") from None
         crash_point("store:file-shared")
@@ -678,7 +682,7 @@ class DatasetStore(PublishIntents):
         what = _kind_of(path)
         self._check_regular(path, what)
         try:  # a random-access file reads the whole object in one request; S3's input stream
-            with self.fs.open_input_file(path) as fh:  # fetches it in small ranges (40 MB: 7 s vs 0.15 s)
+            with self.io.open_input_file(path) as fh:  # fetches it in small ranges (40 MB: 7 s vs 0.15 s)
                 return fh.read_buffer()
         except FileNotFoundError:
             raise StoreError(f"{what} {path} is missing; run `datasets validate`") from None
@@ -778,7 +782,7 @@ class DatasetStore(PublishIntents):
     def remove(self, path: str) -> None:
         """Delete one file (gone already is fine)."""
         try:
-            self.fs.delete_file(path)
+            self.io.delete_file(path)
         except FileNotFoundError:
             pass
         except OSError as exc:
@@ -792,7 +796,7 @@ class DatasetStore(PublishIntents):
         """
         if not self.local:  # a PUT is atomic: the key holds all of the bytes or none
             try:
-                with self.fs.open_output_stream(final) as fh:
+                with self.io.open_output_stream(final) as fh:
                     fh.write(data)
             except OSError as exc:
                 raise StoreError(f"store {self.uri}: cannot write {final} ({first_line(exc)})") from None
@@ -958,12 +962,12 @@ class DatasetStore(PublishIntents):
         removes them after the grace period.
         """
         tmp_dir = f"{directory}/tmp"
-        for info in self.fs.get_file_info(pafs.FileSelector(tmp_dir)):
+        for info in self.io.get_file_info(pafs.FileSelector(tmp_dir)):
             pid, _, rest = info.base_name.partition("-")
             host = rest.rsplit("-", 1)[0] if "-" in rest else HOST_TAG  # no host: an older name
             if pid.isdigit() and host == HOST_TAG and not pid_alive(int(pid)):
                 try:
-                    self.fs.delete_file(info.path)
+                    self.io.delete_file(info.path)
                 except FileNotFoundError:  # another publisher cleaned it first
                     pass
 

@@ -134,7 +134,7 @@ class StreamingWindows:
             return self._cache[g]
         path, j = self.groups[g]
         try:
-            with self.store.fs.open_input_file(path) as fh, pq.ParquetFile(fh) as parquet:
+            with self.store.io.open_input_file(path) as fh, pq.ParquetFile(fh) as parquet:
                 table = parquet.read_row_group(j, columns=COLUMNS)
         except (OSError, ValueError) as exc:
             raise StoreError(f"{self.ident}: cannot read row group {j} of {path} ({exc})") from None
@@ -243,13 +243,13 @@ def _group_bounds(store: DatasetStore, path: str, sha256: str, where: str) -> np
     """Row boundaries of a file's row groups (``[0, n1, n1 + n2, ...]``), its sha256 checked in chunks."""
     digest = hashlib.sha256()
     try:
-        with store.fs.open_input_stream(path) as fh:
+        with store.io.open_input_stream(path) as fh:
             while chunk := fh.read(HASH_CHUNK_BYTES):
                 digest.update(chunk)
         if digest.hexdigest() != sha256:
             raise StoreError(f"{where} does not match its sha256 (corrupt or tampered); run "
                              "`datasets validate`")
-        with store.fs.open_input_file(path) as fh, pq.ParquetFile(fh) as parquet:
+        with store.io.open_input_file(path) as fh, pq.ParquetFile(fh) as parquet:
             rows = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
     except FileNotFoundError:
         raise StoreError(f"{where} is missing") from None

@@ -162,12 +162,13 @@ def ray_runtime():
 
 
 # --- the fault suite's tally (here so that pytest-xdist's controller, which collects nothing, has it) ---
-FAULT_MATRICES = ("crash", "tamper", "concurrent", "bad_input", "seams")
+FAULT_MATRICES = ("crash", "tamper", "concurrent", "bad_input", "seams", "trust")
 """The matrices of the fault suite (``tests/faults``), in the order the summary prints them."""
 
 MODULE_MATRIX = {"test_crash_points": "crash", "test_tampering": "tamper",
                  "test_concurrency": "concurrent", "test_bad_input": "bad_input",
-                 "test_store_seams": "seams", "test_content_seams": "seams", "test_run_seams": "seams"}
+                 "test_store_seams": "seams", "test_content_seams": "seams", "test_run_seams": "seams",
+                 "test_trust_boundaries": "trust"}
 """Which matrix each test module of ``tests/faults`` counts toward."""
 
 _tally: dict[str, Counter] = {m: Counter() for m in FAULT_MATRICES}
