@@ -9,8 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from safelane.core.fileio import write_text_atomic
-from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.options import Command, Session, dump_config, flatten
 from safelane.training.stages.configs import FitConfig
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -39,11 +38,9 @@ def run_command(options: FitOptions, session: Session) -> FitSummary:
     from safelane.datasets.store import DatasetStore, store_root
     from safelane.training.stages.fitting import fit_rnn
 
-    summary = fit_rnn(options.fit, DatasetStore(store_root(options.store)), options.run_dir,
-                      progress=session.progress, replace=options.replace, logger=options.logger)
-    if summary.artifact:
-        write_text_atomic(options.run_dir / OPTIONS_FILE, dump_config(options))
-    return summary
+    return fit_rnn(options.fit, DatasetStore(store_root(options.store)), options.run_dir,
+                   progress=session.progress, replace=options.replace, logger=options.logger,
+                   options=dump_config(options))
 
 
 def render(summary: FitSummary, options: FitOptions) -> str:

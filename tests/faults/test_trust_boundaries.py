@@ -292,6 +292,9 @@ def fit_is_consistent(run: Path) -> int:
     assert config["fit"]["seed"] == meta["fit"]["seed"]
     assert report["summary"]["model_ade_m"] == meta["metrics"]["model_ade_m"]     # the same fit's scores
     assert not [p for p in run.iterdir() if p.name.startswith(".commit-")]
+    figures = sorted(p.stem for p in run.glob("*.png"))
+    assert "loss" in figures and figures == sorted(p.stem for p in run.glob("*.pdf"))   # each as PNG and PDF
+    assert (run / "config.yaml").is_file()
     return meta["fit"]["seed"]
 
 

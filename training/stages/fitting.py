@@ -27,6 +27,7 @@ from safelane.core.commits import StagedCommit
 from safelane.core.errors import ConfigError, first_line
 from safelane.core.failpoints import crash_point
 from safelane.core.fileio import check_directory, replace_atomically, sha256_file, write_text_atomic
+from safelane.core.options import OPTIONS_FILE
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.windows import SequenceWindows
@@ -51,7 +52,7 @@ from safelane.training.stages.configs import ARTIFACT_NAME, FitConfig
 
 
 def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
-            replace: bool = False, logger: str = "csv") -> FitSummary:
+            replace: bool = False, logger: str = "csv", options: str | None = None) -> FitSummary:
     """Train, report and freeze one predictor (see the module docstring).
 
     Args:
@@ -62,6 +63,8 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
         replace: replace the finished fit ``run_dir`` already holds (refused otherwise).
         logger: ``csv`` (Lightning's CSVLogger in ``logs/``) or ``tensorboard`` (also a
             TensorBoardLogger in ``tensorboard/``).
+        options: the command's effective options (YAML), written as ``config.yaml`` in the same commit
+            as the fit's other files (None: a fit from Python leaves ``config.yaml`` as it is).
 
     A ``fast_dev_run`` trains one batch in a temporary directory and writes nothing to ``run_dir``.
     """
@@ -75,11 +78,11 @@ def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: 
     # The processes of a ddp fit all run this command; rank 0 holds the directory and writes in it.
     secondary = os.environ.get("LOCAL_RANK", "0") != "0" or os.environ.get("NODE_RANK", "0") != "0"
     with contextlib.nullcontext(run_dir) if secondary else claim_run_dir(run_dir, "fit-rnn"):
-        return _fit(cfg, store, run_dir, progress, write=True, logger=logger)
+        return _fit(cfg, store, run_dir, progress, write=True, logger=logger, options=options)
 
 
 def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, write: bool,
-         logger: str = "csv") -> FitSummary:
+         logger: str = "csv", options: str | None = None) -> FitSummary:
     """Build, train, score and (with ``write``) freeze: the steps of a fit, in order."""
     parent = FrozenPredictor.load(cfg.init_from, expect={"history": cfg.history, "horizon": cfg.horizon}) \
         if cfg.init_from else None
@@ -106,7 +109,7 @@ def _fit(cfg: FitConfig, store: DatasetStore, run_dir: Path, progress: bool, wri
     report = _score(frozen, prepared, run_dir)
     if not write:
         return summary(report["summary"])
-    meta = _freeze(cfg, run_dir, trainer, prepared, frozen, report, parent, fit_seconds)
+    meta = _freeze(cfg, run_dir, trainer, prepared, frozen, report, parent, fit_seconds, options)
     return summary(report["summary"], run_dir / ARTIFACT_NAME, meta.get("risk_threshold"))
 
 
@@ -212,14 +215,20 @@ def _score(frozen: FrozenPredictor, prepared: _Prepared, run_dir: Path) -> dict[
     return evaluate_windows(frozen, test_data, test_index, info)
 
 
-FIT_FILES = ("report.json", "report.md", "error_vs_horizon.png", "pr_curve.png", "feature_errors.png",
-             "trajectories.png", "test_data.png", "reliability.png", "loss.png", "config.json")
-"""What a fit writes into its run directory beside the artifact (an old fit's copy the new one lacks
-is removed when the new fit commits)."""
+FIT_FIGURES = ("error_vs_horizon", "pr_curve", "feature_errors", "trajectories", "test_data", "reliability",
+               "loss")
+"""The figures a fit may write (each as NAME.png and NAME.pdf)."""
+FIT_FILES = ("report.json", "report.md", "config.json", OPTIONS_FILE,
+             *(f"{name}.{kind}" for name in FIT_FIGURES for kind in ("png", "pdf")))
+"""What a fit writes into its run directory beside the artifact: a previous fit's file that the new
+one does not write is removed when the new one commits."""
+STAGED_SIDECARS = ("sidecar-both", "sidecar-new")
+"""The artifact's sidecar, staged twice: naming both digests (before the rename), then the new one."""
 
 
 def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen: FrozenPredictor,
-            report: dict[str, Any], parent: FrozenPredictor | None, fit_seconds: float) -> dict[str, Any]:
+            report: dict[str, Any], parent: FrozenPredictor | None, fit_seconds: float,
+            options: str | None = None) -> dict[str, Any]:
     """Write the report, the loss figure, config.json and the artifact as one commit; returns its metadata.
 
     Everything is written into a stage first and committed together (:mod:`safelane.core.commits`): a
@@ -243,14 +252,18 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
             fit_losses(logged, stage.path("loss.png"), fit_loss_label(cfg))
         write_text_atomic(stage.path("config.json"), _dumps({
             "fit": asdict(cfg), "dataset": data.dataset, "dataset_manifest_sha256": data.manifest_sha256}))
+        if options is not None:
+            write_text_atomic(stage.path(OPTIONS_FILE), options)
         target = run_dir / ARTIFACT_NAME
         blob, digest = artifact_bytes(frozen.model, meta, ARTIFACT_NAME)
         write_text_atomic(stage.path("sidecar-both"), sidecar_text(target, digest))
         replace_atomically(stage.path(ARTIFACT_NAME), lambda tmp: Path(tmp).write_bytes(blob))
         write_text_atomic(stage.path("sidecar-new"), f"{digest}  {ARTIFACT_NAME}\n")
         sidecar = f"{ARTIFACT_NAME}.sha256"
-        written = {name for name in FIT_FILES if stage.path(name).exists()}
-        stage.commit([(name if name in written else None, name) for name in FIT_FILES] +
+        written = sorted(p.name for p in stage.stage.iterdir()
+                         if p.is_file() and p.name not in (ARTIFACT_NAME, *STAGED_SIDECARS))
+        stale = [n for n in FIT_FILES if n not in written and (options is not None or n != OPTIONS_FILE)]
+        stage.commit([(name, name) for name in written] + [(None, name) for name in stale] +
                      [("sidecar-both", sidecar), (ARTIFACT_NAME, ARTIFACT_NAME), ("sidecar-new", sidecar)])
     return meta
 
