@@ -80,10 +80,10 @@ class Chatty(Fast):
         print("hello from the policy")
         return super().act(obs, states)
 
-class Risk:                     # constant risk: every flagged step picks the least-risk candidate
+class Risk:                     # a low risk everywhere: the shield lets every action through
     name, horizon, history = "r", 5, 1
     def risk(self, query, candidates):
-        return np.where(np.asarray(candidates) == 3, 0.1, 0.9)
+        return np.full(np.shape(candidates), 0.1)
 
 class RiskScribbler(Risk):      # and writes into its candidates and the query
     def risk(self, query, candidates):

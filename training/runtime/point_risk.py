@@ -97,7 +97,7 @@ class HeadRisk:
     targets = ("violation",)
 
     def __init__(self, predictor: FrozenPredictor, name: str) -> None:
-        self.predictor, self.name, self.sha256 = predictor, name, predictor.sha256
+        self.predictor, self.name, self.sha256 = predictor, name, getattr(predictor, "sha256", None)
         self.horizon = int(predictor.metadata["horizon"])
         self.history = int(predictor.metadata["history"])
 
