@@ -39,6 +39,12 @@ def check_range(name: str, value: Number, *, at_least: Number | None = None, abo
         raise error(f"{name} must be {bound_text(at_least, above, at_most, below)}, got {value}")
 
 
+MAX_NUM_ENVS = 1 << 16
+"""Most environments stepped in one batch: each holds about 2 KB of simulator state and a policy's
+arrays, so 65,536 take some hundreds of MB; more would be sized by a typo, not by a machine."""
+MAX_BATCH = 1 << 20
+"""Most windows or transitions in one training batch."""
+
 MAX_SEED = 2**63 - 1
 """The largest seed an episode may have: datasets record seeds as int64, and the simulator's streams
 are seeded from them exactly (a larger one would wrap to a negative seed that no rerun can replay)."""

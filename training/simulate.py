@@ -6,7 +6,7 @@ import platform
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Literal
 
-from safelane.core.checks import check_range, check_seeds
+from safelane.core.checks import MAX_NUM_ENVS, check_range, check_seeds
 from safelane.core.options import Command
 from safelane.core.provenance import cpu_model
 from safelane.rl.highway.config import HighwayConfig
@@ -45,7 +45,7 @@ class SimulateConfig:
         parse_shield(self.shield)
         check_range("risk_horizon", self.risk_horizon, at_least=1)
         check_range("episodes", self.episodes, above=0)
-        check_range("num_envs", self.num_envs, at_least=1)
+        check_range("num_envs", self.num_envs, at_least=1, at_most=MAX_NUM_ENVS)
         check_range("bin_width", self.bin_width, at_least=1)
         check_seeds("seed", self.seed, self.episodes)
 

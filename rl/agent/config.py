@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Literal, NamedTuple
 
-from safelane.core.checks import check_fields, check_range
+from safelane.core.checks import MAX_BATCH, check_fields, check_range
 from safelane.core.errors import ConfigError
 
 VARIANTS = ("none", "handcrafted", "both", "lagrangian")
@@ -117,7 +117,7 @@ class DDQNConfig:
         check_range("gamma", self.gamma, at_least=0.0, below=1.0)
         check_range("lr", self.lr, above=0.0, at_most=1.0)
 
-        check_range("batch_size", self.batch_size, at_least=2)
+        check_range("batch_size", self.batch_size, at_least=2, at_most=MAX_BATCH)
         if self.loss not in ("mse", "huber"):
             raise ConfigError(f"loss must be mse or huber, got {self.loss!r}")
         check_fields(self, ("buffer_size", "collision_buffer_size", "train_every", "target_sync_every"),

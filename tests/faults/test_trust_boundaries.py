@@ -492,6 +492,20 @@ def test_a_config_that_never_ends_is_refused_after_one_mib(tmp_path, source):
     assert "larger than 1 MiB" in assert_one_line_error(r)
 
 
+@pytest.mark.parametrize("args, name", [
+    (("collect", "--policy", "rule", "--episodes", "8", "--num-envs", "100000000", "--dataset", "d",
+      "--store", "store"), "num_envs"),
+    (("fit-rnn", "--dataset", "d", "--batch-size", "1000000000", "--run-dir", "fit", "--store", "store"),
+     "batch_size"),
+    (("train-agent", "--safety", "none", "--ddqn.batch-size", "1000000000", "--run-dir", "run"),
+     "batch_size")])
+def test_numbers_that_size_memory_are_bounded_before_any_work(tmp_path, args, name):
+    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args, "--no-progress"], capture_output=True,
+                       text=True, timeout=300, cwd=tmp_path, preexec_fn=limited_memory())
+    assert name in assert_one_line_error(r)
+    assert not list(tmp_path.iterdir())
+
+
 def test_a_plugin_history_that_would_take_gigabytes_is_refused(plugins):
     r = subprocess.run([sys.executable, str(ROOT / "cli.py"), *TRAIN, "--safety", "both", "--predictor",
                         "plugs:Huge", "--run-dir", str(plugins / "run")], capture_output=True, text=True,

@@ -9,7 +9,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from safelane.core.checks import check_fields, check_object_spec, check_range, check_seeds
+from safelane.core.checks import (
+    MAX_BATCH,
+    MAX_NUM_ENVS,
+    check_fields,
+    check_object_spec,
+    check_range,
+    check_seeds,
+)
 from safelane.core.errors import ConfigError
 from safelane.datasets.ids import check_name
 from safelane.predictor.config import PredictorConfig
@@ -77,7 +84,7 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         check_name(self.dataset)
-        check_range("num_envs", self.num_envs, at_least=1)
+        check_range("num_envs", self.num_envs, at_least=1, at_most=MAX_NUM_ENVS)
         check_range("episodes", self.episodes, above=0)
         check_seeds("seed", self.seed, self.episodes)
         check_shard_size(self.episodes_per_shard)
@@ -118,7 +125,7 @@ class EvaluateConfig:
                               f"got {self.episodes}")
         if not self.traffic or min(self.traffic) < 0:
             raise ConfigError("traffic needs non-negative vehicle counts")
-        check_range("num_envs", self.num_envs, at_least=1)
+        check_range("num_envs", self.num_envs, at_least=1, at_most=MAX_NUM_ENVS)
         check_seeds("seed", self.seed, self.episodes)
 
 
@@ -202,7 +209,8 @@ class FitConfig:
 
     def __post_init__(self) -> None:
         PredictorConfig(*self.architecture(), self.history, self.horizon, modes=self.modes)
-        check_fields(self, ("max_epochs", "patience", "batch_size"), at_least=1)
+        check_fields(self, ("max_epochs", "patience"), at_least=1)
+        check_range("batch_size", self.batch_size, at_least=1, at_most=MAX_BATCH)
         check_range("lr", self.lr, above=0.0, at_most=1.0)
         check_seeds("seed", self.seed)
         if self.accelerator not in ACCELERATORS:
