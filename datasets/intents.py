@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import pyarrow.fs as pafs
 
-from safelane.core.errors import first_line
+from safelane.core.errors import SafelaneError, first_line
 from safelane.core.fileio import pid_alive
 
 from .errors import StoreError
@@ -145,7 +145,7 @@ def _renew_held() -> None:
         with _LOCK:
             for held in list(_INTENTS.values()):
                 if time.monotonic() - held.renewed >= RENEW_S / 2 and not _STOP.is_set():
-                    with contextlib.suppress(OSError, StoreError):
+                    with contextlib.suppress(OSError, SafelaneError):   # a slow store: next round
                         held.store._renew(held)
 
 
@@ -163,12 +163,16 @@ def _end_abandoned_publishes() -> None:
     intent left there goes stale after :data:`INTENT_TTL_S` anyway.
     """
     _STOP.set()
-    with _LOCK:
+    if not _LOCK.acquire(timeout=5.0):   # the renewer is inside a slow store call: leave the rest stale
+        return
+    try:
         for held in list(_INTENTS.values()):
             if os.path.isabs(held.path):
                 with contextlib.suppress(OSError):
                     os.unlink(held.path)
         _INTENTS.clear()
+    finally:
+        _LOCK.release()
 
 
 class PublishIntents:

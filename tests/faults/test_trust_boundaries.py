@@ -107,7 +107,7 @@ class WrongShape:
     def predict(self, states, actions):
         return np.zeros((len(states), 3, 20))
 
-class Module:                   # a safety module that flags nothing and writes into what it is handed
+class Module:                   # a safety module that flags nothing
     name, penalty = "mine", 0.0
     def pre_action(self, states, actions):
         return None
