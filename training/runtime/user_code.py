@@ -13,6 +13,7 @@ import importlib
 import inspect
 import os
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,7 @@ def guarded(who: str, function: Callable[..., Any], *args: Any, where: str = "",
     ``WHO failed[ WHERE]: …``; a ``KeyboardInterrupt`` stays an interrupt (exit 130).
     """
     try:
-        with contextlib.redirect_stdout(sys.stderr):
+        with _stdout_to_stderr():
             out = function(*(handed(a) for a in args))
             return out if convert is None else convert(out)
     except SystemExit as exc:
@@ -106,6 +107,31 @@ def guarded(who: str, function: Callable[..., Any], *args: Any, where: str = "",
     except Exception as exc:  # the user's code: reported in one line, not as our traceback
         raise UserCodeError(f"{who} failed{where}: {type(exc).__name__}: {first_line(exc)}") from exc
 
+
+
+_REDIRECT_LOCK = threading.Lock()
+_redirect: list = [0, None]
+"""Nesting depth of :func:`_stdout_to_stderr` across threads, and the stdout it saved."""
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """``sys.stdout`` pointed at stderr while any thread runs user code.
+
+    Nested and concurrent calls restore it once, when the last one ends (``contextlib.redirect_stdout``
+    in two threads at once can leave stdout pointed at stderr for good).
+    """
+    with _REDIRECT_LOCK:
+        if _redirect[0] == 0:
+            _redirect[1], sys.stdout = sys.stdout, sys.stderr
+        _redirect[0] += 1
+    try:
+        yield
+    finally:
+        with _REDIRECT_LOCK:
+            _redirect[0] -= 1
+            if _redirect[0] == 0:
+                sys.stdout = _redirect[1]
 
 
 def _array(dtype: Any = None) -> Callable[[Any], np.ndarray]:
