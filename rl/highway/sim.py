@@ -251,7 +251,7 @@ class HighwaySim:
         """An independent copy of the batch: stepping or writing into it leaves this one as it was.
 
         What a user's risk source is handed inside a rollout (the plug-in contract): every array the
-        simulator holds is copied (about 20 us for 64 environments), the configs are immutable.
+        simulator holds is copied (its cost: benchmarks/bench_trust.py), the configs are immutable.
         """
         clone = copy.copy(self)
         for name, value in vars(self).items():

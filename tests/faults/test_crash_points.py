@@ -176,9 +176,13 @@ def assert_same_weights(got: dict, want: dict) -> None:
 SIDECAR = "predictor.safetensors.sha256"
 
 
+# A fit's files are staged, then committed (core.commits): the points before the record (the staged
+# writes), the record itself, and each rename after it (the two-digest sidecar, the artifact, the sidecar
+# naming the new digest only).
 @pytest.mark.parametrize("point", ["fit:trained", "before-replace:report.json", "before-replace:config.json",
-                                   f"before-replace:{SIDECAR}:1", "before-replace:predictor.safetensors",
-                                   "after-replace:predictor.safetensors", f"before-replace:{SIDECAR}:2"])
+                                   "before-replace:predictor.safetensors", "after-replace:COMMIT.json",
+                                   "commit:report.json", f"commit:{SIDECAR}:1", "commit:predictor.safetensors",
+                                   f"commit:{SIDECAR}:2"])
 @pytest.mark.parametrize("existing", [False, True])
 def test_fit_rnn_always_leaves_a_loadable_artifact(fit_inputs, tmp_path, point, existing):
     fit, reference = fit_inputs
