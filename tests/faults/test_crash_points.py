@@ -181,8 +181,8 @@ SIDECAR = "predictor.safetensors.sha256"
 # naming the new digest only).
 @pytest.mark.parametrize("point", ["fit:trained", "before-replace:report.json", "before-replace:config.json",
                                    "before-replace:predictor.safetensors", "after-replace:COMMIT.json",
-                                   "commit:report.json", f"commit:{SIDECAR}:1", "commit:predictor.safetensors",
-                                   f"commit:{SIDECAR}:2"])
+                                   "commit:report.json", f"commit:{SIDECAR}:1",
+                                   "commit:predictor.safetensors", f"commit:{SIDECAR}:2"])
 @pytest.mark.parametrize("existing", [False, True])
 def test_fit_rnn_always_leaves_a_loadable_artifact(fit_inputs, tmp_path, point, existing):
     fit, reference = fit_inputs
