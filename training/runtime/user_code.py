@@ -108,7 +108,6 @@ def guarded(who: str, function: Callable[..., Any], *args: Any, where: str = "",
         raise UserCodeError(f"{who} failed{where}: {type(exc).__name__}: {first_line(exc)}") from exc
 
 
-
 _REDIRECT_LOCK = threading.Lock()
 _redirect: list = [0, None]
 """Nesting depth of :func:`_stdout_to_stderr` across threads, and the stdout it saved."""
