@@ -424,6 +424,8 @@ def test_gc_with_a_clock_two_hours_ahead_keeps_a_live_publish(tmp_path):
 
 
 def test_the_host_tag_tells_pid_namespaces_apart():
+    if shutil.which("unshare") is None:
+        pytest.skip("unshare is not installed")
     code = "from safelane.datasets.intents import HOST_TAG; print(HOST_TAG)"
     here = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     there = subprocess.run(["unshare", "--pid", "--fork", sys.executable, "-c", code], capture_output=True,
