@@ -125,11 +125,17 @@ class _Held:
     """What the file holds (an object store's renewal writes it again)."""
     renewed: float = field(default_factory=time.monotonic)
     """When it was last written or touched (monotonic seconds)."""
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    """Held while the file is written or removed: the renewer never writes an ended intent again."""
+    ended: bool = False
+    """Set by :meth:`PublishIntents.end_publish` (under ``lock``) once the file is removed."""
 
 
 _INTENTS: dict[tuple[str, str], _Held] = {}
 """(store location, dataset) -> this process's intent there: one per process, whichever store object
-wrote the files or commits the version. Guarded by :data:`_LOCK` (the renewer thread reads it)."""
+wrote the files or commits the version. The dict is guarded by :data:`_LOCK`, each file by its
+``_Held.lock``. The renewer holds only the latter while it writes, so a renewal that waits out an object
+store's deadline (a server gone away) never stalls a publish into another store."""
 _LOCK = threading.RLock()
 _STOP = threading.Event()
 _RENEWER: list[threading.Thread] = []
@@ -143,10 +149,23 @@ def _renew_held() -> None:
     """
     while not _STOP.wait(RENEW_S / 2):
         with _LOCK:
-            for held in list(_INTENTS.values()):
-                if time.monotonic() - held.renewed >= RENEW_S / 2 and not _STOP.is_set():
-                    with contextlib.suppress(OSError, SafelaneError):   # a slow store: next round
+            held_now = list(_INTENTS.values())
+        for held in held_now:
+            if time.monotonic() - held.renewed >= RENEW_S / 2 and not _STOP.is_set():
+                with held.lock, contextlib.suppress(OSError, SafelaneError):   # a slow store: next round
+                    if not held.ended:
                         held.store._renew(held)
+
+
+def _fresh_locks_in_child() -> None:
+    """After a fork, new locks: one held by a parent's thread at the fork would never be released here."""
+    global _LOCK
+    _LOCK = threading.RLock()
+    for held in _INTENTS.values():
+        held.lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_fresh_locks_in_child)
 
 
 def _start_renewer() -> None:
@@ -163,7 +182,7 @@ def _end_abandoned_publishes() -> None:
     intent left there goes stale after :data:`INTENT_TTL_S` anyway.
     """
     _STOP.set()
-    if not _LOCK.acquire(timeout=5.0):   # the renewer is inside a slow store call: leave the rest stale
+    if not _LOCK.acquire(timeout=5.0):   # a publish is inside a slow store call: leave the rest stale
         return
     try:
         for held in list(_INTENTS.values()):
@@ -186,10 +205,10 @@ class PublishIntents:
         with _LOCK:
             held = _INTENTS.get((self.location, name))
             if held is not None:
-                if time.monotonic() - held.renewed < RENEW_S / 2 and (not self.local or
-                                                                     os.path.exists(held.path)):
-                    return
-                self._renew(held)
+                with held.lock:
+                    if time.monotonic() - held.renewed >= RENEW_S / 2 or (self.local and
+                                                                         not os.path.exists(held.path)):
+                        self._renew(held)
                 return
             record = json.dumps({"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time()}).encode()
             held = _Held(f"{self._dir(name)}/{INTENT_DIR}/{owned_name('.json')}", self, record)
@@ -219,10 +238,11 @@ class PublishIntents:
         with _LOCK:
             self.begin_publish(name)
             held = _INTENTS[(self.location, name)]
-            held.record = json.dumps({"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time(),
-                                      "commit": ident, "content": content}).encode()
-            self._write_durably(held.path, held.record)
-            held.renewed = time.monotonic()
+            with held.lock:
+                held.record = json.dumps({"pid": os.getpid(), "host": HOST_TAG, "started_at": time.time(),
+                                          "commit": ident, "content": content}).encode()
+                self._write_durably(held.path, held.record)
+                held.renewed = time.monotonic()
 
     def recorded_commits(self, name: str) -> list[tuple[str, str, str]]:
         """``(intent path, version id, content key)`` of other intents in ``name`` that record a commit."""
@@ -264,9 +284,12 @@ class PublishIntents:
         process that publishes into one dataset from several threads at once must end it only after
         the last commit.
         """
-        with _LOCK:   # not while the renewer writes it again
+        with _LOCK:
             held = _INTENTS.pop((self.location, name), None)
-            if held is not None:
+            if held is None:
+                return
+            with held.lock:   # not while the renewer writes it again
+                held.ended = True
                 try:
                     self.remove(held.path)
                 except StoreError as exc:   # a stale intent is harmless: gc drops it once its writer is gone
