@@ -18,7 +18,7 @@ from safelane.core.errors import ConfigError
 from safelane.core.fileio import write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
-from safelane.training.runtime.agent_runs import NamedPolicy, load_agents
+from safelane.training.runtime.agent_runs import NamedPolicy, load_agent_runs
 from safelane.training.runtime.backend import (
     BackendConfig,
 )
@@ -45,6 +45,9 @@ class EvaluateOptions:
     drives the same episodes behind each and shields.md compares each with the first, paired by agent."""
     risk_horizon: int = 5
     """k of the predictive shields' risk sources (an artifact must predict this many steps)."""
+    post_hoc: bool = False
+    """The shields' thresholds were chosen after seeing results on these agents or episodes: shields.md
+    and shields.json mark them post-hoc (by default they are pre-specified: stated before the run)."""
 
     def __post_init__(self) -> None:
         from safelane.training.runtime.shield_specs import parse_shield
@@ -77,7 +80,7 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     """``safelane evaluate``: evaluate, write the report and the effective options."""
     from safelane.training.runtime.user_code import named_policy, write_policies
 
-    agents = [(p, run) for run in options.agent for p in load_agents(Path(run))]
+    agents = load_agent_runs(options.agent)
     policies = [p for p, _ in agents]
     chosen = named_policy(options.policy)
     if chosen is not None:
@@ -114,7 +117,8 @@ def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOpti
     if len(options.shield) >= 2:
         from safelane.training.reports.shields import write_comparison
 
-        write_comparison(rows, out, options.shield[0], options.evaluation.episodes)
+        write_comparison(rows, out, options.shield[0], options.evaluation.episodes,
+                         "post-hoc" if options.post_hoc else "pre-specified")
     write_text_atomic(out / OPTIONS_FILE, dump_config(options))
     return EvaluateResult(rows, str(out))
 

@@ -21,7 +21,7 @@ from safelane.core.fileio import write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.progress import progress_bar
 from safelane.core.rundirs import claim_run_dir
-from safelane.training.runtime.agent_runs import NamedPolicy, load_agents
+from safelane.training.runtime.agent_runs import NamedPolicy, load_agent_runs
 from safelane.training.runtime.backend import BackendConfig
 from safelane.training.stages.configs import EvaluateConfig
 
@@ -39,6 +39,9 @@ class ShieldReportOptions:
     threshold: tuple[float, ...] = (0.3,)
     """Risk thresholds τ in [0, 1]: every source is evaluated at each; the first is the headline curve's,
     the others trace each source's safety-speed front. Choose them before looking at these episodes."""
+    post_hoc: bool = False
+    """The thresholds were chosen after seeing results on these agents or episodes (a rerun at a τ that an
+    earlier report suggested): the report marks every τ and comparison post-hoc, none confirmatory."""
     base: str = "handcrafted"
     """The shield every other is compared with: handcrafted (the predictive shields stack on it) or
     none (they replace it)."""
@@ -89,7 +92,7 @@ def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportR
     if not options.source:
         raise ConfigError("source is required (risk sources: persistence, cv, idm, risk:PATH, "
                           "margin:PATH, oracle:N or module:attribute)")
-    agents = [p for run in options.agent for p in load_agents(Path(run))]
+    agents = [p for p, _ in load_agent_runs(options.agent)]
     from safelane.training.runtime.risk_sources import check_shields
 
     check_shields(options.shields, agents[0].highway, options.risk_horizon, agents[0].policy)
@@ -110,11 +113,11 @@ def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOpti
     rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
     open_loop = visited_scores(agents, options, session.progress)
-    lines = compare_shields(rows, options.base, open_loop)
+    lines = compare_shields(rows, options.base, open_loop, options.threshold[0])
     base_rows = list(pooled_by_agent(rows)[options.base].values())
     base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in base_rows[0]}
     write_shield_report(lines, out, options.base, base_values, len(agents), options.evaluation.episodes,
-                        options.threshold[0])
+                        options.threshold[0], "post-hoc" if options.post_hoc else "pre-specified")
 
 
 def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, progress: bool

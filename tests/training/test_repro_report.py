@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -57,7 +58,8 @@ def _rows_and_curves(seeds, rate, blocks=3, slow=()):
                 collisions = int(round(200 * rate[v] * (1 + 0.2 * s) * traffic / 15))
                 rows.append(row(f"{v}/seed{s}", traffic, 200, collisions, ret=-50.0 - s))
             for k in range(blocks):
-                ret = -160.0 + 40 * k + (30 if v == "both" else 0) + s - (100 if v in slow else 0)
+                lead = 30 + 3 * (s % 2) if v == "both" else 0     # both leads by 30-33 per block
+                ret = -160.0 + 40 * k + lead + s - (100 if v in slow else 0)
                 curves[v].append({"variant": v, "seed": s, "episode": 100 * (k + 1), "mean_return": ret,
                                   "collisions": 1})
     return rows, curves
@@ -87,12 +89,26 @@ def test_the_primary_endpoint_pairs_seeds_and_words_the_verdict_from_its_interva
     assert p["seeds_for_80_percent"] >= 2 and 0 < p["power_with_these_seeds"] <= 1
 
 
-def test_identical_variants_tie_on_every_endpoint():
+def test_identical_variants_are_undecided_on_every_endpoint_with_the_reason():
+    """Every seed of the two variants is the same, so their differences have no spread at all: no interval
+    can be made (a zero-width one would be a certain verdict), and the report says why."""
     rows, curves = _rows_and_curves(5, {"none": 0.05, "handcrafted": 0.05, "both": 0.05})
     claims = claims_of(rows, curves)
-    words = {c["endpoint"]: c["words"] for c in claims["primary"] + claims["secondary"]
-             if (c["a"], c["b"]) == ("handcrafted", "none")}
-    assert set(words.values()) == {"tie"} and len(words) == 1 + len(ep.SECONDARY)
+    found = [c for c in claims["primary"] + claims["secondary"]
+             if (c["a"], c["b"]) == ("handcrafted", "none")]
+    assert {c["words"] for c in found} == {"undecided"} and len(found) == 1 + len(ep.SECONDARY)
+    assert all("no spread" in c["reason"] for c in found)
+    assert claims["primary"][1]["holm_words"] == "undecided"
+
+
+def test_a_tie_where_the_seeds_scatter_around_no_difference():
+    rows, curves = _rows_and_curves(5, {"none": 0.05, "handcrafted": 0.05, "both": 0.05})
+    jitter = {0: 1, 1: -1, 2: 2, 3: -2, 4: 0}   # handcrafted's collisions move by a few per seed
+    rows = [r if not r.policy.startswith("handcrafted") else
+            replace(r, collisions=r.collisions + jitter[int(r.policy[-1])],
+                    collision_rate=(r.collisions + jitter[int(r.policy[-1])]) / r.episodes) for r in rows]
+    c = by_name(claims_of(rows, curves), "collision_rate", a="handcrafted", b="none")
+    assert c["words"] == "tie" and c["holm_words"] == "tie" and c["reason"] is None
 
 
 def test_secondary_endpoints_per_density_and_learning_speed():
@@ -103,12 +119,15 @@ def test_secondary_endpoints_per_density_and_learning_speed():
     assert by_name(claims, "learning_auc")["words"] == "faster"
     # both crosses -100 at episode 200 (-90 + s), handcrafted at 300 (-80 + s): fewer episodes = faster
     threshold = by_name(claims, "episodes_to_threshold")
-    assert (threshold["a_value"], threshold["b_value"], threshold["words"]) == (200.0, 300.0, "faster")
+    # every seed crosses exactly one block earlier: no spread between seeds, so no interval and no verdict
+    assert (threshold["a_value"], threshold["b_value"], threshold["words"]) == (200.0, 300.0, "undecided")
+    assert "no spread" in threshold["reason"]
     # none never reaches -100 within 300 episodes: it counts 300 + one block
     late = by_name(claims, "episodes_to_threshold", "handcrafted", "none")
-    assert late["b_value"] == 400.0 and late["words"] == "faster"
+    assert late["b_value"] == 400.0 and late["words"] == "undecided"
+    assert ep._word(ep.SECONDARY[1], "lower") == "faster"   # fewer episodes to the threshold, with spread
     assert by_name(claims, "final_return")["words"] == "higher"
-    assert by_name(claims, "eval_return")["words"] == "tie"   # the rows give every variant one return
+    assert by_name(claims, "eval_return")["words"] == "undecided"   # every variant one return: no spread
 
 
 def test_one_seed_gives_no_verdict_and_a_missing_cell_is_refused():

@@ -80,6 +80,62 @@ def test_evaluate_compares_named_shields_paired_by_agent(agents, tmp_path):
     assert report["base"] == "handcrafted" and {ln["shield"] for ln in report["shields"]} == {
         "handcrafted+cv@0.3", "none"}
     assert (out / "shields.md").is_file() and (out / "fronts.png").is_file()
+    assert report["threshold_provenance"] == "pre-specified"
+    assert "**pre-specified** (stated before this run)" in (out / "shields.md").read_text()
+
+
+def test_a_shield_reports_intervals_are_recomputed_from_its_json_alone(agents, tmp_path):
+    """shields.json keeps every comparison's per-agent values: recompute() gives the printed interval."""
+    from safelane.training.reports.seed_stats import recompute
+
+    out = tmp_path / "eval"
+    r = run_cli("evaluate", "--agent", agents, "--shield", "handcrafted", "--shield", "none",
+                "--shield", "handcrafted+cv@0.3", "--episodes", "10", "--out", out, "--no-progress",
+                "--post-hoc")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((out / "shields.json").read_text())
+    assert report["threshold_provenance"] == "post-hoc" and "conditional on the evaluation episodes" in \
+        report["intervals"]["conditioning"]
+    markdown = (out / "shields.md").read_text()
+    assert "**post-hoc**" in markdown and "no verdict here is confirmatory" in markdown
+    for line in report["shields"]:
+        assert line["agents"] == ["handcrafted/seed0", "handcrafted/seed1"]
+        assert line["family"] == "confirmatory"
+        for endpoint, stored in line["differences"].items():
+            again = recompute(stored)
+            assert again.verdict == stored["verdict"] and len(stored["a"]) == 2, endpoint
+            if stored["verdict"] != "undecided":
+                assert list(again.ci95) == pytest.approx(stored["ci95"], rel=1e-12), endpoint
+            assert line["holm_verdicts"][endpoint] in ("tie", "undecided", stored["verdict"])
+
+
+def test_two_runs_of_one_variant_are_four_agents_not_two(agents, tmp_path):
+    """Agents were named VARIANT/seedN, so two runs' seed 0 were averaged as one "seed"."""
+    import shutil
+
+    twin = tmp_path / "twin"
+    shutil.copytree(agents, twin)
+    out = tmp_path / "eval"
+    r = run_cli("evaluate", "--agent", agents, "--agent", twin, "--shield", "handcrafted", "--shield", "none",
+                "--episodes", "5", "--out", out, "--no-progress", "--json")
+    assert r.returncode == 0, r.stderr
+    names = {row["policy"].split(" [")[0] for row in json.loads(r.stdout)}
+    assert names == {f"{run}/handcrafted/seed{i}" for run in (agents, twin) for i in (0, 1)}
+    report = json.loads((out / "shields.json").read_text())
+    assert report["agents"] == 4 and report["shields"][0]["differences"]["collision_rate"]["seeds"] == 4
+    again = run_cli("evaluate", "--agent", agents, "--agent", f"{agents}/", "--episodes", "5",
+                    "--out", tmp_path / "again", "--no-progress")
+    assert again.returncode == 2 and "given twice" in again.stderr
+
+
+def test_agents_of_one_name_twice_are_refused_by_the_report():
+    from safelane.training.reports.shields import pooled_by_agent
+
+    from .test_pareto import evaluation_row
+
+    rows = [evaluation_row(policy="a/seed0 [none]", traffic=5) for _ in range(2)]
+    with pytest.raises(ValueError, match="appears twice"):
+        pooled_by_agent(rows)
 
 
 def test_simulate_and_record_drive_behind_a_predictive_shield(tmp_path):

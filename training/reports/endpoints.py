@@ -1,6 +1,6 @@
 """The endpoints of ``reproduce``, fixed before any run (see docs/reproduce.md), and their verdicts.
 
-Every comparison is paired by seed and decided by a seed-level bootstrap interval
+Every comparison is paired by seed and decided by the paired t-interval of the per-seed differences
 (:func:`safelane.training.reports.seed_stats.paired_effect`); the verdict words come from that interval only.
 """
 
@@ -13,11 +13,13 @@ import numpy as np
 
 from safelane.training.reports.seed_stats import (
     episodes_to_threshold,
+    holm,
     normalized_auc,
     paired_effect,
     paired_sd,
     pooled,
     power,
+    recompute,
     seeds_for_power,
 )
 from safelane.training.runtime.records import EvaluationRow
@@ -31,7 +33,12 @@ RETURN_THRESHOLD = -100.0
 AUC_LOW, AUC_HIGH = -200.0, 0.0
 """Fixed returns the learning-curve area is normalized by (about untrained, best possible)."""
 DETECT_REDUCTION = 0.2
-"""The relative reduction of the collision rate the power is computed for."""
+"""The relative reduction of the collision rate the power is computed for (pre-specified, with the
+endpoints, before any run; not the observed effect)."""
+PRIMARY_FAMILY = "primary: the collision rate of both comparisons (Holm-adjusted, family-wise 5 %)"
+"""What the Holm-adjusted verdicts cover; every other comparison is exploratory (unadjusted)."""
+EXPLORATORY = "exploratory: unadjusted for the number of comparisons"
+"""The family of the secondary comparisons."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +122,9 @@ def endpoint_claims(seeds: list[int], densities: list[int], tables: dict[str, di
         return out
     for a, b in PAIRS:
         out["primary"].append(_compare(COLLISIONS, tables, a, b, "pooled over densities"))
+    adjusted = holm([recompute(c) for c in out["primary"]])
+    for c, word in zip(out["primary"], adjusted, strict=True):
+        c.update(family=PRIMARY_FAMILY, holm_verdict=word, holm_words=_word(COLLISIONS, word))
     for k, d in enumerate(densities):
         out["secondary"].append(_compare(AT_DENSITY, tables, "both", "handcrafted", f"{d} vehicles", k))
     for endpoint in SECONDARY:
@@ -130,10 +140,13 @@ def _compare(endpoint: Endpoint, tables: dict, a: str, b: str, stratum: str, col
     if column is not None:
         va, vb = va[:, column:column + 1], vb[:, column:column + 1]
     e = paired_effect(va, vb)
-    words = {"lower": endpoint.lower, "higher": endpoint.higher, "tie": "tie"}
     return {"endpoint": endpoint.name, "label": endpoint.label, "a": a, "b": b, "stratum": stratum,
             "a_value": float(pooled(va)), "b_value": float(pooled(vb)), **asdict(e),
-            "words": words[e.verdict]}
+            "words": _word(endpoint, e.verdict), "family": EXPLORATORY}
+
+
+def _word(endpoint: Endpoint, verdict: str) -> str:
+    return {"lower": endpoint.lower, "higher": endpoint.higher}.get(verdict, verdict)
 
 
 def _power(both: np.ndarray, handcrafted: np.ndarray) -> dict[str, Any]:

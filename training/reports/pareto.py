@@ -8,7 +8,7 @@ interval:
 
 - a family of several seeds is a sample of agents: its intervals are over seeds
   (:func:`safelane.training.reports.seed_stats.mean_interval` of each seed's value pooled over the
-  densities: a t-interval below 20 seeds, a seed bootstrap from there on);
+  densities: a t-interval at every number of seeds);
 - a single policy (the scripted rule, or one seed) has only its episodes: Wilson intervals for rates,
   the episode-level intervals of ``evaluate`` for speed and return (pooled: their half-widths combined
   as independent).
@@ -34,7 +34,7 @@ import numpy as np
 from safelane.core.definitions import COLLISION_CAUSES
 from safelane.core.fileio import write_text_atomic
 from safelane.rl.agent.evaluation import wilson_interval
-from safelane.training.reports.seed_stats import N_BOOTSTRAP, mean_interval
+from safelane.training.reports.seed_stats import mean_interval
 from safelane.training.runtime.records import EvaluationRow
 
 METRICS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return")
@@ -104,8 +104,7 @@ def _interval(values: np.ndarray, rows: list[EvaluationRow], metric: str) -> tup
     """The 95 % interval of the mean of ``values`` ``(seeds, densities)`` (see the module docstring)."""
     if values.shape[0] > 1:  # seeds: each agent's value pooled over the densities
         rate = metric in ("collision_rate", "responsible_rate")
-        lo, hi = mean_interval(values.mean(axis=1, keepdims=True), n_boot=N_BOOTSTRAP,
-                               bounds=(0.0, 1.0) if rate else None)
+        lo, hi = mean_interval(values.mean(axis=1, keepdims=True), bounds=(0.0, 1.0) if rate else None)
         return (float(lo[0]), float(hi[0]))
     if metric in ("collision_rate", "responsible_rate"):
         count = "collisions" if metric == "collision_rate" else "responsible_collisions"
@@ -201,7 +200,7 @@ def markdown(result: dict) -> str:
     """``pareto.md``: the table (pooled first, then per density), the causes and the goals in words."""
     lines = ["# Safety vs speed: the Pareto front", "",
              "Collision rates (all, and those the ego was responsible for by RSS), mean speed and return "
-             "with 95 % intervals: over seeds (a t-interval below 20 seeds, else a seed bootstrap) for a "
+             "with 95 % intervals: over seeds (a t-interval of the per-seed values) for a "
              "family of several seeds, "
              "over episodes for a single policy. `front`: not dominated in (collision rate, speed) / "
              "(collision rate, return) by point estimates.", ""]
@@ -283,7 +282,7 @@ def pareto_figure(points: list[Point], fronts: dict, path: Path) -> None:
                             color=colors[f], alpha=0.6, xytext=(2, 2), textcoords="offset points")
             x, y = pooled.values["collision_rate"], pooled.values[objective]
             (xlo, xhi), (ylo, yhi) = pooled.intervals["collision_rate"], pooled.intervals[objective]
-            # a bootstrap bound can sit a rounding error past the estimate (identical resamples)
+            # a clipped bound (a rate's t-interval stops at 0) can sit past the estimate: no negative bar
             ax.errorbar([x], [y], xerr=[[max(x - xlo, 0)], [max(xhi - x, 0)]],
                         yerr=[[max(y - ylo, 0)], [max(yhi - y, 0)]], fmt="o",
                         color=colors[f], capsize=3, label=f)

@@ -30,12 +30,12 @@ from safelane.training.reports import endpoints as ep
 from safelane.training.reports.pareto import result_lines
 from safelane.training.reports.plots import collision_figure, seed_curves
 from safelane.training.reports.seed_stats import (
-    BOOTSTRAP_MIN_SEEDS,
+    CONDITIONING,
     CONFIDENCE,
-    N_BOOTSTRAP,
+    RELATIVE_METHOD,
     iqm,
     mean_interval,
-    stratified_interval,
+    seed_interval,
     t_critical,
 )
 from safelane.training.runtime.agent_runs import read_metrics
@@ -148,13 +148,10 @@ def _seeds(n: int) -> str:
 
 
 def _interval_text(seeds: int) -> str:
-    """How the verdicts' intervals are made at this many seeds (as ``seed_stats.paired_effect`` does)."""
-    if seeds < BOOTSTRAP_MIN_SEEDS:
-        return (f"{CONFIDENCE:.0%} paired t-interval of the per-seed differences (densities averaged per "
-                f"seed; below {BOOTSTRAP_MIN_SEEDS} seeds a percentile bootstrap has too few distinct "
-                "resamples and undercovers)")
-    return (f"{CONFIDENCE:.0%} percentile, paired seed bootstrap stratified over densities, "
-            f"{N_BOOTSTRAP} replicates")
+    """How the verdicts' intervals are made (as ``seed_stats.paired_effect`` does, at every n)."""
+    return (f"{CONFIDENCE:.0%} paired t-interval of the per-seed differences (each seed's densities "
+            f"averaged first, so its correlation across densities stays whole); relative changes by the "
+            f"{RELATIVE_METHOD} interval of the ratio of the means; {CONDITIONING}")
 
 
 def _protocol(block: int, seeds: int) -> dict[str, Any]:
@@ -182,8 +179,9 @@ def _per_density(pooled_rows: list[dict], tables: dict, densities: list[int], n_
 def _aggregate(tables: dict, pooled_rows: list[dict], n_seeds: int) -> list[dict]:
     """Per policy, the collision rate over all densities by three estimators, each with its interval.
 
-    ``mean`` and ``iqm`` (rliable's interquartile mean over seed x density values) come with stratified
-    seed-bootstrap intervals (None with one seed); ``pooled`` is collisions / episodes with the Wilson
+    ``mean`` comes with the t-interval of the per-seed means and ``iqm`` (rliable's interquartile mean
+    over seed x density values) with a whole-seed bootstrap interval (None with one seed); ``pooled`` is
+    collisions / episodes with the Wilson
     interval, which treats every episode as independent (the only interval the scripted rule has).
     """
     out = []
@@ -198,8 +196,9 @@ def _aggregate(tables: dict, pooled_rows: list[dict], n_seeds: int) -> list[dict
             rates = tables[policy]["collision_rate"]
             many = n_seeds > 1
             row.update(mean=float(rates.mean()), iqm=iqm(rates),
-                       mean_ci95=list(stratified_interval(rates, np.mean)) if many else None,
-                       iqm_ci95=list(stratified_interval(rates, iqm)) if many else None)
+                       mean_ci95=[float(x[0]) for x in mean_interval(rates.mean(axis=1)[:, None])]
+                       if many else None,
+                       iqm_ci95=list(seed_interval(rates, iqm)) if many else None)
         out.append(row)
     return out
 
@@ -310,29 +309,36 @@ def _few_seeds_line(n: int) -> list[str]:
 
 
 def _effect_cells(c: dict[str, Any]) -> tuple[str, str]:
+    """The relative change and the difference, each with its interval (``undecided: why`` when none)."""
+    if c["verdict"] == "undecided":
+        return "—", f"undecided: {c['reason']}"
     lo, hi = c["ci95"]
-    rel = f"{c['estimate']:+.1%} [{lo:+.1%}, {hi:+.1%}]" \
-        if math.isfinite(c["estimate"]) and c["b_value"] > 0 else "—"
+    bounds = f"[{lo:+.1%}, {hi:+.1%}]" if math.isfinite(lo) and math.isfinite(hi) else \
+        "[unbounded: the base's interval holds 0]"
+    rel = f"{c['estimate']:+.1%} {bounds}" if math.isfinite(c["estimate"]) else "—"
     dlo, dhi = c["difference_ci95"]
     return rel, f"{c['difference']:+.4g} [{dlo:+.4g}, {dhi:+.4g}]"
 
 
 def _comparisons_markdown(claims: dict[str, Any]) -> list[str]:
     lines = ["", "## Primary: collisions after training (pooled over densities)", "",
-             "| comparison | a | b | relative change [95 % CI] | difference [95 % CI] | verdict |",
-             "|---|---:|---:|---|---|---|"]
+             f"Family: {ep.PRIMARY_FAMILY}; the unadjusted verdict beside. Every other comparison below is "
+             f"{ep.EXPLORATORY}. Intervals are {CONDITIONING}.", "",
+             "| comparison | a | b | relative change [95 % CI] | difference [95 % CI] | verdict (Holm) "
+             "| unadjusted |", "|---|---:|---:|---|---|---|---|"]
     for c in claims["primary"]:
         rel, diff = _effect_cells(c)
         lines.append(f"| {c['a']} vs {c['b']} | {c['a_value']:.4f} | {c['b_value']:.4f} | {rel} | {diff} "
-                     f"| **{c['words']}** |")
+                     f"| **{c['holm_words']}** | {c['words']} |")
     p = claims["power"]
     if p["seeds_for_80_percent"]:
         lines += ["", f"Power: the per-seed difference `both − handcrafted` scatters by {p['paired_sd']:.4f}"
-                  f" over seeds; to detect a {p['relative_reduction']:.0%} lower rate than handcrafted's "
+                  f" over seeds; to detect a pre-specified {p['relative_reduction']:.0%} lower rate than "
+                  f"handcrafted's "
                   f"{p['baseline']:.4f} (a difference of {p['relative_reduction'] * p['baseline']:.4f}) "
                   f"these {len(claims['seeds'])} seeds give **{p['power_with_these_seeds']:.0%}** power; "
                   f"80 % needs **{p['seeds_for_80_percent']}** seeds (`--seeds N`)."]
-    lines += ["", "## Secondary endpoints", "",
+    lines += ["", "## Secondary endpoints (exploratory)", "",
               "| endpoint | comparison | stratum | a | b | relative change [95 % CI] | difference [95 % CI] "
               "| verdict |", "|---|---|---|---:|---:|---|---|---|"]
     for c in claims["secondary"]:

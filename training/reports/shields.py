@@ -6,7 +6,11 @@ training variance between agents cancels. Each endpoint (all collisions, those t
 for by RSS, speed, return, overrides) is pooled over the densities per agent (the mean of the
 per-density values), and its difference from the base shield is summarized over agents with the
 paired t-interval of :func:`~safelane.training.reports.seed_stats.paired_t`; a verdict is "lower" or
-"higher" only when that interval excludes 0, "tie" otherwise.
+"higher" only when that interval excludes 0, "tie" otherwise, "undecided" (with the reason) where no
+interval can be made. Relative changes use the paired Fieller interval. The intervals hold conditional on
+the evaluation episodes (every agent drives the same ones). ``shields.json`` keeps each comparison's
+per-agent values (``a``, ``b``, in the order of ``agents``), so :func:`~.seed_stats.recompute` makes any
+interval again from the file alone.
 
 Open loop, each source's AUPRC and Brier score of "violation within k" are computed per agent on the
 states the base shield's evaluation visits (:mod:`safelane.rl.agent.risk_scoring`) and summarized over
@@ -20,19 +24,26 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from safelane.core.fileio import write_text_atomic
-from safelane.training.reports.seed_stats import PairedDifference, paired_t
+from safelane.training.reports.seed_stats import CONDITIONING, PairedDifference, holm, paired_t
 from safelane.training.runtime.records import EvaluationRow
 
 ENDPOINTS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return", "overrides_per_episode")
 """Closed-loop endpoints of every shield, pooled over densities per agent."""
 PER_1000 = 1000.0
 """Collisions are quoted per this many episodes."""
+FAMILIES = {"safety": ("collision_rate", "responsible_rate"),
+            "cost": ("mean_speed_mps", "mean_return", "overrides_per_episode")}
+"""The report's families: each endpoint group over every shield at the headline τ (every shield when no τ
+is the headline), Holm-adjusted within it. Every other line (the other τ's fronts) is exploratory."""
+PROVENANCE = ("pre-specified", "post-hoc")
+"""``pre-specified``: the τ's were stated before this run (the command line is the record);
+``post-hoc``: chosen after seeing results of these agents or episodes (``--post-hoc``)."""
 
 
 def split_name(policy: str) -> tuple[str, str]:
@@ -48,6 +59,10 @@ def pooled_by_agent(rows: list[EvaluationRow]) -> dict[str, dict[str, dict[str, 
         acc[split_name(r.policy)[::-1]].append(r)
     out: dict[str, dict[str, dict[str, float]]] = defaultdict(dict)
     for (shield, agent), rs in acc.items():
+        traffic = [r.traffic for r in rs]
+        if len(set(traffic)) != len(traffic):
+            raise ValueError(f"agent {agent!r} appears twice behind {shield or 'its own shield'} (two runs "
+                             "with agents of one name?): each agent must be named once")
         out[shield][agent] = {e: float(np.mean([getattr(r, e) for r in rs])) for e in ENDPOINTS}
     return dict(out)
 
@@ -70,6 +85,11 @@ class ShieldLine:
     """AUPRC and Brier over agents (as differences from 0: their mean and t-interval)."""
     oracle_share: float | None = None
     """Collisions avoided as a share of the best oracle's at the same τ."""
+    agents: tuple[str, ...] = ()
+    """The agents, in the order of every comparison's per-agent values."""
+    adjusted: dict[str, str] = field(default_factory=dict)
+    """Holm-adjusted verdict of each endpoint, for a line in a family (:data:`FAMILIES`); empty for an
+    exploratory line."""
 
     @property
     def avoided_per_1000(self) -> PairedDifference:
@@ -77,7 +97,9 @@ class ShieldLine:
         d = self.differences["collision_rate"]
         lo, hi = d.ci95
         return PairedDifference(-d.mean * PER_1000, (-hi * PER_1000, -lo * PER_1000), d.base * PER_1000,
-                                d.seeds, {"lower": "higher", "higher": "lower"}.get(d.verdict, d.verdict))
+                                d.seeds, {"lower": "higher", "higher": "lower"}.get(d.verdict, d.verdict),
+                                d.reason, tuple(x * PER_1000 for x in d.b_values),
+                                tuple(x * PER_1000 for x in d.a_values))
 
     def to_dict(self) -> dict:
         """JSON form."""
@@ -85,17 +107,20 @@ class ShieldLine:
                 "values": self.values,
                 "differences": {k: v.to_dict() for k, v in self.differences.items()},
                 "open_loop": {k: v.to_dict() for k, v in self.open_loop.items()},
-                "avoided_per_1000": self.avoided_per_1000.to_dict(), "oracle_share": self.oracle_share}
+                "avoided_per_1000": self.avoided_per_1000.to_dict(), "oracle_share": self.oracle_share,
+                "agents": list(self.agents), "family": "confirmatory" if self.adjusted else "exploratory",
+                "holm_verdicts": self.adjusted}
 
 
-def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, dict[str, dict[str, float]]]
-                    ) -> list[ShieldLine]:
+def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, dict[str, dict[str, float]]],
+                    headline: float | None = None) -> list[ShieldLine]:
     """Every shield of ``rows`` but ``base`` against ``base``, paired by agent.
 
     Args:
         rows: evaluation rows named ``AGENT [SHIELD]``.
         base: the base shield's spec.
         open_loop: ``{source: {agent: {"auprc": …, "brier": …}}}`` on the base shield's visited states.
+        headline: the headline τ: its lines form the Holm families (:data:`FAMILIES`); None: every line.
     """
     from safelane.training.runtime.shield_specs import parse_shield
 
@@ -112,8 +137,19 @@ def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, d
         scores = open_loop.get(spec.source or "", {})
         ol = {m: paired_t(np.array([scores[a][m] for a in agents]), np.zeros(len(agents)))
               for m in ("auprc", "brier") if scores and all(a in scores for a in agents)}
-        lines.append(ShieldLine(shield, spec.source, spec.threshold, values, diffs, ol))
-    return _with_oracle_share(lines)
+        lines.append(ShieldLine(shield, spec.source, spec.threshold, values, diffs, ol, agents=tuple(agents)))
+    return _with_holm(_with_oracle_share(lines), headline)
+
+
+def _with_holm(lines: list[ShieldLine], headline: float | None) -> list[ShieldLine]:
+    """Each family's Holm-adjusted verdicts on its lines (those at the headline τ, or all)."""
+    members = [i for i, ln in enumerate(lines) if headline is None or ln.threshold == headline]
+    adjusted: dict[int, dict[str, str]] = {i: {} for i in members}
+    for endpoints in FAMILIES.values():
+        cells = [(i, e) for i in members for e in endpoints]
+        for (i, e), word in zip(cells, holm([lines[i].differences[e] for i, e in cells]), strict=True):
+            adjusted[i][e] = word
+    return [replace(ln, adjusted=adjusted[i]) if i in adjusted else ln for i, ln in enumerate(lines)]
 
 
 def _oracle_samples(source: str | None) -> int | None:
@@ -133,26 +169,38 @@ def _with_oracle_share(lines: list[ShieldLine]) -> list[ShieldLine]:
         oracle = best.get(line.threshold)
         gain = oracle.avoided_per_1000.mean if oracle is not None else math.nan
         share = line.avoided_per_1000.mean / gain if oracle is not None and gain > 0 else None
-        out.append(ShieldLine(line.shield, line.source, line.threshold, line.values, line.differences,
-                              line.open_loop, share))
+        out.append(replace(line, oracle_share=share))
     return out
 
 
 def _interval(d: PairedDifference, digits: int = 1, scale: float = 1.0) -> str:
+    if d.verdict == "undecided":
+        return f"undecided: {d.reason}"
     mean, lo, hi = (x * scale + 0.0 for x in (d.mean, *d.ci95))  # + 0.0: no "-0.0"
     return f"{mean:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
 
 
 def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], agents: int, episodes: int,
-             headline: float | None) -> str:
+             headline: float | None, provenance: str = "pre-specified") -> str:
     """The report: the headline τ's table (sorted by AUPRC), then every line (the τ fronts)."""
+    where = f"the shields at τ = {headline:g}" if headline is not None else "every shield"
+    taus = sorted({ln.threshold for ln in lines if ln.threshold is not None})
+    families = (f"Families: {where} on collisions (all and ego-responsible), and on cost (speed, return, "
+                "overrides), each Holm-adjusted (family-wise 5 %; `Holm:` beside the unadjusted verdict); "
+                "every other line is exploratory (unadjusted). ")
+    if taus:
+        families += (f"Thresholds τ = {', '.join(f'{t:g}' for t in taus)}: **{provenance}**" +
+                     (" (stated before this run)." if provenance == "pre-specified" else
+                      " (chosen after seeing results of these agents or episodes): no verdict here is "
+                      "confirmatory."))
     head = ["# What each risk source buys behind the shield\n",
             f"{agents} agents, {episodes} evaluation episodes each per shield (the same episodes for "
             f"every shield), against `{base}`: collisions {base_values['collision_rate'] * PER_1000:.1f} per "
             f"1,000 episodes (ego-responsible {base_values['responsible_rate'] * PER_1000:.1f}), speed "
             f"{base_values['mean_speed_mps']:.2f} m/s. Differences are paired by agent, mean [95 % "
-            "t-interval over agents]; `lower`/`higher` only where the interval excludes 0. AUPRC and Brier "
-            "of \"violation (rule or collision) within k\" on the base shield's visited states.\n"]
+            "t-interval over agents]; `lower`/`higher` only where the interval excludes 0, `undecided` "
+            "where no interval can be made. AUPRC and Brier of \"violation (rule or collision) within k\" "
+            f"on the base shield's visited states. Every interval is {CONDITIONING}.\n", families + "\n"]
     table = ["| shield | AUPRC | Brier | collisions avoided /1000 ep | Δ collisions | Δ ego-responsible "
              "| speed | overrides/ep | Δ return | share of oracle's gain |",
              "|---|---|---:|---|---|---|---:|---:|---|---:|"]
@@ -163,10 +211,14 @@ def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], 
         brier = f"{line.open_loop['brier'].mean:.4f}" if "brier" in line.open_loop else "-"
         speed = line.values["mean_speed_mps"] / base_values["mean_speed_mps"]
         share = f"{round(line.oracle_share, 2) + 0.0:.2f}" if line.oracle_share is not None else "-"
+        holm_of = {e: f" (Holm: {w})" for e, w in line.adjusted.items()}
         return (f"| `{line.shield}` | {auprc} | {brier} | {_interval(line.avoided_per_1000)} "
-                f"({line.avoided_per_1000.verdict}) | {_relative(d['collision_rate'])} "
-                f"| {_relative(d['responsible_rate'])} | {speed:.1%} | "
-                f"{line.values['overrides_per_episode']:.2f} | {_interval(d['mean_return'])} | {share} |")
+                f"({line.avoided_per_1000.verdict}) | {_relative(d['collision_rate'])}"
+                f"{holm_of.get('collision_rate', '')} | {_relative(d['responsible_rate'])}"
+                f"{holm_of.get('responsible_rate', '')} | {speed:.1%}{holm_of.get('mean_speed_mps', '')} | "
+                f"{line.values['overrides_per_episode']:.2f}{holm_of.get('overrides_per_episode', '')} | "
+                f"{_interval(d['mean_return'])} {d['mean_return'].verdict}{holm_of.get('mean_return', '')} "
+                f"| {share} |")
 
     order = sorted(lines, key=lambda ln: ln.open_loop["auprc"].mean if "auprc" in ln.open_loop else -1.0)
     out = head
@@ -174,8 +226,9 @@ def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], 
         out += [f"## τ = {headline:g}\n", *table, *[row(ln) for ln in order if ln.threshold == headline], ""]
     out += ["## Every shield (the τ fronts)\n", *table,
             *[row(ln) for ln in sorted(lines, key=lambda ln: (ln.source or "", ln.threshold or 0.0))], ""]
-    out += ["`Δ collisions` and `Δ ego-responsible`: relative to the base shield, the interval divided by "
-            "its mean. `speed`: the shield's mean speed as a share of the base's. `share of oracle's gain`: "
+    out += ["`Δ collisions` and `Δ ego-responsible`: relative to the base shield, with the paired Fieller "
+            "interval of the ratio of the means (`unbounded` where the base's own interval holds 0). "
+            "`speed`: the shield's mean speed as a share of the base's. `share of oracle's gain`: "
             "collisions avoided over those the oracle with the most samples avoids at the same τ.", ""]
     return "\n".join(out)
 
@@ -183,22 +236,33 @@ def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], 
 def _level(d: PairedDifference) -> str:
     """A mean over agents and its t-interval, unsigned (an AUPRC)."""
     lo, hi = d.ci95
-    return f"{d.mean:.3f} [{lo:.3f}, {hi:.3f}]" if math.isfinite(d.mean) else "undefined (no violations)"
+    if not math.isfinite(d.mean):
+        return "undefined (no violations)"
+    return f"{d.mean:.3f} [{lo:.3f}, {hi:.3f}]" if math.isfinite(lo) else f"{d.mean:.3f} (no interval)"
 
 
 def _relative(d: PairedDifference) -> str:
     lo, hi = d.relative_ci95
-    if math.isnan(d.relative):
-        return "-"
-    return f"{d.relative:+.0%} [{lo:+.0%}, {hi:+.0%}] {d.verdict}"
+    if d.verdict == "undecided" or math.isnan(d.relative):
+        return "-" if d.verdict != "undecided" else "undecided"
+    bounds = f"[{lo:+.0%}, {hi:+.0%}]" if math.isfinite(lo) and math.isfinite(hi) else "[unbounded]"
+    return f"{d.relative:+.0%} {bounds} {d.verdict}"
 
 
 def write_shield_report(lines: list[ShieldLine], out: Path, base: str, base_values: dict[str, float],
-                        agents: int, episodes: int, headline: float | None) -> None:
+                        agents: int, episodes: int, headline: float | None, provenance: str = "pre-specified"
+                        ) -> None:
     """shields.md, shields.json, curve.png and fronts.png in ``out``."""
-    write_text_atomic(out / "shields.md", markdown(lines, base, base_values, agents, episodes, headline))
+    if provenance not in PROVENANCE:
+        raise ValueError(f"provenance must be one of {PROVENANCE}, got {provenance!r}")
+    write_text_atomic(out / "shields.md", markdown(lines, base, base_values, agents, episodes, headline,
+                                                   provenance))
     report = {"base": base, "base_values": base_values, "agents": agents, "episodes": episodes,
-              "headline_threshold": headline, "shields": [ln.to_dict() for ln in lines]}
+              "headline_threshold": headline, "threshold_provenance": provenance,
+              "intervals": {"difference": "paired t over agents", "relative": "paired Fieller",
+                            "conditioning": CONDITIONING,
+                            "families": {k: list(v) for k, v in FAMILIES.items()}},
+              "shields": [ln.to_dict() for ln in lines]}
     write_text_atomic(out / "shields.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
     from safelane.training.reports.plots import shield_curve, shield_fronts
 
@@ -221,9 +285,10 @@ def _json_safe(value):
     return value
 
 
-def write_comparison(rows: list[EvaluationRow], out: Path, base: str, episodes: int) -> None:
+def write_comparison(rows: list[EvaluationRow], out: Path, base: str, episodes: int,
+                     provenance: str = "pre-specified") -> None:
     """``evaluate --shield A --shield B …``: every shield against the first (no open-loop scores)."""
     lines = compare_shields(rows, base, {})
     base_rows = list(pooled_by_agent(rows)[base].values())
     base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in ENDPOINTS}
-    write_shield_report(lines, out, base, base_values, len(base_rows), episodes, None)
+    write_shield_report(lines, out, base, base_values, len(base_rows), episodes, None, provenance)

@@ -393,6 +393,27 @@ def load_agents(run_dir: Path) -> list[NamedPolicy]:
                         spec.variant in SHIELDED_VARIANTS, cfg.highway) for i, spec in enumerate(cfg.specs())]
 
 
+def load_agent_runs(runs: list[str] | list[Path]) -> list[tuple[NamedPolicy, str]]:
+    """The agents of several train-agent runs with their run, each named once.
+
+    Agents of one run are ``VARIANT/seedN``; compared across runs they are ``RUN/VARIANT/seedN`` (the run
+    directory as given), so two runs of one variant are four agents, never two averaged "seeds".
+
+    Raises:
+        ConfigError: a run given twice, or one that is not a train-agent run.
+    """
+    seen: dict[Path, str] = {}
+    for run in runs:
+        resolved = Path(run).resolve()
+        if resolved in seen:
+            raise ConfigError(f"agent run {run} is given twice (also as {seen[resolved]})")
+        seen[resolved] = str(run)
+    loaded = [(str(run).rstrip("/") or "/", load_agents(Path(run))) for run in runs]
+    if len(loaded) == 1:
+        return [(p, run) for run, agents in loaded for p in agents]
+    return [(replace(p, name=f"{run}/{p.name}"), run) for run, agents in loaded for p in agents]
+
+
 class Agent:
     """A trained agent of a run directory, acting as Stable-Baselines3's models do (``predict``).
 
