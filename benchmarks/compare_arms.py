@@ -23,7 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from safelane.training.reports.seed_stats import mean_interval, paired_effect, pooled  # noqa: E402
+from safelane.training.reports.seed_stats import CONDITIONING, mean_interval, paired_effect, pooled  # noqa: E402
 
 FIELDS = {"collision_rate": "collision rate", "mean_speed_mps": "speed [m/s]", "mean_return": "return"}
 """The evaluation quantities compared, per seed and density."""
@@ -63,14 +63,16 @@ def compare(t: dict, new: str, densities: list[int]) -> dict:
                for k in range(len(densities))]
         result["vs"][ref] = {
             "per_density": [{"traffic": d, "difference": e.difference, "ci95": e.difference_ci95,
-                             "verdict": e.verdict} for d, e in zip(densities, per, strict=True)],
+                             "verdict": e.verdict, "a_values": list(e.a_values), "b_values": list(e.b_values)}
+                            for d, e in zip(densities, per, strict=True)],
             **{f"pooled_{f}": _effect(paired_effect(t[new][f], t[ref][f])) for f in FIELDS}}
     return result
 
 
 def _effect(e) -> dict:
     return {"relative": e.estimate, "relative_ci95": e.ci95, "difference": e.difference,
-            "ci95": e.difference_ci95, "verdict": e.verdict}
+            "ci95": e.difference_ci95, "verdict": e.verdict, "reason": e.reason,
+            "a_values": list(e.a_values), "b_values": list(e.b_values)}
 
 
 def markdown(result: dict, new: str) -> str:
@@ -90,6 +92,8 @@ def markdown(result: dict, new: str) -> str:
                  for p in v["per_density"]]
         pooled_cells = [_cell(v[f"pooled_{f}"], relative=f != "mean_return") for f in FIELDS]
         lines.append(f"| {ref} | " + " | ".join(cells + pooled_cells) + " |")
+    lines += ["", f"Paired t-intervals over seeds (relative changes: paired Fieller); every comparison is "
+              f"exploratory (unadjusted); every interval is {CONDITIONING}."]
     return "\n".join(lines)
 
 
@@ -97,6 +101,8 @@ def _cell(e: dict, relative: bool) -> str:
     """An effect as ``estimate [lo, hi] verdict``: relative (returns are negative: their difference)."""
     if relative:
         lo, hi = e["relative_ci95"]
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            return f"{e['relative']:+.1%} [unbounded] {e['verdict']}"
         return f"{e['relative']:+.1%} [{lo:+.1%}, {hi:+.1%}] {e['verdict']}"
     return f"{e['difference']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}] {e['verdict']}"
 
@@ -113,7 +119,7 @@ def figure(result: dict, path: Path) -> None:
         ax.errorbar(x, m, yerr=[m - lo, hi - m], fmt="o", capsize=3, label=arm)
     ax.set_xlabel("traffic vehicles")
     ax.set_ylabel("collision rate (mean over seeds)")
-    ax.set_title("Evaluation collisions per density\n(95 % seed-bootstrap intervals)")
+    ax.set_title("Evaluation collisions per density\n(95 % t-intervals over seeds)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

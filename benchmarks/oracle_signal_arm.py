@@ -4,8 +4,10 @@ Reads one ``evaluate --json`` output of several train-agent runs (``--agent A --
 the same seeds: agent i of every run starts from the same weights and meets the same evaluation
 episodes) and compares every run with the first: per seed, each endpoint pooled over the densities,
 then the paired t-interval over seeds of the difference and the seeds a two-sided paired t-test would
-need for 80 % power to detect the observed difference. The rows of ``evaluate --json`` come in the order
-of its ``--agent`` runs, each run's agents in seed order, so ``--arms`` names them in that order.
+need for 80 % power to detect a **pre-specified** change of :data:`DETECT_CHANGE` of the base's mean (the
+goal's -30 %; not the observed difference, whose "power" is a function of its p-value alone). The
+rows of ``evaluate --json`` come in the order of its ``--agent`` runs, each run's agents in seed order,
+so ``--arms`` names them in that order.
 
     .venv/bin/python benchmarks/oracle_signal_arm.py --rows runs/arm-eval.json \\
         --arms handcrafted,both,both-oracle16 --out benchmarks/figures/oracle_signal
@@ -20,11 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from safelane.training.reports.seed_stats import paired_sd, paired_t, seeds_for_power
+from safelane.training.reports.seed_stats import holm, paired_sd, paired_t, seeds_for_power
 
 ENDPOINTS = {"collision_rate": "collision rate", "responsible_rate": "ego-responsible rate",
              "mean_speed_mps": "speed [m/s]", "mean_return": "return"}
 """The endpoints compared, pooled over densities per seed."""
+FAMILIES = {"safety": ("collision_rate", "responsible_rate"), "cost": ("mean_speed_mps", "mean_return")}
+"""Holm families: each endpoint group over every arm against the base (family-wise 5 %)."""
+DETECT_CHANGE = 0.30
+"""The change, as a share of the base arm's mean, that the power column is computed for (fixed before any
+run: the goal's 30 % fewer collisions)."""
 
 
 def per_seed(rows: list[dict], arms: list[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -52,27 +59,37 @@ def main() -> None:
     base = arms[0]
     seeds = len(data[base]["collision_rate"])
     lines = [f"Arms against `{base}`, paired by seed ({seeds} seeds); mean per seed pooled over densities; "
-             "difference: mean [95 % paired t-interval]; seeds for 80 % power to detect the observed "
-             "difference.", "",
-             "| arm | endpoint | mean | vs base | verdict | seeds for 80 % power |",
-             "|---|---|---:|---|---|---:|"]
-    report = {}
+             f"difference: mean [95 % paired t-interval]; seeds for 80 % power to detect a pre-specified "
+             f"{DETECT_CHANGE:.0%} change of the base's mean.", "",
+             "| arm | endpoint | mean | vs base | verdict | Holm (family: safety or cost endpoints) "
+             "| seeds for 80 % power (pre-specified) |",
+             "|---|---|---:|---|---|---|---:|"]
+    report, diffs = {}, {}
+    for arm in arms[1:]:
+        for e in ENDPOINTS:
+            diffs[arm, e] = paired_t(data[arm][e], data[base][e])
+    adjusted = {}
+    for endpoints in FAMILIES.values():
+        keys = [(arm, e) for arm in arms[1:] for e in endpoints]
+        adjusted.update(zip(keys, holm([diffs[k] for k in keys]), strict=True))
     for arm in arms:
         for e, label in ENDPOINTS.items():
             a = data[arm][e]
             if arm == base:
-                lines.append(f"| {arm} | {label} | {a.mean():.4f} | | | |")
+                lines.append(f"| {arm} | {label} | {a.mean():.4f} | | | | |")
                 continue
-            d = paired_t(a, data[base][e])
+            d = diffs[arm, e]
             sd = paired_sd(a[:, None], data[base][e][:, None])
+            target = DETECT_CHANGE * abs(d.base)
             try:
-                need = seeds_for_power(abs(d.mean), sd) if d.mean and sd > 0 else math.inf
+                need = seeds_for_power(target, sd) if target > 0 and sd > 0 else math.inf
             except ValueError:   # more than 10,000
                 need = math.inf
-            report[f"{arm}.{e}"] = {**d.to_dict(), "seeds_for_power": need}
+            report[f"{arm}.{e}"] = {**d.to_dict(), "holm_verdict": adjusted[arm, e], "seeds_for_power": need,
+                                    "power_for_change": DETECT_CHANGE}
             lo, hi = d.ci95
             lines.append(f"| {arm} | {label} | {a.mean():.4f} | {d.mean:+.4f} [{lo:+.4f}, {hi:+.4f}] | "
-                         f"{d.verdict} | {need} |")
+                         f"{d.verdict} | {adjusted[arm, e]} | {need} |")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "arms.md").write_text("\n".join(lines) + "\n")
     (args.out / "arms.json").write_text(json.dumps(report, indent=2) + "\n")
