@@ -71,7 +71,8 @@ def test_two_runs_with_the_same_seeds_write_the_same_report_byte_for_byte(tmp_pa
     assert reports[0] == reports[1]
     claims = json.loads(reports[0]["claims.json"])
     assert claims["seeds"] == [0, 1] and len(claims["primary"]) == 2
-    assert all(c["words"] in ("fewer", "more", "tie") for c in claims["primary"])
+    assert all(c["words"] in ("fewer", "more", "tie", "undecided") for c in claims["primary"])
+    assert all(c["holm_words"] in ("fewer", "more", "tie", "undecided") for c in claims["primary"])
 
 
 def test_reproduce_refuses_another_scale_in_the_same_directory(tmp_path, capsys):

@@ -160,7 +160,9 @@ def _protocol(block: int, seeds: int) -> dict[str, Any]:
             "secondary": ["collision rate per density (both vs handcrafted)"]
             + [e.label for e in ep.SECONDARY],
             "interval": _interval_text(seeds),
-            "verdict": "from the interval of a - b only; tie when it holds 0",
+            "verdict": "from the interval of a - b only; tie when it holds 0, undecided (with the reason) "
+                       "when none can be made; the primary pair Holm-adjusted as one family, the rest "
+                       "exploratory",
             "block_episodes": block, "return_threshold": ep.RETURN_THRESHOLD,
             "auc_normalization": [ep.AUC_LOW, ep.AUC_HIGH], "power_for_reduction": ep.DETECT_REDUCTION}
 
