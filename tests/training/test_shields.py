@@ -101,6 +101,7 @@ def test_a_shield_reports_intervals_are_recomputed_from_its_json_alone(agents, t
     for line in report["shields"]:
         assert line["agents"] == ["handcrafted/seed0", "handcrafted/seed1"]
         assert line["family"] == "confirmatory"
+        assert line["provenance"] == ("post-hoc" if line["threshold"] is not None else "pre-specified")
         for endpoint, stored in line["differences"].items():
             again = recompute(stored)
             assert again.verdict == stored["verdict"] and len(stored["a"]) == 2, endpoint

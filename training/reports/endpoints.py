@@ -142,7 +142,8 @@ def _compare(endpoint: Endpoint, tables: dict, a: str, b: str, stratum: str, col
     e = paired_effect(va, vb)
     return {"endpoint": endpoint.name, "label": endpoint.label, "a": a, "b": b, "stratum": stratum,
             "a_value": float(pooled(va)), "b_value": float(pooled(vb)), **asdict(e),
-            "words": _word(endpoint, e.verdict), "family": EXPLORATORY}
+            "words": _word(endpoint, e.verdict), "family": EXPLORATORY,
+            "provenance": "pre-specified (docs/reproduce.md, fixed before any run)"}
 
 
 def _word(endpoint: Endpoint, verdict: str) -> str:

@@ -262,7 +262,8 @@ def write_shield_report(lines: list[ShieldLine], out: Path, base: str, base_valu
               "intervals": {"difference": "paired t over agents", "relative": "paired Fieller",
                             "conditioning": CONDITIONING,
                             "families": {k: list(v) for k, v in FAMILIES.items()}},
-              "shields": [ln.to_dict() for ln in lines]}
+              "shields": [{**ln.to_dict(), "provenance": provenance if ln.threshold is not None else
+                           "pre-specified"} for ln in lines]}
     write_text_atomic(out / "shields.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
     from safelane.training.reports.plots import shield_curve, shield_fronts
 
