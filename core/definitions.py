@@ -38,9 +38,6 @@ LATERAL_DIRECTION: Final = (0, 0, 0, 0, 1, -1, 1, -1)
 SLOTS: Final = ("FL", "FC", "FR", "RL", "RC", "RR")
 """Front/rear x left/centre/right lane, relative to the ego's lane."""
 
-SLOT_LANE_OFFSET: Final = (1, 0, -1, 1, 0, -1)
-"""Lane offset of each slot (+1 = left neighbour; lane 0 is the rightmost lane)."""
-
 SLOT_IS_FRONT: Final = (True, True, True, False, False, False)
 
 FEATURE_NAMES: Final = ("ego_y", "ego_v") + tuple(

@@ -15,7 +15,7 @@ how its result is printed). :func:`parse_command` turns ``argv`` into a validate
 This is a small adapter over :mod:`argparse` and :mod:`dataclasses` rather than tyro, jsonargparse or
 simple-parsing: measured here, it starts 2-3x faster (50 ms for ``--help`` against 95-150 ms), keeps
 the existing flags (``--no-progress``, hyphenated names, ``--traffic LO:HI``) and prints every error
-as one line (see ``docs/cli.md``).
+as one line (docs/reliability.md, "Bad input").
 """
 
 from __future__ import annotations

@@ -52,10 +52,6 @@ OBSERVATION_UNITS: Final = ("normalized as safelane/Highway-v0's agent sees them
                             "the physical state (m, m/s) is the extra field 'state'")
 """What an export's observations are (written into each export)."""
 
-FORMATS: Final = ("minari", "d4rl-hdf5")
-"""The ``datasets export --format`` choices."""
-
-
 def _columns(store: DatasetStore, text: str, episodes: list[int] | None) -> tuple[str, dict, dict]:
     """The version's id, its columns as numpy arrays in (episode, step) order, and its manifest.
 

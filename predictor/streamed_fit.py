@@ -21,7 +21,6 @@ from safelane.core.definitions import STATE_DIM
 from safelane.core.errors import ConfigError
 from safelane.datasets.store import DatasetStore, Version
 from safelane.datasets.streaming import StreamingWindows
-from safelane.rl.highway.config import HighwayConfig
 
 IN_MEMORY_BYTES_PER_ROW = 600
 """Peak bytes per transition of the in-memory path (read columns, packed states, window index), as
@@ -122,7 +121,3 @@ def stream_info(stream: StreamingWindows, memory_mb: float) -> dict[str, Any]:
     return {"memory_mb": memory_mb, "cache_mb": stream.cache_bytes / 1e6, "row_groups": len(stream.groups),
             "peak_cache_mb": round(stream.peak_cache_bytes / 1e6, 2)}
 
-
-def highway_of(store: DatasetStore, dataset: str | Version) -> HighwayConfig:
-    """The highway a version was collected on (its provenance)."""
-    return store.manifest(dataset).highway()

@@ -8,7 +8,8 @@ a source that can also estimate the probability of a collision says so with ``ta
 
 The sources that need no learned model live where they can: :class:`OracleRisk` here (it needs only
 the simulator and the behaviour policy), the physics baselines and the ``fit-rnn`` artifact's heads in
-:mod:`safelane.predictor.risk_sources`. A user's own source is any object with this protocol
+:mod:`safelane.training.runtime.point_risk` (built by name in
+:mod:`safelane.training.runtime.risk_sources`). A user's own source is any object with this protocol
 (``module:attribute`` on the command line).
 """
 

@@ -340,12 +340,6 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def with_traffic(cfg: TrainAgentConfig, lo: int, hi: int) -> TrainAgentConfig:
-    """The config with another traffic range."""
-    highway = replace(cfg.highway, traffic=replace(cfg.highway.traffic, count_min=lo, count_max=hi))
-    return replace(cfg, highway=highway)
-
-
 @dataclass(frozen=True)
 class NamedPolicy:
     """A policy to evaluate, with its shield and the highway it was trained on."""
