@@ -14,10 +14,7 @@ import argparse
 
 import numpy as np
 
-from safelane.training.reports.coverage import DENSITIES, coverage
-
-SEEDS = (2, 4, 8, 16, 20, 32)
-REGIMES = (("normal", 2.0), ("t3", 2.0), ("skewed", 0.01), ("skewed", 0.03))
+from safelane.training.reports.coverage import DENSITIES, REGIMES, SEEDS, coverage, draw_cells
 
 
 def stratified_coverage(seeds: int, reps: int = 1000, n_boot: int = 2000, seed: int = 0) -> float:
@@ -28,16 +25,13 @@ def stratified_coverage(seeds: int, reps: int = 1000, n_boot: int = 2000, seed: 
     of the pooled difference.
     """
     rng = np.random.default_rng(seed)
+    a, b, truth, _ = draw_cells("normal", rng, reps, seeds, seed_sd=2.0)
     cols, covered = np.arange(len(DENSITIES))[None, None, :], 0
-    for _ in range(reps):
-        z_b = rng.standard_normal(seeds)
-        z_a = 0.5 * z_b + np.sqrt(0.75) * rng.standard_normal(seeds)
-        b = 10.0 * DENSITIES + 2.0 * z_b[:, None] + rng.standard_normal((seeds, len(DENSITIES)))
-        a = 9.0 * DENSITIES + 2.0 * z_a[:, None] + rng.standard_normal((seeds, len(DENSITIES)))
+    for a_cells, b_cells in zip(a, b, strict=True):
         idx = rng.integers(0, seeds, size=(n_boot, seeds, len(DENSITIES)))
-        diff = a[idx, cols].mean(axis=1).mean(axis=-1) - b[idx, cols].mean(axis=1).mean(axis=-1)
+        diff = a_cells[idx, cols].mean(axis=1).mean(axis=-1) - b_cells[idx, cols].mean(axis=1).mean(axis=-1)
         lo, hi = np.quantile(diff, [0.025, 0.975])
-        covered += lo <= -1.0 <= hi
+        covered += lo <= truth <= hi
     return covered / reps
 
 

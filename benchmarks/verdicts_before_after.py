@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from oracle_signal_arm import FAMILIES as ARM_FAMILIES
 from scipy.stats import t
 
 from safelane.training.reports.seed_stats import holm_adjust, t_critical
@@ -25,7 +26,6 @@ from safelane.training.reports.shields import FAMILIES
 FIGURES = Path(__file__).resolve().parent / "figures" / "shields"
 REPORTS = ("headline.json", "validation_threshold.json", "fronts.json")
 ARMS = "oracle_signal_arms.json"
-ARM_FAMILIES = {"safety": ("collision_rate", "responsible_rate"), "cost": ("mean_speed_mps", "mean_return")}
 
 
 def p_of(entry: dict) -> float:

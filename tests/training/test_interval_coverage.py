@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import pytest
 
-from safelane.training.reports.coverage import coverage
+from safelane.training.reports.coverage import REGIMES, SEEDS, coverage
 
-SEEDS = (2, 4, 8, 16, 20, 32)
-REGIMES = (("normal", 2.0), ("t3", 2.0), ("skewed", 0.01), ("skewed", 0.03))
 REPS = 20_000
 """Monte-Carlo error of a tail share at 2.5 %: 0.11 points; of the coverage: 0.15 points."""
 

@@ -25,6 +25,10 @@ DENSITIES = np.array([0.4, 0.7, 1.0, 1.3, 1.6])
 """Each density's multiple of a seed's rate (mean 1): five strata."""
 GENERATORS = ("normal", "t3", "skewed")
 """The simulated regimes."""
+SEEDS = (2, 4, 8, 16, 20, 32)
+"""The numbers of seeds the coverage goal is checked at."""
+REGIMES = (("normal", 2.0), ("t3", 2.0), ("skewed", 0.01), ("skewed", 0.03))
+"""``(generator, seed_sd)`` of every simulated regime (docs/reproduce.md, the test and the benchmark)."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +58,13 @@ def draw(generator: str, rng: np.random.Generator, reps: int, seeds: int, seed_s
     Returns:
         ``(a, b, difference, relative)``: the true ``mu_a - mu_b`` and ``(mu_a - mu_b) / |mu_b|``.
     """
+    a, b, difference, relative = draw_cells(generator, rng, reps, seeds, seed_sd, correlation)
+    return a.mean(axis=-1), b.mean(axis=-1), difference, relative
+
+
+def draw_cells(generator: str, rng: np.random.Generator, reps: int, seeds: int, seed_sd: float = 0.03,
+               correlation: float = 0.5) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """:func:`draw` before pooling: ``a``, ``b`` per seed and density ``(reps, seeds, densities)``."""
     z_b = rng.standard_normal((reps, seeds))
     z_a = correlation * z_b + np.sqrt(1.0 - correlation ** 2) * rng.standard_normal((reps, seeds))
     if generator == "skewed":
@@ -67,7 +78,7 @@ def draw(generator: str, rng: np.random.Generator, reps: int, seeds: int, seed_s
         p_b = np.minimum(rate * scale(z_b), 1.0)
         a = rng.binomial(per_density, p_a) / per_density
         b = rng.binomial(per_density, p_b) / per_density
-        return a.mean(axis=-1), b.mean(axis=-1), rate * effect, effect
+        return a, b, rate * effect, effect
     if generator not in ("normal", "t3"):
         raise ValueError(f"generator must be one of {', '.join(GENERATORS)}, got {generator!r}")
     base, effect = 10.0, -1.0
@@ -78,7 +89,7 @@ def draw(generator: str, rng: np.random.Generator, reps: int, seeds: int, seed_s
     cells = (reps, seeds, len(DENSITIES))
     b = base * DENSITIES + seed_sd * z_b[..., None] + noise(cells)
     a = (base + effect) * DENSITIES + seed_sd * z_a[..., None] + noise(cells)
-    return a.mean(axis=-1), b.mean(axis=-1), effect, effect / base
+    return a, b, effect, effect / base
 
 
 def coverage(generator: str, seeds: int, reps: int = 20_000, seed: int = 0, seed_sd: float = 0.03

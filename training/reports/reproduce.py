@@ -112,7 +112,7 @@ def write_reproduce_report(out: Path, scale, dataset: str,
     all_rows = read_rows(out / "eval" / "rows.json")
     rows = [r for r in all_rows if r.policy.split("/")[0] in VARIANTS]  # the paper's comparison
     seeds, densities, tables = ep.seed_tables(rows, curves, scale.episodes, block)
-    claims = {"protocol": _protocol(block, len(seeds)), "scale": asdict(scale),
+    claims = {"protocol": _protocol(block), "scale": asdict(scale),
               **ep.endpoint_claims(seeds, densities, tables),
               "per_density": _per_density(pooled_collisions(rows), tables, densities, len(seeds)),
               "learning": _learning(curves, tables, scale.episodes)}
@@ -147,19 +147,19 @@ def _seeds(n: int) -> str:
     return "one seed" if n == 1 else f"{n} seeds"
 
 
-def _interval_text(seeds: int) -> str:
+def _interval_text() -> str:
     """How the verdicts' intervals are made (as ``seed_stats.paired_effect`` does, at every n)."""
     return (f"{CONFIDENCE:.0%} paired t-interval of the per-seed differences (each seed's densities "
             f"averaged first, so its correlation across densities stays whole); relative changes by the "
             f"{RELATIVE_METHOD} interval of the ratio of the means; {CONDITIONING}")
 
 
-def _protocol(block: int, seeds: int) -> dict[str, Any]:
+def _protocol(block: int) -> dict[str, Any]:
     return {"unit": "the seed; seed i of every variant shares its initial weights and evaluation episodes",
             "primary": ep.COLLISIONS.label, "comparisons": [f"{a} vs {b}" for a, b in ep.PAIRS],
             "secondary": ["collision rate per density (both vs handcrafted)"]
             + [e.label for e in ep.SECONDARY],
-            "interval": _interval_text(seeds),
+            "interval": _interval_text(),
             "verdict": "from the interval of a - b only; tie when it holds 0, undecided (with the reason) "
                        "when none can be made; the primary pair Holm-adjusted as one family, the rest "
                        "exploratory",

@@ -200,8 +200,9 @@ def seed_interval(values: np.ndarray, statistic, n_boot: int = N_BOOTSTRAP, seed
 
     Each replicate resamples **whole seeds** (rows): a seed's values across the strata stay together,
     as they are correlated through its networks (resampling within each stratum independently, as
-    rliable's stratified bootstrap does, broke that and covered 62 % at 20 seeds). Descriptive only (an
-    IQM has no closed-form interval); it undercovers at few seeds, like every percentile bootstrap.
+    rliable's stratified bootstrap does, broke that and covered 66 % at 20 seeds, docs/reproduce.md).
+    Descriptive only (an IQM has no closed-form interval); it undercovers at few seeds, like every
+    percentile bootstrap.
     """
     values = np.asarray(values, dtype=np.float64)
     rng = np.random.default_rng(seed)

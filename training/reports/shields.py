@@ -30,7 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from safelane.core.fileio import write_text_atomic
-from safelane.training.reports.seed_stats import CONDITIONING, PairedDifference, holm, paired_t
+from safelane.training.reports.seed_stats import (
+    CONDITIONING,
+    METHOD,
+    RELATIVE_METHOD,
+    PairedDifference,
+    holm,
+    paired_t,
+)
 from safelane.training.runtime.records import EvaluationRow
 
 ENDPOINTS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return", "overrides_per_episode")
@@ -259,7 +266,7 @@ def write_shield_report(lines: list[ShieldLine], out: Path, base: str, base_valu
                                                    provenance))
     report = {"base": base, "base_values": base_values, "agents": agents, "episodes": episodes,
               "headline_threshold": headline, "threshold_provenance": provenance,
-              "intervals": {"difference": "paired t over agents", "relative": "paired Fieller",
+              "intervals": {"difference": f"{METHOD} over agents", "relative": RELATIVE_METHOD,
                             "conditioning": CONDITIONING,
                             "families": {k: list(v) for k, v in FAMILIES.items()}},
               "shields": [{**ln.to_dict(), "provenance": provenance if ln.threshold is not None else
