@@ -12,7 +12,7 @@ PY := $(VENV)/bin/python
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: run test test-slow install compile bench lint clean
+.PHONY: run test test-slow install compile bench lint docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -47,6 +47,10 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sim.py
+
+# The docs' generated tables (risk sources, export formats), from the registries that own them.
+docs: $(STAMP)
+	$(PY) docs/tables.py
 
 lint: $(STAMP)
 	$(PY) -m pip install --quiet ruff

@@ -26,7 +26,7 @@ _EXPORTS = {
     "train_agent": "safelane.training.train_agent:train_agent",
     "load_agent": "safelane.training.runtime.agent_runs:load_agent",
     "load_predictor": "safelane.predictor.artifact:load_predictor",
-    "SafetyShield": "safelane.rl.agent.wrappers:SafetyShield",
+    "SafetyShield": "safelane.shield.wrappers:SafetyShield",
     "HighwayConfig": "safelane.rl.highway.config:HighwayConfig",
     "ENV_ID": "safelane.core.registration:ENV_ID",
 }

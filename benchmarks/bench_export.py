@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from safelane.datasets.exports import export_d4rl, export_minari
-from safelane.datasets.publishing import export_mcap_version
+from safelane.datasets.mcap_versions import export_mcap_version
 from safelane.datasets.store import DatasetStore
 
 

@@ -109,7 +109,7 @@ def training_rate(variant: str, steps: int, predictor: str | None) -> float:
     from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
     from safelane.rl.agent.trainer import DDQNTrainer
     from safelane.rl.highway.config import HighwayConfig
-    from safelane.training.runtime.learned_safety import load_learned_safety
+    from safelane.shield.learned import load_learned_safety
 
     extra = None
     if predictor:

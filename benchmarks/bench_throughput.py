@@ -51,7 +51,7 @@ print(json.dumps(n * steps / (time.perf_counter() - start)))
 MCAP = r"""
 import json, sys, time
 from safelane.datasets import mcap
-from safelane.datasets.publishing import export_mcap_version
+from safelane.datasets.mcap_versions import export_mcap_version
 from safelane.datasets.store import DatasetStore
 seconds = {}
 write = mcap._write_steps

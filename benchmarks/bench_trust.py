@@ -20,10 +20,11 @@ import time
 
 import numpy as np
 
+from safelane.core.plugins import guarded
 from safelane.rl.agent.evaluation import run_episodes
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.sim import HighwaySim
-from safelane.training.runtime.user_code import CheckedPolicy, guarded
+from safelane.training.runtime.user_code import CheckedPolicy
 
 
 class Fast:

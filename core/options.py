@@ -24,8 +24,6 @@ import argparse
 import ast
 import dataclasses
 import inspect
-import json
-import math
 import re
 import sys
 import textwrap
@@ -34,11 +32,27 @@ import unicodedata
 from collections.abc import Callable, Mapping, Sequence
 from functools import cache
 from pathlib import Path
-from types import NoneType, UnionType
-from typing import Any, Literal
+from typing import Any
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import read_bounded
+from safelane.core.option_types import (  # noqa: F401 (parse_int and parse_float exported here too)
+    _Choices,
+    _escape,
+    _ExtendFlat,
+    _flag,
+    _json_object,
+    _leaf,
+    _list_of,
+    _metavar,
+    _nullable,
+    _scalar,
+    _shortcut_type,
+    _show,
+    _strip_optional,
+    parse_float,
+    parse_int,
+)
 
 EXIT_BAD_INPUT = 2
 """Exit status for bad input (invalid arguments, configs, files)."""
@@ -61,6 +75,21 @@ def flatten(**kwargs: Any) -> Any:
 def positional(**kwargs: Any) -> Any:
     """A field given as a positional argument (``datasets show ID``) rather than ``--name``."""
     return dataclasses.field(metadata={"positional": True}, **kwargs)
+
+
+def named_from(names: Callable[[], str], **kwargs: Any) -> Any:
+    """A field whose docstring's ``{names}`` is the list a registry holds (``names()`` writes it).
+
+    The registry that owns the names (the risk sources, the export formats) writes them into the help,
+    so no docstring restates a list that grows (:func:`field_help`).
+    """
+    return dataclasses.field(metadata={"names": names}, **kwargs)
+
+
+def field_help(f: dataclasses.Field, doc: str) -> str:
+    """``doc`` with ``{names}`` filled from the field's registry (:func:`named_from`), if it has one."""
+    names = f.metadata.get("names")
+    return doc if names is None else doc.replace("{names}", names())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,13 +200,6 @@ class Parser(argparse.ArgumentParser):
         return ""
 
 
-class _Choices(list):
-    """The choices of an optional Literal field: shown with ``none``, which parses to None."""
-
-    def __contains__(self, item: object) -> bool:
-        return item is None or list.__contains__(self, item)
-
-
 def one_line(text: str) -> str:
     """``text`` with line breaks and other control characters escaped, so it prints as one line."""
     return "".join(repr(c)[1:-1] if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp") else c
@@ -234,7 +256,7 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, default: Any, path: 
             group = shown_path if f.metadata.get("flatten") else shown
             _add_fields(parser, kind, inner, here, group, aliases)
             continue
-        doc = docs.get(f.name, "")
+        doc = field_help(f, docs.get(f.name, ""))
         note = "required" if value is dataclasses.MISSING else f"default: {_show(value)}"
         if value is None and "default" in doc.lower():
             note = ""  # the docstring says what none means
@@ -247,134 +269,6 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, default: Any, path: 
             continue
         flags = [f"--{prefix}{_flag(f.name)}"] + ([by_path[shown]] if shown in by_path else [])
         parser.add_argument(*flags, dest=dest, default=argparse.SUPPRESS, help=help_text, **spec)
-
-
-def _leaf(kind: Any) -> dict[str, Any]:
-    """Argparse keywords of a leaf field type."""
-    optional, kind = _strip_optional(kind)
-    origin = typing.get_origin(kind)
-    if kind is bool:
-        return {"action": argparse.BooleanOptionalAction}
-    if origin is Literal:
-        choices = typing.get_args(kind)
-        shown = _Choices([*choices, *(["none"] if optional else [])])
-        return {"type": _nullable(str, optional), "choices": shown}
-    if origin is tuple:
-        args = typing.get_args(kind)
-        item = args[0]
-        return {"type": _list_of(_scalar(item)), "nargs": "+", "action": _ExtendFlat,
-                "metavar": _metavar(item)}
-    if origin is dict or kind is dict:
-        return {"type": _nullable(_json_object, optional), "metavar": "JSON"}
-    return {"type": _nullable(_scalar(kind), optional), "metavar": _metavar(kind)}
-
-
-class _ExtendFlat(argparse.Action):
-    """Repeated or comma-separated values of a tuple field, in order (``--agent A --agent B``)."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        items = list(getattr(namespace, self.dest, None) or [])
-        for value in values:
-            items.extend(value)
-        setattr(namespace, self.dest, items)
-
-
-def _strip_optional(kind: Any) -> tuple[bool, Any]:
-    if typing.get_origin(kind) in (typing.Union, UnionType):
-        args = [a for a in typing.get_args(kind) if a is not NoneType]
-        if len(args) == 1 and len(typing.get_args(kind)) == 2:
-            return True, args[0]
-    return False, kind
-
-
-def _scalar(kind: Any) -> Callable[[str], Any]:
-    parsers: dict[Any, Callable[[str], Any]] = {int: parse_int, float: parse_float, str: str, Path: str}
-    if kind not in parsers:
-        raise TypeError(f"no command-line form for fields of type {kind!r}")
-    return parsers[kind]
-
-
-def _metavar(kind: Any) -> str:
-    return {int: "INT", float: "FLOAT", str: "TEXT", Path: "PATH"}.get(kind, "VALUE")
-
-
-def parse_int(text: str) -> int:
-    """An integer that fits in 64 bits."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not -(2**63) <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"must fit in 64 bits, got {text!r}")
-    return value
-
-
-def parse_float(text: str) -> float:
-    """A finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-    return value
-
-
-def _nullable(parse: Callable[[str], Any], optional: bool) -> Callable[[str], Any]:
-    if not optional:
-        return parse
-
-    def parse_or_none(text: str) -> Any:
-        return None if text.lower() in ("none", "null") else parse(text)
-
-    return parse_or_none
-
-
-def _list_of(parse: Callable[[str], Any]) -> Callable[[str], list[Any]]:
-    def parse_items(text: str) -> list[Any]:  # "5,10,15" and "5 10 15" both work
-        return [parse(part) for part in text.split(",") if part != ""] or [parse(text)]
-
-    return parse_items
-
-
-def _json_object(text: str) -> dict[str, Any]:
-    from safelane.core.records import DuplicateKeyError, loads_json
-
-    try:
-        value = loads_json(text)
-    except DuplicateKeyError as exc:
-        raise argparse.ArgumentTypeError(f"{exc} in {text!r}") from None
-    except (json.JSONDecodeError, RecursionError):
-        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}")
-    return value
-
-
-def _shortcut_type(short: Shortcut) -> Callable[[str], tuple[Any, ...]]:
-    def parse(text: str) -> tuple[Any, ...]:
-        try:
-            return short.parse(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    return parse
-
-
-def _flag(name: str) -> str:
-    return name.replace("_", "-")
-
-
-def _escape(text: str) -> str:
-    return " ".join(text.split()).replace("%", "%%")
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, tuple | list):
-        return ",".join(str(v) for v in value) or "none"
-    if isinstance(value, bool):
-        return "on" if value else "off"
-    return "none" if value is None else str(value)
 
 
 def _field_default(f: dataclasses.Field) -> Any:

@@ -17,6 +17,7 @@ import json
 from typing import Any
 
 from .croissant_context import CONTEXT
+from .formats import FORMATS
 from .schema import (
     COLUMN_DOCS,
     COLUMN_ORDER,
@@ -140,7 +141,7 @@ def _loading(files: list[str]) -> str:
         "```python", "import polars as pl", f"frame = pl.concat([pl.read_parquet(f) for f in {shown}])",
         "```", "",
         "With safelane: `DatasetStore(STORE).read_table(ID)`, `.episodes(ID)` (the episode index), "
-        "`safelane datasets export ID --format minari|d4rl-hdf5`."])
+        f"`safelane datasets export ID --format {'|'.join(f.name for f in FORMATS)}`."])
 
 
 def croissant_metadata(manifest, files: list[str], url: str, description: str) -> dict[str, Any]:

@@ -12,14 +12,14 @@ from pathlib import Path
 import pytest
 
 from safelane.cli import COMMANDS, _load
-from safelane.core.options import build_parser, field_docs
+from safelane.core.options import build_parser, field_docs, field_help
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_datasets_and_predictor_import_neither_gymnasium_nor_the_simulator():
     code = ("import sys, safelane.datasets, safelane.predictor, safelane.datasets.store, "
-            "safelane.datasets.validate, safelane.datasets.publishing, safelane.predictor.metrics, "
+            "safelane.datasets.validate, safelane.datasets.mcap_versions, safelane.predictor.metrics, "
             "safelane.predictor.report; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('gymnasium', 'numba') "
             "or m.startswith(('safelane.rl.highway.sim', 'safelane.rl.highway.kernel', "
@@ -58,12 +58,13 @@ def test_the_imports_allowed_inside_functions_are_made_only_there():
 
 @pytest.mark.parametrize("package, forbidden", [
     ("rl", ("safelane.predictor", "safelane.training", "safelane.datasets", "safelane.cli", "pyarrow",
-            "lightning")),
+            "lightning", "safelane.shield")),
     ("core", ("safelane.rl", "safelane.datasets", "safelane.predictor", "safelane.training", "safelane.cli",
-              "torch", "gymnasium", "numba")),
+              "safelane.shield", "torch", "gymnasium", "numba")),
     ("datasets", ("safelane.predictor", "safelane.training", "safelane.cli", "lightning", "safelane.rl.agent",
-                  *SIMULATOR)),
-    ("predictor", ("safelane.training", "safelane.cli", "safelane.rl.agent", *SIMULATOR)),
+                  "safelane.shield", *SIMULATOR)),
+    ("predictor", ("safelane.training", "safelane.cli", "safelane.rl.agent", "safelane.shield", *SIMULATOR)),
+    ("shield", ("safelane.training", "safelane.cli")),
 ])
 def test_each_package_imports_only_in_the_intended_direction(package, forbidden):
     for path in sorted((ROOT / package).rglob("*.py")):
@@ -87,7 +88,7 @@ def test_every_config_field_of_every_command_is_an_option_with_its_docstring(nam
     help_text = build_parser(name, command).format_help()
     text, squashed = " ".join(help_text.split()), "".join(help_text.split())  # wrapping may split at "-"
     for cls, f, path in _leaves(command.config):
-        doc = " ".join(field_docs(cls).get(f.name, "").split())
+        doc = " ".join(field_help(f, field_docs(cls).get(f.name, "")).split())
         assert doc, f"{cls.__name__}.{f.name} has no docstring"
         if f.metadata.get("positional"):
             assert f.name.upper() in text

@@ -5,7 +5,11 @@
   and ``training/reports`` import no command module; ``runtime`` imports neither stages nor reports,
   and ``reports`` no stage;
 - no lower package (``core``, ``rl``, ``datasets``, ``predictor``) imports ``training``;
-- the simulator (``rl/highway``) never imports the learner (``rl/agent``).
+- the simulator (``rl/highway``) never imports the learner (``rl/agent``);
+- the shield room (``shield``: risk sources, the predictive and learned shields, their registry) sits
+  between ``predictor`` and ``training``: it imports neither ``training`` nor ``cli``, no lower package
+  imports it (the trainer sees the ``SafetyModule`` protocol of ``rl.agent.safety`` only), and the
+  built-in sources' names are written once, in its registry.
 
 Imports are read from the source (``ast``), so one inside a function counts as much as one at the top.
 """
@@ -96,6 +100,30 @@ def test_no_lower_package_imports_training(package):
     for path in sorted((ROOT / package).rglob("*.py")):
         bad = [m for m in imported_modules(path) if _inside(m, "safelane.training") or m == "safelane.cli"]
         assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+def test_the_shield_room_sits_between_the_predictor_and_the_commands():
+    for path in sorted((ROOT / "shield").rglob("*.py")):
+        bad = [m for m in imported_modules(path) if _inside(m, "safelane.training") or m == "safelane.cli"]
+        assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+    for package in ("core", "rl", "datasets", "predictor"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            bad = [m for m in imported_modules(path) if _inside(m, "safelane.shield")]
+            assert not bad, f"{path.relative_to(ROOT)} imports {bad} (the shield room is above it)"
+
+
+def test_the_risk_sources_are_named_once_in_the_registry():
+    """Help, checks and docs read ``shield.specs.SOURCES``; no module restates the list."""
+    from safelane.shield.specs import SOURCES
+
+    spelled = [k.written for k in SOURCES if k.argument is not None]
+    for path in sorted(p for p in ROOT.rglob("*.py") if not {".venv", "build", "tests"} & set(p.parts)):
+        if path.relative_to(ROOT).as_posix() == "shield/specs.py":
+            continue
+        text = path.read_text()
+        listed = [w for w in spelled if w in text]  # a module may name the one or two sources it builds
+        assert len(listed) < len(spelled), f"{path.relative_to(ROOT)} lists the risk sources {listed} (use " \
+            "the registry)"
 
 
 def test_the_simulator_does_not_know_the_learner():

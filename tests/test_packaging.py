@@ -22,9 +22,12 @@ def test_wheel_contains_every_package(tmp_path):
     for module in modules:
         assert f"safelane/{module}" in names
     assert not any(n.startswith(("safelane/tests", "tests/", "safelane/benchmarks")) for n in names)
-    on_disk = {p.parent.name for p in ROOT.glob("*/__init__.py") if p.parent.name != "tests"}
-    in_wheel = {n.split("/")[1] for n in names if n.startswith("safelane/") and n.count("/") == 2}
-    assert on_disk <= in_wheel
+    skip = {"tests", "build", ".venv", "benchmarks", "examples"}
+    on_disk = {p.parent.relative_to(ROOT).as_posix() for p in ROOT.rglob("*/__init__.py")
+               if not skip & set(p.relative_to(ROOT).parts)}
+    in_wheel = {n.removeprefix("safelane/").removesuffix("/__init__.py") for n in names
+                if n.startswith("safelane/") and n.endswith("/__init__.py")}
+    assert on_disk <= in_wheel, sorted(on_disk - in_wheel)
 
 
 def test_console_script_and_cli_are_the_same_program():

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any
 
-from safelane.core.options import Command, Session, positional
-from safelane.training.runtime.stores import open_store
+from safelane.core.options import Command, Session, named_from, positional
+from safelane.datasets.formats import format_named, format_names
+from safelane.datasets.opening import open_store
 
 
 @dataclass(frozen=True)
@@ -261,7 +262,7 @@ def predicted_futures(artifact: str):
 
 def _export(options: ExportOptions, session: Session) -> ExportResult:
     from safelane.core.fileio import check_file_target, write_text_atomic
-    from safelane.datasets.publishing import export_mcap_version
+    from safelane.datasets.mcap_versions import export_mcap_version
 
     check_file_target(options.out, "out")
     if options.layout is not None:
@@ -298,57 +299,53 @@ class ExportFormatOptions:
 
     id: str = positional()
     """NAME or NAME@vN."""
-    format: Literal["minari", "d4rl-hdf5"]
-    """minari: a Minari dataset under OUT (load it with MINARI_DATASETS_PATH=OUT); d4rl-hdf5: one HDF5
-    file with D4RL's keys."""
+    format: str = named_from(format_names)
+    """The format to write: one of {names} (docs/datasets.md lists what each writes)."""
     out: str
-    """A directory (minari) or an .hdf5 file (d4rl-hdf5)."""
+    """A directory or a file, as the format writes (docs/datasets.md)."""
     episodes: tuple[int, ...] | None = None
     """Episode ids to write, e.g. 0,3 (default: all)."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
 
+    def __post_init__(self) -> None:
+        format_named(self.format)
+
 
 def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, Any]:
+    import importlib
     import importlib.util
 
     from safelane.core.errors import ConfigError
     from safelane.core.fileio import check_directory, check_file_target
 
-    needs = {"minari": ("minari", "h5py"), "d4rl-hdf5": ("h5py",)}[options.format]
-    missing = [m for m in needs if importlib.util.find_spec(m) is None]
+    chosen = format_named(options.format)
+    missing = [m for m in chosen.needs if importlib.util.find_spec(m) is None]
     if missing:
-        raise ConfigError(f"export to {options.format} needs {', '.join(missing)}: "
-                          "pip install 'safelane[offline]'")
+        raise ConfigError(f"export to {chosen.name} needs {', '.join(missing)}: "
+                          f"pip install 'safelane[{chosen.extra}]'")
     episodes = None if options.episodes is None else list(options.episodes)
-    store = open_store(options.store)
-    if options.format == "minari":
-        from safelane.datasets.exports import export_minari
-
-        ident, n = export_minari(store, options.id, check_directory(options.out, "out"), episodes)
-        return {"format": "minari", "dataset_id": ident, "episodes": n, "out": options.out}
-    from safelane.datasets.exports import export_d4rl
-
-    ident, n = export_d4rl(store, options.id, check_file_target(options.out, "out"), episodes)
-    return {"format": "d4rl-hdf5", "dataset_id": ident, "transitions": n, "out": options.out}
+    check = check_directory if chosen.target == "directory" else check_file_target
+    out = check(options.out, "out")
+    module, _, function = chosen.writer.partition(":")
+    ident, n = getattr(importlib.import_module(module), function)(open_store(options.store), options.id, out,
+                                                                 episodes)
+    return {"format": chosen.name, "dataset_id": ident, chosen.counted: n, "out": options.out}
 
 
 def _render_export_format(done: dict[str, Any], options: ExportFormatOptions) -> str:
-    if done["format"] == "minari":
-        return (f"wrote Minari dataset {done['dataset_id']} ({done['episodes']} episodes) under "
-                f"{done['out']}; load it with MINARI_DATASETS_PATH={done['out']} and "
-                f"minari.load_dataset('{done['dataset_id']}')")
-    return f"wrote {done['transitions']} transitions of {done['dataset_id']} to {done['out']} (D4RL keys)"
+    chosen = format_named(done["format"])
+    return chosen.written.format(dataset_id=done["dataset_id"], count=done[chosen.counted], out=done["out"])
 
 
 EXPORT = Command(config=ExportFormatOptions, run=_export_format, render=_render_export_format, progress=False,
                  to_json=lambda done: done,
                  config_file=False,
-                 description="Write a version (or some episodes) in a format offline-RL code loads: a Minari "
-                             "dataset or a D4RL-style HDF5 file (observations = physical states, actions, "
-                             "rewards, terminals, timeouts, next_observations; cost, override, "
-                             "rule_violation, collision and policy_action as extra fields). Needs the "
-                             "offline extra (h5py, minari).")
+                 description="Write a version (or some episodes) in a format other tools load (a Minari "
+                             "dataset, a D4RL-style HDF5 file, ...; docs/datasets.md). Observations are "
+                             "the env's normalized states; the physical states, cost, override, "
+                             "rule_violation, collision and policy_action travel as extra fields. Minari "
+                             "and HDF5 need the offline extra (h5py, minari).")
 """``safelane datasets export``."""
 
 
@@ -365,7 +362,7 @@ class ImportOptions:
 
 
 def _import(options: ImportOptions, session: Session) -> str:
-    from safelane.datasets.publishing import import_mcap_version
+    from safelane.datasets.mcap_versions import import_mcap_version
 
     return import_mcap_version(open_store(options.store, existing=False), options.dataset, options.path,
                                command=session.command_line)

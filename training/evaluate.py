@@ -16,8 +16,9 @@ from pathlib import Path
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import write_text_atomic
-from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten, named_from
 from safelane.core.rundirs import claim_run_dir
+from safelane.shield.specs import source_names
 from safelane.training.runtime.agent_runs import NamedPolicy, load_agent_runs
 from safelane.training.runtime.backend import (
     BackendConfig,
@@ -38,11 +39,11 @@ class EvaluateOptions:
     one from the HighwayConfig), named by it in the report."""
     out: str | None = None
     """Report directory (default AGENT/eval, or runs/eval-rule; runs/eval-NAME for your own policy)."""
-    shield: tuple[str, ...] = ()
+    shield: tuple[str, ...] = named_from(source_names, default=())
     """Runtime shields to drive every policy behind instead of its own: none, handcrafted, SOURCE@TAU (a
-    predictive shield alone) or handcrafted+SOURCE@TAU (stacked), SOURCE being persistence, cv, idm,
-    risk:PATH, margin:PATH, oracle:N or module:attribute (docs/agent.md). With two or more, every policy
-    drives the same episodes behind each and shields.md compares each with the first, paired by agent."""
+    predictive shield alone) or handcrafted+SOURCE@TAU (stacked), SOURCE being {names} (docs/agent.md).
+    With two or more, every policy drives the same episodes behind each and shields.md compares each
+    with the first, paired by agent."""
     risk_horizon: int = 5
     """k of the predictive shields' risk sources (an artifact must predict this many steps)."""
     post_hoc: bool = False
@@ -50,7 +51,7 @@ class EvaluateOptions:
     and shields.json mark them post-hoc (by default they are pre-specified: stated before the run)."""
 
     def __post_init__(self) -> None:
-        from safelane.training.runtime.shield_specs import parse_shield
+        from safelane.shield.specs import parse_shield
         from safelane.training.stages.configs import check_policy
 
         check_policy(self.policy)
@@ -88,7 +89,7 @@ def run_command(options: EvaluateOptions, session: Session) -> EvaluateResult:
     if not policies:
         raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
     if options.shield:
-        from safelane.training.runtime.risk_sources import check_shields
+        from safelane.shield.build import check_shields
 
         check_shields(options.shield, policies[0].highway, options.risk_horizon, policies[0].policy)
         policies = [replace(p, name=f"{p.name} [{s}]", shield=s, horizon=options.risk_horizon)

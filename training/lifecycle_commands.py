@@ -11,7 +11,7 @@ from typing import Any
 
 from safelane.core.checks import check_range
 from safelane.core.options import Command, Session, positional
-from safelane.training.runtime.stores import open_store
+from safelane.datasets.opening import open_store
 
 
 def _recorded(session: Session) -> dict[str, str]:

@@ -27,7 +27,7 @@ from safelane.training.runtime.agent_runs import NamedPolicy, load_agents
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import numpy as np
 
-    from safelane.rl.agent.learned_safety import LearnedSafety
+    from safelane.shield.learned import LearnedSafety
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ class RecordOptions:
         check_range("fps", self.fps, at_least=0.1, at_most=120.0)
         check_range("risk_horizon", self.risk_horizon, at_least=1)
         if self.shield is not None:
-            from safelane.training.runtime.shield_specs import parse_shield
+            from safelane.shield.specs import parse_shield
 
             parse_shield(self.shield)
 
@@ -115,7 +115,7 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None, 
     named = policies[options.seed_index]
     if cfg.predictor is None or not options.ghosts:
         return named, None, None
-    from safelane.training.runtime.learned_safety import load_learned_safety
+    from safelane.shield.learned import load_learned_safety
 
     learned = load_learned_safety(cfg.predictor, named.highway, 0.0, 1)
     if cfg.predictor_sha256 not in (None, learned.predictor.sha256):
@@ -234,7 +234,7 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
     _check_writer(options.format)
     named, learned, sha256 = _policy(options)
     if options.shield is not None:
-        from safelane.training.runtime.risk_sources import check_shields
+        from safelane.shield.build import check_shields
 
         check_shields([options.shield], named.highway, options.risk_horizon, named.policy)
         named = replace(named, shield=options.shield, horizon=options.risk_horizon)

@@ -18,9 +18,10 @@ import numpy as np
 
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import write_text_atomic
-from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
+from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten, named_from
 from safelane.core.progress import progress_bar
 from safelane.core.rundirs import claim_run_dir
+from safelane.shield.specs import source_names
 from safelane.training.runtime.agent_runs import NamedPolicy, load_agent_runs
 from safelane.training.runtime.backend import BackendConfig
 from safelane.training.stages.configs import EvaluateConfig
@@ -32,10 +33,8 @@ class ShieldReportOptions:
 
     agent: tuple[str, ...] = ()
     """train-agent run directories: every seed in each is one agent of the paired comparison."""
-    source: tuple[str, ...] = ()
-    """Risk sources, one point of the curve each: persistence, cv, idm, risk:PATH (a fit-rnn artifact's
-    risk head), margin:PATH (its point prediction), oracle:N (the simulator oracle, N samples), or
-    module:attribute of your own."""
+    source: tuple[str, ...] = named_from(source_names, default=())
+    """Risk sources, one point of the curve each: {names} (docs/agent.md lists what each scores)."""
     threshold: tuple[float, ...] = (0.3,)
     """Risk thresholds τ in [0, 1]: every source is evaluated at each; the first is the headline curve's,
     the others trace each source's safety-speed front. Choose them before looking at these episodes."""
@@ -55,7 +54,7 @@ class ShieldReportOptions:
     """Where the shards run."""
 
     def __post_init__(self) -> None:
-        from safelane.training.runtime.shield_specs import check_source, parse_shield
+        from safelane.shield.specs import check_source, parse_shield
 
         if self.base not in ("handcrafted", "none"):
             raise ConfigError(f"base must be handcrafted or none, got {self.base!r}")
@@ -90,10 +89,9 @@ def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportR
     if not options.agent:
         raise ConfigError("agent is required (train-agent run directories)")
     if not options.source:
-        raise ConfigError("source is required (risk sources: persistence, cv, idm, risk:PATH, "
-                          "margin:PATH, oracle:N or module:attribute)")
+        raise ConfigError(f"source is required (risk sources: {source_names()})")
     agents = [p for p, _ in load_agent_runs(options.agent)]
-    from safelane.training.runtime.risk_sources import check_shields
+    from safelane.shield.build import check_shields
 
     check_shields(options.shields, agents[0].highway, options.risk_horizon, agents[0].policy)
     with claim_run_dir(Path(options.out) if options.out else Path(options.agent[0]) / "shields",
@@ -124,9 +122,9 @@ def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, prog
                    ) -> dict[str, dict[str, dict[str, float]]]:
     """``{source: {agent: {"auprc", "brier", "windows", "positives"}}}`` on the base shield's episodes."""
     from safelane.predictor.metrics import average_precision
-    from safelane.rl.agent.risk_scoring import score_visited
+    from safelane.shield.build import build_source, parse_shield
+    from safelane.shield.scoring import score_visited
     from safelane.training.runtime.backend import plan_shards
-    from safelane.training.runtime.risk_sources import build_source, parse_shield
     from safelane.training.stages.evaluation import runtime_shield
 
     cfg = options.evaluation

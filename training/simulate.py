@@ -7,9 +7,10 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 from safelane.core.checks import MAX_NUM_ENVS, check_range, check_seeds
-from safelane.core.options import Command
+from safelane.core.options import Command, named_from
 from safelane.core.provenance import cpu_model
 from safelane.rl.highway.config import HighwayConfig
+from safelane.shield.specs import source_names
 from safelane.training.runtime.shortcuts import traffic_range
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -32,15 +33,14 @@ class SimulateConfig:
     """Width of the traffic-density bins of the summary [vehicles]."""
     highway: HighwayConfig = field(default_factory=HighwayConfig)
     """The simulated highway (its traffic count range is the density range of the summary)."""
-    shield: str = "none"
+    shield: str = named_from(source_names, default="none")
     """Runtime shield the policy drives behind: none, handcrafted, SOURCE@TAU or handcrafted+SOURCE@TAU
-    (a predictive shield: SOURCE is persistence, cv, idm, risk:PATH, margin:PATH, oracle:N or
-    module:attribute; docs/agent.md)."""
+    (a predictive shield: SOURCE is {names}; docs/agent.md)."""
     risk_horizon: int = 5
     """k of a predictive shield's risk source."""
 
     def __post_init__(self) -> None:
-        from safelane.training.runtime.shield_specs import parse_shield
+        from safelane.shield.specs import parse_shield
 
         parse_shield(self.shield)
         check_range("risk_horizon", self.risk_horizon, at_least=1)
@@ -102,7 +102,7 @@ def run_simulate(cfg: SimulateConfig, progress: bool = True) -> SimulateReport:
 
 def _shield(cfg: SimulateConfig, policy):
     """The runtime shield of ``cfg.shield`` for the rollout's environments (None for none)."""
-    from safelane.training.runtime.risk_sources import build_shield, parse_shield
+    from safelane.shield.build import build_shield, parse_shield
 
     envs = min(cfg.num_envs, cfg.episodes)
     return build_shield(parse_shield(cfg.shield), cfg.highway, envs, cfg.risk_horizon, policy, cfg.seed)

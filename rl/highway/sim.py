@@ -140,6 +140,9 @@ class HighwaySim:
         parallel: use all threads; by default only for batches of :data:`PARALLEL_MIN_ENVS` or more.
     """
 
+    handed_as_copy = True
+    """A plug-in is handed a copy (:func:`safelane.core.plugins.handed`): it may step it freely."""
+
     def __init__(self, num_envs: int, config: HighwayConfig | None = None, *,
                  autoreset: bool = True, parallel: bool | None = None) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:

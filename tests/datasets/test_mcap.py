@@ -399,7 +399,7 @@ def test_messages_of_schema_1_with_obs_fields_import_under_the_new_names(tmp_pat
 
 
 def test_an_mcap_with_unknown_responsibility_imports_as_a_valid_version(tmp_path, frame):
-    from safelane.datasets.publishing import import_mcap_version
+    from safelane.datasets.mcap_versions import import_mcap_version
     from safelane.datasets.store import DatasetStore
     from safelane.datasets.validate import validate
 

@@ -95,7 +95,7 @@ def test_tampered_oracle_values_are_found_and_refused(store, bad):
 
 
 def test_mcap_export_carries_the_transitions_not_the_oracle(store, tmp_path):
-    from safelane.datasets.publishing import export_mcap_version, import_mcap_version
+    from safelane.datasets.mcap_versions import export_mcap_version, import_mcap_version
 
     export_mcap_version(store, "orc@v1", tmp_path / "orc.mcap")
     back = import_mcap_version(store, "reimported", tmp_path / "orc.mcap")

@@ -8,7 +8,7 @@ import pytest
 
 from safelane.datasets.errors import StoreError
 from safelane.datasets.ids import DatasetIdError, check_name
-from safelane.datasets.publishing import import_mcap_version
+from safelane.datasets.mcap_versions import import_mcap_version
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
 from safelane.training.stages.collection import collect

@@ -67,7 +67,7 @@ def test_train_agent_flags_by_the_risk_head(fits, tmp_path, threshold, expect):
 def test_the_recorded_threshold_is_used_unless_one_is_given(fits, tmp_path):
     from safelane.rl.agent.config import LearnedSafetyConfig
     from safelane.rl.highway.config import HighwayConfig
-    from safelane.training.runtime.learned_safety import load_learned_safety
+    from safelane.shield.learned import load_learned_safety
 
     _, risk, _ = fits
     module = load_learned_safety(risk.artifact, HighwayConfig(), 10.0, 1, LearnedSafetyConfig(signal="risk"))

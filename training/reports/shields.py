@@ -13,7 +13,7 @@ per-agent values (``a``, ``b``, in the order of ``agents``), so :func:`~.seed_st
 interval again from the file alone.
 
 Open loop, each source's AUPRC and Brier score of "violation within k" are computed per agent on the
-states the base shield's evaluation visits (:mod:`safelane.rl.agent.risk_scoring`) and summarized over
+states the base shield's evaluation visits (:mod:`safelane.shield.scoring`) and summarized over
 agents the same way. The curve plots collisions avoided against AUPRC; the share of the oracle's gain
 is ``avoided(source) / avoided(oracle with the most samples)`` at the same τ, the closed-loop twin of
 the predictor report's "share of the persistence-to-oracle AUPRC gap".
@@ -129,7 +129,7 @@ def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, d
         open_loop: ``{source: {agent: {"auprc": …, "brier": …}}}`` on the base shield's visited states.
         headline: the headline τ: its lines form the Holm families (:data:`FAMILIES`); None: every line.
     """
-    from safelane.training.runtime.shield_specs import parse_shield
+    from safelane.shield.specs import parse_shield
 
     by = pooled_by_agent(rows)
     agents = sorted(by[base])

@@ -140,7 +140,7 @@ class TrainAgentConfig:
     above τ is replaced by the allowed one of least risk and stored as a ``-R_handcraft`` sample, as the
     handcrafted module's are (Algorithm 1). Greedy evaluations keep the handcrafted shield only."""
     shield_sha256: str | None = None
-    """The sha256 of what the shield's source loads (``risk:PATH`` and ``margin:PATH``: the artifact;
+    """The sha256 of what the shield's source loads (a source that loads an artifact: the artifact;
     ``module:attribute``: its source file; none for the sources that load nothing): the loaded file's is
     recorded, and a resume with another file (swapped at the same path) is refused."""
 
@@ -162,7 +162,7 @@ class TrainAgentConfig:
             raise ConfigError("the cost limit and PID gains are only used with safety 'lagrangian' "
                               f"(not {self.safety!r})")
         if self.shield is not None:
-            from safelane.training.runtime.shield_specs import parse_shield
+            from safelane.shield.specs import parse_shield
 
             parsed = parse_shield(self.shield)
             if parsed.source is None or parsed.handcrafted:
@@ -355,7 +355,7 @@ class NamedPolicy:
     """The highway it was trained on."""
     shield: str | None = None
     """A named runtime shield instead of the variant's own (``none``, ``handcrafted``,
-    ``[handcrafted+]SOURCE@TAU``; :mod:`safelane.training.runtime.risk_sources`)."""
+    ``[handcrafted+]SOURCE@TAU``; :mod:`safelane.shield.build`)."""
     horizon: int = 5
     """k of that shield's risk source."""
 

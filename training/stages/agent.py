@@ -211,20 +211,20 @@ def extra_modules(cfg: TrainAgentConfig) -> tuple[dict[str, list] | None, TrainA
     if cfg.safety == "both" and oracle_samples(cfg.learned.signal) is not None:
         modules["both"] = [oracle_signal(cfg)]
     elif cfg.safety == "both":
-        from safelane.training.runtime.learned_safety import load_learned_safety
+        from safelane.shield.learned import load_learned_safety
 
         learned = load_learned_safety(cfg.predictor, cfg.highway, cfg.penalties.dynamic_penalty,
                                       cfg.num_seeds, cfg.learned)
         cfg = _recorded(cfg, "predictor", learned.predictor.sha256)
         modules["both"] = [learned]
     if cfg.shield is not None:
-        from safelane.training.runtime.risk_sources import training_shield
+        from safelane.shield.build import training_shield
 
         shield = training_shield(cfg.shield, cfg.highway, cfg.num_seeds, cfg.penalties.handcraft_penalty)
         cfg = _recorded(cfg, "shield", getattr(shield.source, "sha256", None))
         modules.setdefault(cfg.safety, []).append(shield)
     if cfg.safety_module is not None:
-        from safelane.training.runtime.user_code import user_safety_module
+        from safelane.shield.user_module import user_safety_module
 
         user = user_safety_module(cfg.safety_module, cfg.highway)
         cfg = _recorded(cfg, "safety_module", user.sha256)
@@ -234,8 +234,8 @@ def extra_modules(cfg: TrainAgentConfig) -> tuple[dict[str, list] | None, TrainA
 
 def oracle_signal(cfg: TrainAgentConfig):
     """The learned module of ``--learned-signal oracle:N`` (the simulator oracle as a perfect predictor)."""
-    from safelane.rl.agent.oracle_signal import OracleSignal
     from safelane.rl.agent.safety import HandcraftedSafety
+    from safelane.shield.oracle_signal import OracleSignal
 
     learned = cfg.learned
     threshold = ORACLE_SIGNAL_THRESHOLD if learned.risk_threshold is None else learned.risk_threshold

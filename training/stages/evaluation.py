@@ -92,7 +92,7 @@ def runtime_shield(named: NamedPolicy, highway: HighwayConfig, num_envs: int, se
     """The policy's runtime shield: the named one, else the handcrafted shield of a shielded variant."""
     if named.shield is None:
         return HandcraftedSafety(highway, penalty=0.0) if named.shielded else None
-    from safelane.training.runtime.risk_sources import build_shield, parse_shield
+    from safelane.shield.build import build_shield, parse_shield
 
     return build_shield(parse_shield(named.shield), highway, num_envs, named.horizon, named.policy, seed)
 

@@ -8,7 +8,7 @@ wrapper can do: the learner records the action it chose, so an overridden step r
 ``-penalty`` (the trainer stores that pair as a ``-R`` sample), and a step whose next state breaks
 the module's rule (or collides) returns at most ``-penalty`` too. ``penalty=None`` only shields.
 
-A :class:`~safelane.rl.agent.predictive_shield.PredictiveShield` works here too (any risk source; the
+A :class:`~safelane.shield.predictive.PredictiveShield` works here too (any risk source; the
 oracle clones the env's own simulator).
 
 ``info`` gains ``override`` (the action was replaced), ``policy_action`` (what the learner chose),
@@ -24,9 +24,8 @@ import gymnasium as gym
 import numpy as np
 
 from safelane.core.errors import ConfigError
-
-from .config import SafetyConfig
-from .safety import HandcraftedSafety, SafetyModule
+from safelane.rl.agent.config import SafetyConfig
+from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
 
 
 class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):

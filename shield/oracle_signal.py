@@ -3,10 +3,10 @@
 ``train-agent --safety both --learned-signal oracle:N`` runs Algorithm 1 unchanged but for where the
 "predicted violation" comes from: before each step, every agent's environment is cloned into N copies
 that execute the action about to be executed and then roll the agent's *current* greedy policy behind
-the handcrafted shield for k - 1 steps (:class:`~safelane.rl.agent.risk.OracleRisk`). A transition
+the handcrafted shield for k - 1 steps (:class:`~safelane.shield.sources.oracle.OracleRisk`). A transition
 whose ``P(violation or collision within k)`` is at or above the threshold is stored as a ``-R_dynamic``
 sample in the collision buffer, beside its normal route, as the learned module does with a predictor's
-flag (:class:`~safelane.rl.agent.learned_safety.LearnedSafety`). It is the ceiling of the training-time
+flag (:class:`~safelane.shield.learned.LearnedSafety`). It is the ceiling of the training-time
 mechanism: no predictor of the indicators can flag better.
 
 The copies roll greedy actions (no exploration), so the estimate is the probability under the policy
@@ -19,9 +19,10 @@ import numpy as np
 
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.agents_policy import AgentsPolicy
-from safelane.rl.agent.risk import EpisodeClock, OracleRisk
 from safelane.rl.agent.safety import PostActionVerdict, SafetyModule
 from safelane.rl.highway.sim import HighwaySim
+from safelane.shield.query import EpisodeClock
+from safelane.shield.sources.oracle import OracleRisk
 
 
 class OracleSignal:

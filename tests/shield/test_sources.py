@@ -10,16 +10,18 @@ import pytest
 from safelane.core.definitions import N_ACTIONS, Action
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.evaluation import run_episodes
-from safelane.rl.agent.predictive_shield import PredictiveShield
-from safelane.rl.agent.risk import History, OracleRisk, RiskQuery, all_candidates, margin_probability
-from safelane.rl.agent.risk_scoring import score_visited
 from safelane.rl.agent.safety import HandcraftedSafety
-from safelane.rl.agent.wrappers import SafetyShield
 from safelane.rl.highway.policies import RulePolicy
 from safelane.rl.highway.sim import HighwaySim, Scene
-from safelane.training.runtime import point_risk as point
+from safelane.shield.predictive import PredictiveShield
+from safelane.shield.query import History, RiskQuery, all_candidates, margin_probability
+from safelane.shield.scoring import score_visited
+from safelane.shield.sources import physics as point
+from safelane.shield.sources.artifact import HeadRisk
+from safelane.shield.sources.oracle import OracleRisk
+from safelane.shield.wrappers import SafetyShield
 
-from .test_oracle import CFG, CLOSING, EMPTY, scene_sim  # the oracle's hand-built scenes
+from ..rl.agent.test_oracle import CFG, CLOSING, EMPTY, scene_sim  # the oracle's hand-built scenes
 
 
 def scene_query(sim: HighwaySim, history: int = 1) -> RiskQuery:
@@ -86,7 +88,7 @@ class ByLastAction:
 
 
 def test_the_risk_head_scores_each_candidate_as_the_window_s_last_action():
-    head = point.HeadRisk(ByLastAction(), "risk:fake")
+    head = HeadRisk(ByLastAction(), "risk:fake")
     q = RiskQuery(np.zeros((2, 3, 20), np.float32), np.array([[4, 4, 0], [1, 2, 0]]))
     assert np.allclose(head.risk(q, np.array([[0, 7], [3, 5]])), [[0.0, 1.0], [3 / 7, 5 / 7]])
     assert q.actions[:, -1].tolist() == [0, 0]   # the query itself is left alone

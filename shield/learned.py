@@ -14,20 +14,30 @@ History padding: at an episode's start fewer than h pairs exist; the missing old
 of the episode's first (state, action), i.e. the ego is taken to have been in that situation for the
 whole history. The predictor's residual base (constant relative velocity from the last state) does
 not depend on the padding, only the learned correction does.
+
+:func:`load_learned_safety` builds the module from a frozen artifact (or a user's own predictor,
+held to :class:`KStepPredictor` by :class:`CheckedPredictor`).
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from safelane.core.checks import is_object_spec
 from safelane.core.definitions import STATE_DIM
-from safelane.core.errors import ConfigError
+from safelane.core.errors import ConfigError, UserCodeError
+from safelane.core.plugins import as_array, guarded, load_object, made_from, source_sha256
+from safelane.predictor.artifact import FrozenPredictor, environment_expectations
+from safelane.predictor.config import MAX_STEPS
+from safelane.rl.agent.config import LearnedSafetyConfig
 from safelane.rl.agent.safety import PostActionVerdict, PreActionVerdict
 from safelane.rl.highway import safety_rule as rule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
+from safelane.shield.sources.user import bounded_steps
 
 
 class KStepPredictor(Protocol):
@@ -130,3 +140,92 @@ class LearnedSafety:
         """Restore :meth:`arrays` output."""
         for key in ("states", "actions", "filled"):
             getattr(self, key)[...] = arrays[key]
+
+
+class CheckedPredictor:
+    """A user's k-step predictor held to :class:`KStepPredictor`.
+
+    Its ``metadata`` must give ``history`` and ``horizon`` (positive integers); each ``predict`` must
+    return finite ``(n, horizon, 20)`` states. ``sha256`` is its source file's, what a run records as
+    ``predictor_sha256``.
+
+    Args:
+        spec: its ``module:attribute``.
+        predictor: the object with ``predict(states, actions)`` and ``metadata``.
+        sha256: its source's digest.
+    """
+
+    def __init__(self, spec: str, predictor: Any, sha256: str | None) -> None:
+        meta = getattr(predictor, "metadata", None)
+        ok = isinstance(meta, dict) and all(bounded_steps(meta.get(k)) for k in ("history", "horizon"))
+        if not ok:
+            raise ConfigError(f"predictor {spec} needs metadata with integers 'history' and 'horizon' in "
+                              f"1..{MAX_STEPS}, got {_steps_of(meta)}")
+        self.spec, self.predictor, self.sha256, self.path = spec, predictor, sha256, spec
+        self.metadata = {"history": meta["history"], "horizon": meta["horizon"], "source": spec}
+
+    def predict(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The predictor's ``(n, k, 20)`` states, checked."""
+        out = guarded(f"predictor {self.spec}", self.predictor.predict, states, actions,
+                      convert=as_array(np.float32))
+        want = (len(states), self.metadata["horizon"], states.shape[-1])
+        if out.shape != want or not np.isfinite(out).all():
+            raise UserCodeError(f"predictor {self.spec} must return finite states of shape {want}, "
+                                f"got shape {out.shape}")
+        return out
+
+
+def _steps_of(meta: Any) -> str:
+    if not isinstance(meta, dict):
+        return f"metadata {type(meta).__name__}"
+    return ", ".join(f"{k} {meta.get(k)!r}" for k in ("history", "horizon"))
+
+
+def user_predictor(spec: str, highway: HighwayConfig) -> CheckedPredictor:
+    """A user's k-step predictor (``predict(states, actions)`` and ``metadata``), checked."""
+    obj = load_object(spec, "predictor")
+    made = made_from(spec, "predictor", obj, "predict", highway, "predict(states, actions)")
+    return CheckedPredictor(spec, made, source_sha256(obj))
+
+
+def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty: float,
+                        num_envs: int, learned: LearnedSafetyConfig | None = None) -> LearnedSafety:
+    """Load a predictor artifact that must match ``config`` (features, actions, dt, sensing range).
+
+    Args:
+        path: the artifact (``predictor.safetensors``), or ``module:attribute`` of your own k-step
+            predictor (``predict(states, actions)`` and ``metadata`` with ``history`` and ``horizon``).
+        config: the highway the agent drives.
+        penalty: R_dynamic.
+        num_envs: environments (one history each).
+        learned: what the module flags (default: the point prediction's rule margin).
+
+    Returns:
+        The module, with the verified predictor.
+    """
+    learned = learned or LearnedSafetyConfig()
+    if is_object_spec(str(path)):  # a user's own predictor, module:attribute
+        if learned.signal != "point":
+            raise ConfigError(f"the {learned.signal} signal needs a fit-rnn artifact with a risk head; "
+                              f"{path} is your own predictor (use the point signal)")
+        return LearnedSafety(user_predictor(str(path), config), config, penalty, num_envs)
+    predictor = FrozenPredictor.load(path, expect=environment_expectations(config))
+    if learned.signal == "point":
+        return LearnedSafety(predictor, config, penalty, num_envs)
+    return LearnedSafety(predictor, config, penalty, num_envs, risk_threshold(predictor, learned),
+                         proportional=learned.risk_penalty == "proportional")
+
+
+def risk_threshold(predictor: FrozenPredictor, learned: LearnedSafetyConfig) -> float:
+    """The given threshold, else the one the artifact records; refused without a risk head."""
+    if not predictor.has_risk_head:
+        raise ConfigError(f"{predictor.path}: the risk signal needs a predictor with a risk head "
+                          "(fit-rnn --risk-head)")
+    if learned.risk_threshold is not None:
+        return learned.risk_threshold
+    recorded = predictor.risk_threshold
+    if recorded is None or recorded.get("threshold") is None:
+        why = "records no risk threshold" if recorded is None else \
+            f"records none (no threshold reached precision {recorded['precision_target']} on validation)"
+        raise ConfigError(f"{predictor.path} {why}; pass --risk-threshold")
+    return float(recorded["threshold"])

@@ -7,7 +7,7 @@ import pytest
 import safelane  # noqa: F401 - registers the env
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import HandcraftedSafety
-from safelane.rl.agent.wrappers import SafetyShield
+from safelane.shield.wrappers import SafetyShield
 
 ENV_ID = "safelane/Highway-v0"
 

@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from safelane.rl.agent.quota import QuotaRollout
-from safelane.rl.agent.risk import EpisodeClock, History, RiskQuery, RiskSource
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
 from safelane.rl.highway.safety_rule import static_violation
+from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource
 
 
 @dataclass

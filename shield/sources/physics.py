@@ -1,32 +1,30 @@
-"""Risk sources from point predictions and from a ``fit-rnn`` artifact (:mod:`safelane.rl.agent.risk`).
-
-The protocol is in ``rl``, the baselines and the artifact in ``predictor``: this is where ``training``
-joins them, so neither package imports the other.
+"""Risk sources from the physics baselines' point predictions (``persistence``, ``cv``, ``idm``).
 
 - :func:`persistence`: the rule margin now (the future equals the present; no candidate changes it);
 - :func:`constant_velocity`: the candidate's one-step outcome with traffic at constant speed (the
   handcrafted check's model), then every slot at its relative speed for the remaining k - 1 steps;
-- :func:`idm`: the visible traffic rolled with the simulator's IDM, the ego by the candidate;
-- :class:`HeadRisk`: the artifact's risk head, ``P(violation within k)`` of the window whose last action
-  is the candidate;
-- ``margin`` of an artifact (:func:`artifact_margin`): its point prediction's rule margin.
+- :func:`idm`: the visible traffic rolled with the simulator's IDM, the ego by the candidate.
 
-A point prediction becomes a probability through the logistic of its least rule margin over the k
-states (:func:`~safelane.rl.agent.risk.margin_probability`: a margin of 0 m is 0.5); it ranks windows
+:class:`PointRisk` turns any point predictor into a source (the artifact's ``margin:PATH`` too). A point
+prediction becomes a probability through the logistic of its least rule margin over the k
+states (:func:`~safelane.shield.query.margin_probability`: a margin of 0 m is 0.5); it ranks windows
 exactly as the margin does, so its AUPRC is the predictor report's.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from safelane.predictor import baselines
-from safelane.predictor.artifact import FrozenPredictor
-from safelane.rl.agent.risk import RiskQuery, margin_probability
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.safety_rule import predict_constant_speed, static_margin
+from safelane.shield.query import RiskQuery, margin_probability
+
+if TYPE_CHECKING:
+    from safelane.shield.build import SourceContext
 
 Predict = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(n, k, 20)`` physical states for windows ``states (n, h, 20)`` and ``actions (n, h)``."""
@@ -79,30 +77,16 @@ def idm(config: HighwayConfig, horizon: int) -> PointRisk:
     return PointRisk("idm", lambda s, a: baselines.idm(s, a, horizon, config), config, horizon)
 
 
-def artifact_margin(predictor: FrozenPredictor, config: HighwayConfig, name: str) -> PointRisk:
-    """The artifact's point prediction (its least rule margin)."""
-    meta = predictor.metadata
-    return PointRisk(name, predictor.predict, config, int(meta["horizon"]), int(meta["history"]),
-                     predictor.sha256)
+def build_persistence(_: str, context: SourceContext) -> PointRisk:
+    """``persistence`` at the run's horizon."""
+    return persistence(context.highway, context.horizon)
 
 
-class HeadRisk:
-    """The artifact's risk head: ``P(violation within k)`` of the window ending in the candidate.
+def build_constant_velocity(_: str, context: SourceContext) -> PointRisk:
+    """``cv`` at the run's horizon."""
+    return constant_velocity(context.highway, context.horizon)
 
-    Args:
-        predictor: an artifact fitted with ``--risk-head``.
-        name: the source's name in reports.
-    """
 
-    targets = ("violation",)
-
-    def __init__(self, predictor: FrozenPredictor, name: str) -> None:
-        self.predictor, self.name, self.sha256 = predictor, name, getattr(predictor, "sha256", None)
-        self.horizon = int(predictor.metadata["horizon"])
-        self.history = int(predictor.metadata["history"])
-
-    def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
-        """``(E, C)`` probabilities from one batched call."""
-        states, actions = query.windows(candidates)
-        return self.predictor.predict_risk(states, actions)[:, -1].astype(np.float64).reshape(
-            np.shape(candidates))
+def build_idm(_: str, context: SourceContext) -> PointRisk:
+    """``idm`` at the run's horizon."""
+    return idm(context.highway, context.horizon)

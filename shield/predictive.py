@@ -23,10 +23,10 @@ import numpy as np
 from safelane.core.checks import check_range
 from safelane.core.definitions import N_ACTIONS
 from safelane.rl.agent.agents_policy import AgentsPolicy
-from safelane.rl.agent.risk import EpisodeClock, History, OracleRisk, RiskQuery, RiskSource, all_candidates
 from safelane.rl.agent.safety import PreActionVerdict, SafetyModule
 from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.sim import HighwaySim
+from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource, all_candidates
 
 Preference = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """Scores ``(E, 8)`` of every action in physical states ``(E, 20)`` of environments ``rows (E,)``; higher
@@ -75,8 +75,9 @@ class PredictiveShield:
         if agents is None:
             return
         policy = AgentsPolicy(agents)
-        if isinstance(self.source, OracleRisk):
-            self.source.oracle.policy = policy
+        bind = getattr(self.source, "bind_policy", None)  # a source that rolls the agents (the oracle)
+        if bind is not None:
+            bind(policy)
         config = getattr(self.base, "config", None)
         if self.preference is None and config is not None:
             self.preference = lambda states, rows: policy.q(normalize_states(states, config), rows)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from safelane.rl.agent.config import AgentSpec, DDQNConfig, SafetyConfig
-from safelane.rl.agent.learned_safety import LearnedSafety
 from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
+from safelane.shield.learned import LearnedSafety
 
 DDQN = DDQNConfig(learning_starts=50, batch_size=16, buffer_size=2000, collision_buffer_size=500)
 

@@ -6,25 +6,21 @@ actions executed between them, and, for the simulator oracle, the simulator itse
 paper's rule violation (the static rule fails in a state ``s_{t+1..t+k}``; a collision counts as one);
 a source that can also estimate the probability of a collision says so with ``targets``.
 
-The sources that need no learned model live where they can: :class:`OracleRisk` here (it needs only
-the simulator and the behaviour policy), the physics baselines and the ``fit-rnn`` artifact's heads in
-:mod:`safelane.training.runtime.point_risk` (built by name in
-:mod:`safelane.training.runtime.risk_sources`). A user's own source is any object with this protocol
-(``module:attribute`` on the command line).
+The built-in sources are in :mod:`safelane.shield.sources`, named in the registry
+(:data:`safelane.shield.specs.SOURCES`) and built by :func:`safelane.shield.build.build_source`. A
+user's own source is any object with this protocol (``module:attribute`` on the command line).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
-from safelane.core.errors import ConfigError
-from safelane.rl.agent.oracle import Oracle
-from safelane.rl.agent.safety import SafetyModule
-from safelane.rl.highway.policies import Policy
-from safelane.rl.highway.sim import HighwaySim
+
+if TYPE_CHECKING:
+    from safelane.rl.highway.sim import HighwaySim
 
 MARGIN_SCALE_M = 2.0
 """Scale of the logistic that turns a point prediction's rule margin into a probability [m]:
@@ -81,58 +77,13 @@ class RiskSource(Protocol):
 def margin_probability(margin_m: np.ndarray, scale_m: float = MARGIN_SCALE_M) -> np.ndarray:
     """The logistic of :data:`MARGIN_SCALE_M`: a rule margin ``<= 0`` is a probability ``>= 0.5``.
 
-    >>> margin_probability(np.array([-np.inf, 0.0, np.inf])).tolist()
+    The exponent is clipped at 700, so an infinite margin is about 1e-305, not 0:
+
+    >>> [round(p, 12) for p in margin_probability(np.array([-np.inf, 0.0, np.inf])).tolist()]
     [1.0, 0.5, 0.0]
     """
     with np.errstate(over="ignore", invalid="ignore"):
         return 1.0 / (1.0 + np.exp(np.clip(np.asarray(margin_m, np.float64) / scale_m, -700, 700)))
-
-
-class OracleRisk:
-    """The simulator oracle with N samples: clone the full state, apply the candidate, roll k - 1 steps.
-
-    Each candidate's copies share their random streams with the other candidates' (common random
-    numbers: the candidates are compared on the same futures). Unlike the oracle columns of a
-    dataset (:class:`~safelane.rl.agent.oracle.Oracle`, conditioned on the episode lasting k steps,
-    as the predictor is scored), a copy that collides counts as a violation here: a shield must not
-    prefer an action because its copies crash before they can violate.
-
-    Args:
-        policy: the behaviour policy the copies roll after the candidate (the agent's greedy policy).
-        samples: N, copies per environment and candidate.
-        horizon: k.
-        seed: seeds the copies' streams (with each environment's key and step it fixes the estimate).
-        shield: the runtime shield of the behaviour policy (the handcrafted one), or None.
-        target: ``violation`` (rule violation or collision within k) or ``collision`` (collision only).
-    """
-
-    history = 1
-    targets = ("violation", "collision")
-
-    def __init__(self, policy: Policy, samples: int, horizon: int, seed: int = 0,
-                 shield: SafetyModule | None = None, target: str = "violation") -> None:
-        if target not in self.targets:
-            raise ConfigError(f"oracle target must be one of {', '.join(self.targets)}, got {target!r}")
-        self.oracle = Oracle(policy, samples, horizon, seed, shield)
-        self.horizon, self.samples, self.target = int(horizon), int(samples), target
-        self.name = f"oracle:{samples}"
-
-    def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
-        """Monte-Carlo probabilities from ``query.sim`` (which the copies leave unchanged)."""
-        if query.sim is None:
-            raise ConfigError("the oracle needs the simulator (it runs only inside a rollout)")
-        candidates = np.asarray(candidates, dtype=np.int64)
-        e, c = candidates.shape
-        rows = np.repeat(np.arange(e), c)
-        # pad to a power of two: the oracle keeps one simulator per batch size (a row's estimate does
-        # not depend on the others: its copies' streams come from its key and step)
-        size = 1 << max(e * c - 1, 0).bit_length()
-        padded = np.r_[rows, np.zeros(size - e * c, dtype=np.int64)]
-        firsts = np.r_[candidates.reshape(-1), np.zeros(len(padded) - e * c, dtype=np.int64)]
-        est = self.oracle.estimate(query.sim, np.asarray(query.envs)[padded], np.asarray(query.keys)[padded],
-                                   np.asarray(query.steps)[padded], first_actions=firsts)
-        p = est.p_collision if self.target == "collision" else est.p_any
-        return p[:e * c].reshape(e, c)
 
 
 EPISODE_KEY_STRIDE = 1 << 20
