@@ -58,6 +58,9 @@ SOURCES: tuple[SourceKind, ...] = (
                "constant relative velocity", "cv"),
     SourceKind("idm", None, "safelane.shield.sources.physics:build_idm",
                "the visible traffic rolled with the simulator's IDM, the ego by the candidate", "idm"),
+    SourceKind("ttc", None, "safelane.shield.sources.ttc:build",
+               "the paper's time-to-collision thresholds after the candidate's constant-speed step: 1 at "
+               "T_hb or less, 0 at T_b or more, linear between", "ttc"),
     SourceKind("margin", "PATH", "safelane.shield.sources.artifact:build_margin",
                "a `fit-rnn` artifact's point prediction with the candidate as the window's last action",
                "margin:runs/fit/predictor.safetensors"),
