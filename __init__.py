@@ -16,7 +16,7 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "open_store": "safelane.datasets.store:open_store",
+    "open_store": "safelane.datasets.opening:open_store",
     "open_dataset": "safelane.datasets.access:open_dataset",
     "DatasetVersion": "safelane.datasets.access:DatasetVersion",
     "Episode": "safelane.datasets.access:Episode",

@@ -19,7 +19,8 @@ from safelane.core.definitions import STATE_DIM
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
 
-from .store import DatasetStore, Version, open_store
+from .opening import open_store
+from .store import DatasetStore, Version
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import pyarrow as pa

@@ -19,7 +19,8 @@ The parts: :mod:`.backend` (local or object-store I/O), :mod:`.catalog` (names, 
 lineage), :mod:`.reading` (verified reads), :mod:`.publish` (files and manifests, behind the intents of
 :mod:`.intents`), :mod:`.cards` (the card and Croissant files); the on-disk records in :mod:`.manifest`
 and the Parquet layer in :mod:`.parquet_io`. The names this module has always exported are imported
-here, so ``from safelane.datasets.store import ...`` is unchanged.
+here, so ``from safelane.datasets.store import ...`` is unchanged, but for opening a store by its
+root: ``open_store`` and ``store_root`` are in :mod:`.opening` (light: commands import it at the top).
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from .cards import Cards
 from .catalog import Catalog
 from .errors import StoreError
 from .manifest import MANIFEST_FORMAT, FileEntry, Manifest, Version
-from .opening import DEFAULT_STORE, open_store, store_root
 from .parquet_io import (
     PARQUET_MAX_EXPANSION,
     PARQUET_SLACK_BYTES,
@@ -44,10 +44,9 @@ from .parquet_io import (
 from .publish import Publishing
 from .reading import Reading
 
-__all__ = ["DEFAULT_STORE", "MANIFEST_FORMAT", "PARQUET_MAX_EXPANSION", "PARQUET_SLACK_BYTES",
+__all__ = ["MANIFEST_FORMAT", "PARQUET_MAX_EXPANSION", "PARQUET_SLACK_BYTES",
            "PARQUET_SLACK_VALUES", "ROW_GROUP_ROWS", "DatasetStore", "FileEntry", "Manifest", "StoreError",
-           "Version", "arrow_schema", "arrow_table", "index_bytes", "open_store", "rollout_schema_of",
-           "store_root", "upgrade_table"]
+           "Version", "arrow_schema", "arrow_table", "index_bytes", "rollout_schema_of", "upgrade_table"]
 
 
 class DatasetStore(Catalog, Reading, Publishing, Cards, StoreBackend):

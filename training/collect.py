@@ -26,7 +26,8 @@ class CollectOptions:
 
 def run_command(options: CollectOptions, session: Session):
     """``safelane collect``: record and publish; returns the new version's manifest."""
-    from safelane.datasets.store import DatasetStore, store_root
+    from safelane.datasets.opening import store_root
+    from safelane.datasets.store import DatasetStore
     from safelane.training.stages.collection import collect
 
     store = DatasetStore(store_root(options.store))

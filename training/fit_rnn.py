@@ -35,7 +35,8 @@ class FitOptions:
 
 def run_command(options: FitOptions, session: Session) -> FitSummary:
     """``safelane fit-rnn``: fit, and write the effective options as ``config.yaml``."""
-    from safelane.datasets.store import DatasetStore, store_root
+    from safelane.datasets.opening import store_root
+    from safelane.datasets.store import DatasetStore
     from safelane.training.stages.fitting import fit_rnn
 
     return fit_rnn(options.fit, DatasetStore(store_root(options.store)), options.run_dir,

@@ -42,7 +42,8 @@ class ReportResult:
 
 def run_command(options: PredictorReportOptions, session: Session) -> ReportResult:
     """Score the artifact and write report.json, report.md and the PNGs."""
-    from safelane.datasets.store import DatasetStore, store_root
+    from safelane.datasets.opening import store_root
+    from safelane.datasets.store import DatasetStore
     from safelane.predictor.scoring import predictor_report
 
     report, out = predictor_report(options.predictor, DatasetStore(store_root(options.store)),
