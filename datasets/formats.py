@@ -57,6 +57,9 @@ FORMATS: tuple[Format, ...] = (
            "an MCAP file for Foxglove (export-mcap adds a predictor's futures and a layout)",
            "wrote {count} steps of {dataset_id} to {out}",
            reader="safelane.datasets.mcap_versions:import_mcap_version"),
+    Format("flat", "safelane.datasets.flat:export_flat", "file", "rows",
+           "one plain Parquet file of the version's rows (the store's schema, physical states)",
+           "wrote {count} rows of {dataset_id} to {out}"),
 )
 """Every format, in the order help and docs list them."""
 
@@ -65,7 +68,7 @@ def format_names() -> str:
     """The formats as ``--help`` lists them.
 
     >>> format_names()
-    'minari, d4rl-hdf5, mcap'
+    'minari, d4rl-hdf5, mcap, flat'
     """
     return ", ".join(f.name for f in FORMATS)
 
