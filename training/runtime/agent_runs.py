@@ -108,6 +108,10 @@ class TrainAgentConfig:
     """First seed of the evaluation episodes."""
     checkpoint_every_steps: int = 20_000
     """Lockstep steps between checkpoints (and one at the end)."""
+    time_limit_s: float | None = None
+    """Stop this invocation after about this many seconds of training (checked after each lockstep
+    step), with a checkpoint; ``--resume`` continues it to what one uninterrupted run gives (none: no
+    limit). A resume may change it."""
     highway: HighwayConfig = field(default_factory=HighwayConfig)
     """The simulator."""
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
@@ -183,6 +187,8 @@ class TrainAgentConfig:
         check_range("num_seeds", self.num_seeds, at_most=MAX_SEEDS)
         check_seeds("seed", self.seed, self.num_seeds)
         check_seeds("eval_seed", self.eval_seed, self.eval_episodes)
+        if self.time_limit_s is not None:
+            check_range("time_limit_s", self.time_limit_s, at_least=0.0)
 
     def to_dict(self) -> dict:
         """JSON form (nested configs as dicts)."""
@@ -325,9 +331,10 @@ def _run_file(name: str) -> bool:
 
 
 def config_differences(a: TrainAgentConfig, b: TrainAgentConfig) -> list[str]:
-    """Names of the fields (dotted for nested ones) that differ, ignoring ``episodes``."""
+    """Names of the fields (dotted for nested ones) that differ, but ``episodes`` and ``time_limit_s``."""
     da, db = _flatten(a.to_dict()), _flatten(b.to_dict())
-    return sorted(k for k in da.keys() | db.keys() if k != "episodes" and da.get(k) != db.get(k))
+    free = ("episodes", "time_limit_s")
+    return sorted(k for k in da.keys() | db.keys() if k not in free and da.get(k) != db.get(k))
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

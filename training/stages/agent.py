@@ -314,7 +314,9 @@ def _train(run: Run, cfg: TrainAgentConfig, progress: bool, max_steps: int | Non
                        initial=int(trainer.counters["episodes_done"].sum()), leave=False)
     collisions = sum(r["collision"] for r in run.episodes)
     try:
-        while not trainer.done and (max_steps is None or steps_here < max_steps):
+        limit_s = cfg.time_limit_s
+        while not trainer.done and (max_steps is None or steps_here < max_steps) and \
+                (limit_s is None or time.perf_counter() - start < limit_s):
             episodes, evals = trainer.step()
             run.steps += 1
             steps_here += 1
