@@ -10,7 +10,6 @@ the handcrafted one where the spec stacks them. See docs/agent.md, "The predicti
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
 
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
@@ -18,25 +17,9 @@ from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.policies import Policy
 from safelane.shield.predictive import PredictiveShield
-from safelane.shield.query import RiskSource
+from safelane.shield.query import RiskSource, SourceContext
 from safelane.shield.sources.user import user_risk_source
-from safelane.shield.specs import DEFAULT_HORIZON, ShieldSpec, check_source, kind_of, parse_shield
-
-
-@dataclass(frozen=True)
-class SourceContext:
-    """What a registered builder is given besides its argument."""
-
-    spec: str
-    """The source as written (``oracle:16``): its name in reports and messages."""
-    highway: HighwayConfig
-    """The environment (an artifact must match it)."""
-    horizon: int
-    """k of the run."""
-    policy: Policy | None = None
-    """The behaviour policy the oracle's copies roll (None where there is none)."""
-    seed: int = 0
-    """Seeds the oracle's copies."""
+from safelane.shield.specs import DEFAULT_HORIZON, ShieldSpec, parse_shield, resolve
 
 
 def build_source(spec: str, highway: HighwayConfig, horizon: int | None, policy: Policy | None = None,
@@ -51,8 +34,7 @@ def build_source(spec: str, highway: HighwayConfig, horizon: int | None, policy:
         policy: the behaviour policy the oracle's copies roll (with the handcrafted shield).
         seed: seeds the oracle's copies.
     """
-    check_source(spec)
-    kind, argument = kind_of(spec)
+    kind, argument = resolve(spec)
     if kind is None:
         source = user_risk_source(spec, highway)
     else:

@@ -13,6 +13,7 @@ user's own source is any object with this protocol (``module:attribute`` on the 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
@@ -20,6 +21,8 @@ import numpy as np
 from safelane.core.definitions import N_ACTIONS, STATE_DIM
 
 if TYPE_CHECKING:
+    from safelane.rl.highway.config import HighwayConfig
+    from safelane.rl.highway.policies import Policy
     from safelane.rl.highway.sim import HighwaySim
 
 MARGIN_SCALE_M = 2.0
@@ -173,3 +176,19 @@ class History:
 def all_candidates(n: int) -> np.ndarray:
     """``(n, 8)``: every action for each of ``n`` environments."""
     return np.broadcast_to(np.arange(N_ACTIONS, dtype=np.int64), (n, N_ACTIONS)).copy()
+
+
+@dataclass(frozen=True)
+class SourceContext:
+    """What a registered source's builder is given besides its argument (``build(argument, context)``)."""
+
+    spec: str
+    """The source as written (``oracle:16``): its name in reports and messages."""
+    highway: HighwayConfig
+    """The environment (an artifact must match it)."""
+    horizon: int
+    """k of the run."""
+    policy: Policy | None = None
+    """The behaviour policy the oracle's copies roll (None where there is none)."""
+    seed: int = 0
+    """Seeds the oracle's copies."""

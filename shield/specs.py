@@ -37,7 +37,7 @@ class SourceKind:
     """What follows ``name:`` (``N``, ``PATH``), or None for a word."""
     builder: str
     """``module:function`` that builds it: ``function(argument, context)``
-    (:class:`~safelane.shield.build.SourceContext`)."""
+    (:class:`~safelane.shield.query.SourceContext`)."""
     help: str
     """One line for the command line's help and the docs' table."""
     example: str
@@ -104,10 +104,18 @@ def kind_of(spec: str) -> tuple[SourceKind | None, str]:
 
 def check_source(spec: str) -> None:
     """ConfigError unless ``spec`` names a source (nothing is loaded)."""
+    resolve(spec)
+
+
+def resolve(spec: str) -> tuple[SourceKind | None, str]:
+    """The registry entry ``spec`` names and its argument, checked; ``(None, "")`` for ``module:attribute``.
+
+    ConfigError for a name that is neither (with a "did you mean") or a bad argument.
+    """
     kind, value = kind_of(spec)
     if kind is None:
         if is_object_spec(spec):
-            return
+            return None, ""
         words = [k.written for k in SOURCES]
         hint = did_you_mean(spec, [k.name for k in SOURCES])
         raise ConfigError(f"unknown risk source {spec!r} (choose {', '.join(words)}, or {USER_SOURCE} of "
@@ -118,6 +126,7 @@ def check_source(spec: str) -> None:
                               f"1..{MAX_ORACLE_SAMPLES}")
     elif kind.argument == "PATH" and not value:
         raise ConfigError(f"risk source {spec!r}: {kind.written} needs the predictor artifact's path")
+    return kind, value
 
 
 def markdown_table() -> str:

@@ -19,7 +19,7 @@ from safelane.shield.query import RiskQuery
 from safelane.shield.sources.physics import PointRisk
 
 if TYPE_CHECKING:
-    from safelane.shield.build import SourceContext
+    from safelane.shield.query import SourceContext
 
 
 def artifact_margin(predictor: FrozenPredictor, config: HighwayConfig, name: str) -> PointRisk:

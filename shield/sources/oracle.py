@@ -17,7 +17,7 @@ from safelane.shield.query import RiskQuery
 
 if TYPE_CHECKING:
     from safelane.rl.highway.policies import Policy
-    from safelane.shield.build import SourceContext
+    from safelane.shield.query import SourceContext
 
 
 class OracleRisk:

@@ -24,7 +24,7 @@ from safelane.rl.highway.safety_rule import predict_constant_speed, static_margi
 from safelane.shield.query import RiskQuery, margin_probability
 
 if TYPE_CHECKING:
-    from safelane.shield.build import SourceContext
+    from safelane.shield.query import SourceContext
 
 Predict = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(n, k, 20)`` physical states for windows ``states (n, h, 20)`` and ``actions (n, h)``."""

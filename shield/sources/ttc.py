@@ -18,7 +18,7 @@ from safelane.rl.highway.safety_rule import front_ttc, predict_constant_speed
 from safelane.shield.query import RiskQuery
 
 if TYPE_CHECKING:
-    from safelane.shield.build import SourceContext
+    from safelane.shield.query import SourceContext
 
 
 class TimeToCollision:
