@@ -16,7 +16,8 @@ def packages(root: Path = ROOT) -> dict[str, set[str]]:
     found = {}
     for init in root.rglob("__init__.py"):
         directory = init.parent
-        if SKIP & set(directory.relative_to(root).parts) or any(p.endswith(".egg-info") for p in directory.parts):
+        parts = directory.relative_to(root).parts
+        if SKIP & set(parts) or any(p.endswith(".egg-info") for p in parts):
             continue
         name = "safelane" if directory == root else directory.relative_to(root).as_posix()
         found[name] = {p.stem for p in directory.glob("*.py") if p.stem != "__init__"}
