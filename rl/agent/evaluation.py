@@ -11,10 +11,12 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from safelane.core.definitions import COLLISION_CAUSES
+from safelane.rl.agent.episode_stats import EpisodeStats
 from safelane.rl.agent.quota import QuotaRollout
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
@@ -88,50 +90,14 @@ def mean_ci95(values, weights=None, z: float = Z_95) -> tuple[float, float]:
     return (mean - z * se, mean + z * se)
 
 
-@dataclass(frozen=True)
-class DensityStats:
+@dataclass(frozen=True, kw_only=True)
+class DensityStats(EpisodeStats):
     """Aggregate of the episodes in one traffic-density bin."""
+
+    LEADING: ClassVar[tuple[str, ...]] = ("label",)
 
     label: str
     """Bin label, e.g. ``"10-14"`` vehicles."""
-    episodes: int
-    """Episodes in the bin."""
-    collisions: int
-    """Episodes that ended in a collision."""
-    collision_rate: float
-    """collisions / episodes."""
-    collision_ci95: tuple[float, float]
-    """Wilson 95 % interval of the collision rate."""
-    responsible_collisions: int
-    """Collisions the ego was responsible for by RSS."""
-    responsible_rate: float
-    """responsible_collisions / episodes."""
-    responsible_ci95: tuple[float, float]
-    """Wilson 95 % interval of the responsible rate."""
-    collision_causes: dict[str, int]
-    """Collisions per class (every class of :data:`~safelane.core.definitions.COLLISION_CAUSES` but
-    ``none``)."""
-    mean_speed_mps: float
-    """Step-weighted mean ego speed."""
-    mean_speed_ci95: tuple[float, float]
-    """95 % interval of the mean speed over episodes (delta method of the step-weighted mean)."""
-    lane_changes_per_episode: float
-    """Mean ego lane changes per episode."""
-    rule_violations_per_100_steps: float
-    """Static-rule failures per 100 steps."""
-    mean_return: float
-    """Mean undiscounted return."""
-    mean_return_ci95: tuple[float, float]
-    """95 % interval of the mean return over episodes (normal approximation)."""
-    cost_per_episode: float
-    """Mean episodic cost."""
-    overrides_per_episode: float = 0.0
-    """Mean actions replaced by the runtime shield per episode."""
-
-    def to_dict(self) -> dict:
-        """JSON-friendly form."""
-        return {k: (list(v) if isinstance(v, tuple) else dict(v) if isinstance(v, dict) else v)
-                for k, v in self.__dict__.items()}
 
 
 @dataclass

@@ -12,22 +12,21 @@ is its :meth:`EvaluationRow.to_dict` (``rows.json``, ``evaluation.csv``, ``--jso
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, ClassVar
 
 from safelane.core.errors import SafelaneError
 from safelane.core.records import parse_record, read_json_file
-
-if TYPE_CHECKING:  # pragma: no cover - typing only
-    from safelane.rl.agent.evaluation import DensityStats
+from safelane.rl.agent.episode_stats import EpisodeStats
 
 
-@dataclass(frozen=True)
-class EvaluationRow:
+@dataclass(frozen=True, kw_only=True)
+class EvaluationRow(EpisodeStats):
     """One policy at one traffic density: the statistics of its evaluation episodes."""
+
+    LEADING: ClassVar[tuple[str, ...]] = ("policy", "traffic", "shield")
 
     policy: str
     """The policy's name (``VARIANT/seedN`` for an agent, ``rule`` for the baseline)."""
@@ -35,57 +34,16 @@ class EvaluationRow:
     """Traffic vehicles of every episode."""
     shield: bool
     """Whether the handcrafted shield was active (a runtime shield)."""
-    episodes: int
-    """Episodes evaluated."""
-    collisions: int
-    """Episodes that ended in a collision."""
-    collision_rate: float
-    """collisions / episodes."""
-    collision_ci95: tuple[float, float]
-    """Wilson 95 % interval of the collision rate."""
-    responsible_collisions: int
-    """Collisions the ego was responsible for by RSS."""
-    responsible_rate: float
-    """responsible_collisions / episodes."""
-    responsible_ci95: tuple[float, float]
-    """Wilson 95 % interval of the responsible rate."""
-    collision_causes: dict[str, int]
-    """Collisions per cause."""
-    mean_speed_mps: float
-    """Step-weighted mean ego speed."""
-    mean_speed_ci95: tuple[float, float]
-    """95 % interval of the mean speed over episodes."""
-    lane_changes_per_episode: float
-    """Mean ego lane changes per episode."""
-    rule_violations_per_100_steps: float
-    """Static-rule failures per 100 steps."""
-    mean_return: float
-    """Mean undiscounted return."""
-    mean_return_ci95: tuple[float, float]
-    """95 % interval of the mean return over episodes."""
-    cost_per_episode: float
-    """Mean episodic cost."""
-    overrides_per_episode: float
-    """Mean actions replaced by the runtime shield per episode."""
 
     @classmethod
-    def from_stats(cls, policy: str, traffic: int, shield: bool, stats: DensityStats) -> EvaluationRow:
+    def from_stats(cls, policy: str, traffic: int, shield: bool, stats: EpisodeStats) -> EvaluationRow:
         """The row of one policy's statistics at one density."""
-        values = {f.name: getattr(stats, f.name) for f in dataclasses.fields(stats) if f.name != "label"}
-        return cls(policy=policy, traffic=traffic, shield=shield, **values)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON form: intervals as lists, in field order."""
-        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        return cls(policy=policy, traffic=traffic, shield=shield, **stats.statistics())
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "evaluation row") -> EvaluationRow:
         """Inverse of :meth:`to_dict`, validated strictly."""
         return parse_record(cls, data, where, SafelaneError)
-
-
-def _plain(value: Any) -> Any:
-    return list(value) if isinstance(value, tuple) else dict(value) if isinstance(value, dict) else value
 
 
 def rows_json(rows: list[EvaluationRow]) -> str:
