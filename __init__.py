@@ -22,7 +22,7 @@ _EXPORTS = {
     "Episode": "safelane.datasets.access:Episode",
     "WindowDataset": "safelane.predictor.torch_data:WindowDataset",
     "StreamingWindowDataset": "safelane.predictor.torch_data:StreamingWindowDataset",
-    "TrainAgentConfig": "safelane.training.runtime.agent_runs:TrainAgentConfig",
+    "TrainAgentConfig": "safelane.training.runtime.configs:TrainAgentConfig",
     "train_agent": "safelane.training.train_agent:train_agent",
     "load_agent": "safelane.training.runtime.agent_runs:load_agent",
     "load_predictor": "safelane.predictor.artifact:load_predictor",

@@ -47,9 +47,9 @@ from safelane.rl.agent.rollout import record_episodes  # noqa: E402
 from safelane.rl.highway.config import HighwayConfig  # noqa: E402
 from safelane.rl.highway.policies import RulePolicy  # noqa: E402
 from safelane.training.runtime.agent_runs import NamedPolicy  # noqa: E402
-from safelane.training.runtime.backend import BackendConfig, map_shards, plan_shards  # noqa: E402
+from safelane.training.runtime.backend import map_shards, plan_shards  # noqa: E402
+from safelane.training.runtime.configs import BackendConfig, CollectConfig  # noqa: E402
 from safelane.training.stages.collection import record_shard, shard_recorder  # noqa: E402
-from safelane.training.stages.configs import CollectConfig  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_cli import cpu_model  # noqa: E402

@@ -71,7 +71,7 @@ def loader(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
 def fit(store_root: str, dataset: str, mode: str, memory_mb: float) -> dict:
     """One epoch of fit-rnn."""
     from safelane.datasets.store import DatasetStore
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
     store = DatasetStore(store_root)

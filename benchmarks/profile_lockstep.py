@@ -51,7 +51,7 @@ def profile(n_agents: int, steps: int, predictor: str | None = None) -> dict[str
 
     variant, extra = "handcrafted", None
     if predictor is not None:
-        from safelane.training.runtime.agent_runs import TrainAgentConfig
+        from safelane.training.runtime.configs import TrainAgentConfig
         from safelane.training.stages.agent import extra_modules
 
         variant = "both"

@@ -6,10 +6,7 @@ import json
 from dataclasses import dataclass
 
 from safelane.core.options import Command, Session, flatten
-from safelane.training.runtime.backend import (
-    BackendConfig,
-)
-from safelane.training.stages.configs import CollectConfig
+from safelane.training.runtime.configs import BackendConfig, CollectConfig
 
 
 @dataclass(frozen=True)

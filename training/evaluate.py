@@ -20,11 +20,8 @@ from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, f
 from safelane.core.rundirs import claim_run_dir
 from safelane.shield.specs import source_names
 from safelane.training.runtime.agent_runs import NamedPolicy, load_agent_runs
-from safelane.training.runtime.backend import (
-    BackendConfig,
-)
+from safelane.training.runtime.configs import BackendConfig, EvaluateConfig
 from safelane.training.runtime.records import EvaluationRow
-from safelane.training.stages.configs import EvaluateConfig
 
 
 @dataclass(frozen=True)
@@ -52,7 +49,7 @@ class EvaluateOptions:
 
     def __post_init__(self) -> None:
         from safelane.shield.specs import parse_shield
-        from safelane.training.stages.configs import check_policy
+        from safelane.training.runtime.configs import check_policy
 
         check_policy(self.policy)
         for spec in self.shield:

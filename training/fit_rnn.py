@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from safelane.core.options import Command, Session, dump_config, flatten
-from safelane.training.stages.configs import FitConfig
+from safelane.training.runtime.configs import FitConfig
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from safelane.training.runtime.records import FitSummary

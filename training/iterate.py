@@ -30,10 +30,10 @@ from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, f
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.ids import check_name
 from safelane.rl.highway.config import HighwayConfig
-from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
+from safelane.training.runtime.agent_runs import load_agents
+from safelane.training.runtime.configs import CollectConfig, EvaluateConfig, FitConfig, TrainAgentConfig
 from safelane.training.runtime.records import AgentEvaluation, FitSummary, IterationTrainOutput
 from safelane.training.runtime.runner import StageRecord
-from safelane.training.stages.configs import CollectConfig, EvaluateConfig, FitConfig
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from safelane.datasets.store import DatasetStore

@@ -64,7 +64,7 @@ class RecordOptions:
     """k of a predictive shield's risk source."""
 
     def __post_init__(self) -> None:
-        from safelane.training.stages.configs import check_policy
+        from safelane.training.runtime.configs import check_policy
 
         check_policy(self.policy)
         check_range("episodes", self.episodes, at_least=1, at_most=1000)
@@ -109,7 +109,7 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None, 
     if options.seed_index >= len(policies):
         raise ConfigError(f"seed_index {options.seed_index} is out of range: {options.agent} holds "
                           f"{len(policies)} agent(s)")
-    from safelane.training.runtime.agent_runs import TrainAgentConfig
+    from safelane.training.runtime.configs import TrainAgentConfig
 
     cfg = TrainAgentConfig.read(Path(options.agent))
     named = policies[options.seed_index]

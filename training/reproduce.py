@@ -30,8 +30,17 @@ from safelane.core.fileio import check_directory, write_text_atomic
 from safelane.core.options import OPTIONS_FILE, Command, Session, dump_config, flatten
 from safelane.core.rundirs import claim_run_dir
 from safelane.rl.agent.config import VARIANTS
-from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents, rule_policy, started
-from safelane.training.runtime.backend import INLINE, BackendConfig, map_shards
+from safelane.training.runtime.agent_runs import load_agents, rule_policy, started
+from safelane.training.runtime.backend import map_shards
+from safelane.training.runtime.configs import (
+    ARTIFACT_NAME,
+    INLINE,
+    BackendConfig,
+    CollectConfig,
+    EvaluateConfig,
+    FitConfig,
+    TrainAgentConfig,
+)
 from safelane.training.runtime.records import (
     CollectOutput,
     EvaluationOutput,
@@ -41,7 +50,6 @@ from safelane.training.runtime.records import (
     rows_json,
 )
 from safelane.training.runtime.runner import StageRecord
-from safelane.training.stages.configs import ARTIFACT_NAME, CollectConfig, EvaluateConfig, FitConfig
 
 STAGES_FILE = "stages.json"
 DATASET_NAME = "rollouts"

@@ -23,8 +23,7 @@ from safelane.core.progress import progress_bar
 from safelane.core.rundirs import claim_run_dir
 from safelane.shield.specs import source_names
 from safelane.training.runtime.agent_runs import NamedPolicy, load_agent_runs
-from safelane.training.runtime.backend import BackendConfig
-from safelane.training.stages.configs import EvaluateConfig
+from safelane.training.runtime.configs import BackendConfig, EvaluateConfig
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,7 @@ from typing import TYPE_CHECKING, Literal
 
 from safelane.core.errors import Interrupted
 from safelane.core.options import Command, Session, dump_config, flatten
-from safelane.training.runtime.agent_runs import (
-    TrainAgentConfig,
-)
+from safelane.training.runtime.configs import TrainAgentConfig
 from safelane.training.runtime.shortcuts import traffic_range
 
 if TYPE_CHECKING:  # pragma: no cover - typing only

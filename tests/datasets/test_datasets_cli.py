@@ -67,7 +67,7 @@ def test_foxglove_export_has_transforms_real_times_a_layout_and_predictions(tmp_
 
     from safelane.datasets.mcap import PREDICTED_TOPIC, SCENE_TOPIC, STEP_TOPIC, TF_TOPIC
     from safelane.datasets.store import DatasetStore
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
     from ..conftest import publish

@@ -16,8 +16,8 @@ from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import copy_version
 from safelane.datasets.validate import validate
 from safelane.datasets.where import episode_mask
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 
 @pytest.fixture(scope="module")

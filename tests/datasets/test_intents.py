@@ -8,8 +8,8 @@ from safelane.datasets.intents import INTENT_DIR, INTENT_TTL_S, aside_name, is_l
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import collect_garbage
 from safelane.datasets.validate import validate
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 
 def make_old(root: Path) -> None:

@@ -12,8 +12,8 @@ from safelane.datasets.lifecycle import compact_version, filter_version, merge_v
 from safelane.datasets.rollouts import merge_statistics, table_statistics
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import diff, validate
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 from ..faults.conftest import cli
 

@@ -14,8 +14,8 @@ from safelane.datasets.schema import ORACLE_COLUMNS, SCHEMA_VERSION
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
 from safelane.predictor.data import load_windows
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 RULE = {"episodes": 6, "policy": "rule", "num_envs": 3}
 

@@ -14,8 +14,8 @@ import pytest
 from safelane.datasets.errors import StoreError
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 from ..conftest import run_cli as cli
 
@@ -65,7 +65,7 @@ PUBLISHER = """
 import sys
 from safelane.datasets.store import DatasetStore
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
+from safelane.training.runtime.configs import CollectConfig
 store = DatasetStore(sys.argv[1])
 for i in range(int(sys.argv[3])):
     print(collect(CollectConfig("shared", episodes=2, policy="rule", num_envs=2, seed=int(sys.argv[2]) + i),

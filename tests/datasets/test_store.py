@@ -14,8 +14,8 @@ from safelane.datasets.ids import DatasetIdError, parse_id
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import diff, validate
 from safelane.datasets.windows import SequenceWindows
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 from ..conftest import run_cli as cli
 
@@ -145,7 +145,7 @@ def test_sigkilled_collector_leaves_no_version_and_the_next_collect_works(tmp_pa
             "    open(sys.argv[2], 'w').close(); time.sleep(60)\n"   # files written, manifest not yet
             "s.DatasetStore.publish = slow\n"
             "from safelane.training.stages.collection import collect\n"
-            "from safelane.training.stages.configs import CollectConfig\n"
+            "from safelane.training.runtime.configs import CollectConfig\n"
             "collect(CollectConfig('rollouts', episodes=6, policy='rule', num_envs=6, seed=5),"
             " s.DatasetStore(sys.argv[1]), progress=False)\n")
     flag = tmp_path / "files-written"

@@ -11,8 +11,8 @@ from safelane.datasets.ids import DatasetIdError, check_name
 from safelane.datasets.mcap_versions import import_mcap_version
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.validate import validate
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 
 def rule_collect(store, name="r", episodes=4, **kw):

@@ -14,8 +14,8 @@ from safelane.datasets.errors import StoreError
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.transfer import collect_garbage, copy_version, parse_duration
 from safelane.datasets.validate import validate
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 from ..conftest import run_cli as cli
 
@@ -105,7 +105,7 @@ def test_gc_removes_only_old_unreferenced_files(tmp_path):
     env = dict(os.environ, SAFELANE_CRASH_AT="store:before-manifest")
     code = "from safelane.datasets.store import DatasetStore; " \
            "from safelane.training.stages.collection import collect; " \
-           "from safelane.training.stages.configs import CollectConfig; " \
+           "from safelane.training.runtime.configs import CollectConfig; " \
            "collect(CollectConfig('roll', episodes=2, policy='rule', num_envs=2, seed=5), " \
            f"DatasetStore({str(tmp_path)!r}), progress=False)"
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, timeout=300).returncode == -9

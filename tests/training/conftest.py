@@ -14,7 +14,7 @@ from safelane.datasets.store import DatasetStore
 @pytest.fixture(scope="session")
 def point_fit(rollout_store, tmp_path_factory):
     """A GRU of 8 fitted on ``roll@v1`` for one epoch (its :class:`FitSummary`)."""
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
     return fit_rnn(FitConfig("roll", hidden=8, max_epochs=1), DatasetStore(rollout_store),

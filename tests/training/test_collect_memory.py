@@ -8,8 +8,8 @@ import numpy as np
 
 from safelane.datasets.rollouts import statistics
 from safelane.datasets.store import DatasetStore
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import STATS_COLUMNS, collect
-from safelane.training.stages.configs import CollectConfig
 
 SHARD = {"policy": "rule", "num_envs": 20, "episodes_per_shard": 20}
 
@@ -19,7 +19,7 @@ import json, sys
 from safelane.datasets.store import DatasetStore
 from safelane.tests.datasets.test_streaming import traced_peak
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
+from safelane.training.runtime.configs import CollectConfig
 shard, store = json.loads(sys.argv[1]), DatasetStore(sys.argv[2])
 collect(CollectConfig("warm", episodes=20, seed=5, **shard), store, progress=False)  # compile, import
 one = traced_peak(lambda: collect(CollectConfig("one", episodes=20, seed=1, **shard), store, progress=False))

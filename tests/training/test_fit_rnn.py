@@ -11,7 +11,7 @@ from safelane import cli
 from safelane.core.errors import ConfigError
 from safelane.datasets.store import DatasetStore
 from safelane.predictor.artifact import FrozenPredictor
-from safelane.training.stages.configs import FitConfig
+from safelane.training.runtime.configs import FitConfig
 from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import publish, run_cli
@@ -277,7 +277,7 @@ def test_a_multi_modal_fit_reports_its_trajectories(store_dir, tmp_path, capsys)
 def test_a_fit_resolves_its_version_once_and_reads_its_manifest_once(store_dir, tmp_path, monkeypatch,
                                                                     dataset):
     """Each listing and each manifest read is a remote call on S3: ``fit-rnn`` makes one of each."""
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
     calls = {"versions": 0, "manifest": 0}
@@ -300,7 +300,7 @@ def test_a_fit_resolves_its_version_once_and_reads_its_manifest_once(store_dir, 
 
 def test_the_loss_figure_names_the_loss_the_fit_sums():
     from safelane.training.reports.plots import TD_LOSS_NAMES
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_loss_label
 
     assert fit_loss_label(FitConfig(dataset="d")) == "smooth L1 of normalized residuals"

@@ -9,13 +9,8 @@ from pathlib import Path
 import pytest
 
 from safelane.datasets.store import DatasetStore
-from safelane.training.runtime.backend import (
-    BackendConfig,
-    ShardProgress,
-    check_ray_address,
-    map_shards,
-    plan_shards,
-)
+from safelane.training.runtime.backend import ShardProgress, check_ray_address, map_shards, plan_shards
+from safelane.training.runtime.configs import BackendConfig
 from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[2]

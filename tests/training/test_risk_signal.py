@@ -12,7 +12,7 @@ from safelane.predictor.artifact import FrozenPredictor
 from safelane.predictor.data import load_windows
 from safelane.predictor.metrics import threshold_for_precision
 from safelane.rl.highway.safety_rule import static_margin
-from safelane.training.stages.configs import FitConfig
+from safelane.training.runtime.configs import FitConfig
 from safelane.training.stages.fitting import fit_rnn
 
 from ..conftest import run_cli

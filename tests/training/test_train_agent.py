@@ -13,10 +13,10 @@ from safetensors.numpy import load_file
 
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.config import DDQNConfig
-from safelane.training.runtime.agent_runs import TrainAgentConfig, load_agents
+from safelane.training.runtime.agent_runs import load_agents
 from safelane.training.runtime.checkpoint import CheckpointError, load_checkpoint
+from safelane.training.runtime.configs import EvaluateConfig, TrainAgentConfig
 from safelane.training.stages.agent import train_agent
-from safelane.training.stages.configs import EvaluateConfig
 from safelane.training.stages.evaluation import evaluate
 
 from ..conftest import run_cli as cli

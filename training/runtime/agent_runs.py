@@ -16,25 +16,17 @@ import csv
 import io
 import re
 import typing
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
-from safelane.core.checks import check_fields, check_object_spec, check_range, check_seeds
+from safelane.core.checks import check_fields
 from safelane.core.errors import ConfigError
 from safelane.core.options import OPTIONS_FILE
-from safelane.core.records import parse_record, read_json_file
 from safelane.rl.agent.config import (
     SHIELDED_VARIANTS,
-    VARIANTS,
-    AgentSpec,
-    DDQNConfig,
     EpisodeLog,
     EvalLog,
-    LagrangianConfig,
-    LearnedSafetyConfig,
-    SafetyConfig,
-    oracle_samples,
 )
 from safelane.rl.highway.config import HighwayConfig
 from safelane.training.runtime.checkpoint import (
@@ -42,13 +34,11 @@ from safelane.training.runtime.checkpoint import (
     has_checkpoint,
     load_checkpoint,
 )
+from safelane.training.runtime.configs import CONFIG_FILE, TrainAgentConfig
 from safelane.training.runtime.tensorboard import BOARD_DIR
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from safelane.rl.highway.policies import Policy
-
-CONFIG_FILE = "config.json"
-
 
 CHECKPOINT_STEM = "checkpoint"
 
@@ -77,144 +67,6 @@ FIGURES = (CURVE_FILE, CONSTRAINT_FILE, TRAINING_FILE)
 RUN_FILES = (CONFIG_FILE, OPTIONS_FILE, METRICS_FILE, EVALS_FILE,
              *FIGURES, *(name.removesuffix(".png") + ".pdf" for name in FIGURES))
 """What a run writes before its first checkpoint (a directory holding only these starts over)."""
-
-
-MAX_SEEDS = 4096
-"""Most agents one run trains together."""
-
-
-REPLAY_BYTES_PER_TRANSITION = 2 * 20 * 4 + 8 + 4 + 1
-"""Bytes of one stored transition (obs, next_obs, action, reward, terminal)."""
-
-
-@dataclass(frozen=True)
-class TrainAgentConfig:
-    """The run: what is trained and how (saved as config.json in the run directory)."""
-
-    safety: Literal["none", "handcrafted", "both", "lagrangian"] = "handcrafted"
-    """Safety variant: none, handcrafted, both (handcrafted + the learned module; needs predictor), or
-    lagrangian (no shield: DDQN on ``r - lambda * cost`` with a PID multiplier on the episodic cost)."""
-    episodes: int = 3500
-    """Training episodes per agent (the paper's Table I)."""
-    seed: int = 0
-    """Seed of the first agent; agent i uses seed + i."""
-    num_seeds: int = 1
-    """Independent agents trained together in one batched computation."""
-    eval_every: int = 100
-    """Greedy evaluation every this many episodes (the paper's Fig. 4)."""
-    eval_episodes: int = 20
-    """Episodes per greedy evaluation (fixed seeds)."""
-    eval_seed: int = 1_000_000
-    """First seed of the evaluation episodes."""
-    checkpoint_every_steps: int = 20_000
-    """Lockstep steps between checkpoints (and one at the end)."""
-    time_limit_s: float | None = None
-    """Stop this invocation after about this many seconds of training (checked after each lockstep
-    step), with a checkpoint; ``--resume`` continues it to what one uninterrupted run gives (none: no
-    limit). A resume may change it."""
-    highway: HighwayConfig = field(default_factory=HighwayConfig)
-    """The simulator."""
-    ddqn: DDQNConfig = field(default_factory=DDQNConfig)
-    """Learner hyperparameters."""
-    penalties: SafetyConfig = field(default_factory=SafetyConfig)
-    """Safety module penalties."""
-    predictor: str | None = None
-    """Frozen predictor artifact of the learned module (``both`` only), or ``module:attribute`` of your
-    own k-step predictor: ``predict(states (n, h, 20), actions (n, h)) -> (n, k, 20)`` physical states
-    and ``metadata`` with ``history`` and ``horizon`` (or a class or factory that makes one). Its
-    source's sha256 is recorded as ``predictor_sha256``."""
-    predictor_sha256: str | None = None
-    """Its expected sha256 (none: any); the loaded file's is recorded, and a resume with another file
-    is refused."""
-    learned: LearnedSafetyConfig = field(default_factory=LearnedSafetyConfig)
-    """What the learned module of ``both`` flags (the point prediction, or the risk head)."""
-    lagrangian: LagrangianConfig = field(default_factory=LagrangianConfig)
-    """The cost limit and PID gains of ``lagrangian`` (the cost itself is ``highway.cost``)."""
-    safety_module: str | None = None
-    """``module:attribute`` of your own safety module, applied in training beside the variant's modules
-    (handcrafted and both only): an object with ``name``, ``penalty`` and the methods of
-    ``safelane.rl.agent.safety.SafetyModule`` (docs/agent.md, examples/safety.py), or a class or factory
-    that makes one from the highway config. Its source's sha256 is recorded as ``safety_module_sha256``."""
-    safety_module_sha256: str | None = None
-    """Its expected sha256 (none: any); the loaded source's is recorded, and a resume with another source
-    is refused."""
-    shield: str | None = None
-    """A predictive shield during training, ``SOURCE@TAU`` (e.g. ``oracle:16@0.3``, ``risk:PATH@0.5``;
-    docs/agent.md): after the handcrafted module of the shielded variants, an action whose risk is at or
-    above τ is replaced by the allowed one of least risk and stored as a ``-R_handcraft`` sample, as the
-    handcrafted module's are (Algorithm 1). Greedy evaluations keep the handcrafted shield only."""
-    shield_sha256: str | None = None
-    """The sha256 of what the shield's source loads (a source that loads an artifact: the artifact;
-    ``module:attribute``: its source file; none for the sources that load nothing): the loaded file's is
-    recorded, and a resume with another file (swapped at the same path) is refused."""
-
-    def __post_init__(self) -> None:
-        if self.safety not in VARIANTS:
-            raise ConfigError(f"unknown safety variant {self.safety!r} (choose {', '.join(VARIANTS)})")
-        oracle = oracle_samples(self.learned.signal) is not None
-        if self.safety == "both" and self.predictor is None and not oracle:
-            raise ConfigError("safety 'both' needs predictor (a fit-rnn predictor.safetensors), or learned "
-                              "signal oracle:N")
-        if oracle and self.predictor is not None:
-            raise ConfigError(f"learned signal {self.learned.signal} needs no predictor (the simulator "
-                              "oracle replaces it)")
-        if self.safety != "both" and self.predictor is not None:
-            raise ConfigError(f"predictor is only used with safety 'both' (not {self.safety!r})")
-        if self.safety != "both" and self.learned != LearnedSafetyConfig():
-            raise ConfigError(f"the learned options are only used with safety 'both' (not {self.safety!r})")
-        if self.safety != "lagrangian" and self.lagrangian != LagrangianConfig():
-            raise ConfigError("the cost limit and PID gains are only used with safety 'lagrangian' "
-                              f"(not {self.safety!r})")
-        if self.shield is not None:
-            from safelane.shield.specs import parse_shield
-
-            parsed = parse_shield(self.shield)
-            if parsed.source is None or parsed.handcrafted:
-                raise ConfigError(f"shield {self.shield!r} must be SOURCE@TAU (it stacks on the handcrafted "
-                                  "module)")
-            if self.safety not in SHIELDED_VARIANTS:
-                shielded = " or ".join(SHIELDED_VARIANTS)
-                raise ConfigError(f"a training shield needs a shielded variant ({shielded}), "
-                                  f"not {self.safety!r}")
-        if self.safety_module is not None:
-            check_object_spec(self.safety_module, "safety module", ())
-            if self.safety not in SHIELDED_VARIANTS:
-                shielded = " or ".join(SHIELDED_VARIANTS)
-                raise ConfigError(f"a safety module needs a shielded variant ({shielded}), "
-                                  f"not {self.safety!r}")
-        check_fields(self, ("episodes", "num_seeds", "eval_every", "eval_episodes", "checkpoint_every_steps"),
-                     at_least=1)
-        check_range("num_seeds", self.num_seeds, at_most=MAX_SEEDS)
-        check_seeds("seed", self.seed, self.num_seeds)
-        check_seeds("eval_seed", self.eval_seed, self.eval_episodes)
-        if self.time_limit_s is not None:
-            check_range("time_limit_s", self.time_limit_s, at_least=0.0)
-
-    def to_dict(self) -> dict:
-        """JSON form (nested configs as dicts)."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict, where: str = "run config") -> TrainAgentConfig:
-        """Inverse of :meth:`to_dict`, validated strictly; unknown keys are an error."""
-        return parse_record(cls, data, where, ConfigError)
-
-    @classmethod
-    def read(cls, run_dir: Path) -> TrainAgentConfig:
-        """The config.json of a run directory."""
-        path = Path(run_dir) / CONFIG_FILE
-        if not path.exists():
-            raise ConfigError(f"{run_dir} is not a train-agent run ({CONFIG_FILE} missing)")
-        return cls.from_dict(read_json_file(path, CheckpointError, "run config"), str(path))
-
-    def replay_bytes(self) -> int:
-        """Memory of the replay buffers of every agent."""
-        capacity = self.ddqn.buffer_size + self.ddqn.collision_buffer_size
-        return self.num_seeds * capacity * REPLAY_BYTES_PER_TRANSITION
-
-    def specs(self) -> list[AgentSpec]:
-        """The agents of this run."""
-        return [AgentSpec(self.seed + i, self.safety) for i in range(self.num_seeds)]
 
 
 @dataclass(frozen=True)

@@ -15,41 +15,13 @@ import socket
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
-from safelane.core.checks import check_range
 from safelane.core.errors import ConfigError
+from safelane.training.runtime.configs import BackendConfig, check_shard_size
 
 T = TypeVar("T")
 R = TypeVar("R")
-
-DEFAULT_EPISODES_PER_SHARD = 1024
-"""Episodes per shard unless a command sets it (a collection or evaluation up to this size is one
-batch, as before sharding)."""
-
-
-@dataclass(frozen=True)
-class BackendConfig:
-    """Where shards of rollouts run (results are the same for every choice)."""
-
-    backend: Literal["inline", "ray"] = "inline"
-    """``inline`` (this process, one shard after the other) or ``ray`` (Ray actors, one shard each at
-    a time; needs ``pip install 'safelane[scale]'``)."""
-    workers: int = 2
-    """Ray actors (one CPU each) with ``--backend ray``."""
-    ray_address: str | None = None
-    """Ray cluster to join (``HOST:PORT`` of its head, ``ray://HOST:PORT`` or ``auto``); default: a
-    local Ray runtime with ``workers`` CPUs, started for this command and stopped after it."""
-
-    def __post_init__(self) -> None:
-        check_range("workers", self.workers, at_least=1)
-        if self.backend == "inline" and self.ray_address is not None:
-            raise ConfigError("ray_address needs backend 'ray'")
-
-
-INLINE = BackendConfig()
-"""The default backend: this process."""
-
 
 @dataclass(frozen=True)
 class Shard:
@@ -64,11 +36,6 @@ class Shard:
     seed: int
     """Environment ``b`` of the shard's batch is seeded ``seed + b`` (the rollout's seed plus
     ``index x num_envs``: no two shards share an environment seed)."""
-
-
-def check_shard_size(episodes_per_shard: int) -> None:
-    """Refuse a shard size below one episode (the check of every config with ``episodes_per_shard``)."""
-    check_range("episodes_per_shard", episodes_per_shard, at_least=1)
 
 
 def plan_shards(episodes: int, episodes_per_shard: int, num_envs: int, seed: int) -> list[Shard]:

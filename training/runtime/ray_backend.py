@@ -23,7 +23,7 @@ from ray.exceptions import RayActorError, RayError, RayTaskError
 from safelane.core.errors import SafelaneError
 
 if TYPE_CHECKING:  # pragma: no cover - typing only (backend imports this module, not the reverse)
-    from safelane.training.runtime.backend import BackendConfig
+    from safelane.training.runtime.configs import BackendConfig
 
 MAX_RESTARTS = 3
 """Times a dead worker is restarted (and its shard retried) before the command fails."""

@@ -29,7 +29,6 @@ from safelane.rl.agent.trainer import DDQNTrainer
 from safelane.training.reports.plots import constraint_curves, learning_curve, training_curves
 from safelane.training.runtime.agent_runs import (
     CHECKPOINT_STEM,
-    CONFIG_FILE,
     CONSTRAINT_FILE,
     CURVE_FILE,
     EPISODE_TYPES,
@@ -39,7 +38,6 @@ from safelane.training.runtime.agent_runs import (
     RUN_FILES,
     TRAINING_FILE,
     RunState,
-    TrainAgentConfig,
     _check_new,
     _csv_text,
     _episode_row,
@@ -54,6 +52,7 @@ from safelane.training.runtime.checkpoint import (
     read_pointer,
     save_checkpoint,
 )
+from safelane.training.runtime.configs import CONFIG_FILE, TrainAgentConfig
 from safelane.training.runtime.tensorboard import BOARD_DIR, AgentBoards, require_tensorboard
 
 

@@ -24,17 +24,10 @@ from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents
-from safelane.training.runtime.backend import (
-    INLINE,
-    BackendConfig,
-    Shard,
-    ShardProgress,
-    map_shards,
-    plan_shards,
-)
+from safelane.training.runtime.backend import Shard, ShardProgress, map_shards, plan_shards
 from safelane.training.runtime.checkpoint import checkpoint_sha256
+from safelane.training.runtime.configs import BUILTIN_POLICIES, INLINE, BackendConfig, CollectConfig
 from safelane.training.runtime.user_code import named_policy
-from safelane.training.stages.configs import BUILTIN_POLICIES, CollectConfig
 
 
 def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress: bool = True,

@@ -17,16 +17,9 @@ from safelane.rl.highway.config import HighwayConfig
 from safelane.training.reports.pareto import write_pareto
 from safelane.training.reports.plots import collision_bars
 from safelane.training.runtime.agent_runs import NamedPolicy
-from safelane.training.runtime.backend import (
-    INLINE,
-    BackendConfig,
-    Shard,
-    ShardProgress,
-    map_shards,
-    plan_shards,
-)
+from safelane.training.runtime.backend import Shard, ShardProgress, map_shards, plan_shards
+from safelane.training.runtime.configs import INLINE, BackendConfig, EvaluateConfig
 from safelane.training.runtime.records import EvaluationRow
-from safelane.training.stages.configs import EvaluateConfig
 
 
 def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,

@@ -46,9 +46,9 @@ from safelane.predictor.normalizer import Normalizer
 from safelane.predictor.report import write_report
 from safelane.predictor.scoring import evaluate_windows, risk_threshold
 from safelane.training.reports.plots import fit_losses
+from safelane.training.runtime.configs import ARTIFACT_NAME, FitConfig
 from safelane.training.runtime.records import FitSummary
 from safelane.training.runtime.tensorboard import require_tensorboard
-from safelane.training.stages.configs import ARTIFACT_NAME, FitConfig
 
 
 def fit_rnn(cfg: FitConfig, store: DatasetStore, run_dir: str | Path, progress: bool = True,
