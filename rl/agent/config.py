@@ -1,7 +1,7 @@
 """The agent's typed configs and the records its trainer returns: light to import (numpy only).
 
 The command line builds its options from these, so ``--help`` never loads numba's kernels or torch; the
-modules that run them (:mod:`.ddqn`, :mod:`.trainer`, :mod:`.learned_safety`, :mod:`.lagrangian`)
+modules that run them (:mod:`.ddqn`, :mod:`.trainer`, :mod:`safelane.shield.learned`, :mod:`.lagrangian`)
 import them from here.
 """
 
