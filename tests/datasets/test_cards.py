@@ -11,8 +11,8 @@ import pytest
 
 from safelane.datasets.lifecycle import filter_version
 from safelane.datasets.store import DatasetStore
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 mlcroissant = pytest.importorskip("mlcroissant")
 
@@ -77,14 +77,14 @@ def test_the_card_command_writes_it_again(store, tmp_path):
 
 
 def test_a_card_that_cannot_be_written_does_not_undo_the_publish(tmp_path, monkeypatch, capsys):
-    from safelane.datasets import store as store_module
+    from safelane.datasets import cards as cards_module
     from safelane.datasets.errors import StoreError
     from safelane.datasets.validate import validate
 
     def broken(*args, **kwargs):
         raise StoreError("the card broke")
 
-    monkeypatch.setattr(store_module, "card_markdown", broken)
+    monkeypatch.setattr(cards_module, "card_markdown", broken)   # where the store calls it
     store = DatasetStore(tmp_path)
     v = collect(CollectConfig("roll", episodes=2, policy="rule", num_envs=2), store, progress=False)
     assert v == "roll@v1" and validate(store, v) == []

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 from safelane.core.definitions import STATE_DIM
-from safelane.datasets import store as store_module
+from safelane.datasets import parquet_io
 from safelane.datasets.errors import StoreError
 from safelane.datasets.store import DatasetStore
 from safelane.datasets.streaming import StreamingWindows
 from safelane.datasets.windows import SequenceWindows
+from safelane.training.runtime.configs import CollectConfig
 from safelane.training.stages.collection import collect
-from safelane.training.stages.configs import CollectConfig
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +18,7 @@ def small_groups(tmp_path_factory):
     """roll@v1: 30 episodes in 2 files, row groups of about 600 rows (many per file)."""
     root = tmp_path_factory.mktemp("stream")
     patch = pytest.MonkeyPatch()
-    patch.setattr(store_module, "ROW_GROUP_ROWS", 600)
+    patch.setattr(parquet_io, "ROW_GROUP_ROWS", 600)
     try:
         collect(CollectConfig("roll", episodes=30, policy="rule", num_envs=5, episodes_per_shard=15, seed=8),
                 DatasetStore(root), progress=False)
@@ -97,7 +97,7 @@ def growing(tmp_path_factory):
     root = tmp_path_factory.mktemp("growing")
     store = DatasetStore(root)
     patch = pytest.MonkeyPatch()
-    patch.setattr(store_module, "ROW_GROUP_ROWS", 600)
+    patch.setattr(parquet_io, "ROW_GROUP_ROWS", 600)
     try:
         shards = {"policy": "rule", "num_envs": 30, "episodes_per_shard": 30}
         v1 = collect(CollectConfig("big", episodes=60, seed=1, **shards), store, progress=False)
@@ -173,7 +173,7 @@ def test_fit_and_report_run_streamed_under_the_cap(growing, tmp_path):
 def test_a_streamed_report_scoring_every_window_equals_the_in_memory_one(growing, tmp_path, monkeypatch):
     from safelane.predictor import streamed_fit
     from safelane.predictor.scoring import predictor_report
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
     fit_rnn(FitConfig("big@v1", history=6, horizon=3, hidden=8, max_epochs=1), growing, tmp_path / "fit",
