@@ -168,7 +168,7 @@ FAULT_MATRICES = ("crash", "tamper", "concurrent", "bad_input", "seams", "trust"
 MODULE_MATRIX = {"test_crash_points": "crash", "test_tampering": "tamper",
                  "test_concurrency": "concurrent", "test_bad_input": "bad_input",
                  "test_store_seams": "seams", "test_content_seams": "seams", "test_run_seams": "seams",
-                 "test_trust_boundaries": "trust"}
+                 "test_trust_boundaries": "trust", "test_trust_boundaries_stores": "trust"}
 """Which matrix each test module of ``tests/faults`` counts toward."""
 
 _tally: dict[str, Counter] = {m: Counter() for m in FAULT_MATRICES}
