@@ -142,15 +142,16 @@ def fit_args(store: Path) -> list:
 
 
 def fit_once(base: Path) -> None:
-    """A store of 30 rule episodes under ``base`` and an uninterrupted fit on it."""
+    """A store of 30 rule episodes under ``base``, an uninterrupted fit on it, and one of another seed."""
     run_to_the_end([*COLLECT[:4], "30", *COLLECT[5:]], "--store", base / "store")
     run_to_the_end(fit_args(base / "store"), "--run-dir", base / "whole")
+    run_to_the_end([*fit_args(base / "store"), "--seed", "5"], "--run-dir", base / "earlier")
 
 
 @pytest.fixture(scope="module")
 def fit_inputs(tmp_path_factory):
     base = built_once(tmp_path_factory, "fit", fit_once)
-    return fit_args(base / "store"), base / "whole" / "predictor.safetensors"
+    return fit_args(base / "store"), base / "whole" / "predictor.safetensors", base / "earlier"
 
 
 def tensors(path: Path) -> dict:
@@ -185,10 +186,10 @@ SIDECAR = "predictor.safetensors.sha256"
                                    "commit:predictor.safetensors", f"commit:{SIDECAR}:2"])
 @pytest.mark.parametrize("existing", [False, True])
 def test_fit_rnn_always_leaves_a_loadable_artifact(fit_inputs, tmp_path, point, existing):
-    fit, reference = fit_inputs
+    fit, reference, earlier = fit_inputs
     run = tmp_path / "run"
-    if existing:  # an earlier fit (of other settings) is being replaced
-        assert cli(*fit, "--run-dir", run, "--seed", "5").returncode == 0
+    if existing:  # an earlier fit (of other settings), the same for every case, is being replaced
+        shutil.copytree(earlier, run, symlinks=True)
         old = tensors(run / "predictor.safetensors")
     assert killed(cli(*fit, "--run-dir", run, "--replace", crash=point))
     artifact = run / "predictor.safetensors"
