@@ -48,6 +48,11 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sim.py
 
+# Any maintained benchmark (benchmarks/RESULTS.md lists them): `make bench-NAME` runs
+# benchmarks/bench_NAME.py, or benchmarks/NAME.py where there is no bench_NAME.py, with ARGS.
+bench-%: $(STAMP)
+	$(PY) benchmarks/$(if $(wildcard benchmarks/bench_$*.py),bench_$*,$*).py $(ARGS)
+
 # The docs' generated tables (risk sources, export formats), from the registries that own them.
 docs: $(STAMP)
 	$(PY) docs/tables.py

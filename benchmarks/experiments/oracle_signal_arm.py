@@ -9,7 +9,7 @@ goal's -30 %; not the observed difference, whose "power" is a function of its p-
 rows of ``evaluate --json`` come in the order of its ``--agent`` runs, each run's agents in seed order,
 so ``--arms`` names them in that order.
 
-    .venv/bin/python benchmarks/oracle_signal_arm.py --rows runs/arm-eval.json \\
+    .venv/bin/python benchmarks/experiments/oracle_signal_arm.py --rows runs/arm-eval.json \\
         --arms handcrafted,both,both-oracle16 --out benchmarks/figures/oracle_signal
 """
 

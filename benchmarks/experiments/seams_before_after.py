@@ -5,7 +5,7 @@ Each case runs the command line of a checkout in fresh processes (the checkout i
 it, and the peak memory of the process that read the input::
 
     git worktree add /tmp/base 92c04c8
-    python benchmarks/seams_before_after.py --checkout /tmp/base --checkout .
+    python benchmarks/experiments/seams_before_after.py --checkout /tmp/base --checkout .
 
 Cases: ``gc`` (a ``filter --as f`` stopped just before its manifest, ``datasets gc --older-than 30m``
 beside it, then let go), ``push`` (a pushed data file corrupted, the manifest removed as if the copy

@@ -4,7 +4,7 @@ Runs ``--episodes`` episodes (seeds 0, 1, ...) of the ``rule`` policy (or ``--po
 collisions by class (``ego_rear_end``, ``ego_lane_change``, ``cut_in``, ``rear_ended``) and by whether
 the ego was responsible by RSS (docs/simulator.md, "Collisions and responsibility").
 
-    python benchmarks/collision_causes.py [--episodes 1000] [--traffic 5:25] [--policy rule]
+    python benchmarks/experiments/collision_causes.py [--episodes 1000] [--traffic 5:25] [--policy rule]
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ total number of training episodes as its ``both`` agents (seed 0), then compare
 - collisions per density after training (the same evaluation episodes as ``reproduce``), and
 - both predictors' error on fresh rollouts of the iterated agent (the newest policy's data).
 
-    python benchmarks/iterate_vs_offline.py --repro runs/repro --out runs/iterate-vs-offline [--iterations 3]
+    python benchmarks/experiments/iterate_vs_offline.py --repro runs/repro --out runs/iterate-vs-offline \\
+        [--iterations 3]
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def cli(*args: str) -> str:

@@ -9,7 +9,7 @@ relative intervals are not: the paired Fieller interval needs each agent's value
 not keep (they do now), so the script lists only the relative bounds that came out reversed (negative
 bases). Run from the repository root:
 
-    .venv/bin/python benchmarks/verdicts_before_after.py
+    .venv/bin/python benchmarks/experiments/verdicts_before_after.py
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from scipy.stats import t
 from safelane.training.reports.seed_stats import holm_adjust, t_critical
 from safelane.training.reports.shields import FAMILIES
 
-FIGURES = Path(__file__).resolve().parent / "figures" / "shields"
+FIGURES = Path(__file__).resolve().parents[1] / "figures" / "shields"
 REPORTS = ("headline.json", "validation_threshold.json", "fronts.json")
 ARMS = "oracle_signal_arms.json"
 

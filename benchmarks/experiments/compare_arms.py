@@ -7,7 +7,7 @@ Each density gets every arm's mean collision rate over seeds with its seed-boots
 new arm against each reference arm a paired seed-level interval of the difference (``lower``,
 ``higher`` or ``tie`` when it holds 0); the pooled collision rate, speed and return likewise.
 
-    .venv/bin/python benchmarks/compare_arms.py --reference runs/paper-a/eval/rows.json \\
+    .venv/bin/python benchmarks/experiments/compare_arms.py --reference runs/paper-a/eval/rows.json \\
         --arm both-risk=runs/limit/both-risk-eval.json --out benchmarks/figures/risk_aware
 """
 

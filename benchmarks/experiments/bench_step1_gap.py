@@ -5,7 +5,8 @@ velocity's? Windows of one episode are not independent, so the interval resample
 (the test split's), and the statistic is the difference of the two pooled mean |dx error| over
 comparable slots (the report's per-step displacement at j = 1).
 
-    .venv/bin/python benchmarks/bench_step1_gap.py --predictor runs/paper-a/predictor/predictor.safetensors \\
+    .venv/bin/python benchmarks/experiments/bench_step1_gap.py \\
+        --predictor runs/paper-a/predictor/predictor.safetensors \\
         --store runs/paper-a/store --dataset rollouts-oracle@v1
 """
 
