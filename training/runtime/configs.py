@@ -73,7 +73,7 @@ def check_shard_size(episodes_per_shard: int) -> None:
 
 
 CONFIG_FILE = "config.json"
-
+"""The run config a train-agent run directory holds (:class:`TrainAgentConfig`, checked on resume)."""
 
 
 MAX_SEEDS = 4096
