@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from safelane.core.errors import ConfigError
-from safelane.training.runtime.agent_runs import TrainAgentConfig
+from safelane.training.runtime.configs import TrainAgentConfig
 from safelane.training.stages.agent import train_agent
 
 from ..conftest import run_cli
@@ -32,7 +32,7 @@ def agents(tmp_path_factory):
 def risk_artifact(rollout_store, tmp_path_factory):
     """A GRU of 8 with a risk head, fitted for one epoch on the session's rollouts."""
     from safelane.datasets.store import DatasetStore
-    from safelane.training.stages.configs import FitConfig
+    from safelane.training.runtime.configs import FitConfig
     from safelane.training.stages.fitting import fit_rnn
 
     out = tmp_path_factory.mktemp("risk-fit")
@@ -66,6 +66,18 @@ def test_the_shield_report_pairs_every_source_and_threshold_with_the_base(agents
     table = (out / "evaluation.csv").read_text().splitlines()[1:]
     assert len(table) == 2 * (1 + 2 * len(sources)) * 5
     assert len({line.split(",")[3] for line in table}) == 1
+    assert_rerenders_byte_for_byte(out, tmp_path / "again")
+
+
+def assert_rerenders_byte_for_byte(report: Path, again: Path) -> None:
+    """The report written again from its rows (evaluation.csv, the open-loop scores) is the same bytes."""
+    from safelane.training.reports.shields import rerender
+
+    rerender(report, again)
+    written = sorted(p.name for p in again.iterdir())
+    assert {"shields.md", "shields.json", "fronts.png"} <= set(written)
+    for name in written:
+        assert (again / name).read_bytes() == (report / name).read_bytes(), name
 
 
 def test_evaluate_compares_named_shields_paired_by_agent(agents, tmp_path):
@@ -82,6 +94,7 @@ def test_evaluate_compares_named_shields_paired_by_agent(agents, tmp_path):
     assert (out / "shields.md").is_file() and (out / "fronts.png").is_file()
     assert report["threshold_provenance"] == "pre-specified"
     assert "**pre-specified** (stated before this run)" in (out / "shields.md").read_text()
+    assert_rerenders_byte_for_byte(out, tmp_path / "again")
 
 
 def test_a_shield_reports_intervals_are_recomputed_from_its_json_alone(agents, tmp_path):
@@ -248,3 +261,15 @@ def test_the_example_risk_source_shields_as_its_docstring_says(tmp_path, monkeyp
     assert r.returncode == 0, r.stderr
     report = json.loads((out / "shields.json").read_text())
     assert [ln["shield"] for ln in report["shields"]] == ["handcrafted+examples.risk:Headway@0.5"]
+
+
+def test_the_paper_scale_shield_report_re_renders_byte_for_byte_from_its_rows(tmp_path):
+    """The 8-agent, 9-source report made by the commit before the shield room (benchmarks/RESULTS.md,
+    issue 40): this code writes its text again from its evaluation.csv and open-loop scores, byte for
+    byte (``benchmarks/experiments/shield_rerender.py`` compares its figures too)."""
+    from safelane.training.reports.shields import rerender
+
+    report = ROOT / "benchmarks" / "figures" / "shields_rerun"
+    rerender(report, tmp_path / "again")
+    for name in ("shields.md", "shields.json"):
+        assert (tmp_path / "again" / name).read_bytes() == (report / name).read_bytes(), name

@@ -293,6 +293,34 @@ def _json_safe(value):
     return value
 
 
+def rerender(report: Path, out: Path) -> None:
+    """Write a shield report again into ``out`` from its rows alone.
+
+    The rows are the report's ``evaluation.csv`` (every shield behind every agent at every density) and
+    the per-agent open-loop scores its ``shields.json`` keeps; the base, the headline τ, the episodes
+    and the τ's provenance are read from ``shields.json`` too. A report rendered by this code comes out
+    byte for byte (``benchmarks/experiments/shield_rerender.py`` compares the files).
+    """
+    from safelane.core.records import read_json_file
+    from safelane.training.runtime.records import read_evaluation_csv
+
+    stored = read_json_file(report / "shields.json", ValueError, "shield report")
+    rows = read_evaluation_csv(report / "evaluation.csv")
+    open_loop: dict[str, dict[str, dict[str, float]]] = {}
+    for line in stored["shields"]:
+        for metric, entry in line["open_loop"].items():
+            per_agent = open_loop.setdefault(line["source"], {})
+            for agent, value in zip(line["agents"], entry["a"], strict=True):
+                per_agent.setdefault(agent, {})[metric] = math.nan if value is None else value
+    base = stored["base"]
+    out.mkdir(parents=True, exist_ok=True)
+    lines = compare_shields(rows, base, open_loop, stored["headline_threshold"])
+    base_rows = list(pooled_by_agent(rows)[base].values())
+    base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in ENDPOINTS}
+    write_shield_report(lines, out, base, base_values, stored["agents"], stored["episodes"],
+                        stored["headline_threshold"], stored["threshold_provenance"])
+
+
 def write_comparison(rows: list[EvaluationRow], out: Path, base: str, episodes: int,
                      provenance: str = "pre-specified") -> None:
     """``evaluate --shield A --shield B …``: every shield against the first (no open-loop scores)."""

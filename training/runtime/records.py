@@ -12,6 +12,7 @@ is its :meth:`EvaluationRow.to_dict` (``rows.json``, ``evaluation.csv``, ``--jso
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,37 @@ class EvaluationRow(EpisodeStats):
 def rows_json(rows: list[EvaluationRow]) -> str:
     """The rows as ``rows.json`` holds them (one row a JSON object, in field order)."""
     return json.dumps([r.to_dict() for r in rows], indent=1)
+
+
+def read_evaluation_csv(path: Path) -> list[EvaluationRow]:
+    """The evaluation rows of an ``evaluation.csv``, as the evaluation report wrote them.
+
+    Each interval ``x_ci95`` is its ``x_ci95_lo`` and ``x_ci95_hi`` columns, the cause counts
+    ``cause=n;...``, every number at full precision (Python's shortest repr reads back exactly), so the
+    rows are those the report was made from.
+    """
+    import csv
+    import io
+    import typing
+
+    types = typing.get_type_hints(EvaluationRow)
+    text = path.read_text()
+    rows = []
+    for i, record in enumerate(csv.DictReader(io.StringIO(text))):
+        data: dict[str, Any] = {}
+        for f in dataclasses.fields(EvaluationRow):
+            kind = types[f.name]
+            if f.name.endswith("_ci95"):
+                data[f.name] = [float(record[f"{f.name}_lo"]), float(record[f"{f.name}_hi"])]
+            elif f.name == "collision_causes":
+                cells = [c.split("=") for c in record[f.name].split(";") if c]
+                data[f.name] = {k: int(v) for k, v in cells}
+            elif kind is bool:
+                data[f.name] = record[f.name] == "True"
+            else:
+                data[f.name] = kind(record[f.name])
+        rows.append(EvaluationRow.from_dict(data, f"{path}: row {i}"))
+    return rows
 
 
 def read_rows(path: Path) -> list[EvaluationRow]:
