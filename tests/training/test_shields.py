@@ -273,3 +273,24 @@ def test_the_paper_scale_shield_report_re_renders_byte_for_byte_from_its_rows(tm
     rerender(report, tmp_path / "again")
     for name in ("shields.md", "shields.json"):
         assert (tmp_path / "again" / name).read_bytes() == (report / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda t: t.replace("True", "Maybe", 1), "shield is 'Maybe', not True or False"),
+    (lambda t: t.replace("mean_return,", "mr,", 1), "has no value for column 'mean_return'"),
+    (lambda t: t.splitlines()[0] + "\n" + t.splitlines()[1][:40] + "\n", "has no value for column"),
+])
+def test_a_tampered_evaluation_csv_is_refused_in_one_line(tmp_path, edit, says):
+    """The rows a re-render reads are checked: a bad cell or a missing column names the file and row."""
+    import shutil
+
+    from safelane.core.errors import SafelaneError
+    from safelane.training.reports.shields import rerender
+
+    report = tmp_path / "report"
+    shutil.copytree(ROOT / "benchmarks" / "figures" / "shields_rerun", report)
+    csv_file = report / "evaluation.csv"
+    csv_file.write_text(edit(csv_file.read_text()))
+    with pytest.raises(SafelaneError, match="evaluation.csv: row 0") as caught:
+        rerender(report, tmp_path / "again")
+    assert says in str(caught.value) and "\n" not in str(caught.value)

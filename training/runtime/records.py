@@ -67,20 +67,39 @@ def read_evaluation_csv(path: Path) -> list[EvaluationRow]:
     text = path.read_text()
     rows = []
     for i, record in enumerate(csv.DictReader(io.StringIO(text))):
-        data: dict[str, Any] = {}
-        for f in dataclasses.fields(EvaluationRow):
-            kind = types[f.name]
-            if f.name.endswith("_ci95"):
-                data[f.name] = [float(record[f"{f.name}_lo"]), float(record[f"{f.name}_hi"])]
-            elif f.name == "collision_causes":
-                cells = [c.split("=") for c in record[f.name].split(";") if c]
-                data[f.name] = {k: int(v) for k, v in cells}
-            elif kind is bool:
-                data[f.name] = record[f.name] == "True"
-            else:
-                data[f.name] = kind(record[f.name])
+        missing = [c for c in _csv_columns() if record.get(c) is None]
+        if missing:
+            raise SafelaneError(f"{path}: row {i} has no value for column {missing[0]!r}")
+        try:
+            data = _csv_cells(record, types)
+        except ValueError as exc:
+            raise SafelaneError(f"{path}: row {i}: {exc}") from None
         rows.append(EvaluationRow.from_dict(data, f"{path}: row {i}"))
     return rows
+
+
+def _csv_columns() -> list[str]:
+    """The columns of ``evaluation.csv``: each field, an interval as its ``_lo`` and ``_hi``."""
+    names = [f.name for f in dataclasses.fields(EvaluationRow)]
+    return [c for n in names for c in ((f"{n}_lo", f"{n}_hi") if n.endswith("_ci95") else (n,))]
+
+
+def _csv_cells(record: dict[str, str], types: dict[str, Any]) -> dict[str, Any]:
+    """One ``evaluation.csv`` record as the JSON form of its row (the inverse of the report's cells)."""
+    data: dict[str, Any] = {}
+    for f in dataclasses.fields(EvaluationRow):
+        kind = types[f.name]
+        if f.name.endswith("_ci95"):
+            data[f.name] = [float(record[f"{f.name}_lo"]), float(record[f"{f.name}_hi"])]
+        elif f.name == "collision_causes":
+            data[f.name] = {k: int(v) for k, v in (c.split("=") for c in record[f.name].split(";") if c)}
+        elif kind is bool:
+            if record[f.name] not in ("True", "False"):
+                raise ValueError(f"{f.name} is {record[f.name]!r}, not True or False")
+            data[f.name] = record[f.name] == "True"
+        else:
+            data[f.name] = kind(record[f.name])
+    return data
 
 
 def read_rows(path: Path) -> list[EvaluationRow]:
