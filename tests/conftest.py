@@ -50,6 +50,18 @@ class CliResult:
         self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
 
 
+def default_sigint() -> None:
+    """``preexec_fn`` of a child that a test sends Ctrl-C: SIGINT at its default, as a terminal starts it.
+
+    A process inherits an ignored SIGINT (a shell's background job, ``nohup``, a CI runner may start the
+    suite so), and Python then installs no KeyboardInterrupt handler: the child would ignore the test's
+    SIGINT and finish (exit 0), as it should when its user asked for that.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run_cli(*args) -> CliResult:
     """Run ``safelane ARGS`` in this process (``cli.main``), capturing stdout and stderr."""
     import contextlib

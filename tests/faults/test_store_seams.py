@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from ..conftest import default_sigint
 from .conftest import ROOT, assert_one_line_error, built_once, cli
 
 pytestmark = pytest.mark.slow
@@ -64,7 +65,7 @@ def start_stopped(*args, stop_at: str, cwd: Path | None = None) -> subprocess.Po
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAFELANE_")}
     env["SAFELANE_STOP_AT"] = stop_at
     proc = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd, preexec_fn=default_sigint)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
         if proc.poll() is not None:

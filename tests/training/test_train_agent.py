@@ -19,6 +19,7 @@ from safelane.training.runtime.configs import EvaluateConfig, TrainAgentConfig
 from safelane.training.stages.agent import train_agent
 from safelane.training.stages.evaluation import evaluate
 
+from ..conftest import default_sigint
 from ..conftest import run_cli as cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -318,7 +319,8 @@ def _interrupt(args, ready, timeout_s=120.0):
 
     root = Path(__file__).resolve().parents[2]
     proc = subprocess.Popen([sys.executable, str(root / "cli.py"), "train-agent", *args, "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root,
+                            preexec_fn=default_sigint)
     deadline = time.monotonic() + timeout_s
     while not ready() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
