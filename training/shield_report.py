@@ -102,7 +102,7 @@ def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportR
 
 def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOptions, session: Session
                  ) -> None:
-    from safelane.training.reports.shields import compare_shields, pooled_by_agent, write_shield_report
+    from safelane.training.reports.shields import base_values_of, compare_shields, write_shield_report
     from safelane.training.stages.evaluation import evaluate, write_report
 
     named = [replace(a, name=f"{a.name} [{s}]", shield=s, horizon=options.risk_horizon)
@@ -111,10 +111,9 @@ def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOpti
     write_report(rows, out, options.evaluation)
     open_loop = visited_scores(agents, options, session.progress)
     lines = compare_shields(rows, options.base, open_loop, options.threshold[0])
-    base_rows = list(pooled_by_agent(rows)[options.base].values())
-    base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in base_rows[0]}
-    write_shield_report(lines, out, options.base, base_values, len(agents), options.evaluation.episodes,
-                        options.threshold[0], "post-hoc" if options.post_hoc else "pre-specified")
+    write_shield_report(lines, out, options.base, base_values_of(rows, options.base), len(agents),
+                        options.evaluation.episodes, options.threshold[0],
+                        "post-hoc" if options.post_hoc else "pre-specified")
 
 
 def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, progress: bool

@@ -293,6 +293,12 @@ def _json_safe(value):
     return value
 
 
+def base_values_of(rows: list[EvaluationRow], base: str) -> dict[str, float]:
+    """Each endpoint of the base shield: the mean over agents of its per-agent pooled value."""
+    per_agent = list(pooled_by_agent(rows)[base].values())
+    return {e: float(np.mean([v[e] for v in per_agent])) for e in ENDPOINTS}
+
+
 def rerender(report: Path, out: Path) -> None:
     """Write a shield report again into ``out`` from its rows alone.
 
@@ -315,9 +321,7 @@ def rerender(report: Path, out: Path) -> None:
     base = stored["base"]
     out.mkdir(parents=True, exist_ok=True)
     lines = compare_shields(rows, base, open_loop, stored["headline_threshold"])
-    base_rows = list(pooled_by_agent(rows)[base].values())
-    base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in ENDPOINTS}
-    write_shield_report(lines, out, base, base_values, stored["agents"], stored["episodes"],
+    write_shield_report(lines, out, base, base_values_of(rows, base), stored["agents"], stored["episodes"],
                         stored["headline_threshold"], stored["threshold_provenance"])
 
 
@@ -325,6 +329,5 @@ def write_comparison(rows: list[EvaluationRow], out: Path, base: str, episodes: 
                      provenance: str = "pre-specified") -> None:
     """``evaluate --shield A --shield B …``: every shield against the first (no open-loop scores)."""
     lines = compare_shields(rows, base, {})
-    base_rows = list(pooled_by_agent(rows)[base].values())
-    base_values = {e: float(np.mean([v[e] for v in base_rows])) for e in ENDPOINTS}
-    write_shield_report(lines, out, base, base_values, len(base_rows), episodes, None, provenance)
+    agents = len(pooled_by_agent(rows)[base])
+    write_shield_report(lines, out, base, base_values_of(rows, base), agents, episodes, None, provenance)
