@@ -47,6 +47,12 @@ class EpisodeData(NamedTuple):
     """``(T,)`` its ``P(violation within k)``."""
     oracle_mean_future: np.ndarray | None = None
     """``(T, k, 20)`` its mean future states."""
+    cf_risk: np.ndarray | None = None
+    """``(T, 8)`` each candidate's oracle ``P(violation or collision within k)`` (NaN: not labelled)."""
+    cf_allowed: np.ndarray | None = None
+    """``(T, 8)`` the candidates the handcrafted shield lets through."""
+    policy_prob: np.ndarray | None = None
+    """``(T,)`` the behaviour policy's probability of ``policy_action``."""
 
 
 def episode_starts(episode_id: np.ndarray) -> np.ndarray:

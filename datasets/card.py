@@ -21,6 +21,7 @@ from .formats import FORMATS
 from .schema import (
     COLUMN_DOCS,
     COLUMN_ORDER,
+    OPTIONAL_GROUPS,
     ORACLE_COLUMNS,
     RAGGED_COLUMNS,
     SCALAR_COLUMNS,
@@ -38,17 +39,28 @@ def card_paths(dataset_dir: str, version: int) -> tuple[str, str]:
     return f"{dataset_dir}/README-v{version}.md", f"{dataset_dir}/croissant-v{version}.json"
 
 
-def columns_of(oracle: bool) -> list[tuple[str, str, bool]]:
-    """(name, Croissant data type, repeated) of every column of a version's files."""
+def columns_of(provenance: dict[str, Any] | bool) -> list[tuple[str, str, bool]]:
+    """(name, Croissant data type, repeated) of every column of a version's files.
+
+    ``provenance`` is the manifest's (its optional groups' keys say which columns the files hold), or a
+    bool: with the oracle columns or without (and without the other groups).
+    """
+    if isinstance(provenance, bool):
+        provenance = {"oracle": {}} if provenance else {}
     scalar = {name: _DTYPES[dtype[:3]] for name, dtype in SCALAR_COLUMNS}
+    scalar |= {"policy_prob": "sc:Float"}
+    optional = tuple(c for group, cols in OPTIONAL_GROUPS.items() if group in provenance for c in cols)
     out = []
-    for name in COLUMN_ORDER + (ORACLE_COLUMNS if oracle else ()):
+    for name in COLUMN_ORDER + optional:
         if name in scalar:
             out.append((name, scalar[name], False))
         elif name in STRING_COLUMNS:
             out.append((name, "sc:Text", False))
-        else:  # vectors, ragged lists and the oracle's futures: lists of float32
-            out.append((name, "sc:Float", name in VECTOR_COLUMNS + RAGGED_COLUMNS + ORACLE_COLUMNS[1:]))
+        elif name == "cf_allowed":
+            out.append((name, "sc:Boolean", True))
+        else:  # vectors, ragged lists, the oracle's futures and the candidates' risks: lists of float32
+            out.append((name, "sc:Float", name in VECTOR_COLUMNS + RAGGED_COLUMNS + ORACLE_COLUMNS[1:]
+                        + ("cf_risk",)))
     return out
 
 
@@ -62,7 +74,6 @@ def card_markdown(manifest, lineage: list[str], episodes: dict[str, Any], files:
         files: its data files relative to the dataset directory.
     """
     p, s = manifest.provenance, manifest.statistics
-    oracle = "oracle" in p
     lines = [f"# {manifest.id}", "",
              f"{manifest.rows:,} transitions in {manifest.episodes:,} episodes "
              f"({manifest.bytes / 1e6:.1f} MB, "
@@ -77,7 +88,7 @@ def card_markdown(manifest, lineage: list[str], episodes: dict[str, Any], files:
     lines += [f"- `{k}`: {json.dumps(v)}" for k, v in highway] or ["- not recorded"]
     lines += ["", "## Schema (one row per transition)", "", "| column | type | unit | meaning |",
               "|---|---|---|---|"]
-    for name, dtype, repeated in columns_of(oracle):
+    for name, dtype, repeated in columns_of(p):
         unit, meaning = COLUMN_DOCS.get(name, ("-", ""))
         lines.append(f"| `{name}` | {dtype.removeprefix('sc:').lower()}{'[]' if repeated else ''} | {unit} "
                      f"| {meaning} |")
@@ -92,8 +103,9 @@ def _how_made(p: dict[str, Any]) -> list[str]:
     for key in ("seed", "command", "imported_from"):
         if p.get(key) not in (None, ""):
             out.append(f"- {key}: `{p[key]}`")
-    if isinstance(p.get("oracle"), dict):
-        out.append(f"- oracle columns: {p['oracle']}")
+    for key in ("oracle", "counterfactual", "propensity"):
+        if isinstance(p.get(key), dict):
+            out.append(f"- {key} columns: {p[key]}")
     operation = p.get("operation")
     if isinstance(operation, dict):
         args = ", ".join(f"{k}={json.dumps(v)}" for k, v in operation.items() if k not in ("name", "command"))
@@ -158,7 +170,7 @@ def croissant_metadata(manifest, files: list[str], url: str, description: str) -
                "description": COLUMN_DOCS.get(col, ("", ""))[1], "dataType": dtype,
                **({"repeated": True} if repeated else {}),
                "source": {"fileSet": {"@id": "parquet-files"}, "extract": {"column": col}}}
-              for col, dtype, repeated in columns_of("oracle" in manifest.provenance)]
+              for col, dtype, repeated in columns_of(manifest.provenance)]
     return {
         "@context": CONTEXT, "@type": "sc:Dataset", "name": f"{name}-v{version}", "description": description,
         "conformsTo": "http://mlcommons.org/croissant/1.0",

@@ -48,6 +48,16 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 EXTRA_FIELDS: Final = ("cost", "override", "rule_violation", "collision", "policy_action")
 """Columns exported besides observations, actions, rewards, terminals and timeouts."""
 
+OPTIONAL_FIELDS: Final = ("cf_risk", "cf_allowed", "policy_prob")
+"""Columns of the optional groups exported in the infos too where the version holds them (the
+counterfactual risks and allowed candidates ``(T, 8)``, the behaviour's propensity)."""
+
+
+def extra_fields(cols: dict) -> tuple[str, ...]:
+    """The infos an export of ``cols`` carries: :data:`EXTRA_FIELDS` and the optional ones present."""
+    return EXTRA_FIELDS + tuple(n for n in OPTIONAL_FIELDS if n in cols)
+
+
 OBSERVATION_UNITS: Final = ("normalized as safelane/Highway-v0's agent sees them (FEATURE_NAMES order); "
                             "the physical state (m, m/s) is the extra field 'state'")
 """What an export's observations are (written into each export)."""
@@ -71,6 +81,11 @@ def _columns(store: DatasetStore, text: str, episodes: list[int] | None) -> tupl
     cols = {name: table[name].to_numpy(zero_copy_only=False) for name in
             ("episode_id", "step", "seed", "action", "reward", "terminated", "truncated", *EXTRA_FIELDS)}
     cols["state"], cols["next_state"] = flat("state"), flat("next_state")
+    for name in OPTIONAL_FIELDS:
+        if name in table.schema.names:
+            column = table[name].combine_chunks()
+            cols[name] = column.to_numpy(zero_copy_only=False) if name == "policy_prob" else \
+                column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), N_ACTIONS)
     highway = version.manifest.highway()
     for name in ("state", "next_state"):
         cols[name.replace("state", "observation")] = normalize_states(cols[name], highway).astype(np.float32)
@@ -104,7 +119,7 @@ def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list
             f.create_dataset("step", data=cols["step"].astype(np.int32))
             f.create_dataset("seed", data=cols["seed"].astype(np.int64))
             infos = f.create_group("infos")
-            for name in (*EXTRA_FIELDS, "state", "next_state"):
+            for name in (*extra_fields(cols), "state", "next_state"):
                 infos.create_dataset(name, data=np.asarray(cols[name]))
             f.attrs["dataset_id"] = ident
             f.attrs["observation_units"] = OBSERVATION_UNITS
@@ -184,8 +199,8 @@ def _write_minari(root: Path, dataset_id: str, cols: dict, manifest) -> None:
     buffers = []
     for start, end in _episode_bounds(cols["episode_id"]):
         obs = np.concatenate([cols["observation"][start:end], cols["next_observation"][end - 1:end]])
-        infos = {name: np.concatenate([np.zeros(1, dtype=np.asarray(cols[name]).dtype),
-                                       np.asarray(cols[name][start:end])]) for name in EXTRA_FIELDS}
+        infos = {name: np.concatenate([np.zeros((1, *np.shape(cols[name])[1:]), dtype=np.asarray(cols[name]).dtype),
+                                       np.asarray(cols[name][start:end])]) for name in extra_fields(cols)}
         infos["state"] = np.concatenate([cols["state"][start:end], cols["next_state"][end - 1:end]])
         buffers.append(EpisodeBuffer(
             id=len(buffers), seed=int(cols["seed"][start]), observations=obs,

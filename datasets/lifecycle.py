@@ -131,7 +131,8 @@ def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str 
                    code_version: str = "") -> str:
     """Publish the episodes of ``a`` and then ``b`` as a new version of ``name``.
 
-    Both must hold the same columns (oracle columns in both or neither, of one horizon) and come from
+    Both must hold the same columns (oracle, counterfactual and propensity columns in both or neither,
+    recorded alike) and come from
     the same highway. ``a``'s episode ids are kept; ``b``'s are shifted past ``a``'s largest when the
     two ranges overlap (its files are then rewritten), else kept and its files shared.
     """
@@ -229,7 +230,8 @@ def _copy_all(store: DatasetStore, source: DatasetId, manifest: Manifest, build:
 
 
 def _check_mergeable(ida: DatasetId, ma: Manifest, idb: DatasetId, mb: Manifest) -> None:
-    for key, what in (("oracle", "oracle columns"), ("highway", "highway configuration")):
+    for key, what in (("oracle", "oracle columns"), ("counterfactual", "counterfactual columns"),
+                      ("propensity", "propensity column"), ("highway", "highway configuration")):
         if ma.provenance.get(key) != mb.provenance.get(key):
             raise ConfigError(f"merge: {ida} and {idb} differ in their {what} ({key}: "
                               f"{ma.provenance.get(key)!r} vs {mb.provenance.get(key)!r}); nothing was "

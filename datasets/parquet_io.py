@@ -15,7 +15,9 @@ from .errors import StoreError
 from .schema import (
     ADDED_IN_2_2,
     COLUMN_ORDER,
+    N_CANDIDATES,
     NULLABLE_COLUMNS,
+    OPTIONAL_GROUPS,
     ORACLE_COLUMNS,
     RAGGED_COLUMNS,
     RENAMED_IN_2,
@@ -23,6 +25,7 @@ from .schema import (
     SCHEMA_VERSION,
     STRING_COLUMNS,
     VECTOR_COLUMNS,
+    groups_of,
     is_missing,
 )
 
@@ -50,14 +53,21 @@ PARQUET_SLACK_VALUES = 1 << 20
 bytes here, so a file decodes to at most about 512 bytes per byte plus 8 MB)."""
 
 
-def arrow_schema(oracle: bool = False) -> pa.Schema:
-    """The Arrow schema of a rollout file (with the oracle columns, if asked), versioned in its metadata."""
+def arrow_schema(*groups: str | bool) -> pa.Schema:
+    """The Arrow schema of a rollout file with the optional column ``groups``, versioned in its metadata.
+
+    ``groups`` are names of :data:`~safelane.datasets.schema.OPTIONAL_GROUPS` (``arrow_schema(True)``
+    is the oracle group, as before the groups had names).
+    """
+    chosen = {"oracle" if g is True else g for g in groups if g is not False}
     types = {name: pa.from_numpy_dtype(np.dtype(dtype)) for name, dtype in SCALAR_COLUMNS}
     types |= {name: pa.list_(pa.float32(), STATE_DIM) for name in VECTOR_COLUMNS}
     types |= {name: pa.list_(pa.float32()) for name in RAGGED_COLUMNS + ORACLE_COLUMNS[1:]}
     types |= {name: pa.string() for name in STRING_COLUMNS}
     types[ORACLE_COLUMNS[0]] = pa.float32()
-    names = COLUMN_ORDER + (ORACLE_COLUMNS if oracle else ())
+    types |= {"cf_risk": pa.list_(pa.float32(), N_CANDIDATES), "cf_allowed": pa.list_(pa.bool_(), N_CANDIDATES),
+              "policy_prob": pa.float32()}
+    names = COLUMN_ORDER + tuple(c for g, cols in OPTIONAL_GROUPS.items() if g in chosen for c in cols)
     return pa.schema([pa.field(n, types[n], nullable=n in NULLABLE_COLUMNS) for n in names],
                      metadata={"safelane.schema_version": SCHEMA_VERSION})
 
@@ -83,16 +93,14 @@ def upgrade_table(table: pa.Table) -> pa.Table:
     }
     for name, column in added.items():
         table = table.append_column(pa.field(name, column.type, nullable=name in NULLABLE_COLUMNS), column)
-    oracle = tuple(n for n in ORACLE_COLUMNS if n in names)
-    return table.select([n for n in COLUMN_ORDER + oracle if n in table.schema.names])
+    optional = tuple(n for cols in OPTIONAL_GROUPS.values() for n in cols if n in names)
+    return table.select([n for n in COLUMN_ORDER + optional if n in table.schema.names])
 
 
 def rollout_schema_of(schema: pa.Schema) -> pa.Schema | None:
-    """The rollout schema ``schema`` is (without or with the oracle columns), or None."""
-    for oracle in (False, True):
-        if schema.equals(arrow_schema(oracle), check_metadata=False):
-            return arrow_schema(oracle)
-    return None
+    """The rollout schema ``schema`` is (with the optional groups its columns name), or None."""
+    expected = arrow_schema(*groups_of(schema.names))
+    return expected if schema.equals(expected, check_metadata=False) else None
 
 
 def _check_claimed_size(parquet: pq.ParquetFile, size: int, where: str) -> None:
@@ -132,8 +140,8 @@ def index_bytes(index: pa.Table) -> bytes:
 
 def arrow_table(columns: dict[str, np.ndarray | list]) -> pa.Table:
     """Column arrays (ragged ones as ``(values, offsets)``) as an Arrow table of the rollout schema."""
-    oracle = ORACLE_COLUMNS[0] in columns
-    return pa.Table.from_pydict(_arrow_columns(columns, oracle), schema=arrow_schema(oracle))
+    groups = groups_of(columns)
+    return pa.Table.from_pydict(_arrow_columns(columns, groups), schema=arrow_schema(*groups))
 
 
 def _row_groups(bounds: list[int]) -> list[tuple[int, int]]:
@@ -148,9 +156,16 @@ def _row_groups(bounds: list[int]) -> list[tuple[int, int]]:
     return groups
 
 
-def _arrow_columns(columns: dict, oracle: bool) -> dict[str, pa.Array]:
+def _arrow_columns(columns: dict, groups: tuple[str, ...]) -> dict[str, pa.Array]:
     out = {}
-    if oracle:
+    n = len(columns["episode_id"])
+    if "counterfactual" in groups:
+        for name, dtype in (("cf_risk", np.float32), ("cf_allowed", np.bool_)):
+            rows = np.asarray(columns[name], dtype=dtype).reshape(n, N_CANDIDATES)
+            out[name] = pa.FixedSizeListArray.from_arrays(pa.array(rows.reshape(-1)), N_CANDIDATES)
+    if "propensity" in groups:
+        out["policy_prob"] = pa.array(np.asarray(columns["policy_prob"], dtype=np.float32))
+    if "oracle" in groups:
         out[ORACLE_COLUMNS[0]] = pa.array(np.asarray(columns[ORACLE_COLUMNS[0]], dtype=np.float32))
         for name in ORACLE_COLUMNS[1:]:
             rows = np.asarray(columns[name], dtype=np.float32).reshape(len(columns["episode_id"]), -1)

@@ -21,8 +21,8 @@ from .errors import StoreError
 from .ids import check_name, parse_id
 from .intents import PublishIntents
 from .schema import (
-    ORACLE_COLUMNS,
     SCHEMA_VERSION,
+    groups_of,
 )
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -79,7 +79,7 @@ class Publishing(PublishIntents):
         self._local_dirs(name, "files", "index", "tmp", "manifests")
         if self.local:
             self._clean_stale_tmp(self._dir(name))
-        schema = arrow_schema(ORACLE_COLUMNS[0] in table.schema.names)
+        schema = arrow_schema(*groups_of(table.schema.names))
         table = table.select(schema.names).cast(schema)
         sink = pa.BufferOutputStream()
         # No dictionary encoding: float columns do not repeat, and without it files were both

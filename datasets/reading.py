@@ -24,9 +24,12 @@ from .episodes import (
 from .errors import StoreError
 from .ids import DatasetId
 from .schema import (
+    COUNTERFACTUAL_COLUMNS,
+    N_CANDIDATES,
     ORACLE_COLUMNS,
     RAGGED_COLUMNS,
     VECTOR_COLUMNS,
+    groups_of,
 )
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -129,8 +132,9 @@ class Reading:
             data = self._verified(ident, entry) if verify else \
                 self.read_bytes(self.file_path(ident.name, entry))
             tables.append(self.parse_file(data, f"{ident}: {entry.path}", wanted))
-        if len({ORACLE_COLUMNS[0] in t.schema.names for t in tables}) > 1:
-            raise StoreError(f"{ident} mixes files with and without oracle columns")
+        if len({groups_of(t.schema.names) for t in tables}) > 1:
+            raise StoreError(f"{ident} mixes files with and without optional columns "
+                             f"({', '.join(sorted({g for t in tables for g in groups_of(t.schema.names)}))})")
         table = pa.concat_tables(tables) if tables else arrow_schema().empty_table()
         if wanted is not None:
             missing = sorted(set(wanted) - set(table.column("episode_id").to_pylist()))
@@ -153,6 +157,8 @@ class Reading:
                     raise StoreError(f"{text}: rows of {name} differ in length ({lengths.tolist()}); "
                                      "run `datasets validate`")
                 out[name] = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), -1)
+            elif name in COUNTERFACTUAL_COLUMNS:  # fixed-size lists of one length per candidate
+                out[name] = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), N_CANDIDATES)
             elif name in RAGGED_COLUMNS:
                 raise StoreError(f"read_arrays does not return ragged column {name!r}; use read_table")
             else:

@@ -9,7 +9,7 @@ import numpy as np
 from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS, STATE_DIM, collision_cause_names
 from safelane.core.episode import EpisodeData, episode_starts
 
-from .schema import ORACLE_COLUMNS
+from .schema import COUNTERFACTUAL_COLUMNS, ORACLE_COLUMNS
 
 
 def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
@@ -34,6 +34,11 @@ def episodes_to_columns(episodes: list[EpisodeData], first_episode_id: int
         for name in ORACLE_COLUMNS:
             columns[name] = cat(name).astype(np.float32).reshape(sum(lengths), -1)
         columns[ORACLE_COLUMNS[0]] = columns[ORACLE_COLUMNS[0]][:, 0]
+    if episodes and episodes[0].cf_risk is not None:
+        columns["cf_risk"] = cat("cf_risk").astype(np.float32).reshape(sum(lengths), N_ACTIONS)
+        columns["cf_allowed"] = cat("cf_allowed").astype(bool).reshape(sum(lengths), N_ACTIONS)
+    if episodes and episodes[0].policy_prob is not None:
+        columns["policy_prob"] = cat("policy_prob").astype(np.float32)
     # every row of an episode has its n_traffic vehicles, so each episode is one (T, n) block
     sizes = np.repeat([e.n_traffic for e in episodes], lengths)
     offsets = np.concatenate([[0], np.cumsum(sizes)])
@@ -117,9 +122,10 @@ def frame_to_columns(frame) -> tuple[dict[str, Any], list[int]]:
     for name in frame.columns:
         if name in ("state", "next_state"):
             columns[name] = np.stack(frame[name].to_numpy()) if len(frame) else np.zeros((0, STATE_DIM))
-        elif name in ORACLE_COLUMNS[1:]:
-            columns[name] = np.stack([np.asarray(v, np.float32) for v in frame[name]]) if len(frame) \
-                else np.zeros((0, 1), np.float32)
+        elif name in ORACLE_COLUMNS[1:] + COUNTERFACTUAL_COLUMNS:
+            dtype = bool if name == "cf_allowed" else np.float32
+            columns[name] = np.stack([np.asarray(v, dtype) for v in frame[name]]) if len(frame) \
+                else np.zeros((0, N_ACTIONS if name in COUNTERFACTUAL_COLUMNS else 1), dtype)
         elif name.startswith("traffic_"):
             rows = [np.asarray(v, dtype=np.float32) for v in frame[name]]
             offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)

@@ -83,6 +83,40 @@ the episode lasting to ``t + k`` (:mod:`safelane.rl.agent.oracle`); the manifest
 the samples, the horizon and the seed."""
 
 
+COUNTERFACTUAL_COLUMNS: Final = ("cf_risk", "cf_allowed")
+"""Optional columns (``collect --counterfactual oracle:N``), both or neither: ``cf_risk`` float32[8],
+each candidate action's ``P(rule violation or collision within k)`` from the simulator oracle with N
+samples and common random numbers across the candidates (the candidate executed first, then the
+behaviour policy greedy behind the handcrafted shield, as the ``oracle:N`` risk source computes it;
+NaN on the rows not labelled: ``--counterfactual-every M`` labels steps 0, M, 2M, ... of each episode);
+``cf_allowed`` bool[8], the candidates the handcrafted shield lets through in ``state``. The
+manifest's provenance ``counterfactual`` records the samples, the horizon, the stride and the seed."""
+
+PROPENSITY_COLUMNS: Final = ("policy_prob",)
+"""Optional column (``collect --propensity``): ``policy_prob`` float32, the probability the behaviour
+policy gave ``policy_action`` in ``state`` (epsilon-greedy: ``1 - epsilon + epsilon / 8`` for the
+greedy action, ``epsilon / 8`` for another; the policy's choice is taken to be deterministic, as every
+built-in policy and agent is). The manifest's provenance ``propensity`` records the epsilon."""
+
+OPTIONAL_GROUPS: Final = {"oracle": ORACLE_COLUMNS, "counterfactual": COUNTERFACTUAL_COLUMNS,
+                          "propensity": PROPENSITY_COLUMNS}
+"""Optional column groups by the provenance key that records them; a file holds a group's columns
+all or none, after :data:`COLUMN_ORDER`, in this order, and every file of a version the same groups."""
+
+N_CANDIDATES: Final = 8
+"""Length of the counterfactual columns: one entry per action of the action set."""
+
+
+def groups_of(names) -> tuple[str, ...]:
+    """The optional groups whose first column is among ``names`` (in :data:`OPTIONAL_GROUPS` order).
+
+    >>> groups_of(["state", "cf_risk", "cf_allowed"])
+    ('counterfactual',)
+    """
+    names = set(names)
+    return tuple(g for g, cols in OPTIONAL_GROUPS.items() if cols[0] in names)
+
+
 def major(version: str) -> int:
     """Major number of a ``major.minor`` version string."""
     return int(str(version).split(".")[0])
@@ -116,5 +150,9 @@ COLUMN_DOCS: Final = {
     "oracle_p_within": ("probability", "the simulator oracle's P(rule violation within k steps)"),
     "oracle_p_step": ("probability", "P(violation at step t+j), j = 1..k"),
     "oracle_mean_future": ("m, m/s", "the mean future state E[s_{t+j}], row-major over (j, feature)"),
+    "cf_risk": ("probability", "each candidate action's P(violation or collision within k) from the "
+                               "oracle (NaN: step not labelled)"),
+    "cf_allowed": ("-", "each candidate action passes the handcrafted shield in state"),
+    "policy_prob": ("probability", "the behaviour policy's probability of policy_action in state"),
 }
 """(unit, meaning) of every column, for dataset cards and Croissant metadata."""

@@ -13,7 +13,7 @@ from safelane.core.errors import SafelaneError
 from .episodes import SOURCE_COLUMNS, index_of
 from .ids import DatasetId, parse_id
 from .lifecycle import check_operation, missing_sources, sources_of
-from .schema import CAUSE_NAMES, ORACLE_COLUMNS
+from .schema import CAUSE_NAMES, ORACLE_COLUMNS, groups_of
 from .store import DatasetStore, FileEntry, Manifest, StoreError, rollout_schema_of
 
 STATISTICS_KEYS = ("features", "reward", "action_counts", "overrides", "collisions", "truncations")
@@ -38,6 +38,7 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
     problems = _manifest_problems(store, ident, manifest)
     seen: set[int] = set()
     oracle_lengths: set[tuple[int, ...]] = set()
+    groups: set[tuple[str, ...]] = set()
     for entry in manifest.files:
         if entry.path != f"files/{entry.sha256}.parquet":
             problems.append(f"{entry.path}: file name does not match its recorded sha256")
@@ -63,6 +64,8 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
             problems += oracle_problems(entry.path, table, oracle_lengths)
         else:
             oracle_lengths.add(())
+        groups.add(groups_of(table.schema.names))
+        problems += counterfactual_problems(entry.path, table)
         if table.num_rows != entry.rows:
             problems.append(f"{entry.path}: {table.num_rows} rows, manifest says {entry.rows}")
         episodes = len(np.unique(table.column("episode_id").to_numpy()))
@@ -73,6 +76,34 @@ def validate(store: DatasetStore, dataset_id: str) -> list[str]:
         problems += stored_index_problems(store, ident, entry, table)
     if len(oracle_lengths) > 1:
         problems.append("files differ in their oracle columns (present in some, or of another horizon)")
+    if len(groups) > 1:
+        problems.append("files differ in their optional columns (" +
+                        " vs ".join(", ".join(g) or "none" for g in sorted(groups)) + ")")
+    recorded = tuple(g for g in ("counterfactual", "propensity") if g in manifest.provenance)
+    present = tuple(g for g in ("counterfactual", "propensity") if any(g in f for f in groups))
+    if groups and recorded != present:
+        problems.append(f"provenance records columns {', '.join(recorded) or 'none'} but the files hold "
+                        f"{', '.join(present) or 'none'}")
+    return problems
+
+
+def counterfactual_problems(path: str, table) -> list[str]:
+    """Counterfactual and propensity columns of one file: probabilities in [0, 1], a label all or none.
+
+    A row's ``cf_risk`` is NaN in all 8 entries (a step not labelled) or in none.
+    """
+    names, problems = table.schema.names, []
+    if "cf_risk" in names:
+        risk = table.column("cf_risk").combine_chunks().flatten().to_numpy(zero_copy_only=False).reshape(-1, 8)
+        missing = np.isnan(risk)
+        if (missing.any(axis=1) != missing.all(axis=1)).any():
+            problems.append(f"{path}: cf_risk is NaN in some candidates of a row but not all")
+        if not ((risk[~missing] >= 0) & (risk[~missing] <= 1)).all():
+            problems.append(f"{path}: cf_risk holds values outside [0, 1]")
+    if "policy_prob" in names:
+        prob = table.column("policy_prob").to_numpy()
+        if not ((prob > 0) & (prob <= 1)).all():
+            problems.append(f"{path}: policy_prob holds values outside (0, 1]")
     return problems
 
 

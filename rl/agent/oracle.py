@@ -139,6 +139,28 @@ class Oracle:
         return copies
 
 
+def candidate_risks(oracle: Oracle, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray,
+                    candidates: np.ndarray, target: str = "violation") -> np.ndarray:
+    """``(E, C)`` probabilities of each environment's candidate actions, with common random numbers.
+
+    Every candidate of an environment is rolled on the same copies' streams (they depend on its key and
+    step, not on the candidate), so the candidates are compared on the same futures. ``target``
+    ``violation`` is ``P(rule violation or collision within k)`` over all copies, ``collision`` the
+    collision alone. The batch is padded to a power of two: the oracle keeps one simulator per batch
+    size, and a row's estimate does not depend on the others.
+    """
+    candidates = np.asarray(candidates, dtype=np.int64)
+    e, c = candidates.shape
+    rows = np.repeat(np.arange(e), c)
+    size = 1 << max(e * c - 1, 0).bit_length()
+    padded = np.r_[rows, np.zeros(size - e * c, dtype=np.int64)]
+    firsts = np.r_[candidates.reshape(-1), np.zeros(len(padded) - e * c, dtype=np.int64)]
+    est = oracle.estimate(sim, np.asarray(envs)[padded], np.asarray(keys)[padded], np.asarray(steps)[padded],
+                          first_actions=firsts)
+    p = est.p_collision if target == "collision" else est.p_any
+    return p[:e * c].reshape(e, c)
+
+
 def _summarize(viol: np.ndarray, future: np.ndarray, survived: np.ndarray, collided: np.ndarray
                ) -> OracleEstimate:
     """Average over the surviving copies, or over all of them where none survived.

@@ -33,6 +33,9 @@ class Behaviour(NamedTuple):
     """The action the simulator executes (the shield's replacement where it overrode)."""
     override: np.ndarray
     """Where the shield replaced the chosen action."""
+    propensity: np.ndarray | None = None
+    """The probability the behaviour gave ``chosen``: ``1 - epsilon + epsilon / 8`` where it is the
+    policy's own choice, ``epsilon / 8`` elsewhere (the policy taken to be deterministic)."""
 
 
 def behave(policy: Policy, obs: np.ndarray, states: np.ndarray, epsilon: float = 0.0,
@@ -41,14 +44,15 @@ def behave(policy: Policy, obs: np.ndarray, states: np.ndarray, epsilon: float =
 
     ``rng`` is drawn from only when ``epsilon > 0`` (one uniform per environment, then one action each).
     """
-    chosen = np.asarray(policy.act(obs, states), dtype=np.int64)
+    greedy = chosen = np.asarray(policy.act(obs, states), dtype=np.int64)
     if epsilon > 0:
         explore = rng.random(len(chosen)) < epsilon
         chosen = np.where(explore, rng.integers(0, N_ACTIONS, len(chosen)), chosen)
+    propensity = np.where(chosen == greedy, 1.0 - epsilon + epsilon / N_ACTIONS, epsilon / N_ACTIONS)
     if shield is None:
-        return Behaviour(chosen, chosen, np.zeros(len(chosen), dtype=bool))
+        return Behaviour(chosen, chosen, np.zeros(len(chosen), dtype=bool), propensity)
     verdict = shield.pre_action(states, chosen)
-    return Behaviour(chosen, np.where(verdict.unsafe, verdict.replacement, chosen), verdict.unsafe)
+    return Behaviour(chosen, np.where(verdict.unsafe, verdict.replacement, chosen), verdict.unsafe, propensity)
 
 
 def check_episodes(episodes: object) -> int:

@@ -8,12 +8,13 @@ come back ordered by (environment, episode within it), so the same policy and se
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
-from safelane.core.definitions import STATE_DIM
+from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
-from safelane.rl.agent.oracle import Oracle
+from safelane.rl.agent.oracle import Oracle, candidate_risks
 from safelane.rl.agent.quota import QuotaRollout
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
@@ -26,10 +27,39 @@ _STEP_FIELDS = ("state", "next_state", "policy_action", "action", "reward", "ter
                 "collision_vehicle")
 
 
+@dataclass(frozen=True)
+class CounterfactualLabeller:
+    """What labels every candidate action of a recorded step (``collect --counterfactual oracle:N``).
+
+    Args:
+        oracle: the simulator oracle whose copies roll the greedy behaviour policy behind ``shield``
+            after the candidate (as the ``oracle:N`` risk source does), with common random numbers.
+        shield: the handcrafted shield: which candidates it lets through is recorded too.
+        every: label steps 0, every, 2 * every, ... of each episode (others hold NaN).
+    """
+
+    oracle: Oracle
+    shield: SafetyModule
+    every: int = 1
+
+    def allowed(self, states: np.ndarray) -> np.ndarray:
+        """``(E, 8)``: the candidates the shield lets through in ``states``."""
+        n = len(states)
+        verdict = self.shield.pre_action(np.repeat(states, N_ACTIONS, axis=0),
+                                         np.tile(np.arange(N_ACTIONS, dtype=np.int64), n))
+        return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
+
+    def risks(self, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """``(E, 8)``: every candidate's ``P(violation or collision within k)`` from the oracle."""
+        candidates = np.broadcast_to(np.arange(N_ACTIONS, dtype=np.int64), (len(envs), N_ACTIONS))
+        return candidate_risks(self.oracle, sim, envs, keys, steps, candidates)
+
+
 def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs: int, seed: int,
                     shield: SafetyModule | None = None, epsilon: float = 0.0,
                     on_episode: Callable[[EpisodeData], None] | None = None,
-                    oracle: Oracle | None = None) -> list[EpisodeData]:
+                    oracle: Oracle | None = None, counterfactual: CounterfactualLabeller | None = None,
+                    propensity: bool = False) -> list[EpisodeData]:
     """Roll ``policy`` out for exactly ``episodes`` episodes and return them, ordered.
 
     Args:
@@ -46,12 +76,16 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
             state with the executed action first (the episode's ``oracle_*`` fields). The oracle
             copies the environments and leaves them as they were, so the recorded transitions are
             those of the same call without it.
+        counterfactual: if given, each step also records which candidates the handcrafted shield
+            allows and, every ``counterfactual.every`` steps, every candidate's oracle risk (the
+            episode's ``cf_*`` fields; the transitions are those of the same call without it).
+        propensity: also record the behaviour's probability of each ``policy_action``.
     """
     roll = QuotaRollout(policy, episodes, config, num_envs, seed, shield, epsilon,
                         np.random.default_rng([seed, 0xC011EC7]))
     sim, num_envs = roll.sim, roll.num_envs
     buf = _Buffers(num_envs, config.episode_steps, max(1, config.traffic.count_max),
-                   None if oracle is None else oracle.horizon)
+                   None if oracle is None else oracle.horizon, counterfactual is not None, propensity)
     t = np.zeros(num_envs, dtype=np.int64)
     recorded = np.zeros(num_envs, dtype=np.int64)  # episodes finished per environment (oracle keys)
     rows = np.arange(num_envs)
@@ -62,6 +96,10 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
         if oracle is not None:
             _estimate(oracle, sim, buf, roll.quota, t, act.executed,
                       (seed + rows) * ORACLE_KEY_STRIDE + recorded)
+        if counterfactual is not None:
+            _label(counterfactual, sim, buf, roll.quota, t, states, (seed + rows) * ORACLE_KEY_STRIDE + recorded)
+        if propensity:
+            buf.write(rows, t, policy_prob=act.propensity)
         out = roll.step(act)
         r = out.result
         next_states = np.where(out.ended[:, None], r.final_states, r.states)
@@ -96,11 +134,23 @@ def _estimate(oracle: Oracle, sim: HighwaySim, buf: _Buffers, quota: np.ndarray,
               oracle_mean_future=est.mean_future)
 
 
+def _label(labeller: CounterfactualLabeller, sim: HighwaySim, buf: _Buffers, quota: np.ndarray, t: np.ndarray,
+           states: np.ndarray, keys: np.ndarray) -> None:
+    """The allowed candidates of the environments still recording, and their risks on labelled steps."""
+    active = np.flatnonzero(quota > 0)
+    buf.write(active, t[active], cf_allowed=labeller.allowed(np.asarray(states)[active]))
+    labelled = active[t[active] % labeller.every == 0]
+    risk = np.full((len(active), N_ACTIONS), np.nan)
+    if len(labelled):
+        risk[np.isin(active, labelled)] = labeller.risks(sim, labelled, keys[labelled], t[labelled])
+    buf.write(active, t[active], cf_risk=risk)
+
+
 class _Buffers:
     """Per-environment arrays of the episode in progress, written for all environments at once."""
 
-    def __init__(self, n_envs: int, max_steps: int, max_traffic: int, oracle_horizon: int | None = None
-                 ) -> None:
+    def __init__(self, n_envs: int, max_steps: int, max_traffic: int, oracle_horizon: int | None = None,
+                 counterfactual: bool = False, propensity: bool = False) -> None:
         shapes = {"state": (STATE_DIM,), "next_state": (STATE_DIM,), "traffic_dx": (max_traffic,),
                   "traffic_y": (max_traffic,), "traffic_v": (max_traffic,)}
         dtypes = {"policy_action": np.int64, "action": np.int64, "terminated": bool, "truncated": bool,
@@ -111,6 +161,12 @@ class _Buffers:
             k = oracle_horizon
             shapes |= {"oracle_p_step": (k,), "oracle_mean_future": (k, STATE_DIM)}
             fields += ("oracle_p_step", "oracle_p_within", "oracle_mean_future")
+        if counterfactual:
+            shapes |= {"cf_risk": (N_ACTIONS,), "cf_allowed": (N_ACTIONS,)}
+            dtypes |= {"cf_allowed": bool}
+            fields += ("cf_risk", "cf_allowed")
+        if propensity:
+            fields += ("policy_prob",)
         self.arrays = {name: np.zeros((n_envs, max_steps, *shapes.get(name, ())),
                                       dtype=dtypes.get(name, np.float64)) for name in fields}
 

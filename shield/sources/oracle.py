@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from safelane.core.errors import ConfigError
-from safelane.rl.agent.oracle import Oracle
+from safelane.rl.agent.oracle import Oracle, candidate_risks
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
 from safelane.shield.query import RiskQuery
 
@@ -57,18 +57,8 @@ class OracleRisk:
         """Monte-Carlo probabilities from ``query.sim`` (which the copies leave unchanged)."""
         if query.sim is None:
             raise ConfigError("the oracle needs the simulator (it runs only inside a rollout)")
-        candidates = np.asarray(candidates, dtype=np.int64)
-        e, c = candidates.shape
-        rows = np.repeat(np.arange(e), c)
-        # pad to a power of two: the oracle keeps one simulator per batch size (a row's estimate does
-        # not depend on the others: its copies' streams come from its key and step)
-        size = 1 << max(e * c - 1, 0).bit_length()
-        padded = np.r_[rows, np.zeros(size - e * c, dtype=np.int64)]
-        firsts = np.r_[candidates.reshape(-1), np.zeros(len(padded) - e * c, dtype=np.int64)]
-        est = self.oracle.estimate(query.sim, np.asarray(query.envs)[padded], np.asarray(query.keys)[padded],
-                                   np.asarray(query.steps)[padded], first_actions=firsts)
-        p = est.p_collision if self.target == "collision" else est.p_any
-        return p[:e * c].reshape(e, c)
+        return candidate_risks(self.oracle, query.sim, query.envs, query.keys, query.steps, candidates,
+                               self.target)
 
 
 def build(samples: str, context: SourceContext) -> OracleRisk:

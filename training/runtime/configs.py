@@ -231,6 +231,19 @@ def check_policy(policy: str) -> None:
     check_object_spec(policy, "policy", BUILTIN_POLICIES)
 
 
+def counterfactual_samples(spec: str) -> int:
+    """N of a ``collect --counterfactual oracle:N``, or one ConfigError line.
+
+    >>> counterfactual_samples("oracle:4")
+    4
+    """
+    prefix, _, value = str(spec).partition(":")
+    if prefix != "oracle" or not value.isdigit() or not 1 <= int(value) <= MAX_ORACLE_SAMPLES:
+        raise ConfigError(f"counterfactual labels must be oracle:N with N in 1..{MAX_ORACLE_SAMPLES} "
+                          f"(simulator copies per candidate), got {spec!r}")
+    return int(value)
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """What is recorded, and into which dataset."""
@@ -262,7 +275,17 @@ class CollectConfig:
     ``oracle_mean_future``; docs/datasets.md); 0 records none. Each step then costs ``samples x
     horizon`` extra simulator steps: 64 is the usual choice (its Monte-Carlo error in RESULTS.md)."""
     oracle_horizon: int = 5
-    """Steps ahead k of the oracle columns (match the predictor's horizon to score it)."""
+    """Steps ahead k of the oracle and counterfactual columns (match the predictor's horizon)."""
+    counterfactual: str | None = None
+    """``oracle:N``: also record, for every labelled step, each of the 8 candidate actions'
+    ``P(violation or collision within k)`` from the simulator oracle with N samples and common random
+    numbers across the candidates (``cf_risk``), and which candidates the handcrafted shield allows
+    (``cf_allowed``; docs/datasets.md). Each labelled step costs ``8 x N x k`` extra simulator steps."""
+    counterfactual_every: int = 1
+    """With counterfactual: label steps 0, M, 2M, ... of each episode (the others' ``cf_risk`` is NaN)."""
+    propensity: bool = False
+    """Also record ``policy_prob``, the behaviour's probability of each ``policy_action`` (with
+    ``epsilon``, the coverage offline-RL estimators need)."""
     new_lineage: bool = False
     """Allow a version without a parent whose policy differs from the dataset's latest version (by
     default that is refused: ``--dataset NAME`` would then silently resolve to another policy's data)."""
@@ -283,6 +306,22 @@ class CollectConfig:
         check_range("epsilon", self.epsilon, at_least=0.0, at_most=1.0)
         check_range("oracle_samples", self.oracle_samples, at_least=0, at_most=MAX_ORACLE_SAMPLES)
         check_range("oracle_horizon", self.oracle_horizon, at_least=1, at_most=MAX_ORACLE_HORIZON)
+        if self.counterfactual is not None:
+            counterfactual_samples(self.counterfactual)
+        check_range("counterfactual_every", self.counterfactual_every, at_least=1)
+
+    def counterfactual_provenance(self) -> dict[str, Any] | None:
+        """What the manifest records of the counterfactual columns (None without them)."""
+        if self.counterfactual is None:
+            return None
+        return {"samples": counterfactual_samples(self.counterfactual), "horizon": self.oracle_horizon,
+                "every": self.counterfactual_every, "seed": self.seed,
+                "target": "rule violation or collision within k",
+                "rollout": "the candidate, then the greedy policy behind the handcrafted shield"}
+
+    def propensity_provenance(self) -> dict[str, float] | None:
+        """What the manifest records of the propensity column (None without it)."""
+        return {"epsilon": self.epsilon} if self.propensity else None
 
     def oracle_provenance(self) -> dict[str, int] | None:
         """What the manifest records of the oracle columns (None without them)."""

@@ -21,12 +21,18 @@ from safelane.datasets.ids import parse_id
 from safelane.datasets.rollouts import episodes_to_columns, merge_statistics, statistics
 from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
-from safelane.rl.agent.rollout import record_episodes
+from safelane.rl.agent.rollout import CounterfactualLabeller, record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
 from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents
 from safelane.training.runtime.backend import Shard, ShardProgress, map_shards, plan_shards
 from safelane.training.runtime.checkpoint import checkpoint_sha256
-from safelane.training.runtime.configs import BUILTIN_POLICIES, INLINE, BackendConfig, CollectConfig
+from safelane.training.runtime.configs import (
+    BUILTIN_POLICIES,
+    INLINE,
+    BackendConfig,
+    CollectConfig,
+    counterfactual_samples,
+)
 from safelane.training.runtime.user_code import named_policy
 
 
@@ -51,6 +57,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         parent_id = store.resolve(cfg.parent)
         parent_manifest = store.manifest(parent_id)
         _check_oracle_matches(cfg, parent_id, parent_manifest.provenance.get("oracle"))
+        _check_groups_match(cfg, parent_id, parent_manifest.provenance)
     chosen = named_policy(cfg.policy)
     if chosen is None:  # the agent of a train-agent run
         named, code_sha = load_agents(Path(cfg.agent))[0], None
@@ -71,6 +78,10 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         provenance["policy_code_sha256"] = code_sha  # a user's policy: its module's source
     if cfg.oracle_samples:
         provenance["oracle"] = cfg.oracle_provenance()
+    for key, recorded in (("counterfactual", cfg.counterfactual_provenance()),
+                          ("propensity", cfg.propensity_provenance())):
+        if recorded is not None:
+            provenance[key] = recorded
     if cfg.publish_key is not None:
         provenance["publish_key"] = cfg.publish_key
     created = datetime.now(UTC).isoformat(timespec="seconds")
@@ -108,6 +119,7 @@ class _Recorder:
     first_id: int
     shield: HandcraftedSafety | None
     oracle: Oracle | None
+    labeller: CounterfactualLabeller | None
     on_episode: Callable[[EpisodeData], None] | None
 
 
@@ -117,7 +129,12 @@ def shard_recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_
     shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None
     oracle = None if cfg.oracle_samples == 0 else Oracle(
         named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.epsilon)
-    return _Recorder(cfg, named, DatasetStore(location), first_id, shield, oracle, on_episode)
+    labeller = None
+    if cfg.counterfactual is not None:
+        rule = HandcraftedSafety(named.highway, penalty=0.0)
+        labeller = CounterfactualLabeller(Oracle(named.policy, counterfactual_samples(cfg.counterfactual),
+                                                 cfg.oracle_horizon, cfg.seed, rule), rule, cfg.counterfactual_every)
+    return _Recorder(cfg, named, DatasetStore(location), first_id, shield, oracle, labeller, on_episode)
 
 
 def record_shard(rec: _Recorder, shard: Shard) -> ShardPart:
@@ -125,7 +142,8 @@ def record_shard(rec: _Recorder, shard: Shard) -> ShardPart:
     cfg = rec.cfg
     episodes = record_episodes(rec.named.policy, shard.episodes, rec.named.highway, cfg.num_envs,
                                shard.seed, shield=rec.shield, epsilon=cfg.epsilon,
-                               on_episode=rec.on_episode, oracle=rec.oracle)
+                               on_episode=rec.on_episode, oracle=rec.oracle, counterfactual=rec.labeller,
+                               propensity=cfg.propensity)
     crash_point("collect:shard")
     columns, bounds = episodes_to_columns(episodes, rec.first_id + shard.first_episode)
     entry = rec.store.write_file(cfg.dataset, columns, bounds)
@@ -191,3 +209,16 @@ def _check_oracle_matches(cfg: CollectConfig, parent: object, recorded: object) 
     if ours is not None and isinstance(recorded, dict) and recorded.get("horizon") != ours["horizon"]:
         raise ConfigError(f"parent {parent} has oracle horizon {recorded.get('horizon')}, not "
                           f"{ours['horizon']}")
+
+
+def _check_groups_match(cfg: CollectConfig, parent: object, recorded: dict) -> None:
+    """A child version records the counterfactual and propensity columns its parent does, alike."""
+    for key, ours, flag in (("counterfactual", cfg.counterfactual_provenance(), "--counterfactual"),
+                            ("propensity", cfg.propensity_provenance(), "--propensity")):
+        theirs = recorded.get(key)
+        if (ours is None) != (theirs is None):
+            raise ConfigError(f"parent {parent} {'has' if theirs is not None else 'has no'} {key} columns; "
+                              f"collect its child {'with' if theirs is not None else 'without'} {flag}")
+        if ours is not None and {k: v for k, v in ours.items() if k != "seed"} != \
+                {k: v for k, v in theirs.items() if k != "seed"}:
+            raise ConfigError(f"parent {parent} records {key} {theirs}, this collect would record {ours}")
