@@ -76,7 +76,8 @@ def artifact_bytes(model: StatePredictor, extra: dict[str, Any], name: str = "pr
     cfg = model.config
     meta = {"format_version": FORMAT_VERSION, "cell": cfg.cell, "hidden": cfg.hidden,
             "layers": cfg.layers, "history": cfg.history, "horizon": cfg.horizon,
-            "risk_head": cfg.risk_head, "modes": cfg.modes, "feature_names": list(FEATURE_NAMES),
+            "risk_head": cfg.risk_head, "modes": cfg.modes, "per_action_risk": cfg.per_action_risk,
+            "feature_names": list(FEATURE_NAMES),
             "action_names": list(ACTION_NAMES),
             "sensing_range_m": model.sensing_range_m, "dt_s": model.dt_s,
             "package_versions": {"torch": torch.__version__, "numpy": np.__version__}, **extra}
@@ -140,7 +141,8 @@ class FrozenPredictor:
         _validate(meta, path)
         _require(meta, path, expect or {})
         cfg = PredictorConfig(meta["cell"], meta["hidden"], meta["layers"], meta["history"], meta["horizon"],
-                              meta.get("risk_head", False), meta.get("modes", 1))
+                              meta.get("risk_head", False), meta.get("modes", 1),
+                              meta.get("per_action_risk", False))
         _check_tensors(tensors, cfg, meta, path)
         stats = Normalizer(*(tensors[k].numpy() for k in ("state_mean", "state_std", "delta_std")))
         model = StatePredictor(cfg, stats, meta["sensing_range_m"], meta["dt_s"])
@@ -165,6 +167,33 @@ class FrozenPredictor:
         threshold reached it), ``precision_target``, and the precision and recall it gave there.
         """
         return self.metadata.get("risk_threshold")
+
+    @property
+    def has_action_risk(self) -> bool:
+        """Whether the artifact scores every candidate action at once (``fit-rnn --per-action-risk``)."""
+        return self.model.action_risk_head is not None
+
+    @property
+    def action_risk_labels(self) -> str | None:
+        """What the per-action head was trained on: ``counterfactual`` (the version's oracle labels of
+        every candidate, the executed action's outcome on unlabelled rows) or ``executed`` (the
+        executed action's outcome only); None without the head.
+        """
+        record = self.metadata.get("per_action")
+        return record.get("labels") if isinstance(record, dict) else None
+
+    def predict_action_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``(n, 8)``: each candidate's ``P(violation or collision within k)`` for the windows' histories.
+
+        One forward pass; the windows' last action (the candidate's place) is not looked at.
+        """
+        if not self.has_action_risk:
+            raise ArtifactError(f"{self.path or 'this predictor'} has no per-action risk head (fit with "
+                                "--per-action-risk)")
+        self._check_windows(states, actions)
+        with torch.inference_mode():
+            logits = self.model.action_risk_logits(*_tensors(states, actions))
+        return torch.sigmoid(logits).numpy()
 
     def predict_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` (risk head).
@@ -363,7 +392,7 @@ def _validate(meta: Any, path: Path) -> None:
 _OPTIONAL: Final = {"dataset": str, "dataset_manifest_sha256": str, "split_seed": int, "split": list,
                     "split_datasets": dict,
                     "metrics": dict, "fit": dict, "parent_artifact": (dict, type(None)), "risk_head": bool,
-                    "risk_rule": dict, "risk_threshold": dict}
+                    "risk_rule": dict, "risk_threshold": dict, "per_action_risk": bool, "per_action": dict}
 
 
 RISK_RULE_KEYS: Final = ("front_time_s", "front_gap_m")
@@ -386,13 +415,20 @@ def _validate_optional(meta: dict[str, Any], path: Path) -> None:
     for key, kind in _OPTIONAL.items():
         if key in meta:
             require_type(meta[key], kind, f"{path}: metadata {key!r}", ArtifactError)
-    if meta.get("risk_head") and not _positive_numbers(meta.get("risk_rule"), RISK_RULE_KEYS):
+    if (meta.get("risk_head") or meta.get("per_action_risk")) and \
+            not _positive_numbers(meta.get("risk_rule"), RISK_RULE_KEYS):
         raise ArtifactError(f"{path}: a risk head needs metadata 'risk_rule' with positive "
                             f"{' and '.join(RISK_RULE_KEYS)}")
     threshold = meta.get("risk_threshold")
     if threshold is not None and not (meta.get("risk_head") and _threshold_ok(threshold)):
         raise ArtifactError(f"{path}: metadata 'risk_threshold' needs a risk head, a precision_target in "
                             "(0, 1] and a threshold in [0, 1] or null")
+    per_action = meta.get("per_action")
+    if per_action is not None and not (meta.get("per_action_risk") and per_action.get("labels") in
+                                       ("counterfactual", "executed")
+                                       and _threshold_ok(per_action.get("threshold_record", {}))):
+        raise ArtifactError(f"{path}: metadata 'per_action' needs a per-action head, labels counterfactual "
+                            "or executed, and a threshold_record like risk_threshold's")
     if "split_seed" in meta and meta["split_seed"] < 0:
         raise ArtifactError(f"{path}: metadata 'split_seed' must be >= 0")
     split = meta.get("split")
@@ -420,7 +456,7 @@ def _threshold_ok(record: dict[str, Any]) -> bool:
 
 def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) -> None:
     for key, value in expect.items():
-        if key == "risk_rule" and not meta.get("risk_head"):
+        if key == "risk_rule" and not (meta.get("risk_head") or meta.get("per_action_risk")):
             continue
         if meta.get(key) != value:
             raise ArtifactError(f"{path}: {key} is {meta.get(key)!r} in the artifact but the environment "

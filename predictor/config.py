@@ -36,6 +36,10 @@ class PredictorConfig:
     """Future trajectories K: with K > 1 the head outputs K residual trajectories, a probability per
     trajectory and a per-step Laplace scale of the gap features (``fit-rnn --modes``); the point
     prediction is the most probable trajectory."""
+    per_action_risk: bool = False
+    """Also output, from one encoding of the history without the current action, every candidate
+    action's ``P(violation or collision within k)`` (a head of 8 logits; ``fit-rnn --per-action-risk``):
+    what a shield ranks its alternatives by, in one forward pass per step."""
 
     def __post_init__(self) -> None:
         from safelane.core.errors import ConfigError

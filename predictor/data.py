@@ -29,6 +29,16 @@ class LoadedData:
     highway: HighwayConfig
     oracle: dict[str, Any] | None = None
     """The version's oracle columns by transition row, with its ``samples`` and ``horizon``, if any."""
+    counterfactual: np.ndarray | None = None
+    """``(rows, 8)`` the version's ``cf_risk`` by transition row (NaN: not labelled), if it has them."""
+    counterfactual_provenance: dict[str, Any] | None = None
+    """What the version's manifest records of those labels."""
+
+    def action_labels(self) -> np.ndarray:
+        """``(windows, 8)`` float32 per-action labels of every window (its last step's), NaN where none."""
+        if self.counterfactual is None:
+            return np.full((len(self.windows), 8), np.nan, dtype=np.float32)
+        return self.counterfactual[self.windows.last_rows(np.arange(len(self.windows)))].astype(np.float32)
 
     def oracle_note(self) -> str | None:
         """Why a version with oracle columns has no oracle row for these windows.
@@ -73,8 +83,12 @@ def load_windows(store: DatasetStore, dataset: str | Version, history: int, hori
         raise ConfigError(f"{ident}: {exc} (longest episode has "
                           f"{int(np.bincount(cols['episode_id'] - cols['episode_id'].min()).max())} steps)"
                           ) from None
+    counterfactual = manifest.provenance.get("counterfactual")
+    labels = store.read_arrays(version, ("cf_risk",))["cf_risk"] if counterfactual is not None else None
+    if labels is not None and len(labels) != len(actions):
+        raise StoreError(f"{ident}: cf_risk has {len(labels)} rows, the version {len(actions)}")
     return LoadedData(str(ident), manifest.digest(), windows, manifest.highway(),
-                      _oracle_columns(store, version))
+                      _oracle_columns(store, version), labels, counterfactual)
 
 
 def _oracle_columns(store: DatasetStore, version: Version) -> dict[str, Any] | None:

@@ -14,6 +14,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from safelane.core.definitions import N_ACTIONS
 from safelane.datasets.windows import SequenceWindows
 from safelane.rl.highway.safety_rule import front_margin
 
@@ -29,8 +30,8 @@ class WindowBatches:
     """
 
     def __init__(self, windows: SequenceWindows, index: np.ndarray, batch_size: int, shuffle: bool,
-                 seed: int) -> None:
-        self.windows, self.index = windows, np.asarray(index)
+                 seed: int, action_labels: np.ndarray | None = None) -> None:
+        self.windows, self.index, self.action_labels = windows, np.asarray(index), action_labels
         self.batch_size, self.shuffle = batch_size, shuffle
         self.rng = np.random.default_rng(seed)
 
@@ -40,9 +41,13 @@ class WindowBatches:
     def __iter__(self):
         order = self.rng.permutation(self.index) if self.shuffle else self.index
         for start in range(0, len(order), self.batch_size):
-            batch = self.windows.get(order[start:start + self.batch_size])
-            yield torch.from_numpy(batch.states), torch.from_numpy(batch.actions), \
-                torch.from_numpy(batch.targets)
+            chosen = order[start:start + self.batch_size]
+            batch = self.windows.get(chosen)
+            tensors = (torch.from_numpy(batch.states), torch.from_numpy(batch.actions),
+                       torch.from_numpy(batch.targets))
+            if self.action_labels is not None:  # (n, 8) per-action labels, NaN where none
+                tensors += (torch.from_numpy(self.action_labels[chosen]),)
+            yield tensors
 
 
 def shard_by_episode(window_episode: np.ndarray, index: np.ndarray, world: int, rank: int) -> np.ndarray:
@@ -65,24 +70,26 @@ class WindowDataModule(L.LightningDataModule):
     """Train/val/test windows of one dataset version (split by episode)."""
 
     def __init__(self, windows: SequenceWindows, split: tuple[np.ndarray, np.ndarray, np.ndarray],
-                 batch_size: int = 512, seed: int = 0) -> None:
+                 batch_size: int = 512, seed: int = 0, action_labels: np.ndarray | None = None) -> None:
         super().__init__()
         self.windows, self.split, self.batch_size, self.seed = windows, split, batch_size, seed
+        self.action_labels = action_labels
+        """``(windows, 8)`` float32 per-action labels (NaN where none), for a per-action head."""
 
     def train_dataloader(self):
         """Shuffled training batches (of this rank's episodes under ddp)."""
         trainer = self.trainer
         world, rank = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
         index = shard_by_episode(self.windows.window_episode, self.split[0], world, rank)
-        return WindowBatches(self.windows, index, self.batch_size, True, self.seed + rank)
+        return WindowBatches(self.windows, index, self.batch_size, True, self.seed + rank, self.action_labels)
 
     def val_dataloader(self):
         """Validation batches in order (every rank validates every window: one val_loss for all)."""
-        return WindowBatches(self.windows, self.split[1], self.batch_size, False, self.seed)
+        return WindowBatches(self.windows, self.split[1], self.batch_size, False, self.seed, self.action_labels)
 
     def test_dataloader(self):
         """Test batches in order."""
-        return WindowBatches(self.windows, self.split[2], self.batch_size, False, self.seed)
+        return WindowBatches(self.windows, self.split[2], self.batch_size, False, self.seed, self.action_labels)
 
 
 class StreamDataModule(L.LightningDataModule):
@@ -141,8 +148,8 @@ class PredictorModule(L.LightningModule):
         if model.risk_head is not None and risk_rule is None:
             raise ValueError("a risk head needs the rule it predicts (front time gap [s], gap [m])")
 
-    def losses(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor
-               ) -> dict[str, torch.Tensor]:
+    def losses(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor,
+               action_labels: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """The parts of the loss of a batch.
 
         ``state``: smooth-L1 (Huber) error of the normalized deltas over comparable features;
@@ -165,12 +172,34 @@ class PredictorModule(L.LightningModule):
         else:
             out = self._mode_losses(code, want, mask)
         out.setdefault("total", out["state"])
+        if m.action_risk_head is not None:
+            out["action_risk"] = self._action_risk_loss(states, actions, targets, action_labels)
+            out["total"] = out["total"] + self.risk_weight * out["action_risk"]
         if m.risk_head is None:
             return out
         labels = violation_labels(targets, m.sensing_range_m, *self.risk_rule)
         out["risk"] = torch.nn.functional.binary_cross_entropy_with_logits(m.risk_logits(code), labels)
         out["total"] = out["total"] + self.risk_weight * out["risk"]
         return out
+
+    def _action_risk_loss(self, states: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor,
+                          action_labels: torch.Tensor | None) -> torch.Tensor:
+        """Cross-entropy of the per-action head on every label a window has.
+
+        A window with counterfactual labels has one (a probability) per candidate; one without has the
+        executed action's outcome only (the rule failed in one of the k true future states).
+        """
+        m = self.model
+        executed = violation_labels(targets, m.sensing_range_m, *self.risk_rule)[:, -1]
+        labels = torch.full((len(states), N_ACTIONS), float("nan"), dtype=targets.dtype, device=targets.device)
+        if action_labels is not None:
+            labels = action_labels.to(targets.dtype)
+        unlabelled = torch.isnan(labels).all(dim=1)
+        rows = torch.nonzero(unlabelled).squeeze(1)
+        labels[rows, actions[rows, -1].long()] = executed[rows]
+        known = ~torch.isnan(labels)
+        logits = m.action_risk_logits(states, actions)
+        return torch.nn.functional.binary_cross_entropy_with_logits(logits[known], labels[known])
 
     def _mode_losses(self, code: torch.Tensor, want: torch.Tensor, mask: torch.Tensor
                      ) -> dict[str, torch.Tensor]:

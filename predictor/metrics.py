@@ -96,6 +96,30 @@ def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
     return float(np.sum(np.diff(recall, prepend=0.0) * precision))
 
 
+def soft_average_precision(probabilities: np.ndarray, scores: np.ndarray) -> float:
+    """Average precision against probabilistic labels: each item is a positive of weight ``p`` and a
+    negative of weight ``1 - p`` (the expected counts of a label drawn with probability ``p``).
+
+    With labels of 0 and 1 it is :func:`average_precision`:
+
+    >>> soft_average_precision(np.array([1.0, 0.0, 1.0, 0.0]), np.array([0.9, 0.8, 0.7, 0.1]))
+    0.8333333333333333
+    >>> soft_average_precision(np.array([0.5, 0.5]), np.array([0.9, 0.1]))
+    0.5
+    """
+    p = np.asarray(probabilities, np.float64)
+    scores = np.asarray(scores, np.float64)
+    if not p.sum() > 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    ranked, hits = scores[order], p[order]
+    ends = np.r_[np.flatnonzero(ranked[1:] != ranked[:-1]), len(ranked) - 1]
+    tps = np.cumsum(hits)[ends]
+    precision = tps / (ends + 1)
+    recall = tps / p.sum()
+    return float(np.sum(np.diff(recall, prepend=0.0) * precision))
+
+
 def recall_at_precision(labels: np.ndarray, scores: np.ndarray, precision: float = 0.8) -> float:
     """Largest recall over the thresholds whose precision is at least ``precision`` (0 if none).
 

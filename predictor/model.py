@@ -50,6 +50,7 @@ class StatePredictor(nn.Module):
         self.mode_head = nn.Linear(config.hidden, config.modes) if multi else None
         self.scale_head = nn.Linear(config.hidden, config.modes * config.horizon) if multi else None
         self.risk_head = nn.Linear(config.hidden, config.horizon + 1) if config.risk_head else None
+        self.action_risk_head = nn.Linear(config.hidden, N_ACTIONS) if config.per_action_risk else None
         self.register_buffer("state_mean", torch.as_tensor(normalizer.state_mean))
         self.register_buffer("state_std", torch.as_tensor(normalizer.state_std))
         self.register_buffer("delta_std", torch.as_tensor(normalizer.delta_std))
@@ -128,6 +129,23 @@ class StatePredictor(nn.Module):
     def risk_probabilities(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``(n, k + 1)``: ``P(violation at step 1..k)`` then ``P(violation within k)`` for windows."""
         return torch.sigmoid(self.risk_logits(self.encode(states, actions)))
+
+    def encode_before_action(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The encoding ``(n, hidden)`` of the history up to the current state, the current action left out.
+
+        The last step's one-hot is zeroed, so the encoding does not depend on ``actions[:, -1]``: the
+        per-action head scores every candidate from it at once.
+        """
+        x = self.features(states, actions).clone()
+        x[:, -1, -N_ACTIONS:] = 0
+        out, _ = self.encoder(x)
+        return out[:, -1]
+
+    def action_risk_logits(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Logits ``(n, 8)`` of each candidate action's ``P(violation or collision within k)``."""
+        if self.action_risk_head is None:
+            raise ValueError("this predictor has no per-action risk head")
+        return self.action_risk_head(self.encode_before_action(states, actions))
 
     def extrapolate(self, states: torch.Tensor) -> torch.Tensor:
         """``(n, k, 20)`` constant-relative-velocity extrapolation of the last state (the residual base)."""

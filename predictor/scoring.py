@@ -19,7 +19,7 @@ from safelane.predictor.artifact import (
     lineage,
 )
 from safelane.predictor.data import LoadedData, load_windows
-from safelane.predictor.metrics import threshold_for_precision
+from safelane.predictor.metrics import average_precision, soft_average_precision, threshold_for_precision
 from safelane.predictor.report import baseline_predictions, build_report, write_report
 from safelane.rl.highway.safety_rule import static_margin
 
@@ -37,6 +37,44 @@ def risk_threshold(predictor: FrozenPredictor, data: LoadedData, index: np.ndarr
     labels = (static_margin(batch.targets, data.highway) <= 0).any(axis=1)
     scores = predict_all(predictor, batch.states, batch.actions, risk=True)[1][:, -1]
     return {**threshold_for_precision(labels, scores, precision), "split": "validation"}
+
+
+def per_action_record(predictor: FrozenPredictor, data: LoadedData, split: tuple[np.ndarray, ...],
+                      precision: float) -> dict[str, Any]:
+    """What an artifact records of its per-action head: its labels, its threshold, its test scores.
+
+    The threshold is the risk head's rule applied to the executed action: the lowest ``τ`` whose
+    flags of ``P(executed action)`` reach ``precision`` against its outcome (the rule failed in one of
+    the k true future states) on the validation windows.
+    """
+    train_labels = data.action_labels()[split[0]] if data.counterfactual is not None else None
+    labelled = int((~np.isnan(train_labels).all(axis=1)).sum()) if train_labels is not None else 0
+    val = _executed_scores(predictor, data, split[1])
+    record = {**threshold_for_precision(val["outcome"], val["executed"], precision), "split": "validation",
+              "rule": f"the lowest threshold whose flags of the executed action reach precision {precision} "
+                      "against its outcome on the validation windows"}
+    test = _executed_scores(predictor, data, split[2])
+    out = {"labels": "counterfactual" if labelled else "executed", "labelled_train_windows": labelled,
+           "train_windows": int(len(split[0])), "threshold_record": record,
+           "test": {"executed_auprc": average_precision(test["outcome"], test["executed"]),
+                    "outcome_rate": float(np.mean(test["outcome"]))}}
+    if data.counterfactual is not None:
+        cf = data.action_labels()[split[2]]
+        known = ~np.isnan(cf).all(axis=1)
+        out["test"]["counterfactual_auprc"] = soft_average_precision(cf[known].ravel(),
+                                                                     test["all"][known].ravel())
+        out["test"]["counterfactual_windows"] = int(known.sum())
+        out["counterfactual"] = data.counterfactual_provenance
+    return out
+
+
+def _executed_scores(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray) -> dict[str, np.ndarray]:
+    """Every candidate's per-action risk, the executed action's, and its outcome, on windows ``index``."""
+    batch = data.windows.get(index)
+    risks = in_chunks(lambda s, a: (predictor.predict_action_risk(s, a),), batch.states, batch.actions)[0]
+    executed = batch.actions[:, -1].astype(np.int64)
+    return {"all": risks, "executed": risks[np.arange(len(risks)), executed],
+            "outcome": (static_margin(batch.targets, data.highway) <= 0).any(axis=1)}
 
 
 def predict_all(predictor: FrozenPredictor, states: np.ndarray, actions: np.ndarray, risk: bool = False):

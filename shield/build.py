@@ -50,9 +50,9 @@ def build_source(spec: str, highway: HighwayConfig, horizon: int | None, policy:
 def check_shields(specs: list[str] | tuple[str, ...], highway: HighwayConfig, horizon: int,
                   policy: Policy | None) -> None:
     """Build every source the shields ``specs`` name once, so a bad one is refused before any work."""
-    for source in dict.fromkeys(parse_shield(s).source for s in specs):
-        if source is not None:
-            build_source(source, highway, horizon, policy)
+    for spec in {parse_shield(s).label: parse_shield(s) for s in specs}.values():
+        if spec.source is not None:
+            threshold_of(spec, build_source(spec.source, highway, horizon, policy))
 
 
 def build_shield(spec: ShieldSpec, highway: HighwayConfig, num_envs: int, horizon: int,
@@ -72,7 +72,19 @@ def build_shield(spec: ShieldSpec, highway: HighwayConfig, num_envs: int, horizo
     if spec.source is None:
         return base
     source = build_source(spec.source, highway, horizon, policy, seed)
-    return PredictiveShield(source, spec.threshold, num_envs, base, q_preference(policy, highway), penalty)
+    return PredictiveShield(source, threshold_of(spec, source), num_envs, base, q_preference(policy, highway),
+                            penalty)
+
+
+def threshold_of(spec: ShieldSpec, source: RiskSource) -> float:
+    """The shield's τ: as written, or (``@recorded``) the one the source's artifact recorded."""
+    if not spec.recorded:
+        return float(spec.threshold)
+    recorded = getattr(source, "recorded_threshold", None)
+    if recorded is None:
+        raise ConfigError(f"shield {spec.label}: the artifact records no threshold (fit-rnn --per-action-risk "
+                          "records one where a threshold reaches --risk-precision on validation); give τ")
+    return float(recorded)
 
 
 def training_shield(spec: str, highway: HighwayConfig, num_envs: int, penalty: float
@@ -89,7 +101,7 @@ def training_shield(spec: str, highway: HighwayConfig, num_envs: int, penalty: f
                           "module of the shielded variants)")
     source = build_source(parsed.source, highway, None, policy=_LATE_BOUND)
     base = HandcraftedSafety(highway, 0.0)
-    return PredictiveShield(source, parsed.threshold, num_envs, base, None, penalty)
+    return PredictiveShield(source, threshold_of(parsed, source), num_envs, base, None, penalty)
 
 
 class _LateBound:

@@ -105,6 +105,10 @@ class LearnedSafety:
         self._push(states, actions)
         if self.risk_threshold is None:
             predicted = self.predictor.predict(self.states, self.actions)            # (B, k, 20)
+        elif getattr(self.predictor, "has_action_risk", False):  # the executed action's column
+            predicted = self.predictor.predict(self.states, self.actions)
+            every = self.predictor.predict_action_risk(self.states, self.actions)
+            self.last_risk = every[np.arange(len(every)), self.actions[:, -1]]
         else:
             predicted, risk = self.predictor.predict_with_risk(self.states, self.actions)
             self.last_risk = risk[:, -1]
@@ -217,13 +221,18 @@ def load_learned_safety(path: str | os.PathLike, config: HighwayConfig, penalty:
 
 
 def risk_threshold(predictor: FrozenPredictor, learned: LearnedSafetyConfig) -> float:
-    """The given threshold, else the one the artifact records; refused without a risk head."""
-    if not predictor.has_risk_head:
+    """The given threshold, else the one the artifact records; refused without a risk head.
+
+    With a per-action head (preferred where the artifact has both) the executed action's risk is the
+    signal, and the recorded threshold is the per-action head's.
+    """
+    if not (predictor.has_risk_head or predictor.has_action_risk):
         raise ConfigError(f"{predictor.path}: the risk signal needs a predictor with a risk head "
-                          "(fit-rnn --risk-head)")
+                          "(fit-rnn --risk-head or --per-action-risk)")
     if learned.risk_threshold is not None:
         return learned.risk_threshold
-    recorded = predictor.risk_threshold
+    recorded = predictor.metadata["per_action"]["threshold_record"] if predictor.has_action_risk \
+        else predictor.risk_threshold
     if recorded is None or recorded.get("threshold") is None:
         why = "records no risk threshold" if recorded is None else \
             f"records none (no threshold reached precision {recorded['precision_target']} on validation)"

@@ -91,12 +91,17 @@ class PredictiveShield:
             base = self.base.pre_action(states, actions)
             executed, margin = np.where(base.unsafe, base.replacement, actions), base.margin_m
         query = self.query()
-        risk = np.asarray(self.source.risk(query, executed[:, None]), dtype=np.float64)[:, 0]
+        every = self._risk_all(query)
+        if every is not None:  # one forward pass scores every action (a per-action model)
+            risk = every[np.arange(len(executed)), executed]
+        else:
+            risk = np.asarray(self.source.risk(query, executed[:, None]), dtype=np.float64)[:, 0]
         flagged = risk >= self.threshold
         final = executed.copy()
         if flagged.any():
             rows = np.flatnonzero(flagged)
-            final[rows] = self._least_risk(rows, np.asarray(states)[rows], executed[rows], query)
+            final[rows] = self._least_risk(rows, np.asarray(states)[rows], executed[rows], query,
+                                           None if every is None else every[rows])
         self.history.set_action(final)
         self.clock.tick()
         self.last_risk, self.last_flagged = risk, flagged
@@ -107,11 +112,17 @@ class PredictiveShield:
         """What the source may look at now, for every environment."""
         return self.clock.query(self.history.states, self.history.actions, self.sim)
 
-    def _least_risk(self, rows: np.ndarray, states: np.ndarray, executed: np.ndarray, query: RiskQuery
-                    ) -> np.ndarray:
-        """The allowed action of least risk for each flagged environment ``rows``."""
+    def _risk_all(self, query: RiskQuery) -> np.ndarray | None:
+        """``(E, 8)`` from a source that scores every action in one call (``risk_all``), else None."""
+        score = getattr(self.source, "risk_all", None)
+        return None if score is None else np.asarray(score(query), dtype=np.float64)
+
+    def _least_risk(self, rows: np.ndarray, states: np.ndarray, executed: np.ndarray, query: RiskQuery,
+                    every: np.ndarray | None = None) -> np.ndarray:
+        """The allowed action of least risk for each flagged environment ``rows`` (``every``: known risks)."""
         n = len(states)
-        risk = np.asarray(self.source.risk(_subset(query, rows), all_candidates(n)), dtype=np.float64)
+        risk = every if every is not None else \
+            np.asarray(self.source.risk(_subset(query, rows), all_candidates(n)), dtype=np.float64)
         risk = np.where(self._allowed(states), np.round(risk, 12), np.inf)
         if self.preference is not None:
             pref = np.asarray(self.preference(states, rows), dtype=np.float64)

@@ -13,12 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from safelane.core.definitions import N_ACTIONS
 from safelane.rl.agent.quota import QuotaRollout
 from safelane.rl.agent.safety import SafetyModule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
 from safelane.rl.highway.safety_rule import static_violation
-from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource
+from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource, all_candidates
 
 
 @dataclass
@@ -31,11 +32,74 @@ class VisitedScores:
     """A violation (rule or collision) within k steps followed, ``(n,)``."""
     collision_labels: np.ndarray
     """A collision within k steps followed, ``(n,)``."""
+    counterfactual: CounterfactualScores | None = None
+    """Every candidate scored against the labelling oracle on the labelled steps (with a labeller)."""
+
+
+@dataclass
+class CounterfactualScores:
+    """Every candidate of the labelled visited steps: each source's risks and the labelling oracle's."""
+
+    sources: dict[str, np.ndarray]
+    """``(m, 8)`` each source's risk of every action, per source name."""
+    oracle: np.ndarray
+    """``(m, 8)`` the labelling oracle's ``P(violation or collision within k)`` of every action."""
+    allowed: np.ndarray
+    """``(m, 8)`` the actions the base shield lets through."""
+    executed: np.ndarray
+    """``(m,)`` the action the base shield executed."""
+
+
+def counterfactual_auprc(risks: np.ndarray, oracle: np.ndarray, allowed: np.ndarray) -> float:
+    """Average precision of a source's risks of the allowed candidates against the oracle's probabilities.
+
+    Each allowed candidate of each step is one item, a positive of weight ``p`` (the oracle's
+    probability) and a negative of weight ``1 - p``
+    (:func:`~safelane.predictor.metrics.soft_average_precision`): how well the source ranks the
+    alternatives, not just the action about to be executed.
+
+    >>> o = np.array([[0.9, 0.0], [0.0, 0.0]]); a = np.ones((2, 2), bool)
+    >>> counterfactual_auprc(np.array([[0.8, 0.1], [0.2, 0.1]]), o, a)
+    1.0
+    """
+    from safelane.predictor.metrics import soft_average_precision
+
+    return soft_average_precision(oracle[allowed], risks[allowed])
+
+
+def shield_choice(risks: np.ndarray, allowed: np.ndarray, executed: np.ndarray, threshold: float) -> np.ndarray:
+    """The action a predictive shield of these risks executes (ties: the executed action, then the lowest).
+
+    >>> shield_choice(np.array([[0.5, 0.2, 0.2]]), np.ones((1, 3), bool), np.array([0]), 0.3).tolist()
+    [1]
+    """
+    n, c = risks.shape
+    rows = np.arange(n)
+    flagged = risks[rows, executed] >= threshold
+    masked = np.where(allowed, np.round(risks, 12), np.inf)
+    preference = -np.arange(c, dtype=np.float64)[None].repeat(n, axis=0)
+    preference[rows, executed] = np.inf
+    best = np.lexsort((-preference, masked), axis=1)[:, 0]
+    return np.where(flagged, best, executed)
+
+
+def shield_regret(risks: np.ndarray, oracle: np.ndarray, allowed: np.ndarray, executed: np.ndarray,
+                  threshold: float) -> np.ndarray:
+    """Per step: the oracle's risk of the action the source's shield executes minus the least among the
+    allowed ones (0 for the Bayes-optimal choice).
+
+    >>> o = np.array([[0.6, 0.1, 0.3]]); a = np.ones((1, 3), bool)
+    >>> shield_regret(np.array([[0.5, 0.4, 0.2]]), o, a, np.array([0]), 0.3).round(3).tolist()
+    [0.2]
+    """
+    chosen = shield_choice(risks, allowed, executed, threshold)
+    least = np.where(allowed, oracle, np.inf).min(axis=1)
+    return oracle[np.arange(len(chosen)), chosen] - least
 
 
 def score_visited(policy: Policy, sources: list[RiskSource], episodes: int, config: HighwayConfig,
-                  num_envs: int, seed: int, horizon: int, shield: SafetyModule | None = None
-                  ) -> VisitedScores:
+                  num_envs: int, seed: int, horizon: int, shield: SafetyModule | None = None,
+                  labeller: RiskSource | None = None, every: int = 1) -> VisitedScores:
     """Drive ``episodes`` episodes (environment ``b`` seeded ``seed + b``) and score every step.
 
     Args:
@@ -47,6 +111,9 @@ def score_visited(policy: Policy, sources: list[RiskSource], episodes: int, conf
         seed: first environment seed.
         horizon: k of the labels.
         shield: the runtime shield the policy drives behind (its choice is what is scored).
+        labeller: the oracle whose risks of every candidate the sources' are scored against (the
+            counterfactual scores), on steps 0, ``every``, 2 ``every``, ... of each episode; None: none.
+        every: the stride of the labelled steps.
     """
     roll = QuotaRollout(policy, episodes, config, num_envs, seed, shield)
     n = roll.num_envs
@@ -55,12 +122,18 @@ def score_visited(policy: Policy, sources: list[RiskSource], episodes: int, conf
     clock.attach(np.arange(n, dtype=np.int64) + seed)
     open_: list[list[tuple[np.ndarray, bool, bool]]] = [[] for _ in range(n)]
     kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    cf_open: list[list[tuple]] = [[] for _ in range(n)]
+    cf_kept: list[tuple] = []
     while roll.running:
+        states = roll.states
         act = roll.decide()
-        history.push_state(roll.states)
+        history.push_state(states)
         history.set_action(act.executed)
         query = clock.query(history.states, history.actions, roll.sim)
         scores = np.stack([_scored(s, query, act.executed) for s in sources], axis=1)
+        if labeller is not None:
+            _label_candidates(cf_open, labeller, sources, query, states, act.executed, clock.steps, every,
+                              shield)
         out = roll.step(act)
         r = out.result
         next_states = np.where(out.ended[:, None], r.final_states, r.states)
@@ -69,12 +142,64 @@ def score_visited(policy: Policy, sources: list[RiskSource], episodes: int, conf
             open_[b].append((scores[b], bool(violated[b]), bool(r.collisions[b])))
         for b in out.counted:
             kept.append(_labelled(open_[b], horizon, bool(r.terminations[b])))
+            cf_kept.extend(cf_open[b])
         for b in np.flatnonzero(out.ended):
-            open_[b] = []
+            open_[b], cf_open[b] = [], []
         clock.tick()
         clock.start(out.ended)
         history.reset(out.ended)
-    return _stacked(kept, [s.name for s in sources])
+    visited = _stacked(kept, [s.name for s in sources])
+    if labeller is not None:
+        visited.counterfactual = _stacked_candidates(cf_kept, [s.name for s in sources])
+    return visited
+
+
+def _label_candidates(cf_open: list[list[tuple]], labeller: RiskSource, sources: list[RiskSource],
+                      query: RiskQuery, states: np.ndarray, executed: np.ndarray, steps: np.ndarray,
+                      every: int, shield: SafetyModule | None) -> None:
+    """Every candidate of the labelled environments, scored by each source and by the labeller."""
+    rows = np.flatnonzero(steps % every == 0)
+    if not len(rows):
+        return
+    sub = _rows(query, rows)
+    candidates = all_candidates(len(rows))
+    oracle = np.asarray(labeller.risk(sub, candidates), dtype=np.float64)
+    risks = [_every_action(s, sub, candidates) for s in sources]
+    allowed = _allowed(shield, np.asarray(states)[rows])
+    for i, b in enumerate(rows):
+        cf_open[b].append(([r[i] for r in risks], oracle[i], allowed[i], int(executed[b])))
+
+
+def _every_action(source: RiskSource, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
+    """``(E, 8)`` a source's risk of every action (one call of ``risk_all`` where it has one)."""
+    h = int(source.history)
+    own = query._replace(states=query.states[:, -h:], actions=query.actions[:, -h:])
+    score = getattr(source, "risk_all", None)
+    return np.asarray(score(own) if score is not None else source.risk(own, candidates), dtype=np.float64)
+
+
+def _allowed(shield: SafetyModule | None, states: np.ndarray) -> np.ndarray:
+    """``(E, 8)`` the actions ``shield`` lets through (all without one)."""
+    n = len(states)
+    if shield is None:
+        return np.ones((n, N_ACTIONS), dtype=bool)
+    verdict = shield.pre_action(np.repeat(states, N_ACTIONS, axis=0), np.tile(np.arange(N_ACTIONS), n))
+    return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
+
+
+def _rows(query: RiskQuery, rows: np.ndarray) -> RiskQuery:
+    return RiskQuery(query.states[rows], query.actions[rows], query.sim, query.envs[rows], query.keys[rows],
+                     query.steps[rows])
+
+
+def _stacked_candidates(kept: list[tuple], names: list[str]) -> CounterfactualScores:
+    if not kept:
+        empty = np.zeros((0, N_ACTIONS))
+        return CounterfactualScores({n: empty for n in names}, empty, empty.astype(bool),
+                                    np.zeros(0, np.int64))
+    return CounterfactualScores({n: np.array([k[0][i] for k in kept]) for i, n in enumerate(names)},
+                                np.array([k[1] for k in kept]), np.array([k[2] for k in kept]),
+                                np.array([k[3] for k in kept], dtype=np.int64))
 
 
 def _scored(source: RiskSource, query: RiskQuery, executed: np.ndarray) -> np.ndarray:

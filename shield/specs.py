@@ -146,19 +146,27 @@ class ShieldSpec:
     source: str | None = None
     """The predictive check's risk source (None: no predictive check)."""
     threshold: float | None = None
-    """Its τ."""
+    """Its τ (None with ``recorded``)."""
+    recorded: bool = False
+    """τ is the one the source's artifact recorded on its validation windows (``SOURCE@recorded``)."""
 
     @property
     def label(self) -> str:
         """The spec as written (``handcrafted+oracle:16@0.3``)."""
         if self.source is None:
             return "handcrafted" if self.handcrafted else "none"
-        own = f"{self.source}@{self.threshold:g}"
+        own = f"{self.source}@recorded" if self.recorded else f"{self.source}@{self.threshold:g}"
         return f"handcrafted+{own}" if self.handcrafted else own
+
+
+RECORDED = "recorded"
+"""``SOURCE@recorded``: τ is the one the artifact recorded (chosen by fit-rnn on validation windows)."""
 
 
 def parse_shield(text: str) -> ShieldSpec:
     """``none``, ``handcrafted``, ``SOURCE@TAU`` or ``handcrafted+SOURCE@TAU``; ConfigError otherwise.
+
+    TAU may be ``recorded`` for a ``risk:PATH`` source: the threshold its artifact recorded.
 
     >>> parse_shield("handcrafted+oracle:16@0.3").label
     'handcrafted+oracle:16@0.3'
@@ -173,6 +181,12 @@ def parse_shield(text: str) -> ShieldSpec:
     source, at, tau = rest.rpartition("@")
     if not at or not source:
         raise ConfigError(f"shield {text!r} must be none, handcrafted, SOURCE@TAU or handcrafted+SOURCE@TAU")
+    if tau == RECORDED:
+        if kind_of(source)[0] is None or kind_of(source)[0].name != "risk":
+            raise ConfigError(f"shield {text!r}: @{RECORDED} needs a risk:PATH source (an artifact records "
+                              "its threshold)")
+        check_source(source)
+        return ShieldSpec(bool(plus), source, None, recorded=True)
     try:
         threshold = float(tau)
     except ValueError:

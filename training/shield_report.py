@@ -45,6 +45,13 @@ class ShieldReportOptions:
     none (they replace it)."""
     risk_horizon: int = 5
     """k: every source must estimate a violation within this many steps."""
+    labeller: str = "none"
+    """``oracle:N``: score every source's risk of every candidate against this oracle's on the visited
+    states (the counterfactual AUPRC and the shield regret at each τ) and write foresight.md, the share
+    of the oracle's gain with its interval and each open-loop metric's rank correlation with collisions
+    avoided; none: only the executed action is scored. Costs 8 oracle estimates per labelled step."""
+    labelled_every: int = 5
+    """With a labeller: label steps 0, M, 2M, ... of each visited episode."""
     out: str | None = None
     """Report directory (default AGENT/shields)."""
     evaluation: EvaluateConfig = flatten(default_factory=lambda: EvaluateConfig(episodes=500))
@@ -60,15 +67,28 @@ class ShieldReportOptions:
         if self.risk_horizon < 1:
             raise ConfigError(f"risk_horizon must be >= 1, got {self.risk_horizon}")
         for source in self.source:
-            check_source(source)
+            check_source(source.removesuffix("@recorded"))
         for spec in self.shields:
             parse_shield(spec)
+        if self.labeller != "none":
+            from safelane.training.runtime.configs import counterfactual_samples
+
+            counterfactual_samples(self.labeller)
+        if self.labelled_every < 1:
+            raise ConfigError(f"labelled_every must be >= 1, got {self.labelled_every}")
 
     @property
     def shields(self) -> list[str]:
-        """The base, then every source at every τ."""
+        """The base, then every source at every τ (a ``SOURCE@recorded`` source at its recorded τ only)."""
         stack = "handcrafted+" if self.base == "handcrafted" else ""
-        return [self.base] + [f"{stack}{s}@{t:g}" for t in self.threshold for s in self.source]
+        plain = [s for s in self.source if not s.endswith("@recorded")]
+        recorded = [f"{stack}{s}" for s in self.source if s.endswith("@recorded")]
+        return [self.base] + [f"{stack}{s}@{t:g}" for t in self.threshold for s in plain] + recorded
+
+    @property
+    def sources(self) -> list[str]:
+        """The sources, without ``@recorded``, once each."""
+        return list(dict.fromkeys(s.removesuffix("@recorded") for s in self.source))
 
 
 @dataclass(frozen=True)
@@ -110,10 +130,30 @@ def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOpti
     rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
     open_loop = visited_scores(agents, options, session.progress)
-    lines = compare_shields(rows, options.base, open_loop, options.threshold[0])
+    recorded = recorded_thresholds(agents[0], options)
+    lines = compare_shields(rows, options.base, open_loop, options.threshold[0], recorded)
     write_shield_report(lines, out, options.base, base_values_of(rows, options.base), len(agents),
                         options.evaluation.episodes, options.threshold[0],
                         "post-hoc" if options.post_hoc else "pre-specified")
+    if options.labeller != "none":
+        from safelane.training.reports.foresight import write_foresight
+
+        write_foresight(lines, out, options.threshold[0], options.labeller, options.labelled_every)
+
+
+def recorded_thresholds(agent: NamedPolicy, options: ShieldReportOptions) -> dict[str, float]:
+    """The τ each ``SOURCE@recorded`` source's artifact recorded."""
+    from safelane.shield.build import build_source, threshold_of
+    from safelane.shield.specs import parse_shield
+
+    out = {}
+    for s in options.source:
+        if s.endswith("@recorded"):
+            source = s.removesuffix("@recorded")
+            spec = parse_shield(f"{source}@recorded")
+            out[source] = threshold_of(spec, build_source(source, agent.highway, options.risk_horizon,
+                                                          agent.policy))
+    return out
 
 
 def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, progress: bool
@@ -130,32 +170,58 @@ def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, prog
     shards = plan_shards(per_density, cfg.episodes_per_shard, cfg.num_envs, cfg.seed)
     bar = progress_bar(len(agents) * len(cfg.traffic) * len(shards), "score sources", "shard",
                        disable=not progress, leave=False)
-    out: dict[str, dict[str, dict[str, float]]] = {s: {} for s in options.source}
+    names = options.sources
+    out: dict[str, dict[str, dict[str, float]]] = {s: {} for s in names}
+    taus = sorted(set(options.threshold) | set(recorded_thresholds(agents[0], options).values()))
     for agent in agents:
         base = replace(agent, shield=parse_shield(options.base).label)
-        scores: dict[str, list[np.ndarray]] = {s: [] for s in options.source}
+        scores: dict[str, list[np.ndarray]] = {s: [] for s in names}
         labels: list[np.ndarray] = []
+        candidates: list = []
         for n in cfg.traffic:
             highway = replace(agent.highway, traffic=replace(agent.highway.traffic, count_min=n, count_max=n))
             for shard in shards:  # the sources as the shield builds them (the oracle seeded by the shard)
                 sources = [build_source(s, highway, options.risk_horizon, agent.policy, shard.seed)
-                           for s in options.source]
+                           for s in names]
+                labeller = None if options.labeller == "none" else build_source(
+                    options.labeller, highway, options.risk_horizon, agent.policy, shard.seed)
                 envs = min(cfg.num_envs, shard.episodes)
                 visited = score_visited(agent.policy, sources, shard.episodes, highway, cfg.num_envs,
                                         shard.seed, options.risk_horizon,
-                                        runtime_shield(base, highway, envs, shard.seed))
-                for s, src in zip(options.source, sources, strict=True):
+                                        runtime_shield(base, highway, envs, shard.seed), labeller,
+                                        options.labelled_every)
+                for s, src in zip(names, sources, strict=True):
                     scores[s].append(visited.scores[src.name])
                 labels.append(visited.labels)
+                if visited.counterfactual is not None:
+                    candidates.append((visited.counterfactual, [src.name for src in sources]))
                 bar.update(1)
         y = np.concatenate(labels)
-        for s in options.source:
+        for s in names:
             p = np.concatenate(scores[s])
             out[s][agent.name] = {"auprc": average_precision(y, p) if y.any() else float("nan"),
                                   "brier": float(np.mean((p - y) ** 2)), "windows": int(len(y)),
                                   "positives": int(y.sum())}
+        if candidates:
+            _counterfactual_scores(out, agent.name, names, candidates, taus)
     bar.close()
     return out
+
+
+def _counterfactual_scores(out: dict, agent: str, names: list[str], parts: list, taus: list[float]) -> None:
+    """Each source's counterfactual AUPRC and regret at every τ on one agent's labelled steps."""
+    from safelane.shield.scoring import counterfactual_auprc, shield_regret
+
+    oracle = np.concatenate([p.oracle for p, _ in parts])
+    allowed = np.concatenate([p.allowed for p, _ in parts])
+    executed = np.concatenate([p.executed for p, _ in parts])
+    for i, s in enumerate(names):
+        risks = np.concatenate([p.sources[built[i]] for p, built in parts])
+        entry = out[s][agent]
+        entry["cf_auprc"] = counterfactual_auprc(risks, oracle, allowed)
+        entry["labelled_steps"] = int(len(oracle))
+        for tau in taus:
+            entry[f"regret@{tau:g}"] = float(np.mean(shield_regret(risks, oracle, allowed, executed, tau)))
 
 
 def render(result: ShieldReportResult, options: ShieldReportOptions) -> str:

@@ -1,5 +1,7 @@
-"""Risk sources from a ``fit-rnn`` artifact: its risk head and its point prediction.
+"""Risk sources from a ``fit-rnn`` artifact: its per-action head, its risk head and its point prediction.
 
+- :class:`ActionRisk`: the per-action head (``--per-action-risk``), every candidate's risk from one
+  encoding of the history (preferred by ``risk:PATH`` where the artifact has it);
 - :class:`HeadRisk`: the artifact's risk head, ``P(violation within k)`` of the window whose last action
   is the candidate;
 - :func:`artifact_margin`: its point prediction's least rule margin over the k states, through
@@ -51,17 +53,52 @@ class HeadRisk:
             np.shape(candidates))
 
 
+class ActionRisk:
+    """The artifact's per-action head: every candidate's risk from one encoding of the history.
+
+    One forward pass per query scores all 8 actions (:meth:`risk_all`); :meth:`risk` picks the
+    candidates' columns from it. The window's last action (the candidate's place) is not looked at.
+
+    Args:
+        predictor: an artifact fitted with ``--per-action-risk``.
+        name: the source's name in reports.
+    """
+
+    targets = ("violation",)
+
+    def __init__(self, predictor: FrozenPredictor, name: str) -> None:
+        self.predictor, self.name, self.sha256 = predictor, name, getattr(predictor, "sha256", None)
+        self.horizon = int(predictor.metadata["horizon"])
+        self.history = int(predictor.metadata["history"])
+
+    @property
+    def recorded_threshold(self) -> float | None:
+        """The τ the fit chose on its validation windows (``risk:PATH@recorded``), or None."""
+        record = self.predictor.metadata.get("per_action", {}).get("threshold_record", {})
+        return record.get("threshold")
+
+    def risk_all(self, query: RiskQuery) -> np.ndarray:
+        """``(E, 8)``: every action's probability, one batched forward pass."""
+        return self.predictor.predict_action_risk(query.states, query.actions).astype(np.float64)
+
+    def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
+        """``(E, C)`` probabilities of the candidates (columns of :meth:`risk_all`)."""
+        return np.take_along_axis(self.risk_all(query), np.asarray(candidates, dtype=np.int64), axis=1)
+
+
 def _load(path: str, context: SourceContext) -> FrozenPredictor:
     """The artifact at ``path``, checked against the run's highway."""
     return FrozenPredictor.load(path, expect=environment_expectations(context.highway))
 
 
-def build_head(path: str, context: SourceContext) -> HeadRisk:
-    """``risk:PATH``: the artifact's risk head (refused for an artifact without one)."""
+def build_head(path: str, context: SourceContext) -> HeadRisk | ActionRisk:
+    """``risk:PATH``: the artifact's per-action head if it has one, else its risk head (refused without)."""
     predictor = _load(path, context)
+    if predictor.has_action_risk:
+        return ActionRisk(predictor, context.spec)
     if not predictor.has_risk_head:
-        raise ConfigError(f"risk source {context.spec}: the artifact has no risk head (fit-rnn --risk-head); "
-                          f"use margin:{path} for its point prediction")
+        raise ConfigError(f"risk source {context.spec}: the artifact has no risk head (fit-rnn --risk-head "
+                          f"or --per-action-risk); use margin:{path} for its point prediction")
     return HeadRisk(predictor, context.spec)
 
 

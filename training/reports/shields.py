@@ -120,7 +120,7 @@ class ShieldLine:
 
 
 def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, dict[str, dict[str, float]]],
-                    headline: float | None = None) -> list[ShieldLine]:
+                    headline: float | None = None, recorded: dict[str, float] | None = None) -> list[ShieldLine]:
     """Every shield of ``rows`` but ``base`` against ``base``, paired by agent.
 
     Args:
@@ -128,6 +128,7 @@ def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, d
         base: the base shield's spec.
         open_loop: ``{source: {agent: {"auprc": …, "brier": …}}}`` on the base shield's visited states.
         headline: the headline τ: its lines form the Holm families (:data:`FAMILIES`); None: every line.
+        recorded: the τ of each ``SOURCE@recorded`` shield's source (its artifact's).
     """
     from safelane.shield.specs import parse_shield
 
@@ -142,9 +143,13 @@ def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, d
         diffs = {e: paired_t(np.array([per_agent[a][e] for a in agents]),
                              np.array([by[base][a][e] for a in agents])) for e in ENDPOINTS}
         scores = open_loop.get(spec.source or "", {})
-        ol = {m: paired_t(np.array([scores[a][m] for a in agents]), np.zeros(len(agents)))
-              for m in ("auprc", "brier") if scores and all(a in scores for a in agents)}
-        lines.append(ShieldLine(shield, spec.source, spec.threshold, values, diffs, ol, agents=tuple(agents)))
+        threshold = (recorded or {}).get(spec.source) if spec.recorded else spec.threshold
+        keys = {m: m for m in ("auprc", "brier", "cf_auprc")}
+        if threshold is not None:
+            keys["regret"] = f"regret@{threshold:g}"
+        ol = {m: paired_t(np.array([scores[a][k] for a in agents]), np.zeros(len(agents)))
+              for m, k in keys.items() if scores and all(k in scores.get(a, {}) for a in agents)}
+        lines.append(ShieldLine(shield, spec.source, threshold, values, diffs, ol, agents=tuple(agents)))
     return _with_holm(_with_oracle_share(lines), headline)
 
 
@@ -316,8 +321,9 @@ def rerender(report: Path, out: Path) -> None:
     for line in stored["shields"]:
         for metric, entry in line["open_loop"].items():
             per_agent = open_loop.setdefault(line["source"], {})
+            key = f"regret@{line['threshold']:g}" if metric == "regret" else metric
             for agent, value in zip(line["agents"], entry["a"], strict=True):
-                per_agent.setdefault(agent, {})[metric] = math.nan if value is None else value
+                per_agent.setdefault(agent, {})[key] = math.nan if value is None else value
     base = stored["base"]
     out.mkdir(parents=True, exist_ok=True)
     lines = compare_shields(rows, base, open_loop, stored["headline_threshold"])

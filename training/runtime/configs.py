@@ -423,7 +423,13 @@ class FitConfig:
     """Also train a risk head: ``P(rule violation at step j)`` and ``P(violation within k)`` from the
     encoder, on the labels of the true future (docs/predictor.md)."""
     risk_weight: float = 1.0
-    """Weight of the risk head's cross-entropy beside the state loss."""
+    """Weight of the risk head's (and the per-action head's) cross-entropy beside the state loss."""
+    per_action_risk: bool = False
+    """Also train a per-action risk head: from one encoding of the history without the current action,
+    every candidate's ``P(violation or collision within k)`` at once; on the version's counterfactual
+    labels (``collect --counterfactual``) where a window's last step has them, on the executed
+    action's outcome elsewhere (docs/predictor.md). Its flag threshold is chosen on the validation
+    split by the ``risk_precision`` rule and recorded (``risk:PATH@recorded``)."""
     modes: int = 1
     """Future trajectories K: with K > 1 the head predicts K trajectories with probabilities and gap
     scales (winner-takes-all training); the report adds minADE@K, minFDE@K, brier-minFDE, the miss

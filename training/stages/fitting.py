@@ -44,7 +44,7 @@ from safelane.predictor.data import LoadedData, load_windows
 from safelane.predictor.model import StatePredictor
 from safelane.predictor.normalizer import Normalizer
 from safelane.predictor.report import write_report
-from safelane.predictor.scoring import evaluate_windows, risk_threshold
+from safelane.predictor.scoring import evaluate_windows, per_action_record, risk_threshold
 from safelane.training.reports.plots import fit_losses
 from safelane.training.runtime.configs import ARTIFACT_NAME, FitConfig
 from safelane.training.runtime.records import FitSummary
@@ -133,6 +133,9 @@ def _prepare_given_splits(cfg: FitConfig, store: DatasetStore, version: Version)
     if cfg.memory_mb is not None:
         raise ConfigError("a fit on given splits (val_dataset, test_dataset) holds them in memory; "
                           "drop memory_mb")
+    if cfg.per_action_risk:
+        raise ConfigError("per_action_risk trains on one version split by episode; drop val_dataset and "
+                          "test_dataset (or fit the per-action head on the merged version)")
     versions = {"train": version, "val": store.version(cfg.val_dataset),
                 "test": store.version(cfg.test_dataset)}
     check_split_versions(store, versions)
@@ -242,9 +245,12 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
             **split, "metrics": report["summary"],
             "fit": {**asdict(cfg), "epochs": trainer.current_epoch, "fit_seconds": round(fit_seconds, 1)},
             "parent_artifact": _parent_ref(parent), **cfg.extra_metadata}
-    if cfg.risk_head:
+    if cfg.risk_head or cfg.per_action_risk:
         meta["risk_rule"] = risk_rule_of(data.highway)
+    if cfg.risk_head:
         meta["risk_threshold"] = risk_threshold(frozen, *prepared.scored("val")[:2], cfg.risk_precision)
+    if cfg.per_action_risk:
+        meta["per_action"] = per_action_record(frozen, prepared.data, prepared.split, cfg.risk_precision)
     with StagedCommit(run_dir) as stage:
         write_report(report, stage.stage)
         logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
@@ -272,8 +278,11 @@ def fit_loss_label(cfg: FitConfig) -> str:
     """What the fit's loss sums, for the loss figure's axis."""
     parts = ["smooth L1 of normalized residuals" if cfg.modes == 1 else
              f"best of {cfg.modes} trajectories' smooth L1 + mode cross-entropy + scale NLL"]
+    weight = f"{cfg.risk_weight:g} × " if cfg.risk_weight != 1 else ""
+    if cfg.per_action_risk:
+        parts.append(f"{weight}per-action risk BCE")
     if cfg.risk_head:
-        parts.append(f"{cfg.risk_weight:g} × risk BCE" if cfg.risk_weight != 1 else "risk BCE")
+        parts.append(f"{weight}risk BCE")
     return " + ".join(parts)
 
 
@@ -338,8 +347,9 @@ def _prepare_in_memory(cfg: FitConfig, store: DatasetStore, version: Version) ->
     if min(len(s) for s in split) == 0:
         raise ConfigError(f"{data.dataset}: too few episodes for a train/val/test split "
                           f"({len(np.unique(data.windows.window_episode))} with windows)")
+    labels = data.action_labels() if cfg.per_action_risk else None
     return _Prepared(cfg, data, split, WindowDataModule(data.windows, split, batch_size=cfg.batch_size,
-                                                        seed=cfg.seed))
+                                                        seed=cfg.seed, action_labels=labels))
 
 
 def _prepare_streamed(cfg: FitConfig, store: DatasetStore, version: Version) -> _Prepared:
@@ -347,7 +357,8 @@ def _prepare_streamed(cfg: FitConfig, store: DatasetStore, version: Version) -> 
     from safelane.predictor.streamed_fit import open_stream
 
     for name, unsupported in (("strategy ddp", cfg.strategy == "ddp"), ("init_from", cfg.init_from),
-                              ("new_from_episode", cfg.new_from_episode is not None)):
+                              ("new_from_episode", cfg.new_from_episode is not None),
+                              ("per_action_risk", cfg.per_action_risk)):
         if unsupported:
             raise ConfigError(f"a streamed fit (memory_mb {cfg.memory_mb:g} below the version's in-memory "
                               f"size) does not support {name} yet; raise memory_mb or drop it")
@@ -381,11 +392,11 @@ def replay_mix(windows: SequenceWindows, split: tuple[np.ndarray, ...], new_from
 
 def _architecture(cfg: FitConfig, parent: FrozenPredictor | None) -> PredictorConfig:
     own = PredictorConfig(*cfg.architecture(parent.model.config if parent else None), cfg.history,
-                          cfg.horizon, cfg.risk_head, cfg.modes)
+                          cfg.horizon, cfg.risk_head, cfg.modes, cfg.per_action_risk)
     if parent is None:
         return own
     theirs = parent.model.config
-    for name in ("cell", "hidden", "layers", "risk_head", "modes"):
+    for name in ("cell", "hidden", "layers", "risk_head", "modes", "per_action_risk"):
         if getattr(own, name) != getattr(theirs, name):
             raise ArtifactError(f"init_from {cfg.init_from} has {name} {getattr(theirs, name)!r} but the "
                                 f"fit asks for {getattr(own, name)!r}")
