@@ -199,7 +199,7 @@ def _write_minari(root: Path, dataset_id: str, cols: dict, manifest) -> None:
     buffers = []
     for start, end in _episode_bounds(cols["episode_id"]):
         obs = np.concatenate([cols["observation"][start:end], cols["next_observation"][end - 1:end]])
-        infos = {name: np.concatenate([np.zeros((1, *np.shape(cols[name])[1:]), dtype=np.asarray(cols[name]).dtype),
+        infos = {name: np.concatenate([np.zeros((1, *np.shape(cols[name])[1:]), np.asarray(cols[name]).dtype),
                                        np.asarray(cols[name][start:end])]) for name in extra_fields(cols)}
         infos["state"] = np.concatenate([cols["state"][start:end], cols["next_state"][end - 1:end]])
         buffers.append(EpisodeBuffer(

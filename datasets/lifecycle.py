@@ -232,10 +232,16 @@ def _copy_all(store: DatasetStore, source: DatasetId, manifest: Manifest, build:
 def _check_mergeable(ida: DatasetId, ma: Manifest, idb: DatasetId, mb: Manifest) -> None:
     for key, what in (("oracle", "oracle columns"), ("counterfactual", "counterfactual columns"),
                       ("propensity", "propensity column"), ("highway", "highway configuration")):
-        if ma.provenance.get(key) != mb.provenance.get(key):
+        if _without_seed(ma.provenance.get(key)) != _without_seed(mb.provenance.get(key)):
             raise ConfigError(f"merge: {ida} and {idb} differ in their {what} ({key}: "
                               f"{ma.provenance.get(key)!r} vs {mb.provenance.get(key)!r}); nothing was "
                               "published")
+
+
+def _without_seed(record: Any) -> Any:
+    """A column group's record without its seed (labels of other seeds are the same kind of label)."""
+    return {k: v for k, v in record.items() if k != "seed"} if isinstance(record, dict) and \
+        "samples" in record and "every" in record else record
 
 
 def _inherited(provenance: dict[str, Any]) -> dict[str, Any]:

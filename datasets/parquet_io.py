@@ -65,8 +65,8 @@ def arrow_schema(*groups: str | bool) -> pa.Schema:
     types |= {name: pa.list_(pa.float32()) for name in RAGGED_COLUMNS + ORACLE_COLUMNS[1:]}
     types |= {name: pa.string() for name in STRING_COLUMNS}
     types[ORACLE_COLUMNS[0]] = pa.float32()
-    types |= {"cf_risk": pa.list_(pa.float32(), N_CANDIDATES), "cf_allowed": pa.list_(pa.bool_(), N_CANDIDATES),
-              "policy_prob": pa.float32()}
+    types |= {"cf_risk": pa.list_(pa.float32(), N_CANDIDATES), "policy_prob": pa.float32(),
+              "cf_allowed": pa.list_(pa.bool_(), N_CANDIDATES)}
     names = COLUMN_ORDER + tuple(c for g, cols in OPTIONAL_GROUPS.items() if g in chosen for c in cols)
     return pa.schema([pa.field(n, types[n], nullable=n in NULLABLE_COLUMNS) for n in names],
                      metadata={"safelane.schema_version": SCHEMA_VERSION})

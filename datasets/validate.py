@@ -94,7 +94,8 @@ def counterfactual_problems(path: str, table) -> list[str]:
     """
     names, problems = table.schema.names, []
     if "cf_risk" in names:
-        risk = table.column("cf_risk").combine_chunks().flatten().to_numpy(zero_copy_only=False).reshape(-1, 8)
+        column = table.column("cf_risk").combine_chunks()
+        risk = column.flatten().to_numpy(zero_copy_only=False).reshape(-1, 8)
         missing = np.isnan(risk)
         if (missing.any(axis=1) != missing.all(axis=1)).any():
             problems.append(f"{path}: cf_risk is NaN in some candidates of a row but not all")

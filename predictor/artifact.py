@@ -175,9 +175,10 @@ class FrozenPredictor:
 
     @property
     def action_risk_labels(self) -> str | None:
-        """What the per-action head was trained on: ``counterfactual`` (the version's oracle labels of
-        every candidate, the executed action's outcome on unlabelled rows) or ``executed`` (the
-        executed action's outcome only); None without the head.
+        """What the per-action head was trained on (None without the head).
+
+        ``counterfactual``: the version's oracle labels of every candidate, the executed action's
+        outcome on unlabelled rows; ``executed``: the executed action's outcome only.
         """
         record = self.metadata.get("per_action")
         return record.get("labels") if isinstance(record, dict) else None

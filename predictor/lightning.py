@@ -85,11 +85,13 @@ class WindowDataModule(L.LightningDataModule):
 
     def val_dataloader(self):
         """Validation batches in order (every rank validates every window: one val_loss for all)."""
-        return WindowBatches(self.windows, self.split[1], self.batch_size, False, self.seed, self.action_labels)
+        return WindowBatches(self.windows, self.split[1], self.batch_size, False, self.seed,
+                             self.action_labels)
 
     def test_dataloader(self):
         """Test batches in order."""
-        return WindowBatches(self.windows, self.split[2], self.batch_size, False, self.seed, self.action_labels)
+        return WindowBatches(self.windows, self.split[2], self.batch_size, False, self.seed,
+                             self.action_labels)
 
 
 class StreamDataModule(L.LightningDataModule):
@@ -191,7 +193,8 @@ class PredictorModule(L.LightningModule):
         """
         m = self.model
         executed = violation_labels(targets, m.sensing_range_m, *self.risk_rule)[:, -1]
-        labels = torch.full((len(states), N_ACTIONS), float("nan"), dtype=targets.dtype, device=targets.device)
+        labels = torch.full((len(states), N_ACTIONS), float("nan"), dtype=targets.dtype,
+                            device=targets.device)
         if action_labels is not None:
             labels = action_labels.to(targets.dtype)
         unlabelled = torch.isnan(labels).all(dim=1)

@@ -97,8 +97,10 @@ def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
 
 
 def soft_average_precision(probabilities: np.ndarray, scores: np.ndarray) -> float:
-    """Average precision against probabilistic labels: each item is a positive of weight ``p`` and a
-    negative of weight ``1 - p`` (the expected counts of a label drawn with probability ``p``).
+    """Average precision against probabilistic labels.
+
+    Each item is a positive of weight ``p`` and a negative of weight ``1 - p`` (the expected counts of
+    a label drawn with probability ``p``).
 
     With labels of 0 and 1 it is :func:`average_precision`:
 

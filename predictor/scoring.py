@@ -68,7 +68,8 @@ def per_action_record(predictor: FrozenPredictor, data: LoadedData, split: tuple
     return out
 
 
-def _executed_scores(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray) -> dict[str, np.ndarray]:
+def _executed_scores(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray
+                     ) -> dict[str, np.ndarray]:
     """Every candidate's per-action risk, the executed action's, and its outcome, on windows ``index``."""
     batch = data.windows.get(index)
     risks = in_chunks(lambda s, a: (predictor.predict_action_risk(s, a),), batch.states, batch.actions)[0]

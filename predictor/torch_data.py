@@ -84,6 +84,15 @@ class WindowDataset(_Normalizing, Dataset):
         self.dt_s, self.sensing_range_m = data.highway.dt_s, data.highway.sensing_range_m
         self.normalizer = Normalizer.fit(train.states, train.targets, self.dt_s, self.sensing_range_m)
         self.normalized = normalized
+        self._labels = data.action_labels() if data.counterfactual is not None else None
+
+    @property
+    def action_labels(self) -> torch.Tensor | None:
+        """``(len, 8)`` each window's counterfactual labels, in item order (None without them).
+
+        The label of a window is its last step's ``cf_risk`` (NaN where that step was not labelled).
+        """
+        return None if self._labels is None else torch.from_numpy(self._labels[self.index])
 
     def __len__(self) -> int:
         return len(self.index)

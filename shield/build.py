@@ -82,8 +82,9 @@ def threshold_of(spec: ShieldSpec, source: RiskSource) -> float:
         return float(spec.threshold)
     recorded = getattr(source, "recorded_threshold", None)
     if recorded is None:
-        raise ConfigError(f"shield {spec.label}: the artifact records no threshold (fit-rnn --per-action-risk "
-                          "records one where a threshold reaches --risk-precision on validation); give τ")
+        raise ConfigError(f"shield {spec.label}: the artifact records no threshold (fit-rnn "
+                          "--per-action-risk records one where one reaches --risk-precision on validation); "
+                          "give τ")
     return float(recorded)
 
 

@@ -67,7 +67,8 @@ def counterfactual_auprc(risks: np.ndarray, oracle: np.ndarray, allowed: np.ndar
     return soft_average_precision(oracle[allowed], risks[allowed])
 
 
-def shield_choice(risks: np.ndarray, allowed: np.ndarray, executed: np.ndarray, threshold: float) -> np.ndarray:
+def shield_choice(risks: np.ndarray, allowed: np.ndarray, executed: np.ndarray, threshold: float
+                  ) -> np.ndarray:
     """The action a predictive shield of these risks executes (ties: the executed action, then the lowest).
 
     >>> shield_choice(np.array([[0.5, 0.2, 0.2]]), np.ones((1, 3), bool), np.array([0]), 0.3).tolist()
@@ -85,8 +86,9 @@ def shield_choice(risks: np.ndarray, allowed: np.ndarray, executed: np.ndarray, 
 
 def shield_regret(risks: np.ndarray, oracle: np.ndarray, allowed: np.ndarray, executed: np.ndarray,
                   threshold: float) -> np.ndarray:
-    """Per step: the oracle's risk of the action the source's shield executes minus the least among the
-    allowed ones (0 for the Bayes-optimal choice).
+    """Per step: the oracle's risk of the action the source's shield executes, minus the least allowed one.
+
+    0 for the Bayes-optimal choice.
 
     >>> o = np.array([[0.6, 0.1, 0.3]]); a = np.ones((1, 3), bool)
     >>> shield_regret(np.array([[0.5, 0.4, 0.2]]), o, a, np.array([0]), 0.3).round(3).tolist()

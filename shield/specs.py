@@ -65,7 +65,9 @@ SOURCES: tuple[SourceKind, ...] = (
                "a `fit-rnn` artifact's point prediction with the candidate as the window's last action",
                "margin:runs/fit/predictor.safetensors"),
     SourceKind("risk", "PATH", "safelane.shield.sources.artifact:build_head",
-               "the artifact's risk head, `P(violation within k)` of that window (`fit-rnn --risk-head`)",
+               "the artifact's per-action head, every candidate from one forward pass (`fit-rnn "
+               "--per-action-risk`), else its risk head, `P(violation within k)` of that window "
+               "(`fit-rnn --risk-head`); `@recorded` after it uses the τ the fit recorded",
                "risk:runs/fit/predictor.safetensors"),
     SourceKind("oracle", "N", "safelane.shield.sources.oracle:build",
                "the simulator oracle: clone the full state N times, apply the candidate, roll the agent's "

@@ -52,7 +52,8 @@ def behave(policy: Policy, obs: np.ndarray, states: np.ndarray, epsilon: float =
     if shield is None:
         return Behaviour(chosen, chosen, np.zeros(len(chosen), dtype=bool), propensity)
     verdict = shield.pre_action(states, chosen)
-    return Behaviour(chosen, np.where(verdict.unsafe, verdict.replacement, chosen), verdict.unsafe, propensity)
+    executed = np.where(verdict.unsafe, verdict.replacement, chosen)
+    return Behaviour(chosen, executed, verdict.unsafe, propensity)
 
 
 def check_episodes(episodes: object) -> int:

@@ -97,7 +97,8 @@ def record_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_en
             _estimate(oracle, sim, buf, roll.quota, t, act.executed,
                       (seed + rows) * ORACLE_KEY_STRIDE + recorded)
         if counterfactual is not None:
-            _label(counterfactual, sim, buf, roll.quota, t, states, (seed + rows) * ORACLE_KEY_STRIDE + recorded)
+            keys = (seed + rows) * ORACLE_KEY_STRIDE + recorded
+            _label(counterfactual, sim, buf, roll.quota, t, states, keys)
         if propensity:
             buf.write(rows, t, policy_prob=act.propensity)
         out = roll.step(act)

@@ -1,4 +1,4 @@
-"""Foresight that ranks the alternatives: the share of the oracle's gain and which open-loop metric predicts it.
+"""Foresight that ranks the alternatives: the share of the oracle's gain, and the metric that predicts it.
 
 A shield report with a labelling oracle (``shield-report --labeller oracle:N``) scores every source on
 the base shield's visited states three ways besides the executed action's AUPRC
@@ -29,7 +29,8 @@ from safelane.training.reports.shields import PER_1000, ShieldLine, _json_safe, 
 
 METRICS = (("auprc", "executed-action AUPRC", 1.0), ("cf_auprc", "counterfactual AUPRC", 1.0),
            ("regret", "shield regret (sign flipped)", -1.0), ("brier", "Brier (sign flipped)", -1.0))
-"""(key, name, sign) of the open-loop metrics whose ranking of the sources is compared with the closed loop's."""
+"""(key, name, sign) of the open-loop metrics whose ranking of the sources is compared with the closed
+loop's."""
 BOOTSTRAP = 2000
 """Bootstrap replicates of the rank correlations' intervals."""
 
@@ -125,7 +126,8 @@ def write_foresight(lines: list[ShieldLine], out: Path, headline: float, labelle
     report = {"headline_threshold": headline, "labeller": labeller, "labelled_every": every,
               "oracle": getattr(oracle_line(lines, headline), "shield", None),
               "shares": shares(lines, headline), "correlations": correlations(lines, headline)}
-    write_text_atomic(out / "foresight.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+    text = json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n"
+    write_text_atomic(out / "foresight.json", text)
     write_text_atomic(out / "foresight.md", markdown(report))
     return report
 
@@ -141,20 +143,22 @@ def markdown(report: dict) -> str:
            "(paired Fieller interval over agents); `@recorded` lines at the τ their artifact recorded on its "
            f"validation windows. Open-loop metrics on the base shield's visited states, every "
            f"{report['labelled_every']}th step labelled by `{report['labeller']}` (its risk of every "
-           "candidate): counterfactual AUPRC over the allowed candidates, shield regret per labelled step.\n",
+           "candidate): counterfactual AUPRC over the allowed candidates, shield regret per labelled "
+           "step.\n",
            "| shield | avoided /1000 ep | share of the oracle's gain | Δ ego-responsible | AUPRC | cf AUPRC | "
            "regret |", "|---|---|---|---|---:|---:|---:|"]
     for row in sorted(report["shares"], key=lambda r: r["avoided_per_1000"]):
         lo, hi = row["avoided_ci95"]
-        share = f"{_fmt(row.get('share'), '.2f')} [{_fmt((row.get('share_ci95') or [None])[0], '.2f')}, " \
-                f"{_fmt((row.get('share_ci95') or [None, None])[1], '.2f')}]" if "share" in row else "-"
+        slo, shi = row.get("share_ci95") or (None, None)
+        share = f"{_fmt(row.get('share'), '.2f')} [{_fmt(slo, '.2f')}, {_fmt(shi, '.2f')}]" \
+            if "share" in row else "-"
         resp = row["responsible"]
         rlo, rhi = resp["ci95"]
         ol = row["open_loop"]
-        out.append(f"| `{row['shield']}` | {row['avoided_per_1000']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {share} | "
-                   f"{resp['mean'] * PER_1000:+.1f} [{rlo * PER_1000:+.1f}, {rhi * PER_1000:+.1f}] /1000 "
-                   f"{resp['verdict']} | {_fmt(ol.get('auprc'), '.3f')} | {_fmt(ol.get('cf_auprc'), '.3f')} | "
-                   f"{_fmt(ol.get('regret'), '.4f')} |")
+        out.append(f"| `{row['shield']}` | {row['avoided_per_1000']:+.1f} [{lo:+.1f}, {hi:+.1f}] | "
+                   f"{share} | {resp['mean'] * PER_1000:+.1f} [{rlo * PER_1000:+.1f}, "
+                   f"{rhi * PER_1000:+.1f}] /1000 {resp['verdict']} | {_fmt(ol.get('auprc'), '.3f')} | "
+                   f"{_fmt(ol.get('cf_auprc'), '.3f')} | {_fmt(ol.get('regret'), '.4f')} |")
     out += ["", "## Which open-loop metric ranks the sources as the closed loop does\n",
             "| metric | Spearman ρ with collisions avoided | 95 % bootstrap over agents | sources |",
             "|---|---:|---|---:|"]

@@ -120,7 +120,8 @@ class ShieldLine:
 
 
 def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, dict[str, dict[str, float]]],
-                    headline: float | None = None, recorded: dict[str, float] | None = None) -> list[ShieldLine]:
+                    headline: float | None = None, recorded: dict[str, float] | None = None
+                    ) -> list[ShieldLine]:
     """Every shield of ``rows`` but ``base`` against ``base``, paired by agent.
 
     Args:

@@ -132,8 +132,9 @@ def shard_recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_
     labeller = None
     if cfg.counterfactual is not None:
         rule = HandcraftedSafety(named.highway, penalty=0.0)
-        labeller = CounterfactualLabeller(Oracle(named.policy, counterfactual_samples(cfg.counterfactual),
-                                                 cfg.oracle_horizon, cfg.seed, rule), rule, cfg.counterfactual_every)
+        oracle_copies = Oracle(named.policy, counterfactual_samples(cfg.counterfactual), cfg.oracle_horizon,
+                               cfg.seed, rule)
+        labeller = CounterfactualLabeller(oracle_copies, rule, cfg.counterfactual_every)
     return _Recorder(cfg, named, DatasetStore(location), first_id, shield, oracle, labeller, on_episode)
 
 
