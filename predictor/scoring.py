@@ -116,9 +116,50 @@ def evaluate_windows(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     note = data.oracle_note()
     if note:
         info = {**info, "oracle_note": note}
-    return build_report(predictions, batch.states, batch.targets, data.highway, info,
-                        data.oracle_windows(index), risk, modes, groups=data.windows.window_episode[index],
-                        actions=batch.actions)
+    report = build_report(predictions, batch.states, batch.targets, data.highway, info,
+                          data.oracle_windows(index), risk, modes, groups=data.windows.window_episode[index],
+                          actions=batch.actions)
+    candidates = candidate_scores(predictor, data, index)
+    if candidates:
+        report["candidates"] = candidates
+        report["summary"].update({f"candidates_{k}": v for k, v in candidates.items()
+                                  if k in ("executed_auprc", "counterfactual_auprc")})
+    return report
+
+
+def candidate_scores(predictor: FrozenPredictor, data: LoadedData, index: np.ndarray) -> dict[str, Any]:
+    """How the artifact ranks the 8 candidates of windows ``index`` (empty without a way to score them).
+
+    The per-action head scores them in one pass; a risk head scores each as the window's last action.
+    ``executed_auprc``: the executed action's risk against its outcome (a per-action head only);
+    ``counterfactual_auprc``: every candidate of the labelled windows against the version's
+    counterfactual labels (:func:`~safelane.predictor.metrics.soft_average_precision`).
+    """
+    out: dict[str, Any] = {}
+    if predictor.has_action_risk:
+        scored = _executed_scores(predictor, data, index)
+        out = {"head": "per-action",
+               "executed_auprc": average_precision(scored["outcome"], scored["executed"])}
+        every = scored["all"]
+    elif predictor.has_risk_head and data.counterfactual is not None:
+        batch = data.windows.get(index)
+        every = np.stack([predict_all(predictor, batch.states, _with_last(batch.actions, a), risk=True)[1]
+                          [:, -1] for a in range(8)], axis=1)
+        out = {"head": "risk head, each candidate as the window's last action"}
+    else:
+        return {}
+    if data.counterfactual is not None:
+        labels = data.action_labels()[index]
+        known = ~np.isnan(labels).all(axis=1)
+        out["counterfactual_auprc"] = soft_average_precision(labels[known].ravel(), every[known].ravel())
+        out["labelled_windows"] = int(known.sum())
+    return out
+
+
+def _with_last(actions: np.ndarray, action: int) -> np.ndarray:
+    out = actions.copy()
+    out[:, -1] = action
+    return out
 
 
 def predictor_report(artifact: str | Path, store: DatasetStore, dataset: str,

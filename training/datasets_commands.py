@@ -114,8 +114,15 @@ def _render_show(shown, options: VersionOptions) -> str:
         f"  policy   {field('policy')}  checkpoint sha256 {field('policy_checkpoint_sha256')}",
         f"  command  {field('command')}",
         f"  code     {field('code_version')}; seed {field('seed')}",
+        *[f"  {key:<8} {_group_line(prov[key])}" for key in ("oracle", "counterfactual", "propensity")
+          if isinstance(prov.get(key), dict)],
         f"  collisions {st.get('collisions')}, overrides {st.get('overrides')}, "
         f"truncations {st.get('truncations')}; reward mean {mean}"])
+
+
+def _group_line(record: dict) -> str:
+    """An optional column group's record on one line (``samples 4, horizon 5, every 2, ...``)."""
+    return ", ".join(f"{k} {v}" for k, v in sorted(record.items()))
 
 
 SHOW = Command(config=VersionOptions, run=_show, render=_render_show, progress=False, config_file=False,

@@ -197,3 +197,11 @@ def test_bad_labelling_is_refused_in_one_line(tmp_path, args, message):
     lines = out.stderr.strip().splitlines()
     assert out.returncode != 0 and message in out.stderr and len(lines) == 1, out.stderr
     assert not (tmp_path / "s" / "x").exists()
+
+
+def test_datasets_show_lists_the_groups(store):
+    from ..conftest import run_cli
+
+    out = run_cli("datasets", "show", "cf@v1", "--store", store.location)
+    assert out.returncode == 0, out.stderr
+    assert "counterfactual every 2" in out.stdout and "propensity epsilon 0.3" in out.stdout

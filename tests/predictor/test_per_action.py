@@ -4,6 +4,8 @@ labels (counterfactual where the version has them, the executed outcome elsewher
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -125,6 +127,9 @@ def test_a_version_without_labels_trains_on_executed_outcomes_and_one_with_them_
     record = fits["cf"].metadata["per_action"]
     assert record["labelled_train_windows"] == record["train_windows"] > 0
     assert "counterfactual_auprc" in record["test"] and record["counterfactual"]["samples"] == 2
+    report = json.loads((fits["cf"].path.parent / "report.json").read_text())
+    assert report["candidates"]["head"] == "per-action" and report["candidates"]["labelled_windows"] > 0
+    assert 0 <= report["summary"]["candidates_counterfactual_auprc"] <= 1
 
 
 def test_recorded_uses_the_artifacts_threshold_and_is_refused_without_one(fits):

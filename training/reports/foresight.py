@@ -145,8 +145,8 @@ def markdown(report: dict) -> str:
            f"{report['labelled_every']}th step labelled by `{report['labeller']}` (its risk of every "
            "candidate): counterfactual AUPRC over the allowed candidates, shield regret per labelled "
            "step.\n",
-           "| shield | avoided /1000 ep | share of the oracle's gain | Δ ego-responsible | AUPRC | cf AUPRC | "
-           "regret |", "|---|---|---|---|---:|---:|---:|"]
+           "| shield | avoided /1000 ep | share of the oracle's gain | Δ ego-responsible | AUPRC | "
+           "cf AUPRC | regret |", "|---|---|---|---|---:|---:|---:|"]
     for row in sorted(report["shares"], key=lambda r: r["avoided_per_1000"]):
         lo, hi = row["avoided_ci95"]
         slo, shi = row.get("share_ci95") or (None, None)

@@ -1,0 +1,74 @@
+"""What data buys: the share of the oracle's gain against labelled episodes and the labelling oracle's N.
+
+Reads shield reports of the same agents on the same evaluation episodes (the base shield's rows are
+the same in each, which this script checks) and writes, for every named per-action artifact, its
+collisions avoided and its share of the oracle's (the oracle line of the first report) with the paired
+Fieller interval over agents (issue 41; benchmarks/RESULTS.md, "Foresight that ranks the
+alternatives")::
+
+    python benchmarks/experiments/foresight_curve.py --report s1 s3 --oracle oracle:16 \\
+        --point 300=pa300 1000=pa1000 3000=pa3000 6000=pa6000 10000=pa10000 "3000 (N=1)=pa3000-n1" \\
+        --out budget.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from safelane.training.reports.foresight import share_interval
+
+
+def _lines(report: Path) -> list[dict]:
+    return json.loads((report / "shields.json").read_text())["shields"]
+
+
+def _avoided(line: dict) -> np.ndarray:
+    d = line["differences"]["collision_rate"]
+    return (np.array(d["b"]) - np.array(d["a"])) * 1000.0
+
+
+def budget_table(reports: list[Path], oracle: str, points: list[tuple[str, str]]) -> str:
+    """The markdown table of the data-budget curve."""
+    lines = [ln for r in reports for ln in _lines(r)]
+    bases = {tuple(ln["differences"]["collision_rate"]["b"]) for ln in lines}
+    if len(bases) != 1:
+        raise SystemExit("the reports' base shields differ (other agents or episodes): not comparable")
+    orc = next(ln for ln in lines if ln["source"] == oracle and ln["shield"].endswith("@0.3"))
+    y = _avoided(orc)
+    out = ["| labelled episodes | artifact | collisions avoided /1000 ep | share of "
+           f"`{oracle}`'s gain [95 % Fieller] | Δ ego-responsible /1000 ep |", "|---|---|---|---|---|"]
+    for label, artifact in points:
+        line = next(ln for ln in lines if ln["source"] == f"risk:{artifact}/predictor.safetensors"
+                    and not ln["shield"].endswith("@recorded"))
+        x = _avoided(line)
+        lo, hi = share_interval(x, y)
+        a = line["avoided_per_1000"]
+        r = line["differences"]["responsible_rate"]
+        out.append(f"| {label} | `{artifact}` | {a['mean']:+.1f} [{a['ci95'][0]:+.1f}, "
+                   f"{a['ci95'][1]:+.1f}] | "
+                   f"{x.mean() / y.mean():.2f} [{lo:.2f}, {hi:.2f}] | {r['mean'] * 1000:+.1f} "
+                   f"[{r['ci95'][0] * 1000:+.1f}, {r['ci95'][1] * 1000:+.1f}] {r['verdict']} |")
+    out.append(f"\n`{oracle}` avoids {y.mean():.1f} per 1,000 episodes on these agents.")
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--report", nargs="+", required=True, type=Path, help="shield-report directories")
+    parser.add_argument("--oracle", default="oracle:16", help="the oracle whose gain the shares are of")
+    parser.add_argument("--point", nargs="+", required=True, help="LABEL=ARTIFACT_DIR, one per budget")
+    parser.add_argument("--out", type=Path, help="also write the table here")
+    args = parser.parse_args()
+    points = [tuple(p.split("=", 1)) for p in args.point]
+    table = budget_table(args.report, args.oracle, points)
+    print(table)
+    if args.out:
+        args.out.write_text(table)
+
+
+if __name__ == "__main__":
+    main()
