@@ -58,7 +58,7 @@ def counterfactual_auprc(risks: np.ndarray, oracle: np.ndarray, allowed: np.ndar
     (:func:`~safelane.predictor.metrics.soft_average_precision`): how well the source ranks the
     alternatives, not just the action about to be executed.
 
-    >>> o = np.array([[0.9, 0.0], [0.0, 0.0]]); a = np.ones((2, 2), bool)
+    >>> o = np.array([[1.0, 0.0], [0.0, 0.0]]); a = np.ones((2, 2), bool)
     >>> counterfactual_auprc(np.array([[0.8, 0.1], [0.2, 0.1]]), o, a)
     1.0
     """

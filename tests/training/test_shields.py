@@ -69,6 +69,49 @@ def test_the_shield_report_pairs_every_source_and_threshold_with_the_base(agents
     assert_rerenders_byte_for_byte(out, tmp_path / "again")
 
 
+@pytest.fixture(scope="module")
+def per_action_artifact(tmp_path_factory):
+    """A GRU of 8 with a per-action head, one epoch on rule rollouts labelled by oracle:2."""
+    from safelane.datasets.store import DatasetStore
+    from safelane.training.runtime.configs import CollectConfig, FitConfig
+    from safelane.training.stages.collection import collect
+    from safelane.training.stages.fitting import fit_rnn
+
+    root = tmp_path_factory.mktemp("per-action")
+    store = DatasetStore(root / "store")
+    collect(CollectConfig("cf", episodes=12, policy="rule", num_envs=4, counterfactual="oracle:2"), store,
+            progress=False)
+    fit_rnn(FitConfig("cf", hidden=8, max_epochs=1, per_action_risk=True, risk_precision=0.05), store,
+            root / "fit", progress=False)
+    return root / "fit" / "predictor.safetensors"
+
+
+def test_a_labelled_report_scores_every_candidate_and_writes_the_foresight(agents, per_action_artifact,
+                                                                            tmp_path):
+    from safelane.predictor.artifact import FrozenPredictor
+
+    out = tmp_path / "report"
+    pa = f"risk:{per_action_artifact}"
+    recorded = FrozenPredictor.load(per_action_artifact).metadata["per_action"]["threshold_record"]
+    sources = ["cv", pa, "oracle:2"] + ([f"{pa}@recorded"] if recorded["threshold"] is not None else [])
+    r = run_cli("shield-report", "--agent", agents, "--source", *sources, "--threshold", "0.3",
+                "--labeller", "oracle:2", "--labelled-every", "3", "--episodes", "10", "--num-envs", "2",
+                "--out", out, "--no-progress", "--json")
+    assert r.returncode == 0, r.stderr
+    lines = {ln["shield"]: ln for ln in json.loads(r.stdout)["shields"]}
+    for spec in ("cv", pa, "oracle:2"):
+        ol = lines[f"handcrafted+{spec}@0.3"]["open_loop"]
+        assert {"auprc", "cf_auprc", "regret"} <= set(ol), spec
+        assert all(v >= -1e-12 for v in ol["regret"]["a"])  # no shield beats the labeller's own choice
+    if recorded["threshold"] is not None:
+        assert lines[f"handcrafted+{pa}@recorded"]["threshold"] == pytest.approx(recorded["threshold"])
+    foresight = json.loads((out / "foresight.json").read_text())
+    assert foresight["oracle"] == "handcrafted+oracle:2@0.3" and foresight["labeller"] == "oracle:2"
+    assert {"auprc", "cf_auprc", "regret"} <= set(foresight["correlations"])
+    assert "share of the oracle's gain" in (out / "foresight.md").read_text()
+    assert_rerenders_byte_for_byte(out, tmp_path / "again")
+
+
 def assert_rerenders_byte_for_byte(report: Path, again: Path) -> None:
     """The report written again from its rows (evaluation.csv, the open-loop scores) is the same bytes."""
     from safelane.training.reports.shields import rerender

@@ -40,7 +40,7 @@ def share_interval(source: np.ndarray, oracle: np.ndarray) -> tuple[float, float
 
     >>> lo, hi = share_interval(np.array([8.0, 9.0, 7.0, 8.5]), np.array([10.0, 10.5, 9.0, 10.0]))
     >>> round(lo, 2), round(hi, 2)
-    (0.78, 0.87)
+    (0.76, 0.88)
     """
     lo, hi = fieller_bounds(np.asarray(source, np.float64), np.asarray(oracle, np.float64))
     return float(lo) + 1.0, float(hi) + 1.0

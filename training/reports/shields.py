@@ -326,8 +326,10 @@ def rerender(report: Path, out: Path) -> None:
             for agent, value in zip(line["agents"], entry["a"], strict=True):
                 per_agent.setdefault(agent, {})[key] = math.nan if value is None else value
     base = stored["base"]
+    recorded = {ln["source"]: ln["threshold"] for ln in stored["shields"]
+                if ln["shield"].endswith("@recorded")}
     out.mkdir(parents=True, exist_ok=True)
-    lines = compare_shields(rows, base, open_loop, stored["headline_threshold"])
+    lines = compare_shields(rows, base, open_loop, stored["headline_threshold"], recorded)
     write_shield_report(lines, out, base, base_values_of(rows, base), stored["agents"], stored["episodes"],
                         stored["headline_threshold"], stored["threshold_provenance"])
 
