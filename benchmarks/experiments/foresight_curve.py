@@ -31,6 +31,10 @@ def _avoided(line: dict) -> np.ndarray:
     return (np.array(d["b"]) - np.array(d["a"])) * 1000.0
 
 
+def _f(value: float | None) -> str:
+    return "-" if value is None else f"{value:+.1f}"
+
+
 def budget_table(reports: list[Path], oracle: str, points: list[tuple[str, str]]) -> str:
     """The markdown table of the data-budget curve."""
     lines = [ln for r in reports for ln in _lines(r)]
@@ -48,12 +52,42 @@ def budget_table(reports: list[Path], oracle: str, points: list[tuple[str, str]]
         lo, hi = share_interval(x, y)
         a = line["avoided_per_1000"]
         r = line["differences"]["responsible_rate"]
-        out.append(f"| {label} | `{artifact}` | {a['mean']:+.1f} [{a['ci95'][0]:+.1f}, "
-                   f"{a['ci95'][1]:+.1f}] | "
-                   f"{x.mean() / y.mean():.2f} [{lo:.2f}, {hi:.2f}] | {r['mean'] * 1000:+.1f} "
-                   f"[{r['ci95'][0] * 1000:+.1f}, {r['ci95'][1] * 1000:+.1f}] {r['verdict']} |")
+        per_1000 = [None if v is None else v * 1000 for v in (r["mean"], *r["ci95"])]
+        out.append(f"| {label} | `{artifact}` | {_f(a['mean'])} [{_f(a['ci95'][0])}, {_f(a['ci95'][1])}] | "
+                   f"{x.mean() / y.mean():.2f} [{lo:.2f}, {hi:.2f}] | {_f(per_1000[0])} "
+                   f"[{_f(per_1000[1])}, {_f(per_1000[2])}] {r['verdict']} |")
     out.append(f"\n`{oracle}` avoids {y.mean():.1f} per 1,000 episodes on these agents.")
     return "\n".join(out) + "\n"
+
+
+def pooled_lines(reports: list[Path]) -> list:
+    """Every line of the reports as a :class:`~safelane.training.reports.shields.ShieldLine`, once each."""
+    from safelane.training.reports.seed_stats import recompute
+    from safelane.training.reports.shields import ShieldLine
+
+    seen, out = set(), []
+    for line in (ln for r in reports for ln in _lines(r)):
+        if line["shield"] in seen:
+            continue
+        seen.add(line["shield"])
+        out.append(ShieldLine(line["shield"], line["source"], line["threshold"], line["values"],
+                              {k: recompute(v) for k, v in line["differences"].items()},
+                              {k: recompute(v) for k, v in line["open_loop"].items()},
+                              agents=tuple(line["agents"])))
+    return out
+
+
+def correlation_table(reports: list[Path], headline: float = 0.3) -> str:
+    """Spearman of each open-loop metric with collisions avoided over every source of the reports."""
+    from safelane.training.reports.foresight import correlations
+
+    rows = ["| metric | Spearman ρ with collisions avoided | 95 % bootstrap over agents | sources |",
+            "|---|---:|---|---:|"]
+    for entry in correlations(pooled_lines(reports), headline).values():
+        lo, hi = entry["ci95"]
+        rows.append(f"| {entry['metric']} | {entry['rho']:+.2f} | [{lo:+.2f}, {hi:+.2f}] | "
+                    f"{entry['sources']} |")
+    return "\n".join(rows) + "\n"
 
 
 def main() -> None:
@@ -64,7 +98,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="also write the table here")
     args = parser.parse_args()
     points = [tuple(p.split("=", 1)) for p in args.point]
-    table = budget_table(args.report, args.oracle, points)
+    table = budget_table(args.report, args.oracle, points) + "\n" + correlation_table(args.report)
     print(table)
     if args.out:
         args.out.write_text(table)
