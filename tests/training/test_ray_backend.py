@@ -89,6 +89,14 @@ def test_ray_workers_write_to_an_s3_store_the_bytes_of_a_local_inline_collect(tm
 
 
 @pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
+def test_counterfactual_labels_are_the_same_bytes_on_ray_workers(tmp_path, ray_runtime):
+    labelled = ("--policy", "rule", "--counterfactual", "oracle:2", "--counterfactual-every", "3",
+                "--propensity")
+    inline = collected(tmp_path / "inline", *labelled)
+    assert collected(tmp_path / "ray", *labelled, "--backend", "ray", "--workers", "2") == inline
+
+
+@pytest.mark.slow  # end to end (seconds each): `make test-slow` and CI run it
 def test_a_worker_killed_mid_shard_is_restarted_and_its_shard_rerun(tmp_path, monkeypatch, ray_runtime):
     inline = collected(tmp_path / "inline", "--policy", "rule")
     marker = tmp_path / "killed-once"
