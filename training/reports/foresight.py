@@ -138,8 +138,9 @@ def _fmt(value: float | None, spec: str) -> str:
 
 def markdown(report: dict) -> str:
     """The foresight report: shares of the oracle's gain, then the metrics' rank correlations."""
+    oracle = f"`{report['oracle']}`'s" if report["oracle"] else "the oracle's (none in this report: no share)"
     out = ["# Foresight: the share of the oracle's gain, and which open-loop metric predicts it\n",
-           f"Shares of `{report['oracle']}`'s collisions avoided at τ = {report['headline_threshold']:g} "
+           f"Shares of {oracle} collisions avoided at τ = {report['headline_threshold']:g} "
            "(paired Fieller interval over agents); `@recorded` lines at the τ their artifact recorded on its "
            f"validation windows. Open-loop metrics on the base shield's visited states, every "
            f"{report['labelled_every']}th step labelled by `{report['labeller']}` (its risk of every "
