@@ -77,13 +77,35 @@ def pooled_lines(reports: list[Path]) -> list:
     return out
 
 
-def correlation_table(reports: list[Path], headline: float = 0.3) -> str:
+def ade_correlation(lines: list, ade: dict[str, float], headline: float = 0.3, seed: int = 0) -> dict:
+    """Spearman of ``-ADE`` (one figure per source, from its predictor report) with collisions avoided.
+
+    The interval resamples the agents of the closed-loop values (the ADEs are held fixed).
+    """
+    from safelane.training.reports.foresight import BOOTSTRAP, _avoided, spearman
+
+    at = [ln for ln in lines if ln.threshold == headline and ln.source in ade
+          and not ln.shield.endswith("@recorded")]
+    values = -np.array([ade[ln.source] for ln in at])
+    avoided = np.stack([_avoided(ln) for ln in at])
+    draws = np.random.default_rng(seed).integers(0, avoided.shape[1], size=(BOOTSTRAP, avoided.shape[1]))
+    boot = np.array([spearman(values, avoided[:, d].mean(axis=1)) for d in draws])
+    lo, hi = np.percentile(boot[np.isfinite(boot)], [2.5, 97.5])
+    return {"metric": "ADE (sign flipped; from predictor-report)",
+            "rho": spearman(values, avoided.mean(axis=1)), "ci95": [float(lo), float(hi)], "sources": len(at)}
+
+
+def correlation_table(reports: list[Path], headline: float = 0.3, ade: dict[str, float] | None = None) -> str:
     """Spearman of each open-loop metric with collisions avoided over every source of the reports."""
     from safelane.training.reports.foresight import correlations
 
     rows = ["| metric | Spearman ρ with collisions avoided | 95 % bootstrap over agents | sources |",
             "|---|---:|---|---:|"]
-    for entry in correlations(pooled_lines(reports), headline).values():
+    lines = pooled_lines(reports)
+    found = list(correlations(lines, headline).values())
+    if ade:
+        found.append(ade_correlation(lines, ade, headline))
+    for entry in found:
         lo, hi = entry["ci95"]
         rows.append(f"| {entry['metric']} | {entry['rho']:+.2f} | [{lo:+.2f}, {hi:+.2f}] | "
                     f"{entry['sources']} |")
@@ -95,10 +117,12 @@ def main() -> None:
     parser.add_argument("--report", nargs="+", required=True, type=Path, help="shield-report directories")
     parser.add_argument("--oracle", default="oracle:16", help="the oracle whose gain the shares are of")
     parser.add_argument("--point", nargs="+", required=True, help="LABEL=ARTIFACT_DIR, one per budget")
+    parser.add_argument("--ade", nargs="*", default=[], help="SOURCE=METRES: each point source's ADE")
     parser.add_argument("--out", type=Path, help="also write the table here")
     args = parser.parse_args()
     points = [tuple(p.split("=", 1)) for p in args.point]
-    table = budget_table(args.report, args.oracle, points) + "\n" + correlation_table(args.report)
+    ade = {k: float(v) for k, v in (a.rsplit("=", 1) for a in args.ade)}
+    table = budget_table(args.report, args.oracle, points) + "\n" + correlation_table(args.report, ade=ade)
     print(table)
     if args.out:
         args.out.write_text(table)
