@@ -309,8 +309,10 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
         x, y = ln.open_loop["auprc"], ln.avoided_per_1000
         xerr, yerr = (_error_bar(x, bounds=(0.0, 1.0)), _error_bar(y)) if agents > 1 else (None, None)
         label = short_source(ln.source)
+        # past the default cycle's ten colours, the light shades of tab20 (no two points share a colour)
+        colour = {} if i < 10 else {"color": plt.get_cmap("tab20")((2 * (i - 10) + 1) % 20)}
         ax.errorbar([x.mean], [y.mean], xerr=xerr, yerr=yerr, fmt=markers[i % len(markers)], capsize=3,
-                    label=label)
+                    label=label, **colour)
         labels[(round(x.mean, 3), round(y.mean, 1))].append(label)
     for i, ((x, y), names) in enumerate(sorted(labels.items())):
         ax.annotate(" = ".join(names), (x, y), fontsize=6, xytext=(4, 4 if i % 2 else -9),
