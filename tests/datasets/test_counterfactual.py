@@ -159,6 +159,13 @@ def test_the_window_dataset_and_the_card_carry_them(store):
     data = WindowDataset("cf@v1", history=2, horizon=2, store=str(store.location))
     assert data.action_labels.shape == (len(data), 8)
     assert WindowDataset("plain@v1", history=2, horizon=2, store=str(store.location)).action_labels is None
+    from safelane.datasets.access import open_dataset
+    from safelane.predictor.torch_data import StreamingWindowDataset
+
+    frame = open_dataset("cf@v1", store=str(store.location)).to_pandas()
+    assert {"cf_risk", "cf_allowed", "policy_prob"} <= set(frame.columns)
+    streamed = StreamingWindowDataset("cf@v1", history=2, horizon=2, store=str(store.location))
+    assert sum(1 for _ in streamed) > 0
     from safelane.datasets.episodes import index_summary
 
     card = card_markdown(store.manifest("cf@v1"), ["cf@v1"], index_summary(store.episodes("cf@v1")), [])
