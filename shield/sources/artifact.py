@@ -31,11 +31,11 @@ def artifact_margin(predictor: FrozenPredictor, config: HighwayConfig, name: str
                      predictor.sha256)
 
 
-class HeadRisk:
-    """The artifact's risk head: ``P(violation within k)`` of the window ending in the candidate.
+class _ArtifactSource:
+    """A source read from an artifact: its name, its file's sha256, and the artifact's h and k.
 
     Args:
-        predictor: an artifact fitted with ``--risk-head``.
+        predictor: the artifact.
         name: the source's name in reports.
     """
 
@@ -45,6 +45,10 @@ class HeadRisk:
         self.predictor, self.name, self.sha256 = predictor, name, getattr(predictor, "sha256", None)
         self.horizon = int(predictor.metadata["horizon"])
         self.history = int(predictor.metadata["history"])
+
+
+class HeadRisk(_ArtifactSource):
+    """The artifact's risk head (``--risk-head``): ``P(violation within k)`` of a window ending in it."""
 
     def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
         """``(E, C)`` probabilities from one batched call."""
@@ -53,23 +57,12 @@ class HeadRisk:
             np.shape(candidates))
 
 
-class ActionRisk:
-    """The artifact's per-action head: every candidate's risk from one encoding of the history.
+class ActionRisk(_ArtifactSource):
+    """The artifact's per-action head (``--per-action-risk``): every candidate's risk from one encoding.
 
     One forward pass per query scores all 8 actions (:meth:`risk_all`); :meth:`risk` picks the
     candidates' columns from it. The window's last action (the candidate's place) is not looked at.
-
-    Args:
-        predictor: an artifact fitted with ``--per-action-risk``.
-        name: the source's name in reports.
     """
-
-    targets = ("violation",)
-
-    def __init__(self, predictor: FrozenPredictor, name: str) -> None:
-        self.predictor, self.name, self.sha256 = predictor, name, getattr(predictor, "sha256", None)
-        self.horizon = int(predictor.metadata["horizon"])
-        self.history = int(predictor.metadata["history"])
 
     @property
     def recorded_threshold(self) -> float | None:
