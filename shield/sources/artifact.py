@@ -48,7 +48,7 @@ class _ArtifactSource:
 
 
 class HeadRisk(_ArtifactSource):
-    """The artifact's risk head (``--risk-head``): ``P(violation within k)`` of a window ending in it."""
+    """The risk head (``--risk-head``): ``P(violation within k)`` of the window ending in each candidate."""
 
     def risk(self, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
         """``(E, C)`` probabilities from one batched call."""
