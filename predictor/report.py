@@ -321,6 +321,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines.extend(["", *oracle_markdown(report["oracle"], _fmt)[:-1]])
     elif report.get("oracle_note"):
         lines.extend(["", f"Oracle: {report['oracle_note']}."])
+    if "candidates" in report:
+        lines.extend(["", candidates_line(report["candidates"])])
     if report.get("lineage"):
         chain = " <- ".join(f"{c['artifact']} ({c['dataset']})" for c in report["lineage"])
         lines.extend(["", f"Lineage: {chain}."])
@@ -328,6 +330,21 @@ def markdown(report: dict[str, Any]) -> str:
         (", reliability.png" if "oracle" in report or "risk_head" in report else "")
     lines.extend(["", f"Figures: {figures} (each also as PDF).", ""])
     return "\n".join(lines)
+
+
+def candidates_line(c: dict) -> str:
+    """How the artifact ranks the 8 candidates, in one line of the report.
+
+    >>> candidates_line({"head": "per-action", "executed_auprc": 0.6})
+    'Candidates (per-action): executed-action AUPRC 0.600.'
+    """
+    parts = []
+    if "executed_auprc" in c:
+        parts.append(f"executed-action AUPRC {_fmt(c['executed_auprc'], 3)}")
+    if "counterfactual_auprc" in c:
+        parts.append(f"counterfactual AUPRC {_fmt(c['counterfactual_auprc'], 3)} (all 8 candidates of "
+                     f"{c['labelled_windows']:,} labelled windows, against the version's oracle labels)")
+    return f"Candidates ({c['head']}): " + "; ".join(parts) + "."
 
 
 assert len(FEATURE_NAMES) == 20
