@@ -130,7 +130,8 @@ def test_a_version_without_labels_trains_on_executed_outcomes_and_one_with_them_
     report = json.loads((fits["cf"].path.parent / "report.json").read_text())
     assert report["candidates"]["head"] == "per-action" and report["candidates"]["labelled_windows"] > 0
     assert 0 <= report["summary"]["candidates_counterfactual_auprc"] <= 1
-    assert "Candidates (per-action): executed-action AUPRC" in (fits["cf"].path.parent / "report.md").read_text()
+    written = (fits["cf"].path.parent / "report.md").read_text()
+    assert "Candidates (per-action): executed-action AUPRC" in written
 
 
 def test_recorded_uses_the_artifacts_threshold_and_is_refused_without_one(fits):
