@@ -29,6 +29,7 @@ from safelane.core.errors import ConfigError
 
 from .ids import DatasetId, check_name
 from .rollouts import merge_statistics, table_statistics
+from .schema import LABEL_GROUPS, without_seed
 from .store import DatasetStore, FileEntry, Manifest, StoreError
 from .where import episode_mask
 
@@ -132,9 +133,9 @@ def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str 
     """Publish the episodes of ``a`` and then ``b`` as a new version of ``name``.
 
     Both must hold the same columns (oracle, counterfactual and propensity columns in both or neither,
-    recorded alike) and come from
-    the same highway. ``a``'s episode ids are kept; ``b``'s are shifted past ``a``'s largest when the
-    two ranges overlap (its files are then rewritten), else kept and its files shared.
+    recorded alike: the labels' seeds may differ) and come from the same highway. ``a``'s episode ids are
+    kept; ``b``'s are shifted past ``a``'s largest when the two ranges overlap (its files are then
+    rewritten), else kept and its files shared.
     """
     check_name(name)
     ida, idb = store.resolve(a), store.resolve(b)
@@ -232,16 +233,11 @@ def _copy_all(store: DatasetStore, source: DatasetId, manifest: Manifest, build:
 def _check_mergeable(ida: DatasetId, ma: Manifest, idb: DatasetId, mb: Manifest) -> None:
     for key, what in (("oracle", "oracle columns"), ("counterfactual", "counterfactual columns"),
                       ("propensity", "propensity column"), ("highway", "highway configuration")):
-        if _without_seed(ma.provenance.get(key)) != _without_seed(mb.provenance.get(key)):
+        compared = without_seed if key in LABEL_GROUPS else (lambda record: record)
+        if compared(ma.provenance.get(key)) != compared(mb.provenance.get(key)):
             raise ConfigError(f"merge: {ida} and {idb} differ in their {what} ({key}: "
                               f"{ma.provenance.get(key)!r} vs {mb.provenance.get(key)!r}); nothing was "
                               "published")
-
-
-def _without_seed(record: Any) -> Any:
-    """A column group's record without its seed (labels of other seeds are the same kind of label)."""
-    return {k: v for k, v in record.items() if k != "seed"} if isinstance(record, dict) and \
-        "samples" in record and "every" in record else record
 
 
 def _inherited(provenance: dict[str, Any]) -> dict[str, Any]:

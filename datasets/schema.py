@@ -107,6 +107,20 @@ N_CANDIDATES: Final = 8
 """Length of the counterfactual columns: one entry per action of the action set."""
 
 
+LABEL_GROUPS: Final = ("counterfactual", "propensity")
+"""The optional groups whose records a child version and a merge compare without their ``seed`` (labels
+collected from other seeds are labels of the same kind); the oracle's must match exactly."""
+
+
+def without_seed(record: dict | None) -> dict | None:
+    """A group's provenance record without its ``seed``.
+
+    >>> without_seed({"samples": 4, "seed": 7})
+    {'samples': 4}
+    """
+    return None if record is None else {k: v for k, v in record.items() if k != "seed"}
+
+
 def groups_of(names) -> tuple[str, ...]:
     """The optional groups whose first column is among ``names`` (in :data:`OPTIONAL_GROUPS` order).
 

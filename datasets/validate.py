@@ -13,7 +13,7 @@ from safelane.core.errors import SafelaneError
 from .episodes import SOURCE_COLUMNS, index_of
 from .ids import DatasetId, parse_id
 from .lifecycle import check_operation, missing_sources, sources_of
-from .schema import CAUSE_NAMES, ORACLE_COLUMNS, groups_of
+from .schema import CAUSE_NAMES, N_CANDIDATES, ORACLE_COLUMNS, groups_of
 from .store import DatasetStore, FileEntry, Manifest, StoreError, rollout_schema_of
 
 STATISTICS_KEYS = ("features", "reward", "action_counts", "overrides", "collisions", "truncations")
@@ -95,7 +95,7 @@ def counterfactual_problems(path: str, table) -> list[str]:
     names, problems = table.schema.names, []
     if "cf_risk" in names:
         column = table.column("cf_risk").combine_chunks()
-        risk = column.flatten().to_numpy(zero_copy_only=False).reshape(-1, 8)
+        risk = column.flatten().to_numpy(zero_copy_only=False).reshape(-1, N_CANDIDATES)
         missing = np.isnan(risk)
         if (missing.any(axis=1) != missing.all(axis=1)).any():
             problems.append(f"{path}: cf_risk is NaN in some candidates of a row but not all")

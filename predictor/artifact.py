@@ -183,6 +183,16 @@ class FrozenPredictor:
         record = self.metadata.get("per_action")
         return record.get("labels") if isinstance(record, dict) else None
 
+    @property
+    def action_risk_threshold(self) -> dict[str, Any] | None:
+        """The per-action head's recorded flag threshold of the executed action's risk, if any.
+
+        Chosen at fit time by :attr:`risk_threshold`'s rule on the executed action (``threshold`` None
+        where none reached the precision), with the precision and recall it gave on validation.
+        """
+        record = self.metadata.get("per_action")
+        return record.get("threshold_record") if isinstance(record, dict) else None
+
     def predict_action_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, 8)``: each candidate's ``P(violation or collision within k)`` for the windows' histories.
 

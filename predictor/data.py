@@ -37,7 +37,7 @@ class LoadedData:
     def action_labels(self) -> np.ndarray:
         """``(windows, 8)`` float32 per-action labels of every window (its last step's), NaN where none."""
         if self.counterfactual is None:
-            return np.full((len(self.windows), 8), np.nan, dtype=np.float32)
+            return np.full((len(self.windows), N_ACTIONS), np.nan, dtype=np.float32)
         return self.counterfactual[self.windows.last_rows(np.arange(len(self.windows)))].astype(np.float32)
 
     def oracle_note(self) -> str | None:

@@ -70,12 +70,17 @@ def ranked_counts(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, n
     Tied scores form one threshold (they are flagged together), so the result does not depend on the
     order of the rows.
     """
+    order, ends = _tie_groups(scores)
+    tps = np.cumsum(np.asarray(labels, bool)[order])[ends]
+    return tps, ends + 1 - tps
+
+
+def _tie_groups(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The order of ``scores``, highest first, and the position of the last item of each tie group in it."""
     scores = np.asarray(scores, np.float64)
     order = np.argsort(-scores, kind="stable")
-    ranked, hits = scores[order], np.asarray(labels, bool)[order]
-    ends = np.r_[np.flatnonzero(ranked[1:] != ranked[:-1]), len(ranked) - 1]   # last of each tie group
-    tps = np.cumsum(hits)[ends]
-    return tps, ends + 1 - tps
+    ranked = scores[order]
+    return order, np.r_[np.flatnonzero(ranked[1:] != ranked[:-1]), len(ranked) - 1]
 
 
 def average_precision(labels: np.ndarray, scores: np.ndarray) -> float:
@@ -110,13 +115,10 @@ def soft_average_precision(probabilities: np.ndarray, scores: np.ndarray) -> flo
     0.5
     """
     p = np.asarray(probabilities, np.float64)
-    scores = np.asarray(scores, np.float64)
     if not p.sum() > 0:
         return float("nan")
-    order = np.argsort(-scores, kind="stable")
-    ranked, hits = scores[order], p[order]
-    ends = np.r_[np.flatnonzero(ranked[1:] != ranked[:-1]), len(ranked) - 1]
-    tps = np.cumsum(hits)[ends]
+    order, ends = _tie_groups(scores)
+    tps = np.cumsum(p[order])[ends]   # expected true positives at each threshold
     precision = tps / (ends + 1)
     recall = tps / p.sum()
     return float(np.sum(np.diff(recall, prepend=0.0) * precision))

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from safelane.core.definitions import N_ACTIONS
 from safelane.core.errors import ConfigError, SafelaneError
 from safelane.core.rundirs import claim_run_dir
 from safelane.datasets.store import DatasetStore, Version
@@ -40,30 +41,27 @@ def risk_threshold(predictor: FrozenPredictor, data: LoadedData, index: np.ndarr
 
 
 def per_action_record(predictor: FrozenPredictor, data: LoadedData, split: tuple[np.ndarray, ...],
-                      precision: float) -> dict[str, Any]:
+                      precision: float, test: dict[str, Any]) -> dict[str, Any]:
     """What an artifact records of its per-action head: its labels, its threshold, its test scores.
 
     The threshold is the risk head's rule applied to the executed action: the lowest ``τ`` whose
     flags of ``P(executed action)`` reach ``precision`` against its outcome (the rule failed in one of
-    the k true future states) on the validation windows.
+    the k true future states) on the validation windows. ``test`` is :func:`candidate_scores` of the
+    test windows (the fit's report has them already).
     """
-    train_labels = data.action_labels()[split[0]] if data.counterfactual is not None else None
-    labelled = int((~np.isnan(train_labels).all(axis=1)).sum()) if train_labels is not None else 0
+    labelled = 0
+    if data.counterfactual is not None:
+        labelled = int((~np.isnan(data.action_labels()[split[0]]).all(axis=1)).sum())
     val = _executed_scores(predictor, data, split[1])
     record = {**threshold_for_precision(val["outcome"], val["executed"], precision), "split": "validation",
               "rule": f"the lowest threshold whose flags of the executed action reach precision {precision} "
                       "against its outcome on the validation windows"}
-    test = _executed_scores(predictor, data, split[2])
     out = {"labels": "counterfactual" if labelled else "executed", "labelled_train_windows": labelled,
            "train_windows": int(len(split[0])), "threshold_record": record,
-           "test": {"executed_auprc": average_precision(test["outcome"], test["executed"]),
-                    "outcome_rate": float(np.mean(test["outcome"]))}}
+           "test": {"executed_auprc": test["executed_auprc"], "outcome_rate": test["outcome_rate"]}}
     if data.counterfactual is not None:
-        cf = data.action_labels()[split[2]]
-        known = ~np.isnan(cf).all(axis=1)
-        out["test"]["counterfactual_auprc"] = soft_average_precision(cf[known].ravel(),
-                                                                     test["all"][known].ravel())
-        out["test"]["counterfactual_windows"] = int(known.sum())
+        out["test"] |= {"counterfactual_auprc": test["counterfactual_auprc"],
+                        "counterfactual_windows": test["labelled_windows"]}
         out["counterfactual"] = data.counterfactual_provenance
     return out
 
@@ -131,20 +129,21 @@ def candidate_scores(predictor: FrozenPredictor, data: LoadedData, index: np.nda
     """How the artifact ranks the 8 candidates of windows ``index`` (empty without a way to score them).
 
     The per-action head scores them in one pass; a risk head scores each as the window's last action.
-    ``executed_auprc``: the executed action's risk against its outcome (a per-action head only);
+    ``executed_auprc``: the executed action's risk against its outcome, ``outcome_rate`` how often the
+    rule failed within k (a per-action head only);
     ``counterfactual_auprc``: every candidate of the labelled windows against the version's
     counterfactual labels (:func:`~safelane.predictor.metrics.soft_average_precision`).
     """
     out: dict[str, Any] = {}
     if predictor.has_action_risk:
         scored = _executed_scores(predictor, data, index)
-        out = {"head": "per-action",
+        out = {"head": "per-action", "outcome_rate": float(np.mean(scored["outcome"])),
                "executed_auprc": average_precision(scored["outcome"], scored["executed"])}
         every = scored["all"]
     elif predictor.has_risk_head and data.counterfactual is not None:
         batch = data.windows.get(index)
         every = np.stack([predict_all(predictor, batch.states, _with_last(batch.actions, a), risk=True)[1]
-                          [:, -1] for a in range(8)], axis=1)
+                          [:, -1] for a in range(N_ACTIONS)], axis=1)
         out = {"head": "risk head, each candidate as the window's last action"}
     else:
         return {}

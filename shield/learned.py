@@ -231,8 +231,7 @@ def risk_threshold(predictor: FrozenPredictor, learned: LearnedSafetyConfig) -> 
                           "(fit-rnn --risk-head or --per-action-risk)")
     if learned.risk_threshold is not None:
         return learned.risk_threshold
-    recorded = predictor.metadata["per_action"]["threshold_record"] if predictor.has_action_risk \
-        else predictor.risk_threshold
+    recorded = predictor.action_risk_threshold if predictor.has_action_risk else predictor.risk_threshold
     if recorded is None or recorded.get("threshold") is None:
         why = "records no risk threshold" if recorded is None else \
             f"records none (no threshold reached precision {recorded['precision_target']} on validation)"

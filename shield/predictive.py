@@ -23,7 +23,7 @@ import numpy as np
 from safelane.core.checks import check_range
 from safelane.core.definitions import N_ACTIONS
 from safelane.rl.agent.agents_policy import AgentsPolicy
-from safelane.rl.agent.safety import PreActionVerdict, SafetyModule
+from safelane.rl.agent.safety import PreActionVerdict, SafetyModule, allowed_actions
 from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.sim import HighwaySim
 from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource, all_candidates
@@ -122,24 +122,10 @@ class PredictiveShield:
         """The allowed action of least risk for each flagged environment ``rows`` (``every``: known risks)."""
         n = len(states)
         risk = every if every is not None else \
-            np.asarray(self.source.risk(_subset(query, rows), all_candidates(n)), dtype=np.float64)
-        risk = np.where(self._allowed(states), np.round(risk, 12), np.inf)
-        if self.preference is not None:
-            pref = np.asarray(self.preference(states, rows), dtype=np.float64)
-        else:  # keep the action about to be executed where it ties, then the lowest index
-            pref = -np.arange(N_ACTIONS, dtype=np.float64)[None].repeat(n, axis=0)
-            pref[np.arange(n), executed] = np.inf
-        order = np.lexsort((-pref, risk), axis=1)  # least risk first, ties by preference
-        return order[:, 0].astype(np.int64)
-
-    def _allowed(self, states: np.ndarray) -> np.ndarray:
-        """``(n, 8)``: the actions the base lets through (all without a base)."""
-        n = len(states)
-        if self.base is None:
-            return np.ones((n, N_ACTIONS), dtype=bool)
-        verdict = self.base.pre_action(np.repeat(states, N_ACTIONS, axis=0),
-                                       np.tile(np.arange(N_ACTIONS, dtype=np.int64), n))
-        return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
+            np.asarray(self.source.risk(query.subset(rows), all_candidates(n)), dtype=np.float64)
+        pref = np.asarray(self.preference(states, rows), dtype=np.float64) if self.preference is not None \
+            else keep_executed(executed)
+        return least_risk(risk, allowed_actions(self.base, states), pref)
 
     def post_action(self, states, actions, next_states, collisions) -> None:
         """The shield acts before the step only."""
@@ -167,9 +153,19 @@ class PredictiveShield:
         self.clock.load(arrays)
 
 
-def _subset(query: RiskQuery, rows: np.ndarray) -> RiskQuery:
-    """The query of environments ``rows`` only."""
-    return RiskQuery(query.states[rows], query.actions[rows], query.sim,
-                     None if query.envs is None else query.envs[rows],
-                     None if query.keys is None else query.keys[rows],
-                     None if query.steps is None else query.steps[rows])
+def keep_executed(executed: np.ndarray, actions: int = N_ACTIONS) -> np.ndarray:
+    """``(n, actions)`` tie-breaks without the agent's: the executed action first, then the lowest.
+
+    >>> keep_executed(np.array([2]), 4).tolist()
+    [[-0.0, -1.0, inf, -3.0]]
+    """
+    n = len(executed)
+    pref = -np.arange(actions, dtype=np.float64)[None].repeat(n, axis=0)
+    pref[np.arange(n), executed] = np.inf
+    return pref
+
+
+def least_risk(risk: np.ndarray, allowed: np.ndarray, preference: np.ndarray) -> np.ndarray:
+    """``(n,)``: each row's allowed action of least risk (risks rounded to 12 digits), ties by preference."""
+    masked = np.where(allowed, np.round(risk, 12), np.inf)
+    return np.lexsort((-preference, masked), axis=1)[:, 0].astype(np.int64)

@@ -48,6 +48,12 @@ class RiskQuery(NamedTuple):
     steps: np.ndarray | None = None
     """Step index of each environment within its episode."""
 
+    def subset(self, rows: np.ndarray) -> RiskQuery:
+        """The query of environments ``rows`` only."""
+        pick = lambda a: None if a is None else a[rows]  # noqa: E731
+        return RiskQuery(self.states[rows], self.actions[rows], self.sim, pick(self.envs), pick(self.keys),
+                         pick(self.steps))
+
     def windows(self, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(E * C, h, 20)`` states and ``(E * C, h)`` actions, environment-major.
 

@@ -15,10 +15,11 @@ import numpy as np
 
 from safelane.core.definitions import N_ACTIONS
 from safelane.rl.agent.quota import QuotaRollout
-from safelane.rl.agent.safety import SafetyModule
+from safelane.rl.agent.safety import SafetyModule, allowed_actions
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
 from safelane.rl.highway.safety_rule import static_violation
+from safelane.shield.predictive import keep_executed, least_risk
 from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource, all_candidates
 
 
@@ -71,17 +72,13 @@ def shield_choice(risks: np.ndarray, allowed: np.ndarray, executed: np.ndarray, 
                   ) -> np.ndarray:
     """The action a predictive shield of these risks executes (ties: the executed action, then the lowest).
 
+    As :class:`~safelane.shield.predictive.PredictiveShield` chooses without the agent's Q-values:
+
     >>> shield_choice(np.array([[0.5, 0.2, 0.2]]), np.ones((1, 3), bool), np.array([0]), 0.3).tolist()
     [1]
     """
-    n, c = risks.shape
-    rows = np.arange(n)
-    flagged = risks[rows, executed] >= threshold
-    masked = np.where(allowed, np.round(risks, 12), np.inf)
-    preference = -np.arange(c, dtype=np.float64)[None].repeat(n, axis=0)
-    preference[rows, executed] = np.inf
-    best = np.lexsort((-preference, masked), axis=1)[:, 0]
-    return np.where(flagged, best, executed)
+    flagged = risks[np.arange(len(risks)), executed] >= threshold
+    return np.where(flagged, least_risk(risks, allowed, keep_executed(executed, risks.shape[1])), executed)
 
 
 def shield_regret(risks: np.ndarray, oracle: np.ndarray, allowed: np.ndarray, executed: np.ndarray,
@@ -163,35 +160,26 @@ def _label_candidates(cf_open: list[list[tuple]], labeller: RiskSource, sources:
     rows = np.flatnonzero(steps % every == 0)
     if not len(rows):
         return
-    sub = _rows(query, rows)
+    sub = query.subset(rows)
     candidates = all_candidates(len(rows))
     oracle = np.asarray(labeller.risk(sub, candidates), dtype=np.float64)
     risks = [_every_action(s, sub, candidates) for s in sources]
-    allowed = _allowed(shield, np.asarray(states)[rows])
+    allowed = allowed_actions(shield, np.asarray(states)[rows])
     for i, b in enumerate(rows):
         cf_open[b].append(([r[i] for r in risks], oracle[i], allowed[i], int(executed[b])))
 
 
 def _every_action(source: RiskSource, query: RiskQuery, candidates: np.ndarray) -> np.ndarray:
     """``(E, 8)`` a source's risk of every action (one call of ``risk_all`` where it has one)."""
-    h = int(source.history)
-    own = query._replace(states=query.states[:, -h:], actions=query.actions[:, -h:])
+    own = _own_history(source, query)
     score = getattr(source, "risk_all", None)
     return np.asarray(score(own) if score is not None else source.risk(own, candidates), dtype=np.float64)
 
 
-def _allowed(shield: SafetyModule | None, states: np.ndarray) -> np.ndarray:
-    """``(E, 8)`` the actions ``shield`` lets through (all without one)."""
-    n = len(states)
-    if shield is None:
-        return np.ones((n, N_ACTIONS), dtype=bool)
-    verdict = shield.pre_action(np.repeat(states, N_ACTIONS, axis=0), np.tile(np.arange(N_ACTIONS), n))
-    return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
-
-
-def _rows(query: RiskQuery, rows: np.ndarray) -> RiskQuery:
-    return RiskQuery(query.states[rows], query.actions[rows], query.sim, query.envs[rows], query.keys[rows],
-                     query.steps[rows])
+def _own_history(source: RiskSource, query: RiskQuery) -> RiskQuery:
+    """The query cut to the source's own history length h."""
+    h = int(source.history)
+    return query._replace(states=query.states[:, -h:], actions=query.actions[:, -h:])
 
 
 def _stacked_candidates(kept: list[tuple], names: list[str]) -> CounterfactualScores:
@@ -206,9 +194,7 @@ def _stacked_candidates(kept: list[tuple], names: list[str]) -> CounterfactualSc
 
 def _scored(source: RiskSource, query: RiskQuery, executed: np.ndarray) -> np.ndarray:
     """The source's probability of the executed action, on its own history length."""
-    h = int(source.history)
-    own = query._replace(states=query.states[:, -h:], actions=query.actions[:, -h:])
-    return np.asarray(source.risk(own, executed[:, None]), dtype=np.float64)[:, 0]
+    return np.asarray(source.risk(_own_history(source, query), executed[:, None]), dtype=np.float64)[:, 0]
 
 
 def _labelled(steps: list[tuple[np.ndarray, bool, bool]], k: int, collided: bool

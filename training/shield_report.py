@@ -129,8 +129,8 @@ def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOpti
              for a in agents for s in options.shields]
     rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out)
     write_report(rows, out, options.evaluation)
-    open_loop = visited_scores(agents, options, session.progress)
     recorded = recorded_thresholds(agents[0], options)
+    open_loop = visited_scores(agents, options, session.progress, recorded)
     lines = compare_shields(rows, options.base, open_loop, options.threshold[0], recorded)
     write_shield_report(lines, out, options.base, base_values_of(rows, options.base), len(agents),
                         options.evaluation.episodes, options.threshold[0],
@@ -156,9 +156,13 @@ def recorded_thresholds(agent: NamedPolicy, options: ShieldReportOptions) -> dic
     return out
 
 
-def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, progress: bool
-                   ) -> dict[str, dict[str, dict[str, float]]]:
-    """``{source: {agent: {"auprc", "brier", "windows", "positives"}}}`` on the base shield's episodes."""
+def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, progress: bool,
+                   recorded: dict[str, float] | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """``{source: {agent: {"auprc", "brier", "windows", "positives"}}}`` on the base shield's episodes.
+
+    With a labeller, also ``cf_auprc`` and ``regret@τ`` at every τ of the report and of ``recorded``
+    (the τ each ``SOURCE@recorded`` artifact recorded).
+    """
     from safelane.predictor.metrics import average_precision
     from safelane.shield.build import build_source, parse_shield
     from safelane.shield.scoring import score_visited
@@ -172,7 +176,7 @@ def visited_scores(agents: list[NamedPolicy], options: ShieldReportOptions, prog
                        disable=not progress, leave=False)
     names = options.sources
     out: dict[str, dict[str, dict[str, float]]] = {s: {} for s in names}
-    taus = sorted(set(options.threshold) | set(recorded_thresholds(agents[0], options).values()))
+    taus = sorted(set(options.threshold) | set((recorded or {}).values()))
     for agent in agents:
         base = replace(agent, shield=parse_shield(options.base).label)
         scores: dict[str, list[np.ndarray]] = {s: [] for s in names}

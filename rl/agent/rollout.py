@@ -16,7 +16,7 @@ from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.episode import EpisodeData
 from safelane.rl.agent.oracle import Oracle, candidate_risks
 from safelane.rl.agent.quota import QuotaRollout
-from safelane.rl.agent.safety import SafetyModule
+from safelane.rl.agent.safety import SafetyModule, allowed_actions
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.policies import Policy
 from safelane.rl.highway.sim import HighwaySim
@@ -44,10 +44,7 @@ class CounterfactualLabeller:
 
     def allowed(self, states: np.ndarray) -> np.ndarray:
         """``(E, 8)``: the candidates the shield lets through in ``states``."""
-        n = len(states)
-        verdict = self.shield.pre_action(np.repeat(states, N_ACTIONS, axis=0),
-                                         np.tile(np.arange(N_ACTIONS, dtype=np.int64), n))
-        return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
+        return allowed_actions(self.shield, states)
 
     def risks(self, sim: HighwaySim, envs: np.ndarray, keys: np.ndarray, steps: np.ndarray) -> np.ndarray:
         """``(E, 8)``: every candidate's ``P(violation or collision within k)`` from the oracle."""

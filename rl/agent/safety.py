@@ -18,7 +18,7 @@ from typing import NamedTuple, Protocol
 import numba as nb
 import numpy as np
 
-from safelane.core.definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, Action
+from safelane.core.definitions import LATERAL_DIRECTION, LONGITUDINAL_KIND, N_ACTIONS, Action
 from safelane.rl.highway import safety_rule as rule
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.kernel import as_record_array
@@ -187,6 +187,19 @@ class HandcraftedSafety:
 
     def load(self, arrays: dict[str, np.ndarray]) -> None:
         """Nothing to restore."""
+
+
+def allowed_actions(module: SafetyModule | None, states: np.ndarray) -> np.ndarray:
+    """``(n, 8)``: the actions ``module``'s pre-action check lets through in ``states`` (all without one).
+
+    One batched check of every (state, action) pair.
+    """
+    n = len(states)
+    if module is None:
+        return np.ones((n, N_ACTIONS), dtype=bool)
+    verdict = module.pre_action(np.repeat(states, N_ACTIONS, axis=0),
+                                np.tile(np.arange(N_ACTIONS, dtype=np.int64), n))
+    return ~np.asarray(verdict.unsafe).reshape(n, N_ACTIONS)
 
 
 def reference_pre_action(states: np.ndarray, actions: np.ndarray, config: HighwayConfig) -> PreActionVerdict:

@@ -67,8 +67,7 @@ class ActionRisk(_ArtifactSource):
     @property
     def recorded_threshold(self) -> float | None:
         """The τ the fit chose on its validation windows (``risk:PATH@recorded``), or None."""
-        record = self.predictor.metadata.get("per_action", {}).get("threshold_record", {})
-        return record.get("threshold")
+        return (self.predictor.action_risk_threshold or {}).get("threshold")
 
     def risk_all(self, query: RiskQuery) -> np.ndarray:
         """``(E, 8)``: every action's probability, one batched forward pass."""

@@ -19,6 +19,7 @@ from safelane.core.provenance import code_version
 from safelane.datasets.errors import StoreError
 from safelane.datasets.ids import parse_id
 from safelane.datasets.rollouts import episodes_to_columns, merge_statistics, statistics
+from safelane.datasets.schema import without_seed
 from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import CounterfactualLabeller, record_episodes
@@ -220,6 +221,5 @@ def _check_groups_match(cfg: CollectConfig, parent: object, recorded: dict) -> N
         if (ours is None) != (theirs is None):
             raise ConfigError(f"parent {parent} {'has' if theirs is not None else 'has no'} {key} columns; "
                               f"collect its child {'with' if theirs is not None else 'without'} {flag}")
-        if ours is not None and {k: v for k, v in ours.items() if k != "seed"} != \
-                {k: v for k, v in theirs.items() if k != "seed"}:
+        if ours is not None and without_seed(ours) != without_seed(theirs):
             raise ConfigError(f"parent {parent} records {key} {theirs}, this collect would record {ours}")

@@ -250,7 +250,8 @@ def _freeze(cfg: FitConfig, run_dir: Path, trainer, prepared: _Prepared, frozen:
     if cfg.risk_head:
         meta["risk_threshold"] = risk_threshold(frozen, *prepared.scored("val")[:2], cfg.risk_precision)
     if cfg.per_action_risk:
-        meta["per_action"] = per_action_record(frozen, prepared.data, prepared.split, cfg.risk_precision)
+        meta["per_action"] = per_action_record(frozen, prepared.data, prepared.split, cfg.risk_precision,
+                                               report["candidates"])
     with StagedCommit(run_dir) as stage:
         write_report(report, stage.stage)
         logged = Path(trainer.loggers[0].log_dir) / "metrics.csv"
