@@ -27,6 +27,10 @@ _EXPORTS = {
     "load_agent": "safelane.training.runtime.agent_runs:load_agent",
     "load_predictor": "safelane.predictor.artifact:load_predictor",
     "SafetyShield": "safelane.shield.wrappers:SafetyShield",
+    "PredictiveShield": "safelane.shield.predictive:PredictiveShield",
+    "HandcraftedSafety": "safelane.rl.agent.safety:HandcraftedSafety",
+    "risk_source": "safelane.shield.api:risk_source",
+    "as_policy": "safelane.shield.api:as_policy",
     "HighwayConfig": "safelane.rl.highway.config:HighwayConfig",
     "ENV_ID": "safelane.core.registration:ENV_ID",
 }

@@ -17,15 +17,19 @@ wrapper.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from safelane.core.checks import check_range
+from safelane.core.errors import ConfigError
 from safelane.core.definitions import N_ACTIONS
 from safelane.rl.agent.agents_policy import AgentsPolicy
 from safelane.rl.agent.safety import PreActionVerdict, SafetyModule, allowed_actions
+from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.sim import HighwaySim
+from safelane.shield.api import q_values_of
 from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource, all_candidates
 
 Preference = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -43,14 +47,23 @@ class PredictiveShield:
         base: the module it stacks on (the handcrafted shield), or None to replace it.
         preference: the agent's action scores, for ties (None: keep the action about to be executed).
         penalty: R of a replaced action when the module shields training (0 in evaluation).
+        q_values: instead of ``preference``, the agent whose Q-values break ties: a Stable-Baselines3
+            DQN, a safelane agent or ``f(obs) -> (B, 8)`` (:func:`safelane.shield.api.q_values_of`).
+        config: the highway whose observations ``q_values`` sees (the base's, else the default one).
     """
 
     name = "predictive"
 
-    def __init__(self, source: RiskSource, threshold: float, num_envs: int, base: SafetyModule | None = None,
-                 preference: Preference | None = None, penalty: float = 0.0) -> None:
+    def __init__(self, source: RiskSource, threshold: float, num_envs: int = 1,
+                 base: SafetyModule | None = None, preference: Preference | None = None, penalty: float = 0.0,
+                 *, q_values: Any = None, config: HighwayConfig | None = None) -> None:
         check_range("risk threshold", threshold, at_least=0.0, at_most=1.0)
         check_range("penalty", penalty, at_least=0.0)
+        check_range("num_envs", num_envs, at_least=1)
+        if q_values is not None:
+            if preference is not None:
+                raise ConfigError("give preference or q_values, not both")
+            preference = q_values_of(q_values, config or getattr(base, "config", None))
         self.source, self.threshold, self.base = source, float(threshold), base
         self.preference, self.penalty = preference, float(penalty)
         self.history = History(num_envs, int(source.history))

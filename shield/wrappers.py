@@ -3,15 +3,17 @@
 :class:`SafetyShield` checks each action before it reaches the env, on the physical state of the
 current step, with a :class:`~safelane.rl.agent.safety.SafetyModule` (the paper's handcrafted module
 by default): an unsafe action is replaced by the module's choice (the time-to-collision action, the
-paper's a_safe). The learner is punished as the paper's trainer punishes its agent, within what a
-wrapper can do: the learner records the action it chose, so an overridden step returns at most
-``-penalty`` (the trainer stores that pair as a ``-R`` sample), and a step whose next state breaks
-the module's rule (or collides) returns at most ``-penalty`` too. ``penalty=None`` only shields.
+paper's a_safe). By default it only shields: rewards are the env's, so an evaluation behind it
+measures the same returns as one without. With ``penalty=R`` (training) the learner is punished as the
+paper's trainer punishes its agent, within what a wrapper can do: the learner records the action it
+chose, so an overridden step returns at most ``-R`` (the trainer stores that pair as a ``-R`` sample),
+and a step whose next state breaks the module's rule (or collides) returns at most ``-R`` too.
 
 A :class:`~safelane.shield.predictive.PredictiveShield` works here too (any risk source; the
 oracle clones the env's own simulator).
 
-``info`` gains ``override`` (the action was replaced), ``policy_action`` (what the learner chose),
+``info`` gains ``override`` (the action was replaced), ``action`` (what was executed),
+``policy_action`` (what the learner chose),
 ``shield_margin_m`` (the rule margin of the chosen action's predicted outcome) and
 ``shield_violation`` (the module's post-action verdict).
 """
@@ -28,19 +30,29 @@ from safelane.rl.agent.config import SafetyConfig
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
 
 
+TRAINING_PENALTY = SafetyConfig().handcraft_penalty
+"""R_handcraft of the paper's trainer: ``SafetyShield(env, penalty=TRAINING_PENALTY)`` punishes as it does."""
+
+
 class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Shield ``safelane/Highway-v0`` (the single env) with a safety module.
 
     Args:
         env: the env (``gymnasium.make("safelane/Highway-v0")``), wrapped or not.
-        module: the safety module; the handcrafted one on the env's highway config by default.
+        shield: the safety module (a ``safelane.PredictiveShield``, your own); the handcrafted one on
+            the env's highway config by default.
         penalty: the punishment R of an overridden or violating step (its reward becomes at most
-            ``-penalty``); the default is the trainer's ``R_handcraft``; None leaves rewards alone.
+            ``-penalty``), for training behind it (the trainer's is :data:`TRAINING_PENALTY`); None (the
+            default) leaves rewards alone.
+        module: the older name of ``shield``.
     """
 
-    def __init__(self, env: gym.Env, module: SafetyModule | None = None,
-                 penalty: float | None = SafetyConfig().handcraft_penalty) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, module=module, penalty=penalty)
+    def __init__(self, env: gym.Env, shield: SafetyModule | None = None, penalty: float | None = None, *,
+                 module: SafetyModule | None = None) -> None:
+        if shield is not None and module is not None:
+            raise ConfigError("give shield or module (its older name), not both")
+        module = shield if shield is not None else module
+        gym.utils.RecordConstructorArgs.__init__(self, shield=module, penalty=penalty)
         super().__init__(env)
         config = getattr(env.unwrapped, "config", None)
         if module is None and config is None:
@@ -79,6 +91,7 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.penalty is not None and (override or violation):
             reward = min(float(reward), -float(self.penalty))
         self._state = next_state
-        info = {**info, "override": override, "policy_action": chosen, "shield_violation": violation,
+        info = {**info, "override": override, "action": executed, "policy_action": chosen,
+                "shield_violation": violation,
                 "shield_margin_m": float(verdict.margin_m[0]) if verdict is not None else float("nan")}
         return obs, reward, terminated, truncated, info

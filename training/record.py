@@ -250,18 +250,20 @@ def run_command(options: RecordOptions, session: Session) -> RecordResult:
 
 
 def _record_into(out: Path, named, learned, options: RecordOptions, session: Session) -> RecordResult:
-    """Render the episodes into the claimed directory ``out``."""
+    """Render the episodes into the claimed directory ``out`` (a bar over the episodes, ``--no-progress``)."""
+    from safelane.core.progress import progress_bar
+
     files, steps, collisions = [], [], []
-    for i in range(options.episodes):
-        frames, n, collided = record_episode(named, learned, options.seed + i, options.traffic)
-        path = out / f"{named.name.replace('/', '-')}-traffic{options.traffic}-episode{options.seed + i}" \
-                     f".{options.format}"
-        write_video(frames, path, options.fps)
-        files.append(str(path))
-        steps.append(n)
-        collisions.append(collided)
-        session.log(f"episode {i + 1}/{options.episodes}: {n} steps"
-                    f"{', collision' if collided else ''} -> {path}")
+    with progress_bar(options.episodes, "record", "episode", disable=not session.progress) as bar:
+        for i in range(options.episodes):
+            frames, n, collided = record_episode(named, learned, options.seed + i, options.traffic)
+            path = out / f"{named.name.replace('/', '-')}-traffic{options.traffic}-episode{options.seed + i}" \
+                         f".{options.format}"
+            write_video(frames, path, options.fps)
+            files.append(str(path))
+            steps.append(n)
+            collisions.append(collided)
+            bar.update(1)
     write_text_atomic(out / OPTIONS_FILE, dump_config(options))
     return RecordResult(named.name, files, steps, collisions)
 
@@ -274,7 +276,7 @@ def render(result: RecordResult, options: RecordOptions) -> str:
 
 COMMAND = Command(
     threads=True, kernels=True,
-    config=RecordOptions, run=run_command, render=render, progress=False,
+    config=RecordOptions, run=run_command, render=render,
     description="Record greedy episodes of a train-agent run's agent (with its runtime shield) or of "
                 "the rule baseline as MP4 or GIF videos, one per episode: a top-down view of the three "
                 "lanes, the ego (green), traffic (blue; the six vehicles the agent observes lighter), "

@@ -148,12 +148,12 @@ class HandcraftedSafety:
 
     Args:
         config: the highway (rule parameters, dynamics for the prediction).
-        penalty: R_handcraft.
+        penalty: R_handcraft (0: a shield that only replaces, as in evaluation).
     """
 
     name = "handcrafted"
 
-    def __init__(self, config: HighwayConfig, penalty: float) -> None:
+    def __init__(self, config: HighwayConfig, penalty: float = 0.0) -> None:
         self.config = config
         self.penalty = float(penalty)
         self.check_params = PreActionParams.from_config(config)

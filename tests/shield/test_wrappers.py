@@ -7,7 +7,7 @@ import pytest
 import safelane  # noqa: F401 - registers the env
 from safelane.core.errors import ConfigError
 from safelane.rl.agent.safety import HandcraftedSafety
-from safelane.shield.wrappers import SafetyShield
+from safelane.shield.wrappers import TRAINING_PENALTY, SafetyShield
 
 ENV_ID = "safelane/Highway-v0"
 
@@ -35,7 +35,7 @@ def random_rollouts(env, episodes: int, seed: int) -> dict:
 
 def test_the_shield_cuts_a_random_policy_s_violations_and_punishes_its_overrides():
     plain = random_rollouts(gym.make(ENV_ID), 6, seed=0)
-    shielded = random_rollouts(SafetyShield(gym.make(ENV_ID)), 6, seed=0)
+    shielded = random_rollouts(SafetyShield(gym.make(ENV_ID), penalty=TRAINING_PENALTY), 6, seed=0)
     assert shielded["override"].sum() > 0 and plain["override"].sum() == 0
     assert shielded["override_justified"].all()
     assert shielded["violation"].mean() < 0.5 * plain["violation"].mean()
@@ -43,11 +43,17 @@ def test_the_shield_cuts_a_random_policy_s_violations_and_punishes_its_overrides
     assert (shielded["reward"][shielded["override"]] <= -10.0).all()
 
 
-def test_penalty_none_only_shields_and_bad_arguments_are_refused():
-    env = SafetyShield(gym.make(ENV_ID), penalty=None)
+def test_by_default_it_only_shields_and_bad_arguments_are_refused():
+    env = SafetyShield(gym.make(ENV_ID))
     env.reset(seed=1)
-    rewards = [env.step(1)[1] for _ in range(30)]  # accelerate into traffic: overrides, never punished
-    assert env.overrides > 0 and min(rewards) > -10.0
+    for _ in range(30):  # accelerate into traffic: overrides, rewards the env's own
+        obs, reward, terminated, truncated, info = env.step(1)
+        terms = sum(info[k] for k in ("reward_speed", "reward_lane", "reward_gap", "reward_collision"))
+        assert reward == pytest.approx(terms)
+    assert env.overrides > 0
+    config = env.unwrapped.config
+    with pytest.raises(ConfigError, match="not both"):
+        SafetyShield(gym.make(ENV_ID), shield=HandcraftedSafety(config), module=HandcraftedSafety(config))
     with pytest.raises(ConfigError, match="penalty must be >= 0 or None, got -1"):
         SafetyShield(gym.make(ENV_ID), penalty=-1)
     with pytest.raises(ConfigError, match="wraps safelane/Highway-v0"):
@@ -58,7 +64,7 @@ def test_penalty_none_only_shields_and_bad_arguments_are_refused():
 
 def test_stable_baselines3_dqn_trains_behind_the_shield():
     sb3 = pytest.importorskip("stable_baselines3")
-    env = SafetyShield(gym.make(ENV_ID))
+    env = SafetyShield(gym.make(ENV_ID), penalty=TRAINING_PENALTY)
     model = sb3.DQN("MlpPolicy", env, learning_starts=64, batch_size=32, buffer_size=1000, train_freq=4,
                     exploration_initial_eps=1.0, policy_kwargs={"net_arch": [100, 100]}, seed=0, device="cpu")
     before = [p.detach().clone() for p in model.q_net.parameters()]

@@ -310,6 +310,23 @@ def load_agent(run_dir: str | Path, name: str | None = None) -> Agent:
     return Agent(by_name[name])
 
 
+class _Uniform:
+    """The ``random`` policy's greedy part: never used, since it explores every step (epsilon 1)."""
+
+    def act(self, obs, states):
+        import numpy as np
+
+        return np.zeros(len(obs), dtype=np.int64)
+
+
+def random_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
+    """``collect --policy random``: uniform actions, drawn by the collection's exploration (epsilon 1).
+
+    Its actions come from each shard's seeded exploration stream, so they do not depend on the backend.
+    """
+    return NamedPolicy("random", _Uniform(), False, highway if highway is not None else HighwayConfig())
+
+
 def rule_policy(highway: HighwayConfig | None = None) -> NamedPolicy:
     """The scripted ``rule`` baseline as a policy to evaluate."""
     from safelane.rl.highway.policies import RulePolicy

@@ -226,9 +226,14 @@ BUILTIN_POLICIES = ("agent", "rule")
 """The policies safelane ships; any other is a user's ``module:attribute``."""
 
 
-def check_policy(policy: str) -> None:
-    """ConfigError unless ``policy`` is built in or a ``module:attribute``."""
-    check_object_spec(policy, "policy", BUILTIN_POLICIES)
+COLLECT_POLICIES = (*BUILTIN_POLICIES, "random")
+"""What ``collect --policy`` takes besides ``module:attribute``: ``random`` is every action uniformly at
+random (the exploration of ``--epsilon 1``), data of the widest coverage for offline RL."""
+
+
+def check_policy(policy: str, builtin: tuple[str, ...] = BUILTIN_POLICIES) -> None:
+    """ConfigError unless ``policy`` is built in (one of ``builtin``) or a ``module:attribute``."""
+    check_object_spec(policy, "policy", builtin)
 
 
 def counterfactual_samples(spec: str) -> int:
@@ -255,8 +260,8 @@ class CollectConfig:
     agent: str | None = None
     """train-agent run directory of the behaviour policy (its first seed); none with policy rule."""
     policy: str = "agent"
-    """``agent`` (greedy, shield active for safe variants), ``rule``, or ``module:attribute`` of your
-    own policy: an object with ``act(obs, states) -> actions`` (normalized observations and physical
+    """``agent`` (greedy, shield active for safe variants), ``rule``, ``random`` (uniform actions), or
+    ``module:attribute`` of your own policy: an object with ``act(obs, states) -> actions`` (normalized observations and physical
     states, ``(B, 20)`` each), or a class or factory that makes one from the HighwayConfig."""
     parent: str | None = None
     """A version of the same dataset this one extends (its files are referenced, not copied)."""
@@ -300,15 +305,23 @@ class CollectConfig:
         check_range("episodes", self.episodes, above=0)
         check_seeds("seed", self.seed, self.episodes)
         check_shard_size(self.episodes_per_shard)
-        check_policy(self.policy)
+        check_policy(self.policy, COLLECT_POLICIES)
         if self.policy == "agent" and self.agent is None:
             raise ConfigError("agent is required (a train-agent run directory), or use policy 'rule'")
         check_range("epsilon", self.epsilon, at_least=0.0, at_most=1.0)
+        if self.policy == "random" and (self.epsilon > 0 or self.counterfactual is not None):
+            raise ConfigError("policy random takes every action uniformly at random: --epsilon mixes "
+                              "another policy with it, and --counterfactual rolls a greedy policy it has not")
         check_range("oracle_samples", self.oracle_samples, at_least=0, at_most=MAX_ORACLE_SAMPLES)
         check_range("oracle_horizon", self.oracle_horizon, at_least=1, at_most=MAX_ORACLE_HORIZON)
         if self.counterfactual is not None:
             counterfactual_samples(self.counterfactual)
         check_range("counterfactual_every", self.counterfactual_every, at_least=1)
+
+    @property
+    def exploration(self) -> float:
+        """The probability of a uniformly random action per step: ``epsilon``, or 1 for ``random``."""
+        return 1.0 if self.policy == "random" else self.epsilon
 
     def counterfactual_provenance(self) -> dict[str, Any] | None:
         """What the manifest records of the counterfactual columns (None without them)."""
@@ -321,7 +334,7 @@ class CollectConfig:
 
     def propensity_provenance(self) -> dict[str, float] | None:
         """What the manifest records of the propensity column (None without it)."""
-        return {"epsilon": self.epsilon} if self.propensity else None
+        return {"epsilon": self.exploration} if self.propensity else None
 
     def oracle_provenance(self) -> dict[str, int] | None:
         """What the manifest records of the oracle columns (None without them)."""

@@ -24,11 +24,11 @@ from safelane.datasets.store import DatasetStore, FileEntry
 from safelane.rl.agent.oracle import Oracle
 from safelane.rl.agent.rollout import CounterfactualLabeller, record_episodes
 from safelane.rl.agent.safety import HandcraftedSafety
-from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents
+from safelane.training.runtime.agent_runs import CHECKPOINT_STEM, NamedPolicy, load_agents, random_policy
 from safelane.training.runtime.backend import Shard, ShardProgress, map_shards, plan_shards
 from safelane.training.runtime.checkpoint import checkpoint_sha256
 from safelane.training.runtime.configs import (
-    BUILTIN_POLICIES,
+    COLLECT_POLICIES,
     INLINE,
     BackendConfig,
     CollectConfig,
@@ -59,7 +59,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         parent_manifest = store.manifest(parent_id)
         _check_oracle_matches(cfg, parent_id, parent_manifest.provenance.get("oracle"))
         _check_groups_match(cfg, parent_id, parent_manifest.provenance)
-    chosen = named_policy(cfg.policy)
+    chosen = (random_policy(), None) if cfg.policy == "random" else named_policy(cfg.policy)
     if chosen is None:  # the agent of a train-agent run
         named, code_sha = load_agents(Path(cfg.agent))[0], None
         checkpoint_sha = checkpoint_sha256(Path(cfg.agent), CHECKPOINT_STEM)
@@ -75,7 +75,7 @@ def collect(cfg: CollectConfig, store: DatasetStore, command: str = "", progress
         "policy_checkpoint_sha256": checkpoint_sha, "highway": named.highway.to_dict(),
         "code_version": code_version(),
     }
-    if cfg.policy not in BUILTIN_POLICIES:
+    if cfg.policy not in COLLECT_POLICIES:
         provenance["policy_code_sha256"] = code_sha  # a user's policy: its module's source
     if cfg.oracle_samples:
         provenance["oracle"] = cfg.oracle_provenance()
@@ -129,7 +129,7 @@ def shard_recorder(location: str, named: NamedPolicy, cfg: CollectConfig, first_
     """The state a worker records shards with; opens the store at ``location`` itself."""
     shield = HandcraftedSafety(named.highway, penalty=0.0) if named.shielded else None
     oracle = None if cfg.oracle_samples == 0 else Oracle(
-        named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.epsilon)
+        named.policy, cfg.oracle_samples, cfg.oracle_horizon, cfg.seed, shield, cfg.exploration)
     labeller = None
     if cfg.counterfactual is not None:
         rule = HandcraftedSafety(named.highway, penalty=0.0)
@@ -143,7 +143,7 @@ def record_shard(rec: _Recorder, shard: Shard) -> ShardPart:
     """Record one shard's episodes and write them as one data file."""
     cfg = rec.cfg
     episodes = record_episodes(rec.named.policy, shard.episodes, rec.named.highway, cfg.num_envs,
-                               shard.seed, shield=rec.shield, epsilon=cfg.epsilon,
+                               shard.seed, shield=rec.shield, epsilon=cfg.exploration,
                                on_episode=rec.on_episode, oracle=rec.oracle, counterfactual=rec.labeller,
                                propensity=cfg.propensity)
     crash_point("collect:shard")
