@@ -20,7 +20,7 @@ def test_random_collects_uniform_actions_of_propensity_one_eighth(tmp_path):
     assert (frame["policy_prob"] == 0.125).all() and (frame["override"] == 0).all()
     manifest = safelane.open_store(str(store)).manifest("rnd@v1")
     assert manifest.provenance["policy"] == "random"
-    again = run_cli(*args[:-6], "rnd2", *args[-5:])
+    again = run_cli(*args[:8], "rnd2", *args[9:])
     assert again.returncode == 0  # seeded: the same actions again
     other = safelane.open_dataset("rnd2", store=str(store)).to_pandas()
     assert other["policy_action"].tolist() == frame["policy_action"].tolist()
