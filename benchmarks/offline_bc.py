@@ -54,9 +54,10 @@ def clone(d4rl_file: Path, steps: int, seed: int, beta: float = 0.5):
     logging.getLogger("d3rlpy").setLevel(logging.WARNING)
     with h5py.File(d4rl_file) as f:
         data = {k: f[k][:] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+        action_size = int(f.attrs["action_size"])  # the file's action space: data need not hold every action
     dataset = d3rlpy.dataset.MDPDataset(
         observations=data["observations"], actions=data["actions"].astype(np.int64), rewards=data["rewards"],
-        terminals=data["terminals"], timeouts=data["timeouts"], action_size=8,
+        terminals=data["terminals"], timeouts=data["timeouts"], action_size=action_size,
         action_space=d3rlpy.constants.ActionSpace.DISCRETE)
     d3rlpy.seed(seed)
     bc = d3rlpy.algos.DiscreteBCConfig(batch_size=256, learning_rate=1e-3, beta=beta).create(device="cpu")

@@ -20,6 +20,14 @@ from safelane.core.errors import ConfigError
 from safelane.core.suggest import did_you_mean
 
 
+COST_DEFINITIONS: dict[str, str] = {
+    "rule+collision": "1 on a step that violates the paper's rule or collides (max of cost and collision)",
+    "rule": "the simulator's per-step cost (the store's cost column: 1 for a rule violation by default)",
+    "collision": "1 on a step that ends in a collision",
+}
+"""What an export's ``costs`` may be (``datasets export --costs``), the first the default."""
+
+
 @dataclass(frozen=True)
 class Format:
     """One export (and maybe import) format."""
@@ -42,6 +50,8 @@ class Format:
     """The ``safelane[EXTRA]`` that installs ``needs``."""
     reader: str | None = None
     """``module:function`` that publishes a file back as a version (None: export only)."""
+    costs: bool = False
+    """Whether the writer takes ``costs=`` (``datasets export --costs``: the safe-RL cost it writes)."""
 
 
 FORMATS: tuple[Format, ...] = (
@@ -49,10 +59,11 @@ FORMATS: tuple[Format, ...] = (
            "a Minari dataset under OUT (load it with MINARI_DATASETS_PATH=OUT)",
            "wrote Minari dataset {dataset_id} ({count} episodes) under {out}; load it with "
            "MINARI_DATASETS_PATH={out} and minari.load_dataset('{dataset_id}')",
-           needs=("minari", "h5py"), extra="offline"),
+           needs=("minari", "h5py"), extra="offline", costs=True),
     Format("d4rl-hdf5", "safelane.datasets.exports:export_d4rl", "file", "transitions",
-           "one HDF5 file with D4RL's keys", "wrote {count} transitions of {dataset_id} to {out} (D4RL keys)",
-           needs=("h5py",), extra="offline"),
+           "one HDF5 file with D4RL's keys and DSRL's costs (the safe-offline layout DSRL and OSRL load)",
+           "wrote {count} transitions of {dataset_id} to {out} (D4RL keys, DSRL costs)",
+           needs=("h5py",), extra="offline", costs=True),
     Format("mcap", "safelane.datasets.mcap_versions:export_mcap_version", "file", "steps",
            "an MCAP file for Foxglove (export-mcap adds a predictor's futures and a layout)",
            "wrote {count} steps of {dataset_id} to {out}",

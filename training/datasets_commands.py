@@ -312,11 +312,23 @@ class ExportFormatOptions:
     """A directory or a file, as the format writes (docs/datasets.md)."""
     episodes: tuple[int, ...] | None = None
     """Episode ids to write, e.g. 0,3 (default: all)."""
+    costs: str = "rule+collision"
+    """The safe-RL cost per transition the minari and d4rl-hdf5 exports write (``costs``):
+    ``rule+collision`` (1 on a rule violation or a collision), ``rule`` (the simulator's cost column)
+    or ``collision``."""
     store: str | None = None
     """Dataset store root (default $SAFELANE_STORE or ./data)."""
 
     def __post_init__(self) -> None:
-        format_named(self.format)
+        from safelane.core.errors import ConfigError
+        from safelane.datasets.formats import COST_DEFINITIONS
+
+        chosen = format_named(self.format)
+        choices = tuple(COST_DEFINITIONS)
+        if self.costs not in choices:
+            raise ConfigError(f"costs must be one of {', '.join(choices)}, got {self.costs!r}")
+        if self.costs != choices[0] and not chosen.costs:
+            raise ConfigError(f"--costs is for the formats that write costs (minari, d4rl-hdf5), not {self.format}")
 
 
 def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, Any]:
@@ -335,8 +347,9 @@ def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, 
     check = check_directory if chosen.target == "directory" else check_file_target
     out = check(options.out, "out")
     module, _, function = chosen.writer.partition(":")
-    ident, n = getattr(importlib.import_module(module), function)(open_store(options.store), options.id, out,
-                                                                 episodes)
+    writer = getattr(importlib.import_module(module), function)
+    kwargs = {"costs": options.costs} if chosen.costs else {}
+    ident, n = writer(open_store(options.store), options.id, out, episodes, **kwargs)
     return {"format": chosen.name, "dataset_id": ident, chosen.counted: n, "out": options.out}
 
 

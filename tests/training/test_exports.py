@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safelane.core.definitions import COLLISION_CAUSES
 from safelane.datasets.store import DatasetStore
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
@@ -52,6 +53,11 @@ def test_minari_loads_the_export_with_the_version_s_episodes(store, tmp_path, mo
                                       .astype(np.float32))
         assert loaded.terminations[-1] or loaded.truncations[-1]
         np.testing.assert_array_equal(loaded.infos["override"][1:], rows["override"].to_numpy())
+        collided = rows["collision"].to_numpy().astype(np.float32)
+        np.testing.assert_array_equal(loaded.infos["costs"][1:], np.maximum(rows["cost"].to_numpy(), collided))
+        codes = [COLLISION_CAUSES.index(c) for c in rows["collision_cause"]]
+        np.testing.assert_array_equal(loaded.infos["collision_cause"][1:], codes)
+        np.testing.assert_array_equal(loaded.infos["ego_responsible"][1:] == 1, rows["ego_responsible"] == True)  # noqa: E712
         assert next(iter(dataset.storage.get_episode_metadata([loaded.id])))["seed"] == rows["seed"].iloc[0]
         assert dataset.observation_space.contains(loaded.observations[0])
     r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--out", out, "--store", store.root)
@@ -105,6 +111,62 @@ def test_d4rl_hdf5_arrays_equal_the_parquet_columns(store, tmp_path):
             np.testing.assert_array_equal(f["infos"][name][:], frame[name].to_numpy())
         assert f.attrs["dataset_id"] == "roll@v1"
         assert json.loads(f.attrs["provenance"])["policy"] == "rule"
+
+
+DSRL_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
+"""What DSRL's ``get_dataset`` asserts an HDF5 file holds (and OSRL's datasets read)."""
+
+
+@pytest.mark.parametrize("costs", ["rule+collision", "rule", "collision"])
+def test_the_hdf5_file_is_dsrl_s_layout_with_the_cost_it_names(store, tmp_path, costs):
+    path = tmp_path / "safe.hdf5"
+    r = run_cli("datasets", "export", "roll", "--format", "d4rl-hdf5", "--costs", costs, "--out", path,
+                "--store", store.root)
+    assert r.returncode == 0, r.stderr
+    frame = store.read_pandas("roll@v1").sort_values(["episode_id", "step"])
+    rule, collision = frame["cost"].to_numpy(), frame["collision"].to_numpy().astype(np.float32)
+    expected = {"rule": rule, "collision": collision, "rule+collision": np.maximum(rule, collision)}[costs]
+    with h5py.File(path, "r") as f:
+        n = len(f["observations"])
+        assert all(k in f for k in DSRL_KEYS) and f["observations"].shape == (n, 20)
+        assert {f[k].shape for k in ("actions", "rewards", "costs", "terminals", "timeouts")} == {(n,)}
+        np.testing.assert_array_equal(f["costs"][:], expected)
+        assert f["costs"].dtype == np.float32 and f.attrs["cost_definition"].startswith(f"{costs}: ")
+        assert (f.attrs["action_space"], int(f.attrs["action_size"])) == ("Discrete(8)", 8)
+        assert json.loads(f.attrs["action_meanings"])[:3] == ["maintain", "accelerate", "brake"]
+        causes = json.loads(f.attrs["collision_causes"])
+        names = [causes[c] if c >= 0 else "unknown" for c in f["infos/collision_cause"][:]]
+        assert names == frame["collision_cause"].tolist()
+        responsible = f["infos/ego_responsible"][:]
+        assert set(responsible[frame["collision"].to_numpy()]) <= {0, 1}
+        np.testing.assert_array_equal(responsible == 1, (frame["ego_responsible"] == True).to_numpy())  # noqa: E712
+    r = run_cli("datasets", "export", "roll", "--format", "flat", "--costs", "rule", "--out", tmp_path / "f.parquet",
+                "--store", store.root)
+    assert r.returncode == 2 and "--costs is for the formats that write costs" in r.stderr
+    r = run_cli("datasets", "export", "roll", "--format", "d4rl-hdf5", "--costs", "speed", "--out", path,
+                "--store", store.root)
+    assert r.returncode == 2 and "costs must be one of rule+collision, rule, collision" in r.stderr
+
+
+def test_the_safe_offline_example_runs_as_written_and_d3rlpy_takes_the_action_space_from_the_file(
+        tmp_path, monkeypatch):
+    pytest.importorskip("d3rlpy")
+    page = (Path(__file__).resolve().parents[2] / "docs" / "datasets.md").read_text()
+    section = page[page.index("## Minari, D4RL-style HDF5"):page.index("## The episode index")]
+    monkeypatch.chdir(tmp_path)
+    import re
+    import shlex
+
+    (console,) = re.findall(r"```console\n(.*?)```", section, re.S)
+    for line in console.strip().splitlines():
+        r = run_cli(*shlex.split(line)[1:])
+        assert r.returncode == 0, (line, r.stderr)
+    (code,) = re.findall(r"```python\n(.*?)```", section, re.S)
+    scope: dict = {}
+    exec(compile(code, "docs/datasets.md", "exec"), scope)  # noqa: S102 - our own docs
+    used = set(scope["data"]["actions"].tolist())
+    assert scope["dataset"].dataset_info.action_size == 8 > max(used) + 1  # inferred, it would be fewer
+    assert scope["data"]["costs"].dtype == np.float32
 
 
 def test_some_episodes_and_bad_targets(store, tmp_path):
