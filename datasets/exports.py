@@ -279,7 +279,8 @@ def _write_minari(root: Path, dataset_id: str, cols: dict, manifest, costs: str)
                 description=f"safelane rollouts {dataset_id}: observations {OBSERVATION_UNITS}; extra "
                             f"infos {', '.join(EXTRA_FIELDS)}; infos costs = {costs}: "
                             f"{COST_DEFINITIONS[costs]}; collision_cause codes {list(COLLISION_CAUSES)} "
-                            "(-1 unknown); actions " + action_space_attrs()["action_meanings"] + ". Provenance: "
+                            "(-1 unknown); actions " + action_space_attrs()["action_meanings"]
+                            + ". Provenance: "
                             + json.dumps(provenance, sort_keys=True, default=str)[:4000])
     finally:
         if previous is None:

@@ -19,7 +19,6 @@ from typing import Literal
 from safelane.core.errors import ConfigError
 from safelane.core.suggest import did_you_mean
 
-
 COST_DEFINITIONS: dict[str, str] = {
     "rule+collision": "1 on a step that violates the paper's rule or collides (max of cost and collision)",
     "rule": "the simulator's per-step cost (the store's cost column: 1 for a rule violation by default)",

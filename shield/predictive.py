@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 
 from safelane.core.checks import check_range
-from safelane.core.errors import ConfigError
 from safelane.core.definitions import N_ACTIONS
+from safelane.core.errors import ConfigError
 from safelane.rl.agent.agents_policy import AgentsPolicy
 from safelane.rl.agent.safety import PreActionVerdict, SafetyModule, allowed_actions
 from safelane.rl.highway.config import HighwayConfig

@@ -29,7 +29,6 @@ from safelane.core.errors import ConfigError
 from safelane.rl.agent.config import SafetyConfig
 from safelane.rl.agent.safety import HandcraftedSafety, SafetyModule
 
-
 TRAINING_PENALTY = SafetyConfig().handcraft_penalty
 """R_handcraft of the paper's trainer: ``SafetyShield(env, penalty=TRAINING_PENALTY)`` punishes as it does."""
 

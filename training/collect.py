@@ -38,7 +38,8 @@ COMMAND = Command(
     config=CollectOptions, run=run_command, render=lambda manifest, options: manifest.id,
     to_json=lambda manifest: json.loads(manifest.to_json()),
     description="Roll a trained agent (greedy; the handcrafted shield active for safe variants, as in "
-                "evaluation), the rule policy, uniformly random actions or your own policy out on the batched simulator and publish a new "
+                "evaluation), the rule policy, uniformly random actions or your own policy out on the "
+                "batched simulator and publish a new "
                 "immutable version of a Parquet rollout dataset. Prints its id (NAME@vN).",
 )
 """``safelane collect``."""

@@ -328,7 +328,8 @@ class ExportFormatOptions:
         if self.costs not in choices:
             raise ConfigError(f"costs must be one of {', '.join(choices)}, got {self.costs!r}")
         if self.costs != choices[0] and not chosen.costs:
-            raise ConfigError(f"--costs is for the formats that write costs (minari, d4rl-hdf5), not {self.format}")
+            raise ConfigError(f"--costs is for the formats that write costs (minari, d4rl-hdf5), not "
+                              f"{self.format}")
 
 
 def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, Any]:

@@ -257,8 +257,8 @@ def _record_into(out: Path, named, learned, options: RecordOptions, session: Ses
     with progress_bar(options.episodes, "record", "episode", disable=not session.progress) as bar:
         for i in range(options.episodes):
             frames, n, collided = record_episode(named, learned, options.seed + i, options.traffic)
-            path = out / f"{named.name.replace('/', '-')}-traffic{options.traffic}-episode{options.seed + i}" \
-                         f".{options.format}"
+            stem = f"{named.name.replace('/', '-')}-traffic{options.traffic}-episode{options.seed + i}"
+            path = out / f"{stem}.{options.format}"
             write_video(frames, path, options.fps)
             files.append(str(path))
             steps.append(n)

@@ -54,10 +54,12 @@ def test_minari_loads_the_export_with_the_version_s_episodes(store, tmp_path, mo
         assert loaded.terminations[-1] or loaded.truncations[-1]
         np.testing.assert_array_equal(loaded.infos["override"][1:], rows["override"].to_numpy())
         collided = rows["collision"].to_numpy().astype(np.float32)
-        np.testing.assert_array_equal(loaded.infos["costs"][1:], np.maximum(rows["cost"].to_numpy(), collided))
+        np.testing.assert_array_equal(loaded.infos["costs"][1:],
+                                      np.maximum(rows["cost"].to_numpy(), collided))
         codes = [COLLISION_CAUSES.index(c) for c in rows["collision_cause"]]
         np.testing.assert_array_equal(loaded.infos["collision_cause"][1:], codes)
-        np.testing.assert_array_equal(loaded.infos["ego_responsible"][1:] == 1, rows["ego_responsible"] == True)  # noqa: E712
+        responsible = (rows["ego_responsible"] == True).to_numpy()  # noqa: E712 - nulls are not True
+        np.testing.assert_array_equal(loaded.infos["ego_responsible"][1:] == 1, responsible)
         assert next(iter(dataset.storage.get_episode_metadata([loaded.id])))["seed"] == rows["seed"].iloc[0]
         assert dataset.observation_space.contains(loaded.observations[0])
     r = run_cli("datasets", "export", "roll@v1", "--format", "minari", "--out", out, "--store", store.root)
@@ -140,8 +142,8 @@ def test_the_hdf5_file_is_dsrl_s_layout_with_the_cost_it_names(store, tmp_path, 
         responsible = f["infos/ego_responsible"][:]
         assert set(responsible[frame["collision"].to_numpy()]) <= {0, 1}
         np.testing.assert_array_equal(responsible == 1, (frame["ego_responsible"] == True).to_numpy())  # noqa: E712
-    r = run_cli("datasets", "export", "roll", "--format", "flat", "--costs", "rule", "--out", tmp_path / "f.parquet",
-                "--store", store.root)
+    r = run_cli("datasets", "export", "roll", "--format", "flat", "--costs", "rule", "--out",
+                tmp_path / "f.parquet", "--store", store.root)
     assert r.returncode == 2 and "--costs is for the formats that write costs" in r.stderr
     r = run_cli("datasets", "export", "roll", "--format", "d4rl-hdf5", "--costs", "speed", "--out", path,
                 "--store", store.root)

@@ -261,8 +261,9 @@ class CollectConfig:
     """train-agent run directory of the behaviour policy (its first seed); none with policy rule."""
     policy: str = "agent"
     """``agent`` (greedy, shield active for safe variants), ``rule``, ``random`` (uniform actions), or
-    ``module:attribute`` of your own policy: an object with ``act(obs, states) -> actions`` (normalized observations and physical
-    states, ``(B, 20)`` each), or a class or factory that makes one from the HighwayConfig."""
+    ``module:attribute`` of your own policy: an object with ``act(obs, states) -> actions`` (normalized
+    observations and physical states, ``(B, 20)`` each), or a class or factory that makes one from the
+    HighwayConfig."""
     parent: str | None = None
     """A version of the same dataset this one extends (its files are referenced, not copied)."""
     epsilon: float = 0.0
