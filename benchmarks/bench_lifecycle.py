@@ -52,7 +52,7 @@ def main() -> None:
                      lambda: filter_version(store, ident, "not collision and n_traffic in 10..20"))
         print(json.dumps({"filter_kept_episodes": store.manifest(kept).episodes}))
         parts = timed("split 0.8,0.1,0.1", lambda: split_version(store, ident, (0.8, 0.1, 0.1), seed=0))
-        merged = timed("merge train + test", lambda: merge_versions(store, parts[0], parts[2], "merged"))
+        merged = timed("merge train + test", lambda: merge_versions(store, [parts[0], parts[2]], "merged"))
         timed("compact --target-mb 256", lambda: compact_version(store, ident, 256.0, as_name="compacted"),
               files_before=len(m.files))
         problems = timed("validate (the merge)", lambda: validate(store, merged))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from . import mixture
 from .croissant_context import CONTEXT
 from .formats import FORMATS
 from .schema import (
@@ -64,12 +65,12 @@ def columns_of(provenance: dict[str, Any] | bool) -> list[tuple[str, str, bool]]
     return out
 
 
-def card_markdown(manifest, lineage: list[str], episodes: dict[str, Any], files: list[str]) -> str:
+def card_markdown(manifest, lineage: str, episodes: dict[str, Any], files: list[str]) -> str:
     """The README.md of a version.
 
     Args:
         manifest: its :class:`~safelane.datasets.store.Manifest`.
-        lineage: its lineage, newest first.
+        lineage: its lineage, every ancestor (``DatasetStore.lineage_text``).
         episodes: :func:`~safelane.datasets.episodes.index_summary` of its episode index.
         files: its data files relative to the dataset directory.
     """
@@ -82,7 +83,7 @@ def card_markdown(manifest, lineage: list[str], episodes: dict[str, Any], files:
              f"{p.get('code_version', '(version not recorded)')}, schema {manifest.schema_version}.", "",
              f"**License:** {p.get('license', NO_LICENSE)}", "", "## How it was made", ""]
     lines += _how_made(p)
-    lines += ["", "## Lineage", "", " <- ".join(f"`{v}`" for v in lineage), ""]
+    lines += ["", "## Lineage", "", f"`{lineage}`", ""]
     lines += ["## Statistics", "", *_statistics(s, episodes), "", "## Highway", ""]
     highway = sorted(p.get("highway", {}).items())
     lines += [f"- `{k}`: {json.dumps(v)}" for k, v in highway] or ["- not recorded"]
@@ -106,6 +107,12 @@ def _how_made(p: dict[str, Any]) -> list[str]:
     for key in ("oracle", "counterfactual", "propensity"):
         if isinstance(p.get(key), dict):
             out.append(f"- {key} columns: {p[key]}")
+    parts = p.get("mixture") if isinstance(p.get("mixture"), list) else []
+    if mixture.is_mixture(parts):
+        out.append(f"- a mixture of {len(parts)} behaviours (share of the transitions):")
+        out += [f"  - `{c.get('policy')}` ε={c.get('epsilon')}: {100 * float(c.get('share', 0)):.1f}% "
+                f"({c.get('episodes')} episodes, episode ids {_runs_text(c.get('episode_ids', []))}) from "
+                f"`{c.get('source')}`, collected by `{c.get('command') or '-'}`" for c in parts]
     operation = p.get("operation")
     if isinstance(operation, dict):
         args = ", ".join(f"{k}={json.dumps(v)}" for k, v in operation.items() if k not in ("name", "command"))
@@ -113,6 +120,12 @@ def _how_made(p: dict[str, Any]) -> list[str]:
         if operation.get("command"):
             out.append(f"- command: `{operation['command']}`")
     return out
+
+
+def _runs_text(runs: list[list[int]], shown: int = 4) -> str:
+    """``[start, stop)`` runs as ``0-9, 20-29`` (the first ``shown``, then how many more)."""
+    text = ", ".join(f"{a}-{b - 1}" if b - a > 1 else f"{a}" for a, b in runs[:shown])
+    return text + (f" and {len(runs) - shown} more runs" if len(runs) > shown else "")
 
 
 def _statistics(s: dict[str, Any], episodes: dict[str, Any]) -> list[str]:

@@ -42,7 +42,7 @@ class Cards:
         files = [e.path for e in manifest.files]
         summary = index_summary(self.episodes(ident))
         directory = self._dir(ident.name)
-        readme = card_markdown(manifest, self.lineage(ident), summary, files)
+        readme = card_markdown(manifest, self.lineage_text(ident), summary, files)
         description = (f"{manifest.rows} transitions in {manifest.episodes} episodes of a simulated "
                        f"three-lane highway (policy {manifest.provenance.get('policy', 'unknown')}), "
                        "recorded by safelane")

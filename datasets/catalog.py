@@ -91,26 +91,54 @@ class Catalog:
             raise StoreError(f"{ident}: cannot read its manifest ({exc})") from None
         return Manifest.from_json(text, str(ident))
 
-    def lineage(self, text: str | DatasetId) -> list[str]:
-        """The version and its first parents, newest first (stops at a cycle or a missing parent).
+    def inputs(self, text: str | DatasetId) -> list[str]:
+        """The versions a version was made from: its parents, then the sources of a derived one."""
+        manifest = self.manifest(text)
+        operation = manifest.provenance.get("operation")
+        sources = operation.get("sources") if isinstance(operation, dict) else None
+        found = [*manifest.parents,
+                 *(s for s in (sources if isinstance(sources, list) else []) if isinstance(s, str))]
+        return list(dict.fromkeys(found))
 
-        A version derived by ``filter``/``split``/``merge``/``compact`` continues with its first source.
+    def lineage(self, text: str | DatasetId) -> list[str]:
+        """The version and every ancestor, each once, breadth first (a merge's every source and theirs).
+
+        An ancestor whose manifest cannot be read is listed as ``ID (unreadable)`` and not followed.
         """
-        current = self.manifest(text)
-        chain = [current.id]
-        while True:
-            operation = current.provenance.get("operation")
-            sources = operation.get("sources") if isinstance(operation, dict) else None
-            up = current.parents[0] if current.parents else \
-                sources[0] if isinstance(sources, list) and sources and isinstance(sources[0], str) else None
-            if up is None or up in chain:
-                return chain
+        start = str(self.manifest(text).id)
+        seen, queue, out = {start}, [start], [start]
+        while queue:
+            current = queue.pop(0)
             try:
-                current = self.manifest(up)
+                ups = self.inputs(current)
             except SafelaneError:
-                chain.append(f"{up} (unreadable)")
-                return chain
-            chain.append(current.id)
+                out[out.index(current)] = f"{current} (unreadable)"
+                continue
+            for up in ups:
+                if up not in seen:
+                    seen.add(up)
+                    queue.append(up)
+                    out.append(up)
+        return out
+
+    def lineage_text(self, text: str | DatasetId, limit: int = 64) -> str:
+        """The lineage as one line: ``a@v3 <- a@v2 <- a@v1``, a version of several inputs
+        ``m@v1 <- (a@v1; b@v2 <- b@v1)``; at most ``limit`` versions written (then ``...``)."""
+        budget = [limit]
+
+        def walk(ident: str, seen: frozenset[str]) -> str:
+            budget[0] -= 1
+            if budget[0] < 0:
+                return "..."
+            try:
+                ups = [u for u in self.inputs(ident) if u not in seen]
+            except SafelaneError:
+                return f"{ident} (unreadable)"
+            if not ups:
+                return ident
+            inner = [walk(u, seen | {ident}) for u in ups]
+            return f"{ident} <- {inner[0]}" if len(inner) == 1 else f"{ident} <- ({'; '.join(inner)})"
+        return walk(str(self.manifest(text).id), frozenset())
 
     def find_published(self, name: str, key: str) -> str | None:
         """The id of the newest version of ``name`` published with provenance ``publish_key == key``."""

@@ -179,6 +179,7 @@ def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list
             f.attrs["observation_units"] = OBSERVATION_UNITS
             f.attrs["highway"] = json.dumps(manifest.highway().to_dict(), sort_keys=True)
             f.attrs["provenance"] = json.dumps(manifest.provenance, sort_keys=True, default=str)
+            f.attrs["mixture"] = _mixture_text(manifest.provenance).strip(" ()") or "one behaviour"
 
     replace_atomically(path, write)
     return ident, len(cols["reward"])
@@ -242,6 +243,14 @@ def env_spec(manifest):
                                max_episode_steps=max(spec.max_episode_steps, highway.episode_steps))
 
 
+def _mixture_text(provenance: dict) -> str:
+    """`` (a mixture: rule ε=0 40.0% ...)`` for a version of several behaviours, else nothing."""
+    from .mixture import is_mixture, summary
+
+    parts = provenance.get("mixture") if isinstance(provenance.get("mixture"), list) else []
+    return f" (a mixture: {summary(parts)})" if is_mixture(parts) else ""
+
+
 def _write_minari(root: Path, dataset_id: str, cols: dict, manifest, costs: str) -> None:
     import warnings
 
@@ -276,7 +285,8 @@ def _write_minari(root: Path, dataset_id: str, cols: dict, manifest, costs: str)
                 dataset_id, buffers, env=env_spec(manifest), action_space=gym.spaces.Discrete(N_ACTIONS),
                 observation_space=gym.spaces.Box(low, high, (STATE_DIM,), np.float32),
                 algorithm_name=str(provenance.get("policy", "unknown")),
-                description=f"safelane rollouts {dataset_id}: observations {OBSERVATION_UNITS}; extra "
+                description=f"safelane rollouts {dataset_id}{_mixture_text(provenance)}: observations "
+                            f"{OBSERVATION_UNITS}; extra "
                             f"infos {', '.join(EXTRA_FIELDS)}; infos costs = {costs}: "
                             f"{COST_DEFINITIONS[costs]}; collision_cause codes {list(COLLISION_CAUSES)} "
                             "(-1 unknown); actions " + action_space_attrs()["action_meanings"]

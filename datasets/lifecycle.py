@@ -15,7 +15,8 @@ file list); a derived version has none, and :meth:`DatasetStore.lineage` follows
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
@@ -27,6 +28,7 @@ from safelane.core.checks import check_range
 from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 
+from . import mixture
 from .ids import DatasetId, check_name
 from .rollouts import merge_statistics, table_statistics
 from .schema import LABEL_GROUPS, without_seed
@@ -41,12 +43,14 @@ SPLIT_NAMES = {2: ("train", "test"), 3: ("train", "val", "test")}
 
 @dataclass
 class _Builder:
-    """The files of one version being made, and their statistics."""
+    """The files of one version being made, their statistics and the episodes they hold."""
 
     store: DatasetStore
     name: str
     files: list[FileEntry]
     stats: list[tuple[int, dict[str, Any]]]
+    episodes: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    """(episode ids, transitions of each) of every file added."""
 
     def share(self, source: DatasetId, entry: FileEntry, table: pa.Table) -> None:
         """Reference a whole source file (linked or copied server-side into another dataset)."""
@@ -61,12 +65,19 @@ class _Builder:
     def add(self, entry: FileEntry, table: pa.Table) -> None:
         self.files.append(entry)
         self.stats.append((table.num_rows, table_statistics(table)))
+        self.episodes.append(np.unique(table.column("episode_id").to_numpy(), return_counts=True))
 
-    def publish(self, provenance: dict[str, Any], operation: dict[str, Any]) -> str:
+    def publish(self, provenance: dict[str, Any], operation: dict[str, Any], parts: list[dict[str, Any]]
+                ) -> str:
+        """Publish with the source's ``provenance``, the ``operation`` and the sources' mixture ``parts``."""
         if not self.files:
             raise ConfigError(f"{operation['name']}: no episode would be left in {self.name}; "
                               "nothing was published")
-        recorded = {**_inherited(provenance), "operation": operation}
+        ids = np.concatenate([i for i, _ in self.episodes])
+        lengths = np.concatenate([n for _, n in self.episodes])
+        held = mixture.restricted(parts, ids, lengths)
+        recorded = {**_inherited(provenance), "operation": operation, "mixture": held,
+                    "policy": mixture.whole_policy(held)}
         if operation.get("code_version"):  # the code that made this version, not the source's
             recorded["code_version"] = operation["code_version"]
         return self.store.publish(self.name, self.files, [], merge_statistics(self.stats), recorded,
@@ -96,7 +107,8 @@ def filter_version(store: DatasetStore, text: str, where: str, as_name: str | No
                  "episodes_kept": int(len(kept)), "episodes_of_source": index.num_rows, "command": command,
                  "code_version": code_version}
     name = as_name or derived_name(source.name, "filtered")
-    return _select(store, source, kept, name).publish(store.manifest(source).provenance, operation)
+    return _select(store, source, kept, name).publish(store.manifest(source).provenance, operation,
+                                                      mixture.components(store, source))
 
 
 def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], seed: int,
@@ -119,44 +131,57 @@ def split_version(store: DatasetStore, text: str, fractions: tuple[float, ...], 
         if len(part) == 0:
             raise ConfigError(f"split: {name} would hold no episode ({len(ids)} in {source}); "
                               "nothing was published")
-    provenance = store.manifest(source).provenance
+    provenance, held = store.manifest(source).provenance, mixture.components(store, source)
     out = []
     for i, (name, part) in enumerate(zip(names, parts, strict=True)):
         operation = {"name": "split", "sources": [str(source)], "fractions": list(fractions), "seed": seed,
                      "part": i, "parts": names, "command": command, "code_version": code_version}
-        out.append(_select(store, source, np.sort(part), name).publish(provenance, operation))
+        out.append(_select(store, source, np.sort(part), name).publish(provenance, operation, held))
     return out
 
 
-def merge_versions(store: DatasetStore, a: str, b: str, name: str, command: str = "",
+def merge_versions(store: DatasetStore, sources: Sequence[str], name: str, command: str = "",
                    code_version: str = "") -> str:
-    """Publish the episodes of ``a`` and then ``b`` as a new version of ``name``.
+    """Publish the episodes of every version in ``sources``, in order, as a new version of ``name``.
 
-    Both must hold the same columns (oracle, counterfactual and propensity columns in both or neither,
-    recorded alike: the labels' seeds may differ) and come from the same highway. ``a``'s episode ids are
-    kept; ``b``'s are shifted past ``a``'s largest when the two ranges overlap (its files are then
-    rewritten), else kept and its files shared.
+    All must hold the same columns (oracle, counterfactual and propensity columns in all or none,
+    recorded alike: the labels' seeds may differ) and come from the same highway. The first's episode
+    ids are kept; each later one's are shifted past the largest so far when its range overlaps the ids
+    so far (its files are then rewritten), else kept and its files shared. The provenance keeps what
+    every source records alike, and ``mixture`` (:mod:`.mixture`) what each contributed: its policy,
+    ε, command, episodes and share; the policy is ``mixture`` where they differ.
     """
     check_name(name)
-    ida, idb = store.resolve(a), store.resolve(b)
-    if ida == idb:
-        raise ConfigError(f"merge: {ida} with itself would repeat every episode")
-    ma, mb = store.manifest(ida), store.manifest(idb)
-    _check_mergeable(ida, ma, idb, mb)
-    ids_a = store.episodes(ida).column("episode_id").to_numpy()
-    ids_b = store.episodes(idb).column("episode_id").to_numpy()
-    shift = 0
-    if len(ids_a) and len(ids_b) and ids_b.min() <= ids_a.max() and ids_a.min() <= ids_b.max():
-        shift = int(ids_a.max()) + 1 - int(ids_b.min())
-    build = _Builder(store, name, [], [])
-    _copy_all(store, ida, ma, build, 0)
-    _copy_all(store, idb, mb, build, shift)
-    operation = {"name": "merge", "sources": [str(ida), str(idb)], "episode_id_shift": [0, shift],
+    if len(sources) < 2:
+        raise ConfigError(f"merge needs two or more versions, got {len(sources)}")
+    ids = [store.resolve(text) for text in sources]
+    repeated = sorted({str(i) for i in ids if ids.count(i) > 1})
+    if repeated:
+        raise ConfigError(f"merge: {', '.join(repeated)} named twice would repeat every episode")
+    manifests = [store.manifest(i) for i in ids]
+    for ident, manifest in zip(ids[1:], manifests[1:], strict=True):
+        _check_mergeable(ids[0], manifests[0], ident, manifest)
+    build, shifts, parts, low, high = _Builder(store, name, [], []), [], [], None, None
+    for ident, manifest in zip(ids, manifests, strict=True):
+        episode_ids = store.episodes(ident).column("episode_id").to_numpy()
+        shift = 0
+        if len(episode_ids) and low is not None and episode_ids.min() <= high and low <= episode_ids.max():
+            shift = high + 1 - int(episode_ids.min())
+        if len(episode_ids):
+            low = int(episode_ids.min()) + shift if low is None else min(low, int(episode_ids.min()) + shift)
+            high = int(episode_ids.max()) + shift if high is None else max(high, int(episode_ids.max()) + shift)
+        _copy_all(store, ident, manifest, build, shift)
+        shifts.append(shift)
+        parts += mixture.shifted(mixture.components(store, ident), shift)
+    operation = {"name": "merge", "sources": [str(i) for i in ids], "episode_id_shift": shifts,
                  "command": command, "code_version": code_version}
-    provenance = {**ma.provenance, "policy": ma.provenance.get("policy")
-                  if ma.provenance.get("policy") == mb.provenance.get("policy") else "mixed",
-                  "merged_provenance": [ma.provenance, mb.provenance]}
-    return build.publish(provenance, operation)
+    return build.publish(_common([m.provenance for m in manifests]), operation, parts)
+
+
+def _common(provenances: list[dict[str, Any]]) -> dict[str, Any]:
+    """What every source of a merge records alike (the highway and the label groups, checked to agree)."""
+    first, kept = provenances[0], ("highway", *LABEL_GROUPS)
+    return {k: v for k, v in first.items() if k in kept or all(p.get(k) == v for p in provenances[1:])}
 
 
 def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: str | None = None,
@@ -189,7 +214,7 @@ def compact_version(store: DatasetStore, text: str, target_mb: float, as_name: s
         build.write(pa.concat_tables(pending))
     operation = {"name": "compact", "sources": [str(source)], "target_mb": target_mb,
                  "files_of_source": len(manifest.files), "command": command, "code_version": code_version}
-    return build.publish(manifest.provenance, operation)
+    return build.publish(manifest.provenance, operation, mixture.components(store, source))
 
 
 def derived_name(source: str, suffix: str) -> str:
@@ -242,7 +267,8 @@ def _check_mergeable(ida: DatasetId, ma: Manifest, idb: DatasetId, mb: Manifest)
 
 def _inherited(provenance: dict[str, Any]) -> dict[str, Any]:
     """The source's provenance a derived version keeps (not its idempotency key or its operation)."""
-    return {k: v for k, v in provenance.items() if k not in ("publish_key", "operation", "command")}
+    return {k: v for k, v in provenance.items()
+            if k not in ("publish_key", "operation", "command", "mixture", "merged_provenance")}
 
 
 def _episode_ranges(table: pa.Table) -> list[tuple[int, int]]:

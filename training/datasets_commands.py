@@ -77,42 +77,51 @@ class VersionOptions:
 
 
 def _show(options: VersionOptions, session: Session):
-    from safelane.datasets.lifecycle import sources_of
-
     store = open_store(options.store)
     manifest = store.manifest(options.id)
-    sources = sources_of(manifest)
-    if len(sources) > 1:  # a merge: every source's own lineage
-        return manifest, [[manifest.id, *store.lineage(source)] for source in sources]
-    return manifest, [store.lineage(manifest.id)]
+    return manifest, store.lineage_text(manifest.id)
 
 
 def _whole_version(prov: dict, key: str) -> object:
-    """A provenance field as it holds for the whole version: ``mixed`` where merged sources differ."""
+    """A provenance field as it holds for the whole version: ``mixed`` where its sources differ.
+
+    A merge keeps only what all its sources record alike, so a field a mixture lacks is ``mixed``; a
+    manifest of an older merge lists its sources' provenance as ``merged_provenance``.
+    """
     merged = prov.get("merged_provenance")
     if isinstance(merged, list) and len({json.dumps(p.get(key), sort_keys=True) for p in merged
                                          if isinstance(p, dict)}) > 1:
+        return "mixed"
+    parts = prov.get("mixture")
+    if key not in prov and isinstance(parts, list) and len({str(c.get("source")) for c in parts
+                                                             if isinstance(c, dict)}) > 1:
         return "mixed"
     value = prov.get(key)
     return "-" if value is None else value
 
 
 def _render_show(shown, options: VersionOptions) -> str:
-    m, lineages = shown
+    from safelane.datasets.mixture import is_mixture, summary
+
+    m, lineage = shown
     prov, st = m.provenance, m.statistics
     reward = st.get("reward")
     mean = f"{reward['mean']:.3f}" if isinstance(reward, dict) and isinstance(reward.get("mean"),
                                                                                 int | float) else "?"
     field = lambda key: _whole_version(prov, key)  # noqa: E731
+    op = prov.get("operation") if isinstance(prov.get("operation"), dict) else None
+    parts = [c for c in prov.get("mixture", []) if isinstance(c, dict)] if isinstance(prov.get("mixture"),
+                                                                                      list) else []
     return "\n".join([
         f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)",
         f"  created  {m.created_at}; schema {m.schema_version}",
-        f"  parents  {', '.join(m.parents) or '-'}  (lineage: "
-        + " and ".join(" <- ".join(chain) for chain in lineages) + ")",
+        *([f"  parents  {', '.join(m.parents) or 'none'}"] if op is None or m.parents else []),
         *([f"  made by  datasets {op.get('name')} of {', '.join(map(str, op.get('sources', [])))}: "
-           f"{op.get('command') or '-'}"] if isinstance(op := prov.get("operation"), dict) else []),
+           f"{op.get('command') or '-'}"] if op is not None else []),
+        f"  lineage  {lineage}",
         f"  policy   {field('policy')}  checkpoint sha256 {field('policy_checkpoint_sha256')}",
-        f"  command  {field('command')}",
+        *([f"  mixture  {summary(parts)}"] if is_mixture(parts) else []),
+        f"  command  {field('command') if op is None else (op.get('command') or '-')}",
         f"  code     {field('code_version')}; seed {field('seed')}",
         *[f"  {key:<8} {_group_line(prov[key])}" for key in ("oracle", "counterfactual", "propensity")
           if isinstance(prov.get(key), dict)],

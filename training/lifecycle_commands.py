@@ -141,10 +141,9 @@ SPLIT = Command(config=SplitOptions, run=_split, render=lambda ids, options: "\n
 class MergeOptions:
     """Options of ``safelane datasets merge``."""
 
-    a: str = positional()
-    """The first version (its episode ids are kept)."""
-    b: str = positional()
-    """The second version (its ids are shifted past the first's where they overlap)."""
+    versions: tuple[str, ...] = positional()
+    """Two or more versions, in order: the first's episode ids are kept, each later one's shifted past
+    the ids so far where they overlap."""
     as_name: str
     """Dataset to publish the merge to (``--as``)."""
     store: str | None = None
@@ -154,14 +153,15 @@ class MergeOptions:
 def _merge(options: MergeOptions, session: Session) -> str:
     from safelane.datasets.lifecycle import merge_versions
 
-    return merge_versions(open_store(options.store), options.a, options.b, options.as_name,
+    return merge_versions(open_store(options.store), list(options.versions), options.as_name,
                           **_recorded(session))
 
 
 MERGE = Command(config=MergeOptions, run=_merge, render=lambda version, options: version, progress=False,
                 config_file=False, to_json=None, aliases={"--as": "as_name"},
-                description="Publish the episodes of A then B as a new version (same columns and highway "
-                            "required; lineage to both). Prints its id.")
+                description="Publish the episodes of two or more versions, in order, as a new version (same "
+                            "columns and highway required; lineage to every source; its provenance records "
+                            "each source's policy, epsilon, command and share). Prints its id.")
 """``safelane datasets merge``."""
 
 

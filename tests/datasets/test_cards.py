@@ -32,7 +32,7 @@ def test_every_publish_writes_a_card_that_tells_the_truth(store, version):
     card = (Path(store.root) / ident.name / f"README-v{ident.version}.md").read_text()
     assert card.startswith(f"# {version}\n") and f"{m.rows:,} transitions in {m.episodes:,} episodes" in card
     assert "**License:**" in card and "policy: `rule`" in card and "| `state` | float[] | m, m/s |" in card
-    assert " <- ".join(f"`{v}`" for v in store.lineage(version)) in card
+    assert f"`{store.lineage_text(version)}`" in card
     for f in m.files:
         assert f.path in card
     if version == "roll-filtered@v1":

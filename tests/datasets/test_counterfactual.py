@@ -110,7 +110,7 @@ def test_the_columns_survive_every_lifecycle_command_and_a_copy(store, tmp_path)
     for v in derived:
         _same_columns(store, "cf@v1", v)
         assert validate(store, v) == [], v
-    merged = merge_versions(store, "cf@v1", "cf2@v1", "cf-m")
+    merged = merge_versions(store, ["cf@v1", "cf2@v1"], "cf-m")
     assert validate(store, merged) == []
     assert store.read_table(merged).num_rows == store.read_table("cf@v1").num_rows + \
         store.read_table("cf2@v1").num_rows
@@ -122,7 +122,7 @@ def test_the_columns_survive_every_lifecycle_command_and_a_copy(store, tmp_path)
 
 def test_a_labelled_and_an_unlabelled_version_do_not_merge(store):
     with pytest.raises(ConfigError, match="counterfactual columns"):
-        merge_versions(store, "cf@v1", "plain@v1", "mixed")
+        merge_versions(store, ["cf@v1", "plain@v1"], "mixed")
 
 
 def test_a_child_must_record_its_parents_labels(store):

@@ -25,7 +25,7 @@ def test_collect_inspect_and_mcap_round_trip(tmp_path):
     assert [line.split("\t")[0] for line in listing] == ["rollouts@v1", "rollouts@v2"]
     show = json.loads(cli("datasets", "show", "rollouts", "--json", *store).stdout)
     assert show["id"] == "rollouts@v2" and show["parents"] == ["rollouts@v1"] and show["episodes"] == 10
-    assert "lineage: rollouts@v2 <- rollouts@v1" in cli("datasets", "show", "rollouts", *store).stdout
+    assert "  lineage  rollouts@v2 <- rollouts@v1\n" in cli("datasets", "show", "rollouts", *store).stdout
     assert cli("datasets", "validate", "rollouts@v2", *store).returncode == 0
     d = json.loads(cli("datasets", "diff", "rollouts@v1", "rollouts@v2", "--json", *store).stdout)
     assert d["files_shared"] == 1 and d["episodes"] == [6, 10]

@@ -96,7 +96,7 @@ def test_split_partitions_the_episodes_by_seed(store):
 
 
 def test_merge_renumbers_overlapping_ids_and_links_shared_files(store, tmp_path):
-    merged = merge_versions(store, "roll@v1", "other@v1", "both")
+    merged = merge_versions(store, ["roll@v1", "other@v1"], "both")
     m = store.manifest(merged)
     assert validate(store, merged) == [] and m.rows == store.manifest("roll@v1").rows + \
         store.manifest("other@v1").rows
@@ -115,7 +115,7 @@ def test_merge_renumbers_overlapping_ids_and_links_shared_files(store, tmp_path)
                          as_name="low")
     high = filter_version(store, "roll@v1", f"episode_id >= {index.loc[index.file == 2, 'episode_id'].min()}",
                           as_name="high")
-    joined = merge_versions(store, low, high, "joined")
+    joined = merge_versions(store, [low, high], "joined")
     assert store.manifest(joined).provenance["operation"]["episode_id_shift"] == [0, 0]
     assert store.manifest(joined).files == store.manifest(low).files + store.manifest(high).files
     assert validate(store, joined) == []
@@ -126,10 +126,10 @@ def test_merge_refuses_other_columns_or_highways(store):
     path = Path(store.root) / "other" / "manifests" / "v1.json"
     path.write_text(path.read_text().replace('"dt_s": 1.0', '"dt_s": 0.5'))
     with pytest.raises(ConfigError, match="differ in their highway"):
-        merge_versions(store, "roll@v1", "other@v1", "both")
+        merge_versions(store, ["roll@v1", "other@v1"], "both")
     assert store.versions("both") == [] and m.rows > 0
-    with pytest.raises(ConfigError, match="with itself"):
-        merge_versions(store, "roll@v1", "roll", "both")
+    with pytest.raises(ConfigError, match="named twice would repeat every episode"):
+        merge_versions(store, ["roll@v1", "roll"], "both")
 
 
 def test_compact_gathers_small_files(store):
@@ -178,12 +178,12 @@ def test_commands_refuse_bad_input_in_one_line(store):
 
 def test_show_of_a_merge_names_every_source_and_only_what_holds_for_the_whole_version(store):
     filtered = filter_version(store, "other@v1", "not collision", as_name="calm")
-    merged = merge_versions(store, "roll@v1", filtered, "both")
+    merged = merge_versions(store, ["roll@v1", filtered], "both")
     r = cli("datasets", "show", merged, "--store", str(store.root))
     assert r.returncode == 0, r.stderr
-    lineage = next(line for line in r.stdout.splitlines() if "lineage:" in line)
-    assert f"{merged} <- roll@v1" in lineage and f"{merged} <- {filtered} <- other@v1" in lineage
+    lineage = next(line for line in r.stdout.splitlines() if line.startswith("  lineage"))
+    assert lineage == f"  lineage  {merged} <- (roll@v1; {filtered} <- other@v1)"
     assert "seed mixed" in r.stdout and "seed 3" not in r.stdout            # roll's seed is not the merge's
-    assert "  command  mixed" in r.stdout
+    assert "  parents" not in r.stdout and f"made by  datasets merge of roll@v1, {filtered}" in r.stdout
     r = cli("datasets", "show", "roll@v1", "--store", str(store.root))
     assert "seed 3" in r.stdout and "mixed" not in r.stdout

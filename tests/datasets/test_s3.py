@@ -192,7 +192,7 @@ def test_derived_versions_cards_and_streamed_windows_on_s3(bucket):
     kept = filter_version(store, v, "length > 0")                     # every episode: the file shared
     assert store.manifest(kept).files == store.manifest(v).files
     train, test = split_version(store, v, (0.5, 0.5), seed=1)
-    merged = merge_versions(store, train, kept, "both")               # kept's files copied server-side
+    merged = merge_versions(store, [train, kept], "both")               # kept's files copied server-side
     for version in (kept, train, test, merged):
         assert validate(store, version) == [], version
     assert store.manifest(merged).episodes == 4 + 8
