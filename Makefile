@@ -4,7 +4,7 @@ VENV ?= .venv
 # torch must come from this pin first: on these machines it is a local CPU build, while an unpinned
 # torch (pulled in by a dependency) would download a multi-GB CUDA build. Override on other machines.
 TORCH_SPEC ?= torch==2.13.0
-EXTRAS ?= test,bench,scale,video,tensorboard,offline
+EXTRAS ?= test,bench,scale,video,tensorboard,offline,onnx
 # d3rlpy (benchmarks/offline_bc.py) pins gymnasium==1.0.0, which would replace ours; it runs on ours, so it
 # is installed without its dependencies, which the bench extra lists.
 D3RLPY_SPEC ?= d3rlpy==2.8.1

@@ -30,7 +30,7 @@ _EXPORTS = {
     "PredictiveShield": "safelane.shield.predictive:PredictiveShield",
     "HandcraftedSafety": "safelane.rl.agent.safety:HandcraftedSafety",
     "risk_source": "safelane.shield.api:risk_source",
-    "as_policy": "safelane.shield.api:as_policy",
+    "as_policy": "safelane.shield.agents:as_policy",
     "HighwayConfig": "safelane.rl.highway.config:HighwayConfig",
     "ENV_ID": "safelane.core.registration:ENV_ID",
 }

@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                "videos (MP4/GIF) of greedy episodes of a trained agent or the rule baseline"),
     "predictor-report": ("safelane.training.predictor_report:COMMAND",
                          "score a frozen predictor on any dataset version"),
+    "export-predictor": ("safelane.training.export_predictor:COMMAND",
+                         "a frozen predictor as one ONNX file that runs without torch"),
     "shield-report": ("safelane.training.shield_report:COMMAND",
                       "what each risk source buys behind the shield: the paired dose-response curve"),
     "reproduce": ("safelane.training.reproduce:COMMAND",

@@ -122,8 +122,11 @@ class Catalog:
         return out
 
     def lineage_text(self, text: str | DatasetId, limit: int = 64) -> str:
-        """The lineage as one line: ``a@v3 <- a@v2 <- a@v1``, a version of several inputs
-        ``m@v1 <- (a@v1; b@v2 <- b@v1)``; at most ``limit`` versions written (then ``...``)."""
+        """The lineage as one line, every ancestor: ``a@v3 <- a@v2 <- a@v1``.
+
+        A version of several inputs reads ``m@v1 <- (a@v1; b@v2 <- b@v1)``; at most ``limit`` versions
+        are written (then ``...``).
+        """
         budget = [limit]
 
         def walk(ident: str, seen: frozenset[str]) -> str:

@@ -168,8 +168,8 @@ def merge_versions(store: DatasetStore, sources: Sequence[str], name: str, comma
         if len(episode_ids) and low is not None and episode_ids.min() <= high and low <= episode_ids.max():
             shift = high + 1 - int(episode_ids.min())
         if len(episode_ids):
-            low = int(episode_ids.min()) + shift if low is None else min(low, int(episode_ids.min()) + shift)
-            high = int(episode_ids.max()) + shift if high is None else max(high, int(episode_ids.max()) + shift)
+            first, last = int(episode_ids.min()) + shift, int(episode_ids.max()) + shift
+            low, high = (first, last) if low is None else (min(low, first), max(high, last))
         _copy_all(store, ident, manifest, build, shift)
         shifts.append(shift)
         parts += mixture.shifted(mixture.components(store, ident), shift)

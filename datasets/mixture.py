@@ -118,8 +118,8 @@ def summary(parts: list[dict[str, Any]]) -> str:
     def one(c: dict[str, Any]) -> str:
         epsilon = c.get("epsilon")
         eps = "" if epsilon is None else f" ε={float(epsilon):g}"
-        return f"{c.get('policy')}{eps} {100 * float(c.get('share', 0)):.1f}% ({c.get('episodes')} episodes, " \
-               f"{c.get('source')})"
+        share = 100 * float(c.get("share", 0))
+        return f"{c.get('policy')}{eps} {share:.1f}% ({c.get('episodes')} episodes, {c.get('source')})"
     return "; ".join(one(c) for c in parts)
 
 

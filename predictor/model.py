@@ -84,8 +84,8 @@ class StatePredictor(nn.Module):
         deltas = self.mode_deltas(code)
         if self.mode_head is None:
             return deltas[:, 0]
-        top = self.mode_head(code).argmax(dim=-1)
-        return deltas[torch.arange(len(deltas), device=deltas.device), top]
+        top = self.mode_head(code).argmax(dim=-1)  # a gather, not fancy indexing: exports with a free batch
+        return deltas.gather(1, top[:, None, None, None].expand(-1, 1, *deltas.shape[2:]))[:, 0]
 
     def mode_deltas(self, code: torch.Tensor) -> torch.Tensor:
         """Normalized residuals ``(n, K, k, 20)`` of every trajectory."""

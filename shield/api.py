@@ -1,109 +1,21 @@
-"""The shield from Python: a risk source by its name, and your own agent as the policy it rolls.
+"""The shield from Python: a risk source by its name, with your own agent as the policy it rolls.
 
-``safelane.risk_source(spec, policy=...)`` builds any source the command line names (``oracle:4``,
-``risk:PATH``, ``cv``, ``module:attribute``, …) and ``safelane.PredictiveShield(source, τ, ...)`` turns
-it into a safety module that ``safelane.SafetyShield`` puts in front of any learner. What "your agent"
-may be is one of (:func:`as_policy`):
-
-- an object with ``act(obs, states) -> actions`` (the project's policy protocol, batches of ``B``);
-- an object with ``predict(obs, deterministic=True) -> (actions, state)``: a Stable-Baselines3 model,
-  or an agent from ``safelane.load_agent``;
-- a callable ``f(obs) -> actions`` on a batch of normalized observations.
-
-Q-values for the shield's ties (:func:`q_values_of`) are a Stable-Baselines3 DQN's ``q_net``, a safelane
-agent's ``q`` or a callable ``f(obs) -> (B, 8)``. docs/api.md runs it with an SB3 model.
+``safelane.risk_source(spec, policy=...)`` builds any source the command line names (the registry of
+:mod:`safelane.shield.specs`, or ``module:attribute``), and ``safelane.PredictiveShield(source, τ,
+...)`` turns it into a safety module that ``safelane.SafetyShield`` puts in front of any learner; its
+``q_values=`` takes your agent's Q-values for ties. What an agent may be is said in
+:mod:`safelane.shield.agents`. docs/api.md runs it with a Stable-Baselines3 model.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
-from safelane.core.definitions import N_ACTIONS
-from safelane.core.errors import ConfigError, UserCodeError
-from safelane.core.plugins import are_actions, as_array, guarded
 from safelane.rl.highway.config import HighwayConfig
-from safelane.rl.highway.observation import normalize_states
-from safelane.rl.highway.policies import Policy
+from safelane.shield.agents import as_policy, q_values_of
 from safelane.shield.query import RiskSource
 
-
-class AdaptedPolicy:
-    """Any agent as the policy protocol: ``act(obs, states)``, its actions checked.
-
-    Args:
-        agent: what :func:`as_policy` accepts.
-        name: how errors name it.
-    """
-
-    def __init__(self, agent: Any, name: str) -> None:
-        self.agent, self.name = agent, name
-        if hasattr(agent, "act"):
-            self._call = agent.act
-        elif hasattr(agent, "predict"):
-            self._call = lambda obs, states: agent.predict(obs, deterministic=True)[0]
-        elif callable(agent):
-            self._call = lambda obs, states: agent(obs)
-        else:
-            raise ConfigError(f"{name} must have act(obs, states), predict(obs) or be callable, got "
-                              f"{type(agent).__name__}")
-
-    def act(self, obs: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """``(B,)`` int64 actions for normalized ``obs`` and physical ``states`` ``(B, 20)``."""
-        actions = guarded(self.name, self._call, obs, states, convert=as_array())
-        actions = actions.reshape(len(obs)) if actions.size == len(obs) else actions
-        if not are_actions(actions, len(obs)):
-            raise UserCodeError(f"{self.name} must return {len(obs)} integer actions in 0..{N_ACTIONS - 1}, "
-                                f"got {actions.dtype} of shape {actions.shape}")
-        return actions.astype(np.int64)
-
-
-def as_policy(agent: Any, name: str = "policy") -> Policy:
-    """``agent`` (an ``act`` policy, an SB3 model or safelane agent, or a callable on obs) as a policy."""
-    return agent if isinstance(agent, AdaptedPolicy) else AdaptedPolicy(agent, name)
-
-
-def q_values_of(agent: Any, config: HighwayConfig | None = None
-                ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """The shield's tie-break (``preference(states, rows)``) from an agent's Q-values.
-
-    Args:
-        agent: a Stable-Baselines3 DQN (its ``q_net``), a safelane agent (its ``q``) or a callable
-            ``f(obs) -> (B, 8)`` on normalized observations.
-        config: the highway whose observations the agent sees (the default one if None).
-    """
-    config = config or HighwayConfig()
-    if hasattr(agent, "q_net") and hasattr(agent, "policy"):  # an SB3 DQN (or QR-DQN)
-        q = _sb3_q_values(agent)
-    elif hasattr(agent, "q"):
-        q = agent.q
-    elif callable(agent):
-        q = agent
-    else:
-        raise ConfigError(f"q_values must be an SB3 DQN, a safelane agent or a callable, got "
-                          f"{type(agent).__name__}")
-
-    def preference(states: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        obs = normalize_states(states, config)
-        out = guarded("q_values", q, obs, convert=as_array(np.float64))
-        if out.shape != (len(states), N_ACTIONS) or not np.isfinite(out).all():
-            raise UserCodeError(f"q_values must return finite values of shape ({len(states)}, {N_ACTIONS}), "
-                                f"got shape {out.shape}")
-        return out
-    return preference
-
-
-def _sb3_q_values(model: Any) -> Callable[[np.ndarray], np.ndarray]:
-    """A Stable-Baselines3 DQN's Q-values on a batch of observations (no gradients)."""
-    import torch
-
-    def q(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            tensor, _ = model.policy.obs_to_tensor(obs)
-            return model.q_net(tensor).cpu().numpy()
-    return q
+__all__ = ["as_policy", "q_values_of", "risk_source"]
 
 
 def risk_source(spec: str, *, config: HighwayConfig | None = None, horizon: int | None = None,
@@ -111,13 +23,13 @@ def risk_source(spec: str, *, config: HighwayConfig | None = None, horizon: int 
     """The risk source the command line's ``spec`` names, from Python.
 
     Args:
-        spec: ``persistence``, ``cv``, ``idm``, ``ttc``, ``margin:PATH``, ``risk:PATH`` (``.safetensors``
-            or an ``export-predictor`` ``.onnx``), ``oracle:N`` or ``module:attribute``
-            (``safelane shield-report --help`` lists them).
+        spec: a built-in source as ``--shield`` writes it (the help of ``shield-report`` lists them; an
+            artifact's path may be its ``.safetensors`` or its ``export-predictor`` ``.onnx``), or
+            ``module:attribute`` of your own.
         config: the highway the source runs on (the default one if None; an artifact must match it).
         horizon: k; a source with another is refused (None: the source's own).
-        policy: the agent the oracle's copies roll after the candidate (what :func:`as_policy` takes);
-            only the oracle needs it.
+        policy: the agent the simulator oracle's copies roll after the candidate (what
+            :func:`~safelane.shield.agents.as_policy` takes); only the oracle needs one.
         seed: seeds the oracle's copies.
     """
     from safelane.shield.build import build_source

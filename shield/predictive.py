@@ -29,7 +29,7 @@ from safelane.rl.agent.safety import PreActionVerdict, SafetyModule, allowed_act
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
 from safelane.rl.highway.sim import HighwaySim
-from safelane.shield.api import q_values_of
+from safelane.shield.agents import q_values_of
 from safelane.shield.query import EpisodeClock, History, RiskQuery, RiskSource, all_candidates
 
 Preference = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -48,7 +48,7 @@ class PredictiveShield:
         preference: the agent's action scores, for ties (None: keep the action about to be executed).
         penalty: R of a replaced action when the module shields training (0 in evaluation).
         q_values: instead of ``preference``, the agent whose Q-values break ties: a Stable-Baselines3
-            DQN, a safelane agent or ``f(obs) -> (B, 8)`` (:func:`safelane.shield.api.q_values_of`).
+            DQN, a safelane agent or ``f(obs) -> (B, 8)`` (:func:`safelane.shield.agents.q_values_of`).
         config: the highway whose observations ``q_values`` sees (the base's, else the default one).
     """
 

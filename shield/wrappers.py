@@ -51,7 +51,9 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if shield is not None and module is not None:
             raise ConfigError("give shield or module (its older name), not both")
         module = shield if shield is not None else module
-        gym.utils.RecordConstructorArgs.__init__(self, shield=module, penalty=penalty)
+        # the module is not recorded: gymnasium deep-copies what it records, and a shield may hold an
+        # agent, an oracle's simulator copies or an onnxruntime session
+        gym.utils.RecordConstructorArgs.__init__(self, penalty=penalty)
         super().__init__(env)
         config = getattr(env.unwrapped, "config", None)
         if module is None and config is None:

@@ -15,16 +15,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from safelane.core.errors import ConfigError
-from safelane.predictor.artifact import FrozenPredictor, environment_expectations
+from safelane.predictor.artifact_meta import environment_expectations
 from safelane.rl.highway.config import HighwayConfig
 from safelane.shield.query import RiskQuery
 from safelane.shield.sources.physics import PointRisk
 
 if TYPE_CHECKING:
+    from safelane.predictor.artifact import FrozenPredictor
+    from safelane.predictor.onnx_runtime import OnnxPredictor
     from safelane.shield.query import SourceContext
 
 
-def artifact_margin(predictor: FrozenPredictor, config: HighwayConfig, name: str) -> PointRisk:
+def artifact_margin(predictor: FrozenPredictor | OnnxPredictor, config: HighwayConfig, name: str
+                    ) -> PointRisk:
     """The artifact's point prediction (its least rule margin)."""
     meta = predictor.metadata
     return PointRisk(name, predictor.predict, config, int(meta["horizon"]), int(meta["history"]),
@@ -41,7 +44,7 @@ class _ArtifactSource:
 
     targets = ("violation",)
 
-    def __init__(self, predictor: FrozenPredictor, name: str) -> None:
+    def __init__(self, predictor: FrozenPredictor | OnnxPredictor, name: str) -> None:
         self.predictor, self.name, self.sha256 = predictor, name, getattr(predictor, "sha256", None)
         self.horizon = int(predictor.metadata["horizon"])
         self.history = int(predictor.metadata["history"])
@@ -78,9 +81,16 @@ class ActionRisk(_ArtifactSource):
         return np.take_along_axis(self.risk_all(query), np.asarray(candidates, dtype=np.int64), axis=1)
 
 
-def _load(path: str, context: SourceContext) -> FrozenPredictor:
-    """The artifact at ``path``, checked against the run's highway."""
-    return FrozenPredictor.load(path, expect=environment_expectations(context.highway))
+def _load(path: str, context: SourceContext) -> FrozenPredictor | OnnxPredictor:
+    """The artifact at ``path`` (or its ONNX export, ``.onnx``: no torch), checked against the highway."""
+    expect = environment_expectations(context.highway)
+    if path.endswith(".onnx"):
+        from safelane.predictor.onnx_runtime import OnnxPredictor
+
+        return OnnxPredictor.load(path, expect=expect)
+    from safelane.predictor.artifact import FrozenPredictor
+
+    return FrozenPredictor.load(path, expect=expect)
 
 
 def build_head(path: str, context: SourceContext) -> HeadRisk | ActionRisk:

@@ -41,10 +41,12 @@ def test_a_three_way_merge_records_each_behaviour_its_episodes_and_shares(store,
     calm = store.manifest(merged).provenance["operation"]["sources"][1]
     parts = store.manifest(merged).provenance["mixture"]
     assert [(c["policy"], c["epsilon"], c["source"]) for c in parts] == \
-        [("rule", 0.0, "rules@v1"), ("rule", 0.3, "eps@v1"), ("random", 1.0, "rnd@v1"), ("random", 1.0, "rnd@v2")]
+        [("rule", 0.0, "rules@v1"), ("rule", 0.3, "eps@v1"), ("random", 1.0, "rnd@v1"),
+         ("random", 1.0, "rnd@v2")]
     assert parts[1]["command"].startswith("safelane collect") and "--epsilon 0.3" in parts[1]["command"]
     index = store.episodes(merged)
-    lengths = dict(zip(index.column("episode_id").to_pylist(), index.column("length").to_pylist(), strict=True))
+    lengths = dict(zip(index.column("episode_id").to_pylist(), index.column("length").to_pylist(),
+                       strict=True))
     assert sum(c["episodes"] for c in parts) == len(lengths) == store.manifest(merged).episodes
     assert sum(c["transitions"] for c in parts) == store.manifest(merged).rows
     assert sum(c["share"] for c in parts) == pytest.approx(1.0, abs=1e-5)
