@@ -40,7 +40,8 @@ class EvaluateOptions:
     """Runtime shields to drive every policy behind instead of its own: none, handcrafted, SOURCE@TAU (a
     predictive shield alone) or handcrafted+SOURCE@TAU (stacked), SOURCE being {names} (docs/agent.md).
     With two or more, every policy drives the same episodes behind each and shields.md compares each
-    with the first, paired by agent."""
+    with the first: paired by agent with two or more agents (and by episode in shields-by-episode.md),
+    paired by episode with one policy (conditional on it)."""
     risk_horizon: int = 5
     """k of the predictive shields' risk sources (an artifact must predict this many steps)."""
     post_hoc: bool = False
@@ -110,13 +111,15 @@ def _evaluate_into(out: Path, policies: list[NamedPolicy], options: EvaluateOpti
     if per_density * len(cfg.traffic) != cfg.episodes:
         session.log(f"note: {cfg.episodes} episodes over {len(cfg.traffic)} densities: {per_density} per "
                     f"density, {per_density * len(cfg.traffic)} in all")
-    rows = evaluate(policies, options.evaluation, progress=session.progress, backend=options.scale_out)
-    write_report(rows, out, options.evaluation)
+    episodes: list = []
+    rows = evaluate(policies, options.evaluation, progress=session.progress, backend=options.scale_out,
+                    episodes=episodes)
+    write_report(rows, out, options.evaluation, episodes)
     if len(options.shield) >= 2:
         from safelane.training.reports.shields import write_comparison
 
         write_comparison(rows, out, options.shield[0], options.evaluation.episodes,
-                         "post-hoc" if options.post_hoc else "pre-specified")
+                         "post-hoc" if options.post_hoc else "pre-specified", episodes)
     write_text_atomic(out / OPTIONS_FILE, dump_config(options))
     return EvaluateResult(rows, str(out))
 
@@ -126,10 +129,12 @@ def render(result: EvaluateResult, options: EvaluateOptions) -> str:
     from safelane.training.stages.evaluation import markdown_table
 
     out = result.out
-    written = [name for name in ("shields.md", "fronts.png") if (Path(out) / name).exists()]
+    written = [name for name in ("shields.md", "shields-by-episode.md", "fronts.png")
+               if (Path(out) / name).exists()]
     shields = "".join(f", {out}/{name}" for name in written)
     return (markdown_table(result.rows, options.evaluation)
-            + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/collisions.png, "
+            + f"report: {out}/evaluation.md, {out}/evaluation.csv, {out}/episodes.csv, "
+              f"{out}/collisions.png, "
               f"{out}/pareto.md, {out}/pareto.png{shields}")
 
 
@@ -139,8 +144,9 @@ COMMAND = Command(
     to_json=lambda result: [r.to_dict() for r in result.rows],
     description="Evaluate the greedy policies of a train-agent run (every seed in it), or the scripted "
                 "rule baseline, over a grid of traffic densities. Writes evaluation.csv, evaluation.md, "
-                "collisions.png, the safety-speed Pareto front (pareto.md, pareto.csv, pareto.png) "
-                "and config.yaml. The handcrafted shield stays active for handcrafted "
-                "agents (it is a runtime shield).",
+                "episodes.csv (every episode's row), collisions.png, the safety-speed Pareto front "
+                "(pareto.md, pareto.csv, pareto.png) and config.yaml. The handcrafted shield stays active "
+                "for handcrafted agents (it is a runtime shield). With two or more --shield, shields.md "
+                "compares them: paired by agent, or by episode for one policy.",
 )
 """``safelane evaluate``."""

@@ -122,19 +122,20 @@ def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportR
 
 def _report_into(out: Path, agents: list[NamedPolicy], options: ShieldReportOptions, session: Session
                  ) -> None:
-    from safelane.training.reports.shields import base_values_of, compare_shields, write_shield_report
+    from safelane.training.reports.shields import write_paired_reports
     from safelane.training.stages.evaluation import evaluate, write_report
 
     named = [replace(a, name=f"{a.name} [{s}]", shield=s, horizon=options.risk_horizon)
              for a in agents for s in options.shields]
-    rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out)
-    write_report(rows, out, options.evaluation)
+    episodes: list = []
+    rows = evaluate(named, options.evaluation, progress=session.progress, backend=options.scale_out,
+                    episodes=episodes)
+    write_report(rows, out, options.evaluation, episodes)
     recorded = recorded_thresholds(agents[0], options)
     open_loop = visited_scores(agents, options, session.progress, recorded)
-    lines = compare_shields(rows, options.base, open_loop, options.threshold[0], recorded)
-    write_shield_report(lines, out, options.base, base_values_of(rows, options.base), len(agents),
-                        options.evaluation.episodes, options.threshold[0],
-                        "post-hoc" if options.post_hoc else "pre-specified")
+    lines = write_paired_reports(rows, out, options.base, options.evaluation.episodes, episodes, open_loop,
+                                 options.threshold[0], recorded,
+                                 "post-hoc" if options.post_hoc else "pre-specified")
     if options.labeller != "none":
         from safelane.training.reports.foresight import write_foresight
 

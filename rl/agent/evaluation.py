@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -70,6 +70,11 @@ class EpisodeRecord:
     """The ego was responsible for that collision by RSS."""
     cost: float = 0.0
     """Episodic cost (sum of the per-step ``cost``)."""
+    env_seed: int = -1
+    """The seed of the environment that ran it (``seed + b``; -1 where unknown)."""
+    index: int = 0
+    """Its place among that environment's episodes (0: the first, which starts from ``env_seed``'s
+    reset; later ones continue the environment's random stream)."""
 
 
 def mean_ci95(values, weights=None, z: float = Z_95) -> tuple[float, float]:
@@ -122,6 +127,7 @@ def run_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs:
     """
     roll = QuotaRollout(policy, episodes, config, num_envs, seed, shield)
     acc = _Accumulators(roll.num_envs)
+    done = np.zeros(roll.num_envs, dtype=np.int64)  # counted episodes of each environment
     result = RolloutResult()
     start = time.perf_counter()
     while roll.running:
@@ -131,7 +137,9 @@ def run_episodes(policy: Policy, episodes: int, config: HighwayConfig, num_envs:
         result.env_steps += roll.num_envs
         acc.add(out.result)
         for b in out.counted:
-            record = acc.finish(b, int(out.n_traffic[b]), bool(out.result.terminations[b]))
+            record = replace(acc.finish(b, int(out.n_traffic[b]), bool(out.result.terminations[b])),
+                             env_seed=seed + int(b), index=int(done[b]))
+            done[b] += 1
             result.episodes.append(record)
             if on_episode is not None:
                 on_episode(record)

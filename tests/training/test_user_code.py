@@ -94,7 +94,7 @@ not_a_policy = 3
     ("brokenpolicies:not_a_policy", "has no act(obs, states) method and cannot be called"),
     ("brokenpolicies:Missing", "brokenpolicies has no attribute Missing"),
     ("nosuchmodule:Policy", "cannot import nosuchmodule"),
-    ("just-a-name", "policy must be agent, rule or module:attribute of your own, got 'just-a-name'"),
+    ("just-a-name", "policy must be agent, rule, random or module:attribute of your own, got 'just-a-name'"),
 ])
 def test_a_broken_policy_is_one_line_and_publishes_nothing(tmp_path, monkeypatch, policy, message):
     refused_in_one_line(tmp_path, monkeypatch, "brokenpolicies", BROKEN, message,

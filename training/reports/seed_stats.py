@@ -381,6 +381,9 @@ def p_value(d: PairedDifference) -> float:
     """
     from scipy.stats import t
 
+    own = getattr(d, "two_sided_p", None)  # an interval of another kind (paired by episode) inverts its own
+    if own is not None:
+        return own()
     if d.reason is not None or d.seeds < 2:
         return 1.0
     diff = np.array(d.a_values) - np.array(d.b_values)

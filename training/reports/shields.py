@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from safelane.core.fileio import write_text_atomic
+from safelane.training.reports.episode_pairs import EPISODE_CONDITIONING, EPISODE_METHOD
 from safelane.training.reports.seed_stats import (
     CONDITIONING,
     METHOD,
@@ -38,7 +39,7 @@ from safelane.training.reports.seed_stats import (
     holm,
     paired_t,
 )
-from safelane.training.runtime.records import EvaluationRow
+from safelane.training.runtime.records import EpisodeRow, EvaluationRow
 
 ENDPOINTS = ("collision_rate", "responsible_rate", "mean_speed_mps", "mean_return", "overrides_per_episode")
 """Closed-loop endpoints of every shield, pooled over densities per agent."""
@@ -48,6 +49,13 @@ FAMILIES = {"safety": ("collision_rate", "responsible_rate"),
             "cost": ("mean_speed_mps", "mean_return", "overrides_per_episode")}
 """The report's families: each endpoint group over every shield at the headline τ (every shield when no τ
 is the headline), Holm-adjusted within it. Every other line (the other τ's fronts) is exploratory."""
+PAIRINGS = {
+    "agent": "Differences are paired by agent, mean [95 % t-interval over agents]",
+    "episode": ("Differences are paired by episode (the same environment seed and order behind every "
+                "shield), mean [95 % interval over episodes, stratified by density: Agresti–Min for "
+                "collisions, Welch–Satterthwaite t for the rest]"),
+}
+"""What a report's differences are paired by, as its text says."""
 PROVENANCE = ("pre-specified", "post-hoc")
 """``pre-specified``: the τ's were stated before this run (the command line is the record);
 ``post-hoc``: chosen after seeing results of these agents or episodes (``--post-hoc``)."""
@@ -143,14 +151,45 @@ def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, d
         values = {e: float(np.mean([per_agent[a][e] for a in agents])) for e in ENDPOINTS}
         diffs = {e: paired_t(np.array([per_agent[a][e] for a in agents]),
                              np.array([by[base][a][e] for a in agents])) for e in ENDPOINTS}
-        scores = open_loop.get(spec.source or "", {})
         threshold = (recorded or {}).get(spec.source) if spec.recorded else spec.threshold
-        keys = {m: m for m in ("auprc", "brier", "cf_auprc")}
-        if threshold is not None:
-            keys["regret"] = f"regret@{threshold:g}"
-        ol = {m: paired_t(np.array([scores[a][k] for a in agents]), np.zeros(len(agents)))
-              for m, k in keys.items() if scores and all(k in scores.get(a, {}) for a in agents)}
+        ol = _open_loop(open_loop.get(spec.source or "", {}), agents, threshold)
         lines.append(ShieldLine(shield, spec.source, threshold, values, diffs, ol, agents=tuple(agents)))
+    return _with_holm(_with_oracle_share(lines), headline)
+
+
+def _open_loop(scores: dict[str, dict[str, float]], agents: list[str], threshold: float | None
+               ) -> dict[str, PairedDifference]:
+    """A source's open-loop scores over agents (mean and t-interval; one agent: its value, no interval)."""
+    keys = {m: m for m in ("auprc", "brier", "cf_auprc")}
+    if threshold is not None:
+        keys["regret"] = f"regret@{threshold:g}"
+    return {m: paired_t(np.array([scores[a][k] for a in agents]), np.zeros(len(agents)))
+            for m, k in keys.items() if scores and all(k in scores.get(a, {}) for a in agents)}
+
+
+def compare_by_episode(episodes: list[EpisodeRow], base: str,
+                       open_loop: dict[str, dict[str, dict[str, float]]] | None = None,
+                       headline: float | None = None, recorded: dict[str, float] | None = None
+                       ) -> list[ShieldLine]:
+    """Every shield but ``base`` against ``base``, paired by episode slot (:mod:`.episode_pairs`).
+
+    The comparison one policy can have; with several agents, their episodes are strata beside the
+    densities (the intervals then hold conditional on these agents). Arguments as :func:`compare_shields`,
+    ``episodes`` the rows of ``episodes.csv``.
+    """
+    from safelane.shield.specs import parse_shield
+    from safelane.training.reports.episode_pairs import by_episode, pooled_values
+
+    diffs = by_episode(episodes, base, ENDPOINTS)
+    values = pooled_values(episodes, ENDPOINTS)
+    agents = sorted({r.policy for r in episodes})
+    lines = []
+    for shield, per_endpoint in diffs.items():
+        spec = parse_shield(shield)
+        threshold = (recorded or {}).get(spec.source) if spec.recorded else spec.threshold
+        ol = _open_loop((open_loop or {}).get(spec.source or "", {}), agents, threshold)
+        lines.append(ShieldLine(shield, spec.source, threshold, values[shield], per_endpoint, ol,
+                                agents=tuple(agents)))
     return _with_holm(_with_oracle_share(lines), headline)
 
 
@@ -194,7 +233,7 @@ def _interval(d: PairedDifference, digits: int = 1, scale: float = 1.0) -> str:
 
 
 def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], agents: int, episodes: int,
-             headline: float | None, provenance: str = "pre-specified") -> str:
+             headline: float | None, provenance: str = "pre-specified", pairing: str = "agent") -> str:
     """The report: the headline τ's table (sorted by AUPRC), then every line (the τ fronts)."""
     where = f"the shields at τ = {headline:g}" if headline is not None else "every shield"
     taus = sorted({ln.threshold for ln in lines if ln.threshold is not None})
@@ -207,13 +246,14 @@ def markdown(lines: list[ShieldLine], base: str, base_values: dict[str, float], 
                       " (chosen after seeing results of these agents or episodes): no verdict here is "
                       "confirmatory."))
     head = ["# What each risk source buys behind the shield\n",
-            f"{agents} agents, {episodes} evaluation episodes each per shield (the same episodes for "
-            f"every shield), against `{base}`: collisions {base_values['collision_rate'] * PER_1000:.1f} per "
-            f"1,000 episodes (ego-responsible {base_values['responsible_rate'] * PER_1000:.1f}), speed "
-            f"{base_values['mean_speed_mps']:.2f} m/s. Differences are paired by agent, mean [95 % "
-            "t-interval over agents]; `lower`/`higher` only where the interval excludes 0, `undecided` "
-            "where no interval can be made. AUPRC and Brier of \"violation (rule or collision) within k\" "
-            f"on the base shield's visited states. Every interval is {CONDITIONING}.\n", families + "\n"]
+            f"{agents} agent{'' if agents == 1 else 's'}, {episodes} evaluation episodes each per shield "
+            f"(the same episodes for every shield), against `{base}`: collisions "
+            f"{base_values['collision_rate'] * PER_1000:.1f} per 1,000 episodes (ego-responsible "
+            f"{base_values['responsible_rate'] * PER_1000:.1f}), speed "
+            f"{base_values['mean_speed_mps']:.2f} m/s. {PAIRINGS[pairing]}; `lower`/`higher` only where the "
+            "interval excludes 0, `undecided` where no interval can be made. AUPRC and Brier of \"violation "
+            "(rule or collision) within k\" on the base shield's visited states. Every interval is "
+            f"{CONDITIONING if pairing == 'agent' else EPISODE_CONDITIONING}.\n", families + "\n"]
     table = ["| shield | AUPRC | Brier | collisions avoided /1000 ep | Δ collisions | Δ ego-responsible "
              "| speed | overrides/ep | Δ return | share of oracle's gain |",
              "|---|---|---:|---|---|---|---:|---:|---|---:|"]
@@ -263,21 +303,25 @@ def _relative(d: PairedDifference) -> str:
 
 
 def write_shield_report(lines: list[ShieldLine], out: Path, base: str, base_values: dict[str, float],
-                        agents: int, episodes: int, headline: float | None, provenance: str = "pre-specified"
-                        ) -> None:
-    """shields.md, shields.json, curve.png and fronts.png in ``out``."""
+                        agents: int, episodes: int, headline: float | None, provenance: str = "pre-specified",
+                        pairing: str = "agent", stem: str = "shields") -> None:
+    """STEM.md, STEM.json, curve.png and fronts.png in ``out`` (``pairing``: by ``agent`` or ``episode``)."""
     if provenance not in PROVENANCE:
         raise ValueError(f"provenance must be one of {PROVENANCE}, got {provenance!r}")
-    write_text_atomic(out / "shields.md", markdown(lines, base, base_values, agents, episodes, headline,
-                                                   provenance))
+    write_text_atomic(out / f"{stem}.md", markdown(lines, base, base_values, agents, episodes, headline,
+                                                   provenance, pairing))
+    method, conditioning = (f"{METHOD} over agents", CONDITIONING) if pairing == "agent" else \
+        (EPISODE_METHOD, EPISODE_CONDITIONING)
     report = {"base": base, "base_values": base_values, "agents": agents, "episodes": episodes,
               "headline_threshold": headline, "threshold_provenance": provenance,
-              "intervals": {"difference": f"{METHOD} over agents", "relative": RELATIVE_METHOD,
-                            "conditioning": CONDITIONING,
+              **({} if pairing == "agent" else {"paired_by": pairing}),  # a report by agent reads as it did
+              "intervals": {"difference": method, "relative": RELATIVE_METHOD, "conditioning": conditioning,
                             "families": {k: list(v) for k, v in FAMILIES.items()}},
               "shields": [{**ln.to_dict(), "provenance": provenance if ln.threshold is not None else
                            "pre-specified"} for ln in lines]}
-    write_text_atomic(out / "shields.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+    write_text_atomic(out / f"{stem}.json", json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
+    if stem != "shields":
+        return
     from safelane.training.reports.plots import shield_curve, shield_fronts
 
     if any("auprc" in ln.open_loop for ln in lines):
@@ -308,8 +352,9 @@ def base_values_of(rows: list[EvaluationRow], base: str) -> dict[str, float]:
 def rerender(report: Path, out: Path) -> None:
     """Write a shield report again into ``out`` from its rows alone.
 
-    The rows are the report's ``evaluation.csv`` (every shield behind every agent at every density) and
-    the per-agent open-loop scores its ``shields.json`` keeps; the base, the headline τ, the episodes
+    The rows are the report's ``evaluation.csv`` (every shield behind every agent at every density), its
+    ``episodes.csv`` where it has one (the comparisons paired by episode), and the per-agent open-loop
+    scores its ``shields.json`` keeps; the base, the headline τ, the episodes
     and the τ's provenance are read from ``shields.json`` too. A report rendered by this code comes out
     byte for byte (``benchmarks/experiments/shield_rerender.py`` compares the files).
     """
@@ -329,14 +374,45 @@ def rerender(report: Path, out: Path) -> None:
     recorded = {ln["source"]: ln["threshold"] for ln in stored["shields"]
                 if ln["shield"].endswith("@recorded")}
     out.mkdir(parents=True, exist_ok=True)
-    lines = compare_shields(rows, base, open_loop, stored["headline_threshold"], recorded)
-    write_shield_report(lines, out, base, base_values_of(rows, base), stored["agents"], stored["episodes"],
-                        stored["headline_threshold"], stored["threshold_provenance"])
+    from safelane.training.runtime.records import EPISODES_FILE, read_episodes_csv
+
+    episodes = read_episodes_csv(report / EPISODES_FILE) if (report / EPISODES_FILE).is_file() else None
+    write_paired_reports(rows, out, base, stored["episodes"], episodes, open_loop,
+                         stored["headline_threshold"], recorded, stored["threshold_provenance"])
 
 
 def write_comparison(rows: list[EvaluationRow], out: Path, base: str, episodes: int,
-                     provenance: str = "pre-specified") -> None:
-    """``evaluate --shield A --shield B …``: every shield against the first (no open-loop scores)."""
-    lines = compare_shields(rows, base, {})
+                     provenance: str = "pre-specified", per_episode: list[EpisodeRow] | None = None) -> None:
+    """``evaluate --shield A --shield B …``: every shield against the first (no open-loop scores).
+
+    With two or more agents, shields.md pairs by agent and, given ``per_episode``,
+    shields-by-episode.md by episode too; with one, shields.md pairs by episode.
+    """
+    write_paired_reports(rows, out, base, episodes, per_episode, {}, None, None, provenance)
+
+
+def write_paired_reports(rows: list[EvaluationRow], out: Path, base: str, episodes: int,
+                         per_episode: list[EpisodeRow] | None, open_loop: dict, headline: float | None,
+                         recorded: dict[str, float] | None, provenance: str = "pre-specified"
+                         ) -> list[ShieldLine]:
+    """The shield reports of an evaluation: by agent with two or more, by episode always (given its rows).
+
+    Returns the lines of ``shields.md`` (paired by agent, or by episode where there is one agent).
+    """
     agents = len(pooled_by_agent(rows)[base])
-    write_shield_report(lines, out, base, base_values_of(rows, base), agents, episodes, None, provenance)
+    by_agent = compare_shields(rows, base, open_loop, headline, recorded) if agents >= 2 else None
+    by_episode = None if per_episode is None else compare_by_episode(per_episode, base, open_loop, headline,
+                                                                     recorded)
+    values = base_values_of(rows, base)
+    if by_agent is not None:
+        write_shield_report(by_agent, out, base, values, agents, episodes, headline, provenance)
+    if by_episode is not None:
+        from safelane.training.reports.episode_pairs import pooled_values
+
+        write_shield_report(by_episode, out, base, pooled_values(per_episode, ENDPOINTS)[base], agents,
+                            episodes, headline, provenance, "episode",
+                            "shields" if by_agent is None else "shields-by-episode")
+    if by_agent is None and by_episode is None:  # one agent and no episode rows: the agent report says why
+        by_agent = compare_shields(rows, base, open_loop, headline, recorded)
+        write_shield_report(by_agent, out, base, values, agents, episodes, headline, provenance)
+    return by_agent if by_agent is not None else by_episode

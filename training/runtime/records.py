@@ -214,3 +214,92 @@ class AgentEvaluation:
         return cls(n, sum(r.collisions for r in rows), sum(r.collisions for r in rows) / n,
                    sum(r.mean_return * r.episodes for r in rows) / n,
                    [DensityCollisions(r.traffic, r.episodes, r.collisions) for r in rows])
+
+
+@dataclass(frozen=True)
+class EpisodeRow:
+    """One evaluation episode of one policy behind one shield (a row of ``episodes.csv``).
+
+    Episodes of two shields are the same episode where ``traffic``, ``env_seed`` and ``index`` agree:
+    the first episode of an environment starts from the same reset under every shield; a later one
+    continues the environment's random stream, so its start differs between shields, and the pair is
+    two independent draws of that slot (still a valid pair, without the variance a common start cancels).
+    """
+
+    policy: str
+    """The policy's name (``VARIANT/seedN``, ``rule`` or ``module:attribute``), without the shield."""
+    shield: str
+    """The shield it drove behind (its spec; empty for the policy's own)."""
+    traffic: int
+    """Traffic vehicles of the episode."""
+    env_seed: int
+    """The seed of the environment that ran it."""
+    index: int
+    """Its place among that environment's episodes (0 first)."""
+    steps: int
+    """Steps taken."""
+    collision: bool
+    """It ended in a collision."""
+    responsible: bool
+    """The ego was responsible for that collision by RSS (False without one)."""
+    collision_cause: str
+    """The collision's class (``none`` without one)."""
+    mean_speed_mps: float
+    """Mean ego speed over its steps [m/s]."""
+    total_return: float
+    """Undiscounted return."""
+    overrides: int
+    """Actions the runtime shield replaced."""
+    cost: float
+    """Episodic cost."""
+
+    @property
+    def key(self) -> tuple[int, int, int]:
+        """What pairs it with the same episode behind another shield: (traffic, env_seed, index)."""
+        return (self.traffic, self.env_seed, self.index)
+
+
+EPISODES_FILE = "episodes.csv"
+"""Every evaluation episode's row, beside ``evaluation.csv``."""
+
+
+def write_episodes_csv(rows: list[EpisodeRow], path: Path) -> None:
+    """``rows`` as CSV (full precision), written atomically."""
+    import csv
+    import io
+
+    from safelane.core.fileio import write_text_atomic
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=[f.name for f in dataclasses.fields(EpisodeRow)])
+    writer.writeheader()
+    writer.writerows(dataclasses.asdict(r) for r in rows)
+    write_text_atomic(path, buf.getvalue())
+
+
+def read_episodes_csv(path: Path) -> list[EpisodeRow]:
+    """The rows of an ``episodes.csv``; a row that is not one (a missing or malformed cell) in one line."""
+    import csv
+    import io
+    import typing
+
+    types = typing.get_type_hints(EpisodeRow)
+    out = []
+    for i, record in enumerate(csv.DictReader(io.StringIO(path.read_text()))):
+        data: dict[str, Any] = {}
+        for f in dataclasses.fields(EpisodeRow):
+            cell = record.get(f.name)
+            if cell is None:
+                raise SafelaneError(f"{path}: row {i} has no value for column {f.name!r}")
+            kind = types[f.name]
+            try:
+                if kind is bool:
+                    if cell not in ("True", "False"):
+                        raise ValueError(f"{f.name} is {cell!r}, not True or False")
+                    data[f.name] = cell == "True"
+                else:
+                    data[f.name] = kind(cell)
+            except ValueError as exc:
+                raise SafelaneError(f"{path}: row {i}: {exc}") from None
+        out.append(EpisodeRow(**data))
+    return out

@@ -19,12 +19,18 @@ from safelane.training.reports.plots import collision_bars
 from safelane.training.runtime.agent_runs import NamedPolicy
 from safelane.training.runtime.backend import Shard, ShardProgress, map_shards, plan_shards
 from safelane.training.runtime.configs import INLINE, BackendConfig, EvaluateConfig
-from safelane.training.runtime.records import EvaluationRow
+from safelane.training.runtime.records import (
+    EPISODES_FILE,
+    EpisodeRow,
+    EvaluationRow,
+    write_episodes_csv,
+)
 
 
 def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = True,
-             backend: BackendConfig = INLINE) -> list[EvaluationRow]:
-    """One row per (policy, density).
+             backend: BackendConfig = INLINE, episodes: list[EpisodeRow] | None = None
+             ) -> list[EvaluationRow]:
+    """One row per (policy, density); with ``episodes``, every episode's row is appended to it too.
 
     Each density's episodes are cut into fixed shards (:func:`~safelane.training.runtime.backend.plan_shards`)
     run inline or on Ray workers; a row merges its shards' episodes in shard order, so the rows are
@@ -48,7 +54,17 @@ def evaluate(policies: list[NamedPolicy], cfg: EvaluateConfig, progress: bool = 
         named = policies[p]
         shielded = named.shielded if named.shield is None else named.shield != "none"
         rows.append(EvaluationRow.from_stats(named.name, n, shielded, overall(records)))
+        if episodes is not None:
+            episodes += [episode_row(named, r) for r in records]
     return rows
+
+
+def episode_row(named: NamedPolicy, r: EpisodeRecord) -> EpisodeRow:
+    """An episode of ``named`` as ``episodes.csv`` holds it (its name without the ``[SHIELD]`` suffix)."""
+    name, _, shield = named.name.partition(" [")
+    return EpisodeRow(name, shield.rstrip("]") if named.shield is not None else "", r.n_traffic, r.env_seed,
+                      r.index, r.steps, r.collided, bool(r.collided and r.responsible), r.collision_cause,
+                      r.mean_speed_mps, r.total_reward, r.overrides, r.cost)
 
 
 @dataclass(frozen=True)
@@ -90,9 +106,12 @@ def runtime_shield(named: NamedPolicy, highway: HighwayConfig, num_envs: int, se
     return build_shield(parse_shield(named.shield), highway, num_envs, named.horizon, named.policy, seed)
 
 
-def write_report(rows: list[EvaluationRow], out_dir: Path, cfg: EvaluateConfig) -> None:
-    """evaluation.csv, evaluation.md and collisions.png in ``out_dir``."""
+def write_report(rows: list[EvaluationRow], out_dir: Path, cfg: EvaluateConfig,
+                 episodes: list[EpisodeRow] | None = None) -> None:
+    """evaluation.csv, evaluation.md and collisions.png in ``out_dir``; with ``episodes``, episodes.csv."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    if episodes is not None:
+        write_episodes_csv(episodes, out_dir / EPISODES_FILE)
     buf = io.StringIO()
     records = [csv_record(r.to_dict()) for r in rows]
     writer = csv.DictWriter(buf, fieldnames=list(records[0]))
