@@ -6,7 +6,7 @@ of ``metrics.csv``), a ``penalty`` R and the methods of ``safelane.rl.agent.safe
 sample), ``post_action`` flags transitions whose reward becomes at most ``-R``, and
 ``episode_start`` / ``arrays`` / ``load`` keep any history it has across episodes and checkpoints.
 Name it on the command line as ``module:attribute``; a class (or any callable) is called with the
-highway config first. The same object shields any learner as ``SafetyShield(env, module=...)``::
+highway config first. The same object shields any learner as ``SafetyShield(env, shield=...)``::
 
     safelane train-agent --safety-module examples.safety:SpeedLimit --episodes 3 --run-dir runs/limit
 """

@@ -32,6 +32,9 @@ class ShieldReportOptions:
 
     agent: tuple[str, ...] = ()
     """train-agent run directories: every seed in each is one agent of the paired comparison."""
+    policy: str = "agent"
+    """``rule`` or ``module:attribute`` of your own policy: compared beside the agent runs, or alone (one
+    policy: the shields are then paired by episode, conditional on it)."""
     source: tuple[str, ...] = named_from(source_names, default=())
     """Risk sources, one point of the curve each: {names} (docs/agent.md lists what each scores)."""
     threshold: tuple[float, ...] = (0.3,)
@@ -53,7 +56,7 @@ class ShieldReportOptions:
     labelled_every: int = 5
     """With a labeller: label steps 0, M, 2M, ... of each visited episode."""
     out: str | None = None
-    """Report directory (default AGENT/shields)."""
+    """Report directory (default AGENT/shields, or runs/shields-NAME for a policy alone)."""
     evaluation: EvaluateConfig = flatten(default_factory=lambda: EvaluateConfig(episodes=500))
     """The evaluation episodes (the same for every shield)."""
     scale_out: BackendConfig = flatten(default_factory=BackendConfig)
@@ -76,6 +79,9 @@ class ShieldReportOptions:
             counterfactual_samples(self.labeller)
         if self.labelled_every < 1:
             raise ConfigError(f"labelled_every must be >= 1, got {self.labelled_every}")
+        from safelane.training.runtime.configs import check_policy
+
+        check_policy(self.policy)
 
     @property
     def shields(self) -> list[str]:
@@ -105,17 +111,27 @@ def run_command(options: ShieldReportOptions, session: Session) -> ShieldReportR
     """Evaluate every shield, score every source on the visited states, write the report."""
     import json
 
-    if not options.agent:
-        raise ConfigError("agent is required (train-agent run directories)")
+    from safelane.training.runtime.user_code import named_policy, write_policies
+
+    if not options.agent and options.policy == "agent":
+        raise ConfigError("agent is required (train-agent run directories), or --policy rule or "
+                          "module:attribute of your own")
     if not options.source:
         raise ConfigError(f"source is required (risk sources: {source_names()})")
-    agents = [p for p, _ in load_agent_runs(options.agent)]
+    runs = load_agent_runs(options.agent)
+    agents = [p for p, _ in runs]
+    chosen = named_policy(options.policy)
+    if chosen is not None:
+        agents.append(chosen[0])
     from safelane.shield.build import check_shields
 
     check_shields(options.shields, agents[0].highway, options.risk_horizon, agents[0].policy)
-    with claim_run_dir(Path(options.out) if options.out else Path(options.agent[0]) / "shields",
-                       "shield-report", "out") as out:
+    default = Path(options.agent[0]) / "shields" if options.agent else \
+        Path(f"runs/shields-{options.policy.replace(':', '-')}")
+    with claim_run_dir(Path(options.out) if options.out else default, "shield-report", "out") as out:
         _report_into(out, agents, options, session)
+        write_policies(out, [(p.name, str(run)) for p, run in runs], options.policy,
+                       chosen[1] if chosen else None)
         write_text_atomic(out / OPTIONS_FILE, dump_config(options))
         return ShieldReportResult(json.loads((out / "shields.json").read_text()), str(out))
 
@@ -240,9 +256,10 @@ COMMAND = Command(
     threads=True, kernels=True,
     config=ShieldReportOptions, run=run_command, render=render,
     to_json=lambda result: result.report,
-    description="What each risk source buys behind the shield: every agent of the runs drives the same "
-                "evaluation episodes behind the base shield and behind the predictive shield of each "
-                "source at each τ; the report pairs them by agent (t-intervals over agents), scores each "
+    description="What each risk source buys behind the shield: every agent of the runs (or your own "
+                "--policy) drives the same evaluation episodes behind the base shield and behind the "
+                "predictive shield of each source at each τ; the report pairs them by agent (t-intervals "
+                "over agents; with one policy, by episode, conditional on it), scores each "
                 "source's AUPRC and Brier on the visited states, and draws collisions avoided against "
                 "AUPRC (curve.png) and each source's safety-speed front over τ (fronts.png).",
 )

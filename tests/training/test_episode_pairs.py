@@ -102,3 +102,18 @@ def test_one_policy_gets_verdicts_paired_by_episode(tmp_path):
     assert keys["handcrafted"] == keys["cv@0.3"] and len(set(keys["cv@0.3"])) == 60
     firsts = {s: [(r.traffic, r.env_seed) for r in rows if r.shield == s and r.index == 0] for s in keys}
     assert sorted(firsts["handcrafted"]) == sorted(firsts["cv@0.3"])  # the same resets
+
+
+def test_shield_report_on_one_policy_of_your_own(tmp_path):
+    out = tmp_path / "sr"
+    r = run_cli("shield-report", "--policy", "rule", "--source", "cv", "--threshold", "0.3", "--episodes", "40",
+                "--traffic", "15", "--out", out, "--no-progress", "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["paired_by"] == "episode" and report["agents"] == 1
+    (line,) = report["shields"]
+    assert line["differences"]["collision_rate"]["verdict"] in ("lower", "higher", "tie")
+    assert json.loads((out / "policies.json").read_text()) == [{"policy": "rule"}]
+    assert (out / "episodes.csv").is_file() and (out / "curve.png").is_file()
+    r = run_cli("shield-report", "--source", "cv", "--out", tmp_path / "none")
+    assert r.returncode == 2 and "agent is required" in r.stderr

@@ -297,7 +297,8 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
     """Collisions avoided per 1,000 episodes against the source's AUPRC, one point per shield.
 
     ``lines`` are :class:`~safelane.training.reports.shields.ShieldLine` of one τ; both axes carry their
-    95 % t-intervals over agents (a point without open-loop scores is left out).
+    95 % t-intervals over agents (one policy: collisions avoided its interval over episodes, the AUPRC
+    none); a point without open-loop scores is left out.
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.8, 4.4))
@@ -307,7 +308,8 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
     labels: dict[tuple[float, float], list[str]] = defaultdict(list)  # points that coincide share one label
     for i, ln in enumerate(scored):
         x, y = ln.open_loop["auprc"], ln.avoided_per_1000
-        xerr, yerr = (_error_bar(x, bounds=(0.0, 1.0)), _error_bar(y)) if agents > 1 else (None, None)
+        xerr = _error_bar(x, bounds=(0.0, 1.0)) if agents > 1 else None
+        yerr = _error_bar(y)  # over agents, or over episodes for one policy
         label = short_source(ln.source)
         # past the default cycle's ten colours, the light shades of tab20 (no two points share a colour)
         colour = {} if i < 10 else {"color": plt.get_cmap("tab20")((2 * (i - 10) + 1) % 20)}
@@ -321,8 +323,10 @@ def shield_curve(lines: list, path: Path, base: str, agents: int) -> None:
     ax.set_xlabel("AUPRC of violation within k on the visited states")
     ax.set_ylabel(f"collisions avoided per 1,000 episodes\n(vs {base})")
     tau = {ln.threshold for ln in scored}
-    ax.set_title(f"What prediction buys behind the shield (τ = {', '.join(f'{t:g}' for t in tau)}; "
-                 f"{agents} agents, 95 % t-intervals)", fontsize=9)
+    over = f"{agents} agents, 95 % t-intervals" if agents > 1 else \
+        "one policy, 95 % intervals over episodes, AUPRC without"
+    ax.set_title(f"What prediction buys behind the shield (τ = {', '.join(f'{t:g}' for t in tau)}; {over})",
+                 fontsize=9)
     legend_outside(ax)
     save_figure(fig, path)
 
