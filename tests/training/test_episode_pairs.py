@@ -106,8 +106,8 @@ def test_one_policy_gets_verdicts_paired_by_episode(tmp_path):
 
 def test_shield_report_on_one_policy_of_your_own(tmp_path):
     out = tmp_path / "sr"
-    r = run_cli("shield-report", "--policy", "rule", "--source", "cv", "--threshold", "0.3", "--episodes", "40",
-                "--traffic", "15", "--out", out, "--no-progress", "--json")
+    r = run_cli("shield-report", "--policy", "rule", "--source", "cv", "--threshold", "0.3", "--episodes",
+                "40", "--traffic", "15", "--out", out, "--no-progress", "--json")
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
     assert report["paired_by"] == "episode" and report["agents"] == 1
