@@ -40,6 +40,9 @@ def test_the_api_page_runs_as_written(tmp_path, monkeypatch):
     assert scope["predictor"].predict(scope["states"], scope["actions"]).shape == (3, 2, 20)
     assert len(scope["frame"]) == scope["version"].to_arrow().num_rows
     assert scope["summary"].episodes_done == [2] and (tmp_path / "runs" / "limited" / "config.yaml").is_file()
+    module, steps = scope["module"], scope["steps"]  # the SB3 model behind the oracle's shield
+    assert steps > 0 and 0 <= scope["foreseen"].overrides <= steps and module.preference is not None
+    assert type(scope["model"]).__module__.startswith("stable_baselines3")
     r = run_cli("train-agent", "--resume", "--run-dir", "runs/limited", "--episodes", "3", "--no-progress")
     assert r.returncode == 0, r.stderr  # the page's promise: the command line continues it
 

@@ -124,6 +124,7 @@ SETUP = {
                                      "rollouts@v{n}"],
     "--dataset big@v1": ["collect", "--policy", "rule", "--dataset", "big"],
     "--dataset other-rollouts@v1": ["collect", "--policy", "rule", "--dataset", "other-rollouts"],
+    "third@v1": ["collect", "--policy", "rule", "--dataset", "third"],
 }
 """Inputs the README takes as given (a version of another dataset, a fifth version), made before the line."""
 
@@ -139,8 +140,11 @@ ONE_RUN_DIR = ("train-agent", "fit-rnn", "iterate")
 ORDER = ("train-agent --run-dir runs/a", "train-agent --config", "simulate",
          "train-agent --safety handcrafted", "evaluate", "collect", "datasets list", "datasets show",
          "datasets validate", "datasets diff", "fit-rnn --dataset rollouts@v1", "datasets", "fit-rnn",
-         "predictor-report", "shield-report", "train-agent --safety both", "record", "iterate")
-"""The order the walk-through runs in (by how a line begins): each line's inputs exist when it runs."""
+         "predictor-report", "shield-report", "export-predictor",
+         "evaluate --policy examples.policies:TimeGap --shield", "train-agent --safety both", "record",
+         "iterate")
+"""The order the walk-through runs in (by the longest key a line begins with): each line's inputs exist
+when it runs."""
 
 
 def walk_through() -> list[list[str]]:
@@ -156,8 +160,10 @@ def walk_through() -> list[list[str]]:
         bare, full = expanded[0], expanded[-1]
         both = [bare] if full == bare or bare[0] in ONE_RUN_DIR else [bare, full]
         runs += [v for v in both if not any(skip in " ".join(v) for skip in NOT_RUN_HERE)]
-    rank = lambda args: next((i for i, key in enumerate(ORDER) if " ".join(args).startswith(key)),  # noqa: E731
-                             len(ORDER))
+    def rank(args: list[str]) -> int:
+        keys = [(len(key), i) for i, key in enumerate(ORDER) if " ".join(args).startswith(key)]
+        return max(keys)[1] if keys else len(ORDER)
+
     return sorted(runs, key=rank)  # stable: the README's order within a rank
 
 

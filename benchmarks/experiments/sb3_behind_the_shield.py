@@ -32,8 +32,9 @@ class Trained:
     """The saved SB3 DQN as a safelane policy (``act(obs, states)``), for ``--policy`` on the command line."""
 
     def __init__(self) -> None:
-        import safelane
         from stable_baselines3 import DQN
+
+        import safelane
 
         self.model = DQN.load(os.environ[MODEL_ENV], device="cpu")
         self.policy = safelane.as_policy(self.model, "sb3 DQN")
