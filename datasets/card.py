@@ -107,7 +107,7 @@ def _how_made(p: dict[str, Any]) -> list[str]:
     for key in ("oracle", "counterfactual", "propensity"):
         if isinstance(p.get(key), dict):
             out.append(f"- {key} columns: {p[key]}")
-    parts = p.get("mixture") if isinstance(p.get("mixture"), list) else []
+    parts = mixture.parts_of(p)
     if mixture.is_mixture(parts):
         out.append(f"- a mixture of {len(parts)} behaviours (share of the transitions):")
         out += [f"  - `{c.get('policy')}` ε={c.get('epsilon')}: {100 * float(c.get('share', 0)):.1f}% "

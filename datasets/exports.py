@@ -245,9 +245,9 @@ def env_spec(manifest):
 
 def _mixture_text(provenance: dict) -> str:
     """`` (a mixture: rule ε=0 40.0% ...)`` for a version of several behaviours, else nothing."""
-    from .mixture import is_mixture, summary
+    from .mixture import is_mixture, parts_of, summary
 
-    parts = provenance.get("mixture") if isinstance(provenance.get("mixture"), list) else []
+    parts = parts_of(provenance)
     return f" (a mixture: {summary(parts)})" if is_mixture(parts) else ""
 
 

@@ -62,8 +62,13 @@ def components(store: DatasetStore, ident: DatasetId | str) -> list[dict[str, An
     components (its files) and then its own, for the episodes it added.
     """
     manifest = store.manifest(ident)
-    recorded = manifest.provenance.get("mixture")
-    if isinstance(recorded, list) and recorded:
+    if "mixture" in manifest.provenance:
+        recorded = parts_of(manifest.provenance)
+        if not recorded:
+            from .errors import StoreError
+
+            raise StoreError(f"{manifest.id}: its provenance's mixture is not a list of components with "
+                             "[start, stop) episode-id runs (edited or corrupt)")
         return [dict(c) for c in recorded]
     ids = store.episodes(ident).column("episode_id").to_numpy()
     inherited = components(store, manifest.parents[0]) if manifest.parents else []
@@ -71,6 +76,27 @@ def components(store: DatasetStore, ident: DatasetId | str) -> list[dict[str, An
                        if inherited else np.zeros(0, dtype=np.int64))
     return [*inherited, {**collected_component(str(manifest.id), manifest.provenance),
                          "episode_ids": to_runs(own)}]
+
+
+def parts_of(provenance: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ``mixture`` a provenance records, or [] where it records none or one that is malformed.
+
+    A component must be an object whose ``episode_ids`` are ``[start, stop)`` integer runs and whose
+    counts and share (where present) are numbers.
+    """
+    recorded = provenance.get("mixture")
+    if not isinstance(recorded, list):
+        return []
+    for c in recorded:
+        runs = c.get("episode_ids") if isinstance(c, dict) else None
+        if not isinstance(runs, list) or not all(
+                isinstance(r, list) and len(r) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                             for x in r) and r[0] <= r[1] for r in runs):
+            return []
+        if not all(isinstance(c.get(k, 0), int | float) and not isinstance(c.get(k, 0), bool)
+                   for k in ("episodes", "transitions", "share")):
+            return []
+    return recorded
 
 
 def shifted(parts: list[dict[str, Any]], shift: int) -> list[dict[str, Any]]:

@@ -101,7 +101,7 @@ def _whole_version(prov: dict, key: str) -> object:
 
 
 def _render_show(shown, options: VersionOptions) -> str:
-    from safelane.datasets.mixture import is_mixture, summary
+    from safelane.datasets.mixture import is_mixture, parts_of, summary
 
     m, lineage = shown
     prov, st = m.provenance, m.statistics
@@ -110,8 +110,7 @@ def _render_show(shown, options: VersionOptions) -> str:
                                                                                 int | float) else "?"
     field = lambda key: _whole_version(prov, key)  # noqa: E731
     op = prov.get("operation") if isinstance(prov.get("operation"), dict) else None
-    parts = [c for c in prov.get("mixture", []) if isinstance(c, dict)] if isinstance(prov.get("mixture"),
-                                                                                      list) else []
+    parts = parts_of(prov)
     return "\n".join([
         f"{m.id}: {m.rows} rows, {m.episodes} episodes, {m.bytes:,} bytes in {len(m.files)} file(s)",
         f"  created  {m.created_at}; schema {m.schema_version}",

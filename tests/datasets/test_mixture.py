@@ -106,3 +106,27 @@ def test_merge_takes_two_or_more_and_refuses_one_or_a_repeat(store):
     r = run_cli("datasets", "merge", "rules@v1", "eps@v1", "rnd@v1", "--as", "three", "--store", store.root)
     assert r.returncode == 0, r.stderr
     assert store.manifest("three@v1").episodes == 6 + 9 + 3
+
+
+def test_a_tampered_mixture_is_refused_in_one_line_and_shown_without_it(store, merged):
+    import shutil
+
+    from safelane.datasets.errors import StoreError
+
+    root = Path(store.root)
+    copy = root.parent / "tampered"
+    shutil.copytree(root, copy)
+    version = int(merged.rpartition("@v")[2])
+    path = copy / "mixed" / "manifests" / f"v{version}.json"
+    record = json.loads(path.read_text())
+    record["provenance"]["mixture"][0]["episode_ids"] = [["x", 3]]
+    path.write_text(json.dumps(record, indent=1))
+    tampered = safelane.open_store(str(copy))
+    with pytest.raises(StoreError, match="mixture is not a list of components"):
+        filter_version(tampered, merged, "episode_id >= 0", as_name="again")
+    r = run_cli("datasets", "show", merged, "--store", str(copy))
+    assert r.returncode == 0 and not [ln for ln in r.stdout.splitlines() if ln.startswith("  mixture")]
+    good = store.manifest(merged).provenance
+    assert mixture.parts_of(good) == good["mixture"]
+    for bad in ([{"episode_ids": [[3, 1]]}], [{"episode_ids": [[0, 2]], "share": "half"}], "all", [3]):
+        assert mixture.parts_of({"mixture": bad}) == []
