@@ -117,3 +117,20 @@ def test_shield_report_on_one_policy_of_your_own(tmp_path):
     assert (out / "episodes.csv").is_file() and (out / "curve.png").is_file()
     r = run_cli("shield-report", "--source", "cv", "--out", tmp_path / "none")
     assert r.returncode == 2 and "agent is required" in r.stderr
+
+
+def test_collisions_avoided_keep_the_episode_interval_s_kind():
+    from safelane.training.reports.shields import compare_by_episode
+    from safelane.training.runtime.records import EpisodeRow
+
+    def row(shield, seed, collided):
+        cause = "cut_in" if collided else "none"
+        return EpisodeRow("mine", shield, 10, seed, 0, 200, collided, collided, cause, 25.0, -40.0, 0, 0.0)
+
+    episodes = [row("handcrafted", s, s % 5 == 0) for s in range(100)] + \
+        [row("cv@0.3", s, s % 10 == 0) for s in range(100)]
+    (line,) = compare_by_episode(episodes, "handcrafted")
+    avoided = line.avoided_per_1000
+    assert avoided.mean == pytest.approx(100.0)
+    assert avoided.to_dict()["method"].startswith("paired by episode")
+    assert avoided.verdict == "higher" and line.differences["collision_rate"].verdict == "lower"

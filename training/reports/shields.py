@@ -111,10 +111,14 @@ class ShieldLine:
         """Collisions avoided per 1,000 episodes (base minus shield)."""
         d = self.differences["collision_rate"]
         lo, hi = d.ci95
-        return PairedDifference(-d.mean * PER_1000, (-hi * PER_1000, -lo * PER_1000), d.base * PER_1000,
-                                d.seeds, {"lower": "higher", "higher": "lower"}.get(d.verdict, d.verdict),
-                                d.reason, tuple(x * PER_1000 for x in d.b_values),
-                                tuple(x * PER_1000 for x in d.a_values))
+        changes = {"mean": -d.mean * PER_1000, "ci95": (-hi * PER_1000, -lo * PER_1000),
+                   "base": d.base * PER_1000,
+                   "verdict": {"lower": "higher", "higher": "lower"}.get(d.verdict, d.verdict),
+                   "a_values": tuple(x * PER_1000 for x in d.b_values),
+                   "b_values": tuple(x * PER_1000 for x in d.a_values)}
+        if hasattr(d, "centre"):  # an interval paired by episode keeps its kind (its method, its p-value)
+            changes |= {"centre": -d.centre * PER_1000, "se": d.se * PER_1000}
+        return replace(d, **changes)
 
     def to_dict(self) -> dict:
         """JSON form."""
