@@ -62,12 +62,14 @@ SOURCES: tuple[SourceKind, ...] = (
                "the paper's time-to-collision thresholds after the candidate's constant-speed step: 1 at "
                "T_hb or less, 0 at T_b or more, linear between", "ttc"),
     SourceKind("margin", "PATH", "safelane.shield.sources.artifact:build_margin",
-               "a `fit-rnn` artifact's point prediction with the candidate as the window's last action",
+               "a `fit-rnn` artifact's point prediction with the candidate as the window's last action (PATH "
+               "may be its `export-predictor` .onnx)",
                "margin:runs/fit/predictor.safetensors"),
     SourceKind("risk", "PATH", "safelane.shield.sources.artifact:build_head",
                "the artifact's per-action head, every candidate from one forward pass (`fit-rnn "
                "--per-action-risk`), else its risk head, `P(violation within k)` of that window "
-               "(`fit-rnn --risk-head`); `@recorded` after it uses the τ the fit recorded",
+               "(`fit-rnn --risk-head`); `@recorded` after it uses the τ the fit recorded; PATH may be its "
+               "`export-predictor` .onnx (onnxruntime, no torch)",
                "risk:runs/fit/predictor.safetensors"),
     SourceKind("oracle", "N", "safelane.shield.sources.oracle:build",
                "the simulator oracle: clone the full state N times, apply the candidate, roll the agent's "
