@@ -352,7 +352,7 @@ def _error_bar(d, bounds: tuple[float, float] | None = None) -> list[list[float]
     return [[max(d.mean - lo, 0.0)], [max(hi - d.mean, 0.0)]]
 
 
-def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: str) -> None:
+def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: str, agents: int = 2) -> None:
     """Each source's safety-speed front over τ: collisions per 1,000 episodes against mean speed."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.8, 4.4))
@@ -376,6 +376,7 @@ def shield_fronts(lines: list, base_values: dict[str, float], path: Path, base: 
             markersize=12, color="black", linestyle="none", label=f"{base} (base)")
     ax.set_xlabel("mean speed (m/s)")
     ax.set_ylabel("collisions per 1,000 episodes")
-    ax.set_title("Safety-speed front of each risk source over τ (means over agents)", fontsize=9)
+    over = "means over agents" if agents > 1 else "one policy: means over its episodes"
+    ax.set_title(f"Safety-speed front of each risk source over τ ({over})", fontsize=9)
     legend_outside(ax)
     save_figure(fig, path)

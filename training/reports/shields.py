@@ -333,7 +333,7 @@ def write_shield_report(lines: list[ShieldLine], out: Path, base: str, base_valu
                      base, agents)
     predictive = [ln for ln in lines if ln.threshold is not None]
     if predictive:
-        shield_fronts(predictive, base_values, out / "fronts.png", base)
+        shield_fronts(predictive, base_values, out / "fronts.png", base, agents)
 
 
 def _json_safe(value):
