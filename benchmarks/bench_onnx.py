@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from bench_predictor import median_ms  # noqa: E402 - the median-of-calls timer the latency benchmarks share
 
 BATCHES = (1, 8, 64, 256)
 
@@ -53,18 +53,6 @@ def default_artifact(out: Path) -> Path:
     config = PredictorConfig(risk_head=True, per_action_risk=True)
     model = StatePredictor(config, Normalizer.fit(states, states[:, :5]))
     return save_artifact(out, model, {"dataset": "bench@v1", "risk_rule": risk_rule_of(HighwayConfig())})
-
-
-def median_ms(fn, repeats: int) -> float:
-    """Median milliseconds of ``fn()`` over ``repeats`` calls, after a warm-up."""
-    for _ in range(max(3, repeats // 10)):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
 
 
 def main() -> None:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
-from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
+from safelane.core.fileio import replace_atomically, write_text_atomic
 from safelane.core.records import DuplicateKeyError, loads_json
 from safelane.core.rundirs import settle_for_reading
 
@@ -28,12 +28,12 @@ from .artifact_meta import (  # noqa: F401 - ArtifactError and environment_expec
     FORMAT_VERSION,
     METADATA_KEY,
     ArtifactError,
-    _recorded_digests,
     _require,
     _validate,
     environment_expectations,
     risk_rule_of,
     sidecar_text,
+    verified_digest,
 )
 from .model import PredictorConfig, StatePredictor
 from .normalizer import Normalizer
@@ -258,12 +258,7 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
         hint = f" (this fit's is {frozen})" if frozen is not None and frozen.is_file() else ""
         raise ArtifactError(f"{path} is not a frozen predictor: pass the predictor.safetensors that fit-rnn "
                             f"writes{hint}; a Lightning .ckpt is never loaded (it may hold code)")
-    sidecar = Path(f"{path}.sha256")
-    if not sidecar.is_file():
-        raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
-    digest = sha256_file(path)
-    if digest not in _recorded_digests(sidecar):
-        raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
+    digest = verified_digest(path)
     try:
         with safe_open(str(path), framework="pt") as fh:
             header = fh.metadata() or {}

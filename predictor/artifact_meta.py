@@ -47,6 +47,19 @@ def sidecar_text(path: Path, digest: str) -> str:
     return "".join(f"{d}  {path.name}\n" for d in [digest, *old[:1]])
 
 
+def verified_digest(path: Path) -> str:
+    """``path``'s sha256, refused unless its ``.sha256`` sidecar records it (an artifact, an ONNX export)."""
+    sidecar = Path(f"{path}.sha256")
+    if not sidecar.is_file():
+        raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
+    from safelane.core.fileio import sha256_file
+
+    digest = sha256_file(path)
+    if digest not in _recorded_digests(sidecar):
+        raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
+    return digest
+
+
 def _recorded_digests(sidecar: Path) -> list[str]:
     """The hex digests a sidecar records (``sha256sum`` lines); [] unless every line is one."""
     try:

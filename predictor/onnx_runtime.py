@@ -18,10 +18,9 @@ from typing import Any, Final
 import numpy as np
 
 from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS
-from safelane.core.fileio import sha256_file
 from safelane.core.records import DuplicateKeyError, loads_json
 
-from .artifact_meta import METADATA_KEY, ArtifactError, _recorded_digests, _require, _validate
+from .artifact_meta import METADATA_KEY, ArtifactError, _require, _validate, verified_digest
 
 OUTPUTS: Final = ("prediction", "risk", "action_risk")
 """The graph's outputs, in order (``risk`` and ``action_risk`` where the artifact has those heads)."""
@@ -59,13 +58,7 @@ class OnnxPredictor:
         path = Path(path)
         if not path.is_file():
             raise ArtifactError(f"ONNX predictor {path} does not exist")
-        sidecar = Path(f"{path}.sha256")
-        if not sidecar.is_file():
-            raise ArtifactError(f"{path}: no recorded sha256 ({sidecar.name} is missing); refusing to load")
-        digest = sha256_file(path)
-        if digest not in _recorded_digests(sidecar):
-            raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
-        opened = cls.open(path, digest)
+        opened = cls.open(path, verified_digest(path))
         _require(opened.metadata, path, expect or {})
         return opened
 

@@ -75,6 +75,26 @@ def run_cli(*args) -> CliResult:
     return CliResult(code, out.getvalue(), err.getvalue())
 
 
+def run_docs_section(page: str, start: str, stop: str) -> dict:
+    """Run a docs page's section as written, in the working directory: its console lines, then its Python.
+
+    ``start`` and ``stop`` are the headings around it (``docs/PAGE``); returns the Python's namespace.
+    """
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / page).read_text()
+    section = text[text.index(start):text.index(stop)]
+    (console,) = re.findall(r"```console\n(.*?)```", section, re.S)
+    for line in console.strip().splitlines():
+        r = run_cli(*shlex.split(line)[1:])
+        assert r.returncode == 0, (line, r.stderr)
+    (code,) = re.findall(r"```python\n(.*?)```", section, re.S)
+    scope: dict = {}
+    exec(compile(code, f"docs/{page}", "exec"), scope)  # noqa: S102 - our own docs
+    return scope
+
+
 def publish(store, name: str, episodes: int, seed: int, mutate=None, oracle_samples=0) -> str:
     """Record ``episodes`` rule-policy episodes (``seed``) into ``store`` and publish them as ``name``.
 

@@ -17,7 +17,7 @@ from safelane.predictor.artifact import FrozenPredictor
 from safelane.predictor.artifact_meta import ArtifactError
 from safelane.predictor.torch_data import WindowDataset
 
-from ..conftest import run_cli
+from ..conftest import run_cli, run_docs_section
 
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
@@ -170,17 +170,6 @@ def test_a_two_layer_lstm_of_two_modes_exports_its_most_probable_trajectory(expo
 
 
 def test_the_docs_onnx_example_runs_as_written(tmp_path, monkeypatch):
-    import re
-    import shlex
-
-    page = (Path(__file__).resolve().parents[2] / "docs" / "predictor.md").read_text()
-    section = page[page.index("## Deploying without torch"):page.index("## The learned safety module")]
     monkeypatch.chdir(tmp_path)
-    (console,) = re.findall(r"```console\n(.*?)```", section, re.S)
-    for line in console.strip().splitlines():
-        r = run_cli(*shlex.split(line)[1:])
-        assert r.returncode == 0, (line, r.stderr)
-    (code,) = re.findall(r"```python\n(.*?)```", section, re.S)
-    scope: dict = {}
-    exec(compile(code, "docs/predictor.md", "exec"), scope)  # noqa: S102 - our own docs
+    scope = run_docs_section("predictor.md", "## Deploying without torch", "## The learned safety module")
     assert scope["deployed"].outputs == ("prediction", "action_risk")

@@ -13,7 +13,7 @@ from safelane.datasets.store import DatasetStore
 from safelane.rl.highway.config import HighwayConfig
 from safelane.rl.highway.observation import normalize_states
 
-from ..conftest import run_cli
+from ..conftest import run_cli, run_docs_section
 
 h5py = pytest.importorskip("h5py")
 minari = pytest.importorskip("minari")
@@ -153,19 +153,8 @@ def test_the_hdf5_file_is_dsrl_s_layout_with_the_cost_it_names(store, tmp_path, 
 def test_the_safe_offline_example_runs_as_written_and_d3rlpy_takes_the_action_space_from_the_file(
         tmp_path, monkeypatch):
     pytest.importorskip("d3rlpy")
-    page = (Path(__file__).resolve().parents[2] / "docs" / "datasets.md").read_text()
-    section = page[page.index("## Minari, D4RL-style HDF5"):page.index("## The episode index")]
     monkeypatch.chdir(tmp_path)
-    import re
-    import shlex
-
-    (console,) = re.findall(r"```console\n(.*?)```", section, re.S)
-    for line in console.strip().splitlines():
-        r = run_cli(*shlex.split(line)[1:])
-        assert r.returncode == 0, (line, r.stderr)
-    (code,) = re.findall(r"```python\n(.*?)```", section, re.S)
-    scope: dict = {}
-    exec(compile(code, "docs/datasets.md", "exec"), scope)  # noqa: S102 - our own docs
+    scope = run_docs_section("datasets.md", "## Minari, D4RL-style HDF5", "## The episode index")
     used = set(scope["data"]["actions"].tolist())
     assert scope["dataset"].dataset_info.action_size == 8 > max(used) + 1  # inferred, it would be fewer
     assert scope["data"]["costs"].dtype == np.float32
