@@ -64,7 +64,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     from safelane.predictor.artifact import FrozenPredictor
-    from safelane.predictor.onnx_export import export_onnx
+    from safelane.predictor.onnx_export import drawn_windows, export_onnx
     from safelane.predictor.onnx_runtime import OnnxPredictor
     from safelane.shield.query import RiskQuery
     from safelane.shield.sources.artifact import ActionRisk
@@ -78,15 +78,11 @@ def main() -> None:
         results["export_s"] = time.perf_counter() - start
         results["parity"] = written["max_abs_difference"]
         torch_side, onnx_side = FrozenPredictor.load(artifact), OnnxPredictor.load(Path(tmp) / "p.onnx")
-        h = int(torch_side.metadata["history"])
-        rng = np.random.default_rng(1)
-        mean, std = torch_side.model.state_mean.numpy(), torch_side.model.state_std.numpy()
         print(f"export {results['export_s']:.1f} s; parity {results['parity']}")
         print(f"{'batch':>6} {'risk_all torch':>15} {'onnx':>8} {'ratio':>6}   {'predict artifact':>17} "
               f"{'onnx':>8} {'ratio':>6}  [ms per call, medians]")
         for batch in BATCHES:
-            states = (mean + std * rng.standard_normal((batch, h, 20))).astype(np.float32)
-            actions = rng.integers(0, 8, (batch, h)).astype(np.int64)
+            states, actions = drawn_windows(torch_side, batch, seed=batch)  # around its training mean
             query = RiskQuery(states, actions)
             sources = {"torch": ActionRisk(torch_side, "torch"), "onnx": ActionRisk(onnx_side, "onnx")}
             np.testing.assert_allclose(sources["onnx"].risk_all(query), sources["torch"].risk_all(query),

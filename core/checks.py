@@ -117,3 +117,12 @@ def check_object_spec(text: str, what: str, builtin: tuple[str, ...]) -> None:
     if text not in builtin and not is_object_spec(text):
         choices = f"{', '.join(builtin)} or module:attribute of your own" if builtin else "module:attribute"
         raise ConfigError(f"{what} must be {choices}, got {text!r}")
+
+
+def require_modules(what: str, modules: Iterable[str], extra: str | None) -> None:
+    """ConfigError ``WHAT needs A, B: pip install 'safelane[EXTRA]'`` unless every module is installed."""
+    import importlib.util
+
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ConfigError(f"{what} needs {', '.join(missing)}: pip install 'safelane[{extra}]'")

@@ -91,15 +91,6 @@ class Catalog:
             raise StoreError(f"{ident}: cannot read its manifest ({exc})") from None
         return Manifest.from_json(text, str(ident))
 
-    def inputs(self, text: str | DatasetId) -> list[str]:
-        """The versions a version was made from: its parents, then the sources of a derived one."""
-        manifest = self.manifest(text)
-        operation = manifest.provenance.get("operation")
-        sources = operation.get("sources") if isinstance(operation, dict) else None
-        found = [*manifest.parents,
-                 *(s for s in (sources if isinstance(sources, list) else []) if isinstance(s, str))]
-        return list(dict.fromkeys(found))
-
     def lineage(self, text: str | DatasetId) -> list[str]:
         """The version and every ancestor, each once, breadth first (a merge's every source and theirs).
 
@@ -110,7 +101,7 @@ class Catalog:
         while queue:
             current = queue.pop(0)
             try:
-                ups = self.inputs(current)
+                ups = self.manifest(current).inputs
             except SafelaneError:
                 out[out.index(current)] = f"{current} (unreadable)"
                 continue
@@ -134,7 +125,7 @@ class Catalog:
             if budget[0] < 0:
                 return "..."
             try:
-                ups = [u for u in self.inputs(ident) if u not in seen]
+                ups = [u for u in self.manifest(ident).inputs if u not in seen]
             except SafelaneError:
                 return f"{ident} (unreadable)"
             if not ups:

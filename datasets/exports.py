@@ -48,7 +48,7 @@ from safelane.core.definitions import N_ACTIONS, STATE_DIM
 from safelane.core.episode import episode_starts
 from safelane.core.errors import ConfigError
 from safelane.core.fileio import replace_atomically
-from safelane.datasets.formats import COST_DEFINITIONS
+from safelane.datasets.formats import COST_DEFINITIONS, DEFAULT_COSTS
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from .store import DatasetStore
@@ -143,7 +143,7 @@ def _episode_bounds(episode_id: np.ndarray) -> list[tuple[int, int]]:
 
 
 def export_d4rl(store: DatasetStore, text: str, path: str | Path, episodes: list[int] | None = None,
-                costs: str = "rule+collision") -> tuple[str, int]:
+                costs: str = DEFAULT_COSTS) -> tuple[str, int]:
     """Write a version as a D4RL/DSRL-style HDF5 file; returns the version id and the transitions written.
 
     ``costs`` chooses the top-level ``costs`` array (:data:`COST_DEFINITIONS`).
@@ -196,7 +196,7 @@ def minari_id(ident: str) -> str:
 
 
 def export_minari(store: DatasetStore, text: str, out_dir: str | Path, episodes: list[int] | None = None,
-                  costs: str = "rule+collision") -> tuple[str, int]:
+                  costs: str = DEFAULT_COSTS) -> tuple[str, int]:
     """Write a version as a Minari dataset under ``out_dir``; returns the Minari id and the episodes.
 
     Its infos hold ``costs`` too (``costs`` chooses it: :data:`COST_DEFINITIONS`). Refuses an

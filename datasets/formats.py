@@ -25,6 +25,8 @@ COST_DEFINITIONS: dict[str, str] = {
     "collision": "1 on a step that ends in a collision",
 }
 """What an export's ``costs`` may be (``datasets export --costs``), the first the default."""
+DEFAULT_COSTS = next(iter(COST_DEFINITIONS))
+"""The cost an export writes unless told: rule violations or collisions."""
 
 
 @dataclass(frozen=True)

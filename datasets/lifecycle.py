@@ -282,14 +282,6 @@ def episode_bounds(table: pa.Table) -> list[int]:
     return [*episode_starts(episode).astype(int).tolist(), int(len(episode))]
 
 
-def sources_of(manifest: Manifest) -> list[str]:
-    """The versions a derived version was made from (empty for a collected or imported one)."""
-    operation = manifest.provenance.get("operation")
-    if not isinstance(operation, dict) or not isinstance(operation.get("sources"), list):
-        return []
-    return [s for s in operation["sources"] if isinstance(s, str)]
-
-
 def check_operation(manifest: Manifest) -> list[str]:
     """Problems of a derived version's ``operation`` record (for ``datasets validate``)."""
     operation = manifest.provenance.get("operation")
@@ -306,7 +298,7 @@ def check_operation(manifest: Manifest) -> list[str]:
 def missing_sources(store: DatasetStore, manifest: Manifest) -> list[str]:
     """Sources of a derived version the store does not hold (an id that does not resolve)."""
     out = []
-    for text in sources_of(manifest):
+    for text in manifest.sources:
         try:
             store.manifest(text)
         except StoreError:

@@ -90,6 +90,19 @@ class Manifest:
         data = {k: v for k, v in json.loads(self.to_json()).items() if k not in ("id", "created_at")}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
+    @property
+    def sources(self) -> list[str]:
+        """The versions a derived version was made from (empty for a collected or imported one)."""
+        operation = self.provenance.get("operation")
+        if not isinstance(operation, dict) or not isinstance(operation.get("sources"), list):
+            return []
+        return [s for s in operation["sources"] if isinstance(s, str)]
+
+    @property
+    def inputs(self) -> list[str]:
+        """Every version it was made from: its parents, then a derived version's sources (each once)."""
+        return list(dict.fromkeys([*self.parents, *self.sources]))
+
     def highway(self) -> HighwayConfig:
         """The simulator the version was collected on (its provenance; the defaults if it records none)."""
         from safelane.rl.highway.config import HighwayConfig

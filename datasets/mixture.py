@@ -82,7 +82,7 @@ def parts_of(provenance: dict[str, Any]) -> list[dict[str, Any]]:
     """The ``mixture`` a provenance records, or [] where it records none or one that is malformed.
 
     A component must be an object whose ``episode_ids`` are ``[start, stop)`` integer runs and whose
-    counts and share (where present) are numbers.
+    counts, share and ε (where present) are numbers.
     """
     recorded = provenance.get("mixture")
     if not isinstance(recorded, list):
@@ -94,7 +94,8 @@ def parts_of(provenance: dict[str, Any]) -> list[dict[str, Any]]:
                                                              for x in r) and r[0] <= r[1] for r in runs):
             return []
         if not all(isinstance(c.get(k, 0), int | float) and not isinstance(c.get(k, 0), bool)
-                   for k in ("episodes", "transitions", "share")):
+                   for k in ("episodes", "transitions", "share")) or \
+                not (c.get("epsilon") is None or isinstance(c.get("epsilon"), int | float)):
             return []
     return recorded
 
@@ -111,9 +112,10 @@ def restricted(parts: list[dict[str, Any]], ids: np.ndarray, lengths: np.ndarray
     """
     ids, lengths = np.asarray(ids, dtype=np.int64), np.asarray(lengths, dtype=np.int64)
     total = int(lengths.sum())
+    owner = component_of_episodes(parts, ids)
     out = []
-    for component in parts:
-        held = np.isin(ids, from_runs(component["episode_ids"]))
+    for i, component in enumerate(parts):
+        held = owner == i
         if not held.any():
             continue
         rows = int(lengths[held].sum())

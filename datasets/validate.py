@@ -12,7 +12,7 @@ from safelane.core.errors import SafelaneError
 
 from .episodes import SOURCE_COLUMNS, index_of
 from .ids import DatasetId, parse_id
-from .lifecycle import check_operation, missing_sources, sources_of
+from .lifecycle import check_operation, missing_sources
 from .schema import CAUSE_NAMES, N_CANDIDATES, ORACLE_COLUMNS, groups_of
 from .store import DatasetStore, FileEntry, Manifest, StoreError, rollout_schema_of
 
@@ -265,7 +265,7 @@ def relation(ma: Manifest, mb: Manifest) -> str:
     """How two versions are related, in words: one made from the other, a parent, or none known."""
     for x, y in ((ma, mb), (mb, ma)):
         operation = y.provenance.get("operation")
-        if x.id in sources_of(y) and isinstance(operation, dict):
+        if x.id in y.sources and isinstance(operation, dict):
             args = {k: v for k, v in operation.items() if k in ("where", "fractions", "seed", "part",
                                                                 "target_mb", "episode_id_shift")}
             shown = ", ".join(f"{k}={v}" for k, v in args.items())

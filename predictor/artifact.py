@@ -20,17 +20,19 @@ import numpy as np
 import torch
 
 from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
-from safelane.core.fileio import replace_atomically, write_text_atomic
-from safelane.core.records import DuplicateKeyError, loads_json
 from safelane.core.rundirs import settle_for_reading
 
 from .artifact_meta import (  # noqa: F401 - ArtifactError and environment_expectations are imported from here
     FORMAT_VERSION,
     METADATA_KEY,
     ArtifactError,
+    RecordedThresholds,
     _require,
     _validate,
+    check_windows,
     environment_expectations,
+    metadata_from_json,
+    replace_with_sidecar,
     risk_rule_of,
     sidecar_text,
     verified_digest,
@@ -49,11 +51,8 @@ def save_artifact(path: str | os.PathLike, model: StatePredictor, extra: dict[st
     then the sidecar is rewritten with the new digest only. Non-finite weights are refused.
     """
     path = Path(path)
-    data, digest = artifact_bytes(model, extra, path.name)
-    sidecar = Path(f"{path}.sha256")
-    write_text_atomic(sidecar, sidecar_text(path, digest))
-    replace_atomically(path, lambda tmp: Path(tmp).write_bytes(data))
-    write_text_atomic(sidecar, f"{digest}  {path.name}\n")
+    data, _ = artifact_bytes(model, extra, path.name)
+    replace_with_sidecar(path, lambda tmp: Path(tmp).write_bytes(data))
     return path
 
 
@@ -77,7 +76,7 @@ def artifact_bytes(model: StatePredictor, extra: dict[str, Any], name: str = "pr
     return data, hashlib.sha256(data).hexdigest()
 
 
-class FrozenPredictor:
+class FrozenPredictor(RecordedThresholds):
     """A loaded, validated predictor for batched inference."""
 
     def __init__(self, model: StatePredictor, metadata: dict[str, Any], path: Path | None = None,
@@ -126,38 +125,9 @@ class FrozenPredictor:
         return self.model.risk_head is not None
 
     @property
-    def risk_threshold(self) -> dict[str, Any] | None:
-        """The risk head's recorded flag threshold of ``P(violation within k)``, if any.
-
-        Chosen at fit time for a stated precision on the validation split: ``threshold`` (None if no
-        threshold reached it), ``precision_target``, and the precision and recall it gave there.
-        """
-        return self.metadata.get("risk_threshold")
-
-    @property
     def has_action_risk(self) -> bool:
         """Whether the artifact scores every candidate action at once (``fit-rnn --per-action-risk``)."""
         return self.model.action_risk_head is not None
-
-    @property
-    def action_risk_labels(self) -> str | None:
-        """What the per-action head was trained on (None without the head).
-
-        ``counterfactual``: the version's oracle labels of every candidate, the executed action's
-        outcome on unlabelled rows; ``executed``: the executed action's outcome only.
-        """
-        record = self.metadata.get("per_action")
-        return record.get("labels") if isinstance(record, dict) else None
-
-    @property
-    def action_risk_threshold(self) -> dict[str, Any] | None:
-        """The per-action head's recorded flag threshold of the executed action's risk, if any.
-
-        Chosen at fit time by :attr:`risk_threshold`'s rule on the executed action (``threshold`` None
-        where none reached the precision), with the precision and recall it gave on validation.
-        """
-        record = self.metadata.get("per_action")
-        return record.get("threshold_record") if isinstance(record, dict) else None
 
     def predict_action_risk(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(n, 8)``: each candidate's ``P(violation or collision within k)`` for the windows' histories.
@@ -227,11 +197,7 @@ class FrozenPredictor:
         return tuple(t.numpy() for t in out)  # type: ignore[return-value]
 
     def _check_windows(self, states: np.ndarray, actions: np.ndarray) -> None:
-        h = self.model.config.history
-        if np.ndim(states) != 3 or np.shape(states)[1:] != (h, len(FEATURE_NAMES)) \
-                or np.shape(actions) != np.shape(states)[:2]:
-            raise ArtifactError(f"predict needs states (n, {h}, {len(FEATURE_NAMES)}) and actions (n, {h}), "
-                                f"got {np.shape(states)} and {np.shape(actions)}")
+        check_windows(states, actions, self.model.config.history)
 
     def require(self, expect: dict[str, Any]) -> None:
         """Refuse (ArtifactError naming the field) unless the metadata holds every value of ``expect``."""
@@ -267,12 +233,7 @@ def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor],
         raise ArtifactError(f"{path} is not a safetensors predictor artifact ({exc})") from None
     if METADATA_KEY not in header:
         raise ArtifactError(f"{path} has no safelane predictor metadata")
-    try:
-        meta = loads_json(header[METADATA_KEY])
-    except DuplicateKeyError as exc:
-        raise ArtifactError(f"{path}: predictor metadata has a {exc}") from None
-    except (json.JSONDecodeError, RecursionError):
-        raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
+    meta = metadata_from_json(header[METADATA_KEY], path)
     for name, tensor in tensors.items():
         if tensor.is_floating_point() and not torch.isfinite(tensor).all():
             raise ArtifactError(f"{path}: tensor {name!r} has NaN or infinite values (corrupt or diverged "

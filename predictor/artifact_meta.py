@@ -7,14 +7,16 @@ export are held to one contract.
 
 from __future__ import annotations
 
+import json
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
 from safelane.core.definitions import ACTION_NAMES, FEATURE_NAMES
 from safelane.core.errors import SafelaneError
 from safelane.core.fileio import read_bounded
-from safelane.core.records import require_type, value_problem
+from safelane.core.records import DuplicateKeyError, loads_json, require_type, value_problem
 from safelane.rl.highway.config import HighwayConfig
 
 from .config import PredictorConfig
@@ -58,6 +60,37 @@ def verified_digest(path: Path) -> str:
     if digest not in _recorded_digests(sidecar):
         raise ArtifactError(f"{path} does not match its recorded sha256 (tampered with or truncated)")
     return digest
+
+
+def replace_with_sidecar(path: Path, write: Callable[[str], None]) -> str:
+    """Create ``path`` by ``write(tmp)`` with its ``.sha256`` sidecar: a kill anywhere leaves one that loads.
+
+    After ``write`` (which may refuse by raising: nothing is then written) the sidecar records both the
+    old and the new digest, then the file is renamed into place, then the sidecar names the new digest
+    only. Returns that digest.
+    """
+    from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
+
+    sidecar, digest = Path(f"{path}.sha256"), []
+
+    def staged(tmp: str) -> None:
+        write(tmp)
+        digest.append(sha256_file(tmp))
+        write_text_atomic(sidecar, sidecar_text(path, digest[0]))
+
+    replace_atomically(path, staged)
+    write_text_atomic(sidecar, f"{digest[0]}  {path.name}\n")
+    return digest[0]
+
+
+def metadata_from_json(raw: str, path: Path) -> Any:
+    """The predictor metadata a file carries as JSON text; ArtifactError on duplicate keys or bad JSON."""
+    try:
+        return loads_json(raw)
+    except DuplicateKeyError as exc:
+        raise ArtifactError(f"{path}: predictor metadata has a {exc}") from None
+    except (json.JSONDecodeError, RecursionError):
+        raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
 
 
 def _recorded_digests(sidecar: Path) -> list[str]:
@@ -188,3 +221,48 @@ def _require(meta: dict[str, Any], path: Path | None, expect: dict[str, Any]) ->
         if meta.get(key) != value:
             raise ArtifactError(f"{path}: {key} is {meta.get(key)!r} in the artifact but the environment "
                                 f"needs {value!r}")
+
+
+def check_windows(states: Any, actions: Any, history: int) -> None:
+    """ArtifactError unless ``states`` are ``(n, history, 20)`` and ``actions`` ``(n, history)``."""
+    import numpy as np
+
+    if np.ndim(states) != 3 or np.shape(states)[1:] != (history, len(FEATURE_NAMES)) \
+            or np.shape(actions) != np.shape(states)[:2]:
+        raise ArtifactError(f"predict needs states (n, {history}, {len(FEATURE_NAMES)}) and actions "
+                            f"(n, {history}), got {np.shape(states)} and {np.shape(actions)}")
+
+
+class RecordedThresholds:
+    """What a frozen predictor's metadata records of its heads' thresholds (an artifact, its export)."""
+
+    metadata: dict[str, Any]
+
+    @property
+    def risk_threshold(self) -> dict[str, Any] | None:
+        """The risk head's recorded flag threshold of ``P(violation within k)``, if any.
+
+        Chosen at fit time for a stated precision on the validation split: ``threshold`` (None if no
+        threshold reached it), ``precision_target``, and the precision and recall it gave there.
+        """
+        return self.metadata.get("risk_threshold")
+
+    @property
+    def action_risk_labels(self) -> str | None:
+        """What the per-action head was trained on (None without the head).
+
+        ``counterfactual``: the version's oracle labels of every candidate, the executed action's
+        outcome on unlabelled rows; ``executed``: the executed action's outcome only.
+        """
+        record = self.metadata.get("per_action")
+        return record.get("labels") if isinstance(record, dict) else None
+
+    @property
+    def action_risk_threshold(self) -> dict[str, Any] | None:
+        """The per-action head's recorded flag threshold of the executed action's risk, if any.
+
+        Chosen at fit time by :attr:`risk_threshold`'s rule on the executed action (``threshold`` None
+        where none reached the precision), with the precision and recall it gave on validation.
+        """
+        record = self.metadata.get("per_action")
+        return record.get("threshold_record") if isinstance(record, dict) else None

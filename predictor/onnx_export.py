@@ -26,11 +26,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from safelane.core.fileio import replace_atomically, sha256_file, write_text_atomic
-
 from .artifact import FrozenPredictor
-from .artifact_meta import METADATA_KEY, ArtifactError, sidecar_text
-from .onnx_runtime import OUTPUTS, SOURCE_KEY, OnnxPredictor, parity
+from .artifact_meta import METADATA_KEY, ArtifactError, replace_with_sidecar
+from .onnx_runtime import SOURCE_KEY, OnnxPredictor, outputs_for, parity
 
 OPSET = 18
 """ONNX opset of the export (onnxruntime 1.18 and later run it)."""
@@ -57,17 +55,17 @@ class ExportedGraph(nn.Module):
 
 
 def outputs_of(predictor: Any) -> tuple[str, ...]:
-    """The outputs an artifact's export has: ``prediction``, then ``risk`` and ``action_risk`` if present."""
-    present = (True, predictor.has_risk_head, predictor.has_action_risk)
-    return tuple(name for name, there in zip(OUTPUTS, present, strict=True) if there)
+    """The outputs an artifact's export has (:func:`~.onnx_runtime.outputs_for` of its heads)."""
+    return outputs_for(predictor.has_risk_head, predictor.has_action_risk)
 
 
-def export_onnx(artifact: str | Path, out: str | Path, check: tuple[np.ndarray, np.ndarray] | None = None,
-                seed: int = 0) -> dict[str, Any]:
-    """Export the artifact at ``artifact`` to ``out`` (``.onnx``); returns what was written and checked.
+def export_onnx(artifact: str | Path | FrozenPredictor, out: str | Path,
+                check: tuple[np.ndarray, np.ndarray] | None = None, seed: int = 0) -> dict[str, Any]:
+    """Export the artifact ``artifact`` to ``out`` (``.onnx``); returns what was written and checked.
 
     Args:
-        artifact: a ``fit-rnn`` ``predictor.safetensors`` (verified as :meth:`FrozenPredictor.load` does).
+        artifact: a ``fit-rnn`` ``predictor.safetensors`` (verified as :meth:`FrozenPredictor.load` does),
+            or the artifact already loaded.
         out: the ONNX file; its ``.sha256`` sidecar is written beside it.
         check: physical windows ``(states, actions)`` the export must reproduce the artifact on; None:
             256 windows drawn from the artifact's training statistics.
@@ -76,14 +74,13 @@ def export_onnx(artifact: str | Path, out: str | Path, check: tuple[np.ndarray, 
     out = Path(out)
     if out.suffix != ".onnx":
         raise ArtifactError(f"{out}: an ONNX export's file name must end in .onnx")
-    predictor = FrozenPredictor.load(artifact)
+    predictor = artifact if isinstance(artifact, FrozenPredictor) else FrozenPredictor.load(artifact)
     states, actions = check if check is not None else drawn_windows(predictor, 256, seed)
     graph = ExportedGraph(predictor).eval()
     n = torch.export.Dim("n", min=1)
     example = (torch.as_tensor(states[:2], dtype=torch.float32),
                torch.as_tensor(actions[:2], dtype=torch.int64))
     report: dict[str, Any] = {}
-    digest: list[str] = []
 
     def write(tmp: str) -> None:
         import onnx
@@ -99,15 +96,11 @@ def export_onnx(artifact: str | Path, out: str | Path, check: tuple[np.ndarray, 
             entry.key, entry.value = key, value
         onnx.save(proto, tmp)
         report.update(parity(predictor, OnnxPredictor.open(tmp), states, actions))  # refuses a bad export
-        digest.append(sha256_file(tmp))
-        # as for an artifact: the sidecar names both digests until the rename, then the new one only
-        write_text_atomic(Path(f"{out}.sha256"), sidecar_text(out, digest[0]))
 
-    replace_atomically(out, write)
-    write_text_atomic(Path(f"{out}.sha256"), f"{digest[0]}  {out.name}\n")
-    return {"artifact": str(artifact), "out": str(out), "sha256": digest[0], "outputs": list(graph.outputs),
-            "checked_windows": int(len(states)), "windows": "given" if check is not None else "drawn",
-            "max_abs_difference": report}
+    digest = replace_with_sidecar(out, write)  # as an artifact is written
+    return {"artifact": str(predictor.path), "out": str(out), "sha256": digest,
+            "outputs": list(graph.outputs), "checked_windows": int(len(states)),
+            "windows": "given" if check is not None else "drawn", "max_abs_difference": report}
 
 
 @contextlib.contextmanager

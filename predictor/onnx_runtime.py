@@ -10,7 +10,6 @@ deploys the predictor needs nothing else. An ONNX file is a graph of operators, 
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any, Final
@@ -18,9 +17,17 @@ from typing import Any, Final
 import numpy as np
 
 from safelane.core.definitions import FEATURE_NAMES, N_ACTIONS
-from safelane.core.records import DuplicateKeyError, loads_json
 
-from .artifact_meta import METADATA_KEY, ArtifactError, _require, _validate, verified_digest
+from .artifact_meta import (
+    METADATA_KEY,
+    ArtifactError,
+    RecordedThresholds,
+    _require,
+    _validate,
+    check_windows,
+    metadata_from_json,
+    verified_digest,
+)
 
 OUTPUTS: Final = ("prediction", "risk", "action_risk")
 """The graph's outputs, in order (``risk`` and ``action_risk`` where the artifact has those heads)."""
@@ -31,7 +38,12 @@ PARITY_TOLERANCE: Final = {"prediction": 1e-3, "risk": 1e-5, "action_risk": 1e-5
 for the states, probability for the heads (float32 in both; measured differences are far smaller)."""
 
 
-class OnnxPredictor:
+def outputs_for(risk_head: bool, per_action: bool) -> tuple[str, ...]:
+    """The outputs an export has: ``prediction``, then ``risk`` and ``action_risk`` where the heads exist."""
+    return tuple(name for name, there in zip(OUTPUTS, (True, risk_head, per_action), strict=True) if there)
+
+
+class OnnxPredictor(RecordedThresholds):
     """An ``export-predictor`` ONNX file for batched inference with onnxruntime.
 
     Args:
@@ -82,16 +94,10 @@ class OnnxPredictor:
         raw = session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         if raw is None:
             raise ArtifactError(f"{path} has no safelane predictor metadata (not an export-predictor file)")
-        try:
-            meta = loads_json(raw)
-        except DuplicateKeyError as exc:
-            raise ArtifactError(f"{path}: predictor metadata has a {exc}") from None
-        except (json.JSONDecodeError, RecursionError):
-            raise ArtifactError(f"{path}: predictor metadata is not valid JSON") from None
+        meta = metadata_from_json(raw, path)
         _validate(meta, path)
         made = cls(session, meta, path, sha256)
-        want = tuple(o for o, on in zip(OUTPUTS, (True, bool(meta.get("risk_head")),
-                                                   bool(meta.get("per_action_risk"))), strict=True) if on)
+        want = outputs_for(bool(meta.get("risk_head")), bool(meta.get("per_action_risk")))
         if made.outputs != want or [i.name for i in session.get_inputs()] != ["states", "actions"]:
             raise ArtifactError(f"{path}: the graph's inputs and outputs are not those of its metadata "
                                 f"(outputs {list(made.outputs)}, the artifact's {list(want)})")
@@ -107,24 +113,9 @@ class OnnxPredictor:
         """Whether the export scores every candidate action at once (``action_risk``)."""
         return "action_risk" in self.outputs
 
-    @property
-    def risk_threshold(self) -> dict[str, Any] | None:
-        """The risk head's recorded threshold (as the artifact's)."""
-        return self.metadata.get("risk_threshold")
-
-    @property
-    def action_risk_threshold(self) -> dict[str, Any] | None:
-        """The per-action head's recorded threshold (as the artifact's)."""
-        record = self.metadata.get("per_action")
-        return record.get("threshold_record") if isinstance(record, dict) else None
-
     def run(self, states: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
         """Every output for ``states (n, h, 20)`` and ``actions (n, h)``, by name."""
-        h = int(self.metadata["history"])
-        if np.ndim(states) != 3 or np.shape(states)[1:] != (h, len(FEATURE_NAMES)) \
-                or np.shape(actions) != np.shape(states)[:2]:
-            raise ArtifactError(f"predict needs states (n, {h}, {len(FEATURE_NAMES)}) and actions (n, {h}), "
-                                f"got {np.shape(states)} and {np.shape(actions)}")
+        check_windows(states, actions, int(self.metadata["history"]))
         if len(states) == 0:
             k = int(self.metadata["horizon"])
             shapes = {"prediction": (0, k, len(FEATURE_NAMES)), "risk": (0, k + 1),

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from safelane.core.options import Command, Session, named_from, positional
-from safelane.datasets.formats import format_named, format_names
+from safelane.datasets.formats import COST_DEFINITIONS, DEFAULT_COSTS, format_named, format_names
 from safelane.datasets.opening import open_store
 
 
@@ -92,9 +92,9 @@ def _whole_version(prov: dict, key: str) -> object:
     if isinstance(merged, list) and len({json.dumps(p.get(key), sort_keys=True) for p in merged
                                          if isinstance(p, dict)}) > 1:
         return "mixed"
-    parts = prov.get("mixture")
-    if key not in prov and isinstance(parts, list) and len({str(c.get("source")) for c in parts
-                                                             if isinstance(c, dict)}) > 1:
+    from safelane.datasets.mixture import parts_of
+
+    if key not in prov and len({str(c.get("source")) for c in parts_of(prov)}) > 1:
         return "mixed"
     value = prov.get(key)
     return "-" if value is None else value
@@ -320,7 +320,7 @@ class ExportFormatOptions:
     """A directory or a file, as the format writes (docs/datasets.md)."""
     episodes: tuple[int, ...] | None = None
     """Episode ids to write, e.g. 0,3 (default: all)."""
-    costs: str = "rule+collision"
+    costs: str = DEFAULT_COSTS
     """The safe-RL cost per transition the minari and d4rl-hdf5 exports write (``costs``):
     ``rule+collision`` (1 on a rule violation or a collision), ``rule`` (the simulator's cost column)
     or ``collision``."""
@@ -329,29 +329,23 @@ class ExportFormatOptions:
 
     def __post_init__(self) -> None:
         from safelane.core.errors import ConfigError
-        from safelane.datasets.formats import COST_DEFINITIONS
 
         chosen = format_named(self.format)
-        choices = tuple(COST_DEFINITIONS)
-        if self.costs not in choices:
-            raise ConfigError(f"costs must be one of {', '.join(choices)}, got {self.costs!r}")
-        if self.costs != choices[0] and not chosen.costs:
+        if self.costs not in COST_DEFINITIONS:
+            raise ConfigError(f"costs must be one of {', '.join(COST_DEFINITIONS)}, got {self.costs!r}")
+        if self.costs != DEFAULT_COSTS and not chosen.costs:
             raise ConfigError(f"--costs is for the formats that write costs (minari, d4rl-hdf5), not "
                               f"{self.format}")
 
 
 def _export_format(options: ExportFormatOptions, session: Session) -> dict[str, Any]:
     import importlib
-    import importlib.util
 
-    from safelane.core.errors import ConfigError
+    from safelane.core.checks import require_modules
     from safelane.core.fileio import check_directory, check_file_target
 
     chosen = format_named(options.format)
-    missing = [m for m in chosen.needs if importlib.util.find_spec(m) is None]
-    if missing:
-        raise ConfigError(f"export to {chosen.name} needs {', '.join(missing)}: "
-                          f"pip install 'safelane[{chosen.extra}]'")
+    require_modules(f"export to {chosen.name}", chosen.needs, chosen.extra)
     episodes = None if options.episodes is None else list(options.episodes)
     check = check_directory if chosen.target == "directory" else check_file_target
     out = check(options.out, "out")

@@ -36,31 +36,27 @@ class ExportPredictorOptions:
 
 def run_command(options: ExportPredictorOptions, session: Session) -> dict[str, Any]:
     """Export, check on the windows and write the file and its sidecar."""
-    import importlib.util
-
-    from safelane.core.errors import ConfigError
+    from safelane.core.checks import require_modules
     from safelane.core.fileio import check_file_target
 
-    missing = [m for m in ("onnx", "onnxscript", "onnxruntime") if importlib.util.find_spec(m) is None]
-    if missing:
-        raise ConfigError(f"export-predictor needs {', '.join(missing)}: pip install 'safelane[onnx]'")
+    require_modules("export-predictor", ("onnx", "onnxscript", "onnxruntime"), "onnx")
+    from safelane.predictor.artifact import FrozenPredictor
     from safelane.predictor.onnx_export import export_onnx
 
     out = check_file_target(options.out, "out")
-    return export_onnx(options.artifact, out, _windows(options))
+    predictor = FrozenPredictor.load(options.artifact)
+    return export_onnx(predictor, out, _windows(options, predictor.metadata))
 
 
-def _windows(options: ExportPredictorOptions):
+def _windows(options: ExportPredictorOptions, meta: dict[str, Any]):
     """The check's real windows (the dataset's test split), or None for drawn ones."""
     if options.dataset is None:
         return None
     import numpy as np
 
     from safelane.datasets.opening import store_root
-    from safelane.predictor.artifact import FrozenPredictor
     from safelane.predictor.torch_data import WindowDataset
 
-    meta = FrozenPredictor.load(options.artifact).metadata
     data = WindowDataset(options.dataset, history=int(meta["history"]), horizon=int(meta["horizon"]),
                          split="test", store=store_root(options.store))
     if len(data) == 0:

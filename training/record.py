@@ -12,7 +12,6 @@ refused, and the learned module's verdict (its predicted gap margin or ``P(viola
 
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -126,10 +125,10 @@ def _policy(options: RecordOptions) -> tuple[NamedPolicy, LearnedSafety | None, 
 
 
 def _check_writer(fmt: str) -> None:
-    needed = ["imageio"] + (["imageio_ffmpeg"] if fmt == "mp4" else ["PIL"])
-    missing = [m for m in needed if importlib.util.find_spec(m) is None]
-    if missing:
-        raise ConfigError(f"recording {fmt} needs {', '.join(missing)}: pip install 'safelane[video]'")
+    from safelane.core.checks import require_modules
+
+    require_modules(f"recording {fmt}", ["imageio"] + (["imageio_ffmpeg"] if fmt == "mp4" else ["PIL"]),
+                    "video")
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:

@@ -128,5 +128,6 @@ def test_a_tampered_mixture_is_refused_in_one_line_and_shown_without_it(store, m
     assert r.returncode == 0 and not [ln for ln in r.stdout.splitlines() if ln.startswith("  mixture")]
     good = store.manifest(merged).provenance
     assert mixture.parts_of(good) == good["mixture"]
-    for bad in ([{"episode_ids": [[3, 1]]}], [{"episode_ids": [[0, 2]], "share": "half"}], "all", [3]):
+    for bad in ([{"episode_ids": [[3, 1]]}], [{"episode_ids": [[0, 2]], "share": "half"}], "all", [3],
+                [{"episode_ids": [[0, 2]], "epsilon": "some"}]):
         assert mixture.parts_of({"mixture": bad}) == []

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safelane.training.reports.seed_stats import PairedDifference, verdict
+from safelane.training.reports.seed_stats import CONFIDENCE, PairedDifference, verdict
 from safelane.training.runtime.records import EpisodeRow
 
 BINARY = ("collision_rate", "responsible_rate")
@@ -33,7 +33,6 @@ EPISODE_METHOD = ("paired by episode slot, stratified by density (and agent): Ag
 EPISODE_CONDITIONING = ("conditional on the policy: its episodes are paired by environment seed and order, "
                         "so the interval speaks for new episodes of this agent, not for other training seeds")
 """The sentence an episode-paired report carries about what its intervals hold for."""
-Z_95 = 1.959963984540054
 
 
 def endpoint_of(row: EpisodeRow, endpoint: str) -> float:
@@ -88,13 +87,11 @@ def paired_strata(a: list[np.ndarray], b: list[np.ndarray], binary: bool) -> Epi
         reason = "fewer than 2 episodes in a density, or a value that is not a number"
         return EpisodePairedDifference(mean, (math.nan, math.nan), base, n, "undecided", reason, **values,
                                        strata=k)
-    centre, variance, df = (_agresti_min if binary else _welch)(a, b)
-    if df == math.inf:
-        half = Z_95 * math.sqrt(variance)
-    else:
-        from scipy.stats import t
+    from scipy.stats import norm, t
 
-        half = float(t.ppf(0.975, df)) * math.sqrt(variance)
+    centre, variance, df = (_agresti_min if binary else _welch)(a, b)
+    level = 0.5 + CONFIDENCE / 2
+    half = float(norm.ppf(level) if df == math.inf else t.ppf(level, df)) * math.sqrt(variance)
     lo, hi = centre - half, centre + half
     return EpisodePairedDifference(mean, (lo, hi), base, n, verdict(lo, hi), **values, strata=k,
                                    centre=centre, se=math.sqrt(variance), df=df)
@@ -115,15 +112,14 @@ def _agresti_min(a: list[np.ndarray], b: list[np.ndarray]) -> tuple[float, float
 
 def _welch(a: list[np.ndarray], b: list[np.ndarray]) -> tuple[float, float, float]:
     """Centre, variance and Welch–Satterthwaite degrees of freedom of the stratified paired mean."""
-    k = len(a)
-    parts = [(float(np.mean(x - y)), float(np.var(x - y, ddof=1)) / len(x), len(x)) for x, y in
-             zip(a, b, strict=True)]
-    v = [p[1] for p in parts]
-    total = float(np.sum(v))
+    diffs = [x - y for x, y in zip(a, b, strict=True)]
+    centre = float(np.mean([d.mean() for d in diffs]))
+    v = np.array([d.var(ddof=1) / len(d) for d in diffs])  # each stratum's variance of its mean
+    n = np.array([len(d) for d in diffs])
+    total = float(v.sum())
     if total == 0.0:
-        return float(np.mean([p[0] for p in parts])), 0.0, math.inf
-    df = total**2 / float(np.sum([vk**2 / (nk - 1) for vk, (_, _, nk) in zip(v, parts, strict=True)]))
-    return float(np.mean([p[0] for p in parts])), total / k**2, df
+        return centre, 0.0, math.inf
+    return centre, total / len(a) ** 2, total**2 / float(np.sum(v**2 / (n - 1)))
 
 
 def by_episode(episodes: list[EpisodeRow], base: str, endpoints: tuple[str, ...]

@@ -143,22 +143,29 @@ def compare_shields(rows: list[EvaluationRow], base: str, open_loop: dict[str, d
         headline: the headline τ: its lines form the Holm families (:data:`FAMILIES`); None: every line.
         recorded: the τ of each ``SOURCE@recorded`` shield's source (its artifact's).
     """
-    from safelane.shield.specs import parse_shield
-
     by = pooled_by_agent(rows)
     agents = sorted(by[base])
     lines = []
     for shield, per_agent in by.items():
         if shield == base:
             continue
-        spec = parse_shield(shield)
         values = {e: float(np.mean([per_agent[a][e] for a in agents])) for e in ENDPOINTS}
         diffs = {e: paired_t(np.array([per_agent[a][e] for a in agents]),
                              np.array([by[base][a][e] for a in agents])) for e in ENDPOINTS}
-        threshold = (recorded or {}).get(spec.source) if spec.recorded else spec.threshold
-        ol = _open_loop(open_loop.get(spec.source or "", {}), agents, threshold)
-        lines.append(ShieldLine(shield, spec.source, threshold, values, diffs, ol, agents=tuple(agents)))
+        lines.append(_line(shield, values, diffs, open_loop, agents, recorded))
     return _with_holm(_with_oracle_share(lines), headline)
+
+
+def _line(shield: str, values: dict[str, float], differences: dict[str, PairedDifference],
+          open_loop: dict[str, dict[str, dict[str, float]]], agents: list[str],
+          recorded: dict[str, float] | None) -> ShieldLine:
+    """One shield's line: its τ (an ``@recorded`` one from ``recorded``) and its source's open-loop scores."""
+    from safelane.shield.specs import parse_shield
+
+    spec = parse_shield(shield)
+    threshold = (recorded or {}).get(spec.source) if spec.recorded else spec.threshold
+    ol = _open_loop(open_loop.get(spec.source or "", {}), agents, threshold)
+    return ShieldLine(shield, spec.source, threshold, values, differences, ol, agents=tuple(agents))
 
 
 def _open_loop(scores: dict[str, dict[str, float]], agents: list[str], threshold: float | None
@@ -181,19 +188,12 @@ def compare_by_episode(episodes: list[EpisodeRow], base: str,
     densities (the intervals then hold conditional on these agents). Arguments as :func:`compare_shields`,
     ``episodes`` the rows of ``episodes.csv``.
     """
-    from safelane.shield.specs import parse_shield
     from safelane.training.reports.episode_pairs import by_episode, pooled_values
 
-    diffs = by_episode(episodes, base, ENDPOINTS)
     values = pooled_values(episodes, ENDPOINTS)
     agents = sorted({r.policy for r in episodes})
-    lines = []
-    for shield, per_endpoint in diffs.items():
-        spec = parse_shield(shield)
-        threshold = (recorded or {}).get(spec.source) if spec.recorded else spec.threshold
-        ol = _open_loop((open_loop or {}).get(spec.source or "", {}), agents, threshold)
-        lines.append(ShieldLine(shield, spec.source, threshold, values[shield], per_endpoint, ol,
-                                agents=tuple(agents)))
+    lines = [_line(shield, values[shield], diffs, open_loop or {}, agents, recorded)
+             for shield, diffs in by_episode(episodes, base, ENDPOINTS).items()]
     return _with_holm(_with_oracle_share(lines), headline)
 
 

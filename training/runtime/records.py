@@ -93,13 +93,18 @@ def _csv_cells(record: dict[str, str], types: dict[str, Any]) -> dict[str, Any]:
             data[f.name] = [float(record[f"{f.name}_lo"]), float(record[f"{f.name}_hi"])]
         elif f.name == "collision_causes":
             data[f.name] = {k: int(v) for k, v in (c.split("=") for c in record[f.name].split(";") if c)}
-        elif kind is bool:
-            if record[f.name] not in ("True", "False"):
-                raise ValueError(f"{f.name} is {record[f.name]!r}, not True or False")
-            data[f.name] = record[f.name] == "True"
         else:
-            data[f.name] = kind(record[f.name])
+            data[f.name] = _scalar_cell(f.name, kind, record[f.name])
     return data
+
+
+def _scalar_cell(name: str, kind: type, text: str) -> Any:
+    """A CSV cell as the field's type (``True``/``False`` for a bool); ValueError naming the field."""
+    if kind is bool:
+        if text not in ("True", "False"):
+            raise ValueError(f"{name} is {text!r}, not True or False")
+        return text == "True"
+    return kind(text)
 
 
 def read_rows(path: Path) -> list[EvaluationRow]:
@@ -291,14 +296,8 @@ def read_episodes_csv(path: Path) -> list[EpisodeRow]:
             cell = record.get(f.name)
             if cell is None:
                 raise SafelaneError(f"{path}: row {i} has no value for column {f.name!r}")
-            kind = types[f.name]
             try:
-                if kind is bool:
-                    if cell not in ("True", "False"):
-                        raise ValueError(f"{f.name} is {cell!r}, not True or False")
-                    data[f.name] = cell == "True"
-                else:
-                    data[f.name] = kind(cell)
+                data[f.name] = _scalar_cell(f.name, types[f.name], cell)
             except ValueError as exc:
                 raise SafelaneError(f"{path}: row {i}: {exc}") from None
         out.append(EpisodeRow(**data))
